@@ -1,0 +1,79 @@
+"""The console entry point, crash-safe IO primitives and the demo report."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from umibridge import cli, io, report
+
+
+def test_cli_lists_every_command(capsys):
+    assert cli.main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in ("synth", "convert", "features", "pair", "filter", "train-lam", "eval-lam", "train-policy",
+                 "deploy", "publish", "validate", "demo"):
+        assert name in out
+
+
+def test_cli_unknown_command_suggests(capsys):
+    assert cli.main(["synht"]) == 2
+    assert "did you mean 'synth'" in capsys.readouterr().err
+
+
+def test_console_script_runs():
+    out = subprocess.run([sys.executable, "-m", "umibridge.cli", "--help"], capture_output=True, text=True, check=True)
+    assert "usage: umibridge" in out.stdout
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path):
+    p = tmp_path / "a.json"
+    io.atomic_write_json(p, {"v": 1})
+    with pytest.raises(RuntimeError):
+        with io.atomic_path(p) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("crash")
+    assert io.read_json(p) == {"v": 1}
+    assert not (tmp_path / "a.json.partial").exists()
+
+
+def test_atomic_path_replaces_folder(tmp_path):
+    d = tmp_path / "ds"
+    for v in (1, 2):
+        with io.atomic_path(d) as tmp:
+            tmp.mkdir()
+            (tmp / "f").write_text(str(v))
+    assert (d / "f").read_text() == "2"
+
+
+def test_jsonl_ignores_torn_last_line(tmp_path):
+    p = tmp_path / "x.jsonl"
+    io.append_jsonl(p, {"a": 1})
+    with open(p, "a") as f:
+        f.write('{"a": 2')  # a crash mid-append
+    assert io.read_jsonl(p) == [{"a": 1}]
+
+
+def test_hashes_and_orphans(tmp_path):
+    (tmp_path / "f").write_bytes(b"x")
+    import hashlib
+
+    assert io.sha256_file(tmp_path / "f") == hashlib.sha256(b"x").hexdigest()
+    (tmp_path / "g").write_bytes(b"y")
+    assert io.sha256_tree([tmp_path / "f", tmp_path / "g"]) == io.sha256_tree([tmp_path / "g", tmp_path / "f"])
+    assert io.config_hash({"a": 1, "b": 2}) == io.config_hash({"b": 2, "a": 1})
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "y.partial").write_text("")
+    assert io.remove_orphan_partials(tmp_path) == 1
+
+
+def test_report_json_and_markdown(tmp_path):
+    p = tmp_path / "report.json"
+    report.update_report(p, "synth", {"episodes": 3, "seconds": 1.25, "contact_sheet": "contact.png"})
+    report.update_report(p, "convert", {"per_source": {"egodex": 2}})
+    data = json.loads(p.read_text())
+    assert set(data) == {"synth", "convert"}
+    md = (tmp_path / "report.md").read_text()
+    assert "## synth" in md and "![contact_sheet](contact.png)" in md and '"egodex": 2' in md
+    report.update_report(None, "x", {})  # no-op

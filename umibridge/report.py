@@ -1,0 +1,51 @@
+"""The demo report: ``report.json`` (one key per stage, with its figures) and ``report.md``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from umibridge.io import atomic_write_json, atomic_write_text, read_json
+
+
+def update_report(path: str | Path | None, stage: str, figures: dict[str, Any]) -> None:
+    """Set ``report[stage] = figures`` in ``path`` (atomically) and re-render ``report.md`` beside it.
+
+    A ``None`` path is a no-op, so stages can be run without a report.
+    """
+    if path is None:
+        return
+    path = Path(path)
+    report = read_json(path) if path.exists() else {}
+    report[stage] = figures
+    atomic_write_json(path, report)
+    atomic_write_text(path.with_suffix(".md"), render_markdown(report))
+
+
+def render_markdown(report: dict[str, Any]) -> str:
+    """Human-readable rendering: one section per stage, scalars in a table, images inline."""
+    lines = ["# umibridge demo report", ""]
+    for stage, figures in report.items():
+        lines += [f"## {stage}", ""]
+        if not isinstance(figures, dict):
+            lines += [f"{figures}", ""]
+            continue
+        scalars = {k: v for k, v in figures.items() if isinstance(v, (int, float, str, bool)) or v is None}
+        if scalars:
+            lines += ["| figure | value |", "|---|---|"]
+            lines += [f"| {k} | {_fmt(v)} |" for k, v in scalars.items() if not str(v).endswith(".png")]
+            lines.append("")
+        for k, v in figures.items():
+            if isinstance(v, str) and v.endswith(".png"):
+                lines += [f"![{k}]({v})", ""]
+        nested = {k: v for k, v in figures.items() if isinstance(v, (dict, list))}
+        if nested:
+            lines += ["```json", json.dumps(nested, indent=2, sort_keys=True, default=str), "```", ""]
+    return "\n".join(lines)
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)

@@ -1,0 +1,1 @@
+"""Robot adapters (one folder per robot, config beside the class, LeRobot style)."""

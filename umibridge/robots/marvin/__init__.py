@@ -1,0 +1,1 @@
+"""Tianji Marvin bimanual robot: kinematics (real pymarvin SDK) and the LeRobot adapter."""
