@@ -17,10 +17,16 @@ def parse_config(cls: type[C], argv: list[str], prog: str) -> C:
     """Parse ``argv`` into ``cls`` with draccus; validation errors exit with status 2 and a message."""
     import sys
 
+    from draccus.utils import ParsingError
+
     try:
         return draccus.parse(config_class=cls, args=argv, prog=prog)
-    except ConfigError as e:
-        print(f"{prog}: {e}", file=sys.stderr)
+    except (ConfigError, ParsingError) as e:
+        # draccus wraps __post_init__ errors in ParsingError: report the validation message itself.
+        cause = e
+        while cause.__cause__ is not None and not isinstance(cause, ConfigError):
+            cause = cause.__cause__
+        print(f"{prog}: error: {cause}", file=sys.stderr)
         raise SystemExit(2) from None
 
 

@@ -1,0 +1,93 @@
+"""``umibridge demo``: the main job end to end on the embedded synthetic world.
+
+synth (raw data in the real source formats) -> convert (LeRobot v3) -> features (DINOv2
+cache) -> pair / filter -> train -> evaluate -> deploy (closed loop in simulation). Every
+stage writes its figures under its own key of ``OUT/report.json`` and ``OUT/report.md``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from umibridge.config import ConfigError, parse_config
+from umibridge.report import update_report
+
+SCALES = ("tiny", "small", "full")
+
+
+@dataclass
+class DemoConfig:
+    """Demo settings (``umibridge demo --help``)."""
+
+    out: Path = Path("outputs/demo")  # everything the demo writes goes under this folder
+    scale: str = "small"  # synthetic world preset: tiny | small | full
+    seed: int = 0  # the whole demo is deterministic given the seed
+    workers: int = 2  # local datatrove workers for conversion and extraction
+    deploy_steps: int = 60  # closed-loop control steps of the final simulated deployment
+
+    def __post_init__(self) -> None:
+        if self.scale not in SCALES:
+            raise ConfigError(f"unknown scale {self.scale!r}; choose one of {SCALES}")
+        if self.workers < 1:
+            raise ConfigError("workers must be >= 1")
+        self.out = Path(self.out)
+
+
+def run_demo(cfg: DemoConfig) -> dict:
+    """Run every stage in order; returns the final report."""
+    from umibridge.io import read_json
+
+    out = cfg.out
+    out.mkdir(parents=True, exist_ok=True)
+    report = out / "report.json"
+    for stale in (report, report.with_suffix(".md")):
+        stale.unlink(missing_ok=True)
+    raw, datasets, features = out / "raw", out / "datasets", out / "features"
+    timings: dict[str, float] = {}
+
+    def stage(name: str, fn, *args, **kwargs):
+        t0 = time.perf_counter()
+        print(f"== demo: {name}", flush=True)
+        result = fn(*args, **kwargs)
+        timings[name] = round(time.perf_counter() - t0, 2)
+        return result
+
+    from umibridge.synth import generate
+
+    stage("synth", generate, raw, scale=cfg.scale, seed=cfg.seed, overwrite=True, report=report)
+
+    from umibridge.converters import convert_all
+
+    stage("convert", convert_all, raw, datasets, workers=cfg.workers, report=report)
+
+    from umibridge.features import extract_features
+
+    stage("features", extract_features, datasets, features, model="tiny", report=report)
+
+    from umibridge.pairing import run_pairing
+    from umibridge.pairing.activity import run_filter
+
+    gt = raw / "ground_truth"
+    stage("pair", run_pairing, datasets, features, out / "pairs", ground_truth=gt, report=report)
+    stage("filter", run_filter, datasets, out / "filter", ground_truth=gt, report=report)
+
+    # Stage 1 / Stage 2 trainers have no issue yet: say so in the report instead of faking figures.
+    for name in ("train", "evaluate"):
+        update_report(report, name, {"status": "not implemented yet (Stage 1 LAM / Stage 2 trainers have no issue)"})
+
+    from umibridge.deploy import run_deploy
+
+    stage("deploy", run_deploy, datasets / "marvin", episode=0, steps=cfg.deploy_steps, dry_run=True, report=report)
+
+    update_report(report, "demo", {"scale": cfg.scale, "seed": cfg.seed, "seconds_per_stage": timings,
+                                   "total_seconds": round(sum(timings.values()), 2)})
+    print(f"== demo: wrote {report} and {report.with_suffix('.md')}")
+    return read_json(report)
+
+
+def main(argv: list[str]) -> int:
+    """CLI entry: ``umibridge demo [--scale small] [--out outputs/demo]``."""
+    run_demo(parse_config(DemoConfig, argv, prog="umibridge demo"))
+    return 0
