@@ -13,11 +13,13 @@ export TOKENIZERS_PARALLELISM ?= false
 
 .PHONY: setup demo test bench lint lock synth datasets features pairs lam policy publish clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11) on PATH"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --upgrade "pip>=24" >/dev/null
 	$(BIN)/pip install -e ".[dev]"
+	# LeRobot discovers third-party robots by distribution name (lerobot_robot_*): install the shim.
+	$(BIN)/pip install --no-deps -e plugins/lerobot_robot_marvin
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -93,6 +93,7 @@ class MarvinKinematics:
         if not path.is_file():
             raise KinematicsConfigError(f"kinematics config not found: {path}")
         self._kine: dict[str, object] = {}
+        self._dh: dict[str, np.ndarray] = {}
         self.limits: dict[str, JointLimits] = {}
         with _SDK_LOCK:
             for arm, serial in ARM_SERIAL.items():
@@ -105,12 +106,18 @@ class MarvinKinematics:
                 if not ok:
                     raise KinematicsConfigError(f"pymarvin could not initialise arm {arm} from {path}")
                 pnva = np.asarray(cfg["PNVA"][serial], dtype=np.float64)
+                self._dh[arm] = np.asarray(cfg["DH"][serial], dtype=np.float64)
                 self.limits[arm] = JointLimits(
                     lower=np.deg2rad(pnva[:, 1]), upper=np.deg2rad(pnva[:, 0]),
                     max_velocity=np.deg2rad(pnva[:, 2]), max_acceleration=np.deg2rad(pnva[:, 3]),
                 )
                 self._kine[arm] = k
         self._tool_inv = pose_inv(self.tool)
+
+    def shoulder_height_mm(self, arm: str) -> float:
+        """DH d1 of ``arm``: distance from the arm base to the shoulder centre along base z, mm."""
+        self._check_arm(arm)
+        return float(self._dh[arm][0, 2])
 
     def _check_arm(self, arm: str) -> None:
         if arm not in ARM_ORDER:

@@ -1,0 +1,89 @@
+"""Closed-loop replay on the simulated Marvin, the deploy CLI, teleop recording, interference port."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from marvin_fixtures import require_cfg, scripted_episode, write_dataset
+
+from umibridge.geometry import ARM_ORDER
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+
+    kin = MarvinKinematics(require_cfg())
+    _, T, g = scripted_episode(kin, MarvinRobotConfig().home_joints_deg, n=40)
+    return write_dataset(tmp_path_factory.mktemp("ds") / "marvin", T, g), T
+
+
+def test_replay_reproduces_recorded_trajectory(dataset, tmp_path, monkeypatch):
+    from umibridge.deploy import run_deploy
+
+    monkeypatch.setenv("HF_LEROBOT_CALIBRATION", str(tmp_path / "calib"))
+    root, _ = dataset
+    report = tmp_path / "report.json"
+    figures = run_deploy(root, episode=0, dry_run=True, report=report)
+    assert figures["steps"] == 40 and not figures["soft_stopped"]
+    assert figures["safety_events"] == {}
+    # Stated tolerance: 3 mm / 1 deg; the 20 ms joint lag at 30 Hz leaves ~0.4 mm per 2 mm step
+    # (float32 actions integrate to < 0.1 mm).
+    assert figures["max_tracking_error_m"] < 0.003, figures
+    assert figures["max_rotation_error_deg"] < 1.0, figures
+    assert '"deploy"' in report.read_text()
+
+
+def test_cli_dry_run(dataset, tmp_path, capsys):
+    from umibridge.deploy import main
+
+    root, _ = dataset
+    rc = main([f"--policy=replay:{root}#0", "--robot.type=marvin", "--dry-run", "--steps=5",
+               f"--robot.calibration_dir={tmp_path}"])
+    assert rc == 0
+    assert '"steps": 5' in capsys.readouterr().out
+
+
+def test_bad_policy_spec_is_named():
+    from umibridge.config import ConfigError
+    from umibridge.deploy import parse_policy
+
+    with pytest.raises(ConfigError, match="replay"):
+        parse_policy("checkpoint.safetensors")
+
+
+def test_recording_path_is_readable(tmp_path):
+    from umibridge.formats.marvin_teleop import read_marvin_episode
+    from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
+    from umibridge.robots.marvin.marvin import MarvinRobot
+    from umibridge.robots.marvin.recording import MarvinTeleopRecorder
+
+    cfg = MarvinRobotConfig(kinematics_config=require_cfg(), calibration_dir=tmp_path / "calib")
+    robot = MarvinRobot(cfg)
+    robot.connect()
+    rec = MarvinTeleopRecorder(robot, task="wipe the stain")
+    start = {a: robot._q_cmd[a].copy() for a in ARM_ORDER}
+    for k in range(6):  # a joint-space teleop stream
+        obs = robot.get_observation()
+        rec.sample(obs)
+        robot.send_joint_positions({a: start[a] + 0.01 * k for a in ARM_ORDER}, {"left": 0.05, "right": 0.07})
+    path = rec.write(tmp_path / "marvin/teleop/session_000/episode_000000.hdf5")
+    robot.disconnect()
+    ep = read_marvin_episode(path)
+    assert ep.qpos.shape == (6, 14) and ep.images["head"].decode(0).shape == (224, 224, 3)
+    np.testing.assert_allclose(ep.qpos_cmd[-1, :7], np.rad2deg(start["left"] + 0.04), atol=1e-9)
+    assert ep.cameras["left_wrist"].model == "fisheye_kb4"
+
+
+def test_interference_port_matches_sdk_and_sees_joints():
+    from umibridge.robots.marvin.interference import CCSM6InterferenceModel, InterferenceChecker, SdkInterference
+
+    model, sdk = CCSM6InterferenceModel(), SdkInterference()
+    zero = np.zeros(14)
+    np.testing.assert_allclose(model.spans(zero), sdk.spans(zero), atol=1e-6)
+    posed = np.array([0, 60, 0, 90, 0, 0, 0] * 2, dtype=float)
+    assert model.spans(posed).min() < 0 < model.spans(zero).min()  # forearms cross when both elbows fold in
+    assert [p[:2] for p in model.collisions(posed)] and not model.collisions(zero)
+    checker = InterferenceChecker()
+    assert checker.backend in ("sdk", "port") and checker.sdk_reference_error_mm < 1e-3
