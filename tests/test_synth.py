@@ -1,0 +1,234 @@
+"""The synthetic world: raw trees reopen with plain readers and match docs/formats/raw_layouts.md."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from umibridge.formats.egodex import EGODEX_JOINTS
+from umibridge.synth import SynthError, generate
+from umibridge.synth.world import marvin_config_path
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="session")
+def raw(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("synth") / "raw"
+    generate(out, scale="tiny", seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def index(raw) -> list[dict]:
+    return json.loads((raw / "ground_truth/index.json").read_text())
+
+
+def _gt(raw: Path, rec: dict) -> dict[str, np.ndarray]:
+    with np.load(raw / "ground_truth" / rec["arrays"], allow_pickle=False) as z:
+        return dict(z)
+
+
+def test_manifest_and_counts(raw, index):
+    m = json.loads((raw / "synth_manifest.json").read_text())
+    assert m["preset"] == "tiny" and m["seed"] == 0
+    for source in ("egodex", "hifi_umi", "marvin"):
+        recs = [r for r in index if r["source"] == source]
+        if source == "marvin" and marvin_config_path() is None:
+            continue
+        assert recs and m["sources"][source]["episodes"] == len(recs)
+        assert m["sources"][source]["frames"] == sum(r["n_frames"] for r in recs)
+    assert (raw / "synth_contact_sheet.png").stat().st_size > 10_000
+    assert not list(raw.rglob("*.partial"))
+
+
+def test_egodex_layout(raw, index):
+    import av
+
+    recs = [r for r in index if r["source"] == "egodex"]
+    has_conf, has_old = set(), set()
+    for rec in recs:
+        h5 = raw / rec["path"]
+        with h5py.File(h5, "r") as f:
+            assert set(f["transforms"]) == {"camera", *EGODEX_JOINTS} and len(f["transforms"]) == 69
+            n = f["transforms/camera"].shape[0]
+            for k in f["transforms"]:
+                assert f[f"transforms/{k}"].dtype == np.float32 and f[f"transforms/{k}"].shape == (n, 4, 4)
+            K = f["camera/intrinsic"][()]
+            assert K.dtype == np.float32 and K.shape == (3, 3)
+            has_conf.add("confidences" in f)
+            if "confidences" in f:
+                assert len(f["confidences"]) == 68 and f["confidences/leftHand"].shape == (n,)
+            has_old.add("description" in f.attrs)
+            assert f.attrs["session_name"].count("/") == 2 and f.attrs["task"] == h5.parent.name
+            R = f["transforms/rightHand"][:, :3, :3].astype(np.float64)
+            np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+        with av.open(str(h5.with_suffix(".mp4"))) as c:
+            frames = list(c.decode(video=0))
+        assert len(frames) == n == rec["n_frames"]
+        assert frames[0].width / frames[0].height == pytest.approx(16 / 9) and K[0, 2] == frames[0].width / 2
+    assert has_conf == {True, False} and has_old == {True, False}
+
+
+def test_umi_layout(raw, index):
+    import zarr
+
+    from umibridge.formats.umi_zarr import register_jpegxl
+
+    register_jpegxl()
+    zips = sorted(raw.glob("hifi_umi/*/*/dataset.zarr.zip"))
+    assert zips
+    for zp in zips:
+        meta = json.loads((zp.parent / "dataset_meta.json").read_text())
+        assert meta["camera_roles"]["camera2_rgb"] == "head" and meta["robot_roles"]["robot0"] == "right"
+        with zarr.storage.ZipStore(zp, mode="r") as store:
+            root = zarr.open_group(store, mode="r")
+            ends = root["meta/episode_ends"][:]
+            assert ends.dtype == np.int64 and len(meta["episodes"]) == len(ends)
+            n = int(ends[-1])
+            for i in range(3):
+                cam = root[f"data/camera{i}_rgb"]
+                assert cam.dtype == np.uint8 and cam.shape == (n, 224, 224, 3) and cam.chunks == (1, 224, 224, 3)
+                assert cam[0].std() > 10  # a rendered frame, not a blank one
+            for k in range(2):
+                for key, d in (("eef_pos", 3), ("eef_rot_axis_angle", 3), ("gripper_width", 1)):
+                    a = root[f"data/robot{k}_{key}"]
+                    assert a.dtype == np.float32 and a.shape == (n, d)
+                for key in ("demo_start_pose", "demo_end_pose"):
+                    assert root[f"data/robot{k}_{key}"].shape == (n, 6)
+            recs = [r for r in index if r["path"] == str(zp.relative_to(raw))]
+            lengths = [r["n_frames"] for r in sorted(recs, key=lambda r: r["episode"])]
+            assert lengths == np.diff(ends, prepend=0).tolist()
+            gt = _gt(raw, recs[0])
+            np.testing.assert_allclose(root["data/robot0_eef_pos"][: ends[0]], gt["T_right"][:, :3, 3], atol=1e-6)
+            np.testing.assert_allclose(root["data/robot1_gripper_width"][: ends[0], 0], gt["gripper"][:, 0], atol=1e-6)
+
+
+def test_marvin_fk_reproduces_ground_truth(raw, index):
+    cfg = marvin_config_path()
+    if cfg is None:
+        pytest.skip("Marvin kinematics config not available")
+    from umibridge.formats.marvin_teleop import read_marvin_episode
+    from umibridge.geometry import geodesic_distance_np
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+
+    kin = MarvinKinematics(cfg)
+    recs = [r for r in index if r["source"] == "marvin"]
+    assert recs
+    for rec in recs:
+        ep = read_marvin_episode(raw / rec["path"])
+        gt = _gt(raw, rec)
+        assert len(ep.images["head"].timestamp_ns) == rec["n_frames"]
+        assert ep.images["left_wrist"].decode(0).shape == (224, 224, 3)
+        rates = {k: 1e9 / np.median(np.diff(t)) for k, t in
+                 (("arm", ep.arms_t), ("grip", ep.grippers_t), ("cam", ep.images["head"].timestamp_ns))}
+        assert rates["arm"] > rates["grip"] > rates["cam"] > 25
+        for j, arm in enumerate(("left", "right")):
+            q = np.deg2rad(ep.qpos[:, 7 * j: 7 * j + 7])
+            lim = kin.limits[arm]
+            assert (q >= lim.lower).all() and (q <= lim.upper).all()
+            T = kin.fk_batch(arm, q[::7])
+            T_gt = gt[f"arm_T_{arm}"][::7]
+            assert np.abs(T[:, :3, 3] - T_gt[:, :3, 3]).max() < 1e-3
+            assert np.rad2deg(geodesic_distance_np(T[:, :3, :3], T_gt[:, :3, :3])).max() < 0.1
+
+
+def test_pairs_reference_episodes_and_are_monotonic(raw, index):
+    pairs = json.loads((raw / "ground_truth/pairs.json").read_text())
+    ids = {r["episode_id"]: r for r in index}
+    assert pairs
+    with np.load(raw / "ground_truth/pairs.npz", allow_pickle=False) as z:
+        for p in pairs:
+            ego, umi = ids[p["ego"]], ids[p["umi"]]
+            assert (ego["operator"], ego["scene"], ego["task"]) == (umi["operator"], umi["scene"], umi["task"])
+            corr = z[p["ego_to_umi_frame"].split(":")[1]]
+            assert corr.shape == (ego["n_frames"],) and np.all(np.diff(corr) > 0)
+            assert corr[-1] <= umi["n_frames"] - 1 and umi["n_frames"] / umi["fps"] > 1.15 * ego["n_frames"] / 30
+    paired = {p["ego"] for p in pairs} | {p["umi"] for p in pairs}
+    distractors = [r for r in index if r["kind"] == "distractor"]
+    assert distractors and not paired & {r["episode_id"] for r in distractors}
+    assert any(r["idle_arms"] for r in index)
+
+
+def _array_digest(raw: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(raw.glob("ground_truth/**/*.npz")):
+        with np.load(p, allow_pickle=False) as z:
+            for k in sorted(z.files):
+                h.update(k.encode() + z[k].tobytes())
+    for p in sorted(raw.glob("**/*.hdf5")):
+        with h5py.File(p, "r") as f:
+            f.visititems(lambda name, obj: h.update(name.encode() + (
+                obj[()].tobytes() if isinstance(obj, h5py.Dataset) and obj.dtype.kind != "O" else b"")))
+    return h.hexdigest()
+
+
+def test_deterministic_by_seed(raw, tmp_path, monkeypatch):
+    import umibridge.synth.config as cfg
+    import umibridge.synth.world as world
+
+    # A smaller preset for the rerun: the same generator, fewer episodes (keeps the test file fast).
+    small = cfg.ScalePreset(pair_sessions=1, takes=(1, 1), extra_take_prob=0.0, unpaired_ego=0,
+                            distractor_sessions=0, marvin_episodes=1, idle_prob=0.0, tempo=0.3)
+    monkeypatch.setitem(world.PRESETS, "test", small)
+    monkeypatch.setitem(cfg.PRESETS, "test", small)
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    generate(a, scale="test", seed=3)
+    generate(b, scale="test", seed=3)
+    generate(c, scale="test", seed=4)
+    assert _array_digest(a) == _array_digest(b) != _array_digest(c)
+
+
+def test_bad_input_touches_nothing(raw, tmp_path):
+    from umibridge.synth.cli import main
+
+    with pytest.raises(SynthError, match="unknown preset"):
+        generate(tmp_path / "x", scale="huge")
+    assert not (tmp_path / "x").exists()
+    occupied = tmp_path / "occupied"
+    occupied.mkdir()
+    (occupied / "keep.txt").write_text("mine")
+    with pytest.raises(SynthError, match="not empty"):
+        generate(occupied)
+    with pytest.raises(SynthError, match="not a synth output"):
+        generate(occupied, overwrite=True)
+    assert [p.name for p in occupied.iterdir()] == ["keep.txt"]
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    with pytest.raises(SynthError, match="cannot write"):
+        generate(a_file / "raw")
+    assert a_file.read_text() == ""
+    assert main(["--scale", "tiny", "--out", str(occupied)]) == 2
+    with pytest.raises(SystemExit) as e:
+        main(["--scale", "huge", "--out", str(tmp_path / "y")])
+    assert e.value.code == 2 and not (tmp_path / "y").exists()
+
+
+def test_robot_renderer_views():
+    from umibridge.synth.render import T_BODY_TABLE, RobotSceneRenderer
+    from umibridge.synth.tasks import HOME, tcp_pose
+
+    r = RobotSceneRenderer(task="snack_placement", seed=1)
+    views = r.render({a: T_BODY_TABLE @ tcp_pose(HOME[a], 0.0) for a in HOME}, {"left": 0.08, "right": 0.02}, t=0.5)
+    assert set(views) == {"head", "left_wrist", "right_wrist"}
+    for img in views.values():
+        assert img.shape == (224, 224, 3) and img.dtype == np.uint8 and img.std() > 10
+
+
+def test_fisheye_matches_opencv():
+    import cv2
+
+    from umibridge.synth.camera import wrist_fisheye
+
+    cam = wrist_fisheye()
+    rng = np.random.default_rng(0)
+    P = np.concatenate([rng.uniform(-0.3, 0.3, (50, 2)), rng.uniform(0.05, 0.5, (50, 1))], 1)
+    ours, valid = cam.project(P)
+    ref, _ = cv2.fisheye.projectPoints(P[:, None], np.zeros(3), np.zeros(3), cam.K, cam.D)
+    assert valid.all()
+    np.testing.assert_allclose(ours, ref[:, 0], atol=1e-6)

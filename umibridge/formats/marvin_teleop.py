@@ -1,0 +1,258 @@
+"""Marvin teleop episode HDF5 (schema v1, ``umibridge.marvin_teleop``): writer and reader.
+
+The contract is docs/formats/marvin_teleop.md. Units are the vendor SDK's: joints in DEGREES,
+gripper widths and lengths in MILLIMETRES, except the 4x4 calibration transforms (metres).
+Every 14-vector is ``left 7 | right 7`` (arm A = SDK serial 0 = left). Streams are timestamped
+independently (int64 ns since episode start) and have different lengths.
+
+The synthetic world, the converter and the deploy recorder all use :func:`write_marvin_episode`
+and :func:`read_marvin_episode`, so the three stay in step with one schema.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from umibridge.io import atomic_path
+
+FORMAT = "umibridge.marvin_teleop"
+SCHEMA_VERSION = 1
+CAMERAS = ("head", "left_wrist", "right_wrist")
+CAMERA_MODELS = ("pinhole", "fisheye_kb4")
+ROBOT_CONFIG = "tianji_marvin_ccs_m6"
+
+
+class MarvinFormatError(ValueError):
+    """A file does not follow the Marvin teleop schema (missing key, wrong shape, dtype or version)."""
+
+
+@dataclass
+class CameraCalibration:
+    """Intrinsics and mounting of one camera.
+
+    Attributes:
+        K: (3,3) intrinsic matrix, pixels.
+        dist: (4,) distortion: zeros for ``pinhole``, Kannala-Brandt k1..k4 for ``fisheye_kb4``
+            (OpenCV ``cv2.fisheye`` model).
+        model: ``"pinhole"`` or ``"fisheye_kb4"``.
+        T_mount_cam: (4,4) camera-to-mount transform, metres, OpenCV camera axes (x right, y down,
+            z forward). The mount is the robot BODY for ``head`` (``T_body_cam``) and the arm's
+            FLANGE for the wrists (``T_flange_cam``).
+    """
+
+    K: np.ndarray
+    dist: np.ndarray
+    model: str
+    T_mount_cam: np.ndarray
+
+    @property
+    def mount(self) -> str:
+        """``"body"`` or ``"flange"``."""
+        return "flange" if self.model == "fisheye_kb4" else "body"
+
+
+@dataclass
+class ImageStream:
+    """One camera's frames: ``jpeg[i]`` is a 1-D uint8 JPEG (BGR-encoded by ``cv2.imencode``)."""
+
+    timestamp_ns: np.ndarray
+    jpeg: list[np.ndarray]
+    width: int
+    height: int
+
+    def decode(self, i: int) -> np.ndarray:
+        """Frame ``i`` as (H,W,3) uint8 RGB."""
+        import cv2
+
+        bgr = cv2.imdecode(np.asarray(self.jpeg[i], dtype=np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise MarvinFormatError(f"frame {i} is not a decodable JPEG")
+        return bgr[..., ::-1].copy()
+
+
+@dataclass
+class MarvinEpisode:
+    """The raw streams of one teleop episode, in file units (deg, mm; calibration in metres).
+
+    Attributes:
+        task: instruction text.  task_name/scene/operator/session: labels.  success: outcome.
+        fps: nominal camera rate (Hz).
+        kinematics_config / kinematics_config_sha256: the ``.MvKDCfg`` the joints refer to.
+        arms_t, qpos: measured joints, (Na,) int64 ns and (Na,14) float64 deg.
+        grippers_t, width: measured openings, (Ng,) ns and (Ng,2) mm (left, right).
+        cmd_t, qpos_cmd, width_cmd: commanded targets on one clock, (Nc,), (Nc,14) deg, (Nc,2) mm.
+        images: camera name -> :class:`ImageStream`.
+        cameras: camera name -> :class:`CameraCalibration`.
+        T_body_base: (2,4,4) left, right arm base in the body frame, metres.
+        T_flange_tcp: (4,4) tool transform, metres.
+    """
+
+    task: str
+    task_name: str
+    scene: str
+    operator: str
+    session: str
+    success: bool
+    fps: float
+    kinematics_config: str
+    kinematics_config_sha256: str
+    arms_t: np.ndarray
+    qpos: np.ndarray
+    grippers_t: np.ndarray
+    width: np.ndarray
+    cmd_t: np.ndarray
+    qpos_cmd: np.ndarray
+    width_cmd: np.ndarray
+    images: dict[str, ImageStream]
+    cameras: dict[str, CameraCalibration]
+    T_body_base: np.ndarray
+    T_flange_tcp: np.ndarray
+    robot_config: str = ROBOT_CONFIG
+    extra_attrs: dict[str, str] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        """Check shapes, dtypes, monotonic clocks and camera sets; raise :class:`MarvinFormatError`."""
+        _check_stream("observations/arms", self.arms_t, self.qpos, 14)
+        _check_stream("observations/grippers", self.grippers_t, self.width, 2)
+        _check_stream("actions/arms", self.cmd_t, self.qpos_cmd, 14)
+        _check_stream("actions/grippers", self.cmd_t, self.width_cmd, 2)
+        if set(self.images) != set(CAMERAS) or set(self.cameras) != set(CAMERAS):
+            raise MarvinFormatError(f"cameras must be {CAMERAS}; got images {sorted(self.images)}, "
+                                    f"calibrations {sorted(self.cameras)}")
+        for cam, s in self.images.items():
+            _check_clock(f"images/{cam}", s.timestamp_ns)
+            if len(s.jpeg) != len(s.timestamp_ns):
+                raise MarvinFormatError(f"images/{cam}: {len(s.jpeg)} frames for {len(s.timestamp_ns)} timestamps")
+        for cam, c in self.cameras.items():
+            if c.model not in CAMERA_MODELS:
+                raise MarvinFormatError(f"cameras/{cam}: unknown model {c.model!r}")
+            if np.shape(c.K) != (3, 3) or np.shape(c.dist) != (4,) or np.shape(c.T_mount_cam) != (4, 4):
+                raise MarvinFormatError(f"cameras/{cam}: K (3,3), dist (4,), T (4,4) expected")
+        if np.shape(self.T_body_base) != (2, 4, 4) or np.shape(self.T_flange_tcp) != (4, 4):
+            raise MarvinFormatError("robot/T_body_base must be (2,4,4) and robot/T_flange_tcp (4,4)")
+
+
+def _check_clock(name: str, t: np.ndarray) -> None:
+    t = np.asarray(t)
+    if t.ndim != 1 or t.dtype != np.int64:
+        raise MarvinFormatError(f"{name}/timestamp_ns must be 1-D int64, got {t.dtype} {t.shape}")
+    if len(t) and np.any(np.diff(t) <= 0):
+        raise MarvinFormatError(f"{name}/timestamp_ns is not strictly increasing")
+
+
+def _check_stream(name: str, t: np.ndarray, x: np.ndarray, dim: int) -> None:
+    _check_clock(name, t)
+    x = np.asarray(x)
+    if x.shape != (len(t), dim) or x.dtype != np.float64:
+        raise MarvinFormatError(f"{name}: expected float64 ({len(t)}, {dim}), got {x.dtype} {x.shape}")
+    if not np.isfinite(x).all():
+        raise MarvinFormatError(f"{name}: non-finite values")
+
+
+def write_marvin_episode(path: str | Path, ep: MarvinEpisode) -> None:
+    """Validate ``ep`` and write it atomically to ``path`` (``episode_<NNNNNN>.hdf5``)."""
+    import h5py
+
+    ep.validate()
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        f.attrs.update({
+            "format": FORMAT, "schema_version": SCHEMA_VERSION, "task": ep.task, "task_name": ep.task_name,
+            "scene": ep.scene, "operator": ep.operator, "session": ep.session, "success": bool(ep.success),
+            "robot_config": ep.robot_config, "kinematics_config": ep.kinematics_config,
+            "kinematics_config_sha256": ep.kinematics_config_sha256, "joint_unit": "deg", "length_unit": "mm",
+            "fps": float(ep.fps), **ep.extra_attrs,
+        })
+        g = f.create_group("observations/arms")
+        g["timestamp_ns"], g["qpos"] = ep.arms_t, ep.qpos
+        g = f.create_group("observations/grippers")
+        g["timestamp_ns"], g["width"] = ep.grippers_t, ep.width
+        g = f.create_group("actions/arms")
+        g["timestamp_ns"], g["qpos_cmd"] = ep.cmd_t, ep.qpos_cmd
+        g = f.create_group("actions/grippers")
+        g["timestamp_ns"], g["width_cmd"] = ep.cmd_t, ep.width_cmd
+        for cam in CAMERAS:
+            s = ep.images[cam]
+            g = f.create_group(f"images/{cam}")
+            g.attrs["width"], g.attrs["height"] = int(s.width), int(s.height)
+            g["timestamp_ns"] = s.timestamp_ns
+            ds = g.create_dataset("jpeg", (len(s.jpeg),), dtype=h5py.vlen_dtype(np.uint8))
+            for i, buf in enumerate(s.jpeg):
+                ds[i] = np.asarray(buf, dtype=np.uint8)
+            c = ep.cameras[cam]
+            cg = f.create_group(f"cameras/{cam}")
+            cg.attrs["model"] = c.model
+            cg["K"], cg["dist"] = np.asarray(c.K, np.float64), np.asarray(c.dist, np.float64)
+            cg["T_flange_cam" if c.mount == "flange" else "T_body_cam"] = np.asarray(c.T_mount_cam, np.float64)
+        f["robot/T_body_base"] = np.asarray(ep.T_body_base, np.float64)
+        f["robot/T_flange_tcp"] = np.asarray(ep.T_flange_tcp, np.float64)
+        for name in ("T_body_base", "T_flange_tcp"):
+            f[f"robot/{name}"].attrs["unit"] = "m"
+
+
+def read_marvin_episode(path: str | Path) -> MarvinEpisode:
+    """Read and validate one episode file.
+
+    Raises:
+        MarvinFormatError: not HDF5, wrong ``@format``/``@schema_version``, or a missing or
+            malformed key (the message names it).
+    """
+    import h5py
+
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise MarvinFormatError(f"{path}: not a readable HDF5 file ({e})") from None
+    with f:
+        def get(key: str) -> np.ndarray:
+            if key not in f:
+                raise MarvinFormatError(f"{path}: missing dataset {key!r}")
+            return f[key][()]
+
+        def attr(obj, key: str):
+            if key not in obj.attrs:
+                raise MarvinFormatError(f"{path}: missing attribute {obj.name}@{key}")
+            v = obj.attrs[key]
+            return v.decode() if isinstance(v, bytes) else v
+
+        if attr(f, "format") != FORMAT:
+            raise MarvinFormatError(f"{path}: @format is {attr(f, 'format')!r}, expected {FORMAT!r}")
+        if int(attr(f, "schema_version")) != SCHEMA_VERSION:
+            raise MarvinFormatError(f"{path}: unsupported schema_version {attr(f, 'schema_version')}")
+        images, cameras = {}, {}
+        for cam in CAMERAS:
+            if f"images/{cam}" not in f:
+                raise MarvinFormatError(f"{path}: missing group 'images/{cam}'")
+            g = f[f"images/{cam}"]
+            images[cam] = ImageStream(get(f"images/{cam}/timestamp_ns"), list(get(f"images/{cam}/jpeg")),
+                                      int(attr(g, "width")), int(attr(g, "height")))
+            if f"cameras/{cam}" not in f:
+                raise MarvinFormatError(f"{path}: missing group 'cameras/{cam}'")
+            model = attr(f[f"cameras/{cam}"], "model")
+            mount = "T_flange_cam" if model == "fisheye_kb4" else "T_body_cam"
+            cameras[cam] = CameraCalibration(get(f"cameras/{cam}/K"), get(f"cameras/{cam}/dist"), model,
+                                             get(f"cameras/{cam}/{mount}"))
+        known = {"format", "schema_version", "task", "task_name", "scene", "operator", "session", "success",
+                 "robot_config", "kinematics_config", "kinematics_config_sha256", "joint_unit", "length_unit", "fps"}
+        if attr(f, "joint_unit") != "deg" or attr(f, "length_unit") != "mm":
+            raise MarvinFormatError(f"{path}: units must be deg / mm")
+        ep = MarvinEpisode(
+            task=attr(f, "task"), task_name=attr(f, "task_name"), scene=attr(f, "scene"),
+            operator=attr(f, "operator"), session=attr(f, "session"), success=bool(attr(f, "success")),
+            fps=float(attr(f, "fps")), kinematics_config=attr(f, "kinematics_config"),
+            kinematics_config_sha256=attr(f, "kinematics_config_sha256"),
+            arms_t=get("observations/arms/timestamp_ns"), qpos=get("observations/arms/qpos"),
+            grippers_t=get("observations/grippers/timestamp_ns"), width=get("observations/grippers/width"),
+            cmd_t=get("actions/arms/timestamp_ns"), qpos_cmd=get("actions/arms/qpos_cmd"),
+            width_cmd=get("actions/grippers/width_cmd"), images=images, cameras=cameras,
+            T_body_base=get("robot/T_body_base"), T_flange_tcp=get("robot/T_flange_tcp"),
+            robot_config=attr(f, "robot_config"),
+            extra_attrs={k: str(attr(f, k)) for k in f.attrs if k not in known},
+        )
+        if not np.array_equal(get("actions/grippers/timestamp_ns"), ep.cmd_t):
+            raise MarvinFormatError(f"{path}: actions/arms and actions/grippers must share one clock")
+    ep.validate()
+    return ep

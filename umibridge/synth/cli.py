@@ -1,0 +1,27 @@
+"""``umibridge synth``: write the synthetic world (EgoDex, HiFi-UMI, Marvin) and its ground truth."""
+
+from __future__ import annotations
+
+import sys
+
+from umibridge.config import parse_config
+from umibridge.synth.config import SynthConfig
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse a :class:`SynthConfig` and run :func:`umibridge.synth.generate`; exit 2 on bad input."""
+    from umibridge.synth.world import SynthError, generate
+
+    cfg = parse_config(SynthConfig, list(sys.argv[1:] if argv is None else argv), prog="umibridge synth")
+    try:
+        figures = generate(cfg.out, scale=cfg.scale, seed=cfg.seed, overwrite=cfg.overwrite, report=cfg.report)
+    except SynthError as e:
+        print(f"umibridge synth: {e}", file=sys.stderr)
+        return 2
+    counts = ", ".join(f"{s}: {v['episodes']} episodes / {v['frames']} frames" for s, v in figures["sources"].items())
+    print(f"umibridge synth: wrote {cfg.out} ({counts}) in {figures['seconds']:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,79 @@
+"""``umibridge synth`` configuration: the typed CLI config and the named scale presets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from umibridge.config import ConfigError, unknown_choice
+
+
+@dataclass(frozen=True)
+class ScalePreset:
+    """How much world to generate.
+
+    Attributes:
+        pair_sessions: operator sessions with bare-hand AND UMI takes of the same task and scene.
+        takes: (min, max) takes per side of a pairing session.
+        extra_take_prob: chance that one side of a session has one extra, unmatched take.
+        unpaired_ego: EgoDex clips of other scenes (``part1``), never paired.
+        distractor_sessions: sessions sharing a pairing session's scene and task label but with
+            another operator, on one side only (a shared label that is NOT a pair).
+        marvin_episodes: robot teleop episodes.
+        idle_prob: chance that an episode keeps one arm still (for the activity filter).
+        tempo: multiplier of every scripted segment duration (tiny runs faster).
+        ego_size: EgoDex frame (width, height), 16:9.
+    """
+
+    pair_sessions: int
+    takes: tuple[int, int]
+    extra_take_prob: float
+    unpaired_ego: int
+    distractor_sessions: int
+    marvin_episodes: int
+    idle_prob: float
+    tempo: float
+    ego_size: tuple[int, int] = (384, 216)
+
+
+PRESETS: dict[str, ScalePreset] = {
+    # A few episodes per source: the whole generate runs in seconds on 2 cores (tests use it).
+    "tiny": ScalePreset(pair_sessions=2, takes=(2, 2), extra_take_prob=0.5, unpaired_ego=1, distractor_sessions=1,
+                        marvin_episodes=2, idle_prob=0.34, tempo=0.3),
+    # Enough for `make demo` to train something in minutes: ~24 UMI and ~30 EgoDex episodes.
+    "small": ScalePreset(pair_sessions=8, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=10, distractor_sessions=3,
+                         marvin_episodes=10, idle_prob=0.2, tempo=0.8),
+    # Documents paper-scale counts (EgoDex-like thousands of clips, hundreds of UMI sessions);
+    # never run in tests, hours on a workstation.
+    "full": ScalePreset(pair_sessions=400, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=3000,
+                        distractor_sessions=100, marvin_episodes=500, idle_prob=0.15, tempo=1.0,
+                        ego_size=(640, 360)),
+}
+
+
+@dataclass
+class SynthConfig:
+    """Generate the synthetic world in the real raw formats.
+
+    Attributes:
+        out: output RAW folder (egodex/, hifi_umi/, marvin/, ground_truth/, synth_manifest.json).
+        scale: preset name, one of tiny | small | full.
+        seed: random seed; the same seed gives the same arrays.
+        overwrite: replace an existing synth output folder.
+        report: demo report.json to add a ``synth`` entry to (the contact sheet goes beside it).
+    """
+
+    out: Path = Path("outputs/demo/raw")
+    scale: str = "tiny"
+    seed: int = 0
+    overwrite: bool = False
+    report: Path | None = None
+
+    def __post_init__(self) -> None:
+        if self.scale not in PRESETS:
+            raise unknown_choice("preset", self.scale, PRESETS)
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        self.out = Path(self.out)
+        if self.report is not None:
+            self.report = Path(self.report)

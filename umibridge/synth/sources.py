@@ -1,0 +1,308 @@
+"""Render scripted takes into the three raw formats (one episode in memory at a time).
+
+Each writer returns the ground-truth record and arrays of what it wrote (see
+docs/formats/raw_layouts.md "Ground truth"). Ground-truth poses are in each source's own
+episode frame: EgoDex wrists in the session's ARKit world frame, UMI TCPs in the table-tag
+frame, Marvin TCPs in the robot body frame - the frames the raw files use.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from umibridge.formats import egodex as egx
+from umibridge.formats import marvin_teleop as mt
+from umibridge.formats.umi_zarr import UMI_FPS, UmiZarrWriter
+from umibridge.geometry import ARM_ORDER, make_pose, matrix_to_rotvec
+from umibridge.synth import embodiment as emb
+from umibridge.synth.camera import PinholeCamera, head_camera, look_at, wrist_fisheye
+from umibridge.synth.render import (
+    HEAD_TARGET,
+    T_BODY_TABLE,
+    WorldRenderer,
+    object_poses_with_shirt,
+    robot_head_pose_table,
+    robot_shoulders_table,
+    wipe_progress,
+)
+from umibridge.synth.scene import SceneStyle
+from umibridge.synth.tasks import TaskPlan, TimeWarp
+
+ARKIT_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> ARKit (x right, y up, z back)
+Sampler = Callable[[str, str, int, np.ndarray], None]  # contact-sheet hook: (source, view, frame, image)
+
+
+@dataclass
+class Take:
+    """One scripted take: its plan (layout + keyframes), scene and labels."""
+
+    plan: TaskPlan
+    style: SceneStyle
+    take: str
+    sway_phase: float
+
+
+def _head_pose(take: Take, t: float) -> np.ndarray:
+    """A person's head camera in the table frame, swaying ~1 cm / ~1 deg while they work."""
+    ph = take.sway_phase
+    eye = emb.HEAD_EYE + 0.01 * np.array([np.sin(0.9 * t + ph), np.sin(1.3 * t + 2 * ph), 0.5 * np.sin(0.7 * t)])
+    tgt = HEAD_TARGET + 0.015 * np.array([np.sin(0.6 * t + ph), np.sin(0.8 * t + 3 * ph), 0.0])
+    return look_at(eye, tgt)
+
+
+def _state(take: Take, u: float, T: dict[str, np.ndarray], w: dict[str, float]):
+    return object_poses_with_shirt(take.plan, u, T), wipe_progress(take.plan, u)
+
+
+def _frames(n: int, fps: float) -> np.ndarray:
+    return np.arange(n) / fps
+
+
+def n_frames(warp: TimeWarp, fps: float) -> int:
+    """Frames of an episode of duration ``warp.total`` at ``fps`` (both ends included)."""
+    return int(np.floor(warp.total * fps)) + 1
+
+
+# ----------------------------------------------------------------------------- EgoDex
+def write_egodex(hdf5: Path, mp4: Path, take: Take, warp: TimeWarp, *, size: tuple[int, int], attrs: dict[str, str],
+                 T_world_table: np.ndarray, with_confidences: bool, rng: np.random.Generator,
+                 sample: Sampler | None = None) -> dict:
+    """Render a bare-hand take from the head camera into ``<i>.hdf5`` + ``<i>.mp4``."""
+    W, H = size
+    K = egx.scaled_intrinsic(W, H)
+    cam = PinholeCamera(K.astype(np.float64), W, H)
+    n = n_frames(warp, egx.EGODEX_FPS)
+    t = _frames(n, egx.EGODEX_FPS)
+    u = warp.inverse(t)
+    arms = take.plan.sample(u)
+    world = WorldRenderer(take.style, take.plan.objects)
+    names = ["camera", *egx.EGODEX_JOINTS]
+    tf = {k: np.empty((n, 4, 4)) for k in names}
+
+    def frames() -> Iterator[np.ndarray]:
+        for i in range(n):
+            T = {a: arms[a][0][i] for a in ARM_ORDER}
+            w = {a: float(arms[a][1][i]) for a in ARM_ORDER}
+            joints: dict[str, np.ndarray] = {}
+            for a in ARM_ORDER:
+                joints.update(emb.hand_skeleton(T[a], w[a], a))
+                joints.update(emb.human_arm_joints(joints[f"{a}Hand"][:3, 3], a))
+            T_head = _head_pose(take, t[i])
+            joints.update(emb.body_joints(T_head[:3, 3]))
+            poses, wipe = _state(take, u[i], T, w)
+            img = world.render(world.mesh(t[i], "hand", T, w, poses, hand_joints=joints, wipe=wipe),
+                               {"ego": (cam, T_head, -1)})["ego"]
+            tf["camera"][i] = T_world_table @ T_head @ ARKIT_FROM_CV
+            for k in egx.EGODEX_JOINTS:
+                tf[k][i] = T_world_table @ joints[k]
+            if sample is not None:
+                sample("egodex", "head", i, img)
+            yield img
+
+    written = egx.write_egodex_mp4(mp4, frames())
+    assert written == n
+    conf = None
+    if with_confidences:  # ARKit-like: high, dipping when a hand is far or occluded
+        base = np.clip(0.93 + 0.05 * np.sin(np.linspace(0, 3, n))[:, None] - rng.uniform(0, 0.25, (1, 68)), 0, 1)
+        conf = {k: base[:, j] for j, k in enumerate(egx.EGODEX_JOINTS)}
+    egx.write_egodex_hdf5(hdf5, tf, K, attrs, conf)
+    tcp_world = {a: tf[f"{a}Hand"] for a in ARM_ORDER}
+    return _gt(t, tcp_world, arms, take.style, T_world_table, take.plan.idle_arms)
+
+
+def _gt(t: np.ndarray, T: dict[str, np.ndarray], arms, style: SceneStyle, T_frame_table: np.ndarray,
+        idle: list[str], t_style: np.ndarray | None = None) -> dict:
+    tr = style.tracks(t if t_style is None else t_style)
+    tr = tr @ T_frame_table[:3, :3].T + T_frame_table[:3, 3]
+    return {
+        "t": t.astype(np.float64),
+        "T_left": np.asarray(T["left"], np.float64), "T_right": np.asarray(T["right"], np.float64),
+        "gripper": np.stack([arms["left"][1], arms["right"][1]], 1).astype(np.float64),
+        "distractors": tr.astype(np.float64),
+        "screen_rgb": style.screen_rgb(t if t_style is None else t_style).astype(np.float64),
+        "idle_arms": list(idle),
+    }
+
+
+# ----------------------------------------------------------------------------- HiFi-UMI
+def write_umi_session(path: Path, takes: list[tuple[Take, TimeWarp]], sample: Sampler | None = None) -> list[dict]:
+    """Render UMI takes into one ``dataset.zarr.zip`` (camera0 right wrist, camera1 left wrist, camera2 head)."""
+    head, fish = head_camera(224, 224, 90.0), wrist_fisheye(224)
+    lengths = [n_frames(w, UMI_FPS) for _, w in takes]
+    gts = []
+    with UmiZarrWriter(path, sum(lengths), effort=1) as writer:  # effort 1: same size, fastest encode
+        for k, ((take, warp), n) in enumerate(zip(takes, lengths, strict=True)):
+            t = _frames(n, UMI_FPS)
+            u = warp.inverse(t)
+            arms = take.plan.sample(u)
+            world = WorldRenderer(take.style, take.plan.objects)
+            for i in range(n):
+                T = {a: arms[a][0][i] for a in ARM_ORDER}
+                w = {a: float(arms[a][1][i]) for a in ARM_ORDER}
+                poses, wipe = _state(take, u[i], T, w)
+                mesh = world.mesh(t[i], "umi", T, w, poses, wipe=wipe)
+                v = world.render(mesh, {
+                    "right_wrist": (fish, T["right"] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP["right"]),
+                    "left_wrist": (fish, T["left"] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP["left"]),
+                    "head": (head, _head_pose(take, t[i]), -1),
+                })
+                writer.write_frame([v["right_wrist"], v["left_wrist"], v["head"]])
+                if sample is not None and k == 0:
+                    for view, img in v.items():
+                        sample("hifi_umi", view, i, img)
+            low = {}
+            for k, arm in (("robot0", "right"), ("robot1", "left")):  # UMI: robot0 = right
+                Tk = arms[arm][0]
+                pose6 = np.concatenate([Tk[:, :3, 3], matrix_to_rotvec(Tk[:, :3, :3])], 1)
+                low[f"{k}_eef_pos"] = pose6[:, :3]
+                low[f"{k}_eef_rot_axis_angle"] = pose6[:, 3:]
+                low[f"{k}_gripper_width"] = arms[arm][1][:, None]
+                low[f"{k}_demo_start_pose"] = np.broadcast_to(pose6[0], pose6.shape)
+                low[f"{k}_demo_end_pose"] = np.broadcast_to(pose6[-1], pose6.shape)
+            writer.end_episode(low)
+            gts.append(_gt(t, {a: arms[a][0] for a in ARM_ORDER}, arms, take.style, np.eye(4), take.plan.idle_arms))
+    return gts
+
+
+# ----------------------------------------------------------------------------- Marvin
+ARM_HZ, GRIPPER_HZ, CMD_HZ, CAMERA_HZ = 150.0, 50.0, 100.0, 30.0
+COMMAND_LEAD_S = 0.015  # the measured joints trail the commanded targets by ~15 ms
+IK_SEED_DEG = {  # a pymarvin IK solution at the home pose, far from the joint limits (probed)
+    "left": np.array([2.0, -79.0, 28.0, -99.0, -147.0, -13.0, 65.0]),
+    "right": np.array([0.0, -80.0, -29.0, -99.0, 149.0, -14.0, -64.0]),
+}
+MAX_JOINT_STEP_DEG = 3.0  # between 150 Hz samples; a bigger jump is an IK branch flip
+
+
+def _clock(duration: float, hz: float, rng: np.random.Generator, offset: float = 0.0) -> np.ndarray:
+    """A jittered host clock (ns since episode start) at ``hz`` covering ``duration`` seconds."""
+    n = int(np.floor(duration * hz)) + 1
+    t = offset + np.arange(n) / hz + rng.normal(0.0, 0.04 / hz, n)
+    t = np.clip(t, 0.0, None)
+    ns = np.round(t * 1e9).astype(np.int64)
+    ns = np.maximum.accumulate(ns)
+    ns[1:] = np.maximum(ns[1:], ns[:-1] + 1)
+    return ns[ns <= int(duration * 1e9)]
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Silence the SDK's C-level "Inverse Kinematics Error" prints while we probe for failures."""
+    import sys
+
+    sys.stdout.flush()
+    fd = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        yield
+    finally:
+        os.dup2(fd, 1)
+        os.close(fd)
+        os.close(null)
+
+
+def solve_marvin_joints(kin, take: Take, warp: TimeWarp, t_s: np.ndarray) -> dict[str, np.ndarray]:
+    """IK (radians) of both arms' scripted TCP paths at times ``t_s``, seeded with the previous solution.
+
+    Raises:
+        umibridge.robots.marvin.kinematics.IKFailure: unreachable, out of limits, or a branch flip.
+    """
+    from umibridge.robots.marvin.kinematics import IKFailure
+
+    arms = take.plan.sample(warp.inverse(t_s))
+    out = {}
+    with _quiet_stdout():
+        for arm in ARM_ORDER:
+            T_body = T_BODY_TABLE @ arms[arm][0]
+            q = kin.ik(arm, T_body[0], np.deg2rad(IK_SEED_DEG[arm]))
+            q = kin.ik_trajectory(arm, T_body, q)
+            if np.rad2deg(np.abs(np.diff(q, axis=0))).max(initial=0.0) > MAX_JOINT_STEP_DEG:
+                raise IKFailure(f"IK branch flip on the {arm} arm")
+            out[arm] = q
+    return out
+
+
+def write_marvin(path: Path, take: Take, warp: TimeWarp, kin, labels: dict[str, str], rng: np.random.Generator,
+                 sample: Sampler | None = None) -> dict:
+    """Render a robot take into a Marvin teleop HDF5 (streams at their own jittered rates)."""
+    from umibridge.io import sha256_file
+
+    D = warp.total
+    t_arm, t_grip, t_cmd = (_clock(D, ARM_HZ, rng), _clock(D, GRIPPER_HZ, rng, 0.002), _clock(D, CMD_HZ, rng, 0.001))
+    q = solve_marvin_joints(kin, take, warp, t_arm / 1e9)
+    qpos = np.rad2deg(np.concatenate([q["left"], q["right"]], 1))
+    t_lead = np.clip(t_cmd / 1e9 + COMMAND_LEAD_S, 0, t_arm[-1] / 1e9)
+    qpos_cmd = np.stack([np.interp(t_lead, t_arm / 1e9, qpos[:, j]) for j in range(14)], 1)
+
+    def widths_mm(ts: np.ndarray) -> np.ndarray:
+        a = take.plan.sample(warp.inverse(ts))
+        return 1000.0 * np.stack([a["left"][1], a["right"][1]], 1)
+
+    head, fish = head_camera(224, 224, 90.0), wrist_fisheye(224)
+    T_table_head = robot_head_pose_table()
+    shoulders = robot_shoulders_table()
+    world = WorldRenderer(take.style, take.plan.objects)
+    # The three cameras share one hardware trigger at 30 Hz; each stream's host timestamps carry
+    # their own sub-millisecond receive jitter.
+    trigger = _clock(D, CAMERA_HZ, rng, 0.003)
+    cam_t = {cam: np.maximum.accumulate(trigger + np.round(rng.uniform(0, 4e5, len(trigger))).astype(np.int64))
+             for cam in mt.CAMERAS}
+    ts = trigger / 1e9
+    u = warp.inverse(ts)
+    arms = take.plan.sample(u)
+    jpegs: dict[str, list[np.ndarray]] = {cam: [] for cam in mt.CAMERAS}
+    for i in range(len(ts)):
+        T = {a: arms[a][0][i] for a in ARM_ORDER}
+        w = {a: float(arms[a][1][i]) for a in ARM_ORDER}
+        poses, wipe = _state(take, u[i], T, w)
+        mesh = world.mesh(ts[i], "robot", T, w, poses, wipe=wipe, shoulders=shoulders)
+        views = {"head": (head, T_table_head, -1)}
+        for a in ARM_ORDER:
+            views[f"{a}_wrist"] = (fish, T[a] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP[a])
+        for cam, img in world.render(mesh, views).items():
+            if sample is not None:
+                sample("marvin", cam, i, img)
+            ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
+            assert ok
+            jpegs[cam].append(buf.reshape(-1))
+    images = {cam: mt.ImageStream(cam_t[cam], jpegs[cam], 224, 224) for cam in mt.CAMERAS}
+    T_flange_tcp = kin.tool
+    cameras = {
+        "head": mt.CameraCalibration(head.K, head.dist, head.model, T_BODY_TABLE @ T_table_head),
+        **{f"{a}_wrist": mt.CameraCalibration(fish.K, fish.dist, fish.model, T_flange_tcp @ emb.T_TCP_CAM)
+           for a in ARM_ORDER},
+    }
+    ep = mt.MarvinEpisode(
+        task=take.plan.task.instruction, task_name=take.plan.task.name, scene=labels["scene"],
+        operator=labels["operator"], session=labels["session"], success=True, fps=CAMERA_HZ,
+        kinematics_config=Path(kin.config_path).name, kinematics_config_sha256=sha256_file(kin.config_path),
+        arms_t=t_arm, qpos=qpos, grippers_t=t_grip, width=widths_mm(t_grip / 1e9), cmd_t=t_cmd,
+        qpos_cmd=qpos_cmd, width_cmd=widths_mm(np.clip(t_cmd / 1e9 + COMMAND_LEAD_S, 0, D)), images=images,
+        cameras=cameras, T_body_base=np.stack([kin.mounts["left"], kin.mounts["right"]]), T_flange_tcp=T_flange_tcp,
+    )
+    mt.write_marvin_episode(path, ep)
+    gt = _gt(ts, {a: T_BODY_TABLE @ arms[a][0] for a in ARM_ORDER}, arms, take.style, T_BODY_TABLE,
+             take.plan.idle_arms)  # at the camera trigger times
+    arms_a = take.plan.sample(warp.inverse(t_arm / 1e9))
+    gt["arm_t"] = t_arm / 1e9
+    gt["arm_T_left"], gt["arm_T_right"] = (T_BODY_TABLE @ arms_a[a][0] for a in ARM_ORDER)
+    return gt
+
+
+def world_frame(rng: np.random.Generator) -> np.ndarray:
+    """A session's ARKit world frame: y up, the table somewhere ahead and below the start pose."""
+    yaw = rng.uniform(-np.pi, np.pi)
+    R_yaw = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    # table x (forward) -> ARKit -z, table y (left) -> ARKit -x, table z (up) -> ARKit +y
+    R_arkit_table = np.array([[0.0, -1, 0], [0, 0, 1], [-1, 0, 0]])
+    return make_pose(R_yaw @ R_arkit_table, np.array([rng.uniform(-0.5, 0.5), -0.75, rng.uniform(-1.0, -0.3)]))
+
+

@@ -1,0 +1,346 @@
+"""``generate``: plan sessions, render every episode in the three raw formats, write the ground truth.
+
+Session design (issue #2): a PAIRING session is one operator doing one task in one scene,
+first bare-handed (EgoDex, ``egodex/paired``) then with the UMI gripper (HiFi-UMI); take k of
+both sides shares take k's object layout, while the UMI side runs 1.2-1.6x slower with a
+non-uniform speed ripple (:class:`~umibridge.synth.tasks.TimeWarp`), so DTW has work to do.
+Some sessions have one extra unmatched take on one side. DISTRACTOR sessions share a pairing
+session's scene and task label but another operator, on one side only: same label, not a pair.
+UNPAIRED EgoDex clips (``egodex/part1``) come from other scenes. Marvin episodes use real
+pymarvin IK of the same kind of scripted TCP paths.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from umibridge import __version__ as CODE_VERSION
+from umibridge.formats.egodex import EGODEX_FPS
+from umibridge.formats.umi_zarr import UMI_FPS, write_umi_meta
+from umibridge.io import atomic_path, atomic_write_bytes, atomic_write_json
+from umibridge.synth import sources as src
+from umibridge.synth.config import PRESETS, ScalePreset, SynthConfig
+from umibridge.synth.scene import DISTRACTOR_NAMES, SceneStyle
+from umibridge.synth.tasks import TASKS, OperatorStyle, TimeWarp, plan_task, sample_layout
+
+PAIR_TASKS = ("cup_placement", "stain_wiping", "snack_placement", "produce_sorting", "shirt_folding")
+MANIFEST = "synth_manifest.json"
+CONTACT_SHEET = "synth_contact_sheet.png"
+IK_ATTEMPTS = 24  # probed: 3/8 to 8/8 random layouts per task are reachable along the whole path
+ROBOT_MIN_TEMPO = 0.8  # teleoperated robots move slower than hands: keeps joint speeds realistic
+
+
+class SynthError(RuntimeError):
+    """Bad input to ``synth`` (unknown preset, unwritable or occupied output); nothing was touched."""
+
+
+def marvin_config_path() -> Path | None:
+    """The CCS-M6 kinematics config: ``$UMIBRIDGE_MARVIN_CFG`` or ``../shared/marvin/ccs_m6.MvKDCfg``."""
+    env = os.environ.get("UMIBRIDGE_MARVIN_CFG")
+    p = Path(env) if env else Path(__file__).resolve().parents[3] / "shared/marvin/ccs_m6.MvKDCfg"
+    return p if p.is_file() else None
+
+
+def _check_output(out: Path, overwrite: bool, report: Path | None) -> None:
+    if out.exists() and not out.is_dir():
+        raise SynthError(f"output {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise SynthError(f"output {out} is not empty; pass --overwrite to replace it")
+        if not (out / MANIFEST).is_file():
+            raise SynthError(f"output {out} is not a synth output (no {MANIFEST}); refusing to replace it")
+    for target in [out] + ([report] if report is not None else []):
+        anc = target if target.exists() else target.parent
+        while not anc.exists():
+            anc = anc.parent
+        if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
+            raise SynthError(f"cannot write under {anc} (for {target})")
+
+
+class _ContactSheet:
+    """Collects three frames (20/50/80 % of the first episode) per (source, view)."""
+
+    FRACTIONS = (0.2, 0.5, 0.8)
+
+    def __init__(self) -> None:
+        self.tiles: dict[tuple[str, str], list[np.ndarray]] = {}
+        self.want: dict[tuple[str, str], set[int]] = {}
+
+    def hook(self, n_frames: int):
+        want = {int(f * (n_frames - 1)) for f in self.FRACTIONS}
+
+        def sample(source: str, view: str, i: int, img: np.ndarray) -> None:
+            key = (source, view)
+            if key in self.want and self.want[key] is not want:
+                return
+            self.want[key] = want
+            if i in want:
+                self.tiles.setdefault(key, []).append(img)
+
+        return sample
+
+    def png(self) -> bytes:
+        rows = []
+        for (source, view), imgs in self.tiles.items():
+            tiles = [cv2.resize(im, (int(round(im.shape[1] * 224 / im.shape[0])), 224)) for im in imgs]
+            label = np.full((224, 150, 3), 245, np.uint8)
+            cv2.putText(label, source, (6, 100), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (20, 20, 20), 1, cv2.LINE_AA)
+            cv2.putText(label, view, (6, 130), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (60, 60, 160), 1, cv2.LINE_AA)
+            rows.append(np.concatenate([label, *tiles], 1))
+        width = max(r.shape[1] for r in rows)
+        rows = [np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+        ok, buf = cv2.imencode(".png", np.concatenate(rows, 0)[..., ::-1])
+        assert ok
+        return buf.tobytes()
+
+
+def _rng(seed: int, *key: int) -> np.random.Generator:
+    return np.random.default_rng([seed, *key])
+
+
+def _umi_warp(duration: float, rng: np.random.Generator) -> TimeWarp:
+    return TimeWarp(duration, float(rng.uniform(1.2, 1.6)), float(rng.uniform(0.2, 0.4)), int(rng.integers(1, 3)),
+                    float(rng.uniform(0, 2 * np.pi)))
+
+
+def _ego_warp(duration: float, rng: np.random.Generator) -> TimeWarp:
+    return TimeWarp(duration, 1.0, float(rng.uniform(0.0, 0.15)), 1, float(rng.uniform(0, 2 * np.pi)))
+
+
+def _take(task: str, style: SceneStyle, op: OperatorStyle, preset: ScalePreset, rng: np.random.Generator,
+          name: str, force_idle: bool = False) -> src.Take:
+    objects = sample_layout(task, rng)
+    idle = None
+    if force_idle or rng.random() < preset.idle_prob:
+        # cup placement and wiping need only the right hand; elsewhere the idle arm's part is left undone
+        idle = "left" if task in ("cup_placement", "stain_wiping") or rng.random() < 0.5 else "right"
+    plan = plan_task(task, objects, OperatorStyle(op.tempo * preset.tempo, op.approach, op.yaw_bias), rng, idle)
+    return src.Take(plan, style, name, float(rng.uniform(0, 2 * np.pi)))
+
+
+def plan_world(preset: ScalePreset, seed: int) -> dict[str, list[dict[str, Any]]]:
+    """Session plans (labels, takes and which side each take goes to) - cheap, no rendering."""
+    sessions = []
+    n_scene = 0
+    for s in range(preset.pair_sessions):
+        rng = _rng(seed, 1, s)
+        task = PAIR_TASKS[s % len(PAIR_TASKS)]
+        scene, op = f"scene{n_scene:02d}", f"op{s % 4:02d}"
+        n_scene += 1
+        style, opst = SceneStyle.sample(scene, rng), OperatorStyle.sample(rng)
+        k = int(rng.integers(preset.takes[0], preset.takes[1] + 1))
+        # Every world has idle-arm takes: take 1 of the first session keeps one arm still.
+        takes = [_take(task, style, opst, preset, rng, f"take{j:03d}", force_idle=(s == 0 and j == 1))
+                 for j in range(k + 1)]
+        ego, umi = list(range(k)), list(range(k))
+        if rng.random() < preset.extra_take_prob:
+            (ego if rng.random() < 0.5 else umi).append(k)
+        sessions.append({"kind": "pair", "task": task, "scene": scene, "operator": op, "session": f"s{s:03d}",
+                         "takes": takes, "ego": ego, "umi": umi, "rng": rng})
+    for d in range(preset.distractor_sessions):
+        base = sessions[d % len(sessions)] if sessions else None
+        rng = _rng(seed, 2, d)
+        task = base["task"] if base else PAIR_TASKS[d % len(PAIR_TASKS)]
+        scene = base["scene"] if base else f"scene{n_scene:02d}"
+        style = base["takes"][0].style if base else SceneStyle.sample(scene, rng)
+        opst = OperatorStyle.sample(rng)
+        takes = [_take(task, style, opst, preset, rng, f"take{j:03d}") for j in range(2)]
+        side = "ego" if d % 2 == 0 else "umi"
+        sessions.append({"kind": "distractor", "task": task, "scene": scene, "operator": f"op{10 + d:02d}",
+                         "session": f"s{100 + d:03d}", "takes": takes, "ego": [0, 1] if side == "ego" else [],
+                         "umi": [0, 1] if side == "umi" else [], "rng": rng})
+    unpaired = []
+    for i in range(preset.unpaired_ego):
+        rng = _rng(seed, 3, i)
+        task = PAIR_TASKS[(i + 2) % len(PAIR_TASKS)]
+        scene = f"scene{50 + i:02d}"
+        take = _take(task, SceneStyle.sample(scene, rng), OperatorStyle.sample(rng), preset, rng, "take000")
+        unpaired.append({"kind": "unpaired", "task": task, "scene": scene, "operator": f"op{20 + i % 5:02d}",
+                         "session": f"s{200 + i:03d}", "takes": [take], "ego": [0], "umi": [], "rng": rng})
+    marvin = []
+    for i in range(preset.marvin_episodes):
+        rng = _rng(seed, 4, i)
+        task = PAIR_TASKS[i % len(PAIR_TASKS)]
+        scene = f"scene{80 + i // 4:02d}"
+        marvin.append({"task": task, "scene": scene, "operator": "teleop00", "session": f"s{300 + i // 4:03d}",
+                       "style": SceneStyle.sample(scene, rng), "rng": rng, "episode": i})
+    return {"sessions": sessions + unpaired, "marvin": marvin}
+
+
+def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: bool = False,
+             report: Path | None = None) -> dict:
+    """Write the synthetic world to ``out`` (see docs/formats/raw_layouts.md) and return its figures.
+
+    Args:
+        out: the RAW folder to create.
+        scale: preset name (:data:`umibridge.synth.config.PRESETS`).
+        seed: the world's seed; the same seed writes the same arrays.
+        overwrite: replace an existing synth output at ``out``.
+        report: demo ``report.json``; gets a ``synth`` entry, the contact sheet goes beside it.
+
+    Returns:
+        Figures: episodes and frames per source, pairs, seconds, contact sheet path.
+
+    Raises:
+        SynthError: unknown preset, unwritable path, or a non-empty ``out`` without ``overwrite``;
+            raised before anything is written.
+    """
+    t0 = time.perf_counter()
+    if scale not in PRESETS:
+        raise SynthError(f"unknown preset {scale!r}; choose one of {list(PRESETS)}")
+    out = Path(out)
+    report = Path(report) if report is not None else None
+    _check_output(out, overwrite, report)
+    SynthConfig(out=out, scale=scale, seed=seed, overwrite=overwrite, report=report)  # validates the values
+    preset = PRESETS[scale]
+    world = plan_world(preset, seed)
+    sheet = _ContactSheet()
+    counts = {s: {"episodes": 0, "frames": 0} for s in ("egodex", "hifi_umi", "marvin")}
+    index, pairs, pair_arrays = [], [], {}
+    skipped: dict[str, str] = {}
+    with atomic_path(out) as tmp:
+        tmp.mkdir(parents=True)
+        gt_dir = tmp / "ground_truth"
+        (gt_dir / "arrays").mkdir(parents=True)
+
+        def record(source, episode_id, path, episode, labels, gt, fps):
+            name = episode_id.replace(":", "_").replace("/", "_").replace("#", "_") + ".npz"
+            arrays = {k: v for k, v in gt.items() if k != "idle_arms"}
+            arrays["distractor_names"] = np.array(DISTRACTOR_NAMES)
+            _save_npz(gt_dir / "arrays" / name, arrays)
+            index.append({"source": source, "episode_id": episode_id, "path": path, "episode": episode,
+                          "task": labels["task"], "scene": labels["scene"], "operator": labels["operator"],
+                          "session": labels["session"], "idle_arms": gt["idle_arms"], "n_frames": len(gt["t"]),
+                          "fps": fps, "arrays": f"arrays/{name}", "kind": labels.get("kind", "")})
+            counts[source]["episodes"] += 1
+            counts[source]["frames"] += len(gt["t"])
+
+        ego_counter: dict[tuple[str, str], int] = {}
+        n_ego = 0
+        for sess in tqdm(world["sessions"], desc="synth sessions", disable=None):
+            rng, task = sess["rng"], sess["task"]
+            spec = TASKS[task]
+            labels = {k: sess[k] for k in ("task", "scene", "operator", "session", "kind")}
+            ego_warps = {j: _ego_warp(sess["takes"][j].plan.duration, rng) for j in sess["ego"]}
+            umi_warps = {j: _umi_warp(sess["takes"][j].plan.duration, rng) for j in sess["umi"]}
+            ego_ids = {}
+            T_world = src.world_frame(rng)  # one ARKit origin per recording session
+            part = "part1" if sess["kind"] == "unpaired" else "paired"
+            for j in sess["ego"]:
+                take = sess["takes"][j]
+                i = ego_counter.get((part, task), 0)
+                ego_counter[(part, task)] = i + 1
+                folder = tmp / "egodex" / part / task
+                folder.mkdir(parents=True, exist_ok=True)
+                attrs = _ego_attrs(spec, sess, take.take, old=(n_ego % 4 == 3))
+                warp = ego_warps[j]
+                hook = sheet.hook(src.n_frames(warp, EGODEX_FPS))
+                gt = src.write_egodex(folder / f"{i}.hdf5", folder / f"{i}.mp4", take, warp,
+                                      size=preset.ego_size, attrs=attrs, T_world_table=T_world,
+                                      with_confidences=(n_ego % 3 != 2), rng=rng, sample=hook)
+                n_ego += 1
+                eid = f"egodex:{part}/{task}/{i}"
+                ego_ids[j] = eid
+                record("egodex", eid, f"egodex/{part}/{task}/{i}.hdf5", None, labels, gt, EGODEX_FPS)
+            if sess["umi"]:
+                rel = f"hifi_umi/{task}/{sess['session']}"
+                (tmp / rel).mkdir(parents=True, exist_ok=True)
+                takes = [(sess["takes"][j], umi_warps[j]) for j in sess["umi"]]
+                hook = sheet.hook(src.n_frames(takes[0][1], UMI_FPS))
+                gts = src.write_umi_session(tmp / rel / "dataset.zarr.zip", takes, sample=hook)
+                write_umi_meta(tmp / rel / "dataset_meta.json", task=spec.instruction, task_name=task,
+                               scene=sess["scene"], operator=sess["operator"], session=sess["session"],
+                               episodes=[{"episode": e, "take": sess["takes"][j].take}
+                                         for e, j in enumerate(sess["umi"])])
+                for e, (j, gt) in enumerate(zip(sess["umi"], gts, strict=True)):
+                    uid = f"hifi_umi:{task}/{sess['session']}#{e}"
+                    record("hifi_umi", uid, f"{rel}/dataset.zarr.zip", e, labels, gt, UMI_FPS)
+                    if sess["kind"] == "pair" and j in ego_ids:
+                        key = f"pair_{len(pairs):04d}"
+                        n_ego_frames = src.n_frames(ego_warps[j], EGODEX_FPS)
+                        u = ego_warps[j].inverse(np.arange(n_ego_frames) / EGODEX_FPS)
+                        corr = umi_warps[j](u) * UMI_FPS
+                        pair_arrays[key] = np.clip(corr, 0, len(gt["t"]) - 1)
+                        pairs.append({"ego": ego_ids[j], "umi": uid, "ego_to_umi_frame": f"pairs.npz:{key}",
+                                      "take": sess["takes"][j].take, "speed_ratio": umi_warps[j].scale})
+        cfg = marvin_config_path()
+        if world["marvin"] and cfg is None:
+            skipped["marvin"] = "kinematics config ccs_m6.MvKDCfg not found (set UMIBRIDGE_MARVIN_CFG)"
+        elif world["marvin"]:
+            from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
+
+            kin = MarvinKinematics(cfg)
+            for m in tqdm(world["marvin"], desc="synth marvin", disable=None):
+                rng = m["rng"]
+                labels = {"task": m["task"], "scene": m["scene"], "operator": m["operator"], "session": m["session"],
+                          "kind": "robot"}
+                rel = f"marvin/{m['task']}/{m['session']}/episode_{m['episode']:06d}.hdf5"
+                (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+                robot_preset = dataclasses.replace(preset, tempo=max(preset.tempo, ROBOT_MIN_TEMPO))
+                errors = []
+                for _attempt in range(IK_ATTEMPTS):  # a fresh layout when IK cannot follow the path
+                    take = _take(m["task"], m["style"], OperatorStyle.sample(rng), robot_preset, rng, "take000",
+                                 force_idle=m["episode"] == 1)
+                    warp = TimeWarp(take.plan.duration, float(rng.uniform(1.0, 1.3)))
+                    try:
+                        hook = sheet.hook(src.n_frames(warp, src.CAMERA_HZ))
+                        gt = src.write_marvin(tmp / rel, take, warp, kin, labels, rng, sample=hook)
+                        break
+                    except IKFailure as e:
+                        errors.append(str(e))
+                else:
+                    raise RuntimeError(f"no reachable layout for Marvin episode {m['episode']} after {IK_ATTEMPTS} "
+                                       f"tries: {errors[-3:]}")
+                record("marvin", f"marvin:{m['task']}/{m['session']}/episode_{m['episode']:06d}", rel, None, labels,
+                       gt, src.CAMERA_HZ)
+        _save_npz(gt_dir / "pairs.npz", pair_arrays)
+        atomic_write_json(gt_dir / "index.json", index)
+        atomic_write_json(gt_dir / "pairs.json", pairs)
+        sheet_path = (report.parent if report is not None else out) / CONTACT_SHEET
+        png = sheet.png()
+        figures = {
+            "scale": scale, "seed": seed, "sources": counts, "pairs": len(pairs),
+            "sessions": sum(1 for s in world["sessions"] if s["kind"] != "unpaired"),
+            "seconds": round(time.perf_counter() - t0, 2), "contact_sheet": str(sheet_path), "skipped": skipped,
+        }
+        atomic_write_json(tmp / MANIFEST, {"format": "umibridge.synth_manifest", "code_version": CODE_VERSION,
+                                           "preset": scale, "preset_values": _asdict(preset), **figures})
+        if out.exists() and overwrite:
+            shutil.rmtree(out)
+    atomic_write_bytes(sheet_path, png)
+    figures["seconds"] = round(time.perf_counter() - t0, 2)
+    if report is not None:
+        from umibridge.report import update_report
+
+        update_report(report, "synth", figures)
+    return figures
+
+
+def _asdict(preset: ScalePreset) -> dict:
+    return dataclasses.asdict(preset)
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def _ego_attrs(spec, sess, take: str, old: bool) -> dict[str, str]:
+    attrs = {"task": spec.name, "environment": sess["scene"], "object": spec.objects,
+             "session_name": f"{sess['operator']}/{sess['scene']}/{sess['session']}", "take": take}
+    if old:  # older annotator versions: `description` only (research/formats.md 1.5)
+        attrs["description"] = spec.instruction
+    else:
+        attrs.update({"llm_type": "reversible" if spec.name != "stain_wiping" else "standard",
+                      "llm_description": spec.instruction, "llm_description2": spec.reverse_instruction,
+                      "which_llm_description": "1"})
+    return attrs
