@@ -77,3 +77,19 @@ def test_report_json_and_markdown(tmp_path):
     md = (tmp_path / "report.md").read_text()
     assert "## synth" in md and "![contact_sheet](contact.png)" in md and '"egodex": 2' in md
     report.update_report(None, "x", {})  # no-op
+
+
+def test_flags_accept_dashes_and_bare_booleans():
+    from dataclasses import dataclass
+
+    from umibridge.config import normalise_flags, parse_config
+
+    @dataclass
+    class Cfg:
+        dry_run: bool = False
+        overwrite: bool = False
+        name: str = "x"
+
+    assert normalise_flags(Cfg, ["--dry-run", "--name", "a-b"]) == ["--dry_run=true", "--name", "a-b"]
+    cfg = parse_config(Cfg, ["--overwrite", "--dry-run=false", "--name=y"], prog="t")
+    assert cfg.overwrite and not cfg.dry_run and cfg.name == "y"

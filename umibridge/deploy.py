@@ -223,18 +223,6 @@ def _config_class():
                           bases=(DeployConfig,))
 
 
-def _normalise_flags(argv: list[str]) -> list[str]:
-    """Accept ``--dry-run`` (bare or ``=true``) as the issue spells it; draccus names it ``--dry_run``."""
-    out = []
-    for a in argv:
-        if a == "--dry-run":
-            a = "--dry_run=true"
-        elif a.startswith("--dry-run="):
-            a = "--dry_run=" + a.split("=", 1)[1]
-        out.append(a)
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``umibridge deploy``."""
     import json
@@ -242,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     from umibridge.config import parse_config
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = parse_config(_config_class(), _normalise_flags(list(argv or [])), prog="umibridge deploy")
+    cfg = parse_config(_config_class(), list(argv or []), prog="umibridge deploy")
     root, episode = parse_policy(cfg.policy)
     robot_cfg = cfg.robot
     if cfg.dry_run:
