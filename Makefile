@@ -35,8 +35,10 @@ features: $(STAMP)
 	$(BIN)/umibridge features --datasets $(OUT)/datasets --out $(OUT)/features --report $(OUT)/report.json
 
 pairs: $(STAMP)
-	$(BIN)/umibridge pair --datasets $(OUT)/datasets --features $(OUT)/features --out $(OUT)/pairs --report $(OUT)/report.json
-	$(BIN)/umibridge filter --datasets $(OUT)/datasets --out $(OUT)/filter --report $(OUT)/report.json
+	$(BIN)/umibridge pair --datasets $(OUT)/datasets --features $(OUT)/features --out $(OUT)/pairs \
+		--ground_truth $(OUT)/raw/ground_truth --report $(OUT)/report.json
+	$(BIN)/umibridge filter --datasets $(OUT)/datasets --out $(OUT)/filter \
+		--ground_truth $(OUT)/raw/ground_truth --report $(OUT)/report.json
 
 lam: $(STAMP)
 	@echo "lam: Stage 1 trainer not implemented yet (no issue filed); see README 'Status'"

@@ -70,7 +70,7 @@ def test_hashes_and_orphans(tmp_path):
 
 def test_report_json_and_markdown(tmp_path):
     p = tmp_path / "report.json"
-    report.update_report(p, "synth", {"episodes": 3, "seconds": 1.25, "contact_sheet": "contact.png"})
+    report.update_report(p, "synth", {"episodes": 3, "seconds": 1.25, "contact_sheet": str(tmp_path / "contact.png")})
     report.update_report(p, "convert", {"per_source": {"egodex": 2}})
     data = json.loads(p.read_text())
     assert set(data) == {"synth", "convert"}

@@ -20,11 +20,26 @@ def update_report(path: str | Path | None, stage: str, figures: dict[str, Any]) 
     report = read_json(path) if path.exists() else {}
     report[stage] = figures
     atomic_write_json(path, report)
-    atomic_write_text(path.with_suffix(".md"), render_markdown(report))
+    atomic_write_text(path.with_suffix(".md"), render_markdown(report, base=path.parent))
 
 
-def render_markdown(report: dict[str, Any]) -> str:
-    """Human-readable rendering: one section per stage, scalars in a table, images inline."""
+def _link(target: str, base: Path | None) -> str:
+    """A plot path as the markdown file beside ``base`` should link it (relative when possible)."""
+    if base is None:
+        return target
+    try:
+        return str(Path(target).resolve().relative_to(base.resolve()))
+    except ValueError:
+        return target
+
+
+def render_markdown(report: dict[str, Any], base: Path | None = None) -> str:
+    """Human-readable rendering: one section per stage, scalars in a table, images inline.
+
+    Args:
+        report: the report dict.
+        base: the folder of the markdown file; PNG links under it are made relative.
+    """
     lines = ["# umibridge demo report", ""]
     for stage, figures in report.items():
         lines += [f"## {stage}", ""]
@@ -38,7 +53,7 @@ def render_markdown(report: dict[str, Any]) -> str:
             lines.append("")
         for k, v in figures.items():
             if isinstance(v, str) and v.endswith(".png"):
-                lines += [f"![{k}]({v})", ""]
+                lines += [f"![{k}]({_link(v, base)})", ""]
         nested = {k: v for k, v in figures.items() if isinstance(v, (dict, list))}
         if nested:
             lines += ["```json", json.dumps(nested, indent=2, sort_keys=True, default=str), "```", ""]

@@ -1,0 +1,266 @@
+"""Pairing: one-to-one matching, confidence threshold and reasons, named errors, the sim world, the real world."""
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from umibridge.config import ConfigError
+from umibridge.pairing import run_pairing
+from umibridge.pairing.descriptors import FeatureShapeError, RateMismatchError, build_sequence, resample
+from umibridge.pairing.matching import confidence_scores, match_group
+from umibridge.pairing.pairing import MissingEpisodeMetadataError
+from umibridge.pairing.sim import make_sim_world
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    return make_sim_world(tmp_path_factory.mktemp("sim"), n_groups=4, takes_per_group=3, seed=0)
+
+
+@pytest.fixture(scope="module")
+def paired(sim, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    summary = run_pairing(
+        sim.datasets_dir, None, out, ground_truth=sim.ground_truth_dir, report=out / "report.json", store=sim.store
+    )
+    return summary, out
+
+
+def _candidates(out):
+    return [json.loads(line) for line in (out / "candidates.jsonl").read_text().splitlines()]
+
+
+# ----------------------------------------------------------------------------- matching
+def test_matching_is_one_to_one_on_rectangular_groups():
+    rng = np.random.default_rng(0)
+    for shape in [(1, 1), (3, 5), (5, 3), (4, 4)]:
+        matches, free_rows, free_cols = match_group(rng.random(shape), threshold=0.0, null_cost=1.0)
+        rows, cols = [m.row for m in matches], [m.col for m in matches]
+        assert len(set(rows)) == len(rows) == len(set(cols)) == min(shape)
+        assert sorted(rows + free_rows) == list(range(shape[0]))
+        assert sorted(cols + free_cols) == list(range(shape[1]))
+
+
+def test_threshold_is_honoured_and_confidence_is_bounded():
+    costs = np.array([[0.1, 0.5, 0.6], [0.45, 0.4, 0.5], [0.6, 0.6, 0.2]])
+    for threshold in (0.0, 0.3, 0.6, 1.0):
+        matches, *_ = match_group(costs, threshold=threshold, null_cost=0.6)
+        for m in matches:
+            assert 0.0 <= m.confidence <= 1.0
+            assert m.accepted == (m.confidence >= threshold)
+    matches, *_ = match_group(costs, threshold=0.0, null_cost=0.6)
+    by_row = {m.row: m for m in matches}
+    assert by_row[0].confidence > by_row[1].confidence  # a clear winner beats a near tie
+
+
+def test_confidence_is_zero_without_margin_or_above_null_cost():
+    assert confidence_scores(0.5, 0.5, 1.0)[2] == 0.0  # no better than the runner-up
+    assert confidence_scores(0.2, 0.8, 0.2)[2] == 0.0  # as costly as a known non-pair
+    margin, cost_score, conf = confidence_scores(0.1, 0.4, 0.8)
+    assert conf == pytest.approx(np.sqrt(margin * cost_score))
+
+
+# ----------------------------------------------------------------------------- descriptors
+def test_resample_puts_both_rates_on_one_grid():
+    t10 = np.arange(0, 50) / 10.0
+    x = np.stack([np.sin(t10), np.cos(t10)], 1)
+    values, grid = resample(x, t10, 5.0)
+    assert np.allclose(np.diff(grid), 0.2)
+    assert np.allclose(values, x[::2], atol=1e-12)
+
+
+def test_descriptor_errors_are_named():
+    feats = np.ones((10, 4))
+    with pytest.raises(FeatureShapeError):
+        build_sequence(feats, np.arange(9), 30.0, 30.0, 10.0)
+    with pytest.raises(FeatureShapeError):
+        build_sequence(feats, np.arange(10)[::-1], 30.0, 30.0, 10.0)
+    with pytest.raises(RateMismatchError):  # rows every 3 frames at 30 fps = 10 rows/s, store claims 30
+        build_sequence(feats, np.arange(0, 30, 3), 30.0, 30.0, 10.0)
+
+
+def test_config_validation():
+    from umibridge.pairing.config_pairing import PairConfig
+
+    with pytest.raises(ConfigError):
+        PairConfig(group_keys=[])
+    with pytest.raises(ConfigError):
+        PairConfig(feature_kind="patch")
+    with pytest.raises(ConfigError):
+        PairConfig(threshold=1.5)
+
+
+# ----------------------------------------------------------------------------- the sim world, end to end
+def test_sim_world_precision_and_outputs(paired, sim):
+    summary, out = paired
+    assert summary["eval_precision"] >= 0.95
+    assert summary["eval_recall"] >= 0.9
+    assert summary["eval_mean_abs_frame_error"] < 3.0
+    pairs = pd.read_parquet(out / "pairs.parquet")
+    assert len(pairs) == summary["n_pairs"]
+    assert pairs["ego_episode_index"].is_unique and pairs["umi_episode_index"].is_unique
+    assert (pairs["confidence"] >= summary["threshold"]).all()
+    for _, row in pairs.iterrows():
+        path = np.stack([row["path_ego_step"], row["path_umi_step"]], 1)
+        assert tuple(path[0]) == (0, 0) and (np.diff(path, axis=0) >= 0).all()
+    samples = pd.read_parquet(out / "ego_umi_pairs/data/samples.parquet")
+    assert len(samples) == summary["n_samples"] > 0
+    assert (samples["ego_frame_t_delta"] > samples["ego_frame_t"]).all()
+    assert (samples["umi_frame_t_delta"] > samples["umi_frame_t"]).all()
+    assert set(samples["pair_id"]) <= set(pairs["pair_id"])
+    info = json.loads((out / "ego_umi_pairs/meta/info.json").read_text())
+    assert info["n_samples"] == len(samples) and info["n_pairs"] == len(pairs)
+    assert str(len(pairs)) in (out / "ego_umi_pairs/README.md").read_text()
+    report = json.loads((out / "report.json").read_text())
+    assert report["pair"]["n_pairs"] == summary["n_pairs"]
+    for key in ("confidence_histogram_png", "alignment_png"):
+        assert (out / "plots" / summary[key].rsplit("/", 1)[-1]).stat().st_size > 0
+    assert not list(out.rglob("*.partial"))
+
+
+def test_sim_world_reasons(paired):
+    summary, out = paired
+    records = _candidates(out)
+    reasons = {r["reason"] for r in records if r["decision"] == "rejected"}
+    assert {"group_one_side_empty", "not_assigned"} <= reasons  # ego-only group; extra ego takes
+    assert all(r["reason"] for r in records if r["decision"] == "rejected")
+    assert summary["rejected"]["group_one_side_empty"] == 4
+    sizes = json.loads((out / "groups.json").read_text())
+    assert sum(g["n_ego"] for g in sizes) + sum(g["n_umi"] for g in sizes) == summary["n_candidate_episodes"]
+
+
+def test_threshold_one_rejects_every_match_with_reason(sim, tmp_path):
+    summary = run_pairing(sim.datasets_dir, None, tmp_path, store=sim.store, threshold=1.0)
+    assert summary["n_pairs"] == 0 and summary["n_samples"] == 0
+    assert summary["rejected"]["below_confidence"] == 12
+
+
+def test_resume_skips_when_manifest_matches(sim, tmp_path):
+    first = run_pairing(sim.datasets_dir, None, tmp_path, store=sim.store)
+    stamp = (tmp_path / "pairs.parquet").stat().st_mtime_ns
+    again = run_pairing(sim.datasets_dir, None, tmp_path, store=sim.store)
+    assert again == first and (tmp_path / "pairs.parquet").stat().st_mtime_ns == stamp
+    changed = run_pairing(sim.datasets_dir, None, tmp_path, store=sim.store, threshold=0.5)
+    assert changed["threshold"] == 0.5
+
+
+def test_missing_and_nan_features_become_records(tmp_path):
+    world = make_sim_world(tmp_path / "w", n_groups=2, takes_per_group=3, seed=1)
+    del world.store.features[("hifi_umi", "head", 0)]
+    world.store.features[("egodex", "head", 1)] = world.store.features[("egodex", "head", 1)].copy()
+    world.store.features[("egodex", "head", 1)][3, 0] = np.nan
+    summary = run_pairing(world.datasets_dir, None, tmp_path / "out", store=world.store)
+    by_key = {
+        (r.get("side"), r.get("episode_index")): r for r in _candidates(tmp_path / "out") if r["kind"] == "episode"
+    }
+    assert by_key[("umi", 0)]["reason"] == "missing_features"
+    assert by_key[("ego", 1)]["reason"] == "nan_features"
+    assert summary["n_pairs"] >= 3
+
+
+def test_group_losing_a_side_to_bad_features(tmp_path):
+    world = make_sim_world(tmp_path / "w", n_groups=1, takes_per_group=1, extra_ego_per_group=0, ego_only_groups=0)
+    del world.store.features[("hifi_umi", "head", 0)]
+    summary = run_pairing(world.datasets_dir, None, tmp_path / "out", store=world.store)
+    reasons = {(r["side"], r["reason"]) for r in _candidates(tmp_path / "out")}
+    assert reasons == {("umi", "missing_features"), ("ego", "group_one_side_empty")}
+    assert summary["n_pairs"] == 0
+
+
+def test_mismatched_rates_without_resampling_is_a_named_error(sim, tmp_path):
+    with pytest.raises(RateMismatchError):
+        run_pairing(sim.datasets_dir, None, tmp_path, store=_RateStore(sim.store), resample_hz=0)
+
+
+class _RateStore:
+    """The sim store with the UMI features declared at a different rate (and subsampled to match)."""
+
+    def __init__(self, store):
+        self.inner = store
+
+    def get(self, dataset, camera, episode_index, kind="cls"):
+        x = self.inner.get(dataset, camera, episode_index, kind)
+        return x[::2] if dataset == "hifi_umi" else x
+
+    def frame_indices(self, dataset, camera, episode_index):
+        f = self.inner.frame_indices(dataset, camera, episode_index)
+        return f[::2] if dataset == "hifi_umi" else f
+
+    def fps(self, dataset, camera):
+        return self.inner.fps(dataset, camera) / (2 if dataset == "hifi_umi" else 1)
+
+
+def test_cli_reports_a_missing_feature_cache(tmp_path, capsys):
+    from umibridge.pairing.cli import main
+
+    assert main(["--datasets", str(tmp_path), "--features", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
+    assert "FeatureStoreUnavailableError" in capsys.readouterr().err
+
+
+def test_missing_metadata_is_a_named_error(tmp_path, sim):
+    with pytest.raises(MissingEpisodeMetadataError):
+        run_pairing(tmp_path, None, tmp_path / "out", store=sim.store)
+
+
+def test_torch_backend_pca_and_pooled_agree(sim, tmp_path):
+    base = run_pairing(sim.datasets_dir, None, tmp_path / "a", store=sim.store)
+    torch_run = run_pairing(sim.datasets_dir, None, tmp_path / "b", store=sim.store, backend="torch")
+    a, b = pd.read_parquet(tmp_path / "a/pairs.parquet"), pd.read_parquet(tmp_path / "b/pairs.parquet")
+    assert base["n_pairs"] == torch_run["n_pairs"]
+    np.testing.assert_allclose(a["cost"], b["cost"], rtol=1e-9)
+    pca = run_pairing(sim.datasets_dir, None, tmp_path / "c", store=sim.store, pca_components=8, feature_kind="pooled")
+    assert pca["n_pairs"] >= 0.9 * base["n_pairs"]
+
+
+# ----------------------------------------------------------------------------- the real synthetic world
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    """synth "tiny" -> convert_all -> head-camera features (issues 2-4); ~4 min on the 2-core box."""
+    try:
+        from umibridge.converters import convert_all
+        from umibridge.features import extract_features
+        from umibridge.synth import generate
+    except ImportError as e:
+        pytest.skip(f"synthetic world / converters / feature stage not importable yet: {e}")
+    import torch
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("tiny_world")
+    generate(root / "raw", "tiny")
+    convert_all(root / "raw", root / "datasets", workers=1)
+    extract_features(root / "datasets", root / "features", cameras=["head"], keep_fps=10)
+    return root
+
+
+@pytest.mark.slow
+def test_synthetic_world_pairing(tiny_world):
+    out = tiny_world / "pairs"
+    summary = run_pairing(
+        tiny_world / "datasets", tiny_world / "features", out, ground_truth=tiny_world / "raw/ground_truth"
+    )
+    assert summary["n_pairs"] > 0 and summary["n_samples"] > 0
+    assert summary["eval_precision"] >= 0.95
+    pairs = pd.read_parquet(out / "pairs.parquet")
+    assert pairs["ego_episode_index"].is_unique and pairs["umi_episode_index"].is_unique
+    # Every sample points at frames that exist in the converted datasets.
+    samples = pd.read_parquet(out / "ego_umi_pairs/data/samples.parquet")
+    lengths = {}
+    for name in ("egodex", "hifi_umi"):
+        for line in (tiny_world / "datasets" / name / "meta/umibridge/episodes.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            lengths[(name, rec["episode_index"])] = rec["n_frames"]
+    for _, row in samples.iterrows():
+        assert row["ego_frame_t_delta"] < lengths[("egodex", row["ego_episode_index"])]
+        assert row["umi_frame_t_delta"] < lengths[("hifi_umi", row["umi_episode_index"])]
+
+
+@pytest.mark.slow
+def test_synthetic_world_activity_filter(tiny_world):
+    from umibridge.pairing.activity import run_filter
+
+    summary = run_filter(tiny_world / "datasets", tiny_world / "filter", ground_truth=tiny_world / "raw/ground_truth")
+    assert summary["eval_idle_arms_true"] >= 1
+    assert summary["eval_idle_excluded_fraction"] == 1.0
+    assert summary["eval_active_kept_fraction"] == 1.0

@@ -1,0 +1,96 @@
+"""Typed config of ``umibridge pair`` (draccus; validated in ``__post_init__``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from umibridge.config import ConfigError, unknown_choice
+
+FEATURE_KINDS = ("cls", "pooled")
+BACKENDS = ("numba", "torch")
+CENTERINGS = ("group", "episode", "none")
+
+
+@dataclass
+class PairConfig:
+    """Ego-UMI pairing by DTW in feature space.
+
+    Attributes:
+        datasets: folder holding the converted LeRobot datasets (``<datasets>/egodex``, ``<datasets>/hifi_umi``).
+        features: the feature cache folder (read through ``umibridge.features.FeatureStore``).
+        out: output folder (pair table, paired dataset, plots, manifest).
+        ground_truth: optional ``RAW/ground_truth`` for evaluation (never used for pairing itself).
+        report: optional demo ``report.json`` to update (stage key ``pair``).
+        ego_dataset: dataset name of the bare-hand clips.
+        umi_dataset: dataset name of the UMI clips.
+        camera: camera role compared (the head-mounted view in both).
+        group_keys: episode metadata keys that form candidate groups (never all-pairs).
+        feature_kind: ``cls`` tokens or ``pooled`` patches (mean over the patch grid).
+        center: remove the mean descriptor of each group's side (``group``), of each episode
+            (``episode``) or nothing (``none``). Bare hands and the UMI gripper look different
+            everywhere in the frame, and a scene looks the same in every take: both are static
+            offsets shared by a whole side of a group, while what tells take k from take k' is
+            what remains. On the tiny synthetic world (random-weight encoder) ``group`` turned
+            3 of 4 true pairs from the runner-up into the clear row minimum.
+        pca_components: 0 = no PCA; else components fitted on a frame sample.
+        pca_sample_frames: frames drawn (evenly over episodes) to fit the PCA.
+        resample_hz: common grid rate in Hz (0 = keep the store's rows; then both rates must match).
+        band_s: optional Sakoe-Chiba radius in seconds (None = unconstrained DTW).
+        threshold: minimum confidence to keep a pair.
+        null_pairs: cross-group (known non-pair) alignments sampled to calibrate the cost score.
+        delta_s: the LAM interval: each training sample is an aligned (t, t + delta_s) pair.
+        sample_stride_s: spacing of the sample anchors along the ego clip (delta_s = non-overlapping).
+        backend: ``numba`` (CPU) or ``torch`` (batched all-pairs costs, e.g. on a GPU).
+        device: torch device for the ``torch`` backend.
+        workers: threads for the numba DTWs (the kernels release the GIL); pin BLAS to 1 thread then.
+        seed: seed of the PCA and null samples.
+        overwrite: recompute even when the completion manifest matches.
+    """
+
+    datasets: Path = Path("outputs/demo/datasets")
+    features: Path = Path("outputs/demo/features")
+    out: Path = Path("outputs/demo/pairs")
+    ground_truth: Path | None = None
+    report: Path | None = None
+    ego_dataset: str = "egodex"
+    umi_dataset: str = "hifi_umi"
+    camera: str = "head"
+    group_keys: list[str] = field(default_factory=lambda: ["operator", "scene", "task_name"])
+    feature_kind: str = "cls"
+    center: str = "group"
+    pca_components: int = 0
+    pca_sample_frames: int = 4096
+    resample_hz: float = 10.0
+    band_s: float | None = None
+    threshold: float = 0.35
+    null_pairs: int = 64
+    delta_s: float = 1.0
+    sample_stride_s: float = 1.0
+    backend: str = "numba"
+    device: str = "cpu"
+    workers: int = 1
+    seed: int = 0
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("datasets", "features", "out", "ground_truth", "report"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                setattr(self, name, Path(value))
+        if self.feature_kind not in FEATURE_KINDS:
+            raise unknown_choice("feature kind", self.feature_kind, FEATURE_KINDS)
+        if self.center not in CENTERINGS:
+            raise unknown_choice("centering", self.center, CENTERINGS)
+        if self.backend not in BACKENDS:
+            raise unknown_choice("DTW backend", self.backend, BACKENDS)
+        if not self.group_keys:
+            raise ConfigError("group_keys must name at least one metadata key (all-pairs matching is not allowed)")
+        if self.resample_hz < 0 or self.delta_s <= 0 or self.sample_stride_s <= 0:
+            raise ConfigError("resample_hz must be >= 0 and delta_s, sample_stride_s > 0")
+        if not 0.0 <= self.threshold <= 1.0:
+            raise ConfigError(f"threshold must be in [0, 1], got {self.threshold}")
+        if self.band_s is not None and self.band_s < 0:
+            raise ConfigError(f"band_s must be >= 0, got {self.band_s}")
+        if self.pca_components < 0 or self.null_pairs < 0 or self.workers < 1:
+            raise ConfigError("pca_components and null_pairs must be >= 0, workers >= 1")

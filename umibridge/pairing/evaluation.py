@@ -1,0 +1,78 @@
+"""Pairing quality against the synthetic ground truth (``RAW/ground_truth``, docs/formats/raw_layouts.md).
+
+Never used to pair: only to score the pairs afterwards. Precision/recall count episode pairs by
+their ``episode_id``; the frame error compares, at every point of an accepted true pair's warping
+path, the aligned UMI time with the true one (``pairs.json``'s per-ego-frame UMI frame, raw rates).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from umibridge.io import read_json
+from umibridge.pairing.config_pairing import PairConfig
+from umibridge.pairing.descriptors import PairingInputError
+
+
+class GroundTruthError(PairingInputError):
+    """The ground-truth sidecar is missing or malformed."""
+
+
+def load_npz_ref(gt_dir: Path, ref: str) -> np.ndarray:
+    """Array ``key`` of ``<file>.npz:key`` (relative to the ground-truth folder), safely."""
+    file, _, key = ref.rpartition(":")
+    path = (gt_dir / file).resolve()
+    if gt_dir.resolve() not in path.parents:
+        raise GroundTruthError(f"ground-truth reference {ref!r} points outside {gt_dir}")
+    with np.load(path, allow_pickle=False) as z:
+        if key not in z:
+            raise GroundTruthError(f"{path} has no array {key!r}")
+        return np.asarray(z[key], dtype=np.float64)
+
+
+def evaluate_pairs(cfg: PairConfig, pair_rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Precision, recall and warping-path frame error of the accepted pairs.
+
+    Returns:
+        ``precision``, ``recall``, ``n_true_pairs`` (both episodes present in the datasets),
+        ``n_true_accepted``, ``mean_abs_frame_error`` (UMI dataset frames), ``mean_abs_time_error_s``.
+    """
+    from umibridge.pairing.pairing import read_episode_records
+
+    gt_dir = Path(cfg.ground_truth)
+    pairs_path, index_path = gt_dir / "pairs.json", gt_dir / "index.json"
+    if not pairs_path.exists() or not index_path.exists():
+        raise GroundTruthError(f"{gt_dir} lacks pairs.json or index.json")
+    true_pairs = read_json(pairs_path)
+    raw_fps = {rec["episode_id"]: float(rec["fps"]) for rec in read_json(index_path)}
+    present = {
+        r.get("episode_id") for d in (cfg.ego_dataset, cfg.umi_dataset) for r in read_episode_records(cfg.datasets, d)
+    }
+    truth = {(p["ego"], p["umi"]): p for p in true_pairs if p["ego"] in present and p["umi"] in present}
+    accepted = [(r["ego_episode_id"], r["umi_episode_id"]) for r in pair_rows]
+    hits = [r for r in pair_rows if (r["ego_episode_id"], r["umi_episode_id"]) in truth]
+
+    time_err, frame_err = [], []
+    for row in hits:
+        gt = truth[(row["ego_episode_id"], row["umi_episode_id"])]
+        true_umi_raw = load_npz_ref(gt_dir, gt["ego_to_umi_frame"])
+        ego_t = np.asarray(row["path_ego_frame"], dtype=np.float64) / row["ego_fps"]
+        umi_t = np.asarray(row["path_umi_frame"], dtype=np.float64) / row["umi_fps"]
+        ego_raw_frame = ego_t * raw_fps[row["ego_episode_id"]]
+        true_t = np.interp(ego_raw_frame, np.arange(len(true_umi_raw)), true_umi_raw) / raw_fps[row["umi_episode_id"]]
+        err = np.abs(umi_t - true_t)
+        time_err.append(float(err.mean()))
+        frame_err.append(float(err.mean() * row["umi_fps"]))
+    n_hit = len(hits)
+    return {
+        "precision": n_hit / len(accepted) if accepted else None,
+        "recall": n_hit / len(truth) if truth else None,
+        "n_true_pairs": len(truth),
+        "n_true_accepted": n_hit,
+        "mean_abs_frame_error": float(np.mean(frame_err)) if frame_err else None,
+        "mean_abs_time_error_s": float(np.mean(time_err)) if time_err else None,
+        "per_pair_frame_error": frame_err,
+    }
