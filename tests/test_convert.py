@@ -1,0 +1,175 @@
+"""Converters on a tiny raw world: LeRobot loads the output, values match the ground truth."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_convert_world import KIN_CFG, build_world  # noqa: I001 - sibling test helper
+
+from umibridge.converters import convert_all, convert_source
+from umibridge.converters.validate import validate_dataset
+from umibridge.geometry import (
+    geodesic_distance_np,
+    interpolate_poses,
+    pose9d_to_pose,
+    pose_inv,
+    relative_to_previous,
+    unpack_arm,
+)
+from umibridge.io import read_jsonl
+
+RES = "64x64"
+ROT_TOL_DEG = 0.05  # float32 storage of rot6d: ~1e-7 rad per element, far below this
+POS_TOL_MM = 0.05
+
+
+@pytest.fixture(scope="session")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("convert_world")
+    truth = build_world(root / "raw")
+    figures = convert_all(root / "raw", root / "datasets", workers=1, resolution=RES, kinematics_config=KIN_CFG)
+    return {"root": root, "raw": root / "raw", "datasets": root / "datasets", "truth": truth, "figures": figures}
+
+
+def load(path: Path, name: str):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    return LeRobotDataset(f"umibridge/{name}", root=path, video_backend="pyav")
+
+
+def columns(path: Path) -> dict[str, np.ndarray]:
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(sorted((path / "data").rglob("*.parquet"))[0])
+    return {c: np.asarray(t.column(c).to_pylist()) for c in t.column_names}
+
+
+def assert_poses_close(T_got, T_true):
+    pos_mm = np.abs(T_got[..., :3, 3] - T_true[..., :3, 3]).max() * 1000
+    rot_deg = np.rad2deg(geodesic_distance_np(T_got[..., :3, :3], T_true[..., :3, :3]).max())
+    assert pos_mm < POS_TOL_MM, pos_mm
+    assert rot_deg < ROT_TOL_DEG, rot_deg
+
+
+@pytest.mark.parametrize("name", ["egodex", "hifi_umi", "marvin"])
+def test_output_loads_with_lerobot_and_validates(world, name):
+    if name == "marvin" and not KIN_CFG.is_file():
+        pytest.skip("Marvin kinematics config absent")
+    path = world["datasets"] / name
+    ds = load(path, name)
+    n_true = len(world["truth"][name])
+    assert ds.num_episodes == n_true
+    item = ds[len(ds) - 1]
+    assert item["observation.images.head"].shape == (3, 64, 64)
+    assert validate_dataset(path) == []
+    ids = [r["episode_id"] for r in read_jsonl(path / "meta/umibridge/episodes.jsonl")]
+    assert ids == sorted(world["truth"][name])
+    assert (path / "README.md").read_text().count("| `observation.images.head` |") == 1
+    assert read_jsonl(path / "exclusions.jsonl") == []
+
+
+def test_egodex_has_no_action_and_keeps_hand_poses_in_camera_frame(world):
+    path = world["datasets"] / "egodex"
+    info = json.loads((path / "meta/info.json").read_text())
+    assert "action" not in info["features"]
+    assert info["fps"] == 30
+    cols = columns(path)
+    recs = read_jsonl(path / "meta/umibridge/episodes.jsonl")
+    for rec in recs:
+        tf = world["truth"]["egodex"][rec["episode_id"]]["transforms"]
+        rows = cols["episode_index"] == rec["episode_index"]
+        assert rows.sum() == rec["n_frames"] == 20
+        T_cam = tf["camera"].astype(np.float64)
+        for a, hand in enumerate(("leftHand", "rightHand")):
+            truth = pose_inv(T_cam) @ tf[hand].astype(np.float64)
+            assert_poses_close(pose9d_to_pose(cols["observation.hand_pose"][rows][:, 9 * a: 9 * a + 9]), truth)
+        cam = pose9d_to_pose(cols["observation.camera_pose"][rows])
+        assert_poses_close(cam, pose_inv(T_cam[0])[None] @ T_cam)
+        assert rec["operator"] == "op01" and rec["scene"] == "scene01" and rec["session"] == "s001"
+        assert rec["task"] == "pick the cup up"  # reversible, which_llm_description = "2"
+        assert rec["confidence_present"] is True
+    np.testing.assert_allclose(cols["observation.hand_confidence"], 0.9, atol=1e-6)
+
+
+def _check_manipulation(cols, rows, T_true: dict, g_true: dict):
+    """state / action / ee_pose of one episode against absolute truth poses (left first)."""
+    for a, arm in enumerate(("left", "right")):
+        ee = pose9d_to_pose(cols["observation.ee_pose"][rows][:, 9 * a: 9 * a + 9])
+        assert_poses_close(ee, T_true[arm])
+        T_rel, g = unpack_arm(cols["observation.state"][rows][:, 10 * a: 10 * a + 10])
+        assert_poses_close(T_rel, relative_to_previous(T_true[arm]))
+        np.testing.assert_allclose(g, g_true[arm], atol=1e-5)
+        A_rel, ga = unpack_arm(cols["action"][rows][:, 10 * a: 10 * a + 10])
+        assert_poses_close(A_rel[:-1], pose_inv(T_true[arm][:-1]) @ T_true[arm][1:])
+        assert_poses_close(A_rel[-1:], np.eye(4)[None])
+        np.testing.assert_allclose(ga, np.r_[g_true[arm][1:], g_true[arm][-1]], atol=1e-5)
+
+
+def test_hifi_umi_resampled_to_30fps_matches_truth(world):
+    path = world["datasets"] / "hifi_umi"
+    cols = columns(path)
+    for rec in read_jsonl(path / "meta/umibridge/episodes.jsonl"):
+        e = world["truth"]["hifi_umi"][rec["episode_id"]]
+        t_out = np.arange(rec["n_frames"]) / 30.0
+        assert t_out[-1] <= e["t"][-1] < t_out[-1] + 1 / 30
+        rows = cols["episode_index"] == rec["episode_index"]
+        T = {arm: interpolate_poses(e["t"], e["T"][arm], t_out) for arm in ("left", "right")}
+        g = {arm: np.interp(t_out, e["t"], e["g"][arm]) for arm in ("left", "right")}
+        _check_manipulation(cols, rows, T, g)
+        assert rec["task"] == "wipe the stain" and rec["operator"] == "op01"
+        assert rec["take"] == f"take{rec['episode_in_file']:03d}"
+
+
+def test_marvin_fk_in_si_matches_truth(world):
+    if not KIN_CFG.is_file():
+        pytest.skip("Marvin kinematics config absent")
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+
+    kin = MarvinKinematics(KIN_CFG)
+    path = world["datasets"] / "marvin"
+    cols = columns(path)
+    for rec in read_jsonl(path / "meta/umibridge/episodes.jsonl"):
+        tr = world["truth"]["marvin"][rec["episode_id"]]
+        t = tr["head_ns"] / 1e9
+        q = np.stack([np.interp(t, tr["arm_ns"] / 1e9, tr["qpos"][:, j]) for j in range(14)], -1)
+        T = {arm: kin.fk_batch(arm, np.deg2rad(q[:, 7 * a: 7 * a + 7])) for a, arm in enumerate(("left", "right"))}
+        g = {arm: np.interp(t, tr["g_ns"] / 1e9, tr["width"][:, a]) / 1000 for a, arm in enumerate(("left", "right"))}
+        rows = cols["episode_index"] == rec["episode_index"]
+        assert rows.sum() == len(t) == rec["n_frames"]
+        _check_manipulation(cols, rows, T, g)
+        assert rec["task_name"] == "towel_folding" and rec["success"] is True
+
+
+def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(world, tmp_path):
+    raw, out = tmp_path / "raw", tmp_path / "ds"
+    shutil.copytree(world["raw"] / "egodex", raw / "egodex")
+    shutil.copytree(world["raw"] / "hifi_umi", raw / "hifi_umi")
+    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    units = sorted((out / ".egodex.staging" / "units").iterdir())
+    before = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
+    info_before = (out / "egodex/meta/info.json").read_bytes()
+    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    assert {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units} == before
+    assert (out / "egodex/meta/info.json").read_bytes() == info_before
+    # one changed input rebuilds exactly its unit
+    clip = raw / "egodex/part1/pick_place/1.hdf5"
+    import h5py
+
+    with h5py.File(clip, "a") as f:
+        f.attrs["llm_description2"] = "lift the cup"
+    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    after = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
+    changed = [k for k in before if after[k] != before[k]]
+    assert len(changed) == 1 and "pick_place_1" in changed[0]
+    recs = read_jsonl(out / "egodex/meta/umibridge/episodes.jsonl")
+    assert recs[1]["task"] == "lift the cup"
+    # a changed content config (fps) invalidates every unit of the source
+    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264", fps=15)
+    final = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
+    assert all(final[k] != after[k] for k in after)
+    assert json.loads((out / "egodex/meta/info.json").read_text())["fps"] == 15
+    assert validate_dataset(out / "egodex") == []

@@ -1,0 +1,86 @@
+"""``umibridge convert egodex|hifi-umi|marvin|all ...``.
+
+One source::
+
+    umibridge convert egodex --src RAW/egodex --out DATASETS/egodex [--workers 2] [--fps 30]
+        [--resolution 224x224] [--vcodec libsvtav1|h264] [--executor local|slurm|ray]
+
+Every source of a raw tree (what ``make datasets`` runs; video defaults to h264 here)::
+
+    umibridge convert all --raw RAW --out DATASETS [--workers 2] [--report report.json]
+
+``--help`` after the source lists every field of its config.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from umibridge.config import parse_config
+
+
+@dataclass
+class ConvertAllConfig:
+    """Options of ``umibridge convert all``.
+
+    Attributes:
+        raw: the raw tree (``RAW/{egodex,hifi_umi,marvin}``); ``--src`` is accepted too.
+        out: the datasets folder (``OUT/{egodex,hifi_umi,marvin}``).
+        workers: parallel conversion processes per source.
+        fps / resolution / vcodec / kinematics_config / executor: applied to every source.
+        report: the demo report to update with a ``convert`` entry.
+    """
+
+    raw: Path = Path("raw")
+    out: Path = Path("datasets")
+    workers: int = 2
+    fps: int | None = None
+    resolution: str | None = None
+    vcodec: str = "h264"
+    kinematics_config: Path | None = None
+    executor: str = "local"
+    report: Path | None = None
+
+
+def underscore_flags(argv: list[str]) -> list[str]:
+    """``--kinematics-config x`` -> ``--kinematics_config x`` (draccus field names use underscores)."""
+    return [a.split("=", 1)[0].replace("-", "_").replace("__", "--", 1) + a[len(a.split("=", 1)[0]):]
+            if a.startswith("--") else a for a in argv]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``umibridge convert``."""
+    from umibridge.converters import convert_all
+    from umibridge.converters.base import get_converter
+    from umibridge.converters.pipeline import canonical_command, run_source
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0].startswith("-"):
+        print(__doc__)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    source, rest = argv[0], underscore_flags(argv[1:])
+    if source == "all":
+        rest = ["--raw" if a == "--src" else a.replace("--src=", "--raw=") for a in rest]
+        cfg = parse_config(ConvertAllConfig, rest, prog="umibridge convert all")
+        figures = convert_all(cfg.raw, cfg.out, workers=cfg.workers, report=cfg.report, fps=cfg.fps,
+                              resolution=cfg.resolution, vcodec=cfg.vcodec, kinematics_config=cfg.kinematics_config,
+                              executor=cfg.executor)
+    else:
+        from umibridge.config import ConfigError
+
+        try:
+            conv = get_converter(source)
+        except ConfigError as e:
+            print(f"umibridge convert: {e}", file=sys.stderr)
+            return 2
+        cfg = parse_config(conv.config_class, rest, prog=f"umibridge convert {source}")
+        figures = run_source(conv.name, cfg, command=canonical_command(conv, cfg))
+        if cfg.report is not None:
+            from umibridge.report import update_report
+
+            update_report(cfg.report, f"convert_{conv.name}", figures)
+    print(json.dumps(figures, indent=2, sort_keys=True, default=str))
+    return 0

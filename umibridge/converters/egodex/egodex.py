@@ -1,0 +1,185 @@
+"""EgoDex clips (``<part>/<task>/<i>.hdf5`` + ``<i>.mp4``) -> LeRobot, schema :func:`umibridge.schema.egodex_features`.
+
+* Video: decoded frame by frame (PyAV), centre-cropped to the output aspect and area-resized
+  (a 1920x1080 clip keeps its central 1080x1080), so no whole mp4 is ever in memory.
+* Poses: wrists (and optionally fingertips) in the CAMERA frame ``inv(T_camera) @ T_joint``;
+  the camera pose relative to the clip's first camera frame (the ARKit world origin differs
+  per session, research/formats.md 1.7). rot6d = first two ROWS.
+* Language: ``llm_description`` / ``llm_description2`` chosen by ``which_llm_description`` for
+  reversible tasks, else ``llm_description``, else the older ``description``, else the task name.
+* No ``action`` column: EgoDex has no action labels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from umibridge.converters.base import (
+    Converter,
+    Episode,
+    EpisodeRef,
+    RejectedEpisode,
+    attr_str,
+    check_finite,
+    check_shape,
+    natural_key,
+    nearest_indices,
+    parse_session_name,
+    register_converter,
+    rel,
+    resample_grid,
+    resize_frame,
+)
+from umibridge.converters.egodex.config_egodex import EgoDexConfig
+from umibridge.geometry import interpolate_poses, pose_inv, pose_to_pose9d
+from umibridge.schema import HAND_ORDER, egodex_features, image_key
+
+FINGERTIPS = ("ThumbTip", "IndexFingerTip", "MiddleFingerTip", "RingFingerTip", "LittleFingerTip")
+
+
+def task_text(attrs, task_folder: str) -> str:
+    """The language instruction, following Apple's loader with the documented fallbacks."""
+    if attr_str(attrs, "llm_type") == "reversible":
+        which = attr_str(attrs, "which_llm_description") or "1"
+        text = attr_str(attrs, "llm_description" if which == "1" else "llm_description2")
+        if text:
+            return text
+    for key in ("llm_description", "description", "task"):
+        if text := attr_str(attrs, key):
+            return text
+    return task_folder.replace("_", " ")
+
+
+def probe_mp4(path: Path) -> tuple[int, float | None]:
+    """``(frame count, fps)`` of an mp4 from its index; raises ``mp4_unreadable`` (e.g. no moov atom)."""
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            s = c.streams.video[0]
+            n = int(s.frames) or sum(1 for p in c.demux(s) if p.size > 0)
+            return n, float(s.average_rate) if s.average_rate else None
+    except (av.error.FFmpegError, OSError, IndexError) as e:
+        raise RejectedEpisode("mp4_unreadable", f"{path.name}: {type(e).__name__}: {e}") from None
+
+
+def decode_frames(path: Path, wanted: np.ndarray, hw: tuple[int, int], key: str) -> Iterator[dict[str, np.ndarray]]:
+    """Yield ``{key: frame}`` for each source index in the non-decreasing ``wanted`` (streaming decode)."""
+    import av
+
+    k, m = 0, len(wanted)
+    try:
+        with av.open(str(path)) as c:
+            s = c.streams.video[0]
+            s.thread_type = "AUTO"
+            for i, fr in enumerate(c.decode(s)):
+                if k >= m:
+                    break
+                if wanted[k] != i:
+                    continue
+                img = resize_frame(fr.to_ndarray(format="rgb24"), hw)
+                while k < m and wanted[k] == i:
+                    yield {key: img}
+                    k += 1
+    except av.error.FFmpegError as e:
+        raise RejectedEpisode("mp4_unreadable", f"{path.name}: decode failed at frame {k}: {e}") from None
+    if k < m:
+        raise RejectedEpisode("stream_length_mismatch", f"{path.name}: video ended before source frame {wanted[k]}")
+
+
+@register_converter
+class EgoDexConverter(Converter):
+    """EgoDex hdf5 + mp4 clips."""
+
+    name = "egodex"
+    version = "1"
+    config_class = EgoDexConfig
+    robot_type = "egodex_hands"
+    card_kind = "egodex"
+
+    def features(self, cfg: EgoDexConfig) -> dict:  # noqa: D102
+        return egodex_features(cfg.hw, fingertips=cfg.fingertips)
+
+    def discover(self, cfg: EgoDexConfig) -> list[EpisodeRef]:  # noqa: D102
+        refs = []
+        for h5 in Path(cfg.src).rglob("*.hdf5"):
+            name = rel(h5, cfg.src)
+            mp4 = h5.with_suffix(".mp4")
+            files = (name, rel(mp4, cfg.src)) if mp4.is_file() else (name,)
+            refs.append(EpisodeRef(f"egodex:{name[: -len('.hdf5')]}", name, files))
+        return sorted(refs, key=lambda r: natural_key(r.episode_id))
+
+    def load(self, ref: EpisodeRef, cfg: EgoDexConfig) -> Episode:  # noqa: D102
+        import h5py
+
+        h5_path = Path(cfg.src) / ref.source_file
+        mp4 = h5_path.with_suffix(".mp4")
+        if not mp4.is_file():
+            raise RejectedEpisode("mp4_missing", f"{mp4.name} not found beside {h5_path.name}")
+        joints = list(HAND_ORDER) + ([f"{h[:-4]}{t}" for h in HAND_ORDER for t in FINGERTIPS] if cfg.fingertips else [])
+        try:
+            with h5py.File(h5_path, "r") as f:
+                missing = [f"transforms/{j}" for j in ["camera", *joints] if f"transforms/{j}" not in f]
+                if missing:
+                    raise RejectedEpisode("missing_key", f"{h5_path.name}: {missing[:4]}")
+                attrs = dict(f.attrs)
+                T = {j: f[f"transforms/{j}"][()] for j in ["camera", *joints]}
+                has_conf = all(f"confidences/{h}" in f for h in HAND_ORDER)
+                conf = {h: f[f"confidences/{h}"][()] for h in HAND_ORDER} if has_conf else None
+        except OSError as e:
+            raise RejectedEpisode("truncated_hdf5", f"{h5_path.name}: {e}") from None
+        n = len(T["camera"])
+        for j, a in T.items():
+            if len(a) != n:
+                raise RejectedEpisode("stream_length_mismatch", f"transforms/{j} has {len(a)} rows, camera {n}")
+            check_shape(f"transforms/{j}", a, (n, 4, 4))
+            check_finite(f"transforms/{j}", a)
+        if conf is not None:
+            for h, a in conf.items():
+                if a.shape != (n,):
+                    raise RejectedEpisode("stream_length_mismatch",
+                                          f"confidences/{h} has shape {a.shape}, expected ({n},)")
+                check_finite(f"confidences/{h}", a, reason="nan_pose")
+        n_video, video_fps = probe_mp4(mp4)
+        if n_video != n:
+            raise RejectedEpisode("stream_length_mismatch", f"{mp4.name} has {n_video} frames, hdf5 {n} poses")
+        if n < 2:
+            raise RejectedEpisode("too_short", f"{n} frames")
+
+        src_fps = video_fps or cfg.source_fps
+        src_t = np.arange(n) / src_fps
+        if abs(src_fps - cfg.fps) < 1e-3:
+            t_out, idx = src_t, np.arange(n)
+            Ti = {j: np.asarray(a, dtype=np.float64) for j, a in T.items()}
+        else:  # resample: slerp/lerp poses, nearest frame for the image
+            t_out = resample_grid(src_t[-1], cfg.fps)
+            idx = nearest_indices(src_t, t_out)
+            Ti = {j: interpolate_poses(src_t, np.asarray(a, dtype=np.float64), t_out) for j, a in T.items()}
+        cam_inv = pose_inv(Ti["camera"])
+        cols = {
+            "observation.hand_pose": np.concatenate([pose_to_pose9d(cam_inv @ Ti[h]) for h in HAND_ORDER], -1),
+            "observation.camera_pose": pose_to_pose9d(pose_inv(Ti["camera"][0])[None] @ Ti["camera"]),
+            "observation.hand_confidence": (
+                np.stack([np.interp(t_out, src_t, conf[h]) for h in HAND_ORDER], -1) if conf is not None
+                else np.ones((len(t_out), 2))
+            ),
+        }
+        if cfg.fingertips:
+            tips = [(cam_inv @ Ti[f"{h[:-4]}{t}"])[:, :3, 3] for h in HAND_ORDER for t in FINGERTIPS]
+            cols["observation.fingertips"] = np.concatenate(tips, -1)
+        cols = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in cols.items()}
+
+        task_folder = Path(ref.source_file).parent.name
+        session_name = attr_str(attrs, "session_name")
+        identity = {
+            "task_name": attr_str(attrs, "task") or task_folder, **parse_session_name(session_name),
+            "session_name": session_name, "environment": attr_str(attrs, "environment"),
+            "object": attr_str(attrs, "object"), "part": Path(ref.source_file).parts[0],
+            "confidence_present": conf is not None, "source_fps": src_fps, "source_frames": n,
+        }
+        key = image_key("head")
+        return Episode(ref=ref, task=task_text(attrs, task_folder), identity=identity, columns=cols,
+                       images=lambda: decode_frames(mp4, idx, cfg.hw, key))

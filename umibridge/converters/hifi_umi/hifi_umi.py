@@ -1,0 +1,194 @@
+"""HiFi-UMI sessions (``<task>/<session>/dataset.zarr.zip``) -> LeRobot (``manipulation_features``).
+
+* Episodes are split by ``meta/episode_ends`` (cumulative exclusive ends), which must agree
+  with the data arrays; the JPEG-XL codec is registered before the zip is opened.
+* Only the frames an episode needs are decoded (one chunk per frame), never a whole array.
+* The ~59.94 Hz capture is resampled onto ``k / fps``: poses by lerp + slerp
+  (:func:`umibridge.geometry.interpolate_poses`), gripper linearly, images by nearest frame.
+* robot0 = right, robot1 = left, camera roles from ``dataset_meta.json``; poses stay in the
+  table-tag frame (the episode frame of UMI datasets).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from umibridge.config import ConfigError
+from umibridge.converters.base import (
+    Converter,
+    Episode,
+    EpisodeRef,
+    RejectedEpisode,
+    check_finite,
+    check_increasing,
+    manipulation_columns,
+    natural_key,
+    nearest_indices,
+    register_converter,
+    rel,
+    resample_grid,
+    resize_frame,
+)
+from umibridge.converters.hifi_umi.config_hifi_umi import HiFiUmiConfig, check_roles
+from umibridge.geometry import interpolate_poses, pos_rotvec_to_pose
+from umibridge.schema import image_key, manipulation_features
+
+META_NAME = "dataset_meta.json"
+ZIP_NAME = "dataset.zarr.zip"
+
+
+def read_session_meta(zip_path: Path) -> dict[str, Any]:
+    """``dataset_meta.json`` beside the zip ({} when absent)."""
+    p = zip_path.parent / META_NAME
+    return json.loads(p.read_text(encoding="utf-8")) if p.is_file() else {}
+
+
+def open_replay_buffer(zip_path: Path):
+    """Open a UMI zarr zip read-only, codecs registered; raises ``unreadable_input``/``missing_key``."""
+    import zarr
+    from imagecodecs.numcodecs import register_codecs
+
+    register_codecs()
+    try:
+        store = zarr.storage.ZipStore(zip_path, mode="r")
+        return zarr.open_group(store, mode="r")
+    except FileNotFoundError as e:  # zarr reports a zip without group metadata this way
+        raise RejectedEpisode("missing_key", f"{zip_path.name}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - BadZipFile, OSError, zarr errors: all mean "cannot read this zip"
+        raise RejectedEpisode("unreadable_input", f"{zip_path.name}: {type(e).__name__}: {e}") from None
+
+
+def _array(root, key: str):
+    try:
+        return root[key]
+    except KeyError:
+        raise RejectedEpisode("missing_key", f"zarr array {key!r} not found") from None
+
+
+@register_converter
+class HiFiUmiConverter(Converter):
+    """HiFi-UMI bimanual gripper demos with a head camera."""
+
+    name = "hifi_umi"
+    version = "1"
+    config_class = HiFiUmiConfig
+    robot_type = "hifi_umi"
+    card_kind = "hifi_umi"
+
+    def features(self, cfg: HiFiUmiConfig) -> dict:  # noqa: D102
+        return manipulation_features(cfg.hw)
+
+    def discover(self, cfg: HiFiUmiConfig) -> list[EpisodeRef]:  # noqa: D102
+        refs = []
+        for zp in Path(cfg.src).rglob(ZIP_NAME):
+            folder = rel(zp.parent, cfg.src)
+            meta = zp.parent / META_NAME
+            files = (rel(zp, cfg.src), *((rel(meta, cfg.src),) if meta.is_file() else ()))
+            n = self._episode_count(zp)
+            for k in range(max(n, 1)):
+                refs.append(EpisodeRef(f"hifi_umi:{folder}#{k}", files[0], files, index_in_file=k))
+        return sorted(refs, key=lambda r: natural_key(r.episode_id))
+
+    @staticmethod
+    def _episode_count(zip_path: Path) -> int:
+        meta = read_session_meta(zip_path)
+        if isinstance(meta.get("episodes"), list) and meta["episodes"]:
+            return len(meta["episodes"])
+        try:  # no sidecar list: read the (tiny) episode_ends array; an unreadable zip becomes one rejected unit
+            return len(_array(open_replay_buffer(zip_path), "meta/episode_ends"))
+        except RejectedEpisode:
+            return 1
+
+    def load(self, ref: EpisodeRef, cfg: HiFiUmiConfig) -> Episode:  # noqa: D102
+        zip_path = Path(cfg.src) / ref.source_file
+        meta = read_session_meta(zip_path)
+        cam_roles = meta.get("camera_roles") or cfg.camera_roles
+        robot_roles = meta.get("robot_roles") or cfg.robot_roles
+        try:
+            check_roles(cam_roles, robot_roles)
+        except ConfigError as e:
+            raise RejectedEpisode("bad_shape", f"{META_NAME}: {e}") from None
+        src_fps = float(meta.get("fps") or cfg.source_fps)
+        root = open_replay_buffer(zip_path)
+        cams = {role: _array(root, f"data/{key}") for key, role in cam_roles.items()}
+        low = {arm: {q: _array(root, f"data/{robot}_{q}") for q in ("eef_pos", "eef_rot_axis_angle", "gripper_width")}
+               for robot, arm in robot_roles.items()}
+        ends = np.asarray(_array(root, "meta/episode_ends")[:], dtype=np.int64)
+        lengths = {f"camera {r}": a.shape[0] for r, a in cams.items()}
+        lengths |= {f"{arm} {q}": a.shape[0] for arm, d in low.items() for q, a in d.items()}
+        n_total = max(lengths.values())
+        if len(set(lengths.values())) != 1:
+            raise RejectedEpisode("stream_length_mismatch", f"data arrays disagree on length: {lengths}")
+        listed = meta.get("episodes")
+        if (len(ends) == 0 or ends[0] <= 0 or np.any(np.diff(ends) <= 0) or ends[-1] != n_total
+                or (isinstance(listed, list) and listed and len(listed) != len(ends))):
+            raise RejectedEpisode("episode_ends_mismatch",
+                                  f"episode_ends {ends[:6].tolist()}... (E={len(ends)}) vs {n_total} frames"
+                                  + (f" and {len(listed)} listed episodes" if isinstance(listed, list) else ""))
+        k = ref.index_in_file
+        if k is None or k >= len(ends):
+            raise RejectedEpisode("episode_ends_mismatch", f"episode {k} not in episode_ends (E={len(ends)})")
+        start, end = (int(ends[k - 1]) if k else 0), int(ends[k])
+        for role, a in cams.items():
+            if tuple(a.shape[1:]) != (a.shape[1], a.shape[2], 3) or a.dtype != np.uint8:
+                raise RejectedEpisode("bad_shape", f"camera {role}: {a.dtype} {a.shape}, expected uint8 (N,H,W,3)")
+
+        T, grip = {}, {}
+        for arm, d in low.items():
+            pos, rv, g = (np.asarray(d[q][start:end], dtype=np.float64) for q in ("eef_pos", "eef_rot_axis_angle",
+                                                                                  "gripper_width"))
+            if pos.shape != (end - start, 3) or rv.shape != (end - start, 3) or g.reshape(len(g), -1).shape[1] != 1:
+                raise RejectedEpisode("bad_shape", f"{arm}: eef_pos {pos.shape}, rotvec {rv.shape}, gripper {g.shape}")
+            for name, a in (("eef_pos", pos), ("eef_rot_axis_angle", rv), ("gripper_width", g)):
+                check_finite(f"{arm} {name}", a)
+            T[arm], grip[arm] = pos_rotvec_to_pose(pos, rv), g.reshape(-1)
+        n = end - start
+        if "data/timestamp" in root:
+            src_t = np.asarray(root["data/timestamp"][start:end], dtype=np.float64)
+            check_finite("timestamp", src_t, reason="non_monotonic_timestamps")
+            check_increasing("timestamp", src_t)
+            src_t = src_t - src_t[0]
+        else:
+            src_t = np.arange(n) / src_fps
+        t_out = resample_grid(src_t[-1], cfg.fps)
+        if len(t_out) < 2:
+            raise RejectedEpisode("too_short", f"{n} source frames give {len(t_out)} frames at {cfg.fps} fps")
+        idx = nearest_indices(src_t, t_out) + start
+        T_out = {arm: interpolate_poses(src_t, T[arm], t_out) for arm in T}
+        g_out = {arm: np.interp(t_out, src_t, grip[arm]) for arm in grip}
+        labels = {k2: meta.get(k2) for k2 in ("task_name", "scene", "operator", "session")}
+        task_folder = Path(ref.source_file).parts[0]
+        labels["task_name"] = labels["task_name"] or task_folder
+        take = None
+        if isinstance(listed, list) and k < len(listed) and isinstance(listed[k], dict):
+            take = listed[k].get("take")
+        identity = {**labels, "episode_in_file": k, "take": take, "source_fps": src_fps, "source_frames": n,
+                    "source_frame_range": [start, end]}
+        task = meta.get("task") or labels["task_name"].replace("_", " ")
+        return Episode(ref=ref, task=task, identity=identity, columns=manipulation_columns(T_out, g_out),
+                       images=lambda: _frames(cams, idx, cfg.hw))
+
+
+def _frames(cams: dict, idx: np.ndarray, hw: tuple[int, int], block: int = 16) -> Iterator[dict[str, np.ndarray]]:
+    """Decode the needed JPEG-XL chunks ``block`` output frames at a time (one zarr call per block and
+    camera: zarr decodes the chunks of a call concurrently, while one call per frame spent ~8 ms in
+    its async machinery, measured); repeated source frames decode once. Memory: ``block`` frames.
+    """
+    for b0 in range(0, len(idx), block):
+        sel = idx[b0: b0 + block]
+        uniq, inverse = np.unique(sel, return_inverse=True)
+        decoded = {}
+        for role, arr in cams.items():
+            try:
+                raw = np.asarray(arr.oindex[uniq.tolist()])
+            except Exception as e:  # noqa: BLE001 - a corrupt chunk is the input's fault
+                raise RejectedEpisode("image_unreadable",
+                                      f"camera {role} frames {uniq[:3].tolist()}...: {type(e).__name__}: {e}") from None
+            decoded[role] = [resize_frame(img, hw) for img in raw]
+        for j in inverse:
+            yield {image_key(role): frames[j] for role, frames in decoded.items()}

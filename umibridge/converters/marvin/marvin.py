@@ -1,0 +1,173 @@
+"""Marvin teleop episodes (``<task>/<session>/episode_<NNNNNN>.hdf5``) -> LeRobot (``manipulation_features``).
+
+* Raw streams come from :func:`umibridge.formats.marvin_teleop.read_marvin_episode` (one
+  episode of compressed JPEGs in memory at most); its format errors map to named rejections.
+* Every stream is aligned to the head camera's timestamps (the output frame k is head frame k
+  when ``fps`` equals the file's nominal rate; otherwise the grid ``t0 + k / fps`` with nearest
+  head frames). Joints are interpolated linearly in joint space and then sent through the real
+  ``pymarvin`` forward kinematics: FK costs ~33 us per call (measured), so it runs at the camera
+  rate, not the 100+ Hz arm rate. Gripper widths interpolate linearly; wrist images take the
+  nearest timestamp.
+* End effector = ``T_body_base[arm] @ FK(qpos) @ T_flange_tcp`` in the robot body frame;
+  degrees -> radians and millimetres -> metres.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from umibridge.converters.base import (
+    Converter,
+    Episode,
+    EpisodeRef,
+    RejectedEpisode,
+    check_finite,
+    check_increasing,
+    manipulation_columns,
+    natural_key,
+    nearest_indices,
+    register_converter,
+    rel,
+    resample_grid,
+    resize_frame,
+)
+from umibridge.converters.marvin.config_marvin import MarvinConfig
+from umibridge.geometry import ARM_ORDER
+from umibridge.io import sha256_file
+from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
+
+# MarvinFormatError carries only a message; these phrases (umibridge/formats/marvin_teleop.py) name the reason.
+_FORMAT_REASONS = (
+    ("not a readable HDF5", "truncated_hdf5"),
+    ("not strictly increasing", "non_monotonic_timestamps"),
+    ("non-finite", "nan_pose"),
+    ("missing", "missing_key"),
+    ("frames for", "stream_length_mismatch"),
+    ("share one clock", "stream_length_mismatch"),
+    ("expected float64", "bad_shape"),
+)
+
+
+def _format_reason(message: str) -> str:
+    for phrase, reason in _FORMAT_REASONS:
+        if phrase in message:
+            return reason
+    return "bad_shape"
+
+
+@lru_cache(maxsize=8)
+def _sha256(path: str) -> str:
+    return sha256_file(path)
+
+
+@register_converter
+class MarvinConverter(Converter):
+    """Tianji Marvin bimanual teleop logs."""
+
+    name = "marvin"
+    version = "1"
+    config_class = MarvinConfig
+    robot_type = "tianji_marvin_ccs_m6"
+    card_kind = "marvin_teleop"
+
+    def features(self, cfg: MarvinConfig) -> dict:  # noqa: D102
+        return manipulation_features(cfg.hw)
+
+    def config_extras(self, cfg: MarvinConfig) -> dict:  # noqa: D102
+        p = cfg.kinematics_path
+        return {"kinematics_sha256": _sha256(str(p)) if p.is_file() else None}
+
+    def discover(self, cfg: MarvinConfig) -> list[EpisodeRef]:  # noqa: D102
+        refs = []
+        for h5 in Path(cfg.src).rglob("episode_*.hdf5"):
+            name = rel(h5, cfg.src)
+            refs.append(EpisodeRef(f"marvin:{name[: -len('.hdf5')]}", name, (name,)))
+        return sorted(refs, key=lambda r: natural_key(r.episode_id))
+
+    def load(self, ref: EpisodeRef, cfg: MarvinConfig) -> Episode:  # noqa: D102
+        from umibridge.formats.marvin_teleop import MarvinFormatError, read_marvin_episode
+
+        path = Path(cfg.src) / ref.source_file
+        try:
+            ep = read_marvin_episode(path)
+        except MarvinFormatError as e:
+            raise RejectedEpisode(_format_reason(str(e)), str(e)) from None
+        except OSError as e:
+            raise RejectedEpisode("truncated_hdf5", f"{path.name}: {e}") from None
+        kin = self._kinematics(ep, cfg)
+
+        head_ns = np.asarray(ep.images["head"].timestamp_ns, dtype=np.int64)
+        if len(head_ns) < 2:
+            raise RejectedEpisode("too_short", f"{len(head_ns)} head frames")
+        t0 = head_ns[0]
+        head_t = (head_ns - t0) / 1e9
+        if abs(ep.fps - cfg.fps) < 1e-3:
+            query, head_idx = head_t, np.arange(len(head_t))
+        else:
+            query = resample_grid(head_t[-1], cfg.fps)
+            head_idx = nearest_indices(head_t, query)
+        tol = cfg.coverage_tolerance_s
+        streams = {"observations/arms": ep.arms_t, "observations/grippers": ep.grippers_t}
+        streams |= {f"images/{c}": ep.images[c].timestamp_ns for c in CAMERA_ROLES if c != "head"}
+        for name, ts in streams.items():
+            t = (np.asarray(ts, dtype=np.int64) - t0) / 1e9
+            check_increasing(name, t)
+            if len(t) < 2 or t[0] > query[0] + tol or t[-1] < query[-1] - tol:
+                span = f"[{t[0]:.3f}, {t[-1]:.3f}]" if len(t) else "empty"
+                raise RejectedEpisode("stream_length_mismatch",
+                                      f"{name} covers {span} s, head camera [{query[0]:.3f}, {query[-1]:.3f}] s")
+        arm_t = (ep.arms_t - t0) / 1e9
+        grip_t = (ep.grippers_t - t0) / 1e9
+        q_deg = np.stack([np.interp(query, arm_t, ep.qpos[:, j]) for j in range(14)], -1)
+        check_finite("qpos", q_deg)
+        q_rad = np.deg2rad(q_deg)
+        T = {arm: kin.fk_batch(arm, q_rad[:, 7 * a: 7 * a + 7]) for a, arm in enumerate(ARM_ORDER)}
+        g = {arm: np.interp(query, grip_t, ep.width[:, a]) / 1000.0 for a, arm in enumerate(ARM_ORDER)}
+        wrist_idx = {c: nearest_indices((ep.images[c].timestamp_ns - t0) / 1e9, query)
+                     for c in ("left_wrist", "right_wrist")}
+        frame_idx = {"head": head_idx, **wrist_idx}
+        identity = {
+            "task_name": ep.task_name, "scene": ep.scene, "operator": ep.operator, "session": ep.session,
+            "success": bool(ep.success), "source_fps": float(ep.fps), "source_frames": int(len(head_ns)),
+            "kinematics_config": ep.kinematics_config, "kinematics_config_sha256": ep.kinematics_config_sha256,
+        }
+        return Episode(ref=ref, task=ep.task, identity=identity, columns=manipulation_columns(T, g),
+                       images=lambda: _frames(ep, frame_idx, cfg.hw))
+
+    @staticmethod
+    def _kinematics(ep, cfg: MarvinConfig):
+        from umibridge.robots.marvin.kinematics import MarvinKinematics
+
+        given = cfg.kinematics_path
+        named = given.parent / Path(ep.kinematics_config).name
+        path = named if named.is_file() else given
+        if not path.is_file():
+            raise RejectedEpisode("kinematics_config_mismatch", f"{ep.kinematics_config} not found beside {given}")
+        if ep.kinematics_config_sha256 and _sha256(str(path)) != ep.kinematics_config_sha256:
+            raise RejectedEpisode("kinematics_config_mismatch",
+                                  f"{path.name} sha256 differs from the file's @kinematics_config_sha256")
+        T_body_base = np.asarray(ep.T_body_base, dtype=np.float64)
+        check_finite("robot/T_body_base", T_body_base, reason="bad_shape")
+        return MarvinKinematics(path, mounts={"left": T_body_base[0], "right": T_body_base[1]},
+                                tool=np.asarray(ep.T_flange_tcp, dtype=np.float64))
+
+
+def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterator[dict[str, np.ndarray]]:
+    from umibridge.formats.marvin_teleop import MarvinFormatError
+
+    last: dict[str, tuple[int, np.ndarray]] = {}
+    for k in range(len(frame_idx["head"])):
+        out = {}
+        for cam, idx in frame_idx.items():
+            i = int(idx[k])
+            if cam not in last or last[cam][0] != i:
+                try:
+                    last[cam] = (i, resize_frame(ep.images[cam].decode(i), hw))
+                except MarvinFormatError as e:
+                    raise RejectedEpisode("image_unreadable", f"images/{cam}: {e}") from None
+            out[image_key(cam)] = last[cam][1]
+        yield out

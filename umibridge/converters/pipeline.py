@@ -1,0 +1,380 @@
+"""Scheduling, resuming and aggregating conversions (the crash-safety contract lives here).
+
+Layout of one source's conversion::
+
+    <out>                              # the finished LeRobot v3 dataset (replaced atomically)
+    .<out name>.staging/               # resume state, kept between runs
+    ├── units/<unit key>/              # one committed unit per episode (renamed from .partial)
+    │   ├── manifest.json              # status ok|rejected, input sha256, converter version, config hash
+    │   └── dataset/                   # a finalized one-episode LeRobot dataset (status ok)
+    └── datatrove/convert-<fingerprint>/   # datatrove logs and completions of this (tasks, config, inputs)
+
+1. ``discover`` lists the episodes; every unit whose manifest matches (input content hash,
+   converter version, config hash) is kept, every other one is (re)built: a changed input,
+   version or config invalidates exactly the units it affects.
+2. Units are built by :class:`ConvertShard`, a datatrove pipeline step (local, Slurm or Ray
+   executor). A unit is written under ``<key>.partial`` and renamed when complete, so a SIGKILL
+   at any moment leaves only an orphan ``.partial`` that the next run deletes.
+3. The committed units are concatenated with ``lerobot.datasets.aggregate.aggregate_datasets``
+   into ``<out>.partial`` (episode order = sorted episode ids, so every run yields the same
+   indices), the umibridge metadata, exclusions and card are added, the result is validated,
+   and only then renamed onto ``<out>``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+import shutil
+import time
+import traceback
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from umibridge.converters.base import ConvertConfig, Converter, EpisodeRef, RejectedEpisode, get_converter
+from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
+from umibridge.io import (
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    config_hash,
+    read_json,
+    remove_orphan_partials,
+)
+
+log = logging.getLogger(__name__)
+
+UMIBRIDGE_META = "meta/umibridge"
+MANIFEST_FORMAT = "umibridge.convert_unit"
+
+
+class ConversionError(RuntimeError):
+    """A conversion could not be completed (units missing after the run, or the output failed validation)."""
+
+
+# ----------------------------------------------------------------------------- identities
+def unit_key(episode_id: str) -> str:
+    """A file-name-safe, collision-free folder name for an episode id."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", episode_id).strip("_")[:80]
+    return f"{safe}-{hashlib.sha1(episode_id.encode()).hexdigest()[:8]}"
+
+
+def source_config_hash(conv: Converter, cfg: ConvertConfig) -> str:
+    """Hash of everything that changes a unit's output except its input bytes and the code version."""
+    return config_hash({"converter": conv.name, **cfg.content_fields(), **conv.config_extras(cfg)})
+
+
+@lru_cache(maxsize=256)
+def _file_sha256(path: str, size: int, mtime_ns: int) -> str:
+    # Keyed by (size, mtime) so a multi-episode UMI zip is hashed once per process, not once per episode.
+    from umibridge.io import sha256_file
+
+    return sha256_file(path)
+
+
+def input_sha256(ref: EpisodeRef, src: Path) -> str:
+    """Content hash of a unit's input files (names relative to ``src``) plus its index in the file."""
+    h = hashlib.sha256()
+    for name in sorted(ref.input_files):
+        p = src / name
+        h.update(name.encode())
+        if p.is_file():
+            st = p.stat()
+            h.update(_file_sha256(str(p), st.st_size, st.st_mtime_ns).encode())
+        else:
+            h.update(b"<missing>")
+    h.update(str(ref.index_in_file).encode())
+    return h.hexdigest()
+
+
+def _fingerprint(refs: list[EpisodeRef], src: Path) -> list[Any]:
+    """Cheap identity of the inputs (name, size, mtime) for the datatrove logging dir."""
+    out = []
+    for r in refs:
+        stats = []
+        for name in r.input_files:
+            p = src / name
+            st = p.stat() if p.is_file() else None
+            stats.append([name, st.st_size, st.st_mtime_ns] if st else [name])
+        out.append([r.episode_id, stats])
+    return out
+
+
+# ----------------------------------------------------------------------------- one unit
+def unit_dir(cfg: ConvertConfig, ref: EpisodeRef) -> Path:
+    """The committed folder of ``ref``'s unit."""
+    return cfg.staging_dir / "units" / unit_key(ref.episode_id)
+
+
+def _manifest_matches(m: dict[str, Any], in_sha: str, version: str, chash: str) -> bool:
+    return (
+        m.get("format") == MANIFEST_FORMAT
+        and m.get("source_sha256") == in_sha
+        and m.get("converter_version") == version
+        and m.get("config_hash") == chash
+    )
+
+
+def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str | None = None) -> dict[str, Any]:
+    """Build (or reuse) the unit of ``ref``; returns its manifest.
+
+    A rejected episode is a committed unit too (status ``rejected``), so re-runs do not re-read it.
+    """
+    chash = chash or source_config_hash(conv, cfg)
+    udir = unit_dir(cfg, ref)
+    in_sha = input_sha256(ref, cfg.src)
+    mpath = udir / "manifest.json"
+    if mpath.is_file():
+        m = read_json(mpath)
+        if _manifest_matches(m, in_sha, conv.version, chash):
+            return m
+    manifest: dict[str, Any] = {
+        "format": MANIFEST_FORMAT, "episode_id": ref.episode_id, "source_file": ref.source_file,
+        "input_files": list(ref.input_files), "index_in_file": ref.index_in_file, "source_sha256": in_sha,
+        "converter": conv.name, "converter_version": conv.version, "config_hash": chash,
+    }
+    t0 = time.perf_counter()
+    with atomic_path(udir) as tmp:
+        tmp.mkdir(parents=True)
+        try:
+            episode = conv.load(ref, cfg)
+            n = write_episode_dataset(
+                episode, tmp / "dataset", repo_id=f"umibridge/{unit_key(ref.episode_id)}", fps=cfg.fps,
+                features=conv.features(cfg), robot_type=conv.robot_type, vcodec=cfg.vcodec,
+                encoder_threads=cfg.encoder_threads,
+            )
+            check_unit_videos(tmp / "dataset", n)
+            manifest.update(status="ok", n_frames=n, fps=cfg.fps, task=episode.task, **episode.identity)
+        except RejectedEpisode as e:
+            manifest.update(status="rejected", reason=e.reason, detail=e.detail)
+        except UnitWriteError:
+            raise
+        except Exception as e:  # noqa: BLE001 - any other read failure is the input's fault: reject, never crash mid-run
+            log.warning("unexpected failure on %s:\n%s", ref.episode_id, traceback.format_exc())
+            manifest.update(status="rejected", reason="unreadable_input", detail=f"{type(e).__name__}: {e}")
+        if manifest["status"] != "ok":
+            shutil.rmtree(tmp / "dataset", ignore_errors=True)
+        manifest["seconds"] = round(time.perf_counter() - t0, 3)
+        atomic_write_json(tmp / "manifest.json", manifest)
+    return manifest
+
+
+# ----------------------------------------------------------------------------- datatrove step
+def _pipeline_step_base() -> type:
+    from datatrove.pipeline.base import PipelineStep
+
+    return PipelineStep
+
+
+class ConvertShard(_pipeline_step_base()):
+    """datatrove step: rank ``r`` of ``W`` converts ``refs[r::W]`` (each unit resumable on its own).
+
+    Args:
+        source: registered converter name.
+        cfg: the source config.
+        refs: every episode of the run, sorted by id.
+    """
+
+    name = "umibridge convert"
+    type = "converter"
+
+    def __init__(self, source: str, cfg: ConvertConfig, refs: list[EpisodeRef]) -> None:
+        super().__init__()
+        self.source, self.cfg, self.refs = source, cfg, refs
+
+    def run(self, data=None, rank: int = 0, world_size: int = 1):  # noqa: D102 - datatrove's signature
+        from tqdm import tqdm
+
+        conv = get_converter(self.source)
+        chash = source_config_hash(conv, self.cfg)
+        mine = self.refs[rank::world_size]
+        for ref in tqdm(mine, desc=f"{self.source} rank {rank}", unit="ep", disable=len(mine) < 2):
+            m = convert_unit(conv, self.cfg, ref, chash)
+            self.stat_update(m["status"])
+            if m["status"] == "ok":
+                self.stat_update("frames", value=m["n_frames"])
+        return None
+
+
+def _executor(cfg: ConvertConfig, pipeline: list, tasks: int, logging_dir: Path, depends=None, job_name: str = ""):
+    if cfg.executor == "local":
+        from datatrove.executor import LocalPipelineExecutor
+
+        return LocalPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=min(cfg.workers, tasks),
+                                     logging_dir=str(logging_dir), depends=depends)
+    if cfg.executor == "slurm":
+        from datatrove.executor import SlurmPipelineExecutor
+
+        return SlurmPipelineExecutor(
+            pipeline=pipeline, tasks=tasks, workers=cfg.workers, time=cfg.slurm_time, partition=cfg.slurm_partition,
+            cpus_per_task=cfg.slurm_cpus_per_task, sbatch_args={"mem-per-cpu": cfg.slurm_mem_per_cpu},
+            logging_dir=str(logging_dir), depends=depends, job_name=job_name or "umibridge-convert",
+        )
+    from datatrove.executor import RayPipelineExecutor
+
+    return RayPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=cfg.workers, logging_dir=str(logging_dir),
+                               depends=depends)
+
+
+class AssembleStep(_pipeline_step_base()):
+    """datatrove step (one task) that aggregates the units once every shard is done (Slurm/Ray)."""
+
+    name = "umibridge assemble"
+    type = "converter"
+
+    def __init__(self, source: str, cfg: ConvertConfig, refs: list[EpisodeRef], command: str) -> None:
+        super().__init__()
+        self.source, self.cfg, self.refs, self.command = source, cfg, refs, command
+
+    def run(self, data=None, rank: int = 0, world_size: int = 1):  # noqa: D102
+        assemble(get_converter(self.source), self.cfg, self.refs, self.command)
+        return None
+
+
+# ----------------------------------------------------------------------------- aggregation
+def _unit_manifests(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef]) -> list[dict[str, Any]]:
+    chash = source_config_hash(conv, cfg)
+    out, missing = [], []
+    for ref in refs:
+        mpath = unit_dir(cfg, ref) / "manifest.json"
+        m = read_json(mpath) if mpath.is_file() else None
+        if m is None or not _manifest_matches(m, input_sha256(ref, cfg.src), conv.version, chash):
+            missing.append(ref.episode_id)
+        else:
+            out.append(m)
+    if missing:
+        raise ConversionError(f"{len(missing)} unit(s) missing or stale after the run, e.g. {missing[:3]}")
+    return out
+
+
+IDENTITY_FIELDS = ("episode_index", "episode_id", "source_file", "source_sha256", "task", "task_name", "scene",
+                   "operator", "session", "n_frames", "fps", "converter_version", "config_hash")
+
+
+def episode_records(manifests: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """``meta/umibridge/episodes.jsonl`` rows: the identity fields first, then source-specific extras."""
+    skip = {"format", "status", "input_files", "seconds", "converter", "reason", "detail"}
+    rows = []
+    for i, m in enumerate(m for m in manifests if m["status"] == "ok"):
+        row = {"episode_index": i, **{k: m.get(k) for k in IDENTITY_FIELDS if k != "episode_index"}}
+        row.update({k: v for k, v in m.items() if k not in skip and k not in row})
+        rows.append(row)
+    return rows
+
+
+def _jsonl(rows: list[dict[str, Any]]) -> str:
+    import json
+
+    return "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows)
+
+
+def _empty_dataset(conv: Converter, cfg: ConvertConfig, root: Path, repo_id: str) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=cfg.fps, features=conv.features(cfg), root=root,
+                               robot_type=conv.robot_type, use_videos=True, vcodec=cfg.vcodec)
+    ds.finalize()
+
+
+def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str) -> dict[str, Any]:
+    """Aggregate the committed units of ``refs`` into ``cfg.out`` (skipped when already up to date)."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    from umibridge.converters.cards import render_card
+    from umibridge.converters.validate import DatasetInvalid, validate_dataset
+
+    manifests = _unit_manifests(conv, cfg, refs)
+    ok = [m for m in manifests if m["status"] == "ok"]
+    repo_id = cfg.repo_id or f"umibridge/{conv.name}"
+    build = {
+        "format": "umibridge.convert_build", "converter": conv.name, "converter_version": conv.version,
+        "config_hash": source_config_hash(conv, cfg), "repo_id": repo_id, "command": command,
+        "units": [[m["episode_id"], m["source_sha256"], m["status"]] for m in manifests],
+    }
+    build["build_hash"] = config_hash(build)
+    build_path = cfg.out / UMIBRIDGE_META / "build.json"
+    if build_path.is_file() and read_json(build_path).get("build_hash") == build["build_hash"]:
+        return build
+    with atomic_path(cfg.out) as tmp:
+        if ok:
+            roots = [unit_dir(cfg, _ref_of(refs, m["episode_id"])) / "dataset" for m in ok]
+            aggregate_datasets(repo_ids=[f"umibridge/{r.parent.name}" for r in roots], aggr_repo_id=repo_id,
+                               roots=roots, aggr_root=tmp)
+        else:
+            _empty_dataset(conv, cfg, tmp, repo_id)
+        meta = tmp / UMIBRIDGE_META
+        atomic_write_text(meta / "episodes.jsonl", _jsonl(episode_records(manifests)))
+        rejected = [{"episode_id": m["episode_id"], "source_file": m["source_file"], "reason": m["reason"],
+                     "detail": m["detail"]} for m in manifests if m["status"] != "ok"]
+        atomic_write_text(tmp / "exclusions.jsonl", _jsonl(rejected))
+        atomic_write_text(tmp / "README.md", render_card(conv.card_kind, tmp, command=command, repo_id=repo_id))
+        findings = validate_dataset(tmp)
+        if findings:
+            raise DatasetInvalid(findings)
+        atomic_write_json(meta / "build.json", build)
+    return build
+
+
+def _ref_of(refs: list[EpisodeRef], episode_id: str) -> EpisodeRef:
+    return next(r for r in refs if r.episode_id == episode_id)
+
+
+# ----------------------------------------------------------------------------- one source
+def canonical_command(conv: Converter, cfg: ConvertConfig) -> str:
+    """The CLI line that rebuilds this dataset (recorded in the card and build.json)."""
+    defaults = type(cfg)()
+    parts = [f"umibridge convert {conv.name.replace('_', '-')}", f"--src {cfg.src}", f"--out {cfg.out}"]
+    for k, v in cfg.content_fields().items():
+        d = defaults.content_fields().get(k)
+        if v != d and v is not None:
+            v = "x".join(map(str, v)) if k == "resolution" else v
+            parts.append(f"--{k} {v}")
+    return " ".join(parts)
+
+
+def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dict[str, Any]:
+    """Convert one source end to end (resumable); returns its figures.
+
+    Returns:
+        ``{"episodes", "frames", "rejections", "rejection_reasons", "seconds", "frames_per_s", "out"}``.
+    """
+    conv = get_converter(name)
+    t0 = time.perf_counter()
+    refs = conv.discover(cfg)
+    command = command or canonical_command(conv, cfg)
+    remove_orphan_partials(cfg.staging_dir / "units")
+    tasks = max(1, min(len(refs), cfg.tasks or 4 * cfg.workers))
+    fp = config_hash({"config": source_config_hash(conv, cfg), "version": conv.version, "tasks": tasks,
+                      "inputs": _fingerprint(refs, cfg.src)})
+    logging_dir = cfg.staging_dir / "datatrove" / f"convert-{fp}"
+    if refs:
+        step = ConvertShard(conv.name, cfg, refs)
+        if cfg.executor == "local":
+            _executor(cfg, [step], tasks, logging_dir).run()
+        else:  # cluster: the assembly is a dependent one-task job, the launcher returns after submitting
+            convert_job = _executor(cfg, [step], tasks, logging_dir, job_name=f"convert-{conv.name}")
+            _executor(cfg, [AssembleStep(conv.name, cfg, refs, command)], 1,
+                      cfg.staging_dir / "datatrove" / f"assemble-{fp}", depends=convert_job,
+                      job_name=f"assemble-{conv.name}").run()
+            return {"submitted": True, "episodes_planned": len(refs), "logging_dir": str(logging_dir)}
+    assemble(conv, cfg, refs, command)
+    return figures(cfg, time.perf_counter() - t0)
+
+
+def figures(cfg: ConvertConfig, seconds: float) -> dict[str, Any]:
+    """Episodes, frames and rejections of a finished dataset (read back from its files)."""
+    from collections import Counter
+
+    from umibridge.io import read_jsonl
+
+    info = read_json(cfg.out / "meta" / "info.json")
+    rejected = read_jsonl(cfg.out / "exclusions.jsonl")
+    frames = int(info["total_frames"])
+    return {
+        "episodes": int(info["total_episodes"]), "frames": frames, "rejections": len(rejected),
+        "rejection_reasons": dict(sorted(Counter(r["reason"] for r in rejected).items())),
+        "seconds": round(seconds, 3), "frames_per_s": round(frames / seconds, 2) if seconds > 0 else None,
+        "out": str(cfg.out), "vcodec": cfg.vcodec, "fps": cfg.fps, "resolution": "x".join(map(str, cfg.hw)),
+    }

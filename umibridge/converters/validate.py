@@ -1,0 +1,243 @@
+"""``umibridge validate <dataset>``: integrity checks of any LeRobot v3 dataset, with named findings.
+
+Checks (research/aesthetics_reliability.md 2.6, item 5 "after packing"):
+
+* ``meta/info.json`` totals == the episodes index == the data parquet rows;
+* episode indices contiguous from 0, ``dataset_from_index``/``dataset_to_index`` spans
+  contiguous and equal to ``length``; global ``index`` contiguous; ``frame_index`` restarts at 0;
+* float columns finite;
+* every video file opens and DECODES, and the frames inside each episode's
+  ``[from_timestamp, to_timestamp)`` span equal the episode's length;
+* ``meta/umibridge/episodes.jsonl`` (when present) has one record per episode with its length.
+
+Exit status 0 when clean, 1 with one line per finding otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from umibridge.config import parse_config
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One integrity problem: a stable ``code`` and a human-readable ``detail``."""
+
+    code: str
+    detail: str
+
+    def __str__(self) -> str:
+        return f"{self.code}: {self.detail}"
+
+
+class DatasetInvalid(RuntimeError):
+    """A dataset failed :func:`validate_dataset`; ``findings`` lists why."""
+
+    def __init__(self, findings: list[Finding]) -> None:
+        super().__init__("; ".join(map(str, findings[:10])) + (" ..." if len(findings) > 10 else ""))
+        self.findings = findings
+
+
+def _read_parquets(files: list[Path], columns: list[str] | None = None):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    tables = [pq.read_table(f, columns=columns) for f in files]
+    return pa.concat_tables(tables) if tables else None
+
+
+def validate_dataset(root: str | Path, decode: bool = True) -> list[Finding]:
+    """Run every check on the dataset at ``root``; returns the findings (empty: valid).
+
+    Args:
+        root: a LeRobot v3 dataset folder.
+        decode: decode every video frame (True) or only count packets (faster, weaker).
+    """
+    root = Path(root)
+    f: list[Finding] = []
+    info_path = root / "meta" / "info.json"
+    if not info_path.is_file():
+        return [Finding("missing_info", f"{info_path} not found")]
+    info = json.loads(info_path.read_text())
+    if info.get("codebase_version") != "v3.0":
+        f.append(Finding("unsupported_version", f"codebase_version {info.get('codebase_version')!r}, expected 'v3.0'"))
+    n_ep, n_fr, fps = int(info.get("total_episodes", -1)), int(info.get("total_frames", -1)), info.get("fps")
+    features: dict[str, Any] = info.get("features", {})
+    video_keys = [k for k, v in features.items() if v.get("dtype") == "video"]
+    if not (root / "meta" / "stats.json").is_file() and n_ep > 0:
+        f.append(Finding("missing_stats", "meta/stats.json not found"))
+
+    ep_files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
+    eps = _read_parquets(ep_files)
+    if eps is None:
+        if n_ep != 0:
+            f.append(Finding("missing_episodes_index", "no meta/episodes parquet"))
+        return f
+    ep = {c: np.asarray(eps.column(c).to_pylist()) for c in eps.column_names if not c.startswith("stats/")
+          and c != "tasks"}
+    order = np.argsort(ep["episode_index"], kind="stable")
+    ep = {k: v[order] for k, v in ep.items()}
+    if len(order) != n_ep:
+        f.append(Finding("episode_count_mismatch", f"info.json total_episodes={n_ep}, episodes index has {len(order)}"))
+    if not np.array_equal(ep["episode_index"], np.arange(len(order))):
+        f.append(Finding("episode_index_not_contiguous", f"episode indices {ep['episode_index'][:10].tolist()}..."))
+    lengths = ep["length"].astype(np.int64)
+    lo, hi = ep["dataset_from_index"].astype(np.int64), ep["dataset_to_index"].astype(np.int64)
+    expected_lo = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    if not (np.array_equal(lo, expected_lo) and np.array_equal(hi - lo, lengths)):
+        f.append(Finding("episode_span_mismatch", "dataset_from/to_index are not contiguous spans of `length`"))
+    if int(lengths.sum()) != n_fr:
+        f.append(Finding("frame_count_mismatch",
+                         f"info.json total_frames={n_fr}, episode lengths sum to {lengths.sum()}"))
+
+    f += _check_data(root, info, features, lengths)
+    for key in video_keys:
+        f += _check_videos(root, key, ep, lengths, fps, decode)
+    f += _check_identity(root, lengths)
+    tasks = root / "meta" / "tasks.parquet"
+    if tasks.is_file():
+        n_tasks = _read_parquets([tasks]).num_rows
+        if n_tasks != int(info.get("total_tasks", -1)):
+            f.append(Finding("task_count_mismatch",
+                             f"info.json total_tasks={info.get('total_tasks')}, tasks.parquet {n_tasks}"))
+    return f
+
+
+def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> list[Finding]:
+    f: list[Finding] = []
+    files = sorted((root / "data").rglob("*.parquet"))
+    n_fr = int(info["total_frames"])
+    if not files:
+        return [Finding("frame_count_mismatch", f"no data parquet for {n_fr} frames")] if n_fr else []
+    import pyarrow.parquet as pq
+
+    float_cols = [k for k, v in features.items() if str(v.get("dtype", "")).startswith("float")
+                  and k not in ("timestamp",)]
+    idx, epi, fri = [], [], []
+    for path in files:
+        cols = [c for c in ["index", "episode_index", "frame_index", *float_cols] if c in pq.read_schema(path).names]
+        t = pq.read_table(path, columns=cols)
+        idx.append(t.column("index").to_numpy())
+        epi.append(t.column("episode_index").to_numpy())
+        fri.append(t.column("frame_index").to_numpy())
+        for c in float_cols:
+            if c not in t.column_names:
+                f.append(Finding("missing_column", f"{path.relative_to(root)} lacks feature column {c!r}"))
+                continue
+            vals = np.asarray(t.column(c).to_pylist(), dtype=np.float64)
+            if vals.size and not np.isfinite(vals).all():
+                f.append(Finding("non_finite_values", f"{c} in {path.relative_to(root)}"))
+    idx, epi, fri = np.concatenate(idx), np.concatenate(epi), np.concatenate(fri)
+    order = np.argsort(idx, kind="stable")
+    idx, epi, fri = idx[order], epi[order], fri[order]
+    if len(idx) != n_fr:
+        f.append(Finding("frame_count_mismatch", f"info.json total_frames={n_fr}, data parquet rows={len(idx)}"))
+    if not np.array_equal(idx, np.arange(len(idx))):
+        f.append(Finding("index_not_contiguous", "global `index` is not 0..N-1"))
+    expected_ep = np.repeat(np.arange(len(lengths)), lengths)
+    expected_fr = np.concatenate([np.arange(n) for n in lengths]) if len(lengths) else np.zeros(0, np.int64)
+    if len(epi) == len(expected_ep):
+        if not np.array_equal(epi, expected_ep):
+            f.append(Finding("episode_rows_mismatch", "rows' episode_index disagree with the episodes index spans"))
+        if not np.array_equal(fri, expected_fr):
+            f.append(Finding("frame_index_mismatch", "frame_index does not restart at 0 in each episode"))
+    return f
+
+
+def _frame_times(path: Path, decode: bool) -> np.ndarray:
+    import av
+
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        tb = float(s.time_base)
+        if decode:
+            return np.asarray([fr.pts * tb for fr in c.decode(s)], dtype=np.float64)
+        return np.asarray(sorted(p.pts * tb for p in c.demux(s) if p.size > 0 and p.pts is not None))
+
+
+def _check_videos(root: Path, key: str, ep: dict, lengths: np.ndarray, fps: float, decode: bool) -> list[Finding]:
+    f: list[Finding] = []
+    tmpl = "videos/{key}/chunk-{c:03d}/file-{i:03d}.mp4"
+    by_file: dict[tuple[int, int], list[int]] = defaultdict(list)
+    try:
+        for e, (c, i) in enumerate(zip(ep[f"videos/{key}/chunk_index"], ep[f"videos/{key}/file_index"], strict=True)):
+            by_file[(int(c), int(i))].append(e)
+    except KeyError:
+        return [Finding("missing_video_index", f"episodes index has no videos/{key}/* columns")]
+    half = 0.5 / float(fps)
+    for (c, i), episodes in sorted(by_file.items()):
+        path = root / tmpl.format(key=key, c=c, i=i)
+        if not path.is_file():
+            f.append(Finding("missing_video", f"{path.relative_to(root)} (episodes {episodes[:5]})"))
+            continue
+        try:
+            times = _frame_times(path, decode)
+        except Exception as e:  # noqa: BLE001 - any decoder error is a finding, not a crash
+            f.append(Finding("video_undecodable", f"{path.relative_to(root)}: {type(e).__name__}: {e}"))
+            continue
+        for e in episodes:
+            a, b = float(ep[f"videos/{key}/from_timestamp"][e]), float(ep[f"videos/{key}/to_timestamp"][e])
+            got = int(np.count_nonzero((times >= a - half) & (times < b - half)))
+            if got != int(lengths[e]):
+                f.append(Finding("video_frame_count_mismatch",
+                                 f"{key} episode {e}: {got} decoded frames in [{a:.3f}, {b:.3f}) s, "
+                                 f"length {lengths[e]}"))
+    return f
+
+
+def _check_identity(root: Path, lengths: np.ndarray) -> list[Finding]:
+    from umibridge.io import read_jsonl
+
+    path = root / "meta" / "umibridge" / "episodes.jsonl"
+    if not path.is_file():
+        return []
+    rows = read_jsonl(path)
+    got = sorted(int(r["episode_index"]) for r in rows)
+    if got != list(range(len(lengths))):
+        return [Finding("identity_mismatch", f"episodes.jsonl has {len(rows)} records for {len(lengths)} episodes")]
+    bad = [r["episode_index"] for r in rows if int(r.get("n_frames", -1)) != int(lengths[int(r["episode_index"])])]
+    return [Finding("identity_mismatch", f"n_frames differ from lengths for episodes {bad[:5]}")] if bad else []
+
+
+@dataclass
+class ValidateConfig:
+    """Options of ``umibridge validate``.
+
+    Attributes:
+        dataset: the LeRobot dataset folder (also accepted as the first positional argument).
+        decode: decode every video frame (False: count packets only).
+        json: print the findings as a JSON list.
+    """
+
+    dataset: Path = Path(".")
+    decode: bool = True
+    json: bool = False
+
+
+def positional_first(argv: list[str], flag: str) -> list[str]:
+    """Let ``cmd <value> --x ...`` mean ``cmd --<flag> <value> --x ...`` (draccus has no positionals)."""
+    if argv and not argv[0].startswith("-"):
+        return [f"--{flag}", argv[0], *argv[1:]]
+    return argv
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``umibridge validate <dataset> [--decode false] [--json true]``."""
+    argv = positional_first(list(sys.argv[1:] if argv is None else argv), "dataset")
+    cfg = parse_config(ValidateConfig, argv, prog="umibridge validate")
+    findings = validate_dataset(cfg.dataset, decode=cfg.decode)
+    if cfg.json:
+        print(json.dumps([{"code": x.code, "detail": x.detail} for x in findings], indent=2))
+    else:
+        for x in findings:
+            print(x)
+        print(f"{cfg.dataset}: {'OK' if not findings else f'{len(findings)} finding(s)'}")
+    return 1 if findings else 0
