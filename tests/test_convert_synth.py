@@ -22,22 +22,10 @@ TOL = {"hifi_umi": (0.01, 0.01, 0.01), "egodex": (0.01, 0.01, None), "marvin": (
 
 
 @pytest.fixture(scope="session")
-def synth_world(tmp_path_factory):
-    try:
-        from umibridge.synth import generate
-    except ImportError as e:
-        pytest.skip(f"umibridge.synth not importable: {e}")
+def synth_world(tiny_datasets):
     if not KIN_CFG.is_file():
         pytest.skip("Marvin kinematics config absent")
-    from umibridge.converters import convert_all
-
-    root = tmp_path_factory.mktemp("synth_convert")
-    generate(root / "raw", scale="tiny", seed=0)
-    figures = convert_all(root / "raw", root / "datasets", workers=1, resolution="96x96", kinematics_config=KIN_CFG,
-                          report=root / "report.json")
-    index = {r["episode_id"]: r for r in json.loads((root / "raw/ground_truth/index.json").read_text())}
-    return {"raw": root / "raw", "datasets": root / "datasets", "figures": figures, "index": index,
-            "report": root / "report.json"}
+    return tiny_datasets  # the shared tiny world, converted once (tests/conftest.py)
 
 
 def _rows(path: Path) -> dict[str, np.ndarray]:

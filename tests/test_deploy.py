@@ -76,6 +76,46 @@ def test_recording_path_is_readable(tmp_path):
     assert ep.cameras["left_wrist"].model == "fisheye_kb4"
 
 
+def test_recorded_teleop_converts_to_lerobot(tmp_path):
+    """Recording path end to end: simulated teleop -> our HDF5 -> the Marvin converter -> LeRobot."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from umibridge.converters import convert_source
+    from umibridge.geometry import pose9d_to_pose
+    from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+    from umibridge.robots.marvin.marvin import MarvinRobot
+    from umibridge.robots.marvin.recording import MarvinTeleopRecorder
+
+    cfg = MarvinRobotConfig(kinematics_config=require_cfg(), calibration_dir=tmp_path / "calib")
+    robot = MarvinRobot(cfg)
+    robot.connect()
+    rec = MarvinTeleopRecorder(robot, task="wipe the stain", task_name="stain_wiping")
+    start = {a: robot._q_cmd[a].copy() for a in ARM_ORDER}
+    for k in range(12):
+        rec.sample(robot.get_observation())
+        robot.send_joint_positions({a: start[a] + 0.004 * k for a in ARM_ORDER}, {"left": 0.05, "right": 0.07})
+    raw = tmp_path / "raw_marvin"
+    rec.write(raw / "stain_wiping/session_000/episode_000000.hdf5")
+    robot.disconnect()
+
+    out = tmp_path / "ds"
+    figures = convert_source("marvin", raw, out, resolution="64x64", vcodec="h264", kinematics_config=require_cfg())
+    assert figures["episodes"] == 1, figures
+    ds = LeRobotDataset("local/marvin_teleop", root=out, video_backend="pyav")
+    assert ds.num_episodes == 1 and 10 <= ds.num_frames <= 12
+    # The converter's FK of the recorded joints equals the adapter's own kinematics.
+    kin = MarvinKinematics(require_cfg())
+    from umibridge.formats.marvin_teleop import read_marvin_episode
+
+    ep = read_marvin_episode(raw / "stain_wiping/session_000/episode_000000.hdf5")
+    item = ds[0]
+    T_left = pose9d_to_pose(item["observation.ee_pose"][:9].numpy().astype(np.float64))
+    T_fk = kin.fk("left", np.deg2rad(ep.qpos[0, :7]))
+    np.testing.assert_allclose(T_left[:3, 3], T_fk[:3, 3], atol=1e-4)
+    assert item["task"] == "wipe the stain"
+
+
 def test_interference_port_matches_sdk_and_sees_joints():
     from umibridge.robots.marvin.interference import CCSM6InterferenceModel, InterferenceChecker, SdkInterference
 

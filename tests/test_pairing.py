@@ -216,22 +216,9 @@ def test_torch_backend_pca_and_pooled_agree(sim, tmp_path):
 
 # ----------------------------------------------------------------------------- the real synthetic world
 @pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory):
-    """synth "tiny" -> convert_all -> head-camera features (issues 2-4); ~4 min on the 2-core box."""
-    try:
-        from umibridge.converters import convert_all
-        from umibridge.features import extract_features
-        from umibridge.synth import generate
-    except ImportError as e:
-        pytest.skip(f"synthetic world / converters / feature stage not importable yet: {e}")
-    import torch
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("tiny_world")
-    generate(root / "raw", "tiny")
-    convert_all(root / "raw", root / "datasets", workers=1)
-    extract_features(root / "datasets", root / "features", cameras=["head"], keep_fps=10)
-    return root
+def tiny_world(tiny_features):
+    """synth "tiny" -> convert_all -> head-camera features, shared by the session (tests/conftest.py)."""
+    return tiny_features.parent
 
 
 @pytest.mark.slow

@@ -18,10 +18,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="session")
-def raw(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("synth") / "raw"
-    generate(out, scale="tiny", seed=0)
-    return out
+def raw(tiny_raw) -> Path:
+    return tiny_raw  # the shared tiny world (tests/conftest.py)
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,55 @@
+"""Shared session fixtures: the tiny synthetic world, built ONCE per test session.
+
+synth (tiny) -> convert_all -> head-camera features. Several test files check different
+stages on the same world; building it once keeps the suite inside CI's budget (the world
+alone takes ~30-60 s on 2 cores). Tests must treat these folders as read-only.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+KIN_CFG = Path(os.environ.get("UMIBRIDGE_MARVIN_CFG", REPO.parent / "shared/marvin/ccs_m6.MvKDCfg"))
+TINY_RESOLUTION = "96x96"  # converted views; the feature encoder resizes to its own input size anyway
+
+
+@pytest.fixture(scope="session")
+def tiny_raw(tmp_path_factory) -> Path:
+    """RAW tree of ``umibridge synth --scale tiny --seed 0`` (with ground_truth/)."""
+    from umibridge.synth import generate
+
+    out = tmp_path_factory.mktemp("tiny_world") / "raw"
+    generate(out, scale="tiny", seed=0)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_datasets(tiny_raw) -> dict:
+    """``convert_all`` of the tiny world: LeRobot datasets egodex / hifi_umi / marvin."""
+    from umibridge.converters import convert_all
+
+    root = tiny_raw.parent
+    kwargs = {"kinematics_config": KIN_CFG} if KIN_CFG.is_file() else {}
+    figures = convert_all(tiny_raw, root / "datasets", workers=1, resolution=TINY_RESOLUTION,
+                          report=root / "report.json", **kwargs)
+    index = {r["episode_id"]: r for r in json.loads((tiny_raw / "ground_truth/index.json").read_text())}
+    return {"raw": tiny_raw, "datasets": root / "datasets", "figures": figures, "index": index,
+            "report": root / "report.json"}
+
+
+@pytest.fixture(scope="session")
+def tiny_features(tiny_datasets) -> Path:
+    """Head-camera features of the tiny world (tiny random-weight Dinov2, 10 fps kept)."""
+    import torch
+
+    from umibridge.features import extract_features
+
+    torch.set_num_threads(1)
+    out = tiny_datasets["datasets"].parent / "features"
+    extract_features(tiny_datasets["datasets"], out, cameras=["head"], keep_fps=10)
+    return out
