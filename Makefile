@@ -32,7 +32,7 @@ datasets: $(STAMP)
 	$(BIN)/umibridge convert all --raw $(OUT)/raw --out $(OUT)/datasets --workers $(WORKERS) --report $(OUT)/report.json
 
 features: $(STAMP)
-	$(BIN)/umibridge features --datasets $(OUT)/datasets --out $(OUT)/features --report $(OUT)/report.json
+	$(BIN)/umibridge features --datasets $(OUT)/datasets --model tiny --out $(OUT)/features --report $(OUT)/report.json
 
 pairs: $(STAMP)
 	$(BIN)/umibridge pair --datasets $(OUT)/datasets --features $(OUT)/features --out $(OUT)/pairs \

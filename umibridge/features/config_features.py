@@ -1,0 +1,136 @@
+"""Typed config of ``umibridge features`` (draccus; ``umibridge features --help`` lists every field)."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from umibridge.config import ConfigError
+from umibridge.features.cache import STORAGE_DTYPES
+from umibridge.features.encoder import DEFAULT_MODEL, PRECISIONS, EncoderError, Preprocessing
+from umibridge.schema import CAMERA_ROLES
+
+EXECUTORS = ("local", "slurm", "ray")
+_POOL_SYNTAX = re.compile(r"(\d+)x\1")
+
+
+@dataclass
+class FeatureConfig:
+    """Feature extraction settings.
+
+    Attributes:
+        out: cache folder (gets ``feature_store.json``, README.md and one folder per dataset/camera).
+        datasets: folder of LeRobot datasets (every sub-folder with ``meta/info.json``).
+        dataset: one LeRobot dataset folder (instead of, or besides, ``datasets``).
+        cameras: camera roles to encode (default: every ``observation.images.*`` of each dataset).
+        model: ``facebook/dinov2-*`` hub id, a local folder, or a random-weight preset (``tiny``,
+            ``random-vit-s14``, ``random-vit-b14``; recorded as ``umibridge/<preset>-random-dinov2@seed<k>``).
+        seed: seed of a random-weight preset.
+        offline: never touch the network (also implied by ``HF_HUB_OFFLINE=1``).
+        image_size: model input side (224 -> 16x16 patches at patch 14).
+        resize: ``squash`` (resize the whole frame) or ``processor`` (shortest edge 256 + centre crop).
+        pool: ``full`` (every patch), ``NxN`` average-pooled grid (``8x8``, ``4x4``) or ``cls`` only.
+        dtype: cache dtype: ``fp16``, ``bf16`` or ``fp32``.
+        keep_fps: frames per second kept (must divide the dataset fps); None keeps every frame.
+        precision: compute precision ``fp32``/``bf16``/``fp16``; ``auto`` = bf16 on CUDA, fp32 on CPU.
+        device: ``auto`` (CUDA when available), ``cpu`` or ``cuda[:k]``.
+        episodes_per_shard: episodes per shard (one shard = one datatrove task).
+        batch_size: frames per model call.
+        decode_workers: PyAV decoding threads per task.
+        queue_batches: bound of the decode and write queues, in batches.
+        executor: ``local`` (datatrove LocalPipelineExecutor), ``slurm`` or ``ray``.
+        workers: parallel tasks (local: processes; 1 runs shards in-process one after another).
+        slurm_partition: Slurm partition (executor=slurm).
+        slurm_time: Slurm time limit per task.
+        gpus_per_task: GPUs per Slurm/Ray task.
+        cpus_per_task: CPUs per Slurm/Ray task (decode threads need them).
+        progress: tqdm progress bars.
+        report: demo ``report.json`` to update with a ``features`` entry.
+        hf_cache_dir: Hugging Face cache folder for the model weights (default: the HF default).
+    """
+
+    out: Path = Path("outputs/features")
+    datasets: Path | None = None
+    dataset: Path | None = None
+    cameras: list[str] | None = None
+    model: str = DEFAULT_MODEL
+    seed: int = 0
+    offline: bool = False
+    image_size: int = 224
+    resize: str = "squash"
+    pool: str = "full"
+    dtype: str = "fp16"
+    keep_fps: float | None = None
+    precision: str = "auto"
+    device: str = "auto"
+    episodes_per_shard: int = 64
+    batch_size: int = 64
+    decode_workers: int = 2
+    queue_batches: int = 4
+    executor: str = "local"
+    workers: int = 1
+    slurm_partition: str | None = None
+    slurm_time: str = "04:00:00"
+    gpus_per_task: int = 1
+    cpus_per_task: int = 8
+    progress: bool = True
+    report: Path | None = None
+    hf_cache_dir: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.datasets is None and self.dataset is None:
+            raise ConfigError("give --datasets DIR (a folder of LeRobot datasets) or --dataset PATH")
+        for cam in self.cameras or ():
+            if cam not in CAMERA_ROLES:
+                raise ConfigError(f"unknown camera {cam!r}; choose from {CAMERA_ROLES}")
+        if self.dtype not in STORAGE_DTYPES:
+            raise ConfigError(f"dtype must be one of {sorted(STORAGE_DTYPES)}, got {self.dtype!r}")
+        if self.precision != "auto" and self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be 'auto' or one of {sorted(PRECISIONS)}, got {self.precision!r}")
+        if self.executor not in EXECUTORS:
+            raise ConfigError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
+        if self.executor == "slurm" and not self.slurm_partition:
+            raise ConfigError("executor=slurm needs --slurm_partition")
+        if self.keep_fps is not None and self.keep_fps <= 0:
+            raise ConfigError(f"keep_fps must be positive, got {self.keep_fps}")
+        for name in ("episodes_per_shard", "batch_size", "decode_workers", "queue_batches", "workers"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.pool not in ("full", "cls") and not _POOL_SYNTAX.fullmatch(self.pool):
+            raise ConfigError(f"pool must be 'full', 'cls' or 'NxN' (e.g. '8x8'), got {self.pool!r}")
+        try:
+            self.preprocessing()
+        except EncoderError as e:
+            raise ConfigError(str(e)) from None
+
+    def preprocessing(self) -> Preprocessing:
+        """The declared preprocessing (part of every shard key)."""
+        return Preprocessing(image_size=self.image_size, resize=self.resize)
+
+    def resolved_device(self) -> str:
+        """``auto`` -> ``cuda`` if available (or if Slurm/Ray tasks get GPUs) else ``cpu``."""
+        if self.device != "auto":
+            return self.device
+        if self.executor != "local" and self.gpus_per_task > 0:
+            return "cuda"
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+    def resolved_precision(self) -> str:
+        """``auto`` -> bf16 on CUDA, fp32 on CPU (bf16 matmuls are slow on most CPUs)."""
+        if self.precision != "auto":
+            return self.precision
+        return "bf16" if self.resolved_device().startswith("cuda") else "fp32"
+
+    def output_hash_fields(self) -> dict:
+        """The settings that change the features' values or layout (the config part of a shard key).
+
+        Batch size, workers, queues and executors only change speed, never bytes, so they are left out.
+        """
+        return {
+            "preprocessing": asdict(self.preprocessing()),
+            "pool": self.pool,
+            "precision": self.resolved_precision(),
+        }

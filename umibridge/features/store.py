@@ -1,0 +1,321 @@
+"""``FeatureStore``: random access into a feature cache, local or pulled from a hub by pattern.
+
+Rows are memory-mapped (no copy for fp16/fp32; bf16 is widened to float32 on read), so a random
+``(t, t+Δ)`` batch touches only the pages of its rows. Frame indices are LeRobot ``frame_index``
+values: ``store.get(d, c, e)[i]`` is the feature of the frame at row ``frame_indices(d, c, e)[i]``
+of episode ``e``, i.e. ``LeRobotDataset`` item ``dataset_from_index(e) + frame_indices[i]``.
+
+Example::
+
+    store = FeatureStore.open("outputs/demo/features")
+    f_t, f_next = store.pair("hifi_umi", "head", episode_index=0, t=0, delta_s=1.0)
+    batch = store.sample_pairs(256, delta_s=1.0, kind="pooled", rng=np.random.default_rng(0))
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from umibridge.features.cache import STORE_FORMAT, STORE_INDEX, bf16_bits_to_float32, memmap_shard
+from umibridge.io import read_json, sha256_file
+
+KINDS = ("cls", "pooled")
+
+
+class FeatureStoreError(LookupError):
+    """A request the store cannot serve (unknown dataset/camera/episode/kind, Δ off the frame grid...)."""
+
+
+class MissingShardError(FeatureStoreError):
+    """The shard is listed in ``feature_store.json`` but was not pulled (outside ``allow_patterns``)."""
+
+
+@dataclass(frozen=True)
+class _Episode:
+    shard: int
+    row_start: int
+    row_end: int
+
+
+@dataclass
+class PairBatch:
+    """A batch of ``(f_t, f_{t+Δ})`` pairs with where each came from.
+
+    Attributes:
+        first: features at t, ``(B, D)`` or ``(B, n, n, D)``.
+        second: features at t + Δ, same shape.
+        sources: ``(dataset, camera)`` names; ``source[i]`` indexes into it.
+        source: ``(B,)`` index into ``sources``.
+        episode_index: ``(B,)`` LeRobot episode index.
+        frame_index: ``(B,)`` LeRobot frame index of t (t + Δ is ``frame_index + offset``).
+        offset: frames between t and t + Δ at the dataset fps.
+    """
+
+    first: np.ndarray
+    second: np.ndarray
+    sources: list[tuple[str, str]]
+    source: np.ndarray
+    episode_index: np.ndarray
+    frame_index: np.ndarray
+    offset: np.ndarray
+
+
+class FeatureStore:
+    """Read side of a feature cache (see :mod:`umibridge.features.cache` for the format).
+
+    Args:
+        root: the cache folder (holding ``feature_store.json``).
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        index_path = self.root / STORE_INDEX
+        if not index_path.is_file():
+            raise FeatureStoreError(f"{self.root}: no {STORE_INDEX} (not a feature cache, or extraction unfinished)")
+        self.index: dict[str, Any] = read_json(index_path)
+        if self.index.get("format") != STORE_FORMAT:
+            raise FeatureStoreError(f"{index_path}: format {self.index.get('format')!r} is not {STORE_FORMAT!r}")
+        self.shards: list[dict[str, Any]] = self.index["shards"]
+        self._episodes: dict[tuple[str, str, int], _Episode] = {}
+        for s_i, shard in enumerate(self.shards):
+            for e in shard["episodes"]:
+                self._episodes[(shard["dataset"], shard["camera"], int(e["episode_index"]))] = _Episode(
+                    s_i, int(e["row_start"]), int(e["row_end"])
+                )
+        self._maps: dict[int, dict[str, np.ndarray]] = {}
+        self._valid_starts: dict[tuple, tuple[list[tuple[str, str, int]], np.ndarray, np.ndarray]] = {}
+
+    @classmethod
+    def open(
+        cls,
+        path_or_repo_id: str | Path,
+        cache_dir: str | Path | None = None,
+        allow_patterns: list[str] | str | None = None,
+        offline: bool = False,
+        revision: str | None = None,
+    ) -> FeatureStore:
+        """Open a local cache folder, or pull a hub dataset repo (only the shards matching ``allow_patterns``).
+
+        Args:
+            path_or_repo_id: a folder with ``feature_store.json``, or a hub repo id (``org/name``).
+            cache_dir: HF cache folder for hub pulls.
+            allow_patterns: glob(s) of shard files to pull (e.g. ``"hifi_umi/head/*"``); the index and
+                card are always pulled. None pulls everything.
+            offline: never touch the network (serve from the local HF cache only).
+            revision: hub revision (branch, tag or commit).
+        """
+        path = Path(path_or_repo_id)
+        if path.is_dir():
+            return cls(path)
+        from huggingface_hub import snapshot_download
+
+        patterns = None
+        if allow_patterns is not None:
+            patterns = [
+                STORE_INDEX,
+                "README.md",
+                *([allow_patterns] if isinstance(allow_patterns, str) else allow_patterns),
+            ]
+        local = snapshot_download(
+            str(path_or_repo_id),
+            repo_type="dataset",
+            allow_patterns=patterns,
+            cache_dir=cache_dir,
+            local_files_only=offline,
+            revision=revision,
+        )
+        return cls(local)
+
+    # ---- metadata --------------------------------------------------------------------------
+    @property
+    def encoder(self) -> dict[str, Any]:
+        """Encoder identity (id, weights sha256, preprocessing, precision)."""
+        return self.index["encoder"]
+
+    def datasets(self) -> list[str]:
+        """Dataset names in the store."""
+        return sorted(self.index["datasets"])
+
+    def cameras(self, dataset: str) -> list[str]:
+        """Camera roles of ``dataset`` in the store."""
+        return sorted(self._dataset(dataset)["cameras"])
+
+    def episodes(self, dataset: str, camera: str) -> list[int]:
+        """Episode indices of ``(dataset, camera)``."""
+        return sorted(e for d, c, e in self._episodes if d == dataset and c == camera)
+
+    def fps(self, dataset: str, camera: str) -> float:
+        """Rows per second after the temporal stride."""
+        return float(self._camera(dataset, camera)["fps"])
+
+    def stride(self, dataset: str, camera: str) -> int:
+        """Dataset frames between consecutive rows."""
+        return int(self._camera(dataset, camera)["stride"])
+
+    def frame_indices(self, dataset: str, camera: str, episode_index: int) -> np.ndarray:
+        """LeRobot ``frame_index`` of each row of the episode."""
+        return self._rows(dataset, camera, episode_index, "frame_index")
+
+    # ---- features --------------------------------------------------------------------------
+    def get(self, dataset: str, camera: str, episode_index: int, kind: str = "cls") -> np.ndarray:
+        """All rows of one episode: ``(T, D)`` for ``cls``, ``(T, n, n, D)`` for ``pooled``.
+
+        fp16/fp32 caches return a read-only memory-mapped view; bf16 caches a float32 copy.
+        """
+        return self._decode(self._rows(dataset, camera, episode_index, self._kind(kind)))
+
+    def pair(
+        self, dataset: str, camera: str, episode_index: int, t: int, delta_s: float, kind: str = "pooled"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Features of frame ``t`` (a kept LeRobot ``frame_index``) and of the frame ``delta_s`` seconds later.
+
+        Raises:
+            FeatureStoreError: ``t`` is not a kept frame, ``delta_s`` is not a whole number of rows, or
+                t + Δ falls outside the episode.
+        """
+        k = self._row_offset(dataset, camera, delta_s)
+        frames = self.frame_indices(dataset, camera, episode_index)
+        stride = self.stride(dataset, camera)
+        row = t // stride
+        if t % stride or not 0 <= row < len(frames):
+            raise FeatureStoreError(f"frame {t} is not a kept frame of {dataset}/{camera} episode {episode_index}")
+        if not 0 <= row + k < len(frames):
+            raise FeatureStoreError(f"t={t} + {delta_s}s leaves {dataset}/{camera} episode {episode_index}")
+        data = self._rows(dataset, camera, episode_index, self._kind(kind))
+        return self._decode(data[row]), self._decode(data[row + k])
+
+    def sample_pairs(
+        self,
+        batch_size: int,
+        delta_s: float,
+        kind: str = "pooled",
+        rng: np.random.Generator | None = None,
+        datasets: list[str] | None = None,
+        cameras: list[str] | None = None,
+    ) -> PairBatch:
+        """Uniformly random ``(t, t+Δ)`` pairs over every valid t of the selected datasets/cameras."""
+        rng = rng or np.random.default_rng()
+        kind = self._kind(kind)
+        eps, offsets, cum = self._starts(delta_s, tuple(datasets or ()), tuple(cameras or ()))
+        if cum[-1] == 0:
+            raise FeatureStoreError(f"no episode is longer than delta_s={delta_s}")
+        draw = rng.integers(0, cum[-1], size=batch_size)
+        which = np.searchsorted(cum, draw, side="right") - 1
+        first = np.empty((batch_size,), dtype=np.int64)
+        shard_of = np.empty((batch_size,), dtype=np.int64)
+        for j, (d, c, e) in enumerate(eps):
+            sel = which == j
+            if sel.any():
+                ep = self._episodes[(d, c, e)]
+                first[sel] = ep.row_start + (draw[sel] - cum[j])
+                shard_of[sel] = ep.shard
+        sample_shape = None
+        out_a = out_b = None
+        for s in np.unique(shard_of):
+            sel = np.flatnonzero(shard_of == s)
+            arr = self._map(int(s))[kind]
+            rows = first[sel]
+            k = offsets[which[sel]]
+            order = np.argsort(rows)  # ascending rows: sequential page access
+            a, b = arr[rows[order]], arr[rows[order] + k[order]]
+            if out_a is None:
+                sample_shape = arr.shape[1:]
+                out_a = np.empty((batch_size, *sample_shape), dtype=arr.dtype)
+                out_b = np.empty_like(out_a)
+            out_a[sel[order]], out_b[sel[order]] = a, b
+        sources = sorted({(d, c) for d, c, _ in eps})
+        src_id = {sc: i for i, sc in enumerate(sources)}
+        ep_src = np.array([src_id[(d, c)] for d, c, _ in eps])
+        ep_idx = np.array([e for _, _, e in eps])
+        frame_idx = np.empty((batch_size,), dtype=np.int64)
+        stride = np.array([self.stride(d, c) for d, c, _ in eps])
+        for j, (d, c, e) in enumerate(eps):
+            sel = which == j
+            if sel.any():
+                frame_idx[sel] = self._rows(d, c, e, "frame_index")[draw[sel] - cum[j]]
+        return PairBatch(
+            first=self._decode(out_a),
+            second=self._decode(out_b),
+            sources=sources,
+            source=ep_src[which],
+            episode_index=ep_idx[which],
+            frame_index=frame_idx,
+            offset=offsets[which] * stride[which],
+        )
+
+    def verify(self) -> list[str]:
+        """sha256-check every pulled shard; returns the paths that fail (missing shards are skipped)."""
+        bad = []
+        for shard in self.shards:
+            p = self.root / shard["path"]
+            if p.is_file() and (p.stat().st_size != shard["bytes"] or sha256_file(p) != shard["sha256"]):
+                bad.append(shard["path"])
+        return bad
+
+    # ---- internals -------------------------------------------------------------------------
+    def _dataset(self, dataset: str) -> dict[str, Any]:
+        if dataset not in self.index["datasets"]:
+            raise FeatureStoreError(f"unknown dataset {dataset!r}; the store has {self.datasets()}")
+        return self.index["datasets"][dataset]
+
+    def _camera(self, dataset: str, camera: str) -> dict[str, Any]:
+        cams = self._dataset(dataset)["cameras"]
+        if camera not in cams:
+            raise FeatureStoreError(f"{dataset} has no camera {camera!r} in the store; it has {sorted(cams)}")
+        return cams[camera]
+
+    def _kind(self, kind: str) -> str:
+        if kind not in KINDS:
+            raise FeatureStoreError(f"kind must be one of {KINDS}, got {kind!r}")
+        if kind == "pooled" and self.index["pooled_shape"] is None:
+            raise FeatureStoreError("this cache holds CLS tokens only (pool='cls'); ask for kind='cls'")
+        return kind
+
+    def _map(self, shard: int) -> dict[str, np.ndarray]:
+        if shard not in self._maps:
+            path = self.root / self.shards[shard]["path"]
+            if not path.is_file():
+                raise MissingShardError(
+                    f"{self.shards[shard]['path']} was not pulled; widen allow_patterns to include it"
+                )
+            self._maps[shard] = memmap_shard(path)
+        return self._maps[shard]
+
+    def _rows(self, dataset: str, camera: str, episode_index: int, tensor: str) -> np.ndarray:
+        self._camera(dataset, camera)
+        ep = self._episodes.get((dataset, camera, int(episode_index)))
+        if ep is None:
+            raise FeatureStoreError(f"{dataset}/{camera} has no episode {episode_index}")
+        return self._map(ep.shard)[tensor][ep.row_start : ep.row_end]
+
+    def _decode(self, a: np.ndarray) -> np.ndarray:
+        return bf16_bits_to_float32(a) if self.index["dtype"] == "bf16" else a
+
+    def _row_offset(self, dataset: str, camera: str, delta_s: float) -> int:
+        k = delta_s * self.fps(dataset, camera)
+        if delta_s < 0 or abs(k - round(k)) > 1e-6:
+            raise FeatureStoreError(
+                f"delta_s={delta_s} is not a whole number of rows at {self.fps(dataset, camera):g} rows/s"
+            )
+        return int(round(k))
+
+    def _starts(self, delta_s: float, datasets: tuple[str, ...], cameras: tuple[str, ...]):
+        key = (delta_s, datasets, cameras)
+        if key not in self._valid_starts:
+            eps = sorted(
+                (d, c, e)
+                for d, c, e in self._episodes
+                if (not datasets or d in datasets) and (not cameras or c in cameras)
+            )
+            offsets = np.array([self._row_offset(d, c, delta_s) for d, c, _ in eps], dtype=np.int64)
+            counts = [
+                max(0, self._episodes[x].row_end - self._episodes[x].row_start - int(k))
+                for x, k in zip(eps, offsets, strict=True)
+            ]
+            cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+            self._valid_starts[key] = (eps, offsets, cum)
+        return self._valid_starts[key]
