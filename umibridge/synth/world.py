@@ -37,6 +37,26 @@ MANIFEST = "synth_manifest.json"
 CONTACT_SHEET = "synth_contact_sheet.png"
 IK_ATTEMPTS = 24  # probed: 3/8 to 8/8 random layouts per task are reachable along the whole path
 ROBOT_MIN_TEMPO = 0.8  # teleoperated robots move slower than hands: keeps joint speeds realistic
+# Robot episodes are slowed down until their peaks stay below these (well under the deploy safety caps
+# of 1.5 rad/s and 0.5 m/s, and the config's 3.14 rad/s joint limit): at tempo 0.8 the stain-wiping
+# script reached 4.1 rad/s and 0.72 m/s, which a replay on the real robot must reject.
+ROBOT_MAX_JOINT_SPEED = 1.2  # rad/s
+ROBOT_MAX_TCP_SPEED = 0.3  # m/s
+
+
+def _fit_robot_speed(kin, take, warp: TimeWarp) -> TimeWarp:
+    """Slow ``warp`` down so the robot's peak joint and TCP speeds stay under the limits above."""
+    hz = src.ARM_HZ  # the joint stream's rate: the branch-flip check in the IK is per sample at this rate
+    t = np.arange(0.0, warp.total, 1.0 / hz)
+    q = src.solve_marvin_joints(kin, take, warp, t)
+    joint = max(float((np.abs(np.diff(q[a], axis=0)) * hz).max(initial=0.0)) for a in q)
+    arms = take.plan.sample(warp.inverse(t))
+    tcp = max(float((np.linalg.norm(np.diff(arms[a][0][:, :3, 3], axis=0), axis=1) * hz).max(initial=0.0))
+              for a in arms)
+    factor = max(joint / ROBOT_MAX_JOINT_SPEED, tcp / ROBOT_MAX_TCP_SPEED)
+    if factor <= 1.0:
+        return warp
+    return dataclasses.replace(warp, scale=warp.scale * factor * 1.05)  # 5 % headroom for the 150 Hz stream
 
 
 class SynthError(RuntimeError):
@@ -292,6 +312,7 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
                                  force_idle=m["episode"] == 1)
                     warp = TimeWarp(take.plan.duration, float(rng.uniform(1.0, 1.3)))
                     try:
+                        warp = _fit_robot_speed(kin, take, warp)
                         hook = sheet.hook(src.n_frames(warp, src.CAMERA_HZ))
                         gt = src.write_marvin(tmp / rel, take, warp, kin, labels, rng, sample=hook)
                         break
