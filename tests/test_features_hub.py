@@ -36,6 +36,7 @@ def test_hub_pull_fetches_only_requested_shards(tiny_features, tmp_path, monkeyp
     local = FeatureStore.open(tiny_features)
     ep = local.episodes("hifi_umi", "head")[0]
     np.testing.assert_array_equal(store.get("hifi_umi", "head", ep), local.get("hifi_umi", "head", ep))
-    np.testing.assert_array_equal(store.frame_indices("hifi_umi", "head", ep), local.frame_indices("hifi_umi", "head", ep))
+    np.testing.assert_array_equal(store.frame_indices("hifi_umi", "head", ep),
+                                  local.frame_indices("hifi_umi", "head", ep))
     with pytest.raises(MissingShardError):
         store.get("egodex", "head", local.episodes("egodex", "head")[0])
