@@ -8,8 +8,16 @@ import pytest
 
 from umibridge.config import ConfigError
 from umibridge.pairing import run_pairing
-from umibridge.pairing.descriptors import FeatureShapeError, RateMismatchError, build_sequence, resample
-from umibridge.pairing.matching import confidence_scores, match_group
+from umibridge.pairing.descriptors import (
+    FeatureShapeError,
+    RateMismatchError,
+    Sequence,
+    build_sequence,
+    grid_pool,
+    resample,
+    with_motion,
+)
+from umibridge.pairing.matching import NullModel, match_group
 from umibridge.pairing.pairing import MissingEpisodeMetadataError
 from umibridge.pairing.sim import make_sim_world
 
@@ -35,8 +43,9 @@ def _candidates(out):
 # ----------------------------------------------------------------------------- matching
 def test_matching_is_one_to_one_on_rectangular_groups():
     rng = np.random.default_rng(0)
+    null = NullModel(cost_median=1.0, cost_spread=0.2)
     for shape in [(1, 1), (3, 5), (5, 3), (4, 4)]:
-        matches, free_rows, free_cols = match_group(rng.random(shape), threshold=0.0, null_cost=1.0)
+        matches, free_rows, free_cols = match_group(rng.random(shape), threshold=0.0, null=null)
         rows, cols = [m.row for m in matches], [m.col for m in matches]
         assert len(set(rows)) == len(rows) == len(set(cols)) == min(shape)
         assert sorted(rows + free_rows) == list(range(shape[0]))
@@ -45,21 +54,42 @@ def test_matching_is_one_to_one_on_rectangular_groups():
 
 def test_threshold_is_honoured_and_confidence_is_bounded():
     costs = np.array([[0.1, 0.5, 0.6], [0.45, 0.4, 0.5], [0.6, 0.6, 0.2]])
+    null = NullModel(cost_median=0.6, cost_spread=0.1, score_mean=2.0, score_std=1.0)
     for threshold in (0.0, 0.3, 0.6, 1.0):
-        matches, *_ = match_group(costs, threshold=threshold, null_cost=0.6)
+        matches, *_ = match_group(costs, threshold=threshold, null=null)
         for m in matches:
             assert 0.0 <= m.confidence <= 1.0
             assert m.accepted == (m.confidence >= threshold)
-    matches, *_ = match_group(costs, threshold=0.0, null_cost=0.6)
+    matches, *_ = match_group(costs, threshold=0.0, null=null)
     by_row = {m.row: m for m in matches}
     assert by_row[0].confidence > by_row[1].confidence  # a clear winner beats a near tie
+    assert match_group(costs, threshold=0.0, null=None)[0][0].confidence == 0.0  # nothing to calibrate on
 
 
-def test_confidence_is_zero_without_margin_or_above_null_cost():
-    assert confidence_scores(0.5, 0.5, 1.0)[2] == 0.0  # no better than the runner-up
-    assert confidence_scores(0.2, 0.8, 0.2)[2] == 0.0  # as costly as a known non-pair
-    margin, cost_score, conf = confidence_scores(0.1, 0.4, 0.8)
-    assert conf == pytest.approx(np.sqrt(margin * cost_score))
+def test_margin_is_the_assignment_min_marginal():
+    # Row 0's cheapest entry (column 1) belongs to row 1: the runner-up-in-row margin would be
+    # negative, the assignment's min-marginal is what forbidding (0, 0) really costs.
+    costs = np.array([[0.5, 0.4], [0.9, 0.1]])
+    matches, *_ = match_group(costs, threshold=0.0, null=NullModel(cost_median=1.0, cost_spread=0.1))
+    by_row = {m.row: m for m in matches}
+    assert by_row[0].col == 0 and by_row[0].margin == pytest.approx((0.4 + 0.9) - (0.5 + 0.1))
+    assert by_row[0].cost_z == pytest.approx((1.0 - 0.5) / 0.1)
+    assert by_row[0].score == pytest.approx(by_row[0].cost_z + by_row[0].margin_z)
+    single, *_ = match_group(np.array([[0.3]]), threshold=0.0, null=NullModel(cost_median=1.0, cost_spread=0.1))
+    assert single[0].margin == pytest.approx(0.7)  # no alternative assignment: "no pair" priced at m0
+
+
+def test_null_model_calibrates_on_null_groups():
+    rng = np.random.default_rng(0)
+    null_groups = [1.0 + 0.1 * rng.normal(size=(3, 3)) for _ in range(12)]
+    null = NullModel.fit(null_groups)
+    assert null.n_assignments == 36 and null.n_costs == 108
+    assert null.cost_median == pytest.approx(1.0, abs=0.05) and 0.05 < null.cost_spread < 0.15
+    # Calibrated: about half the null assignments reach confidence 0.5, few reach 0.95.
+    assert 0.3 <= null.accepted_fraction(0.5) <= 0.7 and null.accepted_fraction(0.95) <= 0.15
+    assert null.confidence(null.score_mean + 10 * null.score_std) > 0.999
+    too_few = NullModel.fit([np.array([[1.0, 1.1]])])
+    assert (too_few.score_mean, too_few.score_std, too_few.accepted_fraction(0.5)) == (0.0, 1.0, None)
 
 
 # ----------------------------------------------------------------------------- descriptors
@@ -69,6 +99,25 @@ def test_resample_puts_both_rates_on_one_grid():
     values, grid = resample(x, t10, 5.0)
     assert np.allclose(np.diff(grid), 0.2)
     assert np.allclose(values, x[::2], atol=1e-12)
+
+
+def test_grid_pool_keeps_the_layout():
+    patches = np.zeros((2, 16, 16, 3), dtype=np.float16)
+    patches[:, :4, :4, 0] = 1.0  # something in the top-left 4x4 patches only
+    grid = grid_pool(patches, 4, chunk=1).reshape(2, 4, 4, 3)
+    assert grid[:, 0, 0, 0] == pytest.approx([1.0, 1.0]) and grid[:, 1:, :, 0].sum() == 0 == grid[:, :, 1:, 0].sum()
+    assert np.allclose(grid_pool(patches, 1)[:, 0], 1 / 16)  # 1 x 1 is the patch mean
+    odd = grid_pool(np.ones((1, 5, 5, 2)), 2)  # adaptive bins when the side does not divide the grid
+    assert odd.shape == (1, 8) and np.allclose(odd, 1.0)
+    assert grid_pool(np.ones((1, 1, 1, 2)), 4).shape == (1, 2)  # side capped at the cached grid
+
+
+def test_with_motion_appends_the_time_derivative():
+    t = np.arange(20) / 10.0
+    seq = Sequence(values=np.stack([np.cos(t), np.sin(t)], 1), times=t, frame_indices=np.arange(20), episode_fps=10.0)
+    moving = with_motion(seq, 0.5)
+    assert moving.values.shape == (20, 4) and np.allclose(np.linalg.norm(moving.values, axis=1), 1.0)
+    assert with_motion(seq, 0.0) is seq
 
 
 def test_descriptor_errors_are_named():
@@ -90,6 +139,10 @@ def test_config_validation():
         PairConfig(feature_kind="patch")
     with pytest.raises(ConfigError):
         PairConfig(threshold=1.5)
+    with pytest.raises(ConfigError):
+        PairConfig(grid_side=0)
+    with pytest.raises(ConfigError):
+        PairConfig(path_motion_s=-1.0)
 
 
 # ----------------------------------------------------------------------------- the sim world, end to end
@@ -131,10 +184,17 @@ def test_sim_world_reasons(paired):
     assert sum(g["n_ego"] for g in sizes) + sum(g["n_umi"] for g in sizes) == summary["n_candidate_episodes"]
 
 
-def test_threshold_one_rejects_every_match_with_reason(sim, tmp_path):
-    summary = run_pairing(sim.datasets_dir, None, tmp_path, store=sim.store, threshold=1.0)
-    assert summary["n_pairs"] == 0 and summary["n_samples"] == 0
-    assert summary["rejected"]["below_confidence"] == 12
+def test_stage_honours_the_threshold_with_reasons(sim, tmp_path):
+    for threshold in (0.0, 1.0):
+        out = tmp_path / str(threshold)
+        summary = run_pairing(sim.datasets_dir, None, out, store=sim.store, threshold=threshold)
+        matches = [r for r in _candidates(out) if r["kind"] == "match"]
+        assert len(matches) == 12 == summary["n_pairs"] + summary["rejected"].get("below_confidence", 0)
+        for r in matches:
+            kept = r["confidence"] >= threshold
+            assert r["decision"] == ("kept" if kept else "rejected")
+            assert r["reason"] == (None if kept else "below_confidence")
+        assert len(pd.read_parquet(out / "pairs.parquet")) == summary["n_pairs"]
 
 
 def test_resume_skips_when_manifest_matches(sim, tmp_path):
@@ -228,7 +288,11 @@ def test_synthetic_world_pairing(tiny_world):
         tiny_world / "datasets", tiny_world / "features", out, ground_truth=tiny_world / "raw/ground_truth"
     )
     assert summary["n_pairs"] > 0 and summary["n_samples"] > 0
+    # Defaults (grid 4x4, null-calibrated confidence >= 0.7) measured precision 1.0, recall 1.0 (4/4),
+    # frame error 1.8 vs 3.2 for the linear stretch; one lost pair of 4 is the margin.
     assert summary["eval_precision"] >= 0.95
+    assert summary["eval_recall"] >= 0.75
+    assert summary["eval_mean_abs_frame_error"] < summary["eval_linear_baseline_frame_error"]
     pairs = pd.read_parquet(out / "pairs.parquet")
     assert pairs["ego_episode_index"].is_unique and pairs["umi_episode_index"].is_unique
     # Every sample points at frames that exist in the converted datasets.

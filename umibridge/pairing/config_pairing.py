@@ -7,7 +7,7 @@ from pathlib import Path
 
 from umibridge.config import ConfigError, unknown_choice
 
-FEATURE_KINDS = ("cls", "pooled")
+FEATURE_KINDS = ("cls", "pooled", "grid")
 BACKENDS = ("numba", "torch")
 CENTERINGS = ("group", "episode", "none")
 
@@ -26,7 +26,11 @@ class PairConfig:
         umi_dataset: dataset name of the UMI clips.
         camera: camera role compared (the head-mounted view in both).
         group_keys: episode metadata keys that form candidate groups (never all-pairs).
-        feature_kind: ``cls`` tokens or ``pooled`` patches (mean over the patch grid).
+        feature_kind: ``cls`` tokens, ``pooled`` patches (mean over the patch grid) or ``grid``: the patch
+            grid average-pooled to ``grid_side x grid_side`` cells and flattened, which keeps WHERE
+            things are. On the small synthetic world ``grid`` 4x4 assigned 27 of 27 true pairs right,
+            CLS 20 (descriptors.py has the table).
+        grid_side: cells per side of the ``grid`` descriptor (capped at the cached patch grid).
         center: remove the mean descriptor of each group's side (``group``), of each episode
             (``episode``) or nothing (``none``). Bare hands and the UMI gripper look different
             everywhere in the frame, and a scene looks the same in every take: both are static
@@ -36,15 +40,23 @@ class PairConfig:
         pca_components: 0 = no PCA; else components fitted on a frame sample.
         pca_sample_frames: frames drawn (evenly over episodes) to fit the PCA.
         resample_hz: common grid rate in Hz (0 = keep the store's rows; then both rates must match).
-        band_s: optional Sakoe-Chiba radius in seconds (None = unconstrained DTW).
-        threshold: minimum confidence to keep a pair.
-        null_pairs: cross-group (known non-pair) alignments sampled to calibrate the cost score.
+        path_motion_s: for the warping path of an accepted pair only, the descriptor gets its time
+            derivative appended, weighted as the change over this many seconds (0 = off). It halves
+            the path's frame error on the small world (5.7 -> 3.4 frames) but, used for matching,
+            it cost one correct assignment of 27, so the matching costs are computed without it.
+        band_s: optional Sakoe-Chiba radius in seconds (None = unconstrained DTW; tslearn widens the
+            band by the length difference, so a band changed nothing measurable here).
+        threshold: minimum confidence to keep a pair; the confidence is calibrated on assignments of
+            null groups (see matching.py), so 1 - threshold is about the share of matches that a
+            group without the true partner would still get accepted.
+        null_groups: null groups (ego clips of group A x UMI clips of group B != A) sampled to
+            calibrate the confidence; each costs |A_ego| x |B_umi| DTWs.
         delta_s: the LAM interval: each training sample is an aligned (t, t + delta_s) pair.
         sample_stride_s: spacing of the sample anchors along the ego clip (delta_s = non-overlapping).
         backend: ``numba`` (CPU) or ``torch`` (batched all-pairs costs, e.g. on a GPU).
         device: torch device for the ``torch`` backend.
         workers: threads for the numba DTWs (the kernels release the GIL); pin BLAS to 1 thread then.
-        seed: seed of the PCA and null samples.
+        seed: seed of the PCA and null-group samples.
         overwrite: recompute even when the completion manifest matches.
     """
 
@@ -57,14 +69,16 @@ class PairConfig:
     umi_dataset: str = "hifi_umi"
     camera: str = "head"
     group_keys: list[str] = field(default_factory=lambda: ["operator", "scene", "task_name"])
-    feature_kind: str = "cls"
+    feature_kind: str = "grid"
+    grid_side: int = 4
     center: str = "group"
     pca_components: int = 0
     pca_sample_frames: int = 4096
     resample_hz: float = 10.0
+    path_motion_s: float = 0.4
     band_s: float | None = None
-    threshold: float = 0.35
-    null_pairs: int = 64
+    threshold: float = 0.7
+    null_groups: int = 24
     delta_s: float = 1.0
     sample_stride_s: float = 1.0
     backend: str = "numba"
@@ -92,5 +106,7 @@ class PairConfig:
             raise ConfigError(f"threshold must be in [0, 1], got {self.threshold}")
         if self.band_s is not None and self.band_s < 0:
             raise ConfigError(f"band_s must be >= 0, got {self.band_s}")
-        if self.pca_components < 0 or self.null_pairs < 0 or self.workers < 1:
-            raise ConfigError("pca_components and null_pairs must be >= 0, workers >= 1")
+        if self.pca_components < 0 or self.null_groups < 0 or self.workers < 1 or self.grid_side < 1:
+            raise ConfigError("pca_components and null_groups must be >= 0, workers and grid_side >= 1")
+        if self.path_motion_s < 0:
+            raise ConfigError(f"path_motion_s must be >= 0, got {self.path_motion_s}")

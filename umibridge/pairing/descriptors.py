@@ -1,11 +1,29 @@
 """Sequence descriptors for DTW pairing, built from the cached DINOv2 features.
 
-Per episode: CLS tokens or mean-pooled patches, L2-normalised per frame (so the squared distance
-is ``2 - 2 cos`` and lies in [0, 4] whatever the encoder's scale), optionally projected by a PCA
-fitted on a sample of frames, then linearly resampled onto a common time grid so that ego
-(30 fps) and UMI (59.94 Hz raw) clips are compared step for step. The stage then removes the
-mean of each group's side (``PairConfig.center``) so that the static look of bare hands vs the
-gripper and of the scene does not swamp what differs between takes.
+Per episode: CLS tokens, the mean over the patch grid (``pooled``) or the patch grid average-pooled
+to a coarse ``grid_side x grid_side`` layout and flattened (``grid``, the default), L2-normalised
+per frame (so the squared distance is ``2 - 2 cos`` and lies in [0, 4] whatever the encoder's
+scale), optionally projected by a PCA fitted on a sample of frames, then linearly resampled onto
+a common time grid so that ego (30 fps) and UMI (59.94 Hz raw) clips are compared step for step.
+The stage then removes the mean of each group's side (``PairConfig.center``) so that the static
+look of bare hands vs the gripper and of the scene does not swamp what differs between takes,
+and, for the warping path only, appends the time derivative (:func:`with_motion`).
+
+Why a coarse grid: a random-weight ViT keeps WHERE things are in its patch tokens far better than
+in CLS (the tiny encoder's CLS tokens have cosine >= 0.998 to their episode mean). Measured at
+the defaults otherwise (group centring, 10 Hz, tiny random-weight encoder), see docs/pairing.md:
+
+=====================  ==================  ===================================================
+descriptor              small: assigned     small: frame error of the 27 true paths
+                        right (of 27)       (linear-stretch baseline 6.09 frames)
+=====================  ==================  ===================================================
+cls                     20                  12.1 (on the 20)
+pooled (grid 1x1)       23                  16.2 (on the 23)
+grid 2x2                27                  8.8
+grid 4x4                27                  5.7
+grid 8x8                21                  5.0 (on the 21)
+grid 4x4 + motion 0.3s  26                  3.4 (motion in matching costs one)
+=====================  ==================  ===================================================
 """
 
 from __future__ import annotations
@@ -89,30 +107,65 @@ def l2_normalize(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), eps)
 
 
-def load_frame_features(store: FeatureStore, dataset: str, camera: str, episode_index: int, kind: str) -> np.ndarray:
-    """(T, D) float64 per-frame vectors: CLS, or the mean over the (h, w) patch grid for ``"pooled"``.
+def grid_pool(patches: np.ndarray, side: int, chunk: int = 256) -> np.ndarray:
+    """(T, n, n, D) patch grid -> (T, side * side * D): average over ``side x side`` cells, flattened.
+
+    Cells are the adaptive-pooling bins ``[floor(i n / side), ceil((i + 1) n / side))`` so any n works;
+    ``side`` is capped at n. Rows go through in chunks in float32, so a (900, 16, 16, 768) episode
+    never needs its float64 copy (1.4 GB).
+    """
+    n = patches.shape[1]
+    side = min(side, n)
+    edges = [(i * n // side, -(-(i + 1) * n // side)) for i in range(side)]
+    out = np.empty((len(patches), side, side, patches.shape[-1]), dtype=np.float64)
+    for start in range(0, len(patches), chunk):
+        block = np.asarray(patches[start : start + chunk], dtype=np.float32)
+        for i, (r0, r1) in enumerate(edges):
+            for j, (c0, c1) in enumerate(edges):
+                out[start : start + chunk, i, j] = block[:, r0:r1, c0:c1].mean(axis=(1, 2))
+    return out.reshape(len(patches), -1)
+
+
+def load_frame_features(
+    store: FeatureStore, dataset: str, camera: str, episode_index: int, kind: str, grid_side: int = 4
+) -> np.ndarray:
+    """(T, D') float64 per-frame vectors: CLS, the patch mean (``pooled``) or the flattened coarse ``grid``.
 
     Raises:
         MissingFeaturesError: the store has nothing for this episode.
         FeatureShapeError: wrong rank for ``kind``.
         NaNFeaturesError: non-finite values.
     """
+    store_kind = "cls" if kind == "cls" else "pooled"
     try:
-        feats = store.get(dataset, camera, episode_index, kind=kind)
+        feats = store.get(dataset, camera, episode_index, kind=store_kind)
     except (KeyError, FileNotFoundError, LookupError) as e:
         raise MissingFeaturesError(f"no {kind} features for {dataset}/{camera} episode {episode_index}: {e}") from e
     if feats is None or len(feats) == 0:
         raise MissingFeaturesError(f"empty {kind} features for {dataset}/{camera} episode {episode_index}")
-    feats = np.asarray(feats, dtype=np.float64)
-    if kind == "pooled":
+    if store_kind == "pooled":
         if feats.ndim != 4:
-            raise FeatureShapeError(f"pooled features must be (T, h, w, D), got {feats.shape}")
-        feats = feats.mean(axis=(1, 2))
+            raise FeatureShapeError(f"patch features must be (T, h, w, D), got {feats.shape}")
+        feats = grid_pool(feats, 1 if kind == "pooled" else grid_side)
     elif feats.ndim != 2:
         raise FeatureShapeError(f"cls features must be (T, D), got {feats.shape}")
+    feats = np.asarray(feats, dtype=np.float64)
     if not np.isfinite(feats).all():
         raise NaNFeaturesError(f"{dataset}/{camera} episode {episode_index}: features contain NaN/Inf")
     return feats
+
+
+def with_motion(seq: Sequence, motion_s: float) -> Sequence:
+    """Append ``motion_s x d(values)/dt`` (central differences on the grid), then re-normalise.
+
+    The change over ``motion_s`` seconds sits beside the look: without it, the path wanders
+    through the stretches where the picture barely changes (any step there costs the same).
+    """
+    if motion_s <= 0 or len(seq.values) < 2:
+        return seq
+    rate = 1.0 / float(np.median(np.diff(seq.times)))
+    motion = np.gradient(seq.values, axis=0) * (rate * motion_s)
+    return dataclasses.replace(seq, values=np.ascontiguousarray(l2_normalize(np.hstack([seq.values, motion]))))
 
 
 def resample(values: np.ndarray, times: np.ndarray, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:

@@ -3,6 +3,8 @@
 Never used to pair: only to score the pairs afterwards. Precision/recall count episode pairs by
 their ``episode_id``; the frame error compares, at every point of an accepted true pair's warping
 path, the aligned UMI time with the true one (``pairs.json``'s per-ego-frame UMI frame, raw rates).
+The linear baseline scores the same pairs with no alignment at all: the ego clip stretched
+uniformly onto the UMI clip (ego frame i -> UMI time i / (n_ego - 1) x UMI duration), every ego frame.
 """
 
 from __future__ import annotations
@@ -38,7 +40,8 @@ def evaluate_pairs(cfg: PairConfig, pair_rows: list[dict[str, Any]]) -> dict[str
 
     Returns:
         ``precision``, ``recall``, ``n_true_pairs`` (both episodes present in the datasets),
-        ``n_true_accepted``, ``mean_abs_frame_error`` (UMI dataset frames), ``mean_abs_time_error_s``.
+        ``n_true_accepted``, ``mean_abs_frame_error`` (UMI dataset frames), ``mean_abs_time_error_s``,
+        ``linear_baseline_frame_error`` (the uniform stretch on the same pairs).
     """
     from umibridge.pairing.pairing import read_episode_records
 
@@ -55,17 +58,29 @@ def evaluate_pairs(cfg: PairConfig, pair_rows: list[dict[str, Any]]) -> dict[str
     accepted = [(r["ego_episode_id"], r["umi_episode_id"]) for r in pair_rows]
     hits = [r for r in pair_rows if (r["ego_episode_id"], r["umi_episode_id"]) in truth]
 
-    time_err, frame_err = [], []
+    n_frames = {
+        r.get("episode_id"): int(r["n_frames"])
+        for d in (cfg.ego_dataset, cfg.umi_dataset)
+        for r in read_episode_records(cfg.datasets, d)
+    }
+    time_err, frame_err, linear_err = [], [], []
     for row in hits:
         gt = truth[(row["ego_episode_id"], row["umi_episode_id"])]
         true_umi_raw = load_npz_ref(gt_dir, gt["ego_to_umi_frame"])
+
+        def true_umi_time(ego_t: np.ndarray, row=row, true_umi_raw=true_umi_raw) -> np.ndarray:
+            ego_raw_frame = ego_t * raw_fps[row["ego_episode_id"]]
+            return np.interp(ego_raw_frame, np.arange(len(true_umi_raw)), true_umi_raw) / raw_fps[row["umi_episode_id"]]
+
         ego_t = np.asarray(row["path_ego_frame"], dtype=np.float64) / row["ego_fps"]
         umi_t = np.asarray(row["path_umi_frame"], dtype=np.float64) / row["umi_fps"]
-        ego_raw_frame = ego_t * raw_fps[row["ego_episode_id"]]
-        true_t = np.interp(ego_raw_frame, np.arange(len(true_umi_raw)), true_umi_raw) / raw_fps[row["umi_episode_id"]]
-        err = np.abs(umi_t - true_t)
+        err = np.abs(umi_t - true_umi_time(ego_t))
         time_err.append(float(err.mean()))
         frame_err.append(float(err.mean() * row["umi_fps"]))
+        n_ego, n_umi = n_frames[row["ego_episode_id"]], n_frames[row["umi_episode_id"]]
+        all_ego_t = np.arange(n_ego) / row["ego_fps"]
+        stretched = np.arange(n_ego) / max(n_ego - 1, 1) * (n_umi - 1) / row["umi_fps"]
+        linear_err.append(float(np.abs(stretched - true_umi_time(all_ego_t)).mean() * row["umi_fps"]))
     n_hit = len(hits)
     return {
         "precision": n_hit / len(accepted) if accepted else None,
@@ -74,5 +89,6 @@ def evaluate_pairs(cfg: PairConfig, pair_rows: list[dict[str, Any]]) -> dict[str
         "n_true_accepted": n_hit,
         "mean_abs_frame_error": float(np.mean(frame_err)) if frame_err else None,
         "mean_abs_time_error_s": float(np.mean(time_err)) if time_err else None,
+        "linear_baseline_frame_error": float(np.mean(linear_err)) if linear_err else None,
         "per_pair_frame_error": frame_err,
     }

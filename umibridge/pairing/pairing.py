@@ -46,9 +46,10 @@ from umibridge.pairing.descriptors import (
     Sequence,
     build_sequence,
     load_frame_features,
+    with_motion,
 )
 from umibridge.pairing.dtw import dtw, dtw_normalized_costs_torch, sqeuclidean_cost
-from umibridge.pairing.matching import REASON_BELOW_CONFIDENCE, REASON_NOT_ASSIGNED, match_group
+from umibridge.pairing.matching import REASON_BELOW_CONFIDENCE, REASON_NOT_ASSIGNED, NullModel, match_group
 
 log = logging.getLogger(__name__)
 
@@ -143,7 +144,7 @@ class _Descriptors:
 
     def __call__(self, dataset: str, rec: dict[str, Any]) -> Sequence:
         feats = load_frame_features(
-            self.store, dataset, self.cfg.camera, int(rec["episode_index"]), self.cfg.feature_kind
+            self.store, dataset, self.cfg.camera, int(rec["episode_index"]), self.cfg.feature_kind, self.cfg.grid_side
         )
         frames = self.store.frame_indices(dataset, self.cfg.camera, int(rec["episode_index"]))
         rate = self.cfg.resample_hz or None
@@ -164,7 +165,9 @@ def _fit_projection(
         if sum(len(s) for s in sample) >= cfg.pca_sample_frames:
             break
         try:
-            x = load_frame_features(store, dataset, cfg.camera, int(rec["episode_index"]), cfg.feature_kind)
+            x = load_frame_features(
+                store, dataset, cfg.camera, int(rec["episode_index"]), cfg.feature_kind, cfg.grid_side
+            )
         except PairingInputError:
             continue
         x = x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
@@ -319,20 +322,21 @@ class PairingStage:
             costs = _cost_matrix(ego_seq, umi_seq, cfg, radius)
             solved.append((name, key, ego_ok, umi_ok, costs))
 
-        null_cost, null_source = self._null_cost(solved, describe, radius, rng)
+        null, null_source = self._null_model(solved, describe, radius, rng)
         pair_rows, samples, confidences = [], [], []
         first_alignment = None
         for name, key, ego_ok, umi_ok, costs in solved:
-            matches, free_rows, free_cols = match_group(costs, cfg.threshold, null_cost)
+            matches, free_rows, free_cols = match_group(costs, cfg.threshold, null)
             records += [_episode_record("ego", ego_ok[r], REASON_NOT_ASSIGNED, group=name) for r in free_rows]
             records += [_episode_record("umi", umi_ok[c], REASON_NOT_ASSIGNED, group=name) for c in free_cols]
             for m in matches:
                 e_rec, u_rec = ego_ok[m.row], umi_ok[m.col]
                 scores = {
                     "cost": m.cost,
-                    "alt_cost": m.alt_cost,
-                    "margin_score": m.margin_score,
-                    "cost_score": m.cost_score,
+                    "margin": m.margin,
+                    "cost_z": m.cost_z,
+                    "margin_z": m.margin_z,
+                    "score": m.score,
                     "confidence": m.confidence,
                 }
                 confidences.append(m.confidence)
@@ -350,8 +354,10 @@ class PairingStage:
                     continue
                 records.append({**match_rec, "decision": "kept", "reason": None})
                 # Recompute the two sequences for this pair only (memory stays bounded by a group).
+                # The path's descriptor also carries motion (cfg.path_motion_s); the costs above do not.
                 e_seq = self._center([describe(cfg.ego_dataset, e_rec)], (key, "ego"))[0]
                 u_seq = self._center([describe(cfg.umi_dataset, u_rec)], (key, "umi"))[0]
+                e_seq, u_seq = with_motion(e_seq, cfg.path_motion_s), with_motion(u_seq, cfg.path_motion_s)
                 path = dtw(e_seq.values, u_seq.values, radius).path
                 pair_id = len(pair_rows)
                 if first_alignment is None:
@@ -362,9 +368,7 @@ class PairingStage:
                     pair_id, e_rec, u_rec, e_seq, u_seq, path, cfg.delta_s, cfg.sample_stride_s, m.confidence
                 )
 
-        return self._write(
-            records, group_rows, pair_rows, samples, confidences, null_cost, null_source, first_alignment
-        )
+        return self._write(records, group_rows, pair_rows, samples, confidences, null, null_source, first_alignment)
 
     def _center(self, seqs: list[Sequence], side_key: tuple) -> list[Sequence]:
         """Apply ``cfg.center``; a group side's mean is computed on first use and kept (D floats)."""
@@ -387,28 +391,28 @@ class PairingStage:
                 records.append(_episode_record(side, rec, reason, group=group, detail=str(e)))
         return ok, seqs
 
-    def _null_cost(self, solved, describe, radius, rng) -> tuple[float | None, str]:
-        """Median normalised cost of known non-pairs: clips from DIFFERENT groups (a bounded sample)."""
+    def _null_model(self, solved, describe, radius, rng) -> tuple[NullModel | None, str]:
+        """Fit the confidence's null on null groups: ego clips of group A x UMI clips of group B != A.
+
+        Each side keeps its own group's centring, exactly as in a real group, so a null group is what
+        a real group would look like if none of its takes had been recorded with both embodiments.
+        """
         cfg = self.cfg
-        # Only groups that were matched: their clips are the candidates a null must resemble.
-        ego_pool = [(key, r) for _, key, ego_ok, _, _ in solved for r in ego_ok]
-        umi_pool = [(key, r) for _, key, _, umi_ok, _ in solved for r in umi_ok]
-        costs: list[float] = []
-        tries = 0
-        while ego_pool and umi_pool and len(costs) < cfg.null_pairs and tries < 4 * cfg.null_pairs:
-            tries += 1
-            (ke, re), (ku, ru) = ego_pool[rng.integers(len(ego_pool))], umi_pool[rng.integers(len(umi_pool))]
-            if ke == ku:
-                continue
+        combos = [(a, b) for a in range(len(solved)) for b in range(len(solved)) if a != b]
+        picks = rng.permutation(len(combos))[: cfg.null_groups]
+        null_costs = []
+        for k in tqdm(picks.tolist(), desc="pair: null groups", disable=None):
+            (_, key_a, ego_a, _, _), (_, key_b, _, umi_b, _) = solved[combos[k][0]], solved[combos[k][1]]
             try:
-                a = self._center([describe(cfg.ego_dataset, re)], (ke, "ego"))[0]
-                b = self._center([describe(cfg.umi_dataset, ru)], (ku, "umi"))[0]
+                ego_seq = self._center([describe(cfg.ego_dataset, r) for r in ego_a], (key_a, "ego"))
+                umi_seq = self._center([describe(cfg.umi_dataset, r) for r in umi_b], (key_b, "umi"))
             except PairingInputError:
                 continue
-            costs.append(dtw(a.values, b.values, radius).normalized_cost)
-        if costs:
-            return float(np.median(costs)), f"cross_group ({len(costs)} alignments)"
-        # One group only: fall back to the off-assignment costs inside the groups.
+            null_costs.append(_cost_matrix(ego_seq, umi_seq, cfg, radius))
+        if null_costs:
+            null = NullModel.fit(null_costs)
+            return null, f"null_groups ({len(null_costs)} groups, {null.n_assignments} assignments)"
+        # One group only: the off-assignment costs inside the groups give (m0, s0); no score calibration.
         from scipy.optimize import linear_sum_assignment
 
         off = []
@@ -418,8 +422,8 @@ class PairingStage:
             mask[rows, cols] = False
             off += c[mask].tolist()
         if off:
-            return float(np.median(off)), f"within_group_off_assignment ({len(off)} costs)"
-        log.warning("pair: no non-pair alignment to calibrate the cost score; confidence uses the margin only")
+            return NullModel.from_costs(np.asarray(off)), f"within_group_off_assignment ({len(off)} costs)"
+        log.warning("pair: no non-pair alignment to calibrate the confidence; every match is below_confidence")
         return None, "none"
 
     def _pair_row(self, pair_id, group, e_rec, u_rec, e_seq, u_seq, path, scores) -> dict[str, Any]:
@@ -441,7 +445,7 @@ class PairingStage:
         }
 
     def _write(
-        self, records, group_rows, pair_rows, samples, confidences, null_cost, null_source, first_alignment
+        self, records, group_rows, pair_rows, samples, confidences, null, null_source, first_alignment
     ) -> dict[str, Any]:
         import pandas as pd
 
@@ -466,8 +470,12 @@ class PairingStage:
             "group_size_max": max(sizes, default=0),
             "group_size_mean": float(np.mean(sizes)) if sizes else 0.0,
             "threshold": cfg.threshold,
-            "null_cost": null_cost,
-            "null_cost_source": null_source,
+            "null_cost_median": None if null is None else null.cost_median,
+            "null_cost_spread": None if null is None else null.cost_spread,
+            "null_score_mean": None if null is None else null.score_mean,
+            "null_score_std": None if null is None else null.score_std,
+            "null_source": null_source,
+            "null_accepted_fraction": None if null is None else null.accepted_fraction(cfg.threshold),
             "rejected": reasons,
             "rejected_fraction": {k: v / max(1, n_candidates) for k, v in reasons.items()},
             "pairs_table": str(out / "pairs.parquet"),
@@ -497,9 +505,10 @@ PAIR_COLUMNS = [
     "umi_episode_index",
     "umi_episode_id",
     "cost",
-    "alt_cost",
-    "margin_score",
-    "cost_score",
+    "margin",
+    "cost_z",
+    "margin_z",
+    "score",
     "confidence",
     "ego_fps",
     "umi_fps",
