@@ -195,7 +195,8 @@ class DinoEncoder:
         self.device = torch.device(device)
         self.compute_dtype = PRECISIONS[precision]
         checksum = weights_sha256(model)  # of the stored weights, before any cast
-        self.model = model.to(device=self.device, dtype=self.compute_dtype).train(False).requires_grad_(False)  # inference mode
+        # Inference mode (train(False) is eval()), frozen weights.
+        self.model = model.to(device=self.device, dtype=self.compute_dtype).train(False).requires_grad_(False)
         cfg = model.config
         self.identity = EncoderIdentity(
             encoder_id=encoder_id,
