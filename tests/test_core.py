@@ -93,3 +93,22 @@ def test_flags_accept_dashes_and_bare_booleans():
     assert normalise_flags(Cfg, ["--dry-run", "--name", "a-b"]) == ["--dry_run=true", "--name", "a-b"]
     cfg = parse_config(Cfg, ["--overwrite", "--dry-run=false", "--name=y"], prog="t")
     assert cfg.overwrite and not cfg.dry_run and cfg.name == "y"
+
+
+@pytest.mark.parametrize("name", sorted(cli.COMMANDS))
+def test_every_command_has_help(name, capsys):
+    """`umibridge <cmd> --help` works for every registered stage (or says it is not implemented)."""
+    import importlib
+
+    module_name = cli.COMMANDS[name][0]
+    try:
+        importlib.import_module(module_name)
+    except ModuleNotFoundError:
+        assert cli.main([name, "--help"]) == 3  # "not implemented yet", never a traceback
+        return
+    try:
+        rc = cli.main([name, "--help"])
+    except SystemExit as exc:  # argparse/draccus exit after printing help
+        rc = exc.code
+    assert rc == 0
+    assert "umibridge" in capsys.readouterr().out

@@ -60,7 +60,7 @@ class MarvinSafetyConfig:
 class MarvinSimConfig:
     """The simulated controller: first-order joint lag and speed limits on the real kinematics."""
 
-    joint_time_constant_s: float = 0.02  # position loop of a 1 kHz servo: ~20 ms to 63 %
+    joint_time_constant_s: float = 0.02  # position loop of a 1 kHz servo: ~20 ms to 63 percent
     gripper_time_constant_s: float = 0.05
     substeps: int = 4  # integration sub-steps per control step
     realtime: bool = False  # False: virtual clock (deterministic, as fast as the CPU allows)
