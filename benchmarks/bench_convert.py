@@ -1,8 +1,13 @@
 """Conversion throughput, encode-bound ratio and memory growth -> outputs/bench/convert.json.
 
 * frames/s per source (workers=1, h264, 224x224, fresh staging);
-* ratio = time to encode the SAME output frames alone (PyAV, LeRobot's streaming-encoder
-  settings, one thread per camera as LeRobot runs them) / total conversion time (target >= 0.77);
+* ratio = time to encode the SAME output frames alone (PyAV, the converter's own encoder options
+  ``EpisodeVideoEncoder(...).options`` = LeRobot's streaming settings, one thread per camera as
+  the converter runs them) / total conversion time (target >= 0.77);
+* decode_only_s = time to load and decode those frames alone (the converter's own reader), so
+  ``convert_s - encode_only_s - decode_only_s`` is what the pipeline adds on top;
+* long_episode: the same figures for ONE 600-frame (20 s) Marvin episode, outside the headline
+  ratio, to show the weight of the per-episode fixed costs on a realistic episode length;
 * peak RSS of a conversion of 10 vs 50 HiFi-UMI episodes, each in its own subprocess
   (target growth < 10%).
 
@@ -104,28 +109,32 @@ def write_marvin(folder: Path, n_episodes: int, n_frames: int) -> None:
             T_body_base=np.stack([m["left"], m["right"]]), T_flange_tcp=default_tool()))
 
 
-def encode_alone(name: str, src: Path, out: Path) -> tuple[float, int]:
-    """Seconds to encode the converter's own output frames with LeRobot's streaming settings."""
+def encode_alone(name: str, src: Path, out: Path) -> tuple[float, int, float]:
+    """Seconds to encode the converter's own output frames with its own encoder options, frames, and
+    seconds to load + decode them."""
     import av
-    from lerobot.datasets.video_utils import _get_codec_options
 
     from umibridge.converters import make_config
     from umibridge.converters.base import get_converter
+    from umibridge.converters.writer import EpisodeVideoEncoder
 
     conv = get_converter(name)
     cfg = make_config(name, src, out, resolution=RES, vcodec=VCODEC, kinematics_config=KIN_CFG)
-    total, frames = 0.0, 0
+    options = EpisodeVideoEncoder(cfg.fps, VCODEC, cfg.encoder_threads).options
+    total, frames, decode = 0.0, 0, 0.0
     for i, ref in enumerate(conv.discover(cfg)):
+        t0 = time.perf_counter()
         ep = conv.load(ref, cfg)
         per_cam: dict[str, list[np.ndarray]] = {}
         for imgs in ep.images():
             for k, v in imgs.items():
                 per_cam.setdefault(k, []).append(v)
+        decode += time.perf_counter() - t0
         frames += ep.n_frames
 
         def encode(key: str, imgs: list[np.ndarray], i: int = i) -> None:
             with av.open(str(out.parent / f"enc_{name}_{i}_{key}.mp4"), "w") as c:
-                s = c.add_stream(VCODEC, rate=cfg.fps, options=_get_codec_options(VCODEC, 2, 30, None))
+                s = c.add_stream(VCODEC, rate=cfg.fps, options=options)
                 s.pix_fmt, s.width, s.height = "yuv420p", imgs[0].shape[1], imgs[0].shape[0]
                 for img in imgs:
                     for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
@@ -140,19 +149,31 @@ def encode_alone(name: str, src: Path, out: Path) -> tuple[float, int]:
         for th in threads:
             th.join()
         total += time.perf_counter() - t0
-    return total, frames
+    return total, frames, decode
+
+
+def peak_rss_kib() -> int:
+    """This process's own peak RSS (``VmHWM``).
+
+    Not ``ru_maxrss``: Linux carries it across ``execve``, so a child forked from this 1.5 GB benchmark
+    reported the PARENT's size (1547 MiB for both 10 and 50 episodes, measured).
+    """
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def rss_child(n_episodes: int) -> None:
     """Subprocess body: convert ``n_episodes`` small UMI episodes in-process, print peak RSS (KiB)."""
-    import resource
-
     from umibridge.converters import convert_source
 
     with tempfile.TemporaryDirectory() as d:
         write_umi(Path(d) / "raw/wipe/s000", n_episodes, 40, 64)
         convert_source("hifi_umi", Path(d) / "raw", Path(d) / "out", resolution="64x64", vcodec=VCODEC)
-    print(json.dumps({"episodes": n_episodes, "peak_rss_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+    print(json.dumps({"episodes": n_episodes, "peak_rss_kib": peak_rss_kib()}))
 
 
 def main() -> None:
@@ -161,8 +182,10 @@ def main() -> None:
     from umibridge.converters import convert_source
 
     torch.set_num_threads(1)
-    import lerobot.datasets.aggregate  # noqa: F401 - one-time import cost (~6 s here) is not per-frame work
+    # one-time import costs (~6 s for LeRobot, ~0.4 s for scipy.spatial on first slerp) are not per-frame work
+    import lerobot.datasets.aggregate  # noqa: F401
     import lerobot.datasets.lerobot_dataset  # noqa: F401
+    import scipy.spatial.transform  # noqa: F401
     result: dict = {"resolution": RES, "vcodec": VCODEC, "workers": 1, "sources": {}}
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
@@ -170,20 +193,27 @@ def main() -> None:
         write_egodex(d / "raw/egodex/part1/pick", 4, 60)
         if KIN_CFG.is_file():
             write_marvin(d / "raw/marvin/fold/s000", 3, 60)
+            write_marvin(d / "raw/marvin_long/fold/s000", 1, 600)  # context only: one 20 s episode
         enc_total = conv_total = 0.0
-        for name in ("hifi_umi", "egodex", "marvin"):
+        for name in ("hifi_umi", "egodex", "marvin", "marvin_long"):
             src = d / "raw" / name
             if not src.is_dir():
                 continue
+            source = name.removesuffix("_long")
             t0 = time.perf_counter()
-            fig = convert_source(name, src, d / "out" / name, resolution=RES, vcodec=VCODEC, kinematics_config=KIN_CFG)
+            fig = convert_source(source, src, d / "out" / name, resolution=RES, vcodec=VCODEC,
+                                 kinematics_config=KIN_CFG)
             seconds = time.perf_counter() - t0
-            enc, frames = encode_alone(name, src, d / "out" / name)
+            enc, frames, dec = encode_alone(source, src, d / "out" / name)
             assert frames == fig["frames"]
-            enc_total, conv_total = enc_total + enc, conv_total + seconds
-            result["sources"][name] = {"frames": frames, "episodes": fig["episodes"], "convert_s": round(seconds, 3),
-                                       "encode_only_s": round(enc, 3), "frames_per_s": round(frames / seconds, 2),
-                                       "ratio": round(enc / seconds, 3)}
+            figures = {"frames": frames, "episodes": fig["episodes"], "convert_s": round(seconds, 3),
+                       "encode_only_s": round(enc, 3), "decode_only_s": round(dec, 3),
+                       "frames_per_s": round(frames / seconds, 2), "ratio": round(enc / seconds, 3)}
+            if name == source:
+                enc_total, conv_total = enc_total + enc, conv_total + seconds
+                result["sources"][name] = figures
+            else:  # not in the headline ratio: shows what the per-episode fixed costs weigh on a real-length episode
+                result["long_episode"] = {"source": source, **figures}
     result["ratio"] = round(enc_total / conv_total, 3)
     rss = {}
     for n in (10, 50):

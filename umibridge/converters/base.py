@@ -129,7 +129,8 @@ class ConvertConfig:
         vcodec: LeRobot video codec: ``libsvtav1`` (LeRobot's default, smallest files) or ``h264``
             / ``hevc`` for datasets decoded on NVDEC GPUs (research/anchors.md C.4).
         workers: parallel conversion processes (datatrove local executor).
-        tasks: number of datatrove shards (default: ``4 * workers``, at most one per episode).
+        tasks: number of datatrove shards (default: 1 for one worker, else ``4 * workers``; at most one per
+            episode).
         executor: ``local``, ``slurm`` or ``ray`` (datatrove executors).
         staging: folder of per-episode units and manifests (default: ``.<out name>.staging`` beside out).
         repo_id: the repo id recorded in the dataset (and used by ``publish``).

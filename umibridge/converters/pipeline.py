@@ -15,10 +15,11 @@ Layout of one source's conversion::
 2. Units are built by :class:`ConvertShard`, a datatrove pipeline step (local, Slurm or Ray
    executor). A unit is written under ``<key>.partial`` and renamed when complete, so a SIGKILL
    at any moment leaves only an orphan ``.partial`` that the next run deletes.
-3. The committed units are concatenated with ``lerobot.datasets.aggregate.aggregate_datasets``
-   into ``<out>.partial`` (episode order = sorted episode ids, so every run yields the same
-   indices), the umibridge metadata, exclusions and card are added, the result is validated,
-   and only then renamed onto ``<out>``.
+3. The committed units are merged into ``<out>.partial`` by
+   :func:`umibridge.converters.merge.merge_datasets` (the dataset ``aggregate_datasets`` makes, in
+   one streaming pass instead of one HF-datasets metadata load per unit; episode order = sorted
+   episode ids, so every run yields the same indices), the umibridge metadata, exclusions and
+   card are added, the result is validated, and only then renamed onto ``<out>``.
 """
 
 from __future__ import annotations
@@ -280,9 +281,8 @@ def _empty_dataset(conv: Converter, cfg: ConvertConfig, root: Path, repo_id: str
 
 def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str) -> dict[str, Any]:
     """Aggregate the committed units of ``refs`` into ``cfg.out`` (skipped when already up to date)."""
-    from lerobot.datasets.aggregate import aggregate_datasets
-
     from umibridge.converters.cards import render_card
+    from umibridge.converters.merge import merge_datasets
     from umibridge.converters.validate import DatasetInvalid, validate_dataset
 
     manifests = _unit_manifests(conv, cfg, refs)
@@ -300,8 +300,7 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
     with atomic_path(cfg.out) as tmp:
         if ok:
             roots = [unit_dir(cfg, _ref_of(refs, m["episode_id"])) / "dataset" for m in ok]
-            aggregate_datasets(repo_ids=[f"umibridge/{r.parent.name}" for r in roots], aggr_repo_id=repo_id,
-                               roots=roots, aggr_root=tmp)
+            merge_datasets(roots, tmp, repo_id)
         else:
             _empty_dataset(conv, cfg, tmp, repo_id)
         meta = tmp / UMIBRIDGE_META
@@ -334,6 +333,16 @@ def canonical_command(conv: Converter, cfg: ConvertConfig) -> str:
     return " ".join(parts)
 
 
+def default_tasks(workers: int) -> int:
+    """Number of datatrove shards when ``tasks`` is not set.
+
+    4 per worker balances uneven episodes across workers; one worker has nothing to balance, and
+    every datatrove task costs ~50-65 ms of logger, stats and completion bookkeeping (measured), so
+    it runs a single task.
+    """
+    return 1 if workers == 1 else 4 * workers
+
+
 def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dict[str, Any]:
     """Convert one source end to end (resumable); returns its figures.
 
@@ -345,7 +354,7 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     refs = conv.discover(cfg)
     command = command or canonical_command(conv, cfg)
     remove_orphan_partials(cfg.staging_dir / "units")
-    tasks = max(1, min(len(refs), cfg.tasks or 4 * cfg.workers))
+    tasks = max(1, min(len(refs), cfg.tasks or default_tasks(cfg.workers)))
     fp = config_hash({"config": source_config_hash(conv, cfg), "version": conv.version, "tasks": tasks,
                       "inputs": _fingerprint(refs, cfg.src)})
     logging_dir = cfg.staging_dir / "datatrove" / f"convert-{fp}"

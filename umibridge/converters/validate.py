@@ -46,11 +46,14 @@ class DatasetInvalid(RuntimeError):
         self.findings = findings
 
 
-def _read_parquets(files: list[Path], columns: list[str] | None = None):
+def _read_parquets(files: list[Path], skip_prefix: str | None = None):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    tables = [pq.read_table(f, columns=columns) for f in files]
+    tables = []
+    for path in files:
+        names = [c for c in pq.read_schema(path).names if not (skip_prefix and c.startswith(skip_prefix))]
+        tables.append(pq.read_table(path, columns=names))
     return pa.concat_tables(tables) if tables else None
 
 
@@ -76,7 +79,7 @@ def validate_dataset(root: str | Path, decode: bool = True) -> list[Finding]:
         f.append(Finding("missing_stats", "meta/stats.json not found"))
 
     ep_files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
-    eps = _read_parquets(ep_files)
+    eps = _read_parquets(ep_files, skip_prefix="stats/")  # the per-episode stats are most of the bytes
     if eps is None:
         if n_ep != 0:
             f.append(Finding("missing_episodes_index", "no meta/episodes parquet"))
@@ -123,18 +126,24 @@ def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> 
                   and k not in ("timestamp",)]
     idx, epi, fri = [], [], []
     for path in files:
-        cols = [c for c in ["index", "episode_index", "frame_index", *float_cols] if c in pq.read_schema(path).names]
-        t = pq.read_table(path, columns=cols)
-        idx.append(t.column("index").to_numpy())
-        epi.append(t.column("episode_index").to_numpy())
-        fri.append(t.column("frame_index").to_numpy())
-        for c in float_cols:
-            if c not in t.column_names:
-                f.append(Finding("missing_column", f"{path.relative_to(root)} lacks feature column {c!r}"))
-                continue
-            vals = np.asarray(t.column(c).to_pylist(), dtype=np.float64)
-            if vals.size and not np.isfinite(vals).all():
-                f.append(Finding("non_finite_values", f"{c} in {path.relative_to(root)}"))
+        pf = pq.ParquetFile(path)
+        names = pf.schema_arrow.names
+        f += [Finding("missing_column", f"{path.relative_to(root)} lacks feature column {c!r}")
+              for c in float_cols if c not in names]
+        present = [c for c in float_cols if c in names]
+        bad: set[str] = set()
+        # one row group at a time (LeRobot writes one per episode): memory stays bounded by an episode
+        # of numbers whatever the file size, where a whole-table to_pylist grew ~1 MB per episode (measured)
+        for i in range(pf.num_row_groups):
+            t = pf.read_row_group(i, columns=[c for c in ("index", "episode_index", "frame_index") if c in names]
+                                  + present)
+            idx.append(t.column("index").to_numpy())
+            epi.append(t.column("episode_index").to_numpy())
+            fri.append(t.column("frame_index").to_numpy())
+            for c in present:
+                if c not in bad and not np.isfinite(_flat_values(t.column(c))).all():
+                    bad.add(c)
+        f += [Finding("non_finite_values", f"{c} in {path.relative_to(root)}") for c in present if c in bad]
     idx, epi, fri = np.concatenate(idx), np.concatenate(epi), np.concatenate(fri)
     order = np.argsort(idx, kind="stable")
     idx, epi, fri = idx[order], epi[order], fri[order]
@@ -150,6 +159,16 @@ def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> 
         if not np.array_equal(fri, expected_fr):
             f.append(Finding("frame_index_mismatch", "frame_index does not restart at 0 in each episode"))
     return f
+
+
+def _flat_values(column) -> np.ndarray:
+    """The numbers of a scalar or (fixed-size) list column as one float64 array (nulls become NaN)."""
+    import pyarrow as pa
+
+    arr = column.combine_chunks()
+    while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
+        arr = arr.flatten()
+    return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64)
 
 
 def _frame_times(path: Path, decode: bool) -> np.ndarray:

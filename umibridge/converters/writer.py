@@ -2,19 +2,38 @@
 
 Each episode becomes a complete, finalized LeRobot dataset inside its unit folder (the DROID
 port pattern, research/anchors.md E.1): LeRobot's writer is append-only, so a per-episode
-dataset is the smallest thing that can be written, checked and committed atomically, and
-``aggregate_datasets`` later concatenates the committed units without re-encoding.
+dataset is the smallest thing that can be written, checked and committed atomically, and the
+committed units are later merged without re-encoding (:mod:`umibridge.converters.merge`).
 
-Frames go through ``LeRobotDataset.add_frame`` with ``streaming_encoding=True``: they are fed
-to one PyAV encoder thread per camera instead of a PNG round-trip (research/lerobot.md 1.4).
-LeRobot DROPS frames when an encoder queue stays full for 0.1 s, so the queue holds a whole
-episode (``n_frames + 1``): no frame can be dropped and memory stays bounded by one episode of
-output-resolution frames. The written video is re-counted afterwards anyway.
+Frames go through ``LeRobotDataset.add_frame`` in streaming mode (no PNG round-trip,
+research/lerobot.md 1.4), but the encoder behind it is :class:`EpisodeVideoEncoder`, not
+LeRobot's ``StreamingVideoEncoder``. Same PyAV encoder, same codec options
+(``_get_codec_options``: ``g=2``, ``crf=30``), same ``yuv420p``, same pts, so the mp4s are the
+ones LeRobot would write; two things differ, both measured on 224x224 frames:
+
+* LeRobot's encoder threads update a 5000-bin ``RunningQuantileStats`` per frame: ~10 ms per
+  frame, 7x the h264 encode itself (1.4 ms), and it squares uint8 pixels in uint8 (the std
+  overflows). Ours keeps a 256-bin histogram per channel (``cv2.calcHist``, 0.11 ms per frame)
+  and derives EXACT per-channel min/max/mean/std/quantiles over every frame of the episode from
+  it; ``count`` is the number of frames, as in LeRobot's non-streaming ``compute_episode_stats``.
+* LeRobot DROPS a frame when a queue stays full for 0.1 s; ours blocks (bounded queue of
+  :data:`QUEUE_FRAMES` frames per camera), so no frame can be lost and memory stays at a few
+  frames whatever the episode length. The written video is re-counted afterwards anyway.
+
+One more per-episode cost is skipped: ``save_episode`` runs HF ``datasets``' ``embed_images``
+(a per-ROW ``Dataset.map`` of ``embed_table_storage``, ~80 ms for a 60-frame episode, measured)
+even when no column holds images, where it returns the table unchanged; see
+:func:`skip_empty_image_embedding`.
 """
 
 from __future__ import annotations
 
 import logging
+import queue
+import shutil
+import tempfile
+import threading
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -25,8 +44,177 @@ from umibridge.converters.base import Episode, RejectedEpisode
 log = logging.getLogger(__name__)
 
 
+QUEUE_FRAMES = 8  # per camera: enough to keep the encoder busy while the next frames decode
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot.datasets.compute_stats.DEFAULT_QUANTILES
+
+
 class UnitWriteError(RuntimeError):
     """The LeRobot dataset of a unit came out inconsistent (a bug or a dropped frame, never bad input)."""
+
+
+def skip_empty_image_embedding() -> None:
+    """Make LeRobot's ``save_episode`` skip ``embed_images`` on tables without image columns.
+
+    ``embed_table_storage`` only rewrites columns whose feature ``require_storage_embed`` (HF
+    ``Image``/``Audio``/``Video``); our unit datasets store videos as mp4 files and have none, so
+    the per-row map is a pure no-op. Tables that do hold images still go through LeRobot's
+    function. Installed once per process (idempotent).
+    """
+    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+
+    original = lerobot_dataset.embed_images
+    if getattr(original, "skips_empty", False):
+        return
+
+    def embed_images(dataset):
+        from datasets.features.features import require_storage_embed
+
+        if any(require_storage_embed(f) for f in dataset.features.values()):
+            return original(dataset)
+        return dataset
+
+    embed_images.skips_empty = True
+    lerobot_dataset.embed_images = embed_images
+
+
+def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, np.ndarray]:
+    """LeRobot-format video stats from per-channel pixel-value counts.
+
+    Args:
+        hist: ``(3, 256)`` counts of each uint8 value per channel over every pixel of the episode.
+        n_frames: frames counted (LeRobot's ``count`` for images is the number of frames).
+
+    Returns:
+        ``{min, max, mean, std, q01..q99: (3,) in pixel units 0..255, count: (1,)}``, what LeRobot's
+        streaming encoder hands to ``save_episode`` (which scales to [0, 1] and reshapes to (3,1,1)).
+        Quantiles are the exact inverse CDF of the discrete pixel values (LeRobot interpolates
+        inside 5000 histogram bins instead).
+    """
+    values = np.arange(256, dtype=np.float64)
+    total = hist.sum(axis=1, keepdims=True).astype(np.float64)
+    mean = (hist * values).sum(axis=1) / total[:, 0]
+    var = (hist * (values[None] - mean[:, None]) ** 2).sum(axis=1) / total[:, 0]
+    present = hist > 0
+    lo = np.argmax(present, axis=1).astype(np.float64)
+    hi = 255.0 - np.argmax(present[:, ::-1], axis=1)
+    cdf = np.cumsum(hist, axis=1) / total
+    stats = {"min": lo, "max": hi, "mean": mean, "std": np.sqrt(np.maximum(var, 0.0))}
+    for q in QUANTILES:
+        stats[f"q{int(q * 100):02d}"] = np.argmax(cdf >= q - 1e-12, axis=1).astype(np.float64)
+    stats["count"] = np.array([n_frames])
+    return stats
+
+
+class _CameraEncoder(threading.Thread):
+    """One camera of one episode: frames from a bounded queue -> PyAV encoder -> temporary mp4."""
+
+    def __init__(self, path: Path, fps: int, vcodec: str, options: dict[str, str]) -> None:
+        super().__init__(daemon=True)
+        self.path, self.fps, self.vcodec, self.options = path, fps, vcodec, options
+        self.frames: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+        self.hist = np.zeros((3, 256), dtype=np.int64)
+        self.count = 0
+        self.error: BaseException | None = None
+        self.cancelled = threading.Event()
+
+    def run(self) -> None:
+        import av
+        import cv2
+
+        container = stream = None
+        try:
+            while (img := self.frames.get()) is not None:
+                if self.cancelled.is_set():
+                    continue  # drain so the feeder never blocks on a cancelled episode
+                if container is None:
+                    container = av.open(str(self.path), "w")
+                    stream = container.add_stream(self.vcodec, self.fps, options=self.options)
+                    stream.pix_fmt, stream.height, stream.width = "yuv420p", img.shape[0], img.shape[1]
+                    stream.time_base = Fraction(1, self.fps)
+                frame = av.VideoFrame.from_ndarray(img, format="rgb24")  # what LeRobot's PIL detour yields
+                frame.pts, frame.time_base = self.count, Fraction(1, self.fps)
+                container.mux(stream.encode(frame))
+                for c in range(3):  # cv2.calcHist: 0.11 ms per 224x224 frame, np.bincount 0.66 ms (measured)
+                    self.hist[c] += cv2.calcHist([img], [c], None, [256], [0, 256]).ravel().astype(np.int64)
+                self.count += 1
+            if container is not None and not self.cancelled.is_set():
+                container.mux(stream.encode())
+        except BaseException as e:  # noqa: BLE001 - re-raised in the feeding thread by finish_episode
+            self.error = e
+            while self.frames.get() is not None:  # keep draining until the sentinel
+                pass
+        finally:
+            if container is not None:
+                container.close()
+
+
+class EpisodeVideoEncoder:
+    """Drop-in for LeRobot's ``StreamingVideoEncoder`` (same interface, see the module docstring).
+
+    Args:
+        fps: output frame rate.
+        vcodec: LeRobot codec name (``h264``, ``libsvtav1``, ...; ``auto`` resolved by LeRobot).
+        encoder_threads: threads per encoder (None: the codec's default, as LeRobot).
+    """
+
+    def __init__(self, fps: int, vcodec: str, encoder_threads: int | None = None) -> None:
+        from lerobot.datasets.video_utils import _get_codec_options, resolve_vcodec
+
+        self.fps, self.vcodec = fps, resolve_vcodec(vcodec)
+        self.options = _get_codec_options(self.vcodec, g=2, crf=30, preset=None)  # LeRobot's streaming settings
+        if encoder_threads is not None:
+            key = "svtav1-params" if self.vcodec == "libsvtav1" else "threads"
+            self.options[key] = f"lp={encoder_threads}" if key == "svtav1-params" else str(encoder_threads)
+        self._cams: dict[str, _CameraEncoder] = {}
+
+    def start_episode(self, video_keys: list[str], temp_dir: Path) -> None:
+        """Start one encoder thread per camera, each writing in its own folder under ``temp_dir``.
+
+        One folder per camera because ``save_episode`` deletes the folder of each mp4 it moves in.
+        """
+        self.cancel_episode()
+        for key in video_keys:
+            folder = Path(tempfile.mkdtemp(dir=temp_dir, prefix="encode-"))
+            self._cams[key] = _CameraEncoder(folder / f"{key.replace('/', '_')}.mp4", self.fps, self.vcodec,
+                                             self.options)
+            self._cams[key].start()
+
+    def feed_frame(self, video_key: str, image: np.ndarray) -> None:
+        """Queue one ``(H, W, 3)`` uint8 frame; blocks while the camera's queue is full (never drops)."""
+        cam = self._cams[video_key]
+        if cam.error is not None:
+            raise UnitWriteError(f"encoder of {video_key} failed: {cam.error!r}")
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise UnitWriteError(f"{video_key}: expected (H, W, 3) uint8 frames, got {image.dtype} {image.shape}")
+        cam.frames.put(np.ascontiguousarray(image))
+
+    def finish_episode(self) -> dict[str, tuple[Path, dict[str, np.ndarray] | None]]:
+        """Flush every camera; returns ``{key: (mp4 path, stats)}`` as LeRobot's encoder does."""
+        for cam in self._cams.values():
+            cam.frames.put(None)
+        for cam in self._cams.values():
+            cam.join()
+        errors = {k: c.error for k, c in self._cams.items() if c.error is not None}
+        if errors:
+            raise UnitWriteError(f"video encoding failed: {errors}")
+        out = {k: (c.path, image_stats_from_histogram(c.hist, c.count) if c.count >= 2 else None)
+               for k, c in self._cams.items()}
+        self._cams = {}
+        return out
+
+    def cancel_episode(self) -> None:
+        """Stop the current episode's encoders and delete their partial files."""
+        for cam in self._cams.values():
+            cam.cancelled.set()
+            cam.frames.put(None)
+        for cam in self._cams.values():
+            cam.join()
+            shutil.rmtree(cam.path.parent, ignore_errors=True)
+        self._cams = {}
+
+    def close(self) -> None:
+        """Cancel anything in flight (LeRobot calls this from ``finalize``)."""
+        self.cancel_episode()
 
 
 def write_episode_dataset(
@@ -51,12 +239,14 @@ def write_episode_dataset(
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    skip_empty_image_embedding()
     n = episode.n_frames
     video_keys = [k for k, f in features.items() if f["dtype"] == "video"]
     ds = LeRobotDataset.create(
         repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=True,
-        vcodec=vcodec, streaming_encoding=True, encoder_queue_maxsize=n + 1, encoder_threads=encoder_threads,
+        vcodec=vcodec, streaming_encoding=True, encoder_threads=encoder_threads,
     )
+    ds._streaming_encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads)  # see the module docstring
     try:
         count = 0
         for i, images in enumerate(episode.images()):

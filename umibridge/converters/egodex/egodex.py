@@ -95,7 +95,7 @@ class EgoDexConverter(Converter):
     """EgoDex hdf5 + mp4 clips."""
 
     name = "egodex"
-    version = "1"
+    version = "2"  # 2: exact per-episode video stats (writer.EpisodeVideoEncoder); v1 units are rebuilt
     config_class = EgoDexConfig
     robot_type = "egodex_hands"
     card_kind = "egodex"

@@ -2,7 +2,8 @@
 
 * Episodes are split by ``meta/episode_ends`` (cumulative exclusive ends), which must agree
   with the data arrays; the JPEG-XL codec is registered before the zip is opened.
-* Only the frames an episode needs are decoded (one chunk per frame), never a whole array.
+* Only the frames an episode needs are decoded (one chunk per frame, read with the array's codec
+  straight from the zip: :class:`FrameChunks`), never a whole array.
 * The ~59.94 Hz capture is resampled onto ``k / fps``: poses by lerp + slerp
   (:func:`umibridge.geometry.interpolate_poses`), gripper linearly, images by nearest frame.
 * robot0 = right, robot1 = left, camera roles from ``dataset_meta.json``; poses stay in the
@@ -75,7 +76,7 @@ class HiFiUmiConverter(Converter):
     """HiFi-UMI bimanual gripper demos with a head camera."""
 
     name = "hifi_umi"
-    version = "1"
+    version = "2"  # 2: exact per-episode video stats (writer.EpisodeVideoEncoder); v1 units are rebuilt
     config_class = HiFiUmiConfig
     robot_type = "hifi_umi"
     card_kind = "hifi_umi"
@@ -159,6 +160,7 @@ class HiFiUmiConverter(Converter):
         if len(t_out) < 2:
             raise RejectedEpisode("too_short", f"{n} source frames give {len(t_out)} frames at {cfg.fps} fps")
         idx = nearest_indices(src_t, t_out) + start
+        chunks = {role: FrameChunks(zip_path, a) for role, a in cams.items()}
         T_out = {arm: interpolate_poses(src_t, T[arm], t_out) for arm in T}
         g_out = {arm: np.interp(t_out, src_t, grip[arm]) for arm in grip}
         labels = {k2: meta.get(k2) for k2 in ("task_name", "scene", "operator", "session")}
@@ -171,24 +173,64 @@ class HiFiUmiConverter(Converter):
                     "source_frame_range": [start, end]}
         task = meta.get("task") or labels["task_name"].replace("_", " ")
         return Episode(ref=ref, task=task, identity=identity, columns=manipulation_columns(T_out, g_out),
-                       images=lambda: _frames(cams, idx, cfg.hw))
+                       images=lambda: _frames(chunks, zip_path, idx, cfg.hw))
 
 
-def _frames(cams: dict, idx: np.ndarray, hw: tuple[int, int], block: int = 16) -> Iterator[dict[str, np.ndarray]]:
-    """Decode the needed JPEG-XL chunks ``block`` output frames at a time (one zarr call per block and
-    camera: zarr decodes the chunks of a call concurrently, while one call per frame spent ~8 ms in
-    its async machinery, measured); repeated source frames decode once. Memory: ``block`` frames.
+class FrameChunks:
+    """Read frames of one zarr image array whose chunks are single frames, decoding each chunk with
+    the array's own codec straight from the zip.
+
+    Why: zarr 3's async read path costs ~1 ms per chunk on top of the ~0.8 ms JPEG-XL decode of a
+    224x224 frame (measured: 60 frames 0.050 s through the codec, 0.087-0.125 s through zarr); the
+    decoded arrays are identical (same bytes, same numcodecs codec). Only plain layouts take this
+    path (zarr v2, C order, chunks ``(1, H, W, 3)``, no filters); anything else falls back to zarr's
+    ``oindex``. A missing frame chunk is rejected as ``image_unreadable`` (zarr would silently
+    return fill values for it).
     """
-    for b0 in range(0, len(idx), block):
-        sel = idx[b0: b0 + block]
-        uniq, inverse = np.unique(sel, return_inverse=True)
-        decoded = {}
-        for role, arr in cams.items():
+
+    def __init__(self, zip_path: Path, arr) -> None:
+        m = arr.metadata
+        self.arr, self.zip_path, self.shape = arr, zip_path, tuple(arr.shape[1:])
+        self.direct = (getattr(m, "zarr_format", None) == 2 and not m.filters and m.order == "C"
+                       and tuple(m.chunks) == (1, *self.shape) and m.compressor is not None)
+        sep = getattr(m, "dimension_separator", ".") or "."
+        self.key = f"{arr.path}/{{}}" + sep.join(["", *("0" * len(self.shape))])
+
+    def read(self, zf, indices: list[int]) -> list[np.ndarray]:
+        """Decoded ``(H, W, 3)`` frames at ``indices`` (``zf``: the open zip of the session)."""
+        if not self.direct:
+            return list(np.asarray(self.arr.oindex[indices]))
+        codec = self.arr.metadata.compressor
+        out = []
+        for i in indices:
             try:
-                raw = np.asarray(arr.oindex[uniq.tolist()])
-            except Exception as e:  # noqa: BLE001 - a corrupt chunk is the input's fault
-                raise RejectedEpisode("image_unreadable",
-                                      f"camera {role} frames {uniq[:3].tolist()}...: {type(e).__name__}: {e}") from None
-            decoded[role] = [resize_frame(img, hw) for img in raw]
-        for j in inverse:
-            yield {image_key(role): frames[j] for role, frames in decoded.items()}
+                raw = zf.read(self.key.format(i))
+            except KeyError:
+                raise RejectedEpisode("image_unreadable", f"{self.arr.path}: frame chunk {i} is missing") from None
+            out.append(np.asarray(codec.decode(raw), dtype=np.uint8).reshape(self.shape))
+        return out
+
+
+def _frames(cams: dict[str, FrameChunks], zip_path: Path, idx: np.ndarray, hw: tuple[int, int],
+            block: int = 16) -> Iterator[dict[str, np.ndarray]]:
+    """Decode the needed frames ``block`` output frames at a time; repeated source frames (upsampling)
+    decode once. Memory: ``block`` frames per camera.
+    """
+    import zipfile
+
+    with zipfile.ZipFile(zip_path) as zf:
+        for b0 in range(0, len(idx), block):
+            sel = idx[b0: b0 + block]
+            uniq, inverse = np.unique(sel, return_inverse=True)
+            decoded = {}
+            for role, chunks in cams.items():
+                try:
+                    raw = chunks.read(zf, uniq.tolist())
+                except RejectedEpisode:
+                    raise
+                except Exception as e:  # noqa: BLE001 - a corrupt chunk is the input's fault
+                    raise RejectedEpisode("image_unreadable", f"camera {role} frames {uniq[:3].tolist()}...: "
+                                          f"{type(e).__name__}: {e}") from None
+                decoded[role] = [resize_frame(img, hw) for img in raw]
+            for j in inverse:
+                yield {image_key(role): frames[j] for role, frames in decoded.items()}

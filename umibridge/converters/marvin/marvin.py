@@ -69,7 +69,7 @@ class MarvinConverter(Converter):
     """Tianji Marvin bimanual teleop logs."""
 
     name = "marvin"
-    version = "1"
+    version = "2"  # 2: exact per-episode video stats (writer.EpisodeVideoEncoder); v1 units are rebuilt
     config_class = MarvinConfig
     robot_type = "tianji_marvin_ccs_m6"
     card_kind = "marvin_teleop"

@@ -1,0 +1,106 @@
+"""The writer's fast paths keep LeRobot's output: encoder, exact video stats, skipped no-op embedding, zip reads."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_convert_faults import rewrite_zip  # noqa: I001 - sibling test helper
+from test_convert_world import frame_image, write_umi_session
+
+from umibridge.converters.writer import EpisodeVideoEncoder, image_stats_from_histogram, skip_empty_image_embedding
+
+
+def _decoded(mp4) -> list[bytes]:
+    import av
+
+    with av.open(str(mp4)) as c:
+        return [f.to_ndarray(format="rgb24").tobytes() for f in c.decode(video=0)]
+
+
+def test_histogram_stats_are_exact():
+    rng = np.random.default_rng(0)
+    frames = rng.integers(20, 230, size=(7, 16, 24, 3), dtype=np.uint8)
+    hist = np.stack([np.bincount(frames[..., c].ravel(), minlength=256) for c in range(3)])
+    s = image_stats_from_histogram(hist, len(frames))
+    px = frames.reshape(-1, 3).astype(np.float64)
+    np.testing.assert_array_equal(s["min"], px.min(0))
+    np.testing.assert_array_equal(s["max"], px.max(0))
+    np.testing.assert_allclose(s["mean"], px.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(s["std"], px.std(0), rtol=1e-12)
+    for q in (0.01, 0.10, 0.50, 0.90, 0.99):
+        np.testing.assert_array_equal(s[f"q{int(q * 100):02d}"], np.quantile(px, q, axis=0, method="inverted_cdf"))
+    assert s["count"].tolist() == [7]
+
+
+def test_encoder_writes_lerobots_video_and_never_drops_frames(tmp_path):
+    from lerobot.datasets.video_utils import StreamingVideoEncoder
+
+    frames = [frame_image(48, 64, i, 3) for i in range(40)]
+    results = {}
+    for name, enc in (("ours", EpisodeVideoEncoder(30, "h264")),
+                      ("lerobot", StreamingVideoEncoder(30, "h264", queue_maxsize=len(frames) + 1))):
+        (tmp_path / name).mkdir()
+        enc.start_episode(["observation.images.head"], tmp_path / name)
+        for f in frames:  # ours blocks on a full 8-frame queue instead of dropping: all 40 arrive
+            enc.feed_frame("observation.images.head", f)
+        results[name] = enc.finish_episode()["observation.images.head"]
+    ours, lerobot = _decoded(results["ours"][0]), _decoded(results["lerobot"][0])
+    assert len(ours) == len(frames) and ours == lerobot  # same encoder settings, same pixels
+    assert results["ours"][1]["count"].tolist() == [len(frames)]
+
+
+def test_encoder_cancel_leaves_nothing(tmp_path):
+    enc = EpisodeVideoEncoder(30, "h264")
+    enc.start_episode(["a", "b"], tmp_path)
+    for i in range(5):
+        enc.feed_frame("a", frame_image(32, 32, i, 0))
+    enc.cancel_episode()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_embedding_shortcut_only_skips_tables_without_images():
+    import datasets
+    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+
+    skip_empty_image_embedding()
+    plain = datasets.Dataset.from_dict({"x": [1.0, 2.0]})
+    assert lerobot_dataset.embed_images(plain) is plain
+    with_images = datasets.Dataset.from_dict({"img": [frame_image(8, 8, 0, 0)]},
+                                             features=datasets.Features({"img": datasets.Image()}))
+    embedded = lerobot_dataset.embed_images(with_images)
+    assert embedded is not with_images and embedded.with_format("arrow")[:]["img"][0]["bytes"].as_py()
+
+
+def test_zip_frame_reads_equal_zarr_and_a_missing_chunk_is_rejected(tmp_path):
+    import zipfile
+
+    from umibridge.converters import convert_source
+    from umibridge.converters.hifi_umi.hifi_umi import FrameChunks, open_replay_buffer
+    from umibridge.io import read_jsonl
+
+    write_umi_session(tmp_path / "raw/wipe/s001", (24, 30))
+    zp = tmp_path / "raw/wipe/s001/dataset.zarr.zip"
+    arr = open_replay_buffer(zp)["data/camera2_rgb"]
+    chunks = FrameChunks(zp, arr)
+    assert chunks.direct
+    with zipfile.ZipFile(zp) as zf:
+        got = chunks.read(zf, [0, 5, 53])
+    np.testing.assert_array_equal(np.stack(got), np.asarray(arr.oindex[[0, 5, 53]]))
+
+    rewrite_zip(zp, drop_prefix="data/camera2_rgb/4.0.0.0")  # a frame of episode 0 the 30 fps grid keeps
+    out = tmp_path / "umi"
+    convert_source("hifi_umi", tmp_path / "raw", out, resolution="32x32", vcodec="h264")
+    assert [(r["episode_id"], r["reason"]) for r in read_jsonl(out / "exclusions.jsonl")] == [
+        ("hifi_umi:wipe/s001#0", "image_unreadable")]
+    assert [r["episode_id"] for r in read_jsonl(out / "meta/umibridge/episodes.jsonl")] == ["hifi_umi:wipe/s001#1"]
+
+
+@pytest.mark.parametrize("shape", [(16, 16, 1), (16, 16)])
+def test_encoder_refuses_non_rgb_frames(tmp_path, shape):
+    from umibridge.converters.writer import UnitWriteError
+
+    enc = EpisodeVideoEncoder(30, "h264")
+    enc.start_episode(["a"], tmp_path)
+    with pytest.raises(UnitWriteError, match="uint8"):
+        enc.feed_frame("a", np.zeros(shape, np.uint8))
+    enc.cancel_episode()
