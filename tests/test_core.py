@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -112,3 +113,16 @@ def test_every_command_has_help(name, capsys):
         rc = exc.code
     assert rc == 0
     assert "umibridge" in capsys.readouterr().out
+
+
+PIPELINES = Path(__file__).resolve().parents[1] / "pipelines"
+
+
+@pytest.mark.parametrize("preset", sorted(p.name for p in PIPELINES.glob("demo_*.yaml")))
+def test_demo_presets_parse(preset):
+    """Every named demo preset in pipelines/ is valid data for DemoConfig (no code runs from presets)."""
+    from umibridge.config import parse_config
+    from umibridge.demo import SCALES, DemoConfig
+
+    cfg = parse_config(DemoConfig, ["--config_path", str(PIPELINES / preset)], prog="t")
+    assert cfg.scale in SCALES and cfg.workers >= 1
