@@ -127,6 +127,8 @@ class _CameraEncoder(threading.Thread):
                 if self.cancelled.is_set():
                     continue  # drain so the feeder never blocks on a cancelled episode
                 if container is None:
+                    # x264 prints its banner and stats at INFO for every file: keep warnings and errors only.
+                    av.logging.set_level(av.logging.WARNING)
                     container = av.open(str(self.path), "w")
                     stream = container.add_stream(self.vcodec, self.fps, options=self.options)
                     stream.pix_fmt, stream.height, stream.width = "yuv420p", img.shape[0], img.shape[1]
