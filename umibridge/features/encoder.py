@@ -195,7 +195,7 @@ class DinoEncoder:
         self.device = torch.device(device)
         self.compute_dtype = PRECISIONS[precision]
         checksum = weights_sha256(model)  # of the stored weights, before any cast
-        # Inference mode (train(False) is eval()), frozen weights.
+        # Inference mode (train(False), the same as calling .eval), frozen weights.
         self.model = model.to(device=self.device, dtype=self.compute_dtype).train(False).requires_grad_(False)
         cfg = model.config
         self.identity = EncoderIdentity(
