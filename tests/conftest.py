@@ -8,13 +8,13 @@ alone takes ~30-60 s on 2 cores). Tests must treat these folders as read-only.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-KIN_CFG = Path(os.environ.get("UMIBRIDGE_MARVIN_CFG", REPO.parent / "shared/marvin/ccs_m6.MvKDCfg"))
+from umibridge.robots.marvin.kinematics import default_kinematics_config
+
+KIN_CFG = default_kinematics_config()
 TINY_RESOLUTION = "96x96"  # converted views; the feature encoder resizes to its own input size anyway
 
 

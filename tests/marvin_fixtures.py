@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -10,8 +9,9 @@ import pytest
 
 from umibridge.geometry import ARM_ORDER, make_pose, pack_arm, pose_to_pose9d, relative_forward, relative_to_previous
 from umibridge.geometry import rotvec_to_matrix as rv
+from umibridge.robots.marvin.kinematics import default_kinematics_config
 
-CFG = Path(os.environ.get("UMIBRIDGE_MARVIN_CFG", Path(__file__).resolve().parents[2] / "shared/marvin/ccs_m6.MvKDCfg"))
+CFG = default_kinematics_config()
 FPS = 30
 
 

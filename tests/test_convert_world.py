@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 
 from umibridge.geometry import make_pose, pos_rotvec_to_pose, rotvec_to_matrix
+from umibridge.robots.marvin.kinematics import default_kinematics_config
 
-KIN_CFG = Path(__file__).resolve().parents[2] / "shared" / "marvin" / "ccs_m6.MvKDCfg"
+KIN_CFG = default_kinematics_config()
 
 
 def smooth_poses(n: int, t: np.ndarray, seed: int, scale: float = 0.05) -> np.ndarray:

@@ -64,9 +64,10 @@ class SynthError(RuntimeError):
 
 
 def marvin_config_path() -> Path | None:
-    """The CCS-M6 kinematics config: ``$UMIBRIDGE_MARVIN_CFG`` or ``../shared/marvin/ccs_m6.MvKDCfg``."""
-    env = os.environ.get("UMIBRIDGE_MARVIN_CFG")
-    p = Path(env) if env else Path(__file__).resolve().parents[3] / "shared/marvin/ccs_m6.MvKDCfg"
+    """The CCS-M6 kinematics config (:func:`default_kinematics_config`), or None when it is absent."""
+    from umibridge.robots.marvin.kinematics import default_kinematics_config
+
+    p = default_kinematics_config()
     return p if p.is_file() else None
 
 

@@ -2,22 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from umibridge.config import ConfigError
 from umibridge.converters.base import ConvertConfig
-
-ENV_KINEMATICS = "UMIBRIDGE_MARVIN_CFG"
-# <repo>/umibridge/converters/marvin/config_marvin.py -> parents[4] is the folder holding the checkout and shared/
-SHARED_KINEMATICS = Path(__file__).resolve().parents[4] / "shared" / "marvin" / "ccs_m6.MvKDCfg"
-
-
-def default_kinematics_config() -> Path:
-    """``$UMIBRIDGE_MARVIN_CFG``, else ``../shared/marvin/ccs_m6.MvKDCfg`` beside the checkout."""
-    env = os.environ.get(ENV_KINEMATICS)
-    return Path(env) if env else SHARED_KINEMATICS
+from umibridge.robots.marvin.kinematics import default_kinematics_config
 
 
 @dataclass

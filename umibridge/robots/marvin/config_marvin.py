@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -10,18 +9,11 @@ from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
 
 from umibridge.config import ConfigError
+from umibridge.robots.marvin.kinematics import default_kinematics_config
 from umibridge.schema import CAMERA_ROLES, DEFAULT_RESOLUTION
 
 BACKENDS = ("sdk", "sim")
 RELATIVE_BASES = ("commanded", "measured")
-
-
-def default_kinematics_config() -> Path:
-    """``$UMIBRIDGE_MARVIN_CFG``, else ``shared/marvin/ccs_m6.MvKDCfg`` beside the checkout."""
-    env = os.environ.get("UMIBRIDGE_MARVIN_CFG")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[4] / "shared" / "marvin" / "ccs_m6.MvKDCfg"
 
 
 @dataclass

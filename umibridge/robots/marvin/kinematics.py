@@ -13,6 +13,7 @@ kinematics config (left ``0, 9.81, 0``: base +y is down; right ``0, -9.81, 0``).
 
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,7 +23,20 @@ import numpy as np
 from umibridge.geometry import ARM_ORDER, make_pose, pose_inv, rotvec_to_matrix
 
 ARM_SERIAL = {"left": 0, "right": 1}
+KINEMATICS_CONFIG_ENV = "UMIBRIDGE_MARVIN_CFG"
 SHOULDER_OFFSET_M = 0.2145
+
+
+def default_kinematics_config() -> Path:
+    """``$UMIBRIDGE_MARVIN_CFG``, else ``shared/marvin/ccs_m6.MvKDCfg`` beside the checkout.
+
+    The path may not exist: callers decide whether a missing config is an error or a skip.
+    """
+    env = os.environ.get(KINEMATICS_CONFIG_ENV)
+    if env:
+        return Path(env)
+    # <parent>/<checkout>/umibridge/robots/marvin/kinematics.py -> parents[4] holds the checkout and shared/
+    return Path(__file__).resolve().parents[4] / "shared" / "marvin" / "ccs_m6.MvKDCfg"
 
 
 class KinematicsError(RuntimeError):
