@@ -126,3 +126,15 @@ def test_demo_presets_parse(preset):
 
     cfg = parse_config(DemoConfig, ["--config_path", str(PIPELINES / preset)], prog="t")
     assert cfg.scale in SCALES and cfg.workers >= 1
+
+
+def test_make_executor_local_runs_every_rank_once(tmp_path):
+    from umibridge.executors import make_executor
+
+    def step(data, rank, world_size):
+        (tmp_path / f"rank{rank}of{world_size}").write_text("done")
+
+    make_executor("local", [step], tasks=3, workers=1, logging_dir=tmp_path / "logs").run()
+    assert sorted(p.name for p in tmp_path.glob("rank*")) == ["rank0of3", "rank1of3", "rank2of3"]
+    with pytest.raises(ValueError, match="unknown executor"):
+        make_executor("kubernetes", [step], tasks=1, workers=1, logging_dir=tmp_path / "x")

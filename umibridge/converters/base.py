@@ -26,6 +26,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from umibridge.config import ConfigError, unknown_choice
+from umibridge.executors import EXECUTORS
 from umibridge.geometry import pack_arm, pose_inv, pose_to_pose9d, relative_to_previous
 
 REJECTION_REASONS: frozenset[str] = frozenset(
@@ -114,7 +115,6 @@ RUN_FIELDS = frozenset(
      "slurm_cpus_per_task", "slurm_mem_per_cpu", "encoder_threads"}
 )
 VCODECS = ("libsvtav1", "h264", "hevc", "h264_nvenc", "hevc_nvenc", "auto")
-EXECUTORS = ("local", "slurm", "ray")
 
 
 @dataclass

@@ -36,6 +36,7 @@ from typing import Any
 
 from umibridge.converters.base import ConvertConfig, Converter, EpisodeRef, RejectedEpisode, get_converter
 from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
+from umibridge.executors import make_executor
 from umibridge.io import (
     atomic_path,
     atomic_write_json,
@@ -200,23 +201,11 @@ class ConvertShard(_pipeline_step_base()):
 
 
 def _executor(cfg: ConvertConfig, pipeline: list, tasks: int, logging_dir: Path, depends=None, job_name: str = ""):
-    if cfg.executor == "local":
-        from datatrove.executor import LocalPipelineExecutor
-
-        return LocalPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=min(cfg.workers, tasks),
-                                     logging_dir=str(logging_dir), depends=depends)
-    if cfg.executor == "slurm":
-        from datatrove.executor import SlurmPipelineExecutor
-
-        return SlurmPipelineExecutor(
-            pipeline=pipeline, tasks=tasks, workers=cfg.workers, time=cfg.slurm_time, partition=cfg.slurm_partition,
-            cpus_per_task=cfg.slurm_cpus_per_task, sbatch_args={"mem-per-cpu": cfg.slurm_mem_per_cpu},
-            logging_dir=str(logging_dir), depends=depends, job_name=job_name or "umibridge-convert",
-        )
-    from datatrove.executor import RayPipelineExecutor
-
-    return RayPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=cfg.workers, logging_dir=str(logging_dir),
-                               depends=depends)
+    return make_executor(
+        cfg.executor, pipeline, tasks, cfg.workers, logging_dir, depends=depends,
+        job_name=job_name or "umibridge-convert", slurm_time=cfg.slurm_time, slurm_partition=cfg.slurm_partition,
+        cpus_per_task=cfg.slurm_cpus_per_task, sbatch_args={"mem-per-cpu": cfg.slurm_mem_per_cpu},
+    )
 
 
 class AssembleStep(_pipeline_step_base()):

@@ -7,11 +7,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from umibridge.config import ConfigError
+from umibridge.executors import EXECUTORS
 from umibridge.features.cache import STORAGE_DTYPES
 from umibridge.features.encoder import DEFAULT_MODEL, PRECISIONS, EncoderError, Preprocessing
 from umibridge.schema import CAMERA_ROLES
 
-EXECUTORS = ("local", "slurm", "ray")
 _POOL_SYNTAX = re.compile(r"(\d+)x\1")
 
 

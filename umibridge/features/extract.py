@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from umibridge.executors import make_executor
 from umibridge.features.cache import (
     CODE_VERSION,
     SHARD_FORMAT_VERSION,
@@ -169,35 +170,10 @@ class FeatureShardStep:
 
 
 def _executor(cfg: FeatureConfig, step: FeatureShardStep, tasks: int, logging_dir: Path):
-    if cfg.executor == "local":
-        from datatrove.executor import LocalPipelineExecutor
-
-        return LocalPipelineExecutor(
-            pipeline=[step], tasks=tasks, workers=min(cfg.workers, tasks), logging_dir=str(logging_dir)
-        )
-    if cfg.executor == "slurm":
-        from datatrove.executor import SlurmPipelineExecutor
-
-        return SlurmPipelineExecutor(
-            pipeline=[step],
-            tasks=tasks,
-            time=cfg.slurm_time,
-            partition=cfg.slurm_partition,
-            workers=cfg.workers,
-            cpus_per_task=cfg.cpus_per_task,
-            gpus_per_task=cfg.gpus_per_task,
-            logging_dir=str(logging_dir),
-            job_name="umibridge-features",
-        )
-    from datatrove.executor import RayPipelineExecutor
-
-    return RayPipelineExecutor(
-        pipeline=[step],
-        tasks=tasks,
-        workers=cfg.workers,
-        cpus_per_task=cfg.cpus_per_task,
+    return make_executor(
+        cfg.executor, [step], tasks, cfg.workers, logging_dir, job_name="umibridge-features",
+        slurm_time=cfg.slurm_time, slurm_partition=cfg.slurm_partition, cpus_per_task=cfg.cpus_per_task,
         gpus_per_task=cfg.gpus_per_task,
-        logging_dir=str(logging_dir),
     )
 
 

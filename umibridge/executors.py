@@ -1,0 +1,67 @@
+"""One factory for the datatrove executors every sharded stage runs on (local, Slurm, Ray).
+
+Stages are pure functions over a shard of episodes wrapped in a datatrove step; which
+executor runs the shards is configuration, never stage code (DEVELOPERS.md: no home-made
+scheduler). A fixed ``logging_dir`` per (tasks, config) is what makes datatrove's
+completion markers skip finished ranks (research/verified_apis.md section 4).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+EXECUTORS = ("local", "slurm", "ray")
+
+
+def make_executor(
+    kind: str,
+    pipeline: list,
+    tasks: int,
+    workers: int,
+    logging_dir: str | Path,
+    *,
+    depends: Any = None,
+    job_name: str = "umibridge",
+    slurm_time: str = "08:00:00",
+    slurm_partition: str | None = None,
+    cpus_per_task: int = 1,
+    gpus_per_task: int | None = None,
+    sbatch_args: dict[str, str] | None = None,
+):
+    """Build the datatrove executor ``kind`` for ``pipeline`` over ``tasks`` ranks.
+
+    Args:
+        kind: one of :data:`EXECUTORS`.
+        pipeline: datatrove steps (or plain callables ``(data, rank, world_size)``).
+        tasks: number of ranks (shards).
+        workers: concurrent ranks (local: processes, capped at ``tasks``; Slurm/Ray: jobs/actors).
+        logging_dir: datatrove's logging and completion folder; keep it fixed across re-runs.
+        depends: an executor that must finish first.
+        job_name: Slurm job name.
+        slurm_time: Slurm time limit per job.
+        slurm_partition: Slurm partition.
+        cpus_per_task: CPUs per rank on Slurm and Ray.
+        gpus_per_task: GPUs per rank on Slurm and Ray (``None``: the executor's default, no GPU).
+        sbatch_args: extra ``sbatch`` options (Slurm).
+    """
+    gpu = {} if gpus_per_task is None else {"gpus_per_task": gpus_per_task}
+    if kind == "local":
+        from datatrove.executor import LocalPipelineExecutor
+
+        return LocalPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=min(workers, tasks),
+                                     logging_dir=str(logging_dir), depends=depends)
+    if kind == "slurm":
+        from datatrove.executor import SlurmPipelineExecutor
+
+        return SlurmPipelineExecutor(
+            pipeline=pipeline, tasks=tasks, workers=workers, time=slurm_time, partition=slurm_partition,
+            cpus_per_task=cpus_per_task, sbatch_args=sbatch_args or {}, logging_dir=str(logging_dir),
+            depends=depends, job_name=job_name, **gpu,
+        )
+    if kind == "ray":
+        from datatrove.executor import RayPipelineExecutor
+
+        return RayPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=workers, logging_dir=str(logging_dir),
+                                   depends=depends, cpus_per_task=cpus_per_task, **gpu)
+    raise ValueError(f"unknown executor {kind!r}; expected one of {EXECUTORS}")
