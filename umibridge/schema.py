@@ -27,6 +27,9 @@ from umibridge.geometry import ARM_ORDER
 CAMERA_ROLES: tuple[str, ...] = ("head", "left_wrist", "right_wrist")
 """Camera roles of UMI and robot datasets; EgoDex has only ``head`` (the ego view)."""
 
+IDENTITY_PATH = "meta/umibridge/episodes.jsonl"
+"""Per-episode source identity beside every converted dataset (one JSON record per episode_index)."""
+
 IMAGE_KEY = "observation.images.{role}"
 STATE_KEY = "observation.state"
 EE_POSE_KEY = "observation.ee_pose"

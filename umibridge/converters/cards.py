@@ -16,6 +16,8 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from umibridge.schema import IDENTITY_PATH
+
 CARDS_DIR = Path(__file__).resolve().parents[2] / "dataset_cards"
 _PLACEHOLDER = re.compile(r"\{\{\s*([a-z_][a-z0-9_]*)\s*\}\}")
 
@@ -74,7 +76,7 @@ def card_values(root: Path, *, command: str, repo_id: str, kind: str, license: s
     vinfo = videos[0].get("info", {}) if videos else {}
     rejected = read_jsonl(root / "exclusions.jsonl")
     reasons = Counter(r["reason"] for r in rejected)
-    tasks = sorted({r.get("task") for r in read_jsonl(root / "meta" / "umibridge" / "episodes.jsonl")} - {None})
+    tasks = sorted({r.get("task") for r in read_jsonl(root / IDENTITY_PATH)} - {None})
     fps = info.get("fps") or 1
     return {
         "repo_id": repo_id, "kind": kind, "license": license, "command": command,

@@ -45,10 +45,11 @@ from umibridge.io import (
     read_json,
     remove_orphan_partials,
 )
+from umibridge.schema import IDENTITY_PATH
 
 log = logging.getLogger(__name__)
 
-UMIBRIDGE_META = "meta/umibridge"
+UMIBRIDGE_META = str(Path(IDENTITY_PATH).parent)  # our sidecar folder inside each dataset
 MANIFEST_FORMAT = "umibridge.convert_unit"
 
 
@@ -293,7 +294,7 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
         else:
             _empty_dataset(conv, cfg, tmp, repo_id)
         meta = tmp / UMIBRIDGE_META
-        atomic_write_text(meta / "episodes.jsonl", _jsonl(episode_records(manifests)))
+        atomic_write_text(tmp / IDENTITY_PATH, _jsonl(episode_records(manifests)))
         rejected = [{"episode_id": m["episode_id"], "source_file": m["source_file"], "reason": m["reason"],
                      "detail": m["detail"]} for m in manifests if m["status"] != "ok"]
         atomic_write_text(tmp / "exclusions.jsonl", _jsonl(rejected))

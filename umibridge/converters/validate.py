@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from umibridge.config import parse_config
+from umibridge.schema import IDENTITY_PATH
 
 
 @dataclass(frozen=True)
@@ -215,7 +216,7 @@ def _check_videos(root: Path, key: str, ep: dict, lengths: np.ndarray, fps: floa
 def _check_identity(root: Path, lengths: np.ndarray) -> list[Finding]:
     from umibridge.io import read_jsonl
 
-    path = root / "meta" / "umibridge" / "episodes.jsonl"
+    path = root / IDENTITY_PATH
     if not path.is_file():
         return []
     rows = read_jsonl(path)

@@ -23,9 +23,9 @@ import av
 import numpy as np
 
 from umibridge.io import atomic_write_json, read_json, read_jsonl
+from umibridge.schema import IDENTITY_PATH
 
 LEROBOT_TOLERANCE_S = 1e-4  # LeRobotDataset's default tolerance_s for matching decoded frame times
-IDENTITY_FILE = "meta/umibridge/episodes.jsonl"  # per-episode source identity written by the converters
 
 
 class FeatureSourceError(ValueError):
@@ -146,7 +146,7 @@ class DatasetVideos:
         only. Results are memoised per video file by (size, mtime) in ``memo_path``.
         """
         memo = read_json(memo_path) if memo_path is not None and memo_path.is_file() else {}
-        identity = {int(r["episode_index"]): r for r in read_jsonl(self.root / IDENTITY_FILE) if "episode_index" in r}
+        identity = {int(r["episode_index"]): r for r in read_jsonl(self.root / IDENTITY_PATH) if "episode_index" in r}
         by_file: dict[Path, list[EpisodeVideo]] = {}
         for ep in self.episodes[camera]:
             by_file.setdefault(ep.video_path, []).append(ep)

@@ -32,6 +32,7 @@ from umibridge import __version__
 from umibridge.config import ConfigError, parse_config
 from umibridge.geometry import ARM_ORDER, rot6d_to_matrix
 from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, config_hash, read_json, sha256_file
+from umibridge.schema import IDENTITY_PATH
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +219,7 @@ def _evaluate(cfg: FilterConfig, masks: list[dict[str, Any]]) -> dict[str, Any]:
     idle = {rec["episode_id"]: set(rec.get("idle_arms") or []) for rec in index}
     ids = {}
     for ds in {m["dataset"] for m in masks}:
-        for rec in read_jsonl(Path(cfg.datasets) / ds / "meta/umibridge/episodes.jsonl"):
+        for rec in read_jsonl(Path(cfg.datasets) / ds / IDENTITY_PATH):
             ids[(ds, int(rec["episode_index"]))] = rec.get("episode_id")
     idle_total = idle_excluded = active_total = active_kept = 0
     for m in masks:

@@ -50,10 +50,10 @@ from umibridge.pairing.descriptors import (
 )
 from umibridge.pairing.dtw import dtw, dtw_normalized_costs_torch, sqeuclidean_cost
 from umibridge.pairing.matching import REASON_BELOW_CONFIDENCE, REASON_NOT_ASSIGNED, NullModel, match_group
+from umibridge.schema import IDENTITY_PATH
 
 log = logging.getLogger(__name__)
 
-EPISODES_META = Path("meta/umibridge/episodes.jsonl")
 STAGE = "pair"
 TORCH_CELL_BUDGET = 1 << 27  # DP cells per torch batch (2^27 float64 = 1 GiB)
 STORE_INDEX = "feature_store.json"  # the feature cache's index (umibridge.features.store)
@@ -77,7 +77,7 @@ class FeatureStoreUnavailableError(PairingInputError):
 # ----------------------------------------------------------------------------- inputs
 def episodes_path(datasets_dir: Path, dataset: str) -> Path:
     """``<datasets>/<dataset>/meta/umibridge/episodes.jsonl``, which must exist."""
-    path = Path(datasets_dir) / dataset / EPISODES_META
+    path = Path(datasets_dir) / dataset / IDENTITY_PATH
     if not path.exists():
         raise MissingEpisodeMetadataError(f"{path} not found: convert {dataset!r} with `umibridge convert` first")
     return path

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from umibridge.io import atomic_write_json, atomic_write_text
+from umibridge.schema import IDENTITY_PATH
 
 
 @dataclass
@@ -159,7 +160,7 @@ def make_sim_world(
             true_pairs.append((e_ep, u_ep))
     datasets = root / "datasets"
     for dataset, recs in records.items():
-        atomic_write_text(datasets / dataset / "meta/umibridge/episodes.jsonl", "".join(_line(r) for r in recs))
+        atomic_write_text(datasets / dataset / IDENTITY_PATH, "".join(_line(r) for r in recs))
     atomic_write_json(gt_dir / "pairs.json", pairs_json)
     atomic_write_json(gt_dir / "index.json", index)
     return SimWorld(datasets_dir=datasets, ground_truth_dir=gt_dir, store=store, true_pairs=true_pairs)
