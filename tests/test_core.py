@@ -138,3 +138,33 @@ def test_make_executor_local_runs_every_rank_once(tmp_path):
     assert sorted(p.name for p in tmp_path.glob("rank*")) == ["rank0of3", "rank1of3", "rank2of3"]
     with pytest.raises(ValueError, match="unknown executor"):
         make_executor("kubernetes", [step], tasks=1, workers=1, logging_dir=tmp_path / "x")
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="fork is only chosen on Linux")
+def test_cpu_start_method_forks_only_without_foreign_threads(tmp_path):
+    import threading
+
+    import numpy as np
+    import zarr
+
+    from umibridge.executors import cpu_start_method, make_executor
+
+    zarr.save_array(str(tmp_path / "a.zarr"), np.arange(4))  # starts zarr's I/O threads, which are stopped first
+    assert cpu_start_method() == "fork"
+    assert zarr.open_array(str(tmp_path / "a.zarr"), mode="r")[:].tolist() == [0, 1, 2, 3]  # zarr restarts them
+
+    def step(data, rank, world_size):
+        (tmp_path / f"rank{rank}").write_text("done")
+
+    make_executor("local", [step], tasks=2, workers=2, logging_dir=tmp_path / "logs",
+                  start_method=cpu_start_method()).run()
+    assert sorted(p.name for p in tmp_path.glob("rank*")) == ["rank0", "rank1"]
+
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, name="someone-elses-thread", daemon=True)
+    other.start()
+    try:
+        assert cpu_start_method() == "forkserver"
+    finally:
+        stop.set()
+        other.join()

@@ -14,6 +14,39 @@ from typing import Any
 EXECUTORS = ("local", "slurm", "ray")
 
 
+def cpu_start_method() -> str:
+    """How the local executor should start worker processes for a CPU-only stage.
+
+    datatrove's default, ``forkserver``, makes every worker re-import the stage's libraries: ~6 s
+    for LeRobot on 2 cores (measured), which made a 2-worker conversion of 4 short episodes 3-4x
+    SLOWER than one worker. ``fork`` inherits the parent's imports for free, and is safe when the
+    parent runs no other Python thread (no lock can be held across the fork) and has not touched
+    CUDA (CPU stages never do). Two library threads are tolerated: zarr's idle I/O loop and its
+    executor (started by any zarr read, e.g. a UMI zip or the synthetic writer) are stopped first
+    with zarr's own exit hook, which zarr undoes lazily on its next use; fsspec's ``fsspecIO`` loop
+    (started by HF ``datasets`` reads) is reset in the child by fsspec's own at-fork hook. Any other
+    thread keeps ``forkserver``.
+    """
+    import sys
+    import time
+
+    if sys.platform != "linux":
+        return "forkserver"
+    if "zarr.core.sync" in sys.modules:
+        sys.modules["zarr.core.sync"].cleanup_resources()
+        deadline = time.monotonic() + 1.0  # the loop's executor threads exit a few ms after the loop closes
+        while len(_fork_unsafe_threads()) > 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    return "fork" if len(_fork_unsafe_threads()) == 1 else "forkserver"
+
+
+def _fork_unsafe_threads() -> list:
+    """Live threads other than those whose library resets them in a forked child (the main thread counts)."""
+    import threading
+
+    return [t for t in threading.enumerate() if t.name != "fsspecIO"]
+
+
 def make_executor(
     kind: str,
     pipeline: list,
@@ -28,6 +61,7 @@ def make_executor(
     cpus_per_task: int = 1,
     gpus_per_task: int | None = None,
     sbatch_args: dict[str, str] | None = None,
+    start_method: str = "forkserver",
 ):
     """Build the datatrove executor ``kind`` for ``pipeline`` over ``tasks`` ranks.
 
@@ -44,13 +78,15 @@ def make_executor(
         cpus_per_task: CPUs per rank on Slurm and Ray.
         gpus_per_task: GPUs per rank on Slurm and Ray (``None``: the executor's default, no GPU).
         sbatch_args: extra ``sbatch`` options (Slurm).
+        start_method: how the local executor starts its worker processes (``forkserver``, datatrove's
+            default, or ``fork``: see :func:`cpu_start_method`).
     """
     gpu = {} if gpus_per_task is None else {"gpus_per_task": gpus_per_task}
     if kind == "local":
         from datatrove.executor import LocalPipelineExecutor
 
         return LocalPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=min(workers, tasks),
-                                     logging_dir=str(logging_dir), depends=depends)
+                                     logging_dir=str(logging_dir), depends=depends, start_method=start_method)
     if kind == "slurm":
         from datatrove.executor import SlurmPipelineExecutor
 

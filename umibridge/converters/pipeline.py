@@ -36,7 +36,7 @@ from typing import Any
 
 from umibridge.converters.base import ConvertConfig, Converter, EpisodeRef, RejectedEpisode, get_converter
 from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
-from umibridge.executors import make_executor
+from umibridge.executors import cpu_start_method, make_executor
 from umibridge.io import (
     atomic_path,
     atomic_write_json,
@@ -206,6 +206,7 @@ def _executor(cfg: ConvertConfig, pipeline: list, tasks: int, logging_dir: Path,
         cfg.executor, pipeline, tasks, cfg.workers, logging_dir, depends=depends,
         job_name=job_name or "umibridge-convert", slurm_time=cfg.slurm_time, slurm_partition=cfg.slurm_partition,
         cpus_per_task=cfg.slurm_cpus_per_task, sbatch_args={"mem-per-cpu": cfg.slurm_mem_per_cpu},
+        start_method=cpu_start_method(),
     )
 
 

@@ -32,10 +32,14 @@ META_FORMAT = "umibridge.hifi_umi_meta"
 
 @functools.cache
 def register_jpegxl() -> None:
-    """Register imagecodecs' numcodecs (``imagecodecs_jpegxl``) once per process; needed to read too."""
+    """Register imagecodecs' numcodecs (``imagecodecs_jpegxl``) once per process; needed to read too.
+
+    ``verbose=False``: a forked worker inherits its parent's registry, and imagecodecs would log one
+    "already registered" warning per codec (~100 lines) in every worker.
+    """
     from imagecodecs.numcodecs import register_codecs
 
-    register_codecs()
+    register_codecs(verbose=False)
 
 
 def jpegxl_codec(effort: int | None = 3):

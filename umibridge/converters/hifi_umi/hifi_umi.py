@@ -52,9 +52,10 @@ def read_session_meta(zip_path: Path) -> dict[str, Any]:
 def open_replay_buffer(zip_path: Path):
     """Open a UMI zarr zip read-only, codecs registered; raises ``unreadable_input``/``missing_key``."""
     import zarr
-    from imagecodecs.numcodecs import register_codecs
 
-    register_codecs()
+    from umibridge.formats.umi_zarr import register_jpegxl
+
+    register_jpegxl()
     try:
         store = zarr.storage.ZipStore(zip_path, mode="r")
         return zarr.open_group(store, mode="r")
