@@ -311,6 +311,49 @@ def manipulation_columns(T: dict[str, np.ndarray], gripper: dict[str, np.ndarray
     }
 
 
+DECODE_BLOCK = 16  # output frames per camera decoded per task: 2 blocks in flight = 32 frames per camera in memory
+
+
+def decode_cameras_ahead(
+    n_frames: int, cameras: list[str], decode: Callable[[str, int, int], list[np.ndarray]],
+    block: int = DECODE_BLOCK,
+) -> Iterator[dict[str, np.ndarray]]:
+    """Per-frame ``{camera: image}`` dicts, decoding each camera on its own thread one block ahead.
+
+    JPEG-XL (imagecodecs) and JPEG (OpenCV) decoders release the GIL, so the cameras decode in
+    parallel while the caller hands the previous block to the encoders: on 2 cores, 90 JPEG-XL
+    frames decode in 0.058 s on 3 threads against 0.102 s on one (measured), and with the decode
+    on the caller's thread a one-worker HiFi-UMI conversion was bound by that one thread (67% of
+    its samples).
+
+    Args:
+        n_frames: output frames.
+        cameras: camera names, the keys of every yielded dict.
+        decode: ``decode(camera, start, stop)`` returns the images of output frames ``[start, stop)``;
+            it must be thread-safe across cameras (it is called for two blocks of one camera at once).
+        block: output frames per decode task.
+
+    Raises:
+        Whatever ``decode`` raises (e.g. ``RejectedEpisode``), at the block where it happened.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    if n_frames <= 0:
+        return
+    with ThreadPoolExecutor(max_workers=len(cameras), thread_name_prefix="umibridge-decode") as pool:
+
+        def submit(start: int) -> dict[str, Any]:
+            stop = min(start + block, n_frames)
+            return {cam: pool.submit(decode, cam, start, stop) for cam in cameras}
+
+        pending = submit(0)
+        for start in range(0, n_frames, block):
+            current, pending = pending, (submit(start + block) if start + block < n_frames else None)
+            frames = {cam: future.result() for cam, future in current.items()}
+            for j in range(min(block, n_frames - start)):
+                yield {cam: frames[cam][j] for cam in cameras}
+
+
 def resize_frame(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """Centre-crop to the target aspect ratio, then area-resize (documented crop policy: no stretching)."""
     import cv2

@@ -103,8 +103,13 @@ def validate_dataset(root: str | Path, decode: bool = True) -> list[Finding]:
                          f"info.json total_frames={n_fr}, episode lengths sum to {lengths.sum()}"))
 
     f += _check_data(root, info, features, lengths)
-    for key in video_keys:
-        f += _check_videos(root, key, ep, lengths, fps, decode)
+    # One thread per camera: PyAV decodes without the GIL, so the cameras' videos decode in parallel
+    # (the decode is the largest cost of validating a converted dataset).
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=max(1, len(video_keys)), thread_name_prefix="umibridge-validate") as pool:
+        for found in pool.map(lambda key: _check_videos(root, key, ep, lengths, fps, decode), video_keys):
+            f += found
     f += _check_identity(root, lengths)
     tasks = root / "meta" / "tasks.parquet"
     if tasks.is_file():

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,6 +28,7 @@ from umibridge.converters.base import (
     RejectedEpisode,
     check_finite,
     check_increasing,
+    decode_cameras_ahead,
     manipulation_columns,
     natural_key,
     nearest_indices,
@@ -212,26 +214,28 @@ class FrameChunks:
         return out
 
 
-def _frames(cams: dict[str, FrameChunks], zip_path: Path, idx: np.ndarray, hw: tuple[int, int],
-            block: int = 16) -> Iterator[dict[str, np.ndarray]]:
-    """Decode the needed frames ``block`` output frames at a time; repeated source frames (upsampling)
-    decode once. Memory: ``block`` frames per camera.
+def _frames(cams: dict[str, FrameChunks], zip_path: Path, idx: np.ndarray, hw: tuple[int, int]
+            ) -> Iterator[dict[str, np.ndarray]]:
+    """Decode the needed frames, each camera on its own thread and zip handle (:func:`decode_cameras_ahead`);
+    repeated source frames (upsampling) decode once per block.
     """
     import zipfile
 
-    with zipfile.ZipFile(zip_path) as zf:
-        for b0 in range(0, len(idx), block):
-            sel = idx[b0: b0 + block]
-            uniq, inverse = np.unique(sel, return_inverse=True)
-            decoded = {}
-            for role, chunks in cams.items():
-                try:
-                    raw = chunks.read(zf, uniq.tolist())
-                except RejectedEpisode:
-                    raise
-                except Exception as e:  # noqa: BLE001 - a corrupt chunk is the input's fault
-                    raise RejectedEpisode("image_unreadable", f"camera {role} frames {uniq[:3].tolist()}...: "
-                                          f"{type(e).__name__}: {e}") from None
-                decoded[role] = [resize_frame(img, hw) for img in raw]
-            for j in inverse:
-                yield {image_key(role): frames[j] for role, frames in decoded.items()}
+    keys = {image_key(role): role for role in cams}
+    with contextlib.ExitStack() as stack:
+        zips = {role: stack.enter_context(zipfile.ZipFile(zip_path)) for role in cams}
+
+        def decode(key: str, start: int, stop: int) -> list[np.ndarray]:
+            role = keys[key]
+            uniq, inverse = np.unique(idx[start:stop], return_inverse=True)
+            try:
+                raw = cams[role].read(zips[role], uniq.tolist())
+            except RejectedEpisode:
+                raise
+            except Exception as e:  # noqa: BLE001 - a corrupt chunk is the input's fault
+                raise RejectedEpisode("image_unreadable", f"camera {role} frames {uniq[:3].tolist()}...: "
+                                      f"{type(e).__name__}: {e}") from None
+            frames = [resize_frame(img, hw) for img in raw]
+            return [frames[j] for j in inverse]
+
+        yield from decode_cameras_ahead(len(idx), list(keys), decode)

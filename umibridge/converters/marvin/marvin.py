@@ -27,6 +27,7 @@ from umibridge.converters.base import (
     RejectedEpisode,
     check_finite,
     check_increasing,
+    decode_cameras_ahead,
     manipulation_columns,
     natural_key,
     nearest_indices,
@@ -157,17 +158,20 @@ class MarvinConverter(Converter):
 
 
 def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterator[dict[str, np.ndarray]]:
+    """Decode the cameras' JPEGs on one thread per camera (:func:`decode_cameras_ahead`); a source frame
+    picked twice in a block (a camera slower than the output rate) decodes once.
+    """
     from umibridge.formats.marvin_teleop import MarvinFormatError
 
-    last: dict[str, tuple[int, np.ndarray]] = {}
-    for k in range(len(frame_idx["head"])):
-        out = {}
-        for cam, idx in frame_idx.items():
-            i = int(idx[k])
-            if cam not in last or last[cam][0] != i:
-                try:
-                    last[cam] = (i, resize_frame(ep.images[cam].decode(i), hw))
-                except MarvinFormatError as e:
-                    raise RejectedEpisode("image_unreadable", f"images/{cam}: {e}") from None
-            out[image_key(cam)] = last[cam][1]
-        yield out
+    keys = {image_key(cam): cam for cam in frame_idx}
+
+    def decode(key: str, start: int, stop: int) -> list[np.ndarray]:
+        cam = keys[key]
+        uniq, inverse = np.unique(frame_idx[cam][start:stop], return_inverse=True)
+        try:
+            frames = [resize_frame(ep.images[cam].decode(int(i)), hw) for i in uniq]
+        except MarvinFormatError as e:
+            raise RejectedEpisode("image_unreadable", f"images/{cam}: {e}") from None
+        return [frames[j] for j in inverse]
+
+    yield from decode_cameras_ahead(len(frame_idx["head"]), list(keys), decode)
