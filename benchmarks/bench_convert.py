@@ -1,22 +1,31 @@
 """Conversion throughput, encode-bound ratio and memory growth -> outputs/bench/convert.json.
 
-* frames/s per source (workers=1, h264, 224x224, fresh staging);
-* ratio = time to encode the SAME output frames alone (PyAV, the converter's own encoder options
-  ``EpisodeVideoEncoder(...).options`` = LeRobot's streaming settings, one thread per camera as
-  the converter runs them) / total conversion time (target >= 0.77);
-* decode_only_s = time to load and decode those frames alone (the converter's own reader), so
-  ``convert_s - encode_only_s - decode_only_s`` is what the pipeline adds on top;
-* long_episode: the same figures for ONE 600-frame (20 s) Marvin episode, outside the headline
-  ratio, to show the weight of the per-episode fixed costs on a realistic episode length;
-* peak RSS of a conversion of 10 vs 50 HiFi-UMI episodes, each in its own subprocess
-  (target growth < 10%).
+Inputs are written by the real format writers (umibridge.formats) at realistic episode lengths:
+EgoDex 9 s (its mean clip: 829 h over 338 k episodes, research/anchors.md), HiFi-UMI 10 s, Marvin
+teleop 20 s; 4 episodes per source, 224x224 output, three cameras where the source has them.
 
-Inputs are written by the real format writers (umibridge.formats), small enough for 2 cores.
+* For each codec (``libsvtav1``, the converter's and LeRobot's default; ``h264``, the demo's) and
+  each worker count (1; 2 = this machine's cores, as ``make datasets``): conversion time and
+  frames/s per source, from a fresh staging folder.
+* ``encode_only_s``: the SAME output frames encoded alone with the converter's own encoder options
+  (``EpisodeVideoEncoder(...).options`` = LeRobot's streaming settings), one thread per camera as
+  the converter runs them, one episode at a time; ``ratio = encode_only_s / convert_s`` (target
+  >= 0.77).
+* ``decode_only_s``: loading and decoding the source frames alone (the converter's own reader).
+  ``ceiling`` is the ratio a pipeline with ZERO overhead would reach on this machine: encode and
+  source decode perfectly spread over its cores, ``encode_only_s / max(encode_only_s, (encode CPU
+  + decode CPU) / cores)``. Where the source decode costs as much CPU as the encode (JPEG-XL), the
+  target is out of reach of any converter on 2 cores; ``of_ceiling = ratio / ceiling`` is what the
+  pipeline itself loses.
+* The headline ``ratio`` is the converter's defaults (libsvtav1, 1 worker), summed over the three sources.
+* Peak RSS of a conversion of 10 vs 50 HiFi-UMI episodes, each in its own subprocess (target
+  growth < 10%).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -29,7 +38,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 KIN_CFG = ROOT.parent / "shared" / "marvin" / "ccs_m6.MvKDCfg"
 RES = "224x224"
-VCODEC = "h264"
+VCODECS = ("libsvtav1", "h264")  # the converter's default first: it gives the headline ratio
+WORKERS = (1, 2)
+HEADLINE = ("libsvtav1", 1)  # the converter's defaults: LeRobot's codec, one worker
+EPISODES = 4
+SECONDS = {"egodex": 9.0, "hifi_umi": 10.0, "marvin": 20.0}  # episode lengths (see the module docstring)
 
 
 def _poses(n: int, t: np.ndarray, seed: int) -> np.ndarray:
@@ -109,47 +122,61 @@ def write_marvin(folder: Path, n_episodes: int, n_frames: int) -> None:
             T_body_base=np.stack([m["left"], m["right"]]), T_flange_tcp=default_tool()))
 
 
-def encode_alone(name: str, src: Path, out: Path) -> tuple[float, int, float]:
-    """Seconds to encode the converter's own output frames with its own encoder options, frames, and
-    seconds to load + decode them."""
+def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, float]:
+    """Encode the converter's own output frames with its own encoder options, one episode at a time.
+
+    Returns:
+        ``{encode_s, encode_cpu_s, decode_s, decode_cpu_s, frames}``: wall and CPU seconds (all
+        threads) of the encode alone and of the load + decode alone.
+    """
     import av
 
     from umibridge.converters import make_config
     from umibridge.converters.base import get_converter
     from umibridge.converters.writer import EpisodeVideoEncoder
 
+    av.logging.set_level(av.logging.WARNING)
     conv = get_converter(name)
-    cfg = make_config(name, src, out, resolution=RES, vcodec=VCODEC, kinematics_config=KIN_CFG)
-    options = EpisodeVideoEncoder(cfg.fps, VCODEC, cfg.encoder_threads).options
-    total, frames, decode = 0.0, 0, 0.0
+    cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, kinematics_config=KIN_CFG)
+    options = EpisodeVideoEncoder(cfg.fps, vcodec, cfg.encoder_threads).options
+    fig = dict.fromkeys(("encode_s", "encode_cpu_s", "decode_s", "decode_cpu_s", "frames"), 0.0)
+    out.mkdir(parents=True, exist_ok=True)
+    errors: list[BaseException] = []
     for i, ref in enumerate(conv.discover(cfg)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ep = conv.load(ref, cfg)
         per_cam: dict[str, list[np.ndarray]] = {}
         for imgs in ep.images():
             for k, v in imgs.items():
                 per_cam.setdefault(k, []).append(v)
-        decode += time.perf_counter() - t0
-        frames += ep.n_frames
+        fig["decode_s"] += time.perf_counter() - t0
+        fig["decode_cpu_s"] += time.process_time() - c0
+        fig["frames"] += ep.n_frames
 
         def encode(key: str, imgs: list[np.ndarray], i: int = i) -> None:
-            with av.open(str(out.parent / f"enc_{name}_{i}_{key}.mp4"), "w") as c:
-                s = c.add_stream(VCODEC, rate=cfg.fps, options=options)
-                s.pix_fmt, s.width, s.height = "yuv420p", imgs[0].shape[1], imgs[0].shape[0]
-                for img in imgs:
-                    for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+            try:
+                with av.open(str(out / f"{i}_{key.replace('/', '_')}.mp4"), "w") as c:
+                    s = c.add_stream(vcodec, rate=cfg.fps, options=options)
+                    s.pix_fmt, s.width, s.height = "yuv420p", imgs[0].shape[1], imgs[0].shape[0]
+                    for img in imgs:
+                        for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                            c.mux(p)
+                    for p in s.encode():
                         c.mux(p)
-                for p in s.encode():
-                    c.mux(p)
+            except BaseException as e:  # noqa: BLE001 - re-raised below: a failed encode must not look fast
+                errors.append(e)
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         threads = [threading.Thread(target=encode, args=(k, v)) for k, v in per_cam.items()]
         for th in threads:
             th.start()
         for th in threads:
             th.join()
-        total += time.perf_counter() - t0
-    return total, frames, decode
+        if errors:
+            raise RuntimeError(f"encode alone failed: {errors[0]!r}") from errors[0]
+        fig["encode_s"] += time.perf_counter() - t0
+        fig["encode_cpu_s"] += time.process_time() - c0
+    return fig
 
 
 def peak_rss_kib() -> int:
@@ -172,8 +199,31 @@ def rss_child(n_episodes: int) -> None:
 
     with tempfile.TemporaryDirectory() as d:
         write_umi(Path(d) / "raw/wipe/s000", n_episodes, 40, 64)
-        convert_source("hifi_umi", Path(d) / "raw", Path(d) / "out", resolution="64x64", vcodec=VCODEC)
+        convert_source("hifi_umi", Path(d) / "raw", Path(d) / "out", resolution="64x64", vcodec="h264")
     print(json.dumps({"episodes": n_episodes, "peak_rss_kib": peak_rss_kib()}))
+
+
+def write_inputs(raw: Path) -> list[str]:
+    """The raw trees of every source (Marvin needs the kinematics config); returns the sources written."""
+    from umibridge.formats.umi_zarr import UMI_FPS
+
+    write_umi(raw / "hifi_umi/wipe/s000", EPISODES, int(round(SECONDS["hifi_umi"] * UMI_FPS)), 224)
+    write_egodex(raw / "egodex/part1/pick", EPISODES, int(SECONDS["egodex"] * 30))
+    if not KIN_CFG.is_file():
+        return ["hifi_umi", "egodex"]
+    write_marvin(raw / "marvin/fold/s000", EPISODES, int(SECONDS["marvin"] * 30))
+    return ["hifi_umi", "egodex", "marvin"]
+
+
+def source_figures(frames: int, convert_s: float, alone: dict[str, float], cores: int) -> dict[str, float]:
+    """Throughput, ratio and the zero-overhead ceiling of one (source, codec, workers) run."""
+    spread = (alone["encode_cpu_s"] + alone["decode_cpu_s"]) / cores
+    ceiling = alone["encode_s"] / max(alone["encode_s"], spread)
+    ratio = alone["encode_s"] / convert_s
+    return {"frames": frames, "convert_s": round(convert_s, 3), "frames_per_s": round(frames / convert_s, 1),
+            "encode_only_s": round(alone["encode_s"], 3), "encode_cpu_s": round(alone["encode_cpu_s"], 3),
+            "decode_only_s": round(alone["decode_s"], 3), "decode_cpu_s": round(alone["decode_cpu_s"], 3),
+            "ratio": round(ratio, 3), "ceiling": round(ceiling, 3), "of_ceiling": round(ratio / ceiling, 3)}
 
 
 def main() -> None:
@@ -186,35 +236,30 @@ def main() -> None:
     import lerobot.datasets.aggregate  # noqa: F401
     import lerobot.datasets.lerobot_dataset  # noqa: F401
     import scipy.spatial.transform  # noqa: F401
-    result: dict = {"resolution": RES, "vcodec": VCODEC, "workers": 1, "sources": {}}
+
+    cores = len(os.sched_getaffinity(0))
+    result: dict = {"resolution": RES, "episodes_per_source": EPISODES, "episode_seconds": SECONDS, "cores": cores,
+                    "headline": {"vcodec": HEADLINE[0], "workers": HEADLINE[1]}, "runs": {}}
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        write_umi(d / "raw/hifi_umi/wipe/s000", 4, 120, 224)
-        write_egodex(d / "raw/egodex/part1/pick", 4, 60)
-        if KIN_CFG.is_file():
-            write_marvin(d / "raw/marvin/fold/s000", 3, 60)
-            write_marvin(d / "raw/marvin_long/fold/s000", 1, 600)  # context only: one 20 s episode
-        enc_total = conv_total = 0.0
-        for name in ("hifi_umi", "egodex", "marvin", "marvin_long"):
-            src = d / "raw" / name
-            if not src.is_dir():
-                continue
-            source = name.removesuffix("_long")
-            t0 = time.perf_counter()
-            fig = convert_source(source, src, d / "out" / name, resolution=RES, vcodec=VCODEC,
-                                 kinematics_config=KIN_CFG)
-            seconds = time.perf_counter() - t0
-            enc, frames, dec = encode_alone(source, src, d / "out" / name)
-            assert frames == fig["frames"]
-            figures = {"frames": frames, "episodes": fig["episodes"], "convert_s": round(seconds, 3),
-                       "encode_only_s": round(enc, 3), "decode_only_s": round(dec, 3),
-                       "frames_per_s": round(frames / seconds, 2), "ratio": round(enc / seconds, 3)}
-            if name == source:
-                enc_total, conv_total = enc_total + enc, conv_total + seconds
-                result["sources"][name] = figures
-            else:  # not in the headline ratio: shows what the per-episode fixed costs weigh on a real-length episode
-                result["long_episode"] = {"source": source, **figures}
-    result["ratio"] = round(enc_total / conv_total, 3)
+        sources = write_inputs(d / "raw")
+        for vcodec in VCODECS:
+            alone = {name: encode_alone(name, d / "raw" / name, d / "alone" / name, vcodec) for name in sources}
+            for workers in WORKERS:
+                run: dict = {"sources": {}}
+                for name in sources:
+                    out = d / f"out-{vcodec}-{workers}" / name
+                    t0 = time.perf_counter()
+                    fig = convert_source(name, d / "raw" / name, out, resolution=RES, vcodec=vcodec,
+                                         kinematics_config=KIN_CFG, workers=workers)
+                    seconds = time.perf_counter() - t0
+                    assert fig["frames"] == alone[name]["frames"], (fig["frames"], alone[name]["frames"])
+                    run["sources"][name] = source_figures(fig["frames"], seconds, alone[name], cores)
+                total = {k: sum(v[k] for v in run["sources"].values()) for k in ("convert_s", "encode_only_s")}
+                run["ratio"] = round(total["encode_only_s"] / total["convert_s"], 3)
+                result["runs"][f"{vcodec}/workers={workers}"] = run
+    head = result["runs"][f"{HEADLINE[0]}/workers={HEADLINE[1]}"]
+    result["ratio"] = head["ratio"]
     rss = {}
     for n in (10, 50):
         out = subprocess.run([sys.executable, __file__, "--rss-child", str(n)], check=True, capture_output=True,
@@ -226,8 +271,12 @@ def main() -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
-    print(f"convert: ratio={result['ratio']} (video encoding alone / whole conversion, same frames; "
-          f"RSS growth 10->50 episodes {100 * result['rss_growth_10_to_50']:.1f}%)")
+    for key, run in result["runs"].items():
+        per = ", ".join(f"{n} {v['ratio']} (ceiling {v['ceiling']})" for n, v in run["sources"].items())
+        print(f"  {key}: ratio {run['ratio']}: {per}")
+    growth = 100 * result["rss_growth_10_to_50"]
+    print(f"convert: ratio={result['ratio']} (video encoding alone / whole conversion, same frames, "
+          f"{HEADLINE[0]}, {HEADLINE[1]} workers; RSS growth 10->50 episodes {growth:.1f}%)")
 
 
 if __name__ == "__main__":
