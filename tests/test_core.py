@@ -1,6 +1,7 @@
 """The console entry point, crash-safe IO primitives and the demo report."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -146,11 +147,15 @@ def test_cpu_start_method_forks_only_without_foreign_threads(tmp_path):
 
     import numpy as np
     import zarr
+    from tqdm import tqdm
 
     from umibridge.executors import cpu_start_method, make_executor
 
     zarr.save_array(str(tmp_path / "a.zarr"), np.arange(4))  # starts zarr's I/O threads, which are stopped first
-    assert cpu_start_method() == "fork"
+    with open(os.devnull, "w") as sink:
+        for _ in tqdm(range(2), file=sink):  # a finished progress bar leaves tqdm's monitor thread running
+            pass
+    assert cpu_start_method() == "fork", [t.name for t in threading.enumerate()]
     assert zarr.open_array(str(tmp_path / "a.zarr"), mode="r")[:].tolist() == [0, 1, 2, 3]  # zarr restarts them
 
     def step(data, rank, world_size):

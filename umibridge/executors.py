@@ -21,17 +21,24 @@ def cpu_start_method() -> str:
     for LeRobot on 2 cores (measured), which made a 2-worker conversion of 4 short episodes 3-4x
     SLOWER than one worker. ``fork`` inherits the parent's imports for free, and is safe when the
     parent runs no other Python thread (no lock can be held across the fork) and has not touched
-    CUDA (CPU stages never do). Two library threads are tolerated: zarr's idle I/O loop and its
-    executor (started by any zarr read, e.g. a UMI zip or the synthetic writer) are stopped first
-    with zarr's own exit hook, which zarr undoes lazily on its next use; fsspec's ``fsspecIO`` loop
-    (started by HF ``datasets`` reads) is reset in the child by fsspec's own at-fork hook. Any other
-    thread keeps ``forkserver``.
+    CUDA (CPU stages never do). Idle library threads are dealt with first: zarr's I/O loop and
+    executor (started by any zarr read, e.g. a UMI zip or the synthetic writer) are stopped with
+    zarr's own exit hook, and tqdm's progress monitors (left by any earlier progress bar) with
+    ``TMonitor.exit``; both libraries start them again on their next use. fsspec's ``fsspecIO``
+    loop (started by HF ``datasets`` reads) is reset in the child by fsspec's own at-fork hook.
+    Any other thread keeps ``forkserver``.
     """
     import sys
+    import threading
     import time
 
     if sys.platform != "linux":
         return "forkserver"
+    if "tqdm._monitor" in sys.modules:
+        monitor = sys.modules["tqdm._monitor"].TMonitor
+        for thread in threading.enumerate():
+            if isinstance(thread, monitor):
+                thread.exit()  # sets its stop event and joins it
     if "zarr.core.sync" in sys.modules:
         sys.modules["zarr.core.sync"].cleanup_resources()
         deadline = time.monotonic() + 1.0  # the loop's executor threads exit a few ms after the loop closes
