@@ -352,6 +352,11 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     if refs:
         step = ConvertShard(conv.name, cfg, refs)
         if cfg.executor == "local":
+            # Import LeRobot's writer (~6 s) once here, before the executor forks its workers, so they
+            # inherit it (executors.cpu_start_method) instead of each importing it again; the
+            # assembly below needs it in this process anyway.
+            import lerobot.datasets.lerobot_dataset  # noqa: F401
+
             _executor(cfg, [step], tasks, logging_dir).run()
         else:  # cluster: the assembly is a dependent one-task job, the launcher returns after submitting
             convert_job = _executor(cfg, [step], tasks, logging_dir, job_name=f"convert-{conv.name}")
