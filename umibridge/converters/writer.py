@@ -160,8 +160,13 @@ class EpisodeVideoEncoder:
     """
 
     def __init__(self, fps: int, vcodec: str, encoder_threads: int | None = None) -> None:
+        import os
+
         from lerobot.datasets.video_utils import _get_codec_options, resolve_vcodec
 
+        # SVT-AV1 logs its whole configuration (~25 lines) to stderr for every encoder, i.e. three times
+        # per episode, bypassing FFmpeg's log level; its own variable keeps errors only unless set.
+        os.environ.setdefault("SVT_LOG", "1")
         self.fps, self.vcodec = fps, resolve_vcodec(vcodec)
         self.options = _get_codec_options(self.vcodec, g=2, crf=30, preset=None)  # LeRobot's streaming settings
         if encoder_threads is not None:
