@@ -113,24 +113,25 @@ def test_decode_ahead_keeps_frame_order_and_raises_at_the_failing_block():
 
     calls: list[tuple[str, int, int]] = []
 
-    def decode(cam, start, stop):
-        calls.append((cam, start, stop))
-        return [np.full((2, 2, 3), 10 * i + (cam == "b"), np.int32) for i in range(start, stop)]
+    def decode(cam, indices):
+        calls.append((cam, indices[0], indices[-1] + 1))
+        return [np.full((2, 2, 3), 10 * i + (cam == "b"), np.int32) for i in indices]
 
-    frames = list(decode_cameras_ahead(37, ["a", "b"], decode, block=8))
+    index = {"a": np.arange(37), "b": np.arange(37)}
+    frames = list(decode_cameras_ahead(index, decode, block=8))
     assert len(frames) == 37
     assert [int(f["a"][0, 0, 0]) for f in frames] == [10 * i for i in range(37)]
     assert [int(f["b"][0, 0, 0]) for f in frames] == [10 * i + 1 for i in range(37)]
     assert sorted(calls) == sorted((c, s, min(s + 8, 37)) for c in "ab" for s in range(0, 37, 8))
 
-    def failing(cam, start, stop):
-        if cam == "b" and start == 16:
+    def failing(cam, indices):
+        if cam == "b" and indices[0] == 16:
             raise RejectedEpisode("image_unreadable", "frame 16")
-        return decode(cam, start, stop)
+        return decode(cam, indices)
 
     got = []
     with pytest.raises(RejectedEpisode, match="frame 16"):
-        for frame in decode_cameras_ahead(37, ["a", "b"], failing, block=8):
+        for frame in decode_cameras_ahead(index, failing, block=8):
             got.append(frame)
     assert len(got) == 16  # every frame before the failing block, none after
     assert not [t for t in threading.enumerate() if t.name.startswith("umibridge-decode")]  # pool shut down

@@ -315,7 +315,7 @@ DECODE_BLOCK = 16  # output frames per camera decoded per task: 2 blocks in flig
 
 
 def decode_cameras_ahead(
-    n_frames: int, cameras: list[str], decode: Callable[[str, int, int], list[np.ndarray]],
+    source_index: dict[str, np.ndarray], decode: Callable[[str, list[int]], list[np.ndarray]],
     block: int = DECODE_BLOCK,
 ) -> Iterator[dict[str, np.ndarray]]:
     """Per-frame ``{camera: image}`` dicts, decoding each camera on its own thread one block ahead.
@@ -324,13 +324,14 @@ def decode_cameras_ahead(
     parallel while the caller hands the previous block to the encoders: on 2 cores, 90 JPEG-XL
     frames decode in 0.058 s on 3 threads against 0.102 s on one (measured), and with the decode
     on the caller's thread a one-worker HiFi-UMI conversion was bound by that one thread (67% of
-    its samples).
+    its samples). A source frame picked several times in a block (resampling to a higher rate, a
+    camera slower than the output) is decoded once.
 
     Args:
-        n_frames: output frames.
-        cameras: camera names, the keys of every yielded dict.
-        decode: ``decode(camera, start, stop)`` returns the images of output frames ``[start, stop)``;
-            it must be thread-safe across cameras (it is called for two blocks of one camera at once).
+        source_index: camera name -> source frame of each output frame (equal lengths); the names
+            are the keys of every yielded dict.
+        decode: ``decode(camera, indices)`` returns the images of the distinct, sorted source
+            ``indices``; it must be thread-safe across cameras (two blocks of one camera may run at once).
         block: output frames per decode task.
 
     Raises:
@@ -338,13 +339,20 @@ def decode_cameras_ahead(
     """
     from concurrent.futures import ThreadPoolExecutor
 
+    cameras = list(source_index)
+    n_frames = len(source_index[cameras[0]]) if cameras else 0
     if n_frames <= 0:
         return
+
+    def decode_block(cam: str, start: int) -> list[np.ndarray]:
+        uniq, inverse = np.unique(source_index[cam][start:start + block], return_inverse=True)
+        images = decode(cam, uniq.tolist())
+        return [images[j] for j in inverse]
+
     with ThreadPoolExecutor(max_workers=len(cameras), thread_name_prefix="umibridge-decode") as pool:
 
         def submit(start: int) -> dict[str, Any]:
-            stop = min(start + block, n_frames)
-            return {cam: pool.submit(decode, cam, start, stop) for cam in cameras}
+            return {cam: pool.submit(decode_block, cam, start) for cam in cameras}
 
         pending = submit(0)
         for start in range(0, n_frames, block):

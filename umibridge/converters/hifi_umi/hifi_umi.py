@@ -216,26 +216,22 @@ class FrameChunks:
 
 def _frames(cams: dict[str, FrameChunks], zip_path: Path, idx: np.ndarray, hw: tuple[int, int]
             ) -> Iterator[dict[str, np.ndarray]]:
-    """Decode the needed frames, each camera on its own thread and zip handle (:func:`decode_cameras_ahead`);
-    repeated source frames (upsampling) decode once per block.
-    """
+    """Decode the needed frames, each camera on its own thread and zip handle (:func:`decode_cameras_ahead`)."""
     import zipfile
 
-    keys = {image_key(role): role for role in cams}
+    roles = {image_key(role): role for role in cams}
     with contextlib.ExitStack() as stack:
         zips = {role: stack.enter_context(zipfile.ZipFile(zip_path)) for role in cams}
 
-        def decode(key: str, start: int, stop: int) -> list[np.ndarray]:
-            role = keys[key]
-            uniq, inverse = np.unique(idx[start:stop], return_inverse=True)
+        def decode(key: str, indices: list[int]) -> list[np.ndarray]:
+            role = roles[key]
             try:
-                raw = cams[role].read(zips[role], uniq.tolist())
+                raw = cams[role].read(zips[role], indices)
             except RejectedEpisode:
                 raise
             except Exception as e:  # noqa: BLE001 - a corrupt chunk is the input's fault
-                raise RejectedEpisode("image_unreadable", f"camera {role} frames {uniq[:3].tolist()}...: "
+                raise RejectedEpisode("image_unreadable", f"camera {role} frames {indices[:3]}...: "
                                       f"{type(e).__name__}: {e}") from None
-            frames = [resize_frame(img, hw) for img in raw]
-            return [frames[j] for j in inverse]
+            return [resize_frame(img, hw) for img in raw]
 
-        yield from decode_cameras_ahead(len(idx), list(keys), decode)
+        yield from decode_cameras_ahead(dict.fromkeys(roles, idx), decode)

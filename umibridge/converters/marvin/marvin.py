@@ -158,20 +158,15 @@ class MarvinConverter(Converter):
 
 
 def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterator[dict[str, np.ndarray]]:
-    """Decode the cameras' JPEGs on one thread per camera (:func:`decode_cameras_ahead`); a source frame
-    picked twice in a block (a camera slower than the output rate) decodes once.
-    """
+    """Decode the cameras' JPEGs on one thread per camera (:func:`decode_cameras_ahead`)."""
     from umibridge.formats.marvin_teleop import MarvinFormatError
 
-    keys = {image_key(cam): cam for cam in frame_idx}
+    cams = {image_key(cam): cam for cam in frame_idx}
 
-    def decode(key: str, start: int, stop: int) -> list[np.ndarray]:
-        cam = keys[key]
-        uniq, inverse = np.unique(frame_idx[cam][start:stop], return_inverse=True)
+    def decode(key: str, indices: list[int]) -> list[np.ndarray]:
         try:
-            frames = [resize_frame(ep.images[cam].decode(int(i)), hw) for i in uniq]
+            return [resize_frame(ep.images[cams[key]].decode(i), hw) for i in indices]
         except MarvinFormatError as e:
-            raise RejectedEpisode("image_unreadable", f"images/{cam}: {e}") from None
-        return [frames[j] for j in inverse]
+            raise RejectedEpisode("image_unreadable", f"images/{cams[key]}: {e}") from None
 
-    yield from decode_cameras_ahead(len(frame_idx["head"]), list(keys), decode)
+    yield from decode_cameras_ahead({key: frame_idx[cam] for key, cam in cams.items()}, decode)
