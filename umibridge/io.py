@@ -154,3 +154,17 @@ def remove_orphan_partials(root: str | Path) -> int:
     for p in found:
         _remove(p)
     return len(found)
+
+
+def arrow_values(column) -> Any:
+    """The numbers of a scalar or (fixed-size) list Arrow column as one flat float64 array (nulls: NaN).
+
+    ``to_pylist`` would build a Python list per row; this stays in Arrow buffers.
+    """
+    import numpy as np
+    import pyarrow as pa
+
+    arr = column.combine_chunks()
+    while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
+        arr = arr.flatten()
+    return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64)

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from umibridge.config import parse_config
+from umibridge.io import arrow_values
 from umibridge.schema import IDENTITY_PATH
 
 
@@ -147,7 +148,7 @@ def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> 
             epi.append(t.column("episode_index").to_numpy())
             fri.append(t.column("frame_index").to_numpy())
             for c in present:
-                if c not in bad and not np.isfinite(_flat_values(t.column(c))).all():
+                if c not in bad and not np.isfinite(arrow_values(t.column(c))).all():
                     bad.add(c)
         f += [Finding("non_finite_values", f"{c} in {path.relative_to(root)}") for c in present if c in bad]
     idx, epi, fri = np.concatenate(idx), np.concatenate(epi), np.concatenate(fri)
@@ -165,16 +166,6 @@ def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> 
         if not np.array_equal(fri, expected_fr):
             f.append(Finding("frame_index_mismatch", "frame_index does not restart at 0 in each episode"))
     return f
-
-
-def _flat_values(column) -> np.ndarray:
-    """The numbers of a scalar or (fixed-size) list column as one float64 array (nulls become NaN)."""
-    import pyarrow as pa
-
-    arr = column.combine_chunks()
-    while pa.types.is_list(arr.type) or pa.types.is_fixed_size_list(arr.type) or pa.types.is_large_list(arr.type):
-        arr = arr.flatten()
-    return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64)
 
 
 def _frame_times(path: Path, decode: bool) -> np.ndarray:

@@ -236,6 +236,9 @@ def valid_manifest(shard_path: Path, key: ShardKey) -> dict[str, Any] | None:
         return None
     if manifest.get("key_digest") != key.digest():
         return None
-    if shard_path.stat().st_size != manifest.get("bytes") or sha256_file(shard_path) != manifest.get("sha256"):
-        return None
-    return manifest
+    return manifest if shard_intact(shard_path, manifest.get("bytes"), manifest.get("sha256")) else None
+
+
+def shard_intact(path: Path, nbytes: int | None, sha256: str | None) -> bool:
+    """The file has the recorded size (a cheap truncation check first) and sha256."""
+    return path.stat().st_size == nbytes and sha256_file(path) == sha256

@@ -28,11 +28,10 @@ import numpy as np
 import torch
 
 from umibridge.features.cache import STORAGE_DTYPES, ShardKey, ShardWriter, shard_tensor_specs, write_manifest
-from umibridge.features.encoder import DinoEncoder, parse_pool
+from umibridge.features.encoder import PRECISIONS, DinoEncoder, parse_pool
 from umibridge.features.source import EpisodeVideo, decode_episode
 from umibridge.io import atomic_path
 
-_TORCH_STORAGE = {"fp16": torch.float16, "bf16": torch.bfloat16, "fp32": torch.float32}
 _DONE = object()
 _POLL_S = 0.1
 
@@ -110,7 +109,7 @@ class _Encoder:
 
     def submit(self, rows: np.ndarray, frames: np.ndarray) -> list[tuple[np.ndarray, list[np.ndarray]]]:
         """Queue one batch; returns the finished batches ``(rows, [cls, pooled?])`` ready to write."""
-        storage = _TORCH_STORAGE[self.dtype]
+        storage = PRECISIONS[self.dtype]
         x = torch.from_numpy(frames)
         if not self.cuda:
             t0 = time.perf_counter()

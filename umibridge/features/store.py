@@ -20,8 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from umibridge.features.cache import STORE_FORMAT, STORE_INDEX, bf16_bits_to_float32, memmap_shard
-from umibridge.io import read_json, sha256_file
+from umibridge.features.cache import STORE_FORMAT, STORE_INDEX, bf16_bits_to_float32, memmap_shard, shard_intact
+from umibridge.io import read_json
 
 KINDS = ("cls", "pooled")
 
@@ -252,7 +252,7 @@ class FeatureStore:
         bad = []
         for shard in self.shards:
             p = self.root / shard["path"]
-            if p.is_file() and (p.stat().st_size != shard["bytes"] or sha256_file(p) != shard["sha256"]):
+            if p.is_file() and not shard_intact(p, shard["bytes"], shard["sha256"]):
                 bad.append(shard["path"])
         return bad
 

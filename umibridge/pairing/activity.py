@@ -31,7 +31,15 @@ import numpy as np
 from umibridge import __version__
 from umibridge.config import ConfigError, parse_config
 from umibridge.geometry import ARM_ORDER, rot6d_to_matrix
-from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, config_hash, read_json, sha256_file
+from umibridge.io import (
+    arrow_values,
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    config_hash,
+    read_json,
+    sha256_file,
+)
 from umibridge.schema import IDENTITY_PATH
 
 log = logging.getLogger(__name__)
@@ -103,10 +111,10 @@ def arm_positions(pose: np.ndarray, camera_pose: np.ndarray | None = None) -> di
     reference frame: ``p_ref = R_cam @ p + t_cam``.
     """
     out = {}
+    R = None if camera_pose is None else rot6d_to_matrix(camera_pose[:, 3:9].astype(np.float64))
     for k, arm in enumerate(ARM_ORDER):
         p = pose[:, k * POSE9 : k * POSE9 + 3].astype(np.float64)
-        if camera_pose is not None:
-            R = rot6d_to_matrix(camera_pose[:, 3:9].astype(np.float64))
+        if R is not None:
             p = np.einsum("tij,tj->ti", R, p) + camera_pose[:, :3]
         out[arm] = p
     return out
@@ -136,7 +144,7 @@ def _read_episodes(dataset_dir: Path, columns: list[str]):
         table = pq.read_table(f, columns=["episode_index", "frame_index", *columns])
         episode = table.column("episode_index").to_numpy()
         order = np.lexsort((table.column("frame_index").to_numpy(), episode))
-        arrays = {c: np.asarray(table.column(c).to_pylist(), dtype=np.float64) for c in columns}
+        arrays = {c: arrow_values(table.column(c)).reshape(table.num_rows, -1) for c in columns}
         episode = episode[order]
         for ep in np.unique(episode):
             rows = order[episode == ep]

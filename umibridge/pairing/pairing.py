@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from umibridge import __version__
+from umibridge.features.cache import STORE_INDEX
 from umibridge.io import (
     atomic_path,
     atomic_write_json,
@@ -56,7 +57,6 @@ log = logging.getLogger(__name__)
 
 STAGE = "pair"
 TORCH_CELL_BUDGET = 1 << 27  # DP cells per torch batch (2^27 float64 = 1 GiB)
-STORE_INDEX = "feature_store.json"  # the feature cache's index (umibridge.features.store)
 REASON_MISSING_METADATA = "missing_metadata"
 REASON_ONE_SIDE_EMPTY = "group_one_side_empty"
 _FEATURE_ERROR_REASONS: dict[type[Exception], str] = {
