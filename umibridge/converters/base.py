@@ -27,7 +27,7 @@ import numpy as np
 
 from umibridge.config import ConfigError, unknown_choice
 from umibridge.executors import EXECUTORS
-from umibridge.geometry import pack_arm, pose_inv, pose_to_pose9d, relative_to_previous
+from umibridge.geometry import pack_arm, pose_to_pose9d, relative_to_previous
 
 REJECTION_REASONS: frozenset[str] = frozenset(
     {
@@ -297,10 +297,9 @@ def manipulation_columns(T: dict[str, np.ndarray], gripper: dict[str, np.ndarray
     state, action, ee = [], [], []
     for arm in ARM_ORDER:
         Ta, g = np.asarray(T[arm], dtype=np.float64), np.asarray(gripper[arm], dtype=np.float64)
-        state.append(pack_arm(relative_to_previous(Ta), g))
-        nxt = np.empty_like(Ta)
-        nxt[:-1] = pose_inv(Ta[:-1]) @ Ta[1:]
-        nxt[-1] = np.eye(4)  # the last row holds still (schema.py)
+        rel = relative_to_previous(Ta)  # rel[t] = inv(T[t-1]) @ T[t]
+        state.append(pack_arm(rel, g))
+        nxt = np.concatenate([rel[1:], np.eye(4)[None]])  # action t: t -> t+1; the last row holds still (schema.py)
         g_next = np.concatenate([g[1:], g[-1:]])
         action.append(pack_arm(nxt, g_next))
         ee.append(pose_to_pose9d(Ta))

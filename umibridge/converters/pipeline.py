@@ -106,9 +106,9 @@ def _fingerprint(refs: list[EpisodeRef], src: Path) -> list[Any]:
 
 
 # ----------------------------------------------------------------------------- one unit
-def unit_dir(cfg: ConvertConfig, ref: EpisodeRef) -> Path:
-    """The committed folder of ``ref``'s unit."""
-    return cfg.staging_dir / "units" / unit_key(ref.episode_id)
+def unit_dir(cfg: ConvertConfig, episode_id: str) -> Path:
+    """The committed folder of an episode's unit."""
+    return cfg.staging_dir / "units" / unit_key(episode_id)
 
 
 def _manifest_matches(m: dict[str, Any], in_sha: str, version: str, chash: str) -> bool:
@@ -126,7 +126,7 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
     A rejected episode is a committed unit too (status ``rejected``), so re-runs do not re-read it.
     """
     chash = chash or source_config_hash(conv, cfg)
-    udir = unit_dir(cfg, ref)
+    udir = unit_dir(cfg, ref.episode_id)
     in_sha = input_sha256(ref, cfg.src)
     mpath = udir / "manifest.json"
     if mpath.is_file():
@@ -230,7 +230,7 @@ def _unit_manifests(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef])
     chash = source_config_hash(conv, cfg)
     out, missing = [], []
     for ref in refs:
-        mpath = unit_dir(cfg, ref) / "manifest.json"
+        mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
         m = read_json(mpath) if mpath.is_file() else None
         if m is None or not _manifest_matches(m, input_sha256(ref, cfg.src), conv.version, chash):
             missing.append(ref.episode_id)
@@ -290,7 +290,7 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
         return build
     with atomic_path(cfg.out) as tmp:
         if ok:
-            roots = [unit_dir(cfg, _ref_of(refs, m["episode_id"])) / "dataset" for m in ok]
+            roots = [unit_dir(cfg, m["episode_id"]) / "dataset" for m in ok]
             merge_datasets(roots, tmp, repo_id)
         else:
             _empty_dataset(conv, cfg, tmp, repo_id)
@@ -305,10 +305,6 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
             raise DatasetInvalid(findings)
         atomic_write_json(meta / "build.json", build)
     return build
-
-
-def _ref_of(refs: list[EpisodeRef], episode_id: str) -> EpisodeRef:
-    return next(r for r in refs if r.episode_id == episode_id)
 
 
 # ----------------------------------------------------------------------------- one source

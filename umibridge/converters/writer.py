@@ -294,8 +294,3 @@ def check_unit_videos(root: Path, n_frames: int) -> None:
         got = frame_count_by_demux(mp4)
         if got != n_frames:
             raise UnitWriteError(f"{mp4}: {got} video frames for {n_frames} rows (dropped or extra frames)")
-
-
-def as_float32_rows(x: np.ndarray) -> np.ndarray:
-    """``(N, D)`` C-contiguous float32 (LeRobot checks dtype and shape exactly)."""
-    return np.ascontiguousarray(np.asarray(x, dtype=np.float32).reshape(len(x), -1))

@@ -109,12 +109,6 @@ class ArmPlan:
         T[:, 3, 3] = 1.0
         return T, width
 
-    @property
-    def end(self) -> float:
-        """Time of the last keyframe."""
-        return self.keys[-1].t
-
-
 @dataclass
 class TaskPlan:
     """The script of one take: objects, both arms' plans and the canonical duration."""

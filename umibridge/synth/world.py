@@ -335,7 +335,7 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
             "seconds": round(time.perf_counter() - t0, 2), "contact_sheet": str(sheet_path), "skipped": skipped,
         }
         atomic_write_json(tmp / MANIFEST, {"format": "umibridge.synth_manifest", "code_version": CODE_VERSION,
-                                           "preset": scale, "preset_values": _asdict(preset), **figures})
+                                           "preset": scale, "preset_values": dataclasses.asdict(preset), **figures})
         if out.exists() and overwrite:
             shutil.rmtree(out)
     atomic_write_bytes(sheet_path, png)
@@ -345,10 +345,6 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
 
         update_report(report, "synth", figures)
     return figures
-
-
-def _asdict(preset: ScalePreset) -> dict:
-    return dataclasses.asdict(preset)
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:

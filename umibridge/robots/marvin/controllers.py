@@ -72,10 +72,6 @@ class MarvinController(Protocol):
     def now(self) -> float:
         """Controller clock, seconds."""
 
-    def wait_until(self, t: float) -> None:
-        """Block (or advance a virtual clock) until controller time ``t``."""
-
-
 class SdkMarvinController:
     """The real Marvin controller through the ``pymarvin.Marvin_Robot`` facade.
 
@@ -162,13 +158,6 @@ class SdkMarvinController:
     def now(self) -> float:
         """Host monotonic clock."""
         return time.monotonic()
-
-    def wait_until(self, t: float) -> None:
-        """Sleep until host time ``t``."""
-        dt = t - self.now()
-        if dt > 0:
-            time.sleep(dt)
-
 
 class SimMarvinController:
     """Simulated Marvin: commanded joints reached through a first-order lag with speed limits.
@@ -265,17 +254,6 @@ class SimMarvinController:
         """Simulated time, seconds."""
         self._sync_wall()
         return self._t
-
-    def wait_until(self, t: float) -> None:
-        """Virtual clock: integrate up to ``t``; realtime: sleep, then integrate."""
-        if self.realtime:
-            dt = t - self.now()
-            if dt > 0:
-                time.sleep(dt)
-            self._sync_wall()
-        elif t > self._t:
-            self._integrate(t - self._t)
-
     # -- dynamics --------------------------------------------------------------------
     def _sync_wall(self) -> None:
         if self.realtime:

@@ -273,12 +273,6 @@ class SdkInterference:
         self._sdk.calc_interf_distance()
         return np.array([self._sdk.get_interf_span(i)[1] for i in range(self.n_pairs)])
 
-    def is_interfering(self, joints_deg: np.ndarray) -> bool:
-        """The SDK's own verdict (``on_is_interf``) for ``joints_deg``."""
-        self.spans(joints_deg)
-        return self._sdk.on_is_interf(self.thresholds_mm) == self._is_interf
-
-
 @dataclass
 class InterferenceChecker:
     """Collision check used by the safety layer: the SDK when it works, else its model, ported.

@@ -84,11 +84,6 @@ class Rejection:
     def __bool__(self) -> bool:
         return bool(self.reasons)
 
-    def names(self) -> list[str]:
-        """The failing rules' reasons."""
-        return [r for r, _, _ in self.reasons]
-
-
 class SafetyGate:
     """Stateless checks of candidate targets against the limits of one robot.
 
