@@ -113,26 +113,11 @@ def upload(p: dict[str, Any], private: bool = False, revision: str | None = None
         api.create_tag(p["repo_id"], tag=p["tag"], repo_type="dataset", revision=revision, exist_ok=True)
 
 
-def cli_flags(argv: list[str], renames: dict[str, str], switches: tuple[str, ...] = ()) -> list[str]:
-    """Accept dashed flag spellings and bare boolean switches (``--dry-run`` = ``--dry_run true``) for draccus."""
-    out: list[str] = []
-    for i, a in enumerate(argv):
-        name, eq, val = a.partition("=")
-        name = renames.get(name, name)
-        out.append(name + eq + val)
-        nxt = argv[i + 1] if i + 1 < len(argv) else None
-        if name in switches and not eq and (nxt is None or nxt.startswith("--")):
-            out.append("true")
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``umibridge publish``."""
     from umibridge.converters.validate import positional_first
 
     argv = positional_first(list(sys.argv[1:] if argv is None else argv), "path")
-    argv = cli_flags(argv, {"--repo-id": "--repo_id", "--dry-run": "--dry_run", "--num-workers": "--num_workers"},
-                     switches=("--dry_run", "--private"))
     cfg = parse_config(PublishConfig, argv, prog="umibridge publish")
     try:
         p = plan(cfg.path, cfg.repo_id)

@@ -45,12 +45,6 @@ class ConvertAllConfig:
     report: Path | None = None
 
 
-def underscore_flags(argv: list[str]) -> list[str]:
-    """``--kinematics-config x`` -> ``--kinematics_config x`` (draccus field names use underscores)."""
-    return [a.split("=", 1)[0].replace("-", "_").replace("__", "--", 1) + a[len(a.split("=", 1)[0]):]
-            if a.startswith("--") else a for a in argv]
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``umibridge convert``."""
     from umibridge.converters import convert_all
@@ -61,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0].startswith("-"):
         print(__doc__)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
-    source, rest = argv[0], underscore_flags(argv[1:])
+    source, rest = argv[0], argv[1:]  # parse_config accepts --dashed-flags
     if source == "all":
         rest = ["--raw" if a == "--src" else a.replace("--src=", "--raw=") for a in rest]
         cfg = parse_config(ConvertAllConfig, rest, prog="umibridge convert all")
