@@ -34,10 +34,9 @@ from umibridge.converters.base import (
     resize_frame,
 )
 from umibridge.converters.egodex.config_egodex import EgoDexConfig
+from umibridge.formats.egodex import FINGERTIPS
 from umibridge.geometry import interpolate_poses, pose_inv, pose_to_pose9d
 from umibridge.schema import HAND_ORDER, egodex_features, image_key
-
-FINGERTIPS = ("ThumbTip", "IndexFingerTip", "MiddleFingerTip", "RingFingerTip", "LittleFingerTip")
 
 
 def task_text(attrs, task_folder: str) -> str:
@@ -119,7 +118,7 @@ class EgoDexConverter(Converter):
         mp4 = h5_path.with_suffix(".mp4")
         if not mp4.is_file():
             raise RejectedEpisode("mp4_missing", f"{mp4.name} not found beside {h5_path.name}")
-        joints = list(HAND_ORDER) + ([f"{h[:-4]}{t}" for h in HAND_ORDER for t in FINGERTIPS] if cfg.fingertips else [])
+        joints = list(HAND_ORDER) + ([t for h in HAND_ORDER for t in FINGERTIPS[h[:-4]]] if cfg.fingertips else [])
         try:
             with h5py.File(h5_path, "r") as f:
                 missing = [f"transforms/{j}" for j in ["camera", *joints] if f"transforms/{j}" not in f]
@@ -168,7 +167,7 @@ class EgoDexConverter(Converter):
             ),
         }
         if cfg.fingertips:
-            tips = [(cam_inv @ Ti[f"{h[:-4]}{t}"])[:, :3, 3] for h in HAND_ORDER for t in FINGERTIPS]
+            tips = [(cam_inv @ Ti[t])[:, :3, 3] for h in HAND_ORDER for t in FINGERTIPS[h[:-4]]]
             cols["observation.fingertips"] = np.concatenate(tips, -1)
         cols = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in cols.items()}
 

@@ -6,13 +6,10 @@ from dataclasses import dataclass, field
 
 from umibridge.config import ConfigError
 from umibridge.converters.base import ConvertConfig
+from umibridge.formats.umi_zarr import CAMERA_ROLES as DEFAULT_CAMERA_ROLES  # camera0 = right wrist, 2 = head
+from umibridge.formats.umi_zarr import ROBOT_ROLES as DEFAULT_ROBOT_ROLES
+from umibridge.formats.umi_zarr import UMI_FPS
 from umibridge.schema import CAMERA_ROLES
-
-UMI_FPS = 60000.0 / 1001.0  # GoPro 59.94 fps
-
-DEFAULT_CAMERA_ROLES = {"camera0_rgb": "right_wrist", "camera1_rgb": "left_wrist", "camera2_rgb": "head"}
-"""UMI's index convention (camera0 = right wrist, camera1 = left wrist) plus the HiFi-UMI head camera."""
-DEFAULT_ROBOT_ROLES = {"robot0": "right", "robot1": "left"}
 
 
 @dataclass
