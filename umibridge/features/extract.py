@@ -32,7 +32,7 @@ from umibridge.features.cache import (
 from umibridge.features.config_features import FeatureConfig
 from umibridge.features.encoder import DinoEncoder, parse_pool
 from umibridge.features.engine import StageTimes, extract_shard
-from umibridge.features.source import DatasetVideos
+from umibridge.features.source import DatasetVideos, EpisodeVideo
 from umibridge.io import atomic_write_json, atomic_write_text, config_hash, read_json, remove_orphan_partials
 from umibridge.report import update_report
 
@@ -47,7 +47,7 @@ class ShardPlan:
     dataset_root: str
     dataset: str
     camera: str
-    episode_indices: tuple[int, ...]
+    episodes: tuple[EpisodeVideo, ...]  # where the frames live, so a worker never re-reads the episodes index
     stride: int
     dataset_fps: float
     rel_path: str
@@ -111,7 +111,7 @@ def plan_shards(cfg: FeatureConfig, encoder: DinoEncoder) -> list[ShardPlan]:
                         dataset_root=str(root),
                         dataset=videos.name,
                         camera=cam,
-                        episode_indices=tuple(e.episode_index for e in group),
+                        episodes=tuple(group),
                         stride=stride,
                         dataset_fps=videos.fps,
                         rel_path=f"{videos.name}/{cam}/{shard_stem(first, last)}.safetensors",
@@ -127,11 +127,9 @@ def run_shard(cfg: FeatureConfig, plan: ShardPlan) -> dict[str, Any]:
     manifest = valid_manifest(path, plan.key)
     if manifest is not None:
         return manifest
-    videos = DatasetVideos.open(plan.dataset_root)
-    by_index = {e.episode_index: e for e in videos.episodes[plan.camera]}
     manifest, times = extract_shard(
         get_encoder(cfg),
-        [by_index[i] for i in plan.episode_indices],
+        list(plan.episodes),
         path,
         plan.key,
         pool=cfg.pool,
@@ -231,7 +229,7 @@ def write_store_index(cfg: FeatureConfig, encoder: DinoEncoder, plans: list[Shar
         cam = cams.setdefault(
             p.camera, {"fps": p.dataset_fps / p.stride, "stride": p.stride, "episodes": 0, "frames": 0}
         )
-        cam["episodes"] += len(p.episode_indices)
+        cam["episodes"] += len(p.episodes)
         cam["frames"] += sum(e["row_end"] - e["row_start"] for e in manifest["episodes"])
     ident = encoder.identity
     side = parse_pool(cfg.pool, ident.grid)
