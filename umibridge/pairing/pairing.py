@@ -635,12 +635,11 @@ def write_paired_dataset(root: Path, samples: list[dict[str, Any]], cfg: PairCon
 
 def render_card(info: dict[str, Any]) -> str:
     """The dataset card of D_EH^P from ``dataset_cards/ego_umi_pairs.md`` (``{{ key }}`` placeholders)."""
-    import re
+    from umibridge.converters.cards import CARDS_DIR, render_template
 
-    template = Path(__file__).resolve().parents[2] / "dataset_cards/ego_umi_pairs.md"
+    template = CARDS_DIR / "ego_umi_pairs.md"
     if template.exists():
         text = template.read_text(encoding="utf-8")
     else:  # installed without the repository's cards
         text = "# ego_umi_pairs\n\n{{ n_pairs }} pairs, {{ n_samples }} samples\n"
-    values = {"license": "other", **info}
-    return re.sub(r"\{\{\s*(\w+)\s*\}\}", lambda m: str(values.get(m.group(1), m.group(0))), text)
+    return render_template(text, {"license": "other", **info})
