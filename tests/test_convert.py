@@ -173,3 +173,20 @@ def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(world, 
     assert all(final[k] != after[k] for k in after)
     assert json.loads((out / "egodex/meta/info.json").read_text())["fps"] == 15
     assert validate_dataset(out / "egodex") == []
+
+
+def test_unchanged_inputs_are_not_hashed_again(world, tmp_path, monkeypatch):
+    from umibridge.converters import pipeline
+
+    raw, out = tmp_path / "raw", tmp_path / "ds"
+    shutil.copytree(world["raw"] / "egodex", raw / "egodex")
+    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    pipeline._file_sha256.cache_clear()  # a fresh process: nothing cached in memory
+
+    def no_rehash(*args):
+        raise AssertionError("an unchanged input was hashed again")
+
+    monkeypatch.setattr(pipeline, "input_sha256", no_rehash)
+    info_before = (out / "egodex/meta/info.json").read_bytes()
+    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    assert (out / "egodex/meta/info.json").read_bytes() == info_before

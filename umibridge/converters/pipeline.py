@@ -92,17 +92,32 @@ def input_sha256(ref: EpisodeRef, src: Path) -> str:
     return h.hexdigest()
 
 
+def input_stat(ref: EpisodeRef, src: Path) -> list[list[Any]]:
+    """Cheap identity of a unit's input files: ``[name, size, mtime_ns]`` each (``[name]`` when missing)."""
+    stats = []
+    for name in ref.input_files:
+        p = src / name
+        st = p.stat() if p.is_file() else None
+        stats.append([name, st.st_size, st.st_mtime_ns] if st else [name])
+    return stats
+
+
+def current_input_sha256(ref: EpisodeRef, src: Path, manifest: dict[str, Any] | None) -> tuple[str, list]:
+    """The unit's input hash and :func:`input_stat`; the hash comes from its manifest while the files'
+    size and mtime are unchanged (the identity ``_file_sha256`` already trusts within a process).
+
+    Without this, every resumed or re-assembled run read every raw file in full again: once per
+    worker to check its units and once more in the parent to check them before the merge.
+    """
+    stat = input_stat(ref, src)
+    if manifest is not None and manifest.get("input_stat") == stat and manifest.get("source_sha256"):
+        return manifest["source_sha256"], stat
+    return input_sha256(ref, src), stat
+
+
 def _fingerprint(refs: list[EpisodeRef], src: Path) -> list[Any]:
     """Cheap identity of the inputs (name, size, mtime) for the datatrove logging dir."""
-    out = []
-    for r in refs:
-        stats = []
-        for name in r.input_files:
-            p = src / name
-            st = p.stat() if p.is_file() else None
-            stats.append([name, st.st_size, st.st_mtime_ns] if st else [name])
-        out.append([r.episode_id, stats])
-    return out
+    return [[r.episode_id, input_stat(r, src)] for r in refs]
 
 
 # ----------------------------------------------------------------------------- one unit
@@ -127,15 +142,15 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
     """
     chash = chash or source_config_hash(conv, cfg)
     udir = unit_dir(cfg, ref.episode_id)
-    in_sha = input_sha256(ref, cfg.src)
     mpath = udir / "manifest.json"
-    if mpath.is_file():
-        m = read_json(mpath)
-        if _manifest_matches(m, in_sha, conv.version, chash):
-            return m
+    m = read_json(mpath) if mpath.is_file() else None
+    in_sha, stat = current_input_sha256(ref, cfg.src, m)
+    if m is not None and _manifest_matches(m, in_sha, conv.version, chash):
+        return m
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT, "episode_id": ref.episode_id, "source_file": ref.source_file,
         "input_files": list(ref.input_files), "index_in_file": ref.index_in_file, "source_sha256": in_sha,
+        "input_stat": stat,
         "converter": conv.name, "converter_version": conv.version, "config_hash": chash,
     }
     t0 = time.perf_counter()
@@ -232,7 +247,7 @@ def _unit_manifests(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef])
     for ref in refs:
         mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
         m = read_json(mpath) if mpath.is_file() else None
-        if m is None or not _manifest_matches(m, input_sha256(ref, cfg.src), conv.version, chash):
+        if m is None or not _manifest_matches(m, current_input_sha256(ref, cfg.src, m)[0], conv.version, chash):
             missing.append(ref.episode_id)
         else:
             out.append(m)
@@ -247,7 +262,7 @@ IDENTITY_FIELDS = ("episode_index", "episode_id", "source_file", "source_sha256"
 
 def episode_records(manifests: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """``meta/umibridge/episodes.jsonl`` rows: the identity fields first, then source-specific extras."""
-    skip = {"format", "status", "input_files", "seconds", "converter", "reason", "detail"}
+    skip = {"format", "status", "input_files", "input_stat", "seconds", "converter", "reason", "detail"}
     rows = []
     for i, m in enumerate(m for m in manifests if m["status"] == "ok"):
         row = {"episode_index": i, **{k: m.get(k) for k in IDENTITY_FIELDS if k != "episode_index"}}
