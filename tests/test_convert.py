@@ -190,3 +190,22 @@ def test_unchanged_inputs_are_not_hashed_again(world, tmp_path, monkeypatch):
     info_before = (out / "egodex/meta/info.json").read_bytes()
     convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
     assert (out / "egodex/meta/info.json").read_bytes() == info_before
+
+
+@pytest.mark.parametrize("src_hw,out_hw", [((360, 640), (224, 224)), ((54, 96), (64, 64)), ((200, 120), (96, 128)),
+                                           ((64, 64), (64, 64))])
+def test_video_frames_are_scaled_then_cropped_like_resize_frame(src_hw, out_hw):
+    """Scaling in YUV then cropping keeps resize_frame's crop policy and colours (smooth image, measured:
+    mean error <= 0.99 levels, largest 5, over these four shapes)."""
+    import av
+
+    from umibridge.converters.base import resize_frame, video_frame_to_rgb
+
+    h, w = src_hw
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    rgb = (np.stack([np.sin(3 * xx), np.cos(2 * yy), np.sin(2 * (xx + yy))], -1) * 100 + 128).astype(np.uint8)
+    frame = av.VideoFrame.from_ndarray(rgb, format="rgb24").reformat(format="yuv420p")  # as decoded from mp4
+    got, want = video_frame_to_rgb(frame, out_hw), resize_frame(frame.to_ndarray(format="rgb24"), out_hw)
+    assert got.shape == (*out_hw, 3) and got.dtype == np.uint8 and got.flags.c_contiguous
+    diff = got.astype(int) - want
+    assert np.abs(diff.reshape(-1, 3).mean(0)).max() < 1.0 and np.abs(diff).mean() < 1.2 and np.abs(diff).max() <= 6

@@ -32,13 +32,17 @@ def test_histogram_stats_are_exact():
     assert s["count"].tolist() == [7]
 
 
-def test_encoder_writes_lerobots_video_and_never_drops_frames(tmp_path):
+VCODECS = ("h264", "libsvtav1")  # a thread per camera / encoded in the feeding thread (writer.INLINE_CODECS)
+
+
+@pytest.mark.parametrize("vcodec", VCODECS)
+def test_encoder_writes_lerobots_video_and_never_drops_frames(tmp_path, vcodec):
     from lerobot.datasets.video_utils import StreamingVideoEncoder
 
-    frames = [frame_image(48, 64, i, 3) for i in range(40)]
+    frames = [frame_image(64, 64, i, 3) for i in range(40)]
     results = {}
-    for name, enc in (("ours", EpisodeVideoEncoder(30, "h264")),
-                      ("lerobot", StreamingVideoEncoder(30, "h264", queue_maxsize=len(frames) + 1))):
+    for name, enc in (("ours", EpisodeVideoEncoder(30, vcodec)),
+                      ("lerobot", StreamingVideoEncoder(30, vcodec, queue_maxsize=len(frames) + 1))):
         (tmp_path / name).mkdir()
         enc.start_episode(["observation.images.head"], tmp_path / name)
         for f in frames:  # ours blocks on a full 8-frame queue instead of dropping: all 40 arrive
@@ -49,11 +53,35 @@ def test_encoder_writes_lerobots_video_and_never_drops_frames(tmp_path):
     assert results["ours"][1]["count"].tolist() == [len(frames)]
 
 
-def test_encoder_cancel_leaves_nothing(tmp_path):
-    enc = EpisodeVideoEncoder(30, "h264")
+@pytest.mark.parametrize("vcodec", VCODECS)
+def test_encoder_cancel_leaves_nothing(tmp_path, vcodec):
+    enc = EpisodeVideoEncoder(30, vcodec)
     enc.start_episode(["a", "b"], tmp_path)
     for i in range(5):
-        enc.feed_frame("a", frame_image(32, 32, i, 0))
+        enc.feed_frame("a", frame_image(64, 64, i, 0))
+    enc.cancel_episode()
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("vcodec", VCODECS)
+@pytest.mark.parametrize("failure", ["size_changes", "folder_gone"])
+def test_an_encoder_failure_is_a_unit_write_error_and_leaves_nothing(tmp_path, vcodec, failure):
+    import shutil
+
+    from umibridge.converters.writer import UnitWriteError
+
+    enc = EpisodeVideoEncoder(30, vcodec)
+    enc.start_episode(["a"], tmp_path)
+    if failure == "size_changes":  # PyAV would rescale the frame to the stream's size without a word
+        enc.feed_frame("a", frame_image(64, 64, 0, 0))
+        bad = frame_image(32, 64, 1, 0)
+    else:  # the encoder cannot open its file
+        for folder in tmp_path.iterdir():
+            shutil.rmtree(folder)
+        bad = frame_image(64, 64, 0, 0)
+    with pytest.raises(UnitWriteError, match="encoder of a failed"):  # inline: at once; threaded: at the flush
+        enc.feed_frame("a", bad)
+        enc.finish_episode()
     enc.cancel_episode()
     assert list(tmp_path.iterdir()) == []
 

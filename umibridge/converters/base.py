@@ -382,6 +382,27 @@ def resize_frame(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return np.ascontiguousarray(cv2.resize(img, (tw, th), interpolation=interp))
 
 
+def video_frame_to_rgb(frame, hw: tuple[int, int]) -> np.ndarray:
+    """A decoded PyAV frame as ``(H, W, 3)`` uint8 RGB at ``hw``, with :func:`resize_frame`'s crop policy.
+
+    The frame is scaled in its own pixel format (yuv420p for mp4) to the smallest size that covers
+    ``hw``, converted to RGB at that size, then centre-cropped. Converting the full frame to RGB and
+    area-resizing it afterwards cost 4.3 ms per 1920x1080 frame against 0.7 ms (0.8 against 0.3 ms
+    at 640x360; measured), with the same colours: converting after an RGB-space scale instead was
+    1 level further off in red and blue. Scaling before cropping moves the crop edge by under one
+    output pixel.
+    """
+    th, tw = hw
+    h, w = frame.height, frame.width
+    if (h, w) != (th, tw):
+        scale = max(th / h, tw / w)
+        sh, sw = max(th, int(round(h * scale))), max(tw, int(round(w * scale)))
+        frame = frame.reformat(width=sw, height=sh, interpolation="AREA" if scale < 1 else "BILINEAR")
+    img = frame.to_ndarray(format="rgb24")
+    y0, x0 = (img.shape[0] - th) // 2, (img.shape[1] - tw) // 2
+    return np.ascontiguousarray(img[y0 : y0 + th, x0 : x0 + tw])
+
+
 def rel(path: Path, root: Path) -> str:
     """``path`` relative to ``root`` as a POSIX string."""
     return Path(os.path.relpath(path, root)).as_posix()

@@ -16,9 +16,15 @@ ones LeRobot would write; two things differ, both measured on 224x224 frames:
   overflows). Ours keeps a 256-bin histogram per channel (``cv2.calcHist``, 0.11 ms per frame)
   and derives EXACT per-channel min/max/mean/std/quantiles over every frame of the episode from
   it; ``count`` is the number of frames, as in LeRobot's non-streaming ``compute_episode_stats``.
-* LeRobot DROPS a frame when a queue stays full for 0.1 s; ours blocks (bounded queue of
-  :data:`QUEUE_FRAMES` frames per camera), so no frame can be lost and memory stays at a few
-  frames whatever the episode length. The written video is re-counted afterwards anyway.
+* LeRobot DROPS a frame when a queue stays full for 0.1 s; ours never drops. SVT-AV1 (the
+  default codec) encodes in the feeding thread: its send call only copies the frame to the
+  codec's own worker threads, and a Python thread per camera in front of it cost 38 k against
+  33 k context switches and 20% more wall time on 4 EgoDex clips (4.3-5.4 s against
+  3.5-4.6 s). x264 does its lookahead in the caller, so the other codecs get one thread per
+  camera behind a bounded queue of :data:`QUEUE_FRAMES` frames (it blocks when full): inline
+  h264 was 16-19% slower (4.19 against 3.52 s on EgoDex, 12.2 against 10.6 s on HiFi-UMI).
+  Either way memory stays at a few frames whatever the episode length, and the written video is
+  re-counted afterwards.
 
 One more per-episode cost is skipped: ``save_episode`` runs HF ``datasets``' ``embed_images``
 (a per-ROW ``Dataset.map`` of ``embed_table_storage``, ~80 ms for a 60-frame episode, measured)
@@ -44,7 +50,10 @@ from umibridge.converters.base import Episode, RejectedEpisode
 log = logging.getLogger(__name__)
 
 
-QUEUE_FRAMES = 8  # per camera: enough to keep the encoder busy while the next frames decode
+# Encoders whose send call only hands the frame to the codec's own threads (SVT-AV1) run in the feeding
+# thread; the others (x264 does its lookahead in the caller) get a thread each (see the module docstring).
+INLINE_CODECS = frozenset({"libsvtav1"})
+QUEUE_FRAMES = 8  # per threaded camera: enough to keep the encoder busy while the next frames decode
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot.datasets.compute_stats.DEFAULT_QUANTILES
 
 
@@ -105,49 +114,77 @@ def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, np.
     return stats
 
 
-class _CameraEncoder(threading.Thread):
-    """One camera of one episode: frames from a bounded queue -> PyAV encoder -> temporary mp4."""
+class _CameraEncoder:
+    """One camera of one episode: PyAV encoder -> temporary mp4, fed from the writing thread."""
 
     def __init__(self, path: Path, fps: int, vcodec: str, options: dict[str, str]) -> None:
-        super().__init__(daemon=True)
         self.path, self.fps, self.vcodec, self.options = path, fps, vcodec, options
-        self.frames: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
         self.hist = np.zeros((3, 256), dtype=np.int64)
         self.count = 0
-        self.error: BaseException | None = None
-        self.cancelled = threading.Event()
+        self.container = self.stream = self.shape = None
 
-    def run(self) -> None:
+    def encode(self, img: np.ndarray) -> None:
         import av
         import cv2
 
-        container = stream = None
+        if self.container is not None and img.shape != self.shape:  # PyAV would silently rescale it
+            raise UnitWriteError(f"frame {self.count} is {img.shape}, the episode's first was {self.shape}")
+        if self.container is None:
+            self.shape = img.shape
+            # x264 prints its banner and stats at INFO for every file: keep warnings and errors only.
+            av.logging.set_level(av.logging.WARNING)
+            self.container = av.open(str(self.path), "w")
+            self.stream = self.container.add_stream(self.vcodec, self.fps, options=self.options)
+            self.stream.pix_fmt, self.stream.height, self.stream.width = "yuv420p", img.shape[0], img.shape[1]
+            self.stream.time_base = Fraction(1, self.fps)
+        frame = av.VideoFrame.from_ndarray(img, format="rgb24")  # what LeRobot's PIL detour yields
+        frame.pts, frame.time_base = self.count, Fraction(1, self.fps)
+        self.container.mux(self.stream.encode(frame))
+        for c in range(3):  # cv2.calcHist: 0.11 ms per 224x224 frame, np.bincount 0.66 ms (measured)
+            self.hist[c] += cv2.calcHist([img], [c], None, [256], [0, 256]).ravel().astype(np.int64)
+        self.count += 1
+
+    def close(self, flush: bool) -> None:
+        if self.container is None:
+            return
         try:
-            while (img := self.frames.get()) is not None:
-                if self.cancelled.is_set():
-                    continue  # drain so the feeder never blocks on a cancelled episode
-                if container is None:
-                    # x264 prints its banner and stats at INFO for every file: keep warnings and errors only.
-                    av.logging.set_level(av.logging.WARNING)
-                    container = av.open(str(self.path), "w")
-                    stream = container.add_stream(self.vcodec, self.fps, options=self.options)
-                    stream.pix_fmt, stream.height, stream.width = "yuv420p", img.shape[0], img.shape[1]
-                    stream.time_base = Fraction(1, self.fps)
-                frame = av.VideoFrame.from_ndarray(img, format="rgb24")  # what LeRobot's PIL detour yields
-                frame.pts, frame.time_base = self.count, Fraction(1, self.fps)
-                container.mux(stream.encode(frame))
-                for c in range(3):  # cv2.calcHist: 0.11 ms per 224x224 frame, np.bincount 0.66 ms (measured)
-                    self.hist[c] += cv2.calcHist([img], [c], None, [256], [0, 256]).ravel().astype(np.int64)
-                self.count += 1
-            if container is not None and not self.cancelled.is_set():
-                container.mux(stream.encode())
-        except BaseException as e:  # noqa: BLE001 - re-raised in the feeding thread by finish_episode
-            self.error = e
-            while self.frames.get() is not None:  # keep draining until the sentinel
-                pass
+            if flush:
+                self.container.mux(self.stream.encode())
         finally:
-            if container is not None:
-                container.close()
+            self.container.close()
+            self.container = None
+
+
+class _EncoderThread(threading.Thread):
+    """Feeds one :class:`_CameraEncoder` from a bounded queue on its own thread (blocks, never drops)."""
+
+    def __init__(self, camera: _CameraEncoder) -> None:
+        super().__init__(daemon=True)
+        self.camera = camera
+        self.frames: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+        self.error: BaseException | None = None
+        self.cancelled = False
+        self.start()
+
+    def run(self) -> None:
+        while (img := self.frames.get()) is not None:  # drain to the sentinel, so the feeder never blocks
+            if self.error is None and not self.cancelled:
+                try:
+                    self.camera.encode(img)
+                except BaseException as e:  # noqa: BLE001 - re-raised in the feeding thread by put/stop
+                    self.error = e
+
+    def put(self, img: np.ndarray) -> None:
+        if self.error is not None:
+            raise self.error
+        self.frames.put(img)
+
+    def stop(self, cancel: bool = False) -> None:
+        self.cancelled = cancel
+        self.frames.put(None)
+        self.join()
+        if self.error is not None and not cancel:
+            raise self.error
 
 
 class EpisodeVideoEncoder:
@@ -173,9 +210,10 @@ class EpisodeVideoEncoder:
             key = "svtav1-params" if self.vcodec == "libsvtav1" else "threads"
             self.options[key] = f"lp={encoder_threads}" if key == "svtav1-params" else str(encoder_threads)
         self._cams: dict[str, _CameraEncoder] = {}
+        self._threads: dict[str, _EncoderThread] = {}
 
     def start_episode(self, video_keys: list[str], temp_dir: Path) -> None:
-        """Start one encoder thread per camera, each writing in its own folder under ``temp_dir``.
+        """Open one encoder per camera (lazily, at its first frame), each in its own folder under ``temp_dir``.
 
         One folder per camera because ``save_episode`` deletes the folder of each mp4 it moves in.
         """
@@ -184,39 +222,49 @@ class EpisodeVideoEncoder:
             folder = Path(tempfile.mkdtemp(dir=temp_dir, prefix="encode-"))
             self._cams[key] = _CameraEncoder(folder / f"{key.replace('/', '_')}.mp4", self.fps, self.vcodec,
                                              self.options)
-            self._cams[key].start()
+            if self.vcodec not in INLINE_CODECS:
+                self._threads[key] = _EncoderThread(self._cams[key])
 
     def feed_frame(self, video_key: str, image: np.ndarray) -> None:
-        """Queue one ``(H, W, 3)`` uint8 frame; blocks while the camera's queue is full (never drops)."""
-        cam = self._cams[video_key]
-        if cam.error is not None:
-            raise UnitWriteError(f"encoder of {video_key} failed: {cam.error!r}")
+        """Encode one ``(H, W, 3)`` uint8 frame, or queue it for its camera's thread (blocks while full)."""
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise UnitWriteError(f"{video_key}: expected (H, W, 3) uint8 frames, got {image.dtype} {image.shape}")
-        cam.frames.put(np.ascontiguousarray(image))
+        image = np.ascontiguousarray(image)
+        try:
+            if (thread := self._threads.get(video_key)) is not None:
+                thread.put(image)
+            else:
+                self._cams[video_key].encode(image)
+        except Exception as e:  # an FFmpeg or file-system error, a frame size that changes mid-episode
+            raise UnitWriteError(f"encoder of {video_key} failed: {e!r}") from e
 
     def finish_episode(self) -> dict[str, tuple[Path, dict[str, np.ndarray] | None]]:
         """Flush every camera; returns ``{key: (mp4 path, stats)}`` as LeRobot's encoder does."""
-        for cam in self._cams.values():
-            cam.frames.put(None)
-        for cam in self._cams.values():
-            cam.join()
-        errors = {k: c.error for k, c in self._cams.items() if c.error is not None}
-        if errors:
-            raise UnitWriteError(f"video encoding failed: {errors}")
+        try:
+            for key, cam in self._cams.items():
+                try:
+                    if (thread := self._threads.pop(key, None)) is not None:
+                        thread.stop()
+                    cam.close(flush=True)
+                except Exception as e:
+                    raise UnitWriteError(f"encoder of {key} failed at the flush: {e!r}") from e
+        except BaseException:
+            self.cancel_episode()
+            raise
         out = {k: (c.path, image_stats_from_histogram(c.hist, c.count) if c.count >= 2 else None)
                for k, c in self._cams.items()}
         self._cams = {}
         return out
 
     def cancel_episode(self) -> None:
-        """Stop the current episode's encoders and delete their partial files."""
-        for cam in self._cams.values():
-            cam.cancelled.set()
-            cam.frames.put(None)
-        for cam in self._cams.values():
-            cam.join()
-            shutil.rmtree(cam.path.parent, ignore_errors=True)
+        """Close the current episode's encoders without flushing and delete their partial files."""
+        for key, cam in self._cams.items():
+            try:
+                if (thread := self._threads.pop(key, None)) is not None:
+                    thread.stop(cancel=True)
+                cam.close(flush=False)
+            finally:
+                shutil.rmtree(cam.path.parent, ignore_errors=True)
         self._cams = {}
 
     def close(self) -> None:

@@ -41,6 +41,20 @@ class _Episode:
     row_end: int
 
 
+@dataclass(frozen=True)
+class _ValidStarts:
+    """Per selected episode (sorted by dataset, camera, episode): where its valid ``t`` rows are."""
+
+    cum: np.ndarray  # (E + 1,) running count of valid t; draws in [cum[j], cum[j+1]) fall in episode j
+    offset: np.ndarray  # (E,) rows between t and t + delta
+    row_start: np.ndarray  # (E,) first row of the episode in its shard
+    shard: np.ndarray  # (E,)
+    sources: list[tuple[str, str]]
+    source: np.ndarray  # (E,) index into sources
+    episode_index: np.ndarray  # (E,)
+    stride: np.ndarray  # (E,) dataset frames per row
+
+
 @dataclass
 class PairBatch:
     """A batch of ``(f_t, f_{t+Δ})`` pairs with where each came from.
@@ -87,7 +101,7 @@ class FeatureStore:
                     s_i, int(e["row_start"]), int(e["row_end"])
                 )
         self._maps: dict[int, dict[str, np.ndarray]] = {}
-        self._valid_starts: dict[tuple, tuple[list[tuple[str, str, int]], np.ndarray, np.ndarray]] = {}
+        self._valid_starts: dict[tuple, _ValidStarts] = {}
 
     @classmethod
     def open(
@@ -200,51 +214,34 @@ class FeatureStore:
         """Uniformly random ``(t, t+Δ)`` pairs over every valid t of the selected datasets/cameras."""
         rng = rng or np.random.default_rng()
         kind = self._kind(kind)
-        eps, offsets, cum = self._starts(delta_s, tuple(datasets or ()), tuple(cameras or ()))
-        if cum[-1] == 0:
+        st = self._starts(delta_s, tuple(datasets or ()), tuple(cameras or ()))
+        if st.cum[-1] == 0:
             raise FeatureStoreError(f"no episode is longer than delta_s={delta_s}")
-        draw = rng.integers(0, cum[-1], size=batch_size)
-        which = np.searchsorted(cum, draw, side="right") - 1
-        first = np.empty((batch_size,), dtype=np.int64)
-        shard_of = np.empty((batch_size,), dtype=np.int64)
-        for j, (d, c, e) in enumerate(eps):
-            sel = which == j
-            if sel.any():
-                ep = self._episodes[(d, c, e)]
-                first[sel] = ep.row_start + (draw[sel] - cum[j])
-                shard_of[sel] = ep.shard
-        sample_shape = None
+        draw = rng.integers(0, st.cum[-1], size=batch_size)
+        which = np.searchsorted(st.cum, draw, side="right") - 1  # the episode of each draw
+        first = st.row_start[which] + (draw - st.cum[which])  # row of t in its shard
+        k = st.offset[which]
+        shard_of = st.shard[which]
+        frame_idx = np.empty((batch_size,), dtype=np.int64)
         out_a = out_b = None
         for s in np.unique(shard_of):
             sel = np.flatnonzero(shard_of == s)
-            arr = self._map(int(s))[kind]
-            rows = first[sel]
-            k = offsets[which[sel]]
-            order = np.argsort(rows)  # ascending rows: sequential page access
-            a, b = arr[rows[order]], arr[rows[order] + k[order]]
+            sel = sel[np.argsort(first[sel])]  # ascending rows: sequential page access
+            tensors = self._map(int(s))
+            arr = tensors[kind]
             if out_a is None:
-                sample_shape = arr.shape[1:]
-                out_a = np.empty((batch_size, *sample_shape), dtype=arr.dtype)
+                out_a = np.empty((batch_size, *arr.shape[1:]), dtype=arr.dtype)
                 out_b = np.empty_like(out_a)
-            out_a[sel[order]], out_b[sel[order]] = a, b
-        sources = sorted({(d, c) for d, c, _ in eps})
-        src_id = {sc: i for i, sc in enumerate(sources)}
-        ep_src = np.array([src_id[(d, c)] for d, c, _ in eps])
-        ep_idx = np.array([e for _, _, e in eps])
-        frame_idx = np.empty((batch_size,), dtype=np.int64)
-        stride = np.array([self.stride(d, c) for d, c, _ in eps])
-        for j, (d, c, e) in enumerate(eps):
-            sel = which == j
-            if sel.any():
-                frame_idx[sel] = self._rows(d, c, e, "frame_index")[draw[sel] - cum[j]]
+            out_a[sel], out_b[sel] = arr[first[sel]], arr[first[sel] + k[sel]]
+            frame_idx[sel] = tensors["frame_index"][first[sel]]
         return PairBatch(
             first=self._decode(out_a),
             second=self._decode(out_b),
-            sources=sources,
-            source=ep_src[which],
-            episode_index=ep_idx[which],
+            sources=st.sources,
+            source=st.source[which],
+            episode_index=st.episode_index[which],
             frame_index=frame_idx,
-            offset=offsets[which] * stride[which],
+            offset=k * st.stride[which],
         )
 
     def verify(self) -> list[str]:
@@ -303,7 +300,7 @@ class FeatureStore:
             )
         return int(round(k))
 
-    def _starts(self, delta_s: float, datasets: tuple[str, ...], cameras: tuple[str, ...]):
+    def _starts(self, delta_s: float, datasets: tuple[str, ...], cameras: tuple[str, ...]) -> _ValidStarts:
         key = (delta_s, datasets, cameras)
         if key not in self._valid_starts:
             eps = sorted(
@@ -311,11 +308,19 @@ class FeatureStore:
                 for d, c, e in self._episodes
                 if (not datasets or d in datasets) and (not cameras or c in cameras)
             )
-            offsets = np.array([self._row_offset(d, c, delta_s) for d, c, _ in eps], dtype=np.int64)
-            counts = [
-                max(0, self._episodes[x].row_end - self._episodes[x].row_start - int(k))
-                for x, k in zip(eps, offsets, strict=True)
-            ]
-            cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-            self._valid_starts[key] = (eps, offsets, cum)
+            offset = np.array([self._row_offset(d, c, delta_s) for d, c, _ in eps], dtype=np.int64)
+            where = [self._episodes[x] for x in eps]
+            counts = [max(0, ep.row_end - ep.row_start - int(k)) for ep, k in zip(where, offset, strict=True)]
+            sources = sorted({(d, c) for d, c, _ in eps})
+            src_id = {sc: i for i, sc in enumerate(sources)}
+            self._valid_starts[key] = _ValidStarts(
+                cum=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+                offset=offset,
+                row_start=np.array([ep.row_start for ep in where], dtype=np.int64),
+                shard=np.array([ep.shard for ep in where], dtype=np.int64),
+                sources=sources,
+                source=np.array([src_id[(d, c)] for d, c, _ in eps], dtype=np.int64),
+                episode_index=np.array([e for _, _, e in eps], dtype=np.int64),
+                stride=np.array([self.stride(d, c) for d, c, _ in eps], dtype=np.int64),
+            )
         return self._valid_starts[key]

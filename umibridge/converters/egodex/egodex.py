@@ -1,7 +1,7 @@
 """EgoDex clips (``<part>/<task>/<i>.hdf5`` + ``<i>.mp4``) -> LeRobot, schema :func:`umibridge.schema.egodex_features`.
 
-* Video: decoded frame by frame (PyAV), centre-cropped to the output aspect and area-resized
-  (a 1920x1080 clip keeps its central 1080x1080), so no whole mp4 is ever in memory.
+* Video: decoded frame by frame (PyAV), area-resized and centre-cropped to the output aspect in
+  swscale's one pass (a 1920x1080 clip keeps its central 1080x1080), so no whole mp4 is ever in memory.
 * Poses: wrists (and optionally fingertips) in the CAMERA frame ``inv(T_camera) @ T_joint``;
   the camera pose relative to the clip's first camera frame (the ARKit world origin differs
   per session, research/formats.md 1.7). rot6d = first two ROWS.
@@ -31,7 +31,7 @@ from umibridge.converters.base import (
     register_converter,
     rel,
     resample_grid,
-    resize_frame,
+    video_frame_to_rgb,
 )
 from umibridge.converters.egodex.config_egodex import EgoDexConfig
 from umibridge.formats.egodex import FINGERTIPS
@@ -79,7 +79,7 @@ def decode_frames(path: Path, wanted: np.ndarray, hw: tuple[int, int], key: str)
                     break
                 if wanted[k] != i:
                     continue
-                img = resize_frame(fr.to_ndarray(format="rgb24"), hw)
+                img = video_frame_to_rgb(fr, hw)
                 while k < m and wanted[k] == i:
                     yield {key: img}
                     k += 1
@@ -94,7 +94,7 @@ class EgoDexConverter(Converter):
     """EgoDex hdf5 + mp4 clips."""
 
     name = "egodex"
-    version = "2"  # 2: exact per-episode video stats (writer.EpisodeVideoEncoder); v1 units are rebuilt
+    version = "3"  # 3: frames scaled in swscale (base.video_frame_to_rgb); 2: exact video stats
     config_class = EgoDexConfig
     robot_type = "egodex_hands"
     card_kind = "egodex"
