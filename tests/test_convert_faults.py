@@ -125,6 +125,30 @@ def test_marvin_corruptions_are_named(tmp_path):
     assert validate_dataset(out) == []
 
 
+@pytest.mark.skipif(not KIN_CFG.is_file(), reason="Marvin kinematics config absent")
+def test_marvin_format_reason_is_the_raise_sites_not_words_in_the_message(tmp_path):
+    """A folder or @format value that says "missing" does not turn a bad header into ``missing_key``."""
+    import pickle
+
+    from umibridge.converters.base import EpisodeRef, RejectedEpisode
+    from umibridge.converters.marvin.config_marvin import MarvinConfig
+    from umibridge.converters.marvin.marvin import MarvinConverter
+    from umibridge.formats.marvin_teleop import MarvinFormatError
+
+    src = tmp_path / "missing_frames"
+    cfg = MarvinConfig(src=src, kinematics_config=KIN_CFG)
+    for i, (key, value) in enumerate([("format", "missing"), ("schema_version", 2)]):
+        p = src / f"episode_{i:06d}.hdf5"
+        write_marvin_file(p, seed=i)
+        with h5py.File(p, "a") as f:
+            f.attrs[key] = value
+        with pytest.raises(RejectedEpisode) as rejected:
+            MarvinConverter().load(EpisodeRef(f"marvin:{p.stem}", p.name, (p.name,)), cfg)
+        assert rejected.value.reason == "bad_shape", rejected.value.detail
+    err = pickle.loads(pickle.dumps(MarvinFormatError("missing_key", "x.hdf5: missing dataset 'qpos'")))
+    assert (err.reason, str(err)) == ("missing_key", "x.hdf5: missing dataset 'qpos'")
+
+
 def _content(out: Path) -> dict:
     """Everything a reader sees: data rows, episode index, identity records, decoded video frames."""
     import av

@@ -26,7 +26,26 @@ ROBOT_CONFIG = "tianji_marvin_ccs_m6"
 
 
 class MarvinFormatError(ValueError):
-    """A file does not follow the Marvin teleop schema (missing key, wrong shape, dtype or version)."""
+    """A file does not follow the Marvin teleop schema (missing key, wrong shape, dtype or version).
+
+    Args:
+        reason: the converter rejection this fault maps to, one of
+            :data:`umibridge.converters.base.REJECTION_REASONS` (``"missing_key"``, ``"bad_shape"``,
+            ``"non_monotonic_timestamps"``, ...).
+        message: what is wrong, naming the key, stream or frame; ``str(error)`` is this text.
+
+    Attributes:
+        reason: as given, so callers need not parse ``message``.
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+    def __reduce__(self):
+        # The default rebuilds from ``args`` (the message alone) and would fail; multiprocessing pickles a
+        # worker's exception to send it back.
+        return type(self), (self.reason, str(self))
 
 
 @dataclass
@@ -69,7 +88,7 @@ class ImageStream:
 
         bgr = cv2.imdecode(np.asarray(self.jpeg[i], dtype=np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
-            raise MarvinFormatError(f"frame {i} is not a decodable JPEG")
+            raise MarvinFormatError("image_unreadable", f"frame {i} is not a decodable JPEG")
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)  # same pixels as bgr[..., ::-1], 0.25 ms less per 224x224 frame
 
 
@@ -120,36 +139,37 @@ class MarvinEpisode:
         _check_stream("actions/arms", self.cmd_t, self.qpos_cmd, 14)
         _check_stream("actions/grippers", self.cmd_t, self.width_cmd, 2)
         if set(self.images) != set(CAMERAS) or set(self.cameras) != set(CAMERAS):
-            raise MarvinFormatError(f"cameras must be {CAMERAS}; got images {sorted(self.images)}, "
-                                    f"calibrations {sorted(self.cameras)}")
+            raise MarvinFormatError("bad_shape", f"cameras must be {CAMERAS}; got images {sorted(self.images)}, "
+                                                 f"calibrations {sorted(self.cameras)}")
         for cam, s in self.images.items():
             _check_clock(f"images/{cam}", s.timestamp_ns)
             if len(s.jpeg) != len(s.timestamp_ns):
-                raise MarvinFormatError(f"images/{cam}: {len(s.jpeg)} frames for {len(s.timestamp_ns)} timestamps")
+                raise MarvinFormatError("stream_length_mismatch",
+                                        f"images/{cam}: {len(s.jpeg)} frames for {len(s.timestamp_ns)} timestamps")
         for cam, c in self.cameras.items():
             if c.model not in CAMERA_MODELS:
-                raise MarvinFormatError(f"cameras/{cam}: unknown model {c.model!r}")
+                raise MarvinFormatError("bad_shape", f"cameras/{cam}: unknown model {c.model!r}")
             if np.shape(c.K) != (3, 3) or np.shape(c.dist) != (4,) or np.shape(c.T_mount_cam) != (4, 4):
-                raise MarvinFormatError(f"cameras/{cam}: K (3,3), dist (4,), T (4,4) expected")
+                raise MarvinFormatError("bad_shape", f"cameras/{cam}: K (3,3), dist (4,), T (4,4) expected")
         if np.shape(self.T_body_base) != (2, 4, 4) or np.shape(self.T_flange_tcp) != (4, 4):
-            raise MarvinFormatError("robot/T_body_base must be (2,4,4) and robot/T_flange_tcp (4,4)")
+            raise MarvinFormatError("bad_shape", "robot/T_body_base must be (2,4,4) and robot/T_flange_tcp (4,4)")
 
 
 def _check_clock(name: str, t: np.ndarray) -> None:
     t = np.asarray(t)
     if t.ndim != 1 or t.dtype != np.int64:
-        raise MarvinFormatError(f"{name}/timestamp_ns must be 1-D int64, got {t.dtype} {t.shape}")
+        raise MarvinFormatError("bad_shape", f"{name}/timestamp_ns must be 1-D int64, got {t.dtype} {t.shape}")
     if len(t) and np.any(np.diff(t) <= 0):
-        raise MarvinFormatError(f"{name}/timestamp_ns is not strictly increasing")
+        raise MarvinFormatError("non_monotonic_timestamps", f"{name}/timestamp_ns is not strictly increasing")
 
 
 def _check_stream(name: str, t: np.ndarray, x: np.ndarray, dim: int) -> None:
     _check_clock(name, t)
     x = np.asarray(x)
     if x.shape != (len(t), dim) or x.dtype != np.float64:
-        raise MarvinFormatError(f"{name}: expected float64 ({len(t)}, {dim}), got {x.dtype} {x.shape}")
+        raise MarvinFormatError("bad_shape", f"{name}: expected float64 ({len(t)}, {dim}), got {x.dtype} {x.shape}")
     if not np.isfinite(x).all():
-        raise MarvinFormatError(f"{name}: non-finite values")
+        raise MarvinFormatError("nan_pose", f"{name}: non-finite values")
 
 
 def write_marvin_episode(path: str | Path, ep: MarvinEpisode) -> None:
@@ -197,7 +217,7 @@ def read_marvin_episode(path: str | Path) -> MarvinEpisode:
 
     Raises:
         MarvinFormatError: not HDF5, wrong ``@format``/``@schema_version``, or a missing or
-            malformed key (the message names it).
+            malformed key (the message names it, ``reason`` the rejection it maps to).
     """
     import h5py
 
@@ -205,32 +225,32 @@ def read_marvin_episode(path: str | Path) -> MarvinEpisode:
     try:
         f = h5py.File(path, "r")
     except OSError as e:
-        raise MarvinFormatError(f"{path}: not a readable HDF5 file ({e})") from None
+        raise MarvinFormatError("truncated_hdf5", f"{path}: not a readable HDF5 file ({e})") from None
     with f:
         def get(key: str) -> np.ndarray:
             if key not in f:
-                raise MarvinFormatError(f"{path}: missing dataset {key!r}")
+                raise MarvinFormatError("missing_key", f"{path}: missing dataset {key!r}")
             return f[key][()]
 
         def attr(obj, key: str):
             if key not in obj.attrs:
-                raise MarvinFormatError(f"{path}: missing attribute {obj.name}@{key}")
+                raise MarvinFormatError("missing_key", f"{path}: missing attribute {obj.name}@{key}")
             v = obj.attrs[key]
             return v.decode() if isinstance(v, bytes) else v
 
         if attr(f, "format") != FORMAT:
-            raise MarvinFormatError(f"{path}: @format is {attr(f, 'format')!r}, expected {FORMAT!r}")
+            raise MarvinFormatError("bad_shape", f"{path}: @format is {attr(f, 'format')!r}, expected {FORMAT!r}")
         if int(attr(f, "schema_version")) != SCHEMA_VERSION:
-            raise MarvinFormatError(f"{path}: unsupported schema_version {attr(f, 'schema_version')}")
+            raise MarvinFormatError("bad_shape", f"{path}: unsupported schema_version {attr(f, 'schema_version')}")
         images, cameras = {}, {}
         for cam in CAMERAS:
             if f"images/{cam}" not in f:
-                raise MarvinFormatError(f"{path}: missing group 'images/{cam}'")
+                raise MarvinFormatError("missing_key", f"{path}: missing group 'images/{cam}'")
             g = f[f"images/{cam}"]
             images[cam] = ImageStream(get(f"images/{cam}/timestamp_ns"), list(get(f"images/{cam}/jpeg")),
                                       int(attr(g, "width")), int(attr(g, "height")))
             if f"cameras/{cam}" not in f:
-                raise MarvinFormatError(f"{path}: missing group 'cameras/{cam}'")
+                raise MarvinFormatError("missing_key", f"{path}: missing group 'cameras/{cam}'")
             model = attr(f[f"cameras/{cam}"], "model")
             mount = "T_flange_cam" if model == "fisheye_kb4" else "T_body_cam"
             cameras[cam] = CameraCalibration(get(f"cameras/{cam}/K"), get(f"cameras/{cam}/dist"), model,
@@ -238,7 +258,7 @@ def read_marvin_episode(path: str | Path) -> MarvinEpisode:
         known = {"format", "schema_version", "task", "task_name", "scene", "operator", "session", "success",
                  "robot_config", "kinematics_config", "kinematics_config_sha256", "joint_unit", "length_unit", "fps"}
         if attr(f, "joint_unit") != "deg" or attr(f, "length_unit") != "mm":
-            raise MarvinFormatError(f"{path}: units must be deg / mm")
+            raise MarvinFormatError("bad_shape", f"{path}: units must be deg / mm")
         ep = MarvinEpisode(
             task=attr(f, "task"), task_name=attr(f, "task_name"), scene=attr(f, "scene"),
             operator=attr(f, "operator"), session=attr(f, "session"), success=bool(attr(f, "success")),
@@ -253,6 +273,7 @@ def read_marvin_episode(path: str | Path) -> MarvinEpisode:
             extra_attrs={k: str(attr(f, k)) for k in f.attrs if k not in known},
         )
         if not np.array_equal(get("actions/grippers/timestamp_ns"), ep.cmd_t):
-            raise MarvinFormatError(f"{path}: actions/arms and actions/grippers must share one clock")
+            raise MarvinFormatError("stream_length_mismatch",
+                                    f"{path}: actions/arms and actions/grippers must share one clock")
     ep.validate()
     return ep

@@ -26,7 +26,6 @@ from umibridge.converters.base import (
     EpisodeRef,
     RejectedEpisode,
     check_finite,
-    check_increasing,
     decode_cameras_ahead,
     manipulation_columns,
     natural_key,
@@ -40,24 +39,6 @@ from umibridge.converters.marvin.config_marvin import MarvinConfig
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import sha256_file
 from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
-
-# MarvinFormatError carries only a message; these phrases (umibridge/formats/marvin_teleop.py) name the reason.
-_FORMAT_REASONS = (
-    ("not a readable HDF5", "truncated_hdf5"),
-    ("not strictly increasing", "non_monotonic_timestamps"),
-    ("non-finite", "nan_pose"),
-    ("missing", "missing_key"),
-    ("frames for", "stream_length_mismatch"),
-    ("share one clock", "stream_length_mismatch"),
-    ("expected float64", "bad_shape"),
-)
-
-
-def _format_reason(message: str) -> str:
-    for phrase, reason in _FORMAT_REASONS:
-        if phrase in message:
-            return reason
-    return "bad_shape"
 
 
 @lru_cache(maxsize=8)
@@ -96,7 +77,7 @@ class MarvinConverter(Converter):
         try:
             ep = read_marvin_episode(path)
         except MarvinFormatError as e:
-            raise RejectedEpisode(_format_reason(str(e)), str(e)) from None
+            raise RejectedEpisode(e.reason, str(e)) from None
         except OSError as e:
             raise RejectedEpisode("truncated_hdf5", f"{path.name}: {e}") from None
         kin = self._kinematics(ep, cfg)
@@ -112,24 +93,23 @@ class MarvinConverter(Converter):
             query = resample_grid(head_t[-1], cfg.fps)
             head_idx = nearest_indices(head_t, query)
         tol = cfg.coverage_tolerance_s
+        # No monotonicity check: read_marvin_episode rejects any clock that is not strictly increasing int64
+        # (MarvinEpisode.validate), and ns -> s keeps the order within 2**23 s (97 days) of t0.
         streams = {"observations/arms": ep.arms_t, "observations/grippers": ep.grippers_t}
         streams |= {f"images/{c}": ep.images[c].timestamp_ns for c in CAMERA_ROLES if c != "head"}
-        for name, ts in streams.items():
-            t = (np.asarray(ts, dtype=np.int64) - t0) / 1e9
-            check_increasing(name, t)
+        stream_t = {name: (ns - t0) / 1e9 for name, ns in streams.items()}
+        for name, t in stream_t.items():
             if len(t) < 2 or t[0] > query[0] + tol or t[-1] < query[-1] - tol:
                 span = f"[{t[0]:.3f}, {t[-1]:.3f}]" if len(t) else "empty"
                 raise RejectedEpisode("stream_length_mismatch",
                                       f"{name} covers {span} s, head camera [{query[0]:.3f}, {query[-1]:.3f}] s")
-        arm_t = (ep.arms_t - t0) / 1e9
-        grip_t = (ep.grippers_t - t0) / 1e9
+        arm_t, grip_t = stream_t["observations/arms"], stream_t["observations/grippers"]
         q_deg = np.stack([np.interp(query, arm_t, ep.qpos[:, j]) for j in range(14)], -1)
         check_finite("qpos", q_deg)
         q_rad = np.deg2rad(q_deg)
         T = {arm: kin.fk_batch(arm, q_rad[:, 7 * a: 7 * a + 7]) for a, arm in enumerate(ARM_ORDER)}
         g = {arm: np.interp(query, grip_t, ep.width[:, a]) / 1000.0 for a, arm in enumerate(ARM_ORDER)}
-        wrist_idx = {c: nearest_indices((ep.images[c].timestamp_ns - t0) / 1e9, query)
-                     for c in ("left_wrist", "right_wrist")}
+        wrist_idx = {c: nearest_indices(stream_t[f"images/{c}"], query) for c in ("left_wrist", "right_wrist")}
         frame_idx = {"head": head_idx, **wrist_idx}
         identity = {
             "task_name": ep.task_name, "scene": ep.scene, "operator": ep.operator, "session": ep.session,
@@ -167,6 +147,6 @@ def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterat
         try:
             return [resize_frame(ep.images[cams[key]].decode(i), hw) for i in indices]
         except MarvinFormatError as e:
-            raise RejectedEpisode("image_unreadable", f"images/{cams[key]}: {e}") from None
+            raise RejectedEpisode(e.reason, f"images/{cams[key]}: {e}") from None
 
     yield from decode_cameras_ahead({key: frame_idx[cam] for key, cam in cams.items()}, decode)
