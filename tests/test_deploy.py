@@ -21,11 +21,21 @@ def dataset(tmp_path_factory):
 
 def test_replay_reproduces_recorded_trajectory(dataset, tmp_path, monkeypatch):
     from umibridge.deploy import run_deploy
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
 
     monkeypatch.setenv("HF_LEROBOT_CALIBRATION", str(tmp_path / "calib"))
+    loads = []
+    load = MarvinKinematics.__post_init__
+
+    def counted_load(self):
+        loads.append(self.config_path)
+        load(self)
+
+    monkeypatch.setattr(MarvinKinematics, "__post_init__", counted_load)
     root, _ = dataset
     report = tmp_path / "report.json"
     figures = run_deploy(root, episode=0, dry_run=True, report=report)
+    assert len(loads) == 1  # the start-pose IK and the robot share one kinematics
     assert figures["steps"] == 40 and not figures["soft_stopped"]
     assert figures["safety_events"] == {}
     # Stated tolerance: 3 mm / 1 deg; the 20 ms joint lag at 30 Hz leaves ~0.4 mm per 2 mm step

@@ -41,6 +41,9 @@ class ReplayPolicy:
     def __init__(self, actions: np.ndarray, ee_pose: np.ndarray) -> None:
         self.actions = np.asarray(actions, dtype=np.float64)
         self.ee_pose = np.asarray(ee_pose, dtype=np.float64)
+        # Converted once: the start pose and every tick's tracking error read these.
+        self._reference = [{a: pose9d_to_pose(row[9 * i:9 * i + 9]) for i, a in enumerate(ARM_ORDER)}
+                           for row in self.ee_pose]
         self._t = 0
 
     @classmethod
@@ -78,14 +81,11 @@ class ReplayPolicy:
 
     def start_poses(self) -> dict[str, np.ndarray]:
         """Absolute TCP poses of the episode's first frame."""
-        return self.reference_poses()[0]
+        return self._reference[0]
 
     def reference_poses(self) -> list[dict[str, np.ndarray]]:
         """Per frame, arm -> 4x4 recorded TCP pose."""
-        out = []
-        for row in self.ee_pose:
-            out.append({a: pose9d_to_pose(row[9 * i:9 * i + 9]) for i, a in enumerate(ARM_ORDER)})
-        return out
+        return self._reference
 
 
 def parse_policy(spec: str) -> tuple[Path, int]:
@@ -171,7 +171,7 @@ def run_deploy(dataset_root: str | Path, episode: int = 0, steps: int | None = N
     policy = ReplayPolicy.from_dataset(dataset_root, episode)
     kin = MarvinKinematics(cfg.kinematics_config)
     q0 = _start_joints(kin, policy.start_poses(), cfg.home_joints_deg)
-    robot = MarvinRobot(cfg, start_joints=q0 if cfg.backend == "sim" else None)
+    robot = MarvinRobot(cfg, start_joints=q0 if cfg.backend == "sim" else None, kinematics=kin)
     robot.connect()
     try:
         robot.move_joints(q0)  # the real robot ramps to the start pose; the sim is already there

@@ -85,20 +85,23 @@ class MarvinRobot(Robot):
         config: the robot config.
         controller: an explicit backend (tests, drills); default built from ``config.backend``.
         start_joints: arm -> (7,) radians where the SIM starts (default ``config.home_joints_deg``).
+        kinematics: the kinematics of ``config.kinematics_config`` when the caller already loaded it
+            (deploy solves the start pose's IK before connecting); default: loaded on first connect.
     """
 
     config_class = MarvinRobotConfig
     name = "marvin"
 
     def __init__(self, config: MarvinRobotConfig, controller: MarvinController | None = None,
-                 start_joints: dict[str, np.ndarray] | None = None) -> None:
+                 start_joints: dict[str, np.ndarray] | None = None,
+                 kinematics: MarvinKinematics | None = None) -> None:
         super().__init__(config)
         self.config = config
         self.controller = controller
         self.start_joints = start_joints
         self.cameras = make_cameras_from_configs(config.cameras) if config.backend == "sdk" else {}
         self.safety_log = SafetyLog(config.safety_log)
-        self.kinematics: MarvinKinematics | None = None
+        self.kinematics = kinematics
         self.gate: SafetyGate | None = None
         self.step = 0
         self.stopped = False
@@ -132,11 +135,12 @@ class MarvinRobot(Robot):
         """No-op: the Marvin's joint zero is factory-set and the ``.MvKDCfg`` holds its kinematics."""
 
     def connect(self, calibrate: bool = True) -> None:
-        """Load the kinematics and interference model, open the controller, enter position mode."""
+        """Load the kinematics (unless given) and interference model, open the controller, enter position mode."""
         if self._connected:
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
         cfg = self.config
-        self.kinematics = MarvinKinematics(cfg.kinematics_config)
+        if self.kinematics is None:
+            self.kinematics = MarvinKinematics(cfg.kinematics_config)
         interference = None
         if cfg.safety.check_interference:
             interference = InterferenceChecker(thresholds_mm=np.full(15, cfg.safety.interference_threshold_mm),
