@@ -50,6 +50,20 @@ def test_dry_run_prints_exact_plan(dataset, capsys):
     assert plan["card"] == (dataset / "README.md").read_text()
 
 
+def test_plan_leaves_out_what_the_upload_ignores_at_every_depth(tmp_path, dataset):
+    import shutil
+
+    root = tmp_path / "with_leftovers"
+    shutil.copytree(dataset, root)
+    published = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+    leftovers = ["images/observation.images.head/frame_0.png", "__pycache__/a.pyc", "meta/__pycache__/b.pyc",
+                 ".staging/unit.json", "data/.staging/unit.json", ".git/HEAD", ".cache/huggingface/upload/a.metadata"]
+    for rel in leftovers:
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text("x")
+    assert [f["path"] for f in publish.plan(root, "me/x")["files"]] == published
+
+
 def test_refuses_invalid_or_unfinished_folders(tmp_path, dataset, capsys):
     assert publish.main([str(tmp_path), "--repo-id", "me/x", "--dry-run"]) == 1
     broken = tmp_path / "broken"

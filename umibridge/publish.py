@@ -22,8 +22,11 @@ from typing import Any
 
 from umibridge.config import ConfigError, parse_config
 
-# never uploaded: LeRobot's temporary PNGs, our crash leftovers and staging state
-IGNORE_PATTERNS = ["images/**", "**/*.partial", "**/*.partial/**", "**/.staging/**", "**/__pycache__/**"]
+# Never uploaded: LeRobot's temporary PNGs, our crash leftovers and staging state. huggingface_hub
+# matches these with fnmatch, where ``*`` and ``**`` alike also match ``/``: "*/x/**" covers every
+# depth but the top, hence the separate top-level forms.
+IGNORE_PATTERNS = ["images/**", "*.partial", "*.partial/**", ".staging/**", "*/.staging/**", "__pycache__/**",
+                   "*/__pycache__/**"]
 LEROBOT_TAG = "v3.0"  # LeRobot readers resolve their revision from this tag (research/lerobot.md 1.6)
 
 
@@ -56,9 +59,16 @@ class PublishConfig:
             raise ConfigError(f"--repo_id must look like org/name, got {self.repo_id!r}")
 
 
-def _is_ignored(rel: str) -> bool:
-    parts = rel.split("/")
-    return parts[0] == "images" or any(p.endswith(".partial") or p in (".staging", "__pycache__") for p in parts)
+def _uploaded_files(root: Path) -> list[str]:
+    """Paths under ``root`` (posix, relative) that ``upload_large_folder`` sends, sorted.
+
+    Filtered by huggingface_hub's own matcher over :data:`IGNORE_PATTERNS` plus the defaults it
+    adds (``.git/``, ``.cache/huggingface/``), so the plan cannot drift from the upload.
+    """
+    from huggingface_hub.utils import DEFAULT_IGNORE_PATTERNS, filter_repo_objects
+
+    on_disk = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+    return list(filter_repo_objects(on_disk, ignore_patterns=[*IGNORE_PATTERNS, *DEFAULT_IGNORE_PATTERNS]))
 
 
 def plan(path: str | Path, repo_id: str) -> dict[str, Any]:
@@ -80,11 +90,7 @@ def plan(path: str | Path, repo_id: str) -> dict[str, Any]:
                              "(feature_store.json)")
     if list(root.rglob("*.partial")):
         raise NotPublishable(f"{root} holds *.partial leftovers of an unfinished write")
-    files = []
-    for p in sorted(q for q in root.rglob("*") if q.is_file()):
-        rel = p.relative_to(root).as_posix()
-        if not _is_ignored(rel):
-            files.append({"path": rel, "bytes": p.stat().st_size})
+    files = [{"path": rel, "bytes": (root / rel).stat().st_size} for rel in _uploaded_files(root)]
     card = root / "README.md"
     return {
         "repo_id": repo_id, "repo_type": "dataset", "kind": kind, "folder": str(root.resolve()),
@@ -108,7 +114,8 @@ def upload(p: dict[str, Any], private: bool = False, revision: str | None = None
         api.create_branch(p["repo_id"], repo_type="dataset", branch=revision, exist_ok=True)
     kwargs = {"num_workers": num_workers} if num_workers else {}
     api.upload_large_folder(repo_id=p["repo_id"], folder_path=p["folder"], repo_type="dataset", revision=revision,
-                            ignore_patterns=IGNORE_PATTERNS, private=private, **kwargs)
+                            # a copy: upload_large_folder appends its defaults to the list it is given
+                            ignore_patterns=list(IGNORE_PATTERNS), private=private, **kwargs)
     if p["tag"]:
         api.create_tag(p["repo_id"], tag=p["tag"], repo_type="dataset", revision=revision, exist_ok=True)
 
