@@ -35,34 +35,30 @@ def load_npz_ref(gt_dir: Path, ref: str) -> np.ndarray:
         return np.asarray(z[key], dtype=np.float64)
 
 
-def evaluate_pairs(cfg: PairConfig, pair_rows: list[dict[str, Any]]) -> dict[str, Any]:
+def evaluate_pairs(cfg: PairConfig, pair_rows: list[dict[str, Any]], episodes: list[dict[str, Any]]) -> dict[str, Any]:
     """Precision, recall and warping-path frame error of the accepted pairs.
+
+    Args:
+        cfg: the pairing config (``ground_truth`` names the sidecar folder).
+        pair_rows: the accepted pairs, as in ``pairs.parquet``.
+        episodes: the episode records of both datasets (their ``episodes.jsonl``, already read by
+            the caller): which true pairs are present, and each episode's ``n_frames``.
 
     Returns:
         ``precision``, ``recall``, ``n_true_pairs`` (both episodes present in the datasets),
         ``n_true_accepted``, ``mean_abs_frame_error`` (UMI dataset frames), ``mean_abs_time_error_s``,
         ``linear_baseline_frame_error`` (the uniform stretch on the same pairs).
     """
-    from umibridge.pairing.pairing import read_episode_records
-
     gt_dir = Path(cfg.ground_truth)
     pairs_path, index_path = gt_dir / "pairs.json", gt_dir / "index.json"
     if not pairs_path.exists() or not index_path.exists():
         raise GroundTruthError(f"{gt_dir} lacks pairs.json or index.json")
     true_pairs = read_json(pairs_path)
     raw_fps = {rec["episode_id"]: float(rec["fps"]) for rec in read_json(index_path)}
-    present = {
-        r.get("episode_id") for d in (cfg.ego_dataset, cfg.umi_dataset) for r in read_episode_records(cfg.datasets, d)
-    }
-    truth = {(p["ego"], p["umi"]): p for p in true_pairs if p["ego"] in present and p["umi"] in present}
+    n_frames = {r.get("episode_id"): int(r["n_frames"]) for r in episodes}  # keys: the episodes present
+    truth = {(p["ego"], p["umi"]): p for p in true_pairs if p["ego"] in n_frames and p["umi"] in n_frames}
     accepted = [(r["ego_episode_id"], r["umi_episode_id"]) for r in pair_rows]
     hits = [r for r in pair_rows if (r["ego_episode_id"], r["umi_episode_id"]) in truth]
-
-    n_frames = {
-        r.get("episode_id"): int(r["n_frames"])
-        for d in (cfg.ego_dataset, cfg.umi_dataset)
-        for r in read_episode_records(cfg.datasets, d)
-    }
     time_err, frame_err, linear_err = [], [], []
     for row in hits:
         gt = truth[(row["ego_episode_id"], row["umi_episode_id"])]

@@ -368,7 +368,17 @@ class PairingStage:
                     pair_id, e_rec, u_rec, e_seq, u_seq, path, cfg.delta_s, cfg.sample_stride_s, m.confidence
                 )
 
-        return self._write(records, group_rows, pair_rows, samples, confidences, null, null_source, first_alignment)
+        return self._write(
+            ego_records + umi_records,
+            records,
+            group_rows,
+            pair_rows,
+            samples,
+            confidences,
+            null,
+            null_source,
+            first_alignment,
+        )
 
     def _center(self, seqs: list[Sequence], side_key: tuple) -> list[Sequence]:
         """Apply ``cfg.center``; a group side's mean is computed on first use and kept (D floats)."""
@@ -400,15 +410,31 @@ class PairingStage:
         cfg = self.cfg
         combos = [(a, b) for a in range(len(solved)) for b in range(len(solved)) if a != b]
         picks = rng.permutation(len(combos))[: cfg.null_groups]
-        null_costs = []
-        for k in tqdm(picks.tolist(), desc="pair: null groups", disable=None):
-            (_, key_a, ego_a, _, _), (_, key_b, _, umi_b, _) = solved[combos[k][0]], solved[combos[k][1]]
-            try:
-                ego_seq = self._center([describe(cfg.ego_dataset, r) for r in ego_a], (key_a, "ego"))
-                umi_seq = self._center([describe(cfg.umi_dataset, r) for r in umi_b], (key_b, "umi"))
-            except PairingInputError:
-                continue
-            null_costs.append(_cost_matrix(ego_seq, umi_seq, cfg, radius))
+        # Each sampled ego side is described once for all of its null groups; holding every sampled
+        # UMI side as well would break the one-group-at-a-time memory bound, so those are rebuilt.
+        umi_by_ego: dict[int, list[tuple[int, int]]] = {}
+        for position, k in enumerate(picks.tolist()):
+            a, b = combos[k]
+            umi_by_ego.setdefault(a, []).append((position, b))
+        costs_at: dict[int, np.ndarray] = {}
+        with tqdm(total=len(picks), desc="pair: null groups", disable=None) as progress:
+            for a, uses in umi_by_ego.items():
+                _, key_a, ego_a, _, _ = solved[a]
+                try:
+                    ego_seq = self._center([describe(cfg.ego_dataset, r) for r in ego_a], (key_a, "ego"))
+                except PairingInputError:
+                    progress.update(len(uses))
+                    continue
+                for position, b in uses:
+                    progress.update()
+                    _, key_b, _, umi_b, _ = solved[b]
+                    try:
+                        umi_seq = self._center([describe(cfg.umi_dataset, r) for r in umi_b], (key_b, "umi"))
+                    except PairingInputError:
+                        continue
+                    costs_at[position] = _cost_matrix(ego_seq, umi_seq, cfg, radius)
+        # In the sampled order, which NullModel.fit's score mean and spread are summed in.
+        null_costs = [costs_at[position] for position in sorted(costs_at)]
         if null_costs:
             null = NullModel.fit(null_costs)
             return null, f"null_groups ({len(null_costs)} groups, {null.n_assignments} assignments)"
@@ -445,7 +471,7 @@ class PairingStage:
         }
 
     def _write(
-        self, records, group_rows, pair_rows, samples, confidences, null, null_source, first_alignment
+        self, episodes, records, group_rows, pair_rows, samples, confidences, null, null_source, first_alignment
     ) -> dict[str, Any]:
         import pandas as pd
 
@@ -458,9 +484,7 @@ class PairingStage:
         for r in records:
             if r["decision"] == "rejected":
                 reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
-        n_candidates = len(read_episode_records(cfg.datasets, cfg.ego_dataset)) + len(
-            read_episode_records(cfg.datasets, cfg.umi_dataset)
-        )
+        n_candidates = len(episodes)
         sizes = [g["n_ego"] + g["n_umi"] for g in group_rows]
         summary: dict[str, Any] = {
             "n_pairs": len(pair_rows),
@@ -491,7 +515,7 @@ class PairingStage:
         if cfg.ground_truth is not None:
             from umibridge.pairing.evaluation import evaluate_pairs
 
-            evaluation = evaluate_pairs(cfg, pair_rows)
+            evaluation = evaluate_pairs(cfg, pair_rows, episodes)
             atomic_write_json(out / "evaluation.json", evaluation)
             summary.update({f"eval_{k}": v for k, v in evaluation.items() if not isinstance(v, (dict, list))})
         return summary
