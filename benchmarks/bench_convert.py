@@ -8,8 +8,8 @@ teleop 20 s; 4 episodes per source, 224x224 output, three cameras where the sour
   each worker count (1; 2 = this machine's cores, as ``make datasets``): conversion time and
   frames/s per source, from a fresh staging folder.
 * ``encode_only_s``: the SAME output frames encoded alone with the converter's own encoder options
-  (``EpisodeVideoEncoder(...).options`` = LeRobot's streaming settings), one thread per camera as
-  the converter runs them, one episode at a time; ``ratio = encode_only_s / convert_s`` (target
+  (``EpisodeVideoEncoder(...).options`` = LeRobot's streaming settings), the cameras encoding in
+  parallel (one thread each), one episode at a time; ``ratio = encode_only_s / convert_s`` (target
   >= 0.77).
 * ``decode_only_s``: loading and decoding the source frames alone (the converter's own reader).
   ``ceiling`` is the ratio a pipeline with ZERO overhead would reach on this machine: encode and

@@ -136,6 +136,28 @@ def test_marvin_fk_reproduces_ground_truth(raw, index):
             assert np.rad2deg(geodesic_distance_np(T[:, :3, :3], T_gt[:, :3, :3])).max() < 0.1
 
 
+
+def test_marvin_cameras_come_from_the_robot_renderer(raw, index):
+    """Synth episodes carry RobotSceneRenderer's calibrations and JPEGs, as the teleop recorder does."""
+    if marvin_config_path() is None:
+        pytest.skip("Marvin kinematics config not available")
+    from umibridge.formats.marvin_teleop import ImageStream, read_marvin_episode
+    from umibridge.synth.render import RobotSceneRenderer, encode_jpeg
+
+    rec = next(r for r in index if r["source"] == "marvin")
+    ep = read_marvin_episode(raw / rec["path"])
+    ref = RobotSceneRenderer().calibrations(ep.T_flange_tcp)
+    assert list(ep.cameras) == list(ref) == ["head", "left_wrist", "right_wrist"]
+    for role, cal in ref.items():
+        got = ep.cameras[role]
+        assert got.model == cal.model and got.mount == ("body" if role == "head" else "flange")
+        for key in ("K", "dist", "T_mount_cam"):
+            np.testing.assert_array_equal(getattr(got, key), getattr(cal, key))
+    img = np.zeros((32, 32, 3), np.uint8)
+    img[..., 0], img[16:, :, 2] = 230, 120  # RGB, not BGR: red everywhere, blue in the lower half
+    back = ImageStream(np.array([0]), [encode_jpeg(img)], 32, 32).decode(0).astype(int)
+    assert np.abs(back[:12] - img[:12]).max() <= 8 and np.abs(back[20:] - img[20:]).max() <= 8  # off the edge
+
 def test_pairs_reference_episodes_and_are_monotonic(raw, index):
     pairs = json.loads((raw / "ground_truth/pairs.json").read_text())
     ids = {r["episode_id"]: r for r in index}

@@ -124,14 +124,18 @@ class Mesh:
         self.spheres.append((np.asarray(centre, float), float(radius), tuple(color)))
 
     def arrays(self):
-        """Packed ``(V, faces (F,M) padded, counts, normals, colors, two_sided, groups, layers)``."""
+        """Packed ``(V, faces (F,M) padded, counts, normals, colors, two_sided, groups, layers, centroids)``.
+
+        ``centroids`` (F,3) are the means of the padded faces' vertices: view-independent, so they
+        are computed here once for all the views that share this packing.
+        """
         V = np.concatenate(self.verts) if self.verts else np.zeros((0, 3))
         F = np.array([f + [f[-1]] * (MAX_FACE_VERTS - len(f)) for f in self.faces], dtype=np.int64).reshape(
             -1, MAX_FACE_VERTS)
         counts = np.array([len(f) for f in self.faces], dtype=np.int64)
         return (V, F, counts, np.array(self.normals).reshape(-1, 3), np.array(self.colors).reshape(-1, 3),
                 np.array(self.two_sided, dtype=bool), np.array(self.groups, dtype=np.int64),
-                np.array(self.layers, dtype=np.int64))
+                np.array(self.layers, dtype=np.int64), V[F].mean(1))
 
 
 def rasterize(mesh: Mesh, camera, T_frame_cam: np.ndarray, background=(0.8, 0.82, 0.86),
@@ -148,7 +152,7 @@ def rasterize(mesh: Mesh, camera, T_frame_cam: np.ndarray, background=(0.8, 0.82
     """
     img = np.empty((camera.height, camera.width, 3), np.uint8)
     img[:] = np.round(np.asarray(background) * 255).astype(np.uint8)
-    V, F, counts, N, C, two, groups, layers = mesh.arrays() if packed is None else packed
+    V, F, counts, N, C, two, groups, layers, centroid = mesh.arrays() if packed is None else packed
     R, t = T_frame_cam[:3, :3], T_frame_cam[:3, 3]
     ops: list[tuple[int, float, int, object]] = []
     if len(F):
@@ -156,7 +160,6 @@ def rasterize(mesh: Mesh, camera, T_frame_cam: np.ndarray, background=(0.8, 0.82
         uv, valid = camera.project(Pc)
         fv = F
         ok = valid[fv].all(1) & (groups != exclude_group)
-        centroid = V[fv].mean(1)
         facing = np.einsum("fk,fk->f", N, centroid - t)
         ok &= two | (facing < 0)
         depth = np.linalg.norm(Pc[fv].mean(1), axis=1)
@@ -165,7 +168,8 @@ def rasterize(mesh: Mesh, camera, T_frame_cam: np.ndarray, background=(0.8, 0.82
         cols = np.clip(shade * 255, 0, 255).tolist()
         pts = np.round(uv * 16).astype(np.int64)
         fp = pts[fv]  # (F, M, 2) in 1/16 px
-        lo, hi = fp.min(1), fp.max(1)
+        fpt = np.ascontiguousarray(fp.transpose(0, 2, 1))  # (F, 2, M): ~5x faster min/max than over axis 1
+        lo, hi = fpt.min(2), fpt.max(2)
         w16, h16 = camera.width * 16, camera.height * 16
         ok &= (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < w16) & (lo[:, 1] < h16)  # on screen
         ok &= np.abs(fp).max((1, 2)) < (1 << 20)  # OpenCV's fixed-point limit

@@ -21,6 +21,21 @@ T_BODY_TABLE = make_pose(np.eye(3), np.array([0.42, 0.0, -0.47]))
 pymarvin IK reaches the whole scripted workspace with the tool pointing 29 deg down."""
 ROBOT_HEAD_EYE_BODY = np.array([-0.02, 0.0, 0.36])
 HEAD_TARGET = np.array([0.06, 0.0, 0.0])
+JPEG_QUALITY = 90  # robot camera frames in Marvin teleop files (synth and the teleop recorder)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
+    """One RGB uint8 frame as a 1-D uint8 JPEG (BGR-encoded by ``cv2.imencode``, as Marvin teleop files store it).
+
+    Raises:
+        RuntimeError: OpenCV could not encode the frame.
+    """
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.reshape(-1)
 
 
 def robot_shoulders_table() -> dict[str, np.ndarray]:
@@ -204,17 +219,18 @@ class RobotSceneRenderer:
 
     Args:
         task: a task name of :data:`umibridge.synth.tasks.TASKS` (chooses the objects).
-        scene: scene label (stored; the look comes from ``seed``).
+        scene: scene label (stored; the look comes from ``seed`` unless ``style`` is given).
         seed: random seed of the scene style and object layout.
         objects: explicit objects instead of a sampled layout.
         size: square image size (224).
+        style: an explicit scene style instead of one sampled from ``seed`` (the synth's takes).
     """
 
     def __init__(self, task: str = "cup_placement", scene: str = "scene00", seed: int = 0,
-                 objects: list[SceneObject] | None = None, size: int = 224) -> None:
+                 objects: list[SceneObject] | None = None, size: int = 224, style: SceneStyle | None = None) -> None:
         rng = np.random.default_rng(seed)
         self.task, self.scene = task, scene
-        self.style = SceneStyle.sample(scene, rng)
+        self.style = style if style is not None else SceneStyle.sample(scene, rng)
         self.objects = objects if objects is not None else sample_layout(task, rng)
         self._world = WorldRenderer(self.style, self.objects)
         self._head = head_camera(size, size, 90.0)
@@ -232,9 +248,28 @@ class RobotSceneRenderer:
                object_poses: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """``{"head", "left_wrist", "right_wrist"} -> (H,W,3) uint8 RGB`` at the given arm state."""
         tcp = {a: self._T_table_body @ np.asarray(tcp_body[a], float) for a in ARM_ORDER}
-        mesh = self._world.mesh(t, "robot", tcp, {a: float(widths[a]) for a in ARM_ORDER}, object_poses or {},
-                                shoulders=self._shoulders)
+        return self.render_table(tcp, widths, t, object_poses)
+
+    def render_table(self, tcp_table: dict[str, np.ndarray], widths: dict[str, float], t: float = 0.0,
+                     object_poses: dict[str, np.ndarray] | None = None, wipe: float = 0.0) -> dict[str, np.ndarray]:
+        """:meth:`render` with TCP poses in the TABLE frame (the synth's takes) and the stain's wipe progress."""
+        mesh = self._world.mesh(t, "robot", tcp_table, {a: float(widths[a]) for a in ARM_ORDER}, object_poses or {},
+                                wipe=wipe, shoulders=self._shoulders)
         views = {"head": (self._head, self._T_table_head, -1)}
         for a in ARM_ORDER:
-            views[f"{a}_wrist"] = (self._wrist, tcp[a] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP[a])
+            views[f"{a}_wrist"] = (self._wrist, tcp_table[a] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP[a])
         return self._world.render(mesh, views)
+
+    def calibrations(self, T_flange_tcp: np.ndarray) -> dict:
+        """:attr:`cameras` as Marvin teleop ``CameraCalibration`` s: head in the body frame, wrists on the FLANGE.
+
+        Args:
+            T_flange_tcp: the arm's flange-to-TCP transform (``MarvinKinematics.tool``); the renderer
+                mounts the wrist cameras on the TCP, the file format on the flange.
+        """
+        from umibridge.formats.marvin_teleop import CameraCalibration
+
+        T_ft = np.asarray(T_flange_tcp, float)
+        return {role: CameraCalibration(np.asarray(cam.K, float), np.asarray(cam.dist, float), cam.model,
+                                        T_mount if role == "head" else T_ft @ T_mount)
+                for role, (cam, T_mount) in self.cameras.items()}

@@ -14,7 +14,6 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from umibridge.formats import egodex as egx
@@ -26,10 +25,10 @@ from umibridge.synth.camera import PinholeCamera, head_camera, look_at, wrist_fi
 from umibridge.synth.render import (
     HEAD_TARGET,
     T_BODY_TABLE,
+    RobotSceneRenderer,
     WorldRenderer,
+    encode_jpeg,
     object_poses_with_shirt,
-    robot_head_pose_table,
-    robot_shoulders_table,
     wipe_progress,
 )
 from umibridge.synth.scene import SceneStyle
@@ -209,15 +208,19 @@ def _quiet_stdout() -> Iterator[None]:
         os.close(null)
 
 
-def solve_marvin_joints(kin, take: Take, warp: TimeWarp, t_s: np.ndarray) -> dict[str, np.ndarray]:
-    """IK (radians) of both arms' scripted TCP paths at times ``t_s``, seeded with the previous solution.
+def solve_marvin_joints(kin, arms: dict[str, tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+    """IK (radians) of both arms' sampled TCP paths, each step seeded with the previous solution.
+
+    Args:
+        kin: the :class:`~umibridge.robots.marvin.kinematics.MarvinKinematics` to solve with.
+        arms: ``take.plan.sample(warp.inverse(t_s))`` at the joint-stream times ``t_s``: per arm,
+            the (N, 4, 4) TCP poses in the table frame (and the gripper widths, unused here).
 
     Raises:
         umibridge.robots.marvin.kinematics.IKFailure: unreachable, out of limits, or a branch flip.
     """
     from umibridge.robots.marvin.kinematics import IKFailure
 
-    arms = take.plan.sample(warp.inverse(t_s))
     out = {}
     with _quiet_stdout():
         for arm in ARM_ORDER:
@@ -232,12 +235,17 @@ def solve_marvin_joints(kin, take: Take, warp: TimeWarp, t_s: np.ndarray) -> dic
 
 def write_marvin(path: Path, take: Take, warp: TimeWarp, kin, labels: dict[str, str], rng: np.random.Generator,
                  sample: Sampler | None = None) -> dict:
-    """Render a robot take into a Marvin teleop HDF5 (streams at their own jittered rates)."""
+    """Render a robot take into a Marvin teleop HDF5 (streams at their own jittered rates).
+
+    Cameras, their calibrations and JPEG frames come from :class:`RobotSceneRenderer`, as in the
+    simulated robot and its teleop recorder.
+    """
     from umibridge.io import sha256_file
 
     D = warp.total
     t_arm, t_grip, t_cmd = (_clock(D, ARM_HZ, rng), _clock(D, GRIPPER_HZ, rng, 0.002), _clock(D, CMD_HZ, rng, 0.001))
-    q = solve_marvin_joints(kin, take, warp, t_arm / 1e9)
+    arms_a = take.plan.sample(warp.inverse(t_arm / 1e9))  # TCP path at the joint-stream times: IK and ground truth
+    q = solve_marvin_joints(kin, arms_a)
     qpos = np.rad2deg(np.concatenate([q["left"], q["right"]], 1))
     t_lead = np.clip(t_cmd / 1e9 + COMMAND_LEAD_S, 0, t_arm[-1] / 1e9)
     qpos_cmd = np.stack([np.interp(t_lead, t_arm / 1e9, qpos[:, j]) for j in range(14)], 1)
@@ -246,10 +254,9 @@ def write_marvin(path: Path, take: Take, warp: TimeWarp, kin, labels: dict[str, 
         a = take.plan.sample(warp.inverse(ts))
         return 1000.0 * np.stack([a["left"][1], a["right"][1]], 1)
 
-    head, fish = head_camera(224, 224, 90.0), wrist_fisheye(224)
-    T_table_head = robot_head_pose_table()
-    shoulders = robot_shoulders_table()
-    world = WorldRenderer(take.style, take.plan.objects)
+    size = 224
+    renderer = RobotSceneRenderer(task=take.plan.task.name, scene=labels["scene"], objects=take.plan.objects,
+                                  size=size, style=take.style)
     # The three cameras share one hardware trigger at 30 Hz; each stream's host timestamps carry
     # their own sub-millisecond receive jitter.
     trigger = _clock(D, CAMERA_HZ, rng, 0.003)
@@ -263,23 +270,13 @@ def write_marvin(path: Path, take: Take, warp: TimeWarp, kin, labels: dict[str, 
         T = {a: arms[a][0][i] for a in ARM_ORDER}
         w = {a: float(arms[a][1][i]) for a in ARM_ORDER}
         poses, wipe = _state(take, u[i], T, w)
-        mesh = world.mesh(ts[i], "robot", T, w, poses, wipe=wipe, shoulders=shoulders)
-        views = {"head": (head, T_table_head, -1)}
-        for a in ARM_ORDER:
-            views[f"{a}_wrist"] = (fish, T[a] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP[a])
-        for cam, img in world.render(mesh, views).items():
+        for cam, img in renderer.render_table(T, w, ts[i], poses, wipe=wipe).items():
             if sample is not None:
                 sample("marvin", cam, i, img)
-            ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90])
-            assert ok
-            jpegs[cam].append(buf.reshape(-1))
-    images = {cam: mt.ImageStream(cam_t[cam], jpegs[cam], 224, 224) for cam in mt.CAMERAS}
+            jpegs[cam].append(encode_jpeg(img))
+    images = {cam: mt.ImageStream(cam_t[cam], jpegs[cam], size, size) for cam in mt.CAMERAS}
     T_flange_tcp = kin.tool
-    cameras = {
-        "head": mt.CameraCalibration(head.K, head.dist, head.model, T_BODY_TABLE @ T_table_head),
-        **{f"{a}_wrist": mt.CameraCalibration(fish.K, fish.dist, fish.model, T_flange_tcp @ emb.T_TCP_CAM)
-           for a in ARM_ORDER},
-    }
+    cameras = renderer.calibrations(T_flange_tcp)
     ep = mt.MarvinEpisode(
         task=take.plan.task.instruction, task_name=take.plan.task.name, scene=labels["scene"],
         operator=labels["operator"], session=labels["session"], success=True, fps=CAMERA_HZ,
@@ -291,7 +288,6 @@ def write_marvin(path: Path, take: Take, warp: TimeWarp, kin, labels: dict[str, 
     mt.write_marvin_episode(path, ep)
     gt = _gt(ts, {a: T_BODY_TABLE @ arms[a][0] for a in ARM_ORDER}, arms, take.style, T_BODY_TABLE,
              take.plan.idle_arms)  # at the camera trigger times
-    arms_a = take.plan.sample(warp.inverse(t_arm / 1e9))
     gt["arm_t"] = t_arm / 1e9
     gt["arm_T_left"], gt["arm_T_right"] = (T_BODY_TABLE @ arms_a[a][0] for a in ARM_ORDER)
     return gt

@@ -48,9 +48,9 @@ def _fit_robot_speed(kin, take, warp: TimeWarp) -> TimeWarp:
     """Slow ``warp`` down so the robot's peak joint and TCP speeds stay under the limits above."""
     hz = src.ARM_HZ  # the joint stream's rate: the branch-flip check in the IK is per sample at this rate
     t = np.arange(0.0, warp.total, 1.0 / hz)
-    q = src.solve_marvin_joints(kin, take, warp, t)
-    joint = max(float((np.abs(np.diff(q[a], axis=0)) * hz).max(initial=0.0)) for a in q)
     arms = take.plan.sample(warp.inverse(t))
+    q = src.solve_marvin_joints(kin, arms)
+    joint = max(float((np.abs(np.diff(q[a], axis=0)) * hz).max(initial=0.0)) for a in q)
     tcp = max(float((np.linalg.norm(np.diff(arms[a][0][:, :3, 3], axis=0), axis=1) * hz).max(initial=0.0))
               for a in arms)
     factor = max(joint / ROBOT_MAX_JOINT_SPEED, tcp / ROBOT_MAX_TCP_SPEED)

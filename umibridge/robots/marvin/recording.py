@@ -35,7 +35,7 @@ class MarvinTeleopRecorder:
 
     def sample(self, observation: dict) -> None:
         """Record the state behind ``observation`` (call right after ``robot.get_observation()``)."""
-        import cv2
+        from umibridge.synth.render import encode_jpeg
 
         fb = self.robot.last_feedback
         if self._t0 is None:
@@ -49,18 +49,14 @@ class MarvinTeleopRecorder:
         self._qc.append(np.rad2deg(np.concatenate([self.robot._q_cmd[a] for a in ARM_ORDER])))
         self._wc.append([1000.0 * self.robot._g_cmd[a] for a in ARM_ORDER])
         for role in ("head", "left_wrist", "right_wrist"):
-            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(observation[role][..., ::-1]),
-                                   [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-            if not ok:
-                raise RuntimeError(f"JPEG encoding of {role} failed")
-            self._frames.setdefault(role, []).append(buf.reshape(-1))
+            self._frames.setdefault(role, []).append(encode_jpeg(observation[role], self.jpeg_quality))
 
     def __len__(self) -> int:
         return len(self._t)
 
     def write(self, path: str | Path, success: bool = True) -> Path:
         """Write the buffered episode atomically to ``path`` and return it."""
-        from umibridge.formats.marvin_teleop import CameraCalibration, ImageStream, MarvinEpisode, write_marvin_episode
+        from umibridge.formats.marvin_teleop import ImageStream, MarvinEpisode, write_marvin_episode
 
         if len(self._t) < 2:
             raise ValueError("a teleop episode needs at least two samples")
@@ -68,7 +64,7 @@ class MarvinTeleopRecorder:
         cfg = self.robot.config
         h, w = cfg.image_shape("head")[:2]
         images = {r: ImageStream(t.copy(), f, w, h) for r, f in self._frames.items()}
-        cams = self._calibrations(CameraCalibration)
+        cams = self._calibrations()
         kin = self.robot.kinematics
         ep = MarvinEpisode(
             **self.meta, success=success, fps=float(cfg.control_rate_hz),
@@ -81,15 +77,10 @@ class MarvinTeleopRecorder:
         write_marvin_episode(path, ep)
         return Path(path)
 
-    def _calibrations(self, CameraCalibration) -> dict:  # noqa: N803 (the format's class)
+    def _calibrations(self) -> dict:
         cams = getattr(self.robot, "_sim_cameras", None)
         if cams is None:
             raise ValueError("camera calibrations are known only for the simulated cameras; "
                              "record real cameras with their calibration (not implemented yet)")
         tool = np.asarray(self.robot.kinematics.tool) if self.robot.kinematics is not None else default_tool()
-        out = {}
-        for role, (cam, T_mount) in cams.renderer.cameras.items():
-            # the renderer mounts wrist cameras on the TCP; the file wants them on the flange
-            T = T_mount if role == "head" else tool @ T_mount
-            out[role] = CameraCalibration(np.asarray(cam.K, float), np.asarray(cam.dist, float), cam.model, T)
-        return out
+        return cams.renderer.calibrations(tool)  # wrists on the flange, as the file wants them
