@@ -115,7 +115,7 @@ def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, np.
 
 
 class _CameraEncoder:
-    """One camera of one episode: PyAV encoder -> temporary mp4, fed from the writing thread."""
+    """One camera of one episode: PyAV encoder -> temporary mp4, fed by the writer or an :class:`_EncoderThread`."""
 
     def __init__(self, path: Path, fps: int, vcodec: str, options: dict[str, str]) -> None:
         self.path, self.fps, self.vcodec, self.options = path, fps, vcodec, options
@@ -263,6 +263,8 @@ class EpisodeVideoEncoder:
                 if (thread := self._threads.pop(key, None)) is not None:
                     thread.stop(cancel=True)
                 cam.close(flush=False)
+            except Exception as e:  # noqa: BLE001 - cleanup after a failure; the partial file goes anyway
+                log.warning("closing the encoder of %s: %r", key, e)
             finally:
                 shutil.rmtree(cam.path.parent, ignore_errors=True)
         self._cams = {}

@@ -1,7 +1,8 @@
 """EgoDex clips (``<part>/<task>/<i>.hdf5`` + ``<i>.mp4``) -> LeRobot, schema :func:`umibridge.schema.egodex_features`.
 
-* Video: decoded frame by frame (PyAV), area-resized and centre-cropped to the output aspect in
-  swscale's one pass (a 1920x1080 clip keeps its central 1080x1080), so no whole mp4 is ever in memory.
+* Video: decoded frame by frame (PyAV), area-scaled in YUV to cover the output, converted to RGB
+  and centre-cropped (:func:`~umibridge.converters.base.video_frame_to_rgb`; a 1920x1080 clip
+  keeps its central 1080x1080), so no whole mp4 is ever in memory.
 * Poses: wrists (and optionally fingertips) in the CAMERA frame ``inv(T_camera) @ T_joint``;
   the camera pose relative to the clip's first camera frame (the ARKit world origin differs
   per session, research/formats.md 1.7). rot6d = first two ROWS.
@@ -94,7 +95,7 @@ class EgoDexConverter(Converter):
     """EgoDex hdf5 + mp4 clips."""
 
     name = "egodex"
-    version = "3"  # 3: frames scaled in swscale (base.video_frame_to_rgb); 2: exact video stats
+    version = "3"  # 3: frames scaled in YUV before the RGB conversion; 2: exact video stats
     config_class = EgoDexConfig
     robot_type = "egodex_hands"
     card_kind = "egodex"
