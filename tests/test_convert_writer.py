@@ -163,3 +163,19 @@ def test_decode_ahead_keeps_frame_order_and_raises_at_the_failing_block():
             got.append(frame)
     assert len(got) == 16  # every frame before the failing block, none after
     assert not [t for t in threading.enumerate() if t.name.startswith("umibridge-decode")]  # pool shut down
+
+
+def test_task_index_memo_remembers_only_found_tasks():
+    from umibridge.converters.writer import _known_task_index_memo
+
+    tasks: dict[str, int] = {}
+    calls = []
+
+    def get_task_index(task):
+        calls.append(task)
+        return tasks.get(task)
+
+    lookup = _known_task_index_memo(get_task_index)
+    assert lookup("wipe") is None  # not added yet: asked again next time
+    tasks["wipe"] = 3
+    assert [lookup("wipe") for _ in range(5)] == [3] * 5 and calls == ["wipe", "wipe"]

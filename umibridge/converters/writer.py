@@ -86,6 +86,25 @@ def skip_empty_image_embedding() -> None:
     lerobot_dataset.embed_images = embed_images
 
 
+def _known_task_index_memo(get_task_index):
+    """``get_task_index`` remembering the tasks it has found (an unknown task is asked again).
+
+    ``save_episode`` looks the task up once per FRAME through a pandas ``.loc`` (25 ms for 270
+    frames, measured); an episode has one task, and a task's index never changes once assigned.
+    """
+    known: dict[str, int] = {}
+
+    def lookup(task: str) -> int | None:
+        if task not in known:
+            index = get_task_index(task)
+            if index is None:
+                return None
+            known[task] = index
+        return known[task]
+
+    return lookup
+
+
 def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, np.ndarray]:
     """LeRobot-format video stats from per-channel pixel-value counts.
 
@@ -304,6 +323,7 @@ def write_episode_dataset(
         vcodec=vcodec, streaming_encoding=True, encoder_threads=encoder_threads,
     )
     ds._streaming_encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads)  # see the module docstring
+    ds.meta.get_task_index = _known_task_index_memo(ds.meta.get_task_index)
     try:
         count = 0
         for i, images in enumerate(episode.images()):
