@@ -170,17 +170,18 @@ def _committed(units: Path) -> int:
     return len([p for p in units.glob("*") if not p.name.endswith(".partial")]) if units.is_dir() else 0
 
 
-def test_sigkill_at_random_points_then_resume_gives_identical_content(tmp_path):
+@pytest.mark.parametrize("vcodec", ["h264", "libsvtav1"])  # a thread per camera / encoded in the feeding thread
+def test_sigkill_at_random_points_then_resume_gives_identical_content(tmp_path, vcodec):
     raw = tmp_path / "raw"
     write_umi_session(raw / "wipe/s001", (24, 30, 20, 26, 22, 28))
     write_umi_session(raw / "wipe/s002", (24, 30))
     rewrite_zip(raw / "wipe/s002/dataset.zarr.zip", drop_prefix="data/camera0_rgb")
     clean = tmp_path / "clean"
-    convert_source("hifi_umi", raw, clean, resolution=RES, vcodec="h264")
+    convert_source("hifi_umi", raw, clean, resolution=RES, vcodec=vcodec)
 
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "umibridge.cli", "convert", "hifi-umi", "--src", str(raw), "--out", str(out),
-           "--resolution", RES, "--vcodec", "h264"]
+           "--resolution", RES, "--vcodec", vcodec]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     units = out.with_name(".killed.staging") / "units"
     rng = random.Random(0)
