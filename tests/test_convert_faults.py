@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from test_convert_world import KIN_CFG, write_egodex_clip, write_marvin_file, write_umi_session  # noqa: I001
+from test_convert_world import KIN_CFG, VCODECS, write_egodex_clip, write_marvin_file, write_umi_session  # noqa: I001
 
 from umibridge.converters import convert_source
 from umibridge.converters.validate import validate_dataset
@@ -170,7 +170,7 @@ def _committed(units: Path) -> int:
     return len([p for p in units.glob("*") if not p.name.endswith(".partial")]) if units.is_dir() else 0
 
 
-@pytest.mark.parametrize("vcodec", ["h264", "libsvtav1"])  # a thread per camera / encoded in the feeding thread
+@pytest.mark.parametrize("vcodec", VCODECS)
 def test_sigkill_at_random_points_then_resume_gives_identical_content(tmp_path, vcodec):
     raw = tmp_path / "raw"
     write_umi_session(raw / "wipe/s001", (24, 30, 20, 26, 22, 28))

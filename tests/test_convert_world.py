@@ -15,6 +15,8 @@ from umibridge.geometry import make_pose, pos_rotvec_to_pose, rotvec_to_matrix
 from umibridge.robots.marvin.kinematics import default_kinematics_config
 
 KIN_CFG = default_kinematics_config()
+# Both encoder paths of writer.EpisodeVideoEncoder: a thread per camera / encoded in the feeding thread (INLINE_CODECS).
+VCODECS = ("h264", "libsvtav1")
 
 
 def smooth_poses(n: int, t: np.ndarray, seed: int, scale: float = 0.05) -> np.ndarray:

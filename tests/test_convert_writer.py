@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from test_convert_faults import rewrite_zip  # noqa: I001 - sibling test helper
-from test_convert_world import frame_image, write_umi_session
+from test_convert_world import VCODECS, frame_image, write_umi_session
 
 from umibridge.converters.writer import EpisodeVideoEncoder, image_stats_from_histogram, skip_empty_image_embedding
 
@@ -30,9 +30,6 @@ def test_histogram_stats_are_exact():
     for q in (0.01, 0.10, 0.50, 0.90, 0.99):
         np.testing.assert_array_equal(s[f"q{int(q * 100):02d}"], np.quantile(px, q, axis=0, method="inverted_cdf"))
     assert s["count"].tolist() == [7]
-
-
-VCODECS = ("h264", "libsvtav1")  # a thread per camera / encoded in the feeding thread (writer.INLINE_CODECS)
 
 
 @pytest.mark.parametrize("vcodec", VCODECS)

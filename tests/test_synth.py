@@ -136,7 +136,6 @@ def test_marvin_fk_reproduces_ground_truth(raw, index):
             assert np.rad2deg(geodesic_distance_np(T[:, :3, :3], T_gt[:, :3, :3])).max() < 0.1
 
 
-
 def test_marvin_cameras_come_from_the_robot_renderer(raw, index):
     """Synth episodes carry RobotSceneRenderer's calibrations and JPEGs, as the teleop recorder does."""
     if marvin_config_path() is None:
@@ -157,6 +156,7 @@ def test_marvin_cameras_come_from_the_robot_renderer(raw, index):
     img[..., 0], img[16:, :, 2] = 230, 120  # RGB, not BGR: red everywhere, blue in the lower half
     back = ImageStream(np.array([0]), [encode_jpeg(img)], 32, 32).decode(0).astype(int)
     assert np.abs(back[:12] - img[:12]).max() <= 8 and np.abs(back[20:] - img[20:]).max() <= 8  # off the edge
+
 
 def test_pairs_reference_episodes_and_are_monotonic(raw, index):
     pairs = json.loads((raw / "ground_truth/pairs.json").read_text())
