@@ -50,6 +50,33 @@ def test_encoder_writes_lerobots_video_and_never_drops_frames(tmp_path, vcodec):
     assert results["ours"][1]["count"].tolist() == [len(frames)]
 
 
+@pytest.mark.parametrize(("n_frames", "hw"), [(150, (16, 24)), (120, (32, 320))])
+def test_video_stats_come_from_lerobots_frame_sample(tmp_path, n_frames, hw):
+    """What LeRobot's non-streaming ``compute_episode_stats`` samples: ``sample_indices`` frames, and a
+    strided copy of frames with a side of 300+ px (``auto_downsample_height_width``); every frame is encoded."""
+    from lerobot.datasets.compute_stats import auto_downsample_height_width, sample_indices
+
+    rng = np.random.default_rng(1)
+    frames = [rng.integers(0, 256, size=(*hw, 3), dtype=np.uint8) for _ in range(n_frames)]
+    enc = EpisodeVideoEncoder(30, "h264", n_frames=n_frames)
+    enc.start_episode(["a"], tmp_path)
+    for f in frames:
+        enc.feed_frame("a", f)
+    mp4, stats = enc.finish_episode()["a"]
+    assert len(_decoded(mp4)) == n_frames
+    picked = sample_indices(n_frames)
+    assert len(picked) < n_frames
+    px = np.stack([auto_downsample_height_width(frames[i].transpose(2, 0, 1)) for i in picked])
+    px = px.transpose(0, 2, 3, 1).reshape(-1, 3).astype(np.float64)
+    if max(hw) >= 300:
+        assert px.shape[0] < len(picked) * hw[0] * hw[1]  # strided
+    assert stats["count"].tolist() == [len(picked)]
+    np.testing.assert_array_equal(stats["min"], px.min(0))
+    np.testing.assert_allclose(stats["mean"], px.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(stats["std"], px.std(0), rtol=1e-12)
+    np.testing.assert_array_equal(stats["q50"], np.quantile(px, 0.5, axis=0, method="inverted_cdf"))
+
+
 @pytest.mark.parametrize("vcodec", VCODECS)
 def test_encoder_cancel_leaves_nothing(tmp_path, vcodec):
     enc = EpisodeVideoEncoder(30, vcodec)
@@ -118,6 +145,25 @@ def test_zip_frame_reads_equal_zarr_and_a_missing_chunk_is_rejected(tmp_path):
     assert [(r["episode_id"], r["reason"]) for r in read_jsonl(out / "exclusions.jsonl")] == [
         ("hifi_umi:wipe/s001#0", "image_unreadable")]
     assert [r["episode_id"] for r in read_jsonl(out / "meta/umibridge/episodes.jsonl")] == ["hifi_umi:wipe/s001#1"]
+
+
+def test_a_sessions_zip_is_opened_once_per_process_and_again_when_it_changes(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from umibridge.converters.hifi_umi.hifi_umi import FrameChunks, _identity, _shared_zip, open_replay_buffer
+
+    zp = tmp_path / "raw/wipe/s001/dataset.zarr.zip"
+    write_umi_session(zp.parent, (24, 30))
+    root = open_replay_buffer(zp)
+    assert open_replay_buffer(zp) is root and _shared_zip(*_identity(zp)) is _shared_zip(*_identity(zp))
+    chunks = FrameChunks(zp, root["data/camera2_rgb"])
+    shared = _shared_zip(*_identity(zp))
+    with ThreadPoolExecutor(3) as pool:  # the decode threads share one handle
+        got = list(pool.map(lambda i: chunks.read(shared, [i])[0], range(54)))
+    np.testing.assert_array_equal(np.stack(got), np.asarray(root["data/camera2_rgb"][:54]))
+
+    rewrite_zip(zp, drop_prefix="data/camera2_rgb/4.0.0.0")
+    assert open_replay_buffer(zp) is not root and _shared_zip(*_identity(zp)) is not shared
 
 
 @pytest.mark.parametrize("shape", [(16, 16, 1), (16, 16)])

@@ -105,11 +105,15 @@ def validate_dataset(root: str | Path, decode: bool = True) -> list[Finding]:
 
     f += _check_data(root, info, features, lengths)
     # One thread per camera: PyAV decodes without the GIL, so the cameras' videos decode in parallel
-    # (the decode is the largest cost of validating a converted dataset).
+    # (the decode is the largest cost of validating a converted dataset). With a camera per core, each
+    # decoder gets one thread: dav1d's own threads on top cost 18% more CPU for the same frames (2.5
+    # against 2.1 s for 3 x 2,400 frames on 2 cores); fewer cameras than cores keep the codec's threads.
+    import os
     from concurrent.futures import ThreadPoolExecutor
 
+    threads = 1 if len(video_keys) >= len(os.sched_getaffinity(0)) else 0
     with ThreadPoolExecutor(max_workers=max(1, len(video_keys)), thread_name_prefix="umibridge-validate") as pool:
-        for found in pool.map(lambda key: _check_videos(root, key, ep, lengths, fps, decode), video_keys):
+        for found in pool.map(lambda key: _check_videos(root, key, ep, lengths, fps, decode, threads), video_keys):
             f += found
     f += _check_identity(root, lengths)
     tasks = root / "meta" / "tasks.parquet"
@@ -168,18 +172,20 @@ def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> 
     return f
 
 
-def _frame_times(path: Path, decode: bool) -> np.ndarray:
+def _frame_times(path: Path, decode: bool, threads: int = 0) -> np.ndarray:
     import av
 
     with av.open(str(path)) as c:
         s = c.streams.video[0]
         tb = float(s.time_base)
         if decode:
+            s.codec_context.thread_count = threads
             return np.asarray([fr.pts * tb for fr in c.decode(s)], dtype=np.float64)
         return np.asarray(sorted(p.pts * tb for p in c.demux(s) if p.size > 0 and p.pts is not None))
 
 
-def _check_videos(root: Path, key: str, ep: dict, lengths: np.ndarray, fps: float, decode: bool) -> list[Finding]:
+def _check_videos(root: Path, key: str, ep: dict, lengths: np.ndarray, fps: float, decode: bool,
+                  threads: int) -> list[Finding]:
     f: list[Finding] = []
     tmpl = "videos/{key}/chunk-{c:03d}/file-{i:03d}.mp4"
     by_file: dict[tuple[int, int], list[int]] = defaultdict(list)
@@ -195,7 +201,7 @@ def _check_videos(root: Path, key: str, ep: dict, lengths: np.ndarray, fps: floa
             f.append(Finding("missing_video", f"{path.relative_to(root)} (episodes {episodes[:5]})"))
             continue
         try:
-            times = _frame_times(path, decode)
+            times = _frame_times(path, decode, threads)
         except Exception as e:  # noqa: BLE001 - any decoder error is a finding, not a crash
             f.append(Finding("video_undecodable", f"{path.relative_to(root)}: {type(e).__name__}: {e}"))
             continue

@@ -13,9 +13,13 @@ ones LeRobot would write; two things differ, both measured on 224x224 frames:
 
 * LeRobot's encoder threads update a 5000-bin ``RunningQuantileStats`` per frame: ~10 ms per
   frame, 7x the h264 encode itself (1.4 ms), and it squares uint8 pixels in uint8 (the std
-  overflows). Ours keeps a 256-bin histogram per channel (``cv2.calcHist``, 0.11 ms per frame)
-  and derives EXACT per-channel min/max/mean/std/quantiles over every frame of the episode from
-  it; ``count`` is the number of frames, as in LeRobot's non-streaming ``compute_episode_stats``.
+  overflows). Ours computes the stats LeRobot's non-streaming ``compute_episode_stats`` does:
+  over the frames ``compute_stats.sample_indices`` picks (100 of up to ~500 frames, 121 of 600,
+  evenly spaced), strided like ``auto_downsample_height_width`` when a side reaches 300 px, and
+  ``count`` = the frames sampled. From a 256-bin histogram per channel (``cv2.calcHist``) of
+  those pixels it derives their EXACT min/max/mean/std/quantiles. Histogramming every frame
+  instead cost 0.2 ms per 224x224 frame on the feeding thread, 4-5% of a conversion's CPU
+  (measured: 0.73 s over 3,600 Marvin frames).
 * LeRobot DROPS a frame when a queue stays full for 0.1 s; ours never drops. SVT-AV1 (the
   default codec) encodes in the feeding thread: its send call only copies the frame to the
   codec's own worker threads, and a Python thread per camera in front of it cost 38 k against
@@ -133,13 +137,30 @@ def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, np.
     return stats
 
 
+def stats_stride(shape: tuple[int, ...]) -> int:
+    """Pixel stride of LeRobot's ``auto_downsample_height_width``: 1 below 300 px, else towards 150 px."""
+    h, w = shape[:2]
+    if max(h, w) < 300:
+        return 1
+    return int(w / 150) if w > h else int(h / 150)
+
+
+def stats_frame_indices(n_frames: int) -> frozenset[int]:
+    """The frames LeRobot's ``compute_episode_stats`` samples from an episode of ``n_frames``."""
+    from lerobot.datasets.compute_stats import sample_indices
+
+    return frozenset(sample_indices(n_frames))
+
+
 class _CameraEncoder:
     """One camera of one episode: PyAV encoder -> temporary mp4, fed by the writer or an :class:`_EncoderThread`."""
 
-    def __init__(self, path: Path, fps: int, vcodec: str, options: dict[str, str]) -> None:
+    def __init__(self, path: Path, fps: int, vcodec: str, options: dict[str, str],
+                 stats_frames: frozenset[int] | None) -> None:
         self.path, self.fps, self.vcodec, self.options = path, fps, vcodec, options
+        self.stats_frames = stats_frames  # None: every frame
         self.hist = np.zeros((3, 256), dtype=np.int64)
-        self.count = 0
+        self.count = self.stats_count = 0
         self.container = self.stream = self.shape = None
 
     def encode(self, img: np.ndarray) -> None:
@@ -159,8 +180,11 @@ class _CameraEncoder:
         frame = av.VideoFrame.from_ndarray(img, format="rgb24")  # what LeRobot's PIL detour yields
         frame.pts, frame.time_base = self.count, Fraction(1, self.fps)
         self.container.mux(self.stream.encode(frame))
-        for c in range(3):  # cv2.calcHist: 0.11 ms per 224x224 frame, np.bincount 0.66 ms (measured)
-            self.hist[c] += cv2.calcHist([img], [c], None, [256], [0, 256]).ravel().astype(np.int64)
+        if self.stats_frames is None or self.count in self.stats_frames:
+            px = np.ascontiguousarray(img[::step, ::step]) if (step := stats_stride(img.shape)) > 1 else img
+            for c in range(3):  # cv2.calcHist: 0.2 ms per 224x224 frame, np.bincount 0.66 ms (measured)
+                self.hist[c] += cv2.calcHist([px], [c], None, [256], [0, 256]).ravel().astype(np.int64)
+            self.stats_count += 1
         self.count += 1
 
     def close(self, flush: bool) -> None:
@@ -213,9 +237,12 @@ class EpisodeVideoEncoder:
         fps: output frame rate.
         vcodec: LeRobot codec name (``h264``, ``libsvtav1``, ...; ``auto`` resolved by LeRobot).
         encoder_threads: threads per encoder (None: the codec's default, as LeRobot).
+        n_frames: the episode's length, known up front: the stats come from LeRobot's sample of
+            its frames (:func:`stats_frame_indices`). None: from every frame.
     """
 
-    def __init__(self, fps: int, vcodec: str, encoder_threads: int | None = None) -> None:
+    def __init__(self, fps: int, vcodec: str, encoder_threads: int | None = None,
+                 n_frames: int | None = None) -> None:
         import os
 
         from lerobot.datasets.video_utils import _get_codec_options, resolve_vcodec
@@ -228,6 +255,7 @@ class EpisodeVideoEncoder:
         if encoder_threads is not None:
             key = "svtav1-params" if self.vcodec == "libsvtav1" else "threads"
             self.options[key] = f"lp={encoder_threads}" if key == "svtav1-params" else str(encoder_threads)
+        self.stats_frames = None if n_frames is None else stats_frame_indices(n_frames)
         self._cams: dict[str, _CameraEncoder] = {}
         self._threads: dict[str, _EncoderThread] = {}
 
@@ -240,7 +268,7 @@ class EpisodeVideoEncoder:
         for key in video_keys:
             folder = Path(tempfile.mkdtemp(dir=temp_dir, prefix="encode-"))
             self._cams[key] = _CameraEncoder(folder / f"{key.replace('/', '_')}.mp4", self.fps, self.vcodec,
-                                             self.options)
+                                             self.options, self.stats_frames)
             if self.vcodec not in INLINE_CODECS:
                 self._threads[key] = _EncoderThread(self._cams[key])
 
@@ -270,7 +298,7 @@ class EpisodeVideoEncoder:
         except BaseException:
             self.cancel_episode()
             raise
-        out = {k: (c.path, image_stats_from_histogram(c.hist, c.count) if c.count >= 2 else None)
+        out = {k: (c.path, image_stats_from_histogram(c.hist, c.stats_count) if c.stats_count >= 2 else None)
                for k, c in self._cams.items()}
         self._cams = {}
         return out
@@ -322,7 +350,7 @@ def write_episode_dataset(
         repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=True,
         vcodec=vcodec, streaming_encoding=True, encoder_threads=encoder_threads,
     )
-    ds._streaming_encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads)  # see the module docstring
+    ds._streaming_encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads, n_frames=n)  # module docstring
     ds.meta.get_task_index = _known_task_index_memo(ds.meta.get_task_index)
     try:
         count = 0

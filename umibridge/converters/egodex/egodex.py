@@ -66,6 +66,13 @@ def probe_mp4(path: Path) -> tuple[int, float | None]:
         raise RejectedEpisode("mp4_unreadable", f"{path.name}: {type(e).__name__}: {e}") from None
 
 
+# Sources up to this size decode on one thread. At 640x360 a conversion ran 7% faster than with FFmpeg's
+# frame threads (3.64 against 3.91 s, 5 alternating runs, 2 cores): the decode (0.65 ms per frame) is far
+# cheaper than the 224x224 encode (1.9 ms), so its threads only added overhead. At 1920x1080 (EgoDex's
+# size) one thread takes 11.3 ms per frame and frame threads 7.0 ms, so large sources keep them.
+SINGLE_THREAD_DECODE_PIXELS = 500_000
+
+
 def decode_frames(path: Path, wanted: np.ndarray, hw: tuple[int, int], key: str) -> Iterator[dict[str, np.ndarray]]:
     """Yield ``{key: frame}`` for each source index in the non-decreasing ``wanted`` (streaming decode)."""
     import av
@@ -74,7 +81,10 @@ def decode_frames(path: Path, wanted: np.ndarray, hw: tuple[int, int], key: str)
     try:
         with av.open(str(path)) as c:
             s = c.streams.video[0]
-            s.thread_type = "AUTO"
+            if s.codec_context.width * s.codec_context.height > SINGLE_THREAD_DECODE_PIXELS:
+                s.thread_type = "AUTO"  # frame threads: decoding a 1080p frame costs several encodes
+            else:
+                s.codec_context.thread_count = 1
             for i, fr in enumerate(c.decode(s)):
                 if k >= m:
                     break
@@ -95,7 +105,7 @@ class EgoDexConverter(Converter):
     """EgoDex hdf5 + mp4 clips."""
 
     name = "egodex"
-    version = "3"  # 3: frames scaled in YUV before the RGB conversion; 2: exact video stats
+    version = "4"  # 4: video stats over LeRobot's frame sample; 3: frames scaled in YUV first; 2: exact stats
     config_class = EgoDexConfig
     robot_type = "egodex_hands"
     card_kind = "egodex"

@@ -12,8 +12,11 @@
 
 from __future__ import annotations
 
-import contextlib
+import functools
 import json
+import os
+import threading
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -51,20 +54,66 @@ def read_session_meta(zip_path: Path) -> dict[str, Any]:
     return json.loads(p.read_text(encoding="utf-8")) if p.is_file() else {}
 
 
+def _identity(path: Path) -> tuple[str, int, int, int]:
+    """Cache key of an open zip: the file's path, size and mtime, and this process.
+
+    The process id, because a forked worker shares its parent's file offsets: it opens its own handles.
+    """
+    try:
+        st = path.stat()
+    except OSError as e:
+        raise RejectedEpisode("unreadable_input", f"{path.name}: {type(e).__name__}: {e}") from None
+    return str(path), st.st_size, st.st_mtime_ns, os.getpid()
+
+
 def open_replay_buffer(zip_path: Path):
-    """Open a UMI zarr zip read-only, codecs registered; raises ``unreadable_input``/``missing_key``."""
+    """Open a UMI zarr zip read-only, codecs registered; raises ``unreadable_input``/``missing_key``.
+
+    The group is shared by the session's episodes in this process (see :func:`_open_group`).
+    """
+    return _open_group(*_identity(Path(zip_path)))
+
+
+@functools.lru_cache(maxsize=2)
+def _open_group(path: str, size: int, mtime_ns: int, pid: int):
+    # Opening parses the zip's central directory, one entry per frame chunk: 0.1 s for 3 x 2,400 frames
+    # (measured), and it was done once per EPISODE, i.e. quadratic in the session's length.
     import zarr
 
     from umibridge.formats.umi_zarr import register_jpegxl
 
     register_jpegxl()
+    name = Path(path).name
     try:
-        store = zarr.storage.ZipStore(zip_path, mode="r")
+        store = zarr.storage.ZipStore(path, mode="r")
         return zarr.open_group(store, mode="r")
     except FileNotFoundError as e:  # zarr reports a zip without group metadata this way
-        raise RejectedEpisode("missing_key", f"{zip_path.name}: {e}") from None
+        raise RejectedEpisode("missing_key", f"{name}: {e}") from None
     except Exception as e:  # noqa: BLE001 - BadZipFile, OSError, zarr errors: all mean "cannot read this zip"
-        raise RejectedEpisode("unreadable_input", f"{zip_path.name}: {type(e).__name__}: {e}") from None
+        raise RejectedEpisode("unreadable_input", f"{name}: {type(e).__name__}: {e}") from None
+
+
+class SharedZip:
+    """A zip opened once per process and read by several threads.
+
+    ``ZipFile`` reads share one file handle under its lock, but ``ZipFile.open`` counts its readers
+    outside that lock; whole member reads go through our own lock instead (a stored chunk is a
+    ~10 kB copy; the JPEG-XL decode runs outside it).
+    """
+
+    def __init__(self, path: str) -> None:
+        self._zip = zipfile.ZipFile(path)
+        self._lock = threading.Lock()
+
+    def read(self, name: str) -> bytes:
+        """The bytes of member ``name`` (``KeyError`` when absent, as ``ZipFile.read``)."""
+        with self._lock:
+            return self._zip.read(name)
+
+
+@functools.lru_cache(maxsize=2)
+def _shared_zip(path: str, size: int, mtime_ns: int, pid: int) -> SharedZip:
+    return SharedZip(path)
 
 
 def _array(root, key: str):
@@ -79,7 +128,7 @@ class HiFiUmiConverter(Converter):
     """HiFi-UMI bimanual gripper demos with a head camera."""
 
     name = "hifi_umi"
-    version = "2"  # 2: exact per-episode video stats (writer.EpisodeVideoEncoder); v1 units are rebuilt
+    version = "3"  # 3: video stats over LeRobot's frame sample (writer.EpisodeVideoEncoder); 2: exact stats
     config_class = HiFiUmiConfig
     robot_type = "hifi_umi"
     card_kind = "hifi_umi"
@@ -200,7 +249,7 @@ class FrameChunks:
         self.key = f"{arr.path}/{{}}" + sep.join(["", *("0" * len(self.shape))])
 
     def read(self, zf, indices: list[int]) -> list[np.ndarray]:
-        """Decoded ``(H, W, 3)`` frames at ``indices`` (``zf``: the open zip of the session)."""
+        """Decoded ``(H, W, 3)`` frames at ``indices`` (``zf``: a ``ZipFile`` or :class:`SharedZip`)."""
         if not self.direct:
             return list(np.asarray(self.arr.oindex[indices]))
         codec = self.arr.metadata.compressor
@@ -216,22 +265,19 @@ class FrameChunks:
 
 def _frames(cams: dict[str, FrameChunks], zip_path: Path, idx: np.ndarray, hw: tuple[int, int]
             ) -> Iterator[dict[str, np.ndarray]]:
-    """Decode the needed frames, each camera on its own thread and zip handle (:func:`decode_cameras_ahead`)."""
-    import zipfile
-
+    """Decode the needed frames from the session's :class:`SharedZip`, a thread per camera (decode_cameras_ahead)."""
     roles = {image_key(role): role for role in cams}
-    with contextlib.ExitStack() as stack:
-        zips = {role: stack.enter_context(zipfile.ZipFile(zip_path)) for role in cams}
+    zf = _shared_zip(*_identity(zip_path))
 
-        def decode(key: str, indices: list[int]) -> list[np.ndarray]:
-            role = roles[key]
-            try:
-                raw = cams[role].read(zips[role], indices)
-            except RejectedEpisode:
-                raise
-            except Exception as e:  # noqa: BLE001 - a corrupt chunk is the input's fault
-                raise RejectedEpisode("image_unreadable", f"camera {role} frames {indices[:3]}...: "
-                                      f"{type(e).__name__}: {e}") from None
-            return [resize_frame(img, hw) for img in raw]
+    def decode(key: str, indices: list[int]) -> list[np.ndarray]:
+        role = roles[key]
+        try:
+            raw = cams[role].read(zf, indices)
+        except RejectedEpisode:
+            raise
+        except Exception as e:  # noqa: BLE001 - a corrupt chunk is the input's fault
+            raise RejectedEpisode("image_unreadable", f"camera {role} frames {indices[:3]}...: "
+                                  f"{type(e).__name__}: {e}") from None
+        return [resize_frame(img, hw) for img in raw]
 
-        yield from decode_cameras_ahead(dict.fromkeys(roles, idx), decode)
+    yield from decode_cameras_ahead(dict.fromkeys(roles, idx), decode)

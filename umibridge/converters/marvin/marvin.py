@@ -51,7 +51,7 @@ class MarvinConverter(Converter):
     """Tianji Marvin bimanual teleop logs."""
 
     name = "marvin"
-    version = "2"  # 2: exact per-episode video stats (writer.EpisodeVideoEncoder); v1 units are rebuilt
+    version = "3"  # 3: video stats over LeRobot's frame sample (writer.EpisodeVideoEncoder); 2: exact stats
     config_class = MarvinConfig
     robot_type = "tianji_marvin_ccs_m6"
     card_kind = "marvin_teleop"
