@@ -134,7 +134,8 @@ class ConvertConfig:
         executor: ``local``, ``slurm`` or ``ray`` (datatrove executors).
         staging: folder of per-episode units and manifests (default: ``.<out name>.staging`` beside out).
         repo_id: the repo id recorded in the dataset (and used by ``publish``).
-        encoder_threads: threads per video encoder (None: the codec's default).
+        encoder_threads: threads per video encoder (None: the cores one rank has, see
+            ``pipeline.default_encoder_threads``; the codec's default for one local worker).
         report: demo report to update (``umibridge.report``).
     """
 

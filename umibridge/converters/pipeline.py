@@ -24,6 +24,7 @@ Layout of one source's conversion::
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import logging
 import re
@@ -345,6 +346,31 @@ def default_tasks(workers: int) -> int:
     return 1 if workers == 1 else 4 * workers
 
 
+def default_encoder_threads(cfg: ConvertConfig, concurrent: int) -> int | None:
+    """Threads per video encoder when ``encoder_threads`` is unset: the cores one rank has.
+
+    One local worker keeps the codec's default (SVT-AV1 and x264 size themselves for every core).
+    Several local workers split the machine's cores instead: with the codec's default, each worker's
+    encoders sized themselves for the whole machine, and on 2 cores two workers converted the
+    benchmark's Marvin episodes in 16.2-18.1 s against 13.2-15.5 s with one thread per encoder
+    (libsvtav1, 3 alternating runs; h264 8.5-10.0 against 7.5-8.3 s). Slurm and Ray ranks get the
+    CPUs they ask for (``slurm_cpus_per_task``).
+
+    Args:
+        cfg: the source config.
+        concurrent: ranks running at once on this machine (local workers, capped at the task count).
+    """
+    if cfg.encoder_threads is not None:
+        return cfg.encoder_threads
+    if cfg.executor != "local":
+        return cfg.slurm_cpus_per_task
+    if concurrent <= 1:
+        return None
+    import os
+
+    return max(1, len(os.sched_getaffinity(0)) // concurrent)
+
+
 def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dict[str, Any]:
     """Convert one source end to end (resumable); returns its figures.
 
@@ -357,6 +383,7 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     command = command or canonical_command(conv, cfg)
     remove_orphan_partials(cfg.staging_dir / "units")
     tasks = max(1, min(len(refs), cfg.tasks or default_tasks(cfg.workers)))
+    cfg = dataclasses.replace(cfg, encoder_threads=default_encoder_threads(cfg, min(cfg.workers, tasks)))
     fp = config_hash({"config": source_config_hash(conv, cfg), "version": conv.version, "tasks": tasks,
                       "inputs": _fingerprint(refs, cfg.src)})
     logging_dir = cfg.staging_dir / "datatrove" / f"convert-{fp}"
