@@ -18,6 +18,10 @@ teleop 20 s; 4 episodes per source, 224x224 output, three cameras where the sour
   target is out of reach of any converter on 2 cores; ``of_ceiling = ratio / ceiling`` is what the
   pipeline itself loses.
 * The headline ``ratio`` is the converter's defaults (libsvtav1, 1 worker), summed over the three sources.
+  This 2-core machine is noisy: the same encode-alone ran 10.5 to 14.5 s within an hour, so the
+  headline's encode-alone and conversion alternate :data:`HEADLINE_REPEATS` times per source and
+  each keeps its fastest run (``timeit``'s rule: slower runs measure other load, not the code). The
+  other configurations run once.
 * Peak RSS of a conversion of 10 vs 50 HiFi-UMI episodes, each in its own subprocess (target
   growth < 10%).
 """
@@ -41,6 +45,7 @@ RES = "224x224"
 VCODECS = ("libsvtav1", "h264")  # the converter's default first: it gives the headline ratio
 WORKERS = (1, 2)
 HEADLINE = ("libsvtav1", 1)  # the converter's defaults: LeRobot's codec, one worker
+HEADLINE_REPEATS = 3
 EPISODES = 4
 SECONDS = {"egodex": 9.0, "hifi_umi": 10.0, "marvin": 20.0}  # episode lengths (see the module docstring)
 
@@ -243,18 +248,35 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         sources = write_inputs(d / "raw")
+
+        def convert(name: str, vcodec: str, workers: int, attempt: int) -> tuple[int, float]:
+            out = d / f"out-{vcodec}-{workers}-{attempt}" / name
+            t0 = time.perf_counter()
+            fig = convert_source(name, d / "raw" / name, out, resolution=RES, vcodec=vcodec,
+                                 kinematics_config=KIN_CFG, workers=workers)
+            return fig["frames"], time.perf_counter() - t0
+
         for vcodec in VCODECS:
-            alone = {name: encode_alone(name, d / "raw" / name, d / "alone" / name, vcodec) for name in sources}
+            headline = vcodec == HEADLINE[0]
+            alone: dict[str, dict[str, float]] = {}
+            fastest: dict[tuple[str, int], tuple[int, float]] = {}  # (source, workers) -> (frames, seconds)
+            for name in sources:
+                for attempt in range(HEADLINE_REPEATS if headline else 1):
+                    fig = encode_alone(name, d / "raw" / name, d / f"alone-{attempt}" / name, vcodec)
+                    if name not in alone or fig["encode_s"] < alone[name]["encode_s"]:
+                        alone[name] = fig
+                    if headline:  # each conversion right after its encode-alone run
+                        got = convert(name, vcodec, HEADLINE[1], attempt)
+                        fastest[name, HEADLINE[1]] = min(fastest.get((name, HEADLINE[1]), got), got,
+                                                         key=lambda r: r[1])
             for workers in WORKERS:
-                run: dict = {"sources": {}}
+                run: dict = {"sources": {}, "repeats": HEADLINE_REPEATS if (vcodec, workers) == HEADLINE else 1}
                 for name in sources:
-                    out = d / f"out-{vcodec}-{workers}" / name
-                    t0 = time.perf_counter()
-                    fig = convert_source(name, d / "raw" / name, out, resolution=RES, vcodec=vcodec,
-                                         kinematics_config=KIN_CFG, workers=workers)
-                    seconds = time.perf_counter() - t0
-                    assert fig["frames"] == alone[name]["frames"], (fig["frames"], alone[name]["frames"])
-                    run["sources"][name] = source_figures(fig["frames"], seconds, alone[name], cores)
+                    if (name, workers) not in fastest:
+                        fastest[name, workers] = convert(name, vcodec, workers, 0)
+                    frames, seconds = fastest[name, workers]
+                    assert frames == alone[name]["frames"], (frames, alone[name]["frames"])
+                    run["sources"][name] = source_figures(frames, seconds, alone[name], cores)
                 total = {k: sum(v[k] for v in run["sources"].values()) for k in ("convert_s", "encode_only_s")}
                 run["ratio"] = round(total["encode_only_s"] / total["convert_s"], 3)
                 result["runs"][f"{vcodec}/workers={workers}"] = run

@@ -350,10 +350,10 @@ def default_encoder_threads(cfg: ConvertConfig, concurrent: int) -> int | None:
     """Threads per video encoder when ``encoder_threads`` is unset: the cores one rank has.
 
     One local worker keeps the codec's default (SVT-AV1 and x264 size themselves for every core).
-    Several local workers split the machine's cores instead: with the codec's default, each worker's
-    encoders sized themselves for the whole machine, and on 2 cores two workers converted the
-    benchmark's Marvin episodes in 16.2-18.1 s against 13.2-15.5 s with one thread per encoder
-    (libsvtav1, 3 alternating runs; h264 8.5-10.0 against 7.5-8.3 s). Slurm and Ray ranks get the
+    Several local workers split the machine's cores instead, so N workers do not each start thread
+    pools for the whole machine (with 3 cameras per episode, 3N of them). On 2 cores with two
+    workers (6 alternating runs each, libsvtav1): Marvin 88.7 against 100.4 s in all (-12%; h264
+    -14% over 2 runs), HiFi-UMI and EgoDex within noise (+5% and 0%). Slurm and Ray ranks get the
     CPUs they ask for (``slurm_cpus_per_task``).
 
     Args:
