@@ -77,7 +77,8 @@ def open_replay_buffer(zip_path: Path):
 @functools.lru_cache(maxsize=2)
 def _open_group(path: str, size: int, mtime_ns: int, pid: int):
     # Opening parses the zip's central directory, one entry per frame chunk: 0.1 s for 3 x 2,400 frames
-    # (measured), and it was done once per EPISODE, i.e. quadratic in the session's length.
+    # (measured), and it was done once per EPISODE, i.e. quadratic in the session's length. The
+    # arguments after ``path`` only key the cache (:func:`_identity`).
     import zarr
 
     from umibridge.formats.umi_zarr import register_jpegxl
@@ -113,7 +114,7 @@ class SharedZip:
 
 @functools.lru_cache(maxsize=2)
 def _shared_zip(path: str, size: int, mtime_ns: int, pid: int) -> SharedZip:
-    return SharedZip(path)
+    return SharedZip(path)  # keyed like _open_group
 
 
 def _array(root, key: str):
