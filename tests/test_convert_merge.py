@@ -56,9 +56,14 @@ def test_merge_equals_aggregate_datasets(tiny_datasets, tmp_path, video_mb):
     aggregate_datasets([f"umibridge/u{i}" for i in range(len(units))], "umibridge/merged", roots=units,
                        aggr_root=tmp_path / "lerobot", video_files_size_in_mb=video_mb)
     _assert_same_dataset(tmp_path / "mine", tmp_path / "lerobot")
-    if video_mb is not None:
-        assert len(list((tmp_path / "mine/videos/observation.images.head").rglob("*.mp4"))) > 1
     assert validate_dataset(tmp_path / "mine") == []
+    if video_mb is not None:  # several files per camera decode in parallel; a broken one is named alone
+        head = sorted((tmp_path / "mine/videos/observation.images.head").rglob("*.mp4"))
+        assert len(head) > 1
+        head[1].write_bytes(head[1].read_bytes()[:200])
+        findings = validate_dataset(tmp_path / "mine")
+        assert [(x.code, x.detail.split(":")[0]) for x in findings] == [
+            ("video_undecodable", str(head[1].relative_to(tmp_path / "mine")))]
 
 
 def test_merged_dataset_loads_and_remerges_with_lerobot(tiny_datasets, tmp_path):

@@ -104,16 +104,25 @@ def validate_dataset(root: str | Path, decode: bool = True) -> list[Finding]:
                          f"info.json total_frames={n_fr}, episode lengths sum to {lengths.sum()}"))
 
     f += _check_data(root, info, features, lengths)
-    # One thread per camera: PyAV decodes without the GIL, so the cameras' videos decode in parallel
-    # (the decode is the largest cost of validating a converted dataset). With a camera per core, each
+    # The video files decode in parallel (PyAV decodes without the GIL; the decode is the largest cost of
+    # validating a converted dataset): at least one thread per camera, and one per core where there are
+    # more files, so a large single-camera dataset (EgoDex) uses every core. With a file per core, each
     # decoder gets one thread: dav1d's own threads on top cost 18% more CPU for the same frames (2.5
-    # against 2.1 s for 3 x 2,400 frames on 2 cores); fewer cameras than cores keep the codec's threads.
+    # against 2.1 s for 3 x 2,400 frames on 2 cores); fewer files than cores keep the codec's threads.
     import os
     from concurrent.futures import ThreadPoolExecutor
 
-    threads = 1 if len(video_keys) >= len(os.sched_getaffinity(0)) else 0
-    with ThreadPoolExecutor(max_workers=max(1, len(video_keys)), thread_name_prefix="umibridge-validate") as pool:
-        for found in pool.map(lambda key: _check_videos(root, key, ep, lengths, fps, decode, threads), video_keys):
+    jobs = []
+    for key in video_keys:
+        files = _video_files(ep, key)
+        if files is None:
+            f.append(Finding("missing_video_index", f"episodes index has no videos/{key}/* columns"))
+        jobs += [(key, ci, episodes) for ci, episodes in sorted((files or {}).items())]
+    cores = len(os.sched_getaffinity(0))
+    threads = 1 if len(jobs) >= cores else 0
+    with ThreadPoolExecutor(max_workers=max(1, min(len(jobs), max(cores, len(video_keys)))),
+                            thread_name_prefix="umibridge-validate") as pool:
+        for found in pool.map(lambda job: _check_video_file(root, *job, ep, lengths, fps, decode, threads), jobs):
             f += found
     f += _check_identity(root, lengths)
     tasks = root / "meta" / "tasks.parquet"
@@ -184,34 +193,37 @@ def _frame_times(path: Path, decode: bool, threads: int = 0) -> np.ndarray:
         return np.asarray(sorted(p.pts * tb for p in c.demux(s) if p.size > 0 and p.pts is not None))
 
 
-def _check_videos(root: Path, key: str, ep: dict, lengths: np.ndarray, fps: float, decode: bool,
-                  threads: int) -> list[Finding]:
-    f: list[Finding] = []
-    tmpl = "videos/{key}/chunk-{c:03d}/file-{i:03d}.mp4"
+def _video_files(ep: dict, key: str) -> dict[tuple[int, int], list[int]] | None:
+    """``{(chunk, file): episodes in it}`` of one camera (None: the episodes index lacks its columns)."""
     by_file: dict[tuple[int, int], list[int]] = defaultdict(list)
     try:
         for e, (c, i) in enumerate(zip(ep[f"videos/{key}/chunk_index"], ep[f"videos/{key}/file_index"], strict=True)):
             by_file[(int(c), int(i))].append(e)
     except KeyError:
-        return [Finding("missing_video_index", f"episodes index has no videos/{key}/* columns")]
+        return None
+    return by_file
+
+
+def _check_video_file(root: Path, key: str, chunk_file: tuple[int, int], episodes: list[int], ep: dict,
+                      lengths: np.ndarray, fps: float, decode: bool, threads: int) -> list[Finding]:
+    """One mp4 decodes (or demuxes) with each of its episodes' frame counts inside their time spans."""
+    f: list[Finding] = []
+    c, i = chunk_file
+    path = root / f"videos/{key}/chunk-{c:03d}/file-{i:03d}.mp4"
+    if not path.is_file():
+        return [Finding("missing_video", f"{path.relative_to(root)} (episodes {episodes[:5]})")]
+    try:
+        times = _frame_times(path, decode, threads)
+    except Exception as e:  # noqa: BLE001 - any decoder error is a finding, not a crash
+        return [Finding("video_undecodable", f"{path.relative_to(root)}: {type(e).__name__}: {e}")]
     half = 0.5 / float(fps)
-    for (c, i), episodes in sorted(by_file.items()):
-        path = root / tmpl.format(key=key, c=c, i=i)
-        if not path.is_file():
-            f.append(Finding("missing_video", f"{path.relative_to(root)} (episodes {episodes[:5]})"))
-            continue
-        try:
-            times = _frame_times(path, decode, threads)
-        except Exception as e:  # noqa: BLE001 - any decoder error is a finding, not a crash
-            f.append(Finding("video_undecodable", f"{path.relative_to(root)}: {type(e).__name__}: {e}"))
-            continue
-        for e in episodes:
-            a, b = float(ep[f"videos/{key}/from_timestamp"][e]), float(ep[f"videos/{key}/to_timestamp"][e])
-            got = int(np.count_nonzero((times >= a - half) & (times < b - half)))
-            if got != int(lengths[e]):
-                f.append(Finding("video_frame_count_mismatch",
-                                 f"{key} episode {e}: {got} decoded frames in [{a:.3f}, {b:.3f}) s, "
-                                 f"length {lengths[e]}"))
+    for e in episodes:
+        a, b = float(ep[f"videos/{key}/from_timestamp"][e]), float(ep[f"videos/{key}/to_timestamp"][e])
+        got = int(np.count_nonzero((times >= a - half) & (times < b - half)))
+        if got != int(lengths[e]):
+            f.append(Finding("video_frame_count_mismatch",
+                             f"{key} episode {e}: {got} decoded frames in [{a:.3f}, {b:.3f}) s, "
+                             f"length {lengths[e]}"))
     return f
 
 
