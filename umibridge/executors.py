@@ -14,6 +14,13 @@ from typing import Any
 EXECUTORS = ("local", "slurm", "ray")
 
 
+def available_cores() -> int:
+    """CPUs this process may run on (its affinity mask: what a Slurm or container limit leaves)."""
+    import os
+
+    return len(os.sched_getaffinity(0))
+
+
 def cpu_start_method() -> str:
     """How the local executor should start worker processes for a CPU-only stage.
 

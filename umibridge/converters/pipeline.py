@@ -37,7 +37,7 @@ from typing import Any
 
 from umibridge.converters.base import ConvertConfig, Converter, EpisodeRef, RejectedEpisode, get_converter
 from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
-from umibridge.executors import cpu_start_method, make_executor
+from umibridge.executors import available_cores, cpu_start_method, make_executor
 from umibridge.io import (
     atomic_path,
     atomic_write_json,
@@ -366,9 +366,7 @@ def default_encoder_threads(cfg: ConvertConfig, concurrent: int) -> int | None:
         return cfg.slurm_cpus_per_task
     if concurrent <= 1:
         return None
-    import os
-
-    return max(1, len(os.sched_getaffinity(0)) // concurrent)
+    return max(1, available_cores() // concurrent)
 
 
 def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dict[str, Any]:

@@ -109,16 +109,18 @@ def validate_dataset(root: str | Path, decode: bool = True) -> list[Finding]:
     # more files, so a large single-camera dataset (EgoDex) uses every core. With a file per core, each
     # decoder gets one thread: dav1d's own threads on top cost 18% more CPU for the same frames (2.5
     # against 2.1 s for 3 x 2,400 frames on 2 cores); fewer files than cores keep the codec's threads.
-    import os
     from concurrent.futures import ThreadPoolExecutor
+
+    from umibridge.executors import available_cores
 
     jobs = []
     for key in video_keys:
         files = _video_files(ep, key)
         if files is None:
             f.append(Finding("missing_video_index", f"episodes index has no videos/{key}/* columns"))
-        jobs += [(key, ci, episodes) for ci, episodes in sorted((files or {}).items())]
-    cores = len(os.sched_getaffinity(0))
+            continue
+        jobs += [(key, ci, episodes) for ci, episodes in sorted(files.items())]
+    cores = available_cores()
     threads = 1 if len(jobs) >= cores else 0
     with ThreadPoolExecutor(max_workers=max(1, min(len(jobs), max(cores, len(video_keys)))),
                             thread_name_prefix="umibridge-validate") as pool:
@@ -181,7 +183,7 @@ def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> 
     return f
 
 
-def _frame_times(path: Path, decode: bool, threads: int = 0) -> np.ndarray:
+def _frame_times(path: Path, decode: bool, threads: int) -> np.ndarray:
     import av
 
     with av.open(str(path)) as c:

@@ -137,14 +137,6 @@ def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, np.
     return stats
 
 
-def stats_stride(shape: tuple[int, ...]) -> int:
-    """Pixel stride of LeRobot's ``auto_downsample_height_width``: 1 below 300 px, else towards 150 px."""
-    h, w = shape[:2]
-    if max(h, w) < 300:
-        return 1
-    return int(w / 150) if w > h else int(h / 150)
-
-
 def stats_frame_indices(n_frames: int) -> frozenset[int]:
     """The frames LeRobot's ``compute_episode_stats`` samples from an episode of ``n_frames``."""
     from lerobot.datasets.compute_stats import sample_indices
@@ -166,6 +158,7 @@ class _CameraEncoder:
     def encode(self, img: np.ndarray) -> None:
         import av
         import cv2
+        from lerobot.datasets.compute_stats import auto_downsample_height_width
 
         if self.container is not None and img.shape != self.shape:  # PyAV would silently rescale it
             raise UnitWriteError(f"frame {self.count} is {img.shape}, the episode's first was {self.shape}")
@@ -181,7 +174,8 @@ class _CameraEncoder:
         frame.pts, frame.time_base = self.count, Fraction(1, self.fps)
         self.container.mux(self.stream.encode(frame))
         if self.stats_frames is None or self.count in self.stats_frames:
-            px = np.ascontiguousarray(img[::step, ::step]) if (step := stats_stride(img.shape)) > 1 else img
+            # LeRobot's own downsampling (a strided view; channel-first in, so transposed both ways)
+            px = np.ascontiguousarray(auto_downsample_height_width(img.transpose(2, 0, 1)).transpose(1, 2, 0))
             for c in range(3):  # cv2.calcHist: 0.2 ms per 224x224 frame, np.bincount 0.66 ms (measured)
                 self.hist[c] += cv2.calcHist([px], [c], None, [256], [0, 256]).ravel().astype(np.int64)
             self.stats_count += 1
