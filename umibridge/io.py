@@ -18,27 +18,44 @@ from typing import Any
 PARTIAL_SUFFIX = ".partial"
 
 
-@contextlib.contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary sibling path; on success rename it onto ``path``, else delete it.
+class PartialPath:
+    """A ``<name>.partial`` sibling of ``path`` to build into, then :meth:`commit` or :meth:`discard`.
 
+    For writes that finish later than the code that started them (a converted unit is committed
+    after its videos decode, on another thread); :func:`atomic_path` is the usual, scoped form.
     Works for files and folders (a folder target must not exist yet or is replaced whole).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + PARTIAL_SUFFIX)
-    _remove(tmp)
-    try:
-        yield tmp
-        if tmp.is_file():
-            with open(tmp, "rb") as f:
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        _remove(self.tmp)
+
+    def commit(self) -> None:
+        """Rename the temporary file (fsynced first) or folder onto the target."""
+        if self.tmp.is_file():
+            with open(self.tmp, "rb") as f:
                 os.fsync(f.fileno())
-        if path.is_dir() and tmp.is_dir():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        if self.path.is_dir() and self.tmp.is_dir():
+            shutil.rmtree(self.path)
+        os.replace(self.tmp, self.path)
+        _fsync_dir(self.path.parent)
+
+    def discard(self) -> None:
+        """Delete whatever was written under the temporary name."""
+        _remove(self.tmp)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary sibling path; on success rename it onto ``path``, else delete it (:class:`PartialPath`)."""
+    partial = PartialPath(path)
+    try:
+        yield partial.tmp
+        partial.commit()
     except BaseException:
-        _remove(tmp)
+        partial.discard()
         raise
 
 

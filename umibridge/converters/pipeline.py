@@ -13,13 +13,15 @@ Layout of one source's conversion::
    converter version, config hash) is kept, every other one is (re)built: a changed input,
    version or config invalidates exactly the units it affects.
 2. Units are built by :class:`ConvertShard`, a datatrove pipeline step (local, Slurm or Ray
-   executor). A unit is written under ``<key>.partial`` and renamed when complete, so a SIGKILL
-   at any moment leaves only an orphan ``.partial`` that the next run deletes.
+   executor). A unit is written under ``<key>.partial`` and renamed only once every frame of its
+   videos has decoded, so a SIGKILL at any moment leaves only an orphan ``.partial`` that the next
+   run deletes.
 3. The committed units are merged into ``<out>.partial`` by
    :func:`umibridge.converters.merge.merge_datasets` (the dataset ``aggregate_datasets`` makes, in
    one streaming pass instead of one HF-datasets metadata load per unit; episode order = sorted
    episode ids, so every run yields the same indices), the umibridge metadata, exclusions and
-   card are added, the result is validated, and only then renamed onto ``<out>``.
+   card are added, the result is validated (the videos by packet counts: their frames decoded in
+   step 2 and the merge copies packets), and only then renamed onto ``<out>``.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ log = logging.getLogger(__name__)
 
 UMIBRIDGE_META = str(Path(IDENTITY_PATH).parent)  # our sidecar folder inside each dataset
 MANIFEST_FORMAT = "umibridge.convert_unit"
+VIDEO_CHECK = "decoded"  # an ok unit's videos decoded to its frame count before it was committed
 
 
 class ConversionError(RuntimeError):
@@ -130,24 +133,48 @@ def unit_dir(cfg: ConvertConfig, episode_id: str) -> Path:
 def _manifest_matches(m: dict[str, Any], in_sha: str, version: str, chash: str) -> bool:
     return (
         m.get("format") == MANIFEST_FORMAT
+        and (m.get("status") != "ok" or m.get("video_check") == VIDEO_CHECK)
         and m.get("source_sha256") == in_sha
         and m.get("converter_version") == version
         and m.get("config_hash") == chash
     )
 
 
+def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str
+               ) -> tuple[dict[str, Any] | None, str, list[list[Any]]]:
+    """The committed manifest of ``ref``'s unit (None: missing or stale), its input hash and :func:`input_stat`.
+
+    Stale means another input hash, converter version or config hash, or an ok unit whose videos
+    were not decoded before it was committed (an older umibridge).
+    """
+    mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
+    m = read_json(mpath) if mpath.is_file() else None
+    in_sha, stat = current_input_sha256(ref, cfg.src, m)
+    return (m if m is not None and _manifest_matches(m, in_sha, conv.version, chash) else None), in_sha, stat
+
+
+def unit_is_current(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str) -> bool:
+    """:func:`unit_state` without reading any input: False also when an input's size or mtime changed.
+
+    For scheduling: the launcher must not hash terabytes of raw files on one machine; the rank that
+    gets the unit hashes its input and keeps the unit if the content is unchanged.
+    """
+    mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
+    m = read_json(mpath) if mpath.is_file() else None
+    return (m is not None and m.get("input_stat") == input_stat(ref, cfg.src)
+            and _manifest_matches(m, m.get("source_sha256"), conv.version, chash))
+
+
 def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str | None = None) -> dict[str, Any]:
     """Build (or reuse) the unit of ``ref``; returns its manifest.
 
     A rejected episode is a committed unit too (status ``rejected``), so re-runs do not re-read it.
+    An ok unit is committed only after every frame of its videos has decoded.
     """
     chash = chash or source_config_hash(conv, cfg)
-    udir = unit_dir(cfg, ref.episode_id)
-    mpath = udir / "manifest.json"
-    m = read_json(mpath) if mpath.is_file() else None
-    in_sha, stat = current_input_sha256(ref, cfg.src, m)
-    if m is not None and _manifest_matches(m, in_sha, conv.version, chash):
-        return m
+    committed, in_sha, stat = unit_state(conv, cfg, ref, chash)
+    if committed is not None:
+        return committed
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT, "episode_id": ref.episode_id, "source_file": ref.source_file,
         "input_files": list(ref.input_files), "index_in_file": ref.index_in_file, "source_sha256": in_sha,
@@ -155,7 +182,7 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
         "converter": conv.name, "converter_version": conv.version, "config_hash": chash,
     }
     t0 = time.perf_counter()
-    with atomic_path(udir) as tmp:
+    with atomic_path(unit_dir(cfg, ref.episode_id)) as tmp:
         tmp.mkdir(parents=True)
         try:
             episode = conv.load(ref, cfg)
@@ -164,8 +191,9 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
                 features=conv.features(cfg), robot_type=conv.robot_type, vcodec=cfg.vcodec,
                 encoder_threads=cfg.encoder_threads,
             )
-            check_unit_videos(tmp / "dataset", n)
-            manifest.update(status="ok", n_frames=n, fps=cfg.fps, task=episode.task, **episode.identity)
+            check_unit_videos(tmp / "dataset", n, decode=True)
+            manifest.update(status="ok", n_frames=n, fps=cfg.fps, task=episode.task, **episode.identity,
+                            video_check=VIDEO_CHECK)
         except RejectedEpisode as e:
             manifest.update(status="rejected", reason=e.reason, detail=e.detail)
         except UnitWriteError:
@@ -246,9 +274,8 @@ def _unit_manifests(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef])
     chash = source_config_hash(conv, cfg)
     out, missing = [], []
     for ref in refs:
-        mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
-        m = read_json(mpath) if mpath.is_file() else None
-        if m is None or not _manifest_matches(m, current_input_sha256(ref, cfg.src, m)[0], conv.version, chash):
+        m = unit_state(conv, cfg, ref, chash)[0]
+        if m is None:
             missing.append(ref.episode_id)
         else:
             out.append(m)
@@ -316,7 +343,11 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
                      "detail": m["detail"]} for m in manifests if m["status"] != "ok"]
         atomic_write_text(tmp / "exclusions.jsonl", _jsonl(rejected))
         atomic_write_text(tmp / "README.md", render_card(conv.card_kind, tmp, command=command, repo_id=repo_id))
-        findings = validate_dataset(tmp)
+        # Every unit's videos decoded to its frame count before it was committed (BuiltUnit.commit), and
+        # the merge copies their packets without re-encoding: here the packets of every episode span are
+        # counted, not decoded again. So the decode is spread over the ranks that wrote the units, and
+        # a re-assembly after new episodes does not decode the whole dataset again.
+        findings = validate_dataset(tmp, decode=False)
         if findings:
             raise DatasetInvalid(findings)
         atomic_write_json(meta / "build.json", build)
@@ -380,13 +411,16 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     refs = conv.discover(cfg)
     command = command or canonical_command(conv, cfg)
     remove_orphan_partials(cfg.staging_dir / "units")
-    tasks = max(1, min(len(refs), cfg.tasks or default_tasks(cfg.workers)))
+    chash = source_config_hash(conv, cfg)
+    # Only the episodes without a committed, current unit are scheduled (a deleted or stale unit too,
+    # which datatrove's completion markers of an earlier run would skip), and they are what the shards split.
+    todo = [ref for ref in refs if not unit_is_current(conv, cfg, ref, chash)]
+    tasks = max(1, min(len(todo), cfg.tasks or default_tasks(cfg.workers)))
     cfg = dataclasses.replace(cfg, encoder_threads=default_encoder_threads(cfg, min(cfg.workers, tasks)))
-    fp = config_hash({"config": source_config_hash(conv, cfg), "version": conv.version, "tasks": tasks,
-                      "inputs": _fingerprint(refs, cfg.src)})
+    fp = config_hash({"config": chash, "version": conv.version, "tasks": tasks, "inputs": _fingerprint(todo, cfg.src)})
     logging_dir = cfg.staging_dir / "datatrove" / f"convert-{fp}"
-    if refs:
-        step = ConvertShard(conv.name, cfg, refs)
+    if todo:
+        step = ConvertShard(conv.name, cfg, todo)
         if cfg.executor == "local":
             # Import LeRobot's writer (~6 s) once here, before the executor forks its workers, so they
             # inherit it (executors.cpu_start_method) instead of each importing it again; the

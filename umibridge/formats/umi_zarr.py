@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from umibridge.io import atomic_path, atomic_write_json
+from umibridge.io import PartialPath, atomic_write_json
 
 UMI_FPS = 60000.0 / 1001.0  # GoPro 59.94 fps
 CAMERA_ROLES = {"camera0_rgb": "right_wrist", "camera1_rgb": "left_wrist", "camera2_rgb": "head"}
@@ -79,9 +79,8 @@ class UmiZarrWriter:
         self.path = Path(path)
         self.total = int(total_frames)
         self.n_robots = n_robots
-        self._ctx = atomic_path(self.path)
-        tmp = self._ctx.__enter__()
-        self._store = zarr.storage.ZipStore(tmp, mode="w")
+        self._partial = PartialPath(self.path)
+        self._store = zarr.storage.ZipStore(self._partial.tmp, mode="w")
         root = zarr.open_group(self._store, mode="w", zarr_format=2)
         self._data, self._meta = root.require_group("data"), root.require_group("meta")
         h, w = image_size
@@ -142,13 +141,12 @@ class UmiZarrWriter:
             self._data.create_array(name, data=arr, chunks=arr.shape, compressors=None)
         self._meta.create_array("episode_ends", data=np.asarray(self._ends, dtype=np.int64), compressors=None)
         self._store.close()
-        self._ctx.__exit__(None, None, None)
+        self._partial.commit()
 
     def abort(self) -> None:
         """Drop the partial zip."""
         self._store.close()
-        err = RuntimeError("UMI zarr writer aborted")
-        self._ctx.__exit__(RuntimeError, err, None)  # atomic_path deletes the .partial zip
+        self._partial.discard()
 
     def __enter__(self) -> UmiZarrWriter:
         return self
