@@ -1,0 +1,39 @@
+"""The Slurm path end to end through datatrove's real submission code, on a FAKE Slurm (no cluster here)."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+from fake_slurm import install_fake_slurm, submitted_jobs  # noqa: I001 - sibling test helpers
+from test_convert import RES, world  # noqa: F401 - the session's converted world (fixture)
+from test_convert_faults import _content
+
+from umibridge.converters import convert_source
+from umibridge.converters.validate import validate_dataset
+
+
+def test_slurm_jobs_convert_the_shards_then_assemble_the_same_dataset_as_a_local_run(world, tmp_path, monkeypatch):  # noqa: F811
+    slurm = tmp_path / "slurm"
+    bin_dir = install_fake_slurm(slurm)
+    # the jobs find datatrove's launch_pickled_pipeline / merge_stats beside this interpreter, as in a venv
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    out = tmp_path / "ds" / "hifi_umi"
+    got = convert_source("hifi_umi", world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
+                         executor="slurm", workers=2, tasks=2, slurm_cpus_per_task=2, slurm_partition="cpu")
+    local = world["figures"]["sources"]["hifi_umi"]
+    assert got["submitted"] is True and got["episodes_planned"] == local["episodes"] + local["rejections"]
+    jobs = submitted_jobs(slurm)
+    convert, assemble = (next(j for j in jobs if j["directives"]["job-name"] == f"{kind}-hifi_umi")
+                         for kind in ("convert", "assemble"))
+    assert convert["directives"]["array"] == "0-1%2" and convert["directives"]["cpus-per-task"] == "2"
+    assert convert["directives"]["partition"] == "cpu" and convert["returncodes"] == [0, 0]
+    assert f"--dependency=afterok:{convert['job_id']}" in assemble["opts"] and assemble["returncodes"] == [0]
+    assert not any(j["failed"] for j in jobs), jobs
+    assert validate_dataset(out) == []
+    assert _content(out) == _content(world["datasets"] / "hifi_umi")
+    # a re-launch finds every shard done: nothing to submit, the launcher assembles (no-op) itself
+    again = convert_source("hifi_umi", world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
+                           executor="slurm", workers=2, tasks=2, slurm_cpus_per_task=2)
+    assert again["episodes"] == local["episodes"] and len(submitted_jobs(slurm)) == len(jobs)
