@@ -1,4 +1,5 @@
-"""The Slurm path end to end through datatrove's real submission code, on a FAKE Slurm (no cluster here)."""
+"""The cluster executors end to end: Slurm through datatrove's real submission code on a FAKE Slurm (no
+cluster here), Ray on a local Ray cluster where ``ray`` is installed (``pip install .[ray]``; skipped otherwise)."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+import pytest
 from fake_slurm import install_fake_slurm, submitted_jobs  # noqa: I001 - sibling test helpers
 from test_convert import RES, world  # noqa: F401 - the session's converted world (fixture)
 from test_convert_faults import _content
@@ -37,3 +39,17 @@ def test_slurm_jobs_convert_the_shards_then_assemble_the_same_dataset_as_a_local
     again = convert_source("hifi_umi", world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
                            executor="slurm", workers=2, tasks=2, slurm_cpus_per_task=2)
     assert again["episodes"] == local["episodes"] and len(submitted_jobs(slurm)) == len(jobs)
+
+
+def test_ray_runs_the_shards_and_the_assembly_on_a_local_ray_cluster(world, tmp_path):  # noqa: F811
+    ray = pytest.importorskip("ray", reason="--executor ray needs `pip install .[ray]`")
+    ray.init(num_cpus=2, include_dashboard=False, ignore_reinit_error=True)
+    try:
+        out = tmp_path / "ds" / "hifi_umi"
+        got = convert_source("hifi_umi", world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
+                             executor="ray", workers=2, tasks=2, slurm_cpus_per_task=1)
+    finally:
+        ray.shutdown()
+    assert got["episodes"] == world["figures"]["sources"]["hifi_umi"]["episodes"]
+    assert validate_dataset(out) == []
+    assert _content(out) == _content(world["datasets"] / "hifi_umi")

@@ -428,11 +428,13 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
             import lerobot.datasets.lerobot_dataset  # noqa: F401
 
             _executor(cfg, [step], tasks, logging_dir).run()
-        else:  # cluster: the assembly is a dependent one-task job, the launcher returns after submitting
+        else:  # cluster: the assembly is a dependent one-task job (Slurm: the launcher returns after submitting)
             convert_job = _executor(cfg, [step], tasks, logging_dir, job_name=f"convert-{conv.name}")
             _executor(cfg, [AssembleStep(conv.name, cfg, refs, command)], 1,
                       cfg.staging_dir / "datatrove" / f"assemble-{fp}", depends=convert_job,
                       job_name=f"assemble-{conv.name}").run()
+            if cfg.executor == "ray":  # Ray's executor returns once the assembly has run
+                return figures(cfg, time.perf_counter() - t0)
             return {"submitted": True, "episodes_planned": len(refs), "logging_dir": str(logging_dir)}
     assemble(conv, cfg, refs, command)
     return figures(cfg, time.perf_counter() - t0)
