@@ -4,6 +4,7 @@ cluster here), Ray on a local Ray cluster where ``ray`` is installed (``pip inst
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -12,7 +13,7 @@ from fake_slurm import install_fake_slurm, submitted_jobs  # noqa: I001 - siblin
 from test_convert import RES, world  # noqa: F401 - the session's converted world (fixture)
 from test_convert_faults import _content
 
-from umibridge.converters import convert_source
+from umibridge.converters import convert_all, convert_source
 from umibridge.converters.validate import validate_dataset
 
 
@@ -21,11 +22,15 @@ def test_slurm_jobs_convert_the_shards_then_assemble_the_same_dataset_as_a_local
     bin_dir = install_fake_slurm(slurm)
     # the jobs find datatrove's launch_pickled_pipeline / merge_stats beside this interpreter, as in a venv
     monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
+    raw = tmp_path / "raw"  # convert_all over a raw tree holding only the HiFi-UMI source
+    shutil.copytree(world["raw"] / "hifi_umi", raw / "hifi_umi")
+    slurm_run = dict(resolution=RES, vcodec="h264", executor="slurm", workers=2, tasks=2, slurm_cpus_per_task=2,
+                     slurm_partition="cpu")
+    got = convert_all(raw, tmp_path / "ds", **slurm_run)
     out = tmp_path / "ds" / "hifi_umi"
-    got = convert_source("hifi_umi", world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
-                         executor="slurm", workers=2, tasks=2, slurm_cpus_per_task=2, slurm_partition="cpu")
     local = world["figures"]["sources"]["hifi_umi"]
-    assert got["submitted"] is True and got["episodes_planned"] == local["episodes"] + local["rejections"]
+    assert got["submitted"] is True
+    assert got["sources"]["hifi_umi"]["episodes_planned"] == local["episodes"] + local["rejections"]
     jobs = submitted_jobs(slurm)
     convert, assemble = (next(j for j in jobs if j["directives"]["job-name"] == f"{kind}-hifi_umi")
                          for kind in ("convert", "assemble"))
@@ -36,9 +41,9 @@ def test_slurm_jobs_convert_the_shards_then_assemble_the_same_dataset_as_a_local
     assert validate_dataset(out) == []
     assert _content(out) == _content(world["datasets"] / "hifi_umi")
     # a re-launch finds every shard done: nothing to submit, the launcher assembles (no-op) itself
-    again = convert_source("hifi_umi", world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
-                           executor="slurm", workers=2, tasks=2, slurm_cpus_per_task=2)
-    assert again["episodes"] == local["episodes"] and len(submitted_jobs(slurm)) == len(jobs)
+    again = convert_all(raw, tmp_path / "ds", **slurm_run)
+    assert again["sources"]["hifi_umi"]["episodes"] == local["episodes"]
+    assert len(submitted_jobs(slurm)) == len(jobs)
 
 
 def test_ray_runs_the_shards_and_the_assembly_on_a_local_ray_cluster(world, tmp_path):  # noqa: F811

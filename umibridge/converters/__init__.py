@@ -66,7 +66,8 @@ def convert_all(raw: str | Path, out: str | Path, workers: int = 2, report: str 
             ``vcodec`` (default h264 here), ``kinematics_config``, ...).
 
     Returns:
-        ``{"sources": {name: figures}, "episodes", "frames", "rejections", "seconds", "frames_per_s"}``.
+        ``{"sources": {name: figures}, "episodes", "frames", "rejections", "seconds", "frames_per_s"}``,
+        or ``{"submitted": True, "sources": ...}`` when Slurm jobs were queued (``executor="slurm"``).
     """
     from umibridge.report import update_report
 
@@ -82,6 +83,8 @@ def convert_all(raw: str | Path, out: str | Path, workers: int = 2, report: str 
         cfg = make_config(name, raw / folder, out / name, workers=workers, staging=staging_root / name, **overrides)
         per_source[name] = convert_source(name, cfg.src, cfg.out, cfg)
     seconds = time.perf_counter() - t0
+    if any(f.get("submitted") for f in per_source.values()):  # Slurm: jobs queued, nothing to count yet
+        return {"submitted": True, "sources": per_source}
     frames = sum(f["frames"] for f in per_source.values())
     figures = {
         "episodes": sum(f["episodes"] for f in per_source.values()), "frames": frames,
