@@ -21,8 +21,8 @@ PARTIAL_SUFFIX = ".partial"
 class PartialPath:
     """A ``<name>.partial`` sibling of ``path`` to build into, then :meth:`commit` or :meth:`discard`.
 
-    For writes that finish later than the code that started them (a converted unit is committed
-    after its videos decode, on another thread); :func:`atomic_path` is the usual, scoped form.
+    For writers whose commit is a method call rather than the end of a ``with`` block (the UMI
+    zarr writer commits in ``close``); :func:`atomic_path` is the usual, scoped form.
     Works for files and folders (a folder target must not exist yet or is replaced whole).
     """
 

@@ -343,7 +343,7 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
                      "detail": m["detail"]} for m in manifests if m["status"] != "ok"]
         atomic_write_text(tmp / "exclusions.jsonl", _jsonl(rejected))
         atomic_write_text(tmp / "README.md", render_card(conv.card_kind, tmp, command=command, repo_id=repo_id))
-        # Every unit's videos decoded to its frame count before it was committed (BuiltUnit.commit), and
+        # Every unit's videos decoded to its frame count before it was committed (convert_unit), and
         # the merge copies their packets without re-encoding: here the packets of every episode span are
         # counted, not decoded again. So the decode is spread over the ranks that wrote the units, and
         # a re-assembly after new episodes does not decode the whole dataset again.
