@@ -53,3 +53,20 @@ def tiny_features(tiny_datasets) -> Path:
     out = tiny_datasets["datasets"].parent / "features"
     extract_features(tiny_datasets["datasets"], out, cameras=["head"], keep_fps=10)
     return out
+
+
+@pytest.fixture(scope="session")
+def converted_world(tmp_path_factory) -> dict:
+    """The converter tests' hand-made raw world (``test_convert_world.build_world``) and its ``convert_all``.
+
+    Shared by the converter test files, so it is built once per run. Returns ``{root, raw,
+    datasets, truth, figures}``.
+    """
+    from test_convert_world import CONVERT_RES, build_world
+
+    from umibridge.converters import convert_all
+
+    root = tmp_path_factory.mktemp("convert_world")
+    truth = build_world(root / "raw")
+    figures = convert_all(root / "raw", root / "datasets", workers=1, resolution=CONVERT_RES, kinematics_config=KIN_CFG)
+    return {"root": root, "raw": root / "raw", "datasets": root / "datasets", "truth": truth, "figures": figures}

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_convert_world import KIN_CFG, build_world  # noqa: I001 - sibling test helper
+from test_convert_world import CONVERT_RES, KIN_CFG  # noqa: I001 - sibling test helper
 
-from umibridge.converters import convert_all, convert_source
+from umibridge.converters import convert_source
 from umibridge.converters.validate import validate_dataset
 from umibridge.geometry import (
     geodesic_distance_np,
@@ -22,17 +22,14 @@ from umibridge.geometry import (
 )
 from umibridge.io import read_jsonl
 
-RES = "64x64"
+RES = CONVERT_RES
 ROT_TOL_DEG = 0.05  # float32 storage of rot6d: ~1e-7 rad per element, far below this
 POS_TOL_MM = 0.05
 
 
-@pytest.fixture(scope="session")
-def world(tmp_path_factory):
-    root = tmp_path_factory.mktemp("convert_world")
-    truth = build_world(root / "raw")
-    figures = convert_all(root / "raw", root / "datasets", workers=1, resolution=RES, kinematics_config=KIN_CFG)
-    return {"root": root, "raw": root / "raw", "datasets": root / "datasets", "truth": truth, "figures": figures}
+@pytest.fixture
+def world(converted_world):
+    return converted_world
 
 
 def load(path: Path, name: str):

@@ -10,25 +10,25 @@ from pathlib import Path
 
 import pytest
 from fake_slurm import install_fake_slurm, submitted_jobs  # noqa: I001 - sibling test helpers
-from test_convert import RES, world  # noqa: F401 - the session's converted world (fixture)
 from test_convert_faults import _content
+from test_convert_world import CONVERT_RES as RES
 
 from umibridge.converters import convert_all, convert_source
 from umibridge.converters.validate import validate_dataset
 
 
-def test_slurm_jobs_convert_the_shards_then_assemble_the_same_dataset_as_a_local_run(world, tmp_path, monkeypatch):  # noqa: F811
+def test_slurm_jobs_convert_the_shards_then_assemble_what_a_local_run_does(converted_world, tmp_path, monkeypatch):
     slurm = tmp_path / "slurm"
     bin_dir = install_fake_slurm(slurm)
     # the jobs find datatrove's launch_pickled_pipeline / merge_stats beside this interpreter, as in a venv
     monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
     raw = tmp_path / "raw"  # convert_all over a raw tree holding only the HiFi-UMI source
-    shutil.copytree(world["raw"] / "hifi_umi", raw / "hifi_umi")
+    shutil.copytree(converted_world["raw"] / "hifi_umi", raw / "hifi_umi")
     slurm_run = dict(resolution=RES, vcodec="h264", executor="slurm", workers=2, tasks=2, slurm_cpus_per_task=2,
                      slurm_partition="cpu")
     got = convert_all(raw, tmp_path / "ds", **slurm_run)
     out = tmp_path / "ds" / "hifi_umi"
-    local = world["figures"]["sources"]["hifi_umi"]
+    local = converted_world["figures"]["sources"]["hifi_umi"]
     assert got["submitted"] is True
     assert got["sources"]["hifi_umi"]["episodes_planned"] == local["episodes"] + local["rejections"]
     jobs = submitted_jobs(slurm)
@@ -39,22 +39,22 @@ def test_slurm_jobs_convert_the_shards_then_assemble_the_same_dataset_as_a_local
     assert f"--dependency=afterok:{convert['job_id']}" in assemble["opts"] and assemble["returncodes"] == [0]
     assert not any(j["failed"] for j in jobs), jobs
     assert validate_dataset(out) == []
-    assert _content(out) == _content(world["datasets"] / "hifi_umi")
+    assert _content(out) == _content(converted_world["datasets"] / "hifi_umi")
     # a re-launch finds every shard done: nothing to submit, the launcher assembles (no-op) itself
     again = convert_all(raw, tmp_path / "ds", **slurm_run)
     assert again["sources"]["hifi_umi"]["episodes"] == local["episodes"]
     assert len(submitted_jobs(slurm)) == len(jobs)
 
 
-def test_ray_runs_the_shards_and_the_assembly_on_a_local_ray_cluster(world, tmp_path):  # noqa: F811
+def test_ray_runs_the_shards_and_the_assembly_on_a_local_ray_cluster(converted_world, tmp_path):
     ray = pytest.importorskip("ray", reason="--executor ray needs `pip install .[ray]`")
     ray.init(num_cpus=2, include_dashboard=False, ignore_reinit_error=True)
     try:
         out = tmp_path / "ds" / "hifi_umi"
-        got = convert_source("hifi_umi", world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
+        got = convert_source("hifi_umi", converted_world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
                              executor="ray", workers=2, tasks=2, slurm_cpus_per_task=1)
     finally:
         ray.shutdown()
-    assert got["episodes"] == world["figures"]["sources"]["hifi_umi"]["episodes"]
+    assert got["episodes"] == converted_world["figures"]["sources"]["hifi_umi"]["episodes"]
     assert validate_dataset(out) == []
-    assert _content(out) == _content(world["datasets"] / "hifi_umi")
+    assert _content(out) == _content(converted_world["datasets"] / "hifi_umi")

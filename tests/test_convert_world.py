@@ -17,6 +17,7 @@ from umibridge.robots.marvin.kinematics import default_kinematics_config
 KIN_CFG = default_kinematics_config()
 # Both encoder paths of writer.EpisodeVideoEncoder: a thread per camera / encoded in the feeding thread (INLINE_CODECS).
 VCODECS = ("h264", "libsvtav1")
+CONVERT_RES = "64x64"  # output resolution of the converter tests (the shared `converted_world` fixture)
 
 
 def smooth_poses(n: int, t: np.ndarray, seed: int, scale: float = 0.05) -> np.ndarray:
