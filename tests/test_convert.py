@@ -20,7 +20,7 @@ from umibridge.geometry import (
     relative_to_previous,
     unpack_arm,
 )
-from umibridge.io import read_jsonl
+from umibridge.io import read_json, read_jsonl
 
 RES = CONVERT_RES
 ROT_TOL_DEG = 0.05  # float32 storage of rot6d: ~1e-7 rad per element, far below this
@@ -231,30 +231,25 @@ def test_encoders_share_the_cores_between_workers(tmp_path, overrides, concurren
 
 
 def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(world, tmp_path, monkeypatch):
-    from umibridge.converters import validate, writer
+    from umibridge.converters import validate
 
     raw, out = tmp_path / "raw", tmp_path / "ds" / "egodex"
     shutil.copytree(world["raw"] / "egodex", raw / "egodex")
     calls: list[tuple[str, bool]] = []
-    real_count, real_times = writer.video_frame_count, validate._frame_times
-
-    def count(path, decode):
-        calls.append((str(path), decode))
-        return real_count(path, decode)
+    real_times = validate.video_frame_times  # what both the unit check and the assembly's validation read
 
     def times(path, decode, threads):
         calls.append((str(path), decode))
         return real_times(path, decode, threads)
 
-    monkeypatch.setattr(writer, "video_frame_count", count)
-    monkeypatch.setattr(validate, "_frame_times", times)
+    monkeypatch.setattr(validate, "video_frame_times", times)
     convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
     decoded = sorted(p for p, d in calls if d)
     units = out.with_name(".egodex.staging") / "units"
     n_units = len(list(units.iterdir()))
     assert len(decoded) == len(set(decoded)) == n_units  # one camera: every unit's mp4, once, all in units/
     assert all(str(units) in p for p in decoded)
-    assert all(read_json_manifest(u)["video_check"] == "decoded" for u in units.iterdir())
+    assert all(read_json(u / "manifest.json")["video_check"] == "decoded" for u in units.iterdir())
     # a new episode: only its unit decodes; the assembly of the grown dataset counts packets
     src = raw / "egodex/part1/pick_place"
     shutil.copy(src / "0.hdf5", src / "9.hdf5")
@@ -264,10 +259,6 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(world
     decoded = [p for p, d in calls if d]
     assert len(decoded) == 1 and "pick_place_9" in decoded[0]
     assert validate_dataset(out) == []  # the full decode, as `umibridge validate` runs it
-
-
-def read_json_manifest(unit: Path) -> dict:
-    return json.loads((unit / "manifest.json").read_text())
 
 
 def test_a_unit_without_decoded_videos_is_never_committed_and_old_units_are_rebuilt(world, tmp_path, monkeypatch):
@@ -294,11 +285,11 @@ def test_a_unit_without_decoded_videos_is_never_committed_and_old_units_are_rebu
     assert validate_dataset(out) == []
     # a unit committed before its videos were decoded (an older umibridge) is built again
     unit = sorted(units.iterdir())[0]
-    manifest = read_json_manifest(unit)
+    manifest = read_json(unit / "manifest.json")
     del manifest["video_check"]
     (unit / "manifest.json").write_text(json.dumps(manifest))
     before = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units.iterdir()}
     convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
     after = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units.iterdir()}
     assert [k for k in before if before[k] != after[k]] == [unit.name]
-    assert read_json_manifest(unit)["video_check"] == "decoded"
+    assert read_json(unit / "manifest.json")["video_check"] == "decoded"

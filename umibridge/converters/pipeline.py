@@ -140,6 +140,11 @@ def _manifest_matches(m: dict[str, Any], in_sha: str, version: str, chash: str) 
     )
 
 
+def _committed_manifest(cfg: ConvertConfig, ref: EpisodeRef) -> dict[str, Any] | None:
+    mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
+    return read_json(mpath) if mpath.is_file() else None
+
+
 def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str
                ) -> tuple[dict[str, Any] | None, str, list[list[Any]]]:
     """The committed manifest of ``ref``'s unit (None: missing or stale), its input hash and :func:`input_stat`.
@@ -147,8 +152,7 @@ def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str
     Stale means another input hash, converter version or config hash, or an ok unit whose videos
     were not decoded before it was committed (an older umibridge).
     """
-    mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
-    m = read_json(mpath) if mpath.is_file() else None
+    m = _committed_manifest(cfg, ref)
     in_sha, stat = current_input_sha256(ref, cfg.src, m)
     return (m if m is not None and _manifest_matches(m, in_sha, conv.version, chash) else None), in_sha, stat
 
@@ -159,8 +163,7 @@ def unit_is_current(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash:
     For scheduling: the launcher must not hash terabytes of raw files on one machine; the rank that
     gets the unit hashes its input and keeps the unit if the content is unchanged.
     """
-    mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
-    m = read_json(mpath) if mpath.is_file() else None
+    m = _committed_manifest(cfg, ref)
     return (m is not None and m.get("input_stat") == input_stat(ref, cfg.src)
             and _manifest_matches(m, m.get("source_sha256"), conv.version, chash))
 
@@ -191,7 +194,7 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
                 features=conv.features(cfg), robot_type=conv.robot_type, vcodec=cfg.vcodec,
                 encoder_threads=cfg.encoder_threads,
             )
-            check_unit_videos(tmp / "dataset", n, decode=True)
+            check_unit_videos(tmp / "dataset", n)
             manifest.update(status="ok", n_frames=n, fps=cfg.fps, task=episode.task, **episode.identity,
                             video_check=VIDEO_CHECK)
         except RejectedEpisode as e:

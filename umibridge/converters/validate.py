@@ -183,7 +183,14 @@ def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> 
     return f
 
 
-def _frame_times(path: Path, decode: bool, threads: int) -> np.ndarray:
+def video_frame_times(path: Path, decode: bool, threads: int) -> np.ndarray:
+    """Sorted presentation times (s) of an mp4's first video stream: of every decoded frame, or of its packets.
+
+    Args:
+        path: the mp4.
+        decode: decode every frame (False: demux only, no decoding).
+        threads: codec threads when decoding (0: the codec's default).
+    """
     import av
 
     with av.open(str(path)) as c:
@@ -215,7 +222,7 @@ def _check_video_file(root: Path, key: str, chunk_file: tuple[int, int], episode
     if not path.is_file():
         return [Finding("missing_video", f"{path.relative_to(root)} (episodes {episodes[:5]})")]
     try:
-        times = _frame_times(path, decode, threads)
+        times = video_frame_times(path, decode, threads)
     except Exception as e:  # noqa: BLE001 - any decoder error is a finding, not a crash
         return [Finding("video_undecodable", f"{path.relative_to(root)}: {type(e).__name__}: {e}")]
     half = 0.5 / float(fps)

@@ -371,34 +371,19 @@ def write_episode_dataset(
     return n
 
 
-def video_frame_count(path: Path, decode: bool) -> int:
-    """Frames in an mp4's first video stream: decoded (one codec thread) or counted as packets (no decoding)."""
-    import av
-
-    with av.open(str(path)) as c:
-        stream = c.streams.video[0]
-        if decode:
-            stream.codec_context.thread_count = 1  # the cameras decode in parallel (check_unit_videos)
-            return sum(1 for _ in c.decode(stream))
-        return sum(1 for p in c.demux(stream) if p.size > 0)
-
-
-def check_unit_videos(root: Path, n_frames: int, decode: bool = False) -> None:
-    """Each camera's mp4 of a one-episode unit holds exactly ``n_frames`` frames.
-
-    Args:
-        root: the unit's LeRobot dataset.
-        n_frames: the episode's rows.
-        decode: decode every frame, one thread per camera (False: count packets, no decoding).
+def check_unit_videos(root: Path, n_frames: int) -> None:
+    """Each camera's mp4 of a one-episode unit decodes to exactly ``n_frames`` frames (cameras in parallel).
 
     Raises:
         UnitWriteError: a video is short, long or does not decode (the encoder's output, never the input's fault).
     """
     from concurrent.futures import ThreadPoolExecutor
 
+    from umibridge.converters import validate
+
     def count(mp4: Path) -> tuple[Path, int | str]:
-        try:
-            return mp4, video_frame_count(mp4, decode)
+        try:  # one codec thread each: the cameras already decode in parallel
+            return mp4, len(validate.video_frame_times(mp4, decode=True, threads=1))
         except Exception as e:  # noqa: BLE001 - reported below with the file's name
             return mp4, f"{type(e).__name__}: {e}"
 
@@ -406,6 +391,6 @@ def check_unit_videos(root: Path, n_frames: int, decode: bool = False) -> None:
     with ThreadPoolExecutor(max_workers=max(1, len(files)), thread_name_prefix="umibridge-unit-video") as pool:
         for mp4, got in pool.map(count, files):
             if isinstance(got, str):
-                raise UnitWriteError(f"{mp4}: does not {'decode' if decode else 'demux'}: {got}")
+                raise UnitWriteError(f"{mp4}: does not decode: {got}")
             if got != n_frames:
                 raise UnitWriteError(f"{mp4}: {got} video frames for {n_frames} rows (dropped or extra frames)")
