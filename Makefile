@@ -13,13 +13,25 @@ export TOKENIZERS_PARALLELISM ?= false
 
 .PHONY: setup demo test bench lint lock synth datasets features pairs lam policy publish clean
 
-$(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml
+# Disk: the CUDA torch stack that lerobot 0.4.4 pulls is 4.1 GB of wheels and ~7 GB installed
+# (the whole venv is 9.2 GB). One `pip install -e .` keeps every downloaded wheel (plus a cached
+# copy) until it finishes: a peak near 16 GB, and CI once died of ENOSPC mid-install. So the big
+# wheels go in first, one pip run each, without pip's cache: the peak measured 9.6 GB.
+# Versions come from requirements.lock (the set the tests last passed on); it also constrains the rest.
+PIP := $(BIN)/pip install --no-cache-dir --disable-pip-version-check
+NEED_GB := 10
+
+$(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml requirements.lock
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11) on PATH"; exit 1; }
+	@free=$$(df -Pk . | awk 'NR==2 {print int($$4 / 1048576)}'); [ "$$free" -ge $(NEED_GB) ] || \
+		echo "warning: $$free GB free here; installing .venv needs about $(NEED_GB) GB (CUDA torch wheels)" >&2
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install --upgrade "pip>=24" >/dev/null
-	$(BIN)/pip install -e ".[dev]"
+	$(PIP) --upgrade "pip>=24" >/dev/null
+	@set -e; for req in $$(grep -E '^(nvidia-[a-z0-9-]+|triton|torch)==' requirements.lock); do \
+		echo "pip install $$req"; $(PIP) --no-deps --quiet "$$req"; done
+	$(PIP) -c requirements.lock -e ".[dev]"
 	# LeRobot discovers third-party robots by distribution name (lerobot_robot_*): install the shim.
-	$(BIN)/pip install --no-deps -e plugins/lerobot_robot_marvin
+	$(PIP) --no-deps -e plugins/lerobot_robot_marvin
 	touch $(STAMP)
 
 setup: $(STAMP)
