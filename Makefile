@@ -15,9 +15,10 @@ export TOKENIZERS_PARALLELISM ?= false
 
 # Disk: the CUDA torch stack that lerobot 0.4.4 pulls is 4.1 GB of wheels and ~7 GB installed
 # (the whole venv is 9.2 GB). One `pip install -e .` keeps every downloaded wheel (plus a cached
-# copy) until it finishes: a peak near 16 GB, and CI once died of ENOSPC mid-install. So the big
+# copy) until it finishes: a peak of 13-17 GB, and CI once died of ENOSPC mid-install. So the big
 # wheels go in first, one pip run each, without pip's cache: the peak measured 9.6 GB.
-# Versions come from requirements.lock (the set the tests last passed on); it also constrains the rest.
+# Versions come from requirements.lock (the set the tests last passed on, resolved on Linux x86_64, where
+# those wheels exist; elsewhere the loop is skipped and the lock only constrains what the platform needs).
 PIP := $(BIN)/pip install --no-cache-dir --disable-pip-version-check
 NEED_GB := 10
 
@@ -27,7 +28,8 @@ $(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml requirement
 		echo "warning: $$free GB free here; installing .venv needs about $(NEED_GB) GB (CUDA torch wheels)" >&2
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(PIP) --upgrade "pip>=24" >/dev/null
-	@set -e; for req in $$(grep -E '^(nvidia-[a-z0-9-]+|triton|torch)==' requirements.lock); do \
+	@set -e; [ "$$(uname -sm)" = "Linux x86_64" ] || exit 0; \
+	for req in $$(grep -E '^(nvidia-[a-z0-9-]+|triton|torch)==' requirements.lock); do \
 		echo "pip install $$req"; $(PIP) --no-deps --quiet "$$req"; done
 	$(PIP) -c requirements.lock -e ".[dev]"
 	# LeRobot discovers third-party robots by distribution name (lerobot_robot_*): install the shim.
