@@ -13,13 +13,12 @@ export TOKENIZERS_PARALLELISM ?= false
 
 .PHONY: setup demo test bench lint lock synth datasets features pairs lam policy publish clean
 
-# Disk: the CUDA torch stack that lerobot 0.4.4 pulls is 4.1 GB of wheels and ~7 GB installed
-# (the whole venv is 9.2 GB). One `pip install -e .` keeps every downloaded wheel (plus a cached
-# copy) until it finishes: ~13 GB, ~17 GB with the cache (from the wheel sizes); CI once died of ENOSPC
-# mid-install. So the big
-# wheels go in first, one pip run each, without pip's cache: the peak measured 9.6 GB.
-# Versions come from requirements.lock (the set the tests last passed on, resolved on Linux x86_64, where
-# those wheels exist; elsewhere the loop is skipped and the lock only constrains what the platform needs).
+# Disk: the CUDA torch stack that lerobot 0.4.4 pulls is 4.1 GB of wheels and ~7 GB installed (the
+# whole venv is 9.2 GB). One `pip install -e .` keeps every downloaded wheel (and a cached copy) until
+# it ends: ~13 GB, ~17 GB with the cache (from the wheel sizes); CI once died of ENOSPC mid-install.
+# So the big wheels go in first, one pip run each, without pip's cache: the peak measured 9.6 GB.
+# Versions come from requirements.lock (the set the tests last passed on, resolved on Linux x86_64,
+# where those wheels exist; elsewhere the loop is skipped and the lock only constrains).
 PIP := $(BIN)/pip install --no-cache-dir --disable-pip-version-check
 NEED_GB := 10
 
