@@ -106,17 +106,19 @@ def input_stat(ref: EpisodeRef, src: Path) -> list[list[Any]]:
     return stats
 
 
-def current_input_sha256(ref: EpisodeRef, src: Path, manifest: dict[str, Any] | None) -> tuple[str, list]:
+def current_input_sha256(ref: EpisodeRef, src: Path, manifest: dict[str, Any] | None,
+                         read_inputs: bool = True) -> tuple[str | None, list]:
     """The unit's input hash and :func:`input_stat`; the hash comes from its manifest while the files'
     size and mtime are unchanged (the identity ``_file_sha256`` already trusts within a process).
 
     Without this, every resumed or re-assembled run read every raw file in full again: once per
     worker to check its units and once more in the parent to check them before the merge.
+    With ``read_inputs=False`` a changed size or mtime gives ``None`` instead of hashing the files.
     """
     stat = input_stat(ref, src)
     if manifest is not None and manifest.get("input_stat") == stat and manifest.get("source_sha256"):
         return manifest["source_sha256"], stat
-    return input_sha256(ref, src), stat
+    return (input_sha256(ref, src) if read_inputs else None), stat
 
 
 def _fingerprint(refs: list[EpisodeRef], src: Path) -> list[Any]:
@@ -140,32 +142,28 @@ def _manifest_matches(m: dict[str, Any], in_sha: str, version: str, chash: str) 
     )
 
 
-def _committed_manifest(cfg: ConvertConfig, ref: EpisodeRef) -> dict[str, Any] | None:
-    mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
-    return read_json(mpath) if mpath.is_file() else None
-
-
-def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str
-               ) -> tuple[dict[str, Any] | None, str, list[list[Any]]]:
+def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str, read_inputs: bool = True
+               ) -> tuple[dict[str, Any] | None, str | None, list[list[Any]]]:
     """The committed manifest of ``ref``'s unit (None: missing or stale), its input hash and :func:`input_stat`.
 
     Stale means another input hash, converter version or config hash, or an ok unit whose videos
-    were not decoded before it was committed (an older umibridge).
+    were not decoded before it was committed (an older umibridge). ``read_inputs=False`` never hashes
+    an input: one whose size or mtime changed makes the unit stale (see :func:`unit_is_current`).
     """
-    m = _committed_manifest(cfg, ref)
-    in_sha, stat = current_input_sha256(ref, cfg.src, m)
-    return (m if m is not None and _manifest_matches(m, in_sha, conv.version, chash) else None), in_sha, stat
+    mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
+    m = read_json(mpath) if mpath.is_file() else None
+    in_sha, stat = current_input_sha256(ref, cfg.src, m, read_inputs)
+    current = m is not None and in_sha is not None and _manifest_matches(m, in_sha, conv.version, chash)
+    return (m if current else None), in_sha, stat
 
 
 def unit_is_current(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str) -> bool:
-    """:func:`unit_state` without reading any input: False also when an input's size or mtime changed.
+    """Whether ``ref``'s unit is committed and current, without reading any input.
 
     For scheduling: the launcher must not hash terabytes of raw files on one machine; the rank that
     gets the unit hashes its input and keeps the unit if the content is unchanged.
     """
-    m = _committed_manifest(cfg, ref)
-    return (m is not None and m.get("input_stat") == input_stat(ref, cfg.src)
-            and _manifest_matches(m, m.get("source_sha256"), conv.version, chash))
+    return unit_state(conv, cfg, ref, chash, read_inputs=False)[0] is not None
 
 
 def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str | None = None) -> dict[str, Any]:
