@@ -19,7 +19,7 @@ export TOKENIZERS_PARALLELISM ?= false
 # So the big wheels go in first, one pip run each, without pip's cache: the peak measured 9.6 GB.
 # Versions come from requirements.lock (the set the tests last passed on, resolved on Linux x86_64,
 # where those wheels exist; elsewhere the loop is skipped and the lock only constrains).
-PIP := $(BIN)/pip install --no-cache-dir --disable-pip-version-check
+PIP_INSTALL := $(BIN)/pip install --no-cache-dir --disable-pip-version-check
 NEED_GB := 10
 
 $(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml requirements.lock
@@ -27,13 +27,13 @@ $(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml requirement
 	@free=$$(df -Pk . | awk 'NR==2 {print int($$4 / 1048576)}'); [ "$$free" -ge $(NEED_GB) ] || \
 		echo "warning: $$free GB free here; installing .venv needs about $(NEED_GB) GB (CUDA torch wheels)" >&2
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(PIP) --upgrade "pip>=24" >/dev/null
+	$(PIP_INSTALL) --upgrade "pip>=24" >/dev/null
 	@set -e; [ "$$(uname -sm)" = "Linux x86_64" ] || exit 0; \
 	for req in $$(grep -E '^(nvidia-[a-z0-9-]+|triton|torch)==' requirements.lock); do \
-		echo "pip install $$req"; $(PIP) --no-deps --quiet "$$req"; done
-	$(PIP) -c requirements.lock -e ".[dev]"
+		echo "pip install $$req"; $(PIP_INSTALL) --no-deps --quiet "$$req"; done
+	$(PIP_INSTALL) -c requirements.lock -e ".[dev]"
 	# LeRobot discovers third-party robots by distribution name (lerobot_robot_*): install the shim.
-	$(PIP) --no-deps -e plugins/lerobot_robot_marvin
+	$(PIP_INSTALL) --no-deps -e plugins/lerobot_robot_marvin
 	touch $(STAMP)
 
 setup: $(STAMP)
