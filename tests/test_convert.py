@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_convert_world import CONVERT_RES, KIN_CFG  # noqa: I001 - sibling test helper
+from test_convert_world import CONVERT_RES as RES
+from test_convert_world import KIN_CFG  # noqa: I001 - sibling test helpers
 
 from umibridge.converters import convert_source
 from umibridge.converters.validate import validate_dataset
@@ -22,14 +23,8 @@ from umibridge.geometry import (
 )
 from umibridge.io import read_json, read_jsonl
 
-RES = CONVERT_RES
 ROT_TOL_DEG = 0.05  # float32 storage of rot6d: ~1e-7 rad per element, far below this
 POS_TOL_MM = 0.05
-
-
-@pytest.fixture
-def world(converted_world):
-    return converted_world
 
 
 def load(path: Path, name: str):
@@ -53,31 +48,31 @@ def assert_poses_close(T_got, T_true):
 
 
 @pytest.mark.parametrize("name", ["egodex", "hifi_umi", "marvin"])
-def test_output_loads_with_lerobot_and_validates(world, name):
+def test_output_loads_with_lerobot_and_validates(converted_world, name):
     if name == "marvin" and not KIN_CFG.is_file():
         pytest.skip("Marvin kinematics config absent")
-    path = world["datasets"] / name
+    path = converted_world["datasets"] / name
     ds = load(path, name)
-    n_true = len(world["truth"][name])
+    n_true = len(converted_world["truth"][name])
     assert ds.num_episodes == n_true
     item = ds[len(ds) - 1]
     assert item["observation.images.head"].shape == (3, 64, 64)
     assert validate_dataset(path) == []
     ids = [r["episode_id"] for r in read_jsonl(path / "meta/umibridge/episodes.jsonl")]
-    assert ids == sorted(world["truth"][name])
+    assert ids == sorted(converted_world["truth"][name])
     assert (path / "README.md").read_text().count("| `observation.images.head` |") == 1
     assert read_jsonl(path / "exclusions.jsonl") == []
 
 
-def test_egodex_has_no_action_and_keeps_hand_poses_in_camera_frame(world):
-    path = world["datasets"] / "egodex"
+def test_egodex_has_no_action_and_keeps_hand_poses_in_camera_frame(converted_world):
+    path = converted_world["datasets"] / "egodex"
     info = json.loads((path / "meta/info.json").read_text())
     assert "action" not in info["features"]
     assert info["fps"] == 30
     cols = columns(path)
     recs = read_jsonl(path / "meta/umibridge/episodes.jsonl")
     for rec in recs:
-        tf = world["truth"]["egodex"][rec["episode_id"]]["transforms"]
+        tf = converted_world["truth"]["egodex"][rec["episode_id"]]["transforms"]
         rows = cols["episode_index"] == rec["episode_index"]
         assert rows.sum() == rec["n_frames"] == 20
         T_cam = tf["camera"].astype(np.float64)
@@ -106,11 +101,11 @@ def _check_manipulation(cols, rows, T_true: dict, g_true: dict):
         np.testing.assert_allclose(ga, np.r_[g_true[arm][1:], g_true[arm][-1]], atol=1e-5)
 
 
-def test_hifi_umi_resampled_to_30fps_matches_truth(world):
-    path = world["datasets"] / "hifi_umi"
+def test_hifi_umi_resampled_to_30fps_matches_truth(converted_world):
+    path = converted_world["datasets"] / "hifi_umi"
     cols = columns(path)
     for rec in read_jsonl(path / "meta/umibridge/episodes.jsonl"):
-        e = world["truth"]["hifi_umi"][rec["episode_id"]]
+        e = converted_world["truth"]["hifi_umi"][rec["episode_id"]]
         t_out = np.arange(rec["n_frames"]) / 30.0
         assert t_out[-1] <= e["t"][-1] < t_out[-1] + 1 / 30
         rows = cols["episode_index"] == rec["episode_index"]
@@ -121,16 +116,16 @@ def test_hifi_umi_resampled_to_30fps_matches_truth(world):
         assert rec["take"] == f"take{rec['episode_in_file']:03d}"
 
 
-def test_marvin_fk_in_si_matches_truth(world):
+def test_marvin_fk_in_si_matches_truth(converted_world):
     if not KIN_CFG.is_file():
         pytest.skip("Marvin kinematics config absent")
     from umibridge.robots.marvin.kinematics import MarvinKinematics
 
     kin = MarvinKinematics(KIN_CFG)
-    path = world["datasets"] / "marvin"
+    path = converted_world["datasets"] / "marvin"
     cols = columns(path)
     for rec in read_jsonl(path / "meta/umibridge/episodes.jsonl"):
-        tr = world["truth"]["marvin"][rec["episode_id"]]
+        tr = converted_world["truth"]["marvin"][rec["episode_id"]]
         t = tr["head_ns"] / 1e9
         q = np.stack([np.interp(t, tr["arm_ns"] / 1e9, tr["qpos"][:, j]) for j in range(14)], -1)
         T = {arm: kin.fk_batch(arm, np.deg2rad(q[:, 7 * a: 7 * a + 7])) for a, arm in enumerate(("left", "right"))}
@@ -141,10 +136,10 @@ def test_marvin_fk_in_si_matches_truth(world):
         assert rec["task_name"] == "towel_folding" and rec["success"] is True
 
 
-def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(world, tmp_path):
+def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(converted_world, tmp_path):
     raw, out = tmp_path / "raw", tmp_path / "ds"
-    shutil.copytree(world["raw"] / "egodex", raw / "egodex")
-    shutil.copytree(world["raw"] / "hifi_umi", raw / "hifi_umi")
+    shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
+    shutil.copytree(converted_world["raw"] / "hifi_umi", raw / "hifi_umi")
     convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
     units = sorted((out / ".egodex.staging" / "units").iterdir())
     before = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
@@ -172,11 +167,11 @@ def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(world, 
     assert validate_dataset(out / "egodex") == []
 
 
-def test_unchanged_inputs_are_not_hashed_again(world, tmp_path, monkeypatch):
+def test_unchanged_inputs_are_not_hashed_again(converted_world, tmp_path, monkeypatch):
     from umibridge.converters import pipeline
 
     raw, out = tmp_path / "raw", tmp_path / "ds"
-    shutil.copytree(world["raw"] / "egodex", raw / "egodex")
+    shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
     convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
     pipeline._file_sha256.cache_clear()  # a fresh process: nothing cached in memory
 
@@ -230,11 +225,11 @@ def test_encoders_share_the_cores_between_workers(tmp_path, overrides, concurren
     assert source_config_hash(conv, cfg) == source_config_hash(conv, make_config("egodex", tmp_path, tmp_path / "o"))
 
 
-def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(world, tmp_path, monkeypatch):
+def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(converted_world, tmp_path, monkeypatch):
     from umibridge.converters import validate
 
     raw, out = tmp_path / "raw", tmp_path / "ds" / "egodex"
-    shutil.copytree(world["raw"] / "egodex", raw / "egodex")
+    shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
     calls: list[tuple[str, bool]] = []
     real_times = validate.video_frame_times  # what both the unit check and the assembly's validation read
 
@@ -261,12 +256,13 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(world
     assert validate_dataset(out) == []  # the full decode, as `umibridge validate` runs it
 
 
-def test_a_unit_without_decoded_videos_is_never_committed_and_old_units_are_rebuilt(world, tmp_path, monkeypatch):
+def test_a_unit_without_decoded_videos_is_never_committed_and_old_units_are_rebuilt(converted_world, tmp_path,
+                                                                                  monkeypatch):
     from umibridge.converters import pipeline
     from umibridge.converters.writer import UnitWriteError
 
     raw, out = tmp_path / "raw", tmp_path / "ds" / "egodex"
-    shutil.copytree(world["raw"] / "egodex", raw / "egodex")
+    shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
     real_write = pipeline.write_episode_dataset
 
     def write_then_truncate(episode, root, **kwargs):
