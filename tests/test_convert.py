@@ -231,13 +231,13 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
     raw, out = tmp_path / "raw", tmp_path / "ds" / "egodex"
     shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
     calls: list[tuple[str, bool]] = []
-    real_times = validate.video_frame_times  # what both the unit check and the assembly's validation read
+    real_times = validate.container_frame_times  # what the unit check and the assembly's validation read
 
-    def times(path, decode, threads):
-        calls.append((str(path), decode))
-        return real_times(path, decode, threads)
+    def times(container, decode, threads):
+        calls.append((container.name, decode))
+        return real_times(container, decode, threads)
 
-    monkeypatch.setattr(validate, "video_frame_times", times)
+    monkeypatch.setattr(validate, "container_frame_times", times)
     convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
     decoded = sorted(p for p, d in calls if d)
     units = out.with_name(".egodex.staging") / "units"

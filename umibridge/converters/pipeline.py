@@ -187,12 +187,13 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
         tmp.mkdir(parents=True)
         try:
             episode = conv.load(ref, cfg)
-            n = write_episode_dataset(
+            written = write_episode_dataset(
                 episode, tmp / "dataset", repo_id=f"umibridge/{unit_key(ref.episode_id)}", fps=cfg.fps,
                 features=conv.features(cfg), robot_type=conv.robot_type, vcodec=cfg.vcodec,
                 encoder_threads=cfg.encoder_threads,
             )
-            check_unit_videos(tmp / "dataset", n)
+            n = written.n_frames
+            check_unit_videos(tmp / "dataset", n, written.video_checks)
             manifest.update(status="ok", n_frames=n, fps=cfg.fps, task=episode.task, **episode.identity,
                             video_check=VIDEO_CHECK)
         except RejectedEpisode as e:

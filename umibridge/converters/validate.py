@@ -194,12 +194,17 @@ def video_frame_times(path: Path, decode: bool, threads: int) -> np.ndarray:
     import av
 
     with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        tb = float(s.time_base)
-        if decode:
-            s.codec_context.thread_count = threads
-            return np.asarray([fr.pts * tb for fr in c.decode(s)], dtype=np.float64)
-        return np.asarray(sorted(p.pts * tb for p in c.demux(s) if p.size > 0 and p.pts is not None))
+        return container_frame_times(c, decode, threads)
+
+
+def container_frame_times(container, decode: bool, threads: int) -> np.ndarray:
+    """:func:`video_frame_times` of an mp4 already open for reading (a PyAV input container)."""
+    s = container.streams.video[0]
+    tb = float(s.time_base)
+    if decode:
+        s.codec_context.thread_count = threads
+        return np.asarray([fr.pts * tb for fr in container.decode(s)], dtype=np.float64)
+    return np.asarray(sorted(p.pts * tb for p in container.demux(s) if p.size > 0 and p.pts is not None))
 
 
 def _video_files(ep: dict, key: str) -> dict[tuple[int, int], list[int]] | None:

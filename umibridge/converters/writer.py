@@ -30,6 +30,13 @@ ones LeRobot would write; two things differ, both measured on 224x224 frames:
   Either way memory stays at a few frames whatever the episode length, and the written video is
   re-counted afterwards.
 
+The unit's check that every frame decodes (:func:`check_unit_videos`) starts at the flush, inside
+``save_episode``: the files are opened before LeRobot renames them, and each camera decodes on a
+thread while LeRobot writes the episode's parquet and metadata on one core. The count is used
+only if the committed file is the same file (same inode, size and mtime), else it decodes again.
+Alternating runs on 2 cores (4 each, libsvtav1, fastest): EgoDex 3.87 -> 3.37 s, HiFi-UMI
+11.61 -> 11.15 s, Marvin 15.52 -> 15.05 s.
+
 One more per-episode cost is skipped: ``save_episode`` runs HF ``datasets``' ``embed_images``
 (a per-ROW ``Dataset.map`` of ``embed_table_storage``, ~80 ms for a 60-frame episode, measured)
 even when no column holds images, where it returns the table unchanged; see
@@ -43,6 +50,8 @@ import queue
 import shutil
 import tempfile
 import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -142,6 +151,51 @@ def stats_frame_indices(n_frames: int) -> frozenset[int]:
     from lerobot.datasets.compute_stats import sample_indices
 
     return frozenset(sample_indices(n_frames))
+
+
+def file_identity(path: Path) -> tuple[int, int, int, int]:
+    """Device, inode, size and mtime: unchanged by a rename, changed by any rewrite."""
+    st = path.stat()
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
+@dataclass(frozen=True)
+class VideoCheck:
+    """The decode of one finished mp4, running in the background since its encoder flushed.
+
+    Started inside ``save_episode``, right after the flush: the decode then overlaps the parquet
+    and metadata bookkeeping LeRobot does next on one core. :func:`check_unit_videos` uses its
+    count only if the file it finds is the same file (:func:`file_identity`), else decodes again.
+    """
+
+    identity: tuple[int, int, int, int]
+    frames: Future  # the number of frames decoded, or the decoder's exception
+
+
+def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
+    """Start decoding each camera's mp4, a thread each (one codec thread each, as :func:`check_unit_videos`)."""
+    import av
+
+    from umibridge.converters import validate
+
+    def count(container) -> int:
+        with container:
+            return len(validate.container_frame_times(container, decode=True, threads=1))
+
+    pool = ThreadPoolExecutor(max_workers=max(1, len(paths)), thread_name_prefix="umibridge-unit-video")
+    try:
+        # opened here, before returning: LeRobot moves each file and deletes its folder right after
+        return {k: VideoCheck(file_identity(p), pool.submit(count, av.open(str(p)))) for k, p in paths.items()}
+    finally:
+        pool.shutdown(wait=False)
+
+
+@dataclass(frozen=True)
+class WrittenEpisode:
+    """What :func:`write_episode_dataset` wrote: the frame count and the decode checks it started."""
+
+    n_frames: int
+    video_checks: dict[str, VideoCheck]
 
 
 class _CameraEncoder:
@@ -252,6 +306,7 @@ class EpisodeVideoEncoder:
         self.stats_frames = None if n_frames is None else stats_frame_indices(n_frames)
         self._cams: dict[str, _CameraEncoder] = {}
         self._threads: dict[str, _EncoderThread] = {}
+        self.video_checks: dict[str, VideoCheck] = {}  # of the last finished episode
 
     def start_episode(self, video_keys: list[str], temp_dir: Path) -> None:
         """Open one encoder per camera (lazily, at its first frame), each in its own folder under ``temp_dir``.
@@ -295,6 +350,7 @@ class EpisodeVideoEncoder:
         out = {k: (c.path, image_stats_from_histogram(c.hist, c.stats_count) if c.stats_count >= 2 else None)
                for k, c in self._cams.items()}
         self._cams = {}
+        self.video_checks = start_video_checks({k: path for k, (path, _) in out.items()})
         return out
 
     def cancel_episode(self) -> None:
@@ -325,11 +381,11 @@ def write_episode_dataset(
     robot_type: str,
     vcodec: str,
     encoder_threads: int | None = None,
-) -> int:
+) -> WrittenEpisode:
     """Write ``episode`` as a one-episode LeRobot dataset at ``root`` (which must not exist).
 
     Returns:
-        The number of frames written.
+        The frames written and the decode of its videos, started (finish with :func:`check_unit_videos`).
 
     Raises:
         RejectedEpisode: the images stream failed mid-episode (decode error, short stream).
@@ -344,7 +400,7 @@ def write_episode_dataset(
         repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=True,
         vcodec=vcodec, streaming_encoding=True, encoder_threads=encoder_threads,
     )
-    ds._streaming_encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads, n_frames=n)  # module docstring
+    encoder = ds._streaming_encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads, n_frames=n)  # module docstring
     ds.meta.get_task_index = _known_task_index_memo(ds.meta.get_task_index)
     try:
         count = 0
@@ -368,11 +424,16 @@ def write_episode_dataset(
     if ds.meta.total_frames != n or ds.meta.total_episodes != 1:
         raise UnitWriteError(f"{root}: wrote {ds.meta.total_frames} frames / {ds.meta.total_episodes} episodes, "
                              f"expected {n} / 1")
-    return n
+    return WrittenEpisode(n, encoder.video_checks)
 
 
-def check_unit_videos(root: Path, n_frames: int) -> None:
+def check_unit_videos(root: Path, n_frames: int, started: dict[str, VideoCheck] | None = None) -> None:
     """Each camera's mp4 of a one-episode unit decodes to exactly ``n_frames`` frames (cameras in parallel).
+
+    Args:
+        root: the unit's dataset.
+        n_frames: its rows.
+        started: decodes already running (:func:`start_video_checks`), used where the file is the same.
 
     Raises:
         UnitWriteError: a video is short, long or does not decode (the encoder's output, never the input's fault).
@@ -381,8 +442,14 @@ def check_unit_videos(root: Path, n_frames: int) -> None:
 
     from umibridge.converters import validate
 
+    started = started or {}
+
     def count(mp4: Path) -> tuple[Path, int | str]:
-        try:  # one codec thread each: the cameras already decode in parallel
+        check = started.get(mp4.relative_to(root / "videos").parts[0])
+        try:
+            if check is not None and check.identity == file_identity(mp4):
+                return mp4, check.frames.result()
+            # one codec thread each: the cameras already decode in parallel
             return mp4, len(validate.video_frame_times(mp4, decode=True, threads=1))
         except Exception as e:  # noqa: BLE001 - reported below with the file's name
             return mp4, f"{type(e).__name__}: {e}"
