@@ -7,7 +7,16 @@ import pytest
 from test_convert_faults import rewrite_zip  # noqa: I001 - sibling test helper
 from test_convert_world import VCODECS, frame_image, write_umi_session
 
-from umibridge.converters.writer import EpisodeVideoEncoder, image_stats_from_histogram, skip_empty_image_embedding
+from umibridge.converters.writer import (
+    EpisodeVideoEncoder,
+    UnitWriteError,
+    VideoCheck,
+    check_unit_videos,
+    file_identity,
+    image_stats_from_histogram,
+    skip_empty_image_embedding,
+    start_video_checks,
+)
 
 
 def _decoded(mp4) -> list[bytes]:
@@ -222,3 +231,28 @@ def test_task_index_memo_remembers_only_found_tasks():
     assert lookup("wipe") is None  # not added yet: asked again next time
     tasks["wipe"] = 3
     assert [lookup("wipe") for _ in range(5)] == [3] * 5 and calls == ["wipe", "wipe"]
+
+
+def test_a_started_video_check_counts_only_for_the_same_file(tmp_path):
+    from concurrent.futures import Future
+
+    key = "observation.images.head"
+    enc = EpisodeVideoEncoder(30, "h264")
+    enc.start_episode([key], tmp_path)
+    for i in range(12):
+        enc.feed_frame(key, frame_image(32, 32, i, 0))
+    temp = enc.finish_episode()[key][0]
+    started = enc.video_checks
+    assert set(started) == {key} and started[key].frames.result() == 12  # decoded in the background
+    final = tmp_path / "videos" / key / "chunk-000" / "file-000.mp4"
+    final.parent.mkdir(parents=True)
+    temp.rename(final)  # what save_episode does: the same file, so its running count is used
+    check_unit_videos(tmp_path, 12, started)
+    wrong = Future()
+    wrong.set_result(11)
+    with pytest.raises(UnitWriteError, match="11 video frames for 12 rows"):
+        check_unit_videos(tmp_path, 12, {key: VideoCheck(file_identity(final), wrong)})
+    final.write_bytes(final.read_bytes()[:-1000])  # rewritten after the check started: decoded again
+    with pytest.raises(UnitWriteError):
+        check_unit_videos(tmp_path, 12, started)
+    assert start_video_checks({key: tmp_path / "absent.mp4"}) == {}  # no file, no early check

@@ -173,7 +173,11 @@ class VideoCheck:
 
 
 def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
-    """Start decoding each camera's mp4, a thread each (one codec thread each, as :func:`check_unit_videos`)."""
+    """Start decoding each camera's mp4, a thread each (one codec thread each, as :func:`check_unit_videos`).
+
+    A file that cannot be opened gets no check: :func:`check_unit_videos` then decodes the committed
+    file itself and reports it there, as a :class:`UnitWriteError`.
+    """
     import av
 
     from umibridge.converters import validate
@@ -182,12 +186,19 @@ def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
         with container:
             return len(validate.container_frame_times(container, decode=True, threads=1))
 
+    checks: dict[str, VideoCheck] = {}
     pool = ThreadPoolExecutor(max_workers=max(1, len(paths)), thread_name_prefix="umibridge-unit-video")
     try:
-        # opened here, before returning: LeRobot moves each file and deletes its folder right after
-        return {k: VideoCheck(file_identity(p), pool.submit(count, av.open(str(p)))) for k, p in paths.items()}
+        for key, path in paths.items():
+            try:  # opened here, before returning: LeRobot moves each file and deletes its folder right after
+                identity, container = file_identity(path), av.open(str(path))
+            except Exception as e:  # noqa: BLE001 - see the docstring
+                log.debug("no early decode of %s: %r", path, e)
+                continue
+            checks[key] = VideoCheck(identity, pool.submit(count, container))
     finally:
         pool.shutdown(wait=False)
+    return checks
 
 
 @dataclass(frozen=True)
