@@ -172,19 +172,21 @@ class VideoCheck:
     frames: Future  # the number of frames decoded, or the decoder's exception
 
 
+def _count_decoded(container) -> int:
+    """Frames of an open mp4 decoded to the end, then closed. One codec thread: the cameras decode in parallel."""
+    from umibridge.converters import validate
+
+    with container:
+        return len(validate.container_frame_times(container, decode=True, threads=1))
+
+
 def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
-    """Start decoding each camera's mp4, a thread each (one codec thread each, as :func:`check_unit_videos`).
+    """Start decoding each camera's mp4, a thread each (:func:`_count_decoded`).
 
     A file that cannot be opened gets no check: :func:`check_unit_videos` then decodes the committed
     file itself and reports it there, as a :class:`UnitWriteError`.
     """
     import av
-
-    from umibridge.converters import validate
-
-    def count(container) -> int:
-        with container:
-            return len(validate.container_frame_times(container, decode=True, threads=1))
 
     checks: dict[str, VideoCheck] = {}
     pool = ThreadPoolExecutor(max_workers=max(1, len(paths)), thread_name_prefix="umibridge-unit-video")
@@ -195,7 +197,7 @@ def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
             except Exception as e:  # noqa: BLE001 - see the docstring
                 log.debug("no early decode of %s: %r", path, e)
                 continue
-            checks[key] = VideoCheck(identity, pool.submit(count, container))
+            checks[key] = VideoCheck(identity, pool.submit(_count_decoded, container))
     finally:
         pool.shutdown(wait=False)
     return checks
@@ -325,6 +327,7 @@ class EpisodeVideoEncoder:
         One folder per camera because ``save_episode`` deletes the folder of each mp4 it moves in.
         """
         self.cancel_episode()
+        self.video_checks = {}  # never the previous episode's
         for key in video_keys:
             folder = Path(tempfile.mkdtemp(dir=temp_dir, prefix="encode-"))
             self._cams[key] = _CameraEncoder(folder / f"{key.replace('/', '_')}.mp4", self.fps, self.vcodec,
@@ -449,9 +452,7 @@ def check_unit_videos(root: Path, n_frames: int, started: dict[str, VideoCheck] 
     Raises:
         UnitWriteError: a video is short, long or does not decode (the encoder's output, never the input's fault).
     """
-    from concurrent.futures import ThreadPoolExecutor
-
-    from umibridge.converters import validate
+    import av
 
     started = started or {}
 
@@ -460,8 +461,7 @@ def check_unit_videos(root: Path, n_frames: int, started: dict[str, VideoCheck] 
         try:
             if check is not None and check.identity == file_identity(mp4):
                 return mp4, check.frames.result()
-            # one codec thread each: the cameras already decode in parallel
-            return mp4, len(validate.video_frame_times(mp4, decode=True, threads=1))
+            return mp4, _count_decoded(av.open(str(mp4)))
         except Exception as e:  # noqa: BLE001 - reported below with the file's name
             return mp4, f"{type(e).__name__}: {e}"
 
