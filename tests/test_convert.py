@@ -256,6 +256,28 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
     assert validate_dataset(out) == []  # the full decode, as `umibridge validate` runs it
 
 
+def test_a_one_worker_run_never_waits_for_other_threads(converted_world, tmp_path, monkeypatch):
+    """One worker runs in-process: the fork-safety probe, which waits up to 1 s for threads, is not called."""
+    import threading
+
+    from umibridge.converters import pipeline
+
+    def probe():
+        raise AssertionError("the start-method probe ran for a one-worker conversion")
+
+    monkeypatch.setattr(pipeline, "cpu_start_method", probe)
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, name="notebook-kernel-thread", daemon=True)
+    other.start()
+    try:
+        fig = convert_source("egodex", converted_world["raw"] / "egodex", tmp_path / "egodex", resolution=RES,
+                             vcodec="h264", workers=1)
+    finally:
+        stop.set()
+        other.join()
+    assert fig["episodes"] > 0 and fig["rejections"] == 0
+
+
 def test_a_unit_without_decoded_videos_is_never_committed_and_old_units_are_rebuilt(converted_world, tmp_path,
                                                                                   monkeypatch):
     from umibridge.converters import pipeline

@@ -248,11 +248,15 @@ class ConvertShard(_pipeline_step_base()):
 
 
 def _executor(cfg: ConvertConfig, pipeline: list, tasks: int, logging_dir: Path, depends=None, job_name: str = ""):
+    # Only a local run of several workers starts processes (one worker runs in-process). Once zarr is
+    # imported, the probe waits up to 1 s for library threads to stop, and a process with any other
+    # thread alive (a notebook kernel's) waited all of it: 1.01 s of idle before each conversion.
+    forks = cfg.executor == "local" and min(cfg.workers, tasks) > 1
     return make_executor(
         cfg.executor, pipeline, tasks, cfg.workers, logging_dir, depends=depends,
         job_name=job_name or "umibridge-convert", slurm_time=cfg.slurm_time, slurm_partition=cfg.slurm_partition,
         cpus_per_task=cfg.slurm_cpus_per_task, sbatch_args={"mem-per-cpu": cfg.slurm_mem_per_cpu},
-        start_method=cpu_start_method(),
+        start_method=cpu_start_method() if forks else "forkserver",
     )
 
 
