@@ -16,7 +16,8 @@ teleop 20 s; 4 episodes per source, 224x224 output, three cameras where the sour
   source decode perfectly spread over its cores, ``encode_only_s / max(encode_only_s, (encode CPU
   + decode CPU) / cores)``. Where the source decode costs as much CPU as the encode (JPEG-XL), the
   target is out of reach of any converter on 2 cores; ``of_ceiling = ratio / ceiling`` is what the
-  pipeline itself loses.
+  pipeline itself loses, split into ``extra_cpu_s`` (CPU beyond the encode and decode alone: the
+  unit's video decode check, LeRobot's bookkeeping, the assembly) and ``cores_busy`` (CPU / wall).
 * The headline ``ratio`` is the converter's defaults (libsvtav1, 1 worker), summed over the three sources.
   This 2-core machine is noisy: the same encode-alone ran 10.5 to 14.5 s within an hour, so the
   headline's encode-alone and conversion alternate :data:`HEADLINE_REPEATS` times per source and
@@ -220,12 +221,26 @@ def write_inputs(raw: Path) -> list[str]:
     return ["hifi_umi", "egodex", "marvin"]
 
 
-def source_figures(frames: int, convert_s: float, alone: dict[str, float], cores: int) -> dict[str, float]:
-    """Throughput, ratio and the zero-overhead ceiling of one (source, codec, workers) run."""
+def cpu_s() -> float:
+    """CPU seconds of this process (every thread) and of its waited-for children (2-worker runs)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def source_figures(frames: int, convert_s: float, convert_cpu_s: float, alone: dict[str, float], cores: int
+                   ) -> dict[str, float]:
+    """Throughput, ratio and the zero-overhead ceiling of one (source, codec, workers) run.
+
+    ``extra_cpu_s`` (the conversion's CPU beyond the encode and the source decode alone) and
+    ``cores_busy`` (its CPU over its wall time) split what the pipeline loses against the ceiling
+    into work added and cores left idle.
+    """
     spread = (alone["encode_cpu_s"] + alone["decode_cpu_s"]) / cores
     ceiling = alone["encode_s"] / max(alone["encode_s"], spread)
     ratio = alone["encode_s"] / convert_s
     return {"frames": frames, "convert_s": round(convert_s, 3), "frames_per_s": round(frames / convert_s, 1),
+            "convert_cpu_s": round(convert_cpu_s, 3), "cores_busy": round(convert_cpu_s / convert_s, 2),
+            "extra_cpu_s": round(convert_cpu_s - alone["encode_cpu_s"] - alone["decode_cpu_s"], 3),
             "encode_only_s": round(alone["encode_s"], 3), "encode_cpu_s": round(alone["encode_cpu_s"], 3),
             "decode_only_s": round(alone["decode_s"], 3), "decode_cpu_s": round(alone["decode_cpu_s"], 3),
             "ratio": round(ratio, 3), "ceiling": round(ceiling, 3), "of_ceiling": round(ratio / ceiling, 3)}
@@ -249,17 +264,17 @@ def main() -> None:
         d = Path(d)
         sources = write_inputs(d / "raw")
 
-        def convert(name: str, vcodec: str, workers: int, attempt: int) -> tuple[int, float]:
+        def convert(name: str, vcodec: str, workers: int, attempt: int) -> tuple[int, float, float]:
             out = d / f"out-{vcodec}-{workers}-{attempt}" / name
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), cpu_s()
             fig = convert_source(name, d / "raw" / name, out, resolution=RES, vcodec=vcodec,
                                  kinematics_config=KIN_CFG, workers=workers)
-            return fig["frames"], time.perf_counter() - t0
+            return fig["frames"], time.perf_counter() - t0, cpu_s() - c0
 
         for vcodec in VCODECS:
             headline = vcodec == HEADLINE[0]
             alone: dict[str, dict[str, float]] = {}
-            fastest: dict[tuple[str, int], tuple[int, float]] = {}  # (source, workers) -> (frames, seconds)
+            fastest: dict[tuple[str, int], tuple[int, float, float]] = {}  # (source, workers) -> (frames, s, CPU-s)
             for name in sources:
                 for attempt in range(HEADLINE_REPEATS if headline else 1):
                     fig = encode_alone(name, d / "raw" / name, d / f"alone-{attempt}" / name, vcodec)
@@ -274,9 +289,9 @@ def main() -> None:
                 for name in sources:
                     if (name, workers) not in fastest:
                         fastest[name, workers] = convert(name, vcodec, workers, 0)
-                    frames, seconds = fastest[name, workers]
+                    frames, seconds, cpu = fastest[name, workers]
                     assert frames == alone[name]["frames"], (frames, alone[name]["frames"])
-                    run["sources"][name] = source_figures(frames, seconds, alone[name], cores)
+                    run["sources"][name] = source_figures(frames, seconds, cpu, alone[name], cores)
                 total = {k: sum(v[k] for v in run["sources"].values()) for k in ("convert_s", "encode_only_s")}
                 run["ratio"] = round(total["encode_only_s"] / total["convert_s"], 3)
                 result["runs"][f"{vcodec}/workers={workers}"] = run
@@ -294,7 +309,8 @@ def main() -> None:
     path.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     for key, run in result["runs"].items():
-        per = ", ".join(f"{n} {v['ratio']} (ceiling {v['ceiling']})" for n, v in run["sources"].items())
+        per = ", ".join(f"{n} {v['ratio']} (ceiling {v['ceiling']}, {v['extra_cpu_s']:+} CPU-s, "
+                        f"{v['cores_busy']} cores busy)" for n, v in run["sources"].items())
         print(f"  {key}: ratio {run['ratio']}: {per}")
     growth = 100 * result["rss_growth_10_to_50"]
     print(f"convert: ratio={result['ratio']} (video encoding alone / whole conversion, same frames, "
