@@ -55,3 +55,40 @@ def test_missing_rows_and_truncated_video(dataset, tmp_path):
 
 def test_not_a_dataset(tmp_path):
     assert codes(tmp_path) == {"missing_info"}
+
+
+def test_a_dataset_written_by_lerobot_itself(tmp_path):
+    """Any LeRobot v3 dataset, not only ours: LeRobot's own writer, several episodes per mp4, an image column."""
+    import numpy as np
+    import pyarrow.parquet as pq
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    hwc = ["height", "width", "channels"]
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (3,), "names": ["a", "b", "c"]},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
+        "observation.images.cam": {"dtype": "video", "shape": (32, 48, 3), "names": hwc},
+        "observation.images.wrist": {"dtype": "image", "shape": (16, 16, 3), "names": hwc},
+    }
+    root = tmp_path / "lerobot"
+    ds = LeRobotDataset.create("someone/native", fps=10, features=features, root=root, use_videos=True, vcodec="h264")
+    rng = np.random.default_rng(0)
+    for episode in range(3):
+        for _ in range(8 + episode):
+            ds.add_frame({"observation.state": rng.normal(size=3).astype(np.float32),
+                          "action": rng.normal(size=2).astype(np.float32),
+                          "observation.images.cam": rng.integers(0, 255, (32, 48, 3), dtype=np.uint8),
+                          "observation.images.wrist": rng.integers(0, 255, (16, 16, 3), dtype=np.uint8),
+                          "task": f"task {episode % 2}"})
+        ds.save_episode()
+    ds.finalize()
+    assert len(list((root / "videos/observation.images.cam").rglob("*.mp4"))) == 1  # the 3 episodes share a file
+    assert validate_dataset(root) == [] and validate_dataset(root, decode=False) == []
+
+    episodes = next((root / "meta/episodes").rglob("*.parquet"))
+    t = pq.read_table(episodes)
+    ts = t.column("videos/observation.images.cam/to_timestamp").to_pylist()
+    ts[1] += 0.5  # episode 1's video span now claims 5 frames that belong to nobody
+    pq.write_table(t.set_column(t.column_names.index("videos/observation.images.cam/to_timestamp"),
+                                "videos/observation.images.cam/to_timestamp", [ts]), episodes)
+    assert "video_frame_count_mismatch" in codes(root)
