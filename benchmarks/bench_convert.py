@@ -128,6 +128,12 @@ def write_marvin(folder: Path, n_episodes: int, n_frames: int) -> None:
             T_body_base=np.stack([m["left"], m["right"]]), T_flange_tcp=default_tool()))
 
 
+def cpu_s() -> float:
+    """CPU seconds of this process (every thread) and of its waited-for children (2-worker runs)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, float]:
     """Encode the converter's own output frames with its own encoder options, one episode at a time.
 
@@ -149,14 +155,14 @@ def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, floa
     out.mkdir(parents=True, exist_ok=True)
     errors: list[BaseException] = []
     for i, ref in enumerate(conv.discover(cfg)):
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), cpu_s()
         ep = conv.load(ref, cfg)
         per_cam: dict[str, list[np.ndarray]] = {}
         for imgs in ep.images():
             for k, v in imgs.items():
                 per_cam.setdefault(k, []).append(v)
         fig["decode_s"] += time.perf_counter() - t0
-        fig["decode_cpu_s"] += time.process_time() - c0
+        fig["decode_cpu_s"] += cpu_s() - c0
         fig["frames"] += ep.n_frames
 
         def encode(key: str, imgs: list[np.ndarray], i: int = i) -> None:
@@ -172,7 +178,7 @@ def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, floa
             except BaseException as e:  # noqa: BLE001 - re-raised below: a failed encode must not look fast
                 errors.append(e)
 
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), cpu_s()
         threads = [threading.Thread(target=encode, args=(k, v)) for k, v in per_cam.items()]
         for th in threads:
             th.start()
@@ -181,7 +187,7 @@ def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, floa
         if errors:
             raise RuntimeError(f"encode alone failed: {errors[0]!r}") from errors[0]
         fig["encode_s"] += time.perf_counter() - t0
-        fig["encode_cpu_s"] += time.process_time() - c0
+        fig["encode_cpu_s"] += cpu_s() - c0
     return fig
 
 
@@ -219,12 +225,6 @@ def write_inputs(raw: Path) -> list[str]:
         return ["hifi_umi", "egodex"]
     write_marvin(raw / "marvin/fold/s000", EPISODES, int(SECONDS["marvin"] * 30))
     return ["hifi_umi", "egodex", "marvin"]
-
-
-def cpu_s() -> float:
-    """CPU seconds of this process (every thread) and of its waited-for children (2-worker runs)."""
-    t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
 
 
 def source_figures(frames: int, convert_s: float, convert_cpu_s: float, alone: dict[str, float], cores: int
