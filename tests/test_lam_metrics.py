@@ -1,0 +1,144 @@
+"""Stage 1 evaluation metrics on hand-built latents: perfect, random and known cases."""
+
+from __future__ import annotations
+
+from math import comb
+
+import numpy as np
+import pytest
+
+from umibridge.lam import metrics as m
+
+
+@pytest.mark.parametrize("k,n", [(453, 1012), (0, 10), (10, 10), (3, 7), (50, 100)])
+def test_wilson_interval_matches_statsmodels(k, n):
+    proportion = pytest.importorskip("statsmodels.stats.proportion")
+    lo, hi = m.wilson_interval(k, n)
+    ref_lo, ref_hi = proportion.proportion_confint(k, n, alpha=0.05, method="wilson")
+    assert lo == pytest.approx(ref_lo, abs=1e-12) and hi == pytest.approx(ref_hi, abs=1e-12)
+
+
+def test_wilson_interval_reproduces_the_papers_eh_interval():
+    lo, hi = m.wilson_interval(453, 1012)  # Table II, "Ours": EH R@5 0.448 [0.417, 0.478], n = 1,012
+    assert (round(lo, 3), round(hi, 3)) == (0.417, 0.478)
+
+
+def test_wilson_interval_rejects_impossible_counts():
+    with pytest.raises(ValueError):
+        m.wilson_interval(11, 10)
+
+
+def _chunks(rng, n=200, h=4):
+    return rng.normal(size=(n, h, m.ARM_DIMS))
+
+
+def test_perfect_decoder_has_zero_error_and_mean_baseline_is_one_std():
+    rng = np.random.default_rng(0)
+    train, held = _chunks(rng, 5000), _chunks(rng, 5000)
+    norm = m.ActionNormalizer.fit(train)
+    true = norm(held)
+    perfect = m.arm_errors(true, true)
+    assert perfect["pose_rmse"] == 0.0 and perfect["gripper_rmse"] == 0.0
+    base = m.mean_action_rmse(true)
+    assert base["pose_rmse"] == pytest.approx(1.0, abs=0.03)
+    assert base["gripper_rmse"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_idle_arms_are_excluded_from_action_errors():
+    rng = np.random.default_rng(1)
+    true = _chunks(rng, 10)
+    pred = true.copy()
+    pred[5:] += 100.0  # wildly wrong, but those samples' arm is idle
+    active = np.arange(10) < 5
+    assert m.arm_errors(pred, true, active)["pose_rmse"] == 0.0
+    assert m.arm_errors(pred, true, active)["n"] == 5
+    assert np.isnan(m.arm_errors(pred, true, np.zeros(10, bool))["pose_rmse"])
+
+
+def test_fdm_score_is_one_for_a_perfect_model_and_near_zero_for_noise():
+    rng = np.random.default_rng(2)
+    true = rng.normal(size=(300, 4, 4, 16))
+    assert m.fdm_score(true, true) == pytest.approx(1.0)
+    assert abs(m.fdm_score(rng.normal(size=true.shape), true)) < 0.05
+
+
+def _timeline(n_eps=10, length=30):
+    ep = np.repeat(np.arange(n_eps), length)
+    t = np.tile(np.arange(length), n_eps)
+    return ep, t
+
+
+def test_perfect_retrieval_gives_recall_one():
+    rng = np.random.default_rng(3)
+    ep, t = _timeline()
+    z = rng.normal(size=(len(ep), 32))
+    ranks = m.hit_ranks(z, z + 1e-4 * rng.normal(size=z.shape), ep, t, ep, t, tolerance=0)
+    assert m.recall_curve(ranks, [1, 5]) == {1: 1.0, 5: 1.0}
+
+
+@pytest.mark.parametrize("tolerance", [0, 3])
+def test_random_retrieval_is_at_the_computed_chance_level(tolerance):
+    rng = np.random.default_rng(4)
+    ep, t = _timeline(n_eps=20, length=40)
+    hits = np.array([((ep == e) & (np.abs(t - ti) <= tolerance)).sum() for e, ti in zip(ep, t, strict=True)])
+    chance = m.chance_recall_at_k(len(ep), hits, 5)
+    if tolerance == 0:
+        assert chance == pytest.approx(5 / len(ep))
+    observed = [
+        m.recall_curve(m.hit_ranks(rng.normal(size=(len(ep), 16)), rng.normal(size=(len(ep), 16)), ep, t, ep, t,
+                                   tolerance=tolerance), [5])[5]
+        for _ in range(8)
+    ]
+    assert np.mean(observed) == pytest.approx(chance, abs=4 * np.std(observed) / np.sqrt(8) + 0.01)
+
+
+def test_chance_recall_closed_form():
+    assert m.chance_recall_at_k(10, np.array([1]), 1) == pytest.approx(0.1)
+    assert m.chance_recall_at_k(10, np.array([2]), 3) == pytest.approx(1 - comb(8, 3) / comb(10, 3))
+
+
+def test_hit_ranks_is_chunk_invariant_and_marks_queries_without_hits():
+    rng = np.random.default_rng(5)
+    ep, t = _timeline(6, 12)
+    q, g = rng.normal(size=(len(ep), 8)), rng.normal(size=(len(ep), 8))
+    a = m.hit_ranks(q, g, ep, t, ep, t, tolerance=1, chunk=7)
+    b = m.hit_ranks(q, g, ep, t, ep, t, tolerance=1, chunk=1000)
+    np.testing.assert_array_equal(a, b)
+    missing = m.hit_ranks(q[:3], g, ep[:3] + 100, t[:3], ep, t)
+    assert (missing == len(g) + 1).all()
+
+
+def test_linear_probe_is_fit_on_train_rows_only():
+    rng = np.random.default_rng(6)
+    x = rng.normal(size=(400, 12))
+    w_true = rng.normal(size=(12, 3))
+    y = x @ w_true
+    train = np.arange(400) < 300
+    y_poisoned = y.copy()
+    y_poisoned[~train] = 1e6  # held-out labels must never reach the fit
+    probe = m.fit_linear_probe(x[train], y_poisoned[train], ridge=1e-9)
+    np.testing.assert_allclose(m.apply_linear_probe(probe, x[~train]), y[~train], atol=1e-6)
+
+
+def test_task_phase_baseline_recovers_a_scripted_signal():
+    rng = np.random.default_rng(7)
+    task = rng.integers(0, 3, 3000)
+    phase = rng.random(3000)
+    script = np.sin(2 * np.pi * phase)[:, None] * (task[:, None] + 1)  # action = f(task, phase) only
+    feats = m.task_phase_features(task, phase, n_tasks=3, bins=20)
+    probe = m.fit_linear_probe(feats[:2000], script[:2000], ridge=1e-6)
+    resid = m.apply_linear_probe(probe, feats[2000:]) - script[2000:]
+    assert 1 - resid.var() / script[2000:].var() > 0.9
+
+
+def test_episode_split_is_by_episode_reproducible_and_reused(tmp_path):
+    eps = {"hifi_umi": list(range(20)), "egodex": list(range(9)), "one": [4]}
+    path = tmp_path / m.SPLIT_FILE
+    a = m.episode_split(eps, 0.25, seed=3, path=path)
+    assert path.is_file()
+    for name, all_eps in eps.items():
+        assert sorted(a["train"][name] + a["held_out"][name]) == all_eps
+        assert not set(a["train"][name]) & set(a["held_out"][name])
+    assert len(a["held_out"]["hifi_umi"]) == 5 and a["held_out"]["one"] == []
+    assert m.episode_split(eps, 0.5, seed=99, path=path) == a  # an existing split is reused as written
+    assert m.episode_split(eps, 0.25, seed=3) == a

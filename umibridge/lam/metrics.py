@@ -1,0 +1,243 @@
+"""Stage 1 evaluation metrics (the paper's Table II), as pure functions of arrays.
+
+Nothing here knows about the model: the evaluator (:mod:`umibridge.lam.evaluate`) encodes held-out
+samples and hands latents, decoded actions and predicted residuals to these functions. Each metric
+is defined in ``docs/method.md`` ("Stage 1 evaluation"); the choices the paper leaves open are:
+
+* **Action normalization.** Every action dimension is z-scored by the *training split's* per-dimension
+  mean and standard deviation before the error is taken, so an error of 1.0 is one standard deviation
+  and predicting the training mean scores ~1.0 (:func:`mean_action_rmse` is that baseline). The same
+  statistics are used for every variant.
+* **Pose RMSE** is over the 9 pose dimensions of one arm (Δp and r6d, all steps of the chunk);
+  **gripper error** is the RMSE of the gripper dimension alone.
+* **FDM score** is the mean cosine between the predicted and the true patch-feature residual
+  (higher is better; 1.0 is a perfect forward model, 0.0 an uninformed one).
+* **Retrieval** ranks a gallery by cosine similarity; a query's hit is any gallery item of the same
+  episode within ``tolerance`` frames of the query's own instant (neighbouring frames are
+  near-duplicates, so exact-frame retrieval measures noise). :func:`chance_recall_at_k` is the exact
+  chance level of that rule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import comb
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import norm
+
+from umibridge.io import atomic_write_json, read_json
+
+POSE_DIMS = 9  # Δp (3) + r6d (6) of one arm, one step
+ARM_DIMS = 10  # + the absolute gripper opening
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (the paper's EH R@5 interval).
+
+    Args:
+        successes: number of hits.
+        n: number of trials (the retrieval pool size).
+        confidence: two-sided confidence level.
+
+    Returns:
+        ``(low, high)``; ``(0.0, 1.0)`` when ``n == 0``.
+    """
+    if n == 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must lie in [0, n={n}], got {successes}")
+    z = float(norm.ppf(0.5 + confidence / 2))
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return float(centre - half), float(centre + half)
+
+
+@dataclass(frozen=True)
+class ActionNormalizer:
+    """Per-dimension z-scoring of action chunks, fit on the training split only.
+
+    Attributes:
+        mean: ``(D,)`` training mean of each flattened action dimension.
+        std: ``(D,)`` training standard deviation (floored so constant dimensions do not divide by 0).
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, actions: np.ndarray, floor: float = 1e-6) -> ActionNormalizer:
+        """Fit on ``(N, ...)`` training actions (trailing axes are flattened)."""
+        flat = actions.reshape(len(actions), -1).astype(np.float64)
+        return cls(mean=flat.mean(0), std=np.maximum(flat.std(0), floor))
+
+    def __call__(self, actions: np.ndarray) -> np.ndarray:
+        """Normalize ``(N, ...)`` actions; returns the same shape."""
+        flat = actions.reshape(len(actions), -1)
+        return ((flat - self.mean) / self.std).reshape(actions.shape)
+
+    def to_dict(self) -> dict:
+        """JSON-serializable form (written beside the evaluation)."""
+        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
+
+
+def arm_errors(pred: np.ndarray, true: np.ndarray, active: np.ndarray | None = None) -> dict[str, float]:
+    """Pose RMSE and gripper RMSE of one arm's normalized action chunks.
+
+    Args:
+        pred: ``(N, H, 10)`` normalized predicted chunks of one arm.
+        true: ``(N, H, 10)`` normalized true chunks.
+        active: ``(N,)`` bool, the samples where the arm is active (idle arms are excluded).
+
+    Returns:
+        ``{"pose_rmse", "gripper_rmse", "n"}`` (NaN errors when no sample is active).
+    """
+    if pred.shape != true.shape or pred.shape[-1] != ARM_DIMS:
+        raise ValueError(f"expected matching (N, H, {ARM_DIMS}) arrays, got {pred.shape} and {true.shape}")
+    keep = np.ones(len(pred), bool) if active is None else np.asarray(active, bool)
+    if not keep.any():
+        return {"pose_rmse": float("nan"), "gripper_rmse": float("nan"), "n": 0}
+    err = (pred[keep] - true[keep]).astype(np.float64)
+    return {
+        "pose_rmse": float(np.sqrt(np.mean(err[..., :POSE_DIMS] ** 2))),
+        "gripper_rmse": float(np.sqrt(np.mean(err[..., POSE_DIMS] ** 2))),
+        "n": int(keep.sum()),
+    }
+
+
+def mean_action_rmse(true: np.ndarray, active: np.ndarray | None = None) -> dict[str, float]:
+    """The mean-action baseline: :func:`arm_errors` of predicting the training mean (0 once normalized)."""
+    return arm_errors(np.zeros_like(true), true, active)
+
+
+def fdm_score(pred_residual: np.ndarray, true_residual: np.ndarray, eps: float = 1e-8) -> float:
+    """Mean cosine between predicted and true patch-feature residuals (flattened per sample); higher is better."""
+    a = pred_residual.reshape(len(pred_residual), -1).astype(np.float64)
+    b = true_residual.reshape(len(true_residual), -1).astype(np.float64)
+    cos = (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) + eps)
+    return float(cos.mean())
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    x = x.astype(np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-8)
+
+
+def hit_ranks(
+    queries: np.ndarray,
+    gallery: np.ndarray,
+    query_episode: np.ndarray,
+    query_time: np.ndarray,
+    gallery_episode: np.ndarray,
+    gallery_time: np.ndarray,
+    tolerance: int = 0,
+    chunk: int = 1024,
+) -> np.ndarray:
+    """1-based rank of each query's best-ranked hit in a cosine-similarity ranking of the gallery.
+
+    A hit is a gallery item of the query's episode within ``tolerance`` time steps of the query.
+    Memory is ``chunk × len(gallery)`` floats, so every-frame galleries of any size fit.
+
+    Returns:
+        ``(Q,)`` int ranks; ``len(gallery) + 1`` for a query with no hit in the gallery.
+    """
+    q, g = _unit(queries), _unit(gallery)
+    ranks = np.empty(len(q), dtype=np.int64)
+    for s in range(0, len(q), chunk):
+        sim = q[s : s + chunk] @ g.T
+        hit = (query_episode[s : s + chunk, None] == gallery_episode[None]) & (
+            np.abs(query_time[s : s + chunk, None] - gallery_time[None]) <= tolerance
+        )
+        best_hit = np.where(hit, sim, -np.inf).max(1)
+        # Rank = 1 + gallery items strictly more similar than the best hit (ties favour the hit).
+        ranks[s : s + chunk] = 1 + (sim > best_hit[:, None]).sum(1)
+        ranks[s : s + chunk][~hit.any(1)] = len(g) + 1
+    return ranks
+
+
+def recall_curve(ranks: np.ndarray, ks: range | list[int] = range(1, 21)) -> dict[int, float]:
+    """R@k for each k: the share of queries whose best hit ranks within the top k."""
+    return {int(k): float(np.mean(ranks <= k)) for k in ks}
+
+
+def chance_recall_at_k(n_gallery: int, n_hits: np.ndarray, k: int) -> float:
+    """Expected R@k of a random ranking: mean over queries of 1 − C(N − m, k) / C(N, k), m hits each."""
+    total = comb(n_gallery, k)
+    return float(np.mean([1.0 - comb(n_gallery - int(m), k) / total for m in n_hits]))
+
+
+def fit_linear_probe(x_train: np.ndarray, y_train: np.ndarray, ridge: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Ridge regression ``y ≈ x @ W + b`` on training rows only (the paper's † linear action probe).
+
+    The ridge penalty is scaled by the mean feature variance so one value fits latents of any scale.
+
+    Returns:
+        ``(W, b)`` with ``W`` of shape ``(D_in, D_out)``.
+    """
+    x = x_train.reshape(len(x_train), -1).astype(np.float64)
+    y = y_train.reshape(len(y_train), -1).astype(np.float64)
+    mx, my = x.mean(0), y.mean(0)
+    xc = x - mx
+    gram = xc.T @ xc
+    lam = ridge * max(float(np.trace(gram)) / max(x.shape[1], 1), 1e-12)
+    w = np.linalg.solve(gram + lam * np.eye(x.shape[1]), xc.T @ (y - my))
+    return w, my - mx @ w
+
+
+def apply_linear_probe(probe: tuple[np.ndarray, np.ndarray], x: np.ndarray) -> np.ndarray:
+    """Predict with a probe from :func:`fit_linear_probe`; returns ``(N, D_out)``."""
+    w, b = probe
+    return x.reshape(len(x), -1).astype(np.float64) @ w + b
+
+
+def task_phase_features(task: np.ndarray, phase: np.ndarray, n_tasks: int, bins: int = 10) -> np.ndarray:
+    """One-hot of (task, normalized-episode-time bin): the scripted-world baseline's only inputs.
+
+    A ridge probe on these predicts the mean action of each task phase; a variant that does not beat it
+    has learned the script, not the motion.
+    """
+    b = np.clip((np.asarray(phase) * bins).astype(np.int64), 0, bins - 1)
+    out = np.zeros((len(b), n_tasks * bins), dtype=np.float32)
+    out[np.arange(len(b)), np.asarray(task, np.int64) * bins + b] = 1.0
+    return out
+
+
+SPLIT_FILE = "split.json"
+
+
+def episode_split(
+    episodes: dict[str, list[int]], held_out_fraction: float, seed: int, path: Path | None = None
+) -> dict[str, dict[str, list[int]]]:
+    """A reproducible train / held-out split by episode (never by frame), per dataset.
+
+    When ``path`` names an existing split file it is read and returned unchanged, so an evaluation reuses
+    the split its checkpoint was trained with; otherwise the split is drawn and written there.
+
+    Args:
+        episodes: dataset name -> its episode indices.
+        held_out_fraction: share of each dataset's episodes held out (at least one when it has two or more).
+        seed: split seed.
+        path: split file (``split.json`` beside a checkpoint).
+
+    Returns:
+        ``{"train": {dataset: [...]}, "held_out": {dataset: [...]}}``.
+    """
+    if path is not None and path.is_file():
+        return read_json(path)
+    if not 0.0 < held_out_fraction < 1.0:
+        raise ValueError(f"held_out_fraction must lie in (0, 1), got {held_out_fraction}")
+    rng = np.random.default_rng(seed)
+    split: dict[str, dict[str, list[int]]] = {"train": {}, "held_out": {}}
+    for name in sorted(episodes):
+        eps = np.array(sorted(episodes[name]), dtype=np.int64)
+        n_out = int(round(len(eps) * held_out_fraction)) if len(eps) > 1 else 0
+        n_out = min(max(n_out, 1 if len(eps) > 1 else 0), len(eps) - 1) if len(eps) else 0
+        out = set(rng.permutation(eps)[:n_out].tolist())
+        split["train"][name] = [int(e) for e in eps if int(e) not in out]
+        split["held_out"][name] = sorted(int(e) for e in out)
+    if path is not None:
+        atomic_write_json(path, split)
+    return split
