@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import zipfile
 from pathlib import Path
 
 import h5py
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from umibridge.formats.egodex import EGODEX_JOINTS
+from umibridge.io import read_json
 from umibridge.synth import SynthError, generate
 from umibridge.synth.world import marvin_config_path
 
@@ -198,10 +200,32 @@ def test_deterministic_by_seed(raw, tmp_path, monkeypatch):
     monkeypatch.setitem(world.PRESETS, "test", small)
     monkeypatch.setitem(cfg.PRESETS, "test", small)
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    generate(a, scale="test", seed=3)
-    generate(b, scale="test", seed=3)
-    generate(c, scale="test", seed=4)
+    generate(a, scale="test", seed=3, workers=1)
+    generate(b, scale="test", seed=3, workers=2)
+    generate(c, scale="test", seed=4, workers=2)
     assert _array_digest(a) == _array_digest(b) != _array_digest(c)
+    assert _tree_digest(a) == _tree_digest(b)  # every file: parallel rendering changes no byte
+    mtimes = {p: p.stat().st_mtime_ns for p in b.rglob("*")}
+    kept = generate(b, scale="test", seed=3, overwrite=True, workers=2)
+    assert kept["unchanged"] and {p: p.stat().st_mtime_ns for p in b.rglob("*")} == mtimes
+    (b / read_json(b / "ground_truth" / "index.json")[0]["path"]).unlink()  # a damaged world is drawn again
+    assert not generate(b, scale="test", seed=3, overwrite=True, workers=1).get("unchanged")
+    assert _tree_digest(a) == _tree_digest(b)
+
+
+def _tree_digest(raw: Path) -> dict[str, str]:
+    """sha256 of every file; a zip by its members' bytes (zip entries carry their write time)."""
+    out = {}
+    for p in sorted(raw.rglob("*")):
+        if p.is_dir() or p.name == "synth_manifest.json":  # the manifest records the run's seconds
+            continue
+        if p.suffix == ".zip":
+            with zipfile.ZipFile(p) as z:
+                out[str(p.relative_to(raw))] = hashlib.sha256(b"".join(
+                    n.encode() + z.read(n) for n in sorted(z.namelist()))).hexdigest()
+        else:
+            out[str(p.relative_to(raw))] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
 
 
 def test_bad_input_touches_nothing(raw, tmp_path):

@@ -14,12 +14,15 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = parse_config(SynthConfig, list(sys.argv[1:] if argv is None else argv), prog="umibridge synth")
     try:
-        figures = generate(cfg.out, scale=cfg.scale, seed=cfg.seed, overwrite=cfg.overwrite, report=cfg.report)
+        figures = generate(cfg.out, scale=cfg.scale, seed=cfg.seed, overwrite=cfg.overwrite, report=cfg.report,
+                           workers=cfg.workers or None, regenerate=cfg.regenerate)
     except SynthError as e:
         print(f"umibridge synth: {e}", file=sys.stderr)
         return 2
     counts = ", ".join(f"{s}: {v['episodes']} episodes / {v['frames']} frames" for s, v in figures["sources"].items())
-    print(f"umibridge synth: wrote {cfg.out} ({counts}) in {figures['seconds']:.1f} s")
+    verb = "kept the unchanged world at" if figures.get("unchanged") else "wrote"
+    print(f"umibridge synth: {verb} {cfg.out} ({counts}) in {figures['seconds']:.1f} s, "
+          f"{figures['frames_per_s']:.0f} frames/s rendered on {figures['workers']} workers")
     return 0
 
 

@@ -61,6 +61,9 @@ class SynthConfig:
         seed: random seed; the same seed gives the same arrays.
         overwrite: replace an existing synth output folder.
         report: demo report.json to add a ``synth`` entry to (the contact sheet goes beside it).
+        workers: parallel rendering processes (0: every available core).
+        regenerate: render again even when ``out`` already holds the same world (same preset values,
+            seed, generator code and robot config), which is otherwise kept as it is.
     """
 
     out: Path = Path("outputs/demo/raw")
@@ -68,12 +71,16 @@ class SynthConfig:
     seed: int = 0
     overwrite: bool = False
     report: Path | None = None
+    workers: int = 0
+    regenerate: bool = False
 
     def __post_init__(self) -> None:
         if self.scale not in PRESETS:
             raise unknown_choice("preset", self.scale, PRESETS)
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if self.workers < 0:
+            raise ConfigError(f"workers must be >= 0 (0: every core), got {self.workers}")
         self.out = Path(self.out)
         if self.report is not None:
             self.report = Path(self.report)

@@ -13,6 +13,7 @@ pymarvin IK of the same kind of scripted TCP paths.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import time
@@ -21,12 +22,12 @@ from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from umibridge import __version__ as CODE_VERSION
+from umibridge.executors import available_cores, cpu_start_method, make_executor
 from umibridge.formats.egodex import EGODEX_FPS
 from umibridge.formats.umi_zarr import UMI_FPS, write_umi_meta
-from umibridge.io import atomic_path, atomic_write_bytes, atomic_write_json
+from umibridge.io import atomic_path, atomic_write_bytes, atomic_write_json, read_json, sha256_file, sha256_tree
 from umibridge.synth import sources as src
 from umibridge.synth.config import PRESETS, ScalePreset, SynthConfig
 from umibridge.synth.scene import DISTRACTOR_NAMES, SceneStyle
@@ -35,6 +36,7 @@ from umibridge.synth.tasks import TASKS, OperatorStyle, TimeWarp, plan_task, sam
 PAIR_TASKS = ("cup_placement", "stain_wiping", "snack_placement", "produce_sorting", "shirt_folding")
 MANIFEST = "synth_manifest.json"
 CONTACT_SHEET = "synth_contact_sheet.png"
+JOBS_DIR = ".jobs"  # per-job records inside the temporary world, merged and deleted before the commit
 IK_ATTEMPTS = 24  # probed: 3/8 to 8/8 random layouts per task are reachable along the whole path
 ROBOT_MIN_TEMPO = 0.8  # teleoperated robots move slower than hands: keeps joint speeds realistic
 # Robot episodes are slowed down until their peaks stay below these (well under the deploy safety caps
@@ -197,9 +199,192 @@ def plan_world(preset: ScalePreset, seed: int) -> dict[str, list[dict[str, Any]]
     return {"sessions": sessions + unpaired, "marvin": marvin}
 
 
+def _code_fingerprint() -> str:
+    """sha256 of the generator's own sources: any edit to how the world is drawn invalidates a cached world."""
+    pkg = Path(__file__).resolve().parent.parent
+    files = sorted([*(pkg / "synth").glob("*.py"), *(pkg / "formats").glob("*.py")])
+    return sha256_tree(files)
+
+
+def _world_identity(scale: str, preset: ScalePreset, seed: int) -> dict[str, Any]:
+    """What the world's bytes depend on: the preset's values, the seed, the generator and the robot config."""
+    cfg = marvin_config_path()
+    identity = {"preset": scale, "preset_values": dataclasses.asdict(preset), "seed": seed,
+                "code_sha256": _code_fingerprint(), "marvin_config_sha256": sha256_file(cfg) if cfg else None}
+    return json.loads(json.dumps(identity))  # as the manifest will read back (tuples become lists)
+
+
+def _unchanged_world(out: Path, identity: dict[str, Any]) -> dict[str, Any] | None:
+    """The manifest of an intact world at ``out`` drawn from the same identity, else None."""
+    try:
+        manifest = read_json(out / MANIFEST)
+        index = read_json(out / "ground_truth" / "index.json")
+    except (OSError, ValueError):
+        return None
+    if manifest.get("identity") != identity:
+        return None
+    if not all((out / e["path"]).is_file() and (out / "ground_truth" / e["arrays"]).is_file() for e in index):
+        return None
+    return manifest
+
+
+@dataclasses.dataclass(frozen=True)
+class _Job:
+    """One unit of rendering: a session (its EgoDex takes and its UMI zip) or one Marvin episode.
+
+    ``ego`` holds what the sequential order decides for each EgoDex take: its file number within
+    (part, task), and whether it carries the old annotation or no confidences.
+    """
+
+    kind: str  # "session" | "marvin"
+    item: int  # index into plan_world's "sessions" or "marvin" list
+    ego: tuple[tuple[int, int, bool, bool], ...] = ()  # (take j, file number i, old attrs, with confidences)
+
+
+def _plan_jobs(world: dict[str, list[dict[str, Any]]], with_marvin: bool) -> list[_Job]:
+    jobs, ego_counter, n_ego = [], {}, 0
+    for s_i, sess in enumerate(world["sessions"]):
+        part = "part1" if sess["kind"] == "unpaired" else "paired"
+        ego = []
+        for j in sess["ego"]:
+            i = ego_counter.get((part, sess["task"]), 0)
+            ego_counter[(part, sess["task"])] = i + 1
+            ego.append((j, i, n_ego % 4 == 3, n_ego % 3 != 2))
+            n_ego += 1
+        jobs.append(_Job("session", s_i, tuple(ego)))
+    if with_marvin:
+        jobs += [_Job("marvin", m_i) for m_i in range(len(world["marvin"]))]
+    return jobs
+
+
+class _RenderStep:
+    """The datatrove step: rank ``r`` renders job ``r`` into the shared temporary world folder.
+
+    Each rank re-plans the world from the seed (cheap, no rendering) rather than receiving it, so a
+    rank's bytes depend on nothing but (preset, seed, job) and the output equals a sequential run.
+    Its records go to ``.jobs/<rank>.json`` (+ contact-sheet tiles), merged by :func:`generate` in job order.
+    """
+
+    def __init__(self, tmp: Path, preset: ScalePreset, seed: int) -> None:
+        self.tmp, self.preset, self.seed = tmp, preset, seed
+
+    def __call__(self, data, rank: int = 0, world_size: int = 1):
+        world = plan_world(self.preset, self.seed)
+        jobs = _plan_jobs(world, with_marvin=True)
+        result = _render_job(jobs[rank], world, self.tmp, self.preset)
+        tiles = result.pop("tiles")
+        jobs_dir = self.tmp / JOBS_DIR
+        _save_npz(jobs_dir / f"{rank:05d}.npz", {f"{k[0]}|{k[1]}|{n}": im for k, ims in tiles.items()
+                                                  for n, im in enumerate(ims)})
+        atomic_write_json(jobs_dir / f"{rank:05d}.json", result)
+        yield from data or ()
+
+
+def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, preset: ScalePreset) -> dict[str, Any]:
+    """Render one job into ``tmp``; returns its ground-truth index rows, pairs and contact-sheet tiles."""
+    sheet = _ContactSheet()
+    gt_dir = tmp / "ground_truth"
+    index, pairs = [], []
+
+    def record(source, episode_id, path, episode, labels, gt, fps):
+        name = episode_id.replace(":", "_").replace("/", "_").replace("#", "_") + ".npz"
+        arrays = {k: v for k, v in gt.items() if k != "idle_arms"}
+        arrays["distractor_names"] = np.array(DISTRACTOR_NAMES)
+        _save_npz(gt_dir / "arrays" / name, arrays)
+        index.append({"source": source, "episode_id": episode_id, "path": path, "episode": episode,
+                      "task": labels["task"], "scene": labels["scene"], "operator": labels["operator"],
+                      "session": labels["session"], "idle_arms": gt["idle_arms"], "n_frames": len(gt["t"]),
+                      "fps": fps, "arrays": f"arrays/{name}", "kind": labels.get("kind", "")})
+
+    if job.kind == "session":
+        sess = world["sessions"][job.item]
+        rng, task = sess["rng"], sess["task"]
+        spec = TASKS[task]
+        labels = {k: sess[k] for k in ("task", "scene", "operator", "session", "kind")}
+        ego_warps = {j: _ego_warp(sess["takes"][j].plan.duration, rng) for j in sess["ego"]}
+        umi_warps = {j: _umi_warp(sess["takes"][j].plan.duration, rng) for j in sess["umi"]}
+        ego_ids = {}
+        T_world = src.world_frame(rng)  # one ARKit origin per recording session
+        part = "part1" if sess["kind"] == "unpaired" else "paired"
+        for j, i, old, with_confidences in job.ego:
+            take = sess["takes"][j]
+            folder = tmp / "egodex" / part / task
+            folder.mkdir(parents=True, exist_ok=True)
+            warp = ego_warps[j]
+            gt = src.write_egodex(folder / f"{i}.hdf5", folder / f"{i}.mp4", take, warp,
+                                  size=preset.ego_size, attrs=_ego_attrs(spec, sess, take.take, old=old),
+                                  T_world_table=T_world, with_confidences=with_confidences, rng=rng,
+                                  sample=sheet.hook(src.n_frames(warp, EGODEX_FPS)))
+            eid = f"egodex:{part}/{task}/{i}"
+            ego_ids[j] = eid
+            record("egodex", eid, f"egodex/{part}/{task}/{i}.hdf5", None, labels, gt, EGODEX_FPS)
+        if sess["umi"]:
+            rel = f"hifi_umi/{task}/{sess['session']}"
+            (tmp / rel).mkdir(parents=True, exist_ok=True)
+            takes = [(sess["takes"][j], umi_warps[j]) for j in sess["umi"]]
+            gts = src.write_umi_session(tmp / rel / "dataset.zarr.zip", takes,
+                                        sample=sheet.hook(src.n_frames(takes[0][1], UMI_FPS)))
+            write_umi_meta(tmp / rel / "dataset_meta.json", task=spec.instruction, task_name=task,
+                           scene=sess["scene"], operator=sess["operator"], session=sess["session"],
+                           episodes=[{"episode": e, "take": sess["takes"][j].take}
+                                     for e, j in enumerate(sess["umi"])])
+            for e, (j, gt) in enumerate(zip(sess["umi"], gts, strict=True)):
+                uid = f"hifi_umi:{task}/{sess['session']}#{e}"
+                record("hifi_umi", uid, f"{rel}/dataset.zarr.zip", e, labels, gt, UMI_FPS)
+                if sess["kind"] == "pair" and j in ego_ids:
+                    n_ego_frames = src.n_frames(ego_warps[j], EGODEX_FPS)
+                    u = ego_warps[j].inverse(np.arange(n_ego_frames) / EGODEX_FPS)
+                    corr = np.clip(umi_warps[j](u) * UMI_FPS, 0, len(gt["t"]) - 1)
+                    pairs.append({"ego": ego_ids[j], "umi": uid, "take": sess["takes"][j].take,
+                                  "speed_ratio": umi_warps[j].scale, "ego_to_umi_frame": corr.tolist()})
+    else:
+        from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
+
+        kin = MarvinKinematics(marvin_config_path())
+        m = world["marvin"][job.item]
+        rng = m["rng"]
+        labels = {"task": m["task"], "scene": m["scene"], "operator": m["operator"], "session": m["session"],
+                  "kind": "robot"}
+        rel = f"marvin/{m['task']}/{m['session']}/episode_{m['episode']:06d}.hdf5"
+        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+        robot_preset = dataclasses.replace(preset, tempo=max(preset.tempo, ROBOT_MIN_TEMPO))
+        errors = []
+        for _attempt in range(IK_ATTEMPTS):  # a fresh layout when IK cannot follow the path
+            take = _take(m["task"], m["style"], OperatorStyle.sample(rng), robot_preset, rng, "take000",
+                         force_idle=m["episode"] == 1)
+            warp = TimeWarp(take.plan.duration, float(rng.uniform(1.0, 1.3)))
+            try:
+                warp = _fit_robot_speed(kin, take, warp)
+                hook = sheet.hook(src.n_frames(warp, src.CAMERA_HZ))
+                gt = src.write_marvin(tmp / rel, take, warp, kin, labels, rng, sample=hook)
+                break
+            except IKFailure as e:
+                errors.append(str(e))
+        else:
+            raise RuntimeError(f"no reachable layout for Marvin episode {m['episode']} after {IK_ATTEMPTS} "
+                               f"tries: {errors[-3:]}")
+        record("marvin", f"marvin:{m['task']}/{m['session']}/episode_{m['episode']:06d}", rel, None, labels,
+               gt, src.CAMERA_HZ)
+    return {"index": index, "pairs": pairs, "tiles": sheet.tiles}
+
+
+def _read_job(jobs_dir: Path, rank: int) -> tuple[dict[str, Any], dict[tuple[str, str], list[np.ndarray]]]:
+    result = read_json(jobs_dir / f"{rank:05d}.json")
+    tiles: dict[tuple[str, str], list[np.ndarray]] = {}
+    with np.load(jobs_dir / f"{rank:05d}.npz", allow_pickle=False) as z:
+        for name in sorted(z.files, key=lambda n: int(n.rsplit("|", 1)[1])):
+            source, view, _ = name.split("|")
+            tiles.setdefault((source, view), []).append(z[name])
+    return result, tiles
+
+
 def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: bool = False,
-             report: Path | None = None) -> dict:
+             report: Path | None = None, workers: int | None = None, regenerate: bool = False) -> dict:
     """Write the synthetic world to ``out`` (see docs/formats/raw_layouts.md) and return its figures.
+
+    Sessions and Marvin episodes render in parallel, one datatrove task each (a forked local process,
+    ``workers`` at a time); the world is byte-identical for any ``workers``. A world already at ``out``
+    drawn from the same preset values, seed, generator code and robot config is kept as it is.
 
     Args:
         out: the RAW folder to create.
@@ -207,9 +392,11 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
         seed: the world's seed; the same seed writes the same arrays.
         overwrite: replace an existing synth output at ``out``.
         report: demo ``report.json``; gets a ``synth`` entry, the contact sheet goes beside it.
+        workers: parallel rendering processes (default: every available core).
+        regenerate: render again even when ``out`` already holds the same world.
 
     Returns:
-        Figures: episodes and frames per source, pairs, seconds, contact sheet path.
+        Figures: episodes and frames per source, pairs, seconds, frames/s, contact sheet path.
 
     Raises:
         SynthError: unknown preset, unwritable path, or a non-empty ``out`` without ``overwrite``;
@@ -220,131 +407,82 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
         raise SynthError(f"unknown preset {scale!r}; choose one of {list(PRESETS)}")
     out = Path(out)
     report = Path(report) if report is not None else None
-    _check_output(out, overwrite, report)
-    SynthConfig(out=out, scale=scale, seed=seed, overwrite=overwrite, report=report)  # validates the values
+    workers = available_cores() if workers is None else workers
+    SynthConfig(out=out, scale=scale, seed=seed, overwrite=overwrite, report=report, workers=workers)  # validates
     preset = PRESETS[scale]
-    world = plan_world(preset, seed)
-    sheet = _ContactSheet()
-    counts = {s: {"episodes": 0, "frames": 0} for s in ("egodex", "hifi_umi", "marvin")}
-    index, pairs, pair_arrays = [], [], {}
-    skipped: dict[str, str] = {}
-    with atomic_path(out) as tmp:
-        tmp.mkdir(parents=True)
-        gt_dir = tmp / "ground_truth"
-        (gt_dir / "arrays").mkdir(parents=True)
-
-        def record(source, episode_id, path, episode, labels, gt, fps):
-            name = episode_id.replace(":", "_").replace("/", "_").replace("#", "_") + ".npz"
-            arrays = {k: v for k, v in gt.items() if k != "idle_arms"}
-            arrays["distractor_names"] = np.array(DISTRACTOR_NAMES)
-            _save_npz(gt_dir / "arrays" / name, arrays)
-            index.append({"source": source, "episode_id": episode_id, "path": path, "episode": episode,
-                          "task": labels["task"], "scene": labels["scene"], "operator": labels["operator"],
-                          "session": labels["session"], "idle_arms": gt["idle_arms"], "n_frames": len(gt["t"]),
-                          "fps": fps, "arrays": f"arrays/{name}", "kind": labels.get("kind", "")})
-            counts[source]["episodes"] += 1
-            counts[source]["frames"] += len(gt["t"])
-
-        ego_counter: dict[tuple[str, str], int] = {}
-        n_ego = 0
-        for sess in tqdm(world["sessions"], desc="synth sessions", disable=None):
-            rng, task = sess["rng"], sess["task"]
-            spec = TASKS[task]
-            labels = {k: sess[k] for k in ("task", "scene", "operator", "session", "kind")}
-            ego_warps = {j: _ego_warp(sess["takes"][j].plan.duration, rng) for j in sess["ego"]}
-            umi_warps = {j: _umi_warp(sess["takes"][j].plan.duration, rng) for j in sess["umi"]}
-            ego_ids = {}
-            T_world = src.world_frame(rng)  # one ARKit origin per recording session
-            part = "part1" if sess["kind"] == "unpaired" else "paired"
-            for j in sess["ego"]:
-                take = sess["takes"][j]
-                i = ego_counter.get((part, task), 0)
-                ego_counter[(part, task)] = i + 1
-                folder = tmp / "egodex" / part / task
-                folder.mkdir(parents=True, exist_ok=True)
-                attrs = _ego_attrs(spec, sess, take.take, old=(n_ego % 4 == 3))
-                warp = ego_warps[j]
-                hook = sheet.hook(src.n_frames(warp, EGODEX_FPS))
-                gt = src.write_egodex(folder / f"{i}.hdf5", folder / f"{i}.mp4", take, warp,
-                                      size=preset.ego_size, attrs=attrs, T_world_table=T_world,
-                                      with_confidences=(n_ego % 3 != 2), rng=rng, sample=hook)
-                n_ego += 1
-                eid = f"egodex:{part}/{task}/{i}"
-                ego_ids[j] = eid
-                record("egodex", eid, f"egodex/{part}/{task}/{i}.hdf5", None, labels, gt, EGODEX_FPS)
-            if sess["umi"]:
-                rel = f"hifi_umi/{task}/{sess['session']}"
-                (tmp / rel).mkdir(parents=True, exist_ok=True)
-                takes = [(sess["takes"][j], umi_warps[j]) for j in sess["umi"]]
-                hook = sheet.hook(src.n_frames(takes[0][1], UMI_FPS))
-                gts = src.write_umi_session(tmp / rel / "dataset.zarr.zip", takes, sample=hook)
-                write_umi_meta(tmp / rel / "dataset_meta.json", task=spec.instruction, task_name=task,
-                               scene=sess["scene"], operator=sess["operator"], session=sess["session"],
-                               episodes=[{"episode": e, "take": sess["takes"][j].take}
-                                         for e, j in enumerate(sess["umi"])])
-                for e, (j, gt) in enumerate(zip(sess["umi"], gts, strict=True)):
-                    uid = f"hifi_umi:{task}/{sess['session']}#{e}"
-                    record("hifi_umi", uid, f"{rel}/dataset.zarr.zip", e, labels, gt, UMI_FPS)
-                    if sess["kind"] == "pair" and j in ego_ids:
-                        key = f"pair_{len(pairs):04d}"
-                        n_ego_frames = src.n_frames(ego_warps[j], EGODEX_FPS)
-                        u = ego_warps[j].inverse(np.arange(n_ego_frames) / EGODEX_FPS)
-                        corr = umi_warps[j](u) * UMI_FPS
-                        pair_arrays[key] = np.clip(corr, 0, len(gt["t"]) - 1)
-                        pairs.append({"ego": ego_ids[j], "umi": uid, "ego_to_umi_frame": f"pairs.npz:{key}",
-                                      "take": sess["takes"][j].take, "speed_ratio": umi_warps[j].scale})
-        cfg = marvin_config_path()
-        if world["marvin"] and cfg is None:
-            skipped["marvin"] = "kinematics config ccs_m6.MvKDCfg not found (set UMIBRIDGE_MARVIN_CFG)"
-        elif world["marvin"]:
-            from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
-
-            kin = MarvinKinematics(cfg)
-            for m in tqdm(world["marvin"], desc="synth marvin", disable=None):
-                rng = m["rng"]
-                labels = {"task": m["task"], "scene": m["scene"], "operator": m["operator"], "session": m["session"],
-                          "kind": "robot"}
-                rel = f"marvin/{m['task']}/{m['session']}/episode_{m['episode']:06d}.hdf5"
-                (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-                robot_preset = dataclasses.replace(preset, tempo=max(preset.tempo, ROBOT_MIN_TEMPO))
-                errors = []
-                for _attempt in range(IK_ATTEMPTS):  # a fresh layout when IK cannot follow the path
-                    take = _take(m["task"], m["style"], OperatorStyle.sample(rng), robot_preset, rng, "take000",
-                                 force_idle=m["episode"] == 1)
-                    warp = TimeWarp(take.plan.duration, float(rng.uniform(1.0, 1.3)))
-                    try:
-                        warp = _fit_robot_speed(kin, take, warp)
-                        hook = sheet.hook(src.n_frames(warp, src.CAMERA_HZ))
-                        gt = src.write_marvin(tmp / rel, take, warp, kin, labels, rng, sample=hook)
-                        break
-                    except IKFailure as e:
-                        errors.append(str(e))
-                else:
-                    raise RuntimeError(f"no reachable layout for Marvin episode {m['episode']} after {IK_ATTEMPTS} "
-                                       f"tries: {errors[-3:]}")
-                record("marvin", f"marvin:{m['task']}/{m['session']}/episode_{m['episode']:06d}", rel, None, labels,
-                       gt, src.CAMERA_HZ)
-        _save_npz(gt_dir / "pairs.npz", pair_arrays)
-        atomic_write_json(gt_dir / "index.json", index)
-        atomic_write_json(gt_dir / "pairs.json", pairs)
-        sheet_path = (report.parent if report is not None else out) / CONTACT_SHEET
-        png = sheet.png()
-        figures = {
-            "scale": scale, "seed": seed, "sources": counts, "pairs": len(pairs),
-            "sessions": sum(1 for s in world["sessions"] if s["kind"] != "unpaired"),
-            "seconds": round(time.perf_counter() - t0, 2), "contact_sheet": str(sheet_path), "skipped": skipped,
-        }
-        atomic_write_json(tmp / MANIFEST, {"format": "umibridge.synth_manifest", "code_version": CODE_VERSION,
-                                           "preset": scale, "preset_values": dataclasses.asdict(preset), **figures})
-        if out.exists() and overwrite:
-            shutil.rmtree(out)
-    atomic_write_bytes(sheet_path, png)
+    identity = _world_identity(scale, preset, seed)
+    kept = None if regenerate else _unchanged_world(out, identity)
+    if kept is None:
+        _check_output(out, overwrite, report)
+        figures, png = _render_world(out, scale, preset, seed, workers, identity, overwrite, report, t0)
+    else:
+        figures = {k: kept[k] for k in ("scale", "seed", "sources", "pairs", "sessions", "skipped", "workers",
+                                         "render_seconds", "frames_per_s")}
+        figures["contact_sheet"] = str((report.parent if report is not None else out) / CONTACT_SHEET)
+        figures["unchanged"] = True  # nothing rendered: the same world was already there
+        png = (out / CONTACT_SHEET).read_bytes() if (out / CONTACT_SHEET).is_file() else None
+    if png is not None:
+        atomic_write_bytes(Path(figures["contact_sheet"]), png)
     figures["seconds"] = round(time.perf_counter() - t0, 2)
     if report is not None:
         from umibridge.report import update_report
 
         update_report(report, "synth", figures)
     return figures
+
+
+def _render_world(out: Path, scale: str, preset: ScalePreset, seed: int, workers: int, identity: dict[str, Any],
+                  overwrite: bool, report: Path | None, t0: float) -> tuple[dict[str, Any], bytes]:
+    world = plan_world(preset, seed)
+    skipped: dict[str, str] = {}
+    has_marvin = marvin_config_path() is not None
+    if world["marvin"] and not has_marvin:
+        skipped["marvin"] = "kinematics config ccs_m6.MvKDCfg not found (set UMIBRIDGE_MARVIN_CFG)"
+    jobs = _plan_jobs(world, with_marvin=has_marvin)
+    with atomic_path(out) as tmp:
+        (tmp / "ground_truth" / "arrays").mkdir(parents=True)
+        jobs_dir = tmp / JOBS_DIR
+        step = _RenderStep(tmp, preset, seed)
+        start = cpu_start_method() if min(workers, len(jobs)) > 1 else "forkserver"
+        make_executor("local", [step], tasks=len(jobs), workers=workers, logging_dir=jobs_dir / "logs",
+                      start_method=start).run()
+        index, pairs, pair_arrays = [], [], {}
+        sheet = _ContactSheet()
+        for rank in range(len(jobs)):
+            result, tiles = _read_job(jobs_dir, rank)
+            index += result["index"]
+            for p in result["pairs"]:  # pair keys follow the sequential order of the jobs
+                key = f"pair_{len(pairs):04d}"
+                pair_arrays[key] = np.asarray(p.pop("ego_to_umi_frame"), dtype=np.float64)
+                pairs.append({"ego": p["ego"], "umi": p["umi"], "ego_to_umi_frame": f"pairs.npz:{key}",
+                              "take": p["take"], "speed_ratio": p["speed_ratio"]})
+            for key, ims in tiles.items():
+                sheet.tiles.setdefault(key, ims)  # the first episode of each (source, view), as sequentially
+        shutil.rmtree(jobs_dir)
+        gt_dir = tmp / "ground_truth"
+        _save_npz(gt_dir / "pairs.npz", pair_arrays)
+        atomic_write_json(gt_dir / "index.json", index)
+        atomic_write_json(gt_dir / "pairs.json", pairs)
+        counts = {s: {"episodes": 0, "frames": 0} for s in ("egodex", "hifi_umi", "marvin")}
+        for e in index:
+            counts[e["source"]]["episodes"] += 1
+            counts[e["source"]]["frames"] += e["n_frames"]
+        render_s = time.perf_counter() - t0
+        n_frames = sum(c["frames"] for c in counts.values())
+        figures = {
+            "scale": scale, "seed": seed, "sources": counts, "pairs": len(pairs),
+            "sessions": sum(1 for s in world["sessions"] if s["kind"] != "unpaired"), "skipped": skipped,
+            "workers": min(workers, len(jobs)), "render_seconds": round(render_s, 2),
+            "frames_per_s": round(n_frames / render_s, 1),
+            "contact_sheet": str((report.parent if report is not None else out) / CONTACT_SHEET),
+        }
+        png = sheet.png()
+        atomic_write_bytes(tmp / CONTACT_SHEET, png)
+        atomic_write_json(tmp / MANIFEST, {"format": "umibridge.synth_manifest", "code_version": CODE_VERSION,
+                                           "identity": identity, **figures})
+        if out.exists() and overwrite:
+            shutil.rmtree(out)
+    return figures, png
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
