@@ -40,8 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
+from umibridge.robots.marvin.kinematics import packaged_kinematics_config
+
 ROOT = Path(__file__).resolve().parents[1]
-KIN_CFG = ROOT.parent / "shared" / "marvin" / "ccs_m6.MvKDCfg"
+KIN_CFG = packaged_kinematics_config()
 RES = "224x224"
 VCODECS = ("libsvtav1", "h264")  # the converter's default first: it gives the headline ratio
 WORKERS = (1, 2)
@@ -216,13 +218,11 @@ def rss_child(n_episodes: int) -> None:
 
 
 def write_inputs(raw: Path) -> list[str]:
-    """The raw trees of every source (Marvin needs the kinematics config); returns the sources written."""
+    """The raw trees of every source; returns the sources written."""
     from umibridge.formats.umi_zarr import UMI_FPS
 
     write_umi(raw / "hifi_umi/wipe/s000", EPISODES, int(round(SECONDS["hifi_umi"] * UMI_FPS)), 224)
     write_egodex(raw / "egodex/part1/pick", EPISODES, int(SECONDS["egodex"] * 30))
-    if not KIN_CFG.is_file():
-        return ["hifi_umi", "egodex"]
     write_marvin(raw / "marvin/fold/s000", EPISODES, int(SECONDS["marvin"] * 30))
     return ["hifi_umi", "egodex", "marvin"]
 

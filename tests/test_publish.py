@@ -8,8 +8,8 @@ import pytest
 from test_convert_world import write_umi_session  # noqa: I001
 
 from umibridge import publish
+from umibridge.cards import CardError, render_card
 from umibridge.converters import convert_source
-from umibridge.converters.cards import CardError, render_card
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from umibridge.config import ConfigError
 from umibridge.converters.base import CONVERTERS, ConvertConfig, RejectedEpisode, get_converter, register_converter
 
 # raw sub-folder of each source under RAW/ (docs/formats/raw_layouts.md), in conversion order
@@ -26,11 +27,23 @@ __all__ = ["CONVERTERS", "ConvertConfig", "RejectedEpisode", "convert_all", "con
            "make_config", "register_converter"]
 
 
+def config_fields(name: str) -> set[str]:
+    """The field names of source ``name``'s config class."""
+    return {f.name for f in dataclasses.fields(get_converter(name).config_class)}
+
+
 def make_config(name: str, src: str | Path, out: str | Path, **overrides: Any) -> ConvertConfig:
-    """The config of source ``name`` with ``src``/``out`` and every override the class knows (others ignored)."""
+    """The config of source ``name`` with ``src``/``out`` and ``overrides`` (None values keep the default).
+
+    Raises:
+        ConfigError: an override the config class has no field for (named, with the valid ones).
+    """
+    known = config_fields(name)
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ConfigError(f"unknown {name} config option(s) {unknown}; valid: {sorted(known - {'src', 'out'})}")
     cls = get_converter(name).config_class
-    known = {f.name for f in dataclasses.fields(cls)}
-    return cls(src=Path(src), out=Path(out), **{k: v for k, v in overrides.items() if k in known and v is not None})
+    return cls(src=Path(src), out=Path(out), **{k: v for k, v in overrides.items() if v is not None})
 
 
 def convert_source(name: str, src: str | Path, out: str | Path, cfg: ConvertConfig | None = None,
@@ -75,12 +88,17 @@ def convert_all(raw: str | Path, out: str | Path, workers: int = 2, report: str 
     overrides.setdefault("vcodec", DEMO_VCODEC)
     # staging beside the datasets folder, so OUT/ holds nothing but datasets
     staging_root = Path(overrides.pop("staging", None) or out.with_name(out.name + ".staging"))
+    fields = {name: config_fields(name) for name in RAW_FOLDERS}
+    unknown = sorted(set(overrides) - set().union(*fields.values()))
+    if unknown:  # an option no source has; one that only some have goes to those alone
+        raise ConfigError(f"unknown convert option(s) {unknown}; valid: {sorted(set().union(*fields.values()))}")
     t0 = time.perf_counter()
     per_source = {}
     for name, folder in RAW_FOLDERS.items():
         if not (raw / folder).is_dir():
             continue
-        cfg = make_config(name, raw / folder, out / name, workers=workers, staging=staging_root / name, **overrides)
+        mine = {k: v for k, v in overrides.items() if k in fields[name]}
+        cfg = make_config(name, raw / folder, out / name, workers=workers, staging=staging_root / name, **mine)
         per_source[name] = convert_source(name, cfg.src, cfg.out, cfg)
     seconds = time.perf_counter() - t0
     if any(f.get("submitted") for f in per_source.values()):  # Slurm: jobs queued, nothing to count yet

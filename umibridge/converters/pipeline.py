@@ -321,7 +321,7 @@ def _empty_dataset(conv: Converter, cfg: ConvertConfig, root: Path, repo_id: str
 
 def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str) -> dict[str, Any]:
     """Aggregate the committed units of ``refs`` into ``cfg.out`` (skipped when already up to date)."""
-    from umibridge.converters.cards import render_card
+    from umibridge.cards import render_card
     from umibridge.converters.merge import merge_datasets
     from umibridge.converters.validate import DatasetInvalid, validate_dataset
 

@@ -1,9 +1,9 @@
 """The feature-shard format, shard keys and checksums (the cache's on-disk contract).
 
-Layout of a cache folder (``dataset_cards/feature_shards.md`` is the user-facing version)::
+Layout of a cache folder (``umibridge/dataset_cards/feature_shards.md`` is the user-facing version)::
 
     <out>/feature_store.json                          # index: shards, keys, shapes, dtype, encoder (written last)
-    <out>/README.md                                   # card rendered from dataset_cards/feature_shards.md
+    <out>/README.md                                   # card rendered from umibridge/dataset_cards/feature_shards.md
     <out>/<dataset>/<camera>/ep000000-000063.safetensors   # one shard: episodes 0..63 of one camera
     <out>/<dataset>/<camera>/ep000000-000063.json          # its completion manifest (key + sha256)
 

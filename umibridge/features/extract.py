@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from umibridge.converters.cards import CARDS_DIR, render_template
+from umibridge.cards import load_template, render_template
 from umibridge.executors import make_executor
 from umibridge.features.cache import (
     CODE_VERSION,
@@ -36,7 +36,6 @@ from umibridge.features.source import DatasetVideos, EpisodeVideo
 from umibridge.io import atomic_write_json, atomic_write_text, config_hash, read_json, remove_orphan_partials
 from umibridge.report import update_report
 
-CARD_TEMPLATE = CARDS_DIR / "feature_shards.md"
 _ENCODERS: dict[tuple, DinoEncoder] = {}  # one model per process, shared by the shards it runs
 
 
@@ -257,7 +256,7 @@ def write_store_index(cfg: FeatureConfig, encoder: DinoEncoder, plans: list[Shar
 
 
 def render_card(index: dict[str, Any]) -> str:
-    """README.md of a cache folder from ``dataset_cards/feature_shards.md`` (``{{ name }}`` placeholders)."""
+    """README.md of a cache folder from the ``feature_shards`` card template (``{{ name }}`` placeholders)."""
     rows = [
         f"| {name} | {cam} | {c['episodes']} | {c['frames']} | {c['fps']:g} |"
         for name, d in index["datasets"].items()
@@ -284,9 +283,7 @@ def render_card(index: dict[str, Any]) -> str:
         "bytes_per_frame": index["bytes_per_frame"],
         "table": "\n".join(["| dataset | camera | episodes | frames | fps kept |", "|---|---|---|---|---|", *rows]),
     }
-    if not CARD_TEMPLATE.is_file():  # an installed wheel carries no dataset_cards/: keep the facts at least
-        return "# DINOv2 feature cache\n\n" + "\n".join(f"- {k}: {v}" for k, v in values.items() if k != "table") + "\n"
-    return render_template(CARD_TEMPLATE.read_text(encoding="utf-8"), values)
+    return render_template(load_template("feature_shards"), values)
 
 
 def extract_features(

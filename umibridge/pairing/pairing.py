@@ -658,12 +658,7 @@ def write_paired_dataset(root: Path, samples: list[dict[str, Any]], cfg: PairCon
 
 
 def render_card(info: dict[str, Any]) -> str:
-    """The dataset card of D_EH^P from ``dataset_cards/ego_umi_pairs.md`` (``{{ key }}`` placeholders)."""
-    from umibridge.converters.cards import CARDS_DIR, render_template
+    """The dataset card of D_EH^P from the ``ego_umi_pairs`` card template (``{{ key }}`` placeholders)."""
+    from umibridge.cards import load_template, render_template
 
-    template = CARDS_DIR / "ego_umi_pairs.md"
-    if template.exists():
-        text = template.read_text(encoding="utf-8")
-    else:  # installed without the repository's cards
-        text = "# ego_umi_pairs\n\n{{ n_pairs }} pairs, {{ n_samples }} samples\n"
-    return render_template(text, {"license": "other", **info})
+    return render_template(load_template("ego_umi_pairs"), {"license": "other", **info})

@@ -63,12 +63,11 @@ class SynthError(RuntimeError):
     """Bad input to ``synth`` (unknown preset, unwritable or occupied output); nothing was touched."""
 
 
-def marvin_config_path() -> Path | None:
-    """The CCS-M6 kinematics config (:func:`default_kinematics_config`), or None when it is absent."""
+def marvin_config_path() -> Path:
+    """The CCS-M6 kinematics config (:func:`default_kinematics_config`: the packaged one unless overridden)."""
     from umibridge.robots.marvin.kinematics import default_kinematics_config
 
-    p = default_kinematics_config()
-    return p if p.is_file() else None
+    return default_kinematics_config()
 
 
 def _check_output(out: Path, overwrite: bool, report: Path | None) -> None:
@@ -227,7 +226,7 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
     sheet = _ContactSheet()
     counts = {s: {"episodes": 0, "frames": 0} for s in ("egodex", "hifi_umi", "marvin")}
     index, pairs, pair_arrays = [], [], {}
-    skipped: dict[str, str] = {}
+    kin_config = marvin_config_path() if world["marvin"] else None  # a missing override fails before any write
     with atomic_path(out) as tmp:
         tmp.mkdir(parents=True)
         gt_dir = tmp / "ground_truth"
@@ -293,13 +292,10 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
                         pair_arrays[key] = np.clip(corr, 0, len(gt["t"]) - 1)
                         pairs.append({"ego": ego_ids[j], "umi": uid, "ego_to_umi_frame": f"pairs.npz:{key}",
                                       "take": sess["takes"][j].take, "speed_ratio": umi_warps[j].scale})
-        cfg = marvin_config_path()
-        if world["marvin"] and cfg is None:
-            skipped["marvin"] = "kinematics config ccs_m6.MvKDCfg not found (set UMIBRIDGE_MARVIN_CFG)"
-        elif world["marvin"]:
+        if world["marvin"]:
             from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
 
-            kin = MarvinKinematics(cfg)
+            kin = MarvinKinematics(kin_config)
             for m in tqdm(world["marvin"], desc="synth marvin", disable=None):
                 rng = m["rng"]
                 labels = {"task": m["task"], "scene": m["scene"], "operator": m["operator"], "session": m["session"],
@@ -332,7 +328,7 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
         figures = {
             "scale": scale, "seed": seed, "sources": counts, "pairs": len(pairs),
             "sessions": sum(1 for s in world["sessions"] if s["kind"] != "unpaired"),
-            "seconds": round(time.perf_counter() - t0, 2), "contact_sheet": str(sheet_path), "skipped": skipped,
+            "seconds": round(time.perf_counter() - t0, 2), "contact_sheet": str(sheet_path),
         }
         atomic_write_json(tmp / MANIFEST, {"format": "umibridge.synth_manifest", "code_version": CODE_VERSION,
                                            "preset": scale, "preset_values": dataclasses.asdict(preset), **figures})

@@ -3,7 +3,7 @@
 The SDK speaks degrees and millimetres in each arm's own base frame; everything here speaks
 radians and metres in the robot BODY frame (x forward, y left, z up, origin between the
 shoulders). Arm "A" (SDK serial 0) is the LEFT arm and "B" (serial 1) the RIGHT arm
-(research/formats.md section 3.1).
+(docs/formats/marvin_teleop.md, "Arms").
 
 Mounting (documented in docs/formats/marvin_teleop.md): the shoulder joints sit at
 y = +/-0.2145 m (the SDK's bundled interference model ``CordDef_CCSM6.Cord``), and each
@@ -13,6 +13,7 @@ kinematics config (left ``0, 9.81, 0``: base +y is down; right ``0, -9.81, 0``).
 
 from __future__ import annotations
 
+import importlib.resources
 import os
 import threading
 from dataclasses import dataclass, field
@@ -24,19 +25,30 @@ from umibridge.geometry import ARM_ORDER, make_pose, pose_inv, rotvec_to_matrix
 
 ARM_SERIAL = {"left": 0, "right": 1}
 KINEMATICS_CONFIG_ENV = "UMIBRIDGE_MARVIN_CFG"
+PACKAGED_KINEMATICS_CONFIG = "ccs_m6.MvKDCfg"
 SHOULDER_OFFSET_M = 0.2145
 
 
-def default_kinematics_config() -> Path:
-    """``$UMIBRIDGE_MARVIN_CFG``, else ``shared/marvin/ccs_m6.MvKDCfg`` beside the checkout.
+def packaged_kinematics_config() -> Path:
+    """The vendor's ``ccs_m6.MvKDCfg`` shipped inside the package (``vendor/``, with its LICENSE and NOTICE)."""
+    resource = importlib.resources.files(__package__) / "vendor" / PACKAGED_KINEMATICS_CONFIG
+    # pymarvin's C++ reader needs a path on disk; a setuptools wheel installs as plain files.
+    return Path(str(resource))
 
-    The path may not exist: callers decide whether a missing config is an error or a skip.
+
+def default_kinematics_config() -> Path:
+    """``$UMIBRIDGE_MARVIN_CFG`` when set, else the packaged CCS-M6 config.
+
+    Raises:
+        KinematicsConfigError: ``$UMIBRIDGE_MARVIN_CFG`` names a file that does not exist.
     """
     env = os.environ.get(KINEMATICS_CONFIG_ENV)
-    if env:
-        return Path(env)
-    # <parent>/<checkout>/umibridge/robots/marvin/kinematics.py -> parents[4] holds the checkout and shared/
-    return Path(__file__).resolve().parents[4] / "shared" / "marvin" / "ccs_m6.MvKDCfg"
+    if not env:
+        return packaged_kinematics_config()
+    if not Path(env).is_file():
+        raise KinematicsConfigError(f"${KINEMATICS_CONFIG_ENV}={env} is not a file; unset it to use the packaged "
+                                    f"{PACKAGED_KINEMATICS_CONFIG}")
+    return Path(env)
 
 
 class KinematicsError(RuntimeError):

@@ -1,7 +1,8 @@
-"""Dataset cards: ``dataset_cards/<kind>.md`` templates rendered into each dataset's README.md.
+"""Dataset cards: ``umibridge/dataset_cards/<kind>.md`` templates rendered into each dataset's README.md.
 
 Templates are plain Markdown with ``{{ name }}`` placeholders (no code runs from a template).
-Every kind gets the same computed values, so any template in ``dataset_cards/`` renders:
+The templates ship inside the package (package data). Every kind gets the same computed values, so
+any template in ``dataset_cards/`` renders:
 
 ``repo_id, kind, license, command, total_episodes, total_frames, total_tasks, fps, codec,
 resolution, robot_type, duration_h, schema_table, statistics_table, tasks_list, rejections,
@@ -10,6 +11,7 @@ conventions`` plus anything passed as ``extra``.
 
 from __future__ import annotations
 
+import importlib.resources
 import json
 import re
 from collections import Counter
@@ -18,7 +20,7 @@ from typing import Any
 
 from umibridge.schema import IDENTITY_PATH
 
-CARDS_DIR = Path(__file__).resolve().parents[2] / "dataset_cards"
+CARDS_DIR = "dataset_cards"  # inside the umibridge package
 _PLACEHOLDER = re.compile(r"\{\{\s*([a-z_][a-z0-9_]*)\s*\}\}")
 
 CONVENTIONS = """\
@@ -36,7 +38,7 @@ CONVENTIONS = """\
 
 
 class CardError(ValueError):
-    """A template uses a placeholder that has no value."""
+    """A card template is missing or uses a placeholder that has no value."""
 
 
 def _schema_table(features: dict[str, Any]) -> str:
@@ -102,17 +104,36 @@ def render_template(text: str, values: dict[str, Any]) -> str:
     return _PLACEHOLDER.sub(sub, text)
 
 
-def render_card(kind: str, root: str | Path, *, command: str, repo_id: str, extra: dict[str, Any] | None = None,
-                cards_dir: Path = CARDS_DIR) -> str:
-    """Render ``dataset_cards/<kind>.md`` for the dataset at ``root`` (LeRobot datasets; other
-    kinds, e.g. feature shards, pass their own values in ``extra`` and need no info.json).
+def load_template(kind: str, cards_dir: Path | None = None) -> str:
+    """The text of the ``<kind>.md`` card template: the packaged one, or the one in ``cards_dir``.
+
+    Raises:
+        CardError: no such template.
     """
-    root = Path(root)
-    template = cards_dir / f"{kind}.md"
+    template = (Path(cards_dir) if cards_dir is not None
+                else importlib.resources.files("umibridge") / CARDS_DIR) / f"{kind}.md"
     if not template.is_file():
         raise CardError(f"no card template {template}")
+    return template.read_text(encoding="utf-8")
+
+
+def render_card(kind: str, root: str | Path, *, command: str, repo_id: str, extra: dict[str, Any] | None = None,
+                cards_dir: Path | None = None) -> str:
+    """Render the ``<kind>.md`` card template for the dataset at ``root`` (LeRobot datasets; other
+    kinds, e.g. feature shards, pass their own values in ``extra`` and need no info.json).
+
+    Args:
+        kind: the template's name (``hifi_umi``, ``egodex``, ...).
+        root: the dataset folder.
+        command: the command line that built the dataset (shown on the card).
+        repo_id: the dataset's Hub id.
+        extra: more placeholder values; they override the computed ones.
+        cards_dir: a folder of templates to use instead of the packaged ones.
+    """
+    root = Path(root)
+    template = load_template(kind, cards_dir)
     values: dict[str, Any] = {"repo_id": repo_id, "kind": kind, "command": command, "license": "other"}
     if (root / "meta" / "info.json").is_file():
         values.update(card_values(root, command=command, repo_id=repo_id, kind=kind))
     values.update(extra or {})
-    return render_template(template.read_text(encoding="utf-8"), values)
+    return render_template(template, values)
