@@ -1,7 +1,7 @@
 """Conversion throughput, encode-bound ratio and memory growth -> outputs/bench/convert.json.
 
 Inputs are written by the real format writers (umibridge.formats) at realistic episode lengths:
-EgoDex 9 s (its mean clip: 829 h over 338 k episodes, research/anchors.md), HiFi-UMI 10 s, Marvin
+EgoDex 9 s (its mean clip: 829 h over 338 k episodes, docs/formats/public_sources.md), HiFi-UMI 10 s, Marvin
 teleop 20 s; 4 episodes per source, 224x224 output, three cameras where the source has them.
 
 * For each codec (``libsvtav1``, the converter's and LeRobot's default; ``h264``, the demo's) and

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # ViT-B/14 @224 bf16 images/s on one GPU: model-only and end to end (PyAV decode -> preprocess -> model
 # -> shard write through umibridge.features.engine.extract_shard). Target: >= 6,000 images/s end to end
-# on one H100 (research/anchors.md C.3, "What we should beat" C.1). Prints one JSON object.
+# on one H100 (docs/engineering.md, "Performance anchors"). Prints one JSON object.
 #
 # Self-contained on a bare GPU box holding only this repo: random-weight Dinov2Config with ViT-B/14
 # sizes (no download), synthetic h264 videos made on the spot, no lerobot/datatrove/draccus needed
@@ -63,7 +63,7 @@ for _ in range(iters):
     step()
 sync()
 result["model_only_images_per_s"] = iters * BATCH / (time.perf_counter() - t0)
-if MODEL == "random-vit-b14":  # ViT-B/14 @224 = 46.3 GFLOPs per image (research/anchors.md C.1)
+if MODEL == "random-vit-b14":  # ViT-B/14 @224 = 46.3 GFLOPs per image (docs/engineering.md)
     result["model_only_tflops_effective"] = result["model_only_images_per_s"] * 46.3e9 / 1e12
 
 # ---- end to end: synthetic h264 episodes -> extract_shard ----------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import shutil
 import subprocess
@@ -84,3 +85,80 @@ def test_an_unknown_convert_option_is_named(tmp_path):
     assert not (tmp_path / "out").exists()
     marvin_only = make_config("marvin", tmp_path, tmp_path / "out", kinematics_config=packaged_kinematics_config())
     assert marvin_only.kinematics_config == packaged_kinematics_config()
+    with pytest.raises(ConfigError, match="absent.MvKDCfg is not a file"):
+        make_config("marvin", tmp_path, tmp_path / "out", kinematics_config=tmp_path / "absent.MvKDCfg")
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Module -> the umibridge modules it imports, from every import statement (module level or in a function).
+
+    ``from pkg import name`` points at ``pkg.name`` when that is a module, else at ``pkg``. The implicit
+    import of a module's own parent packages is left out: Python runs a package's ``__init__`` before
+    any of its modules, so that edge is the language's, not a design choice.
+    """
+    modules = {}
+    for path in PACKAGE.rglob("*.py"):
+        parts = list(path.relative_to(REPO).with_suffix("").parts)
+        modules[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    graph = {}
+    for name, path in modules.items():
+        package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Import):
+                deps |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    base = ".".join(package[: len(package) - node.level + 1] + ([node.module] if node.module else []))
+                deps |= {f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names}
+        graph[name] = {d for d in deps if d in modules and d != name}
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one node (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    found = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while not component or component[-1] != v:
+                component.append(stack.pop())
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(found)
+
+
+def _subpackage(module: str) -> str:
+    return ".".join(module.split(".")[:2])  # umibridge.synth.render -> umibridge.synth
+
+
+def test_no_import_cycle_between_modules():
+    assert _cycles(_import_graph()) == []
+
+
+@pytest.mark.xfail(strict=True, reason="the simulated Marvin's cameras and recorder import umibridge.synth.render "
+                                       "while synth imports the robot's kinematics: robots <-> synth")
+def test_no_import_cycle_between_subpackages():
+    graph: dict[str, set[str]] = {}
+    for module, deps in _import_graph().items():
+        graph.setdefault(_subpackage(module), set()).update(_subpackage(d) for d in deps)
+    for package, deps in graph.items():
+        deps.discard(package)
+    assert _cycles(graph) == []

@@ -73,9 +73,9 @@ def run_demo(cfg: DemoConfig) -> dict:
     stage("pair", run_pairing, datasets, features, out / "pairs", ground_truth=gt, report=report)
     stage("filter", run_filter, datasets, out / "filter", ground_truth=gt, report=report)
 
-    # Stage 1 / Stage 2 trainers have no issue yet: say so in the report instead of faking figures.
+    # The Stage 1 / Stage 2 trainers are not written yet: say so in the report instead of faking figures.
     for name in ("train", "evaluate"):
-        update_report(report, name, {"status": "not implemented yet (Stage 1 LAM / Stage 2 trainers have no issue)"})
+        update_report(report, name, {"status": "not implemented yet (Stage 1 LAM / Stage 2 trainers)"})
 
     from umibridge.deploy import run_deploy
 

@@ -1,9 +1,9 @@
 """One factory for the datatrove executors every sharded stage runs on (local, Slurm, Ray).
 
 Stages are pure functions over a shard of episodes wrapped in a datatrove step; which
-executor runs the shards is configuration, never stage code (DEVELOPERS.md: no home-made
-scheduler). A fixed ``logging_dir`` per (tasks, config) is what makes datatrove's
-completion markers skip finished ranks (research/verified_apis.md section 4).
+executor runs the shards is configuration, never stage code (no home-made
+scheduler: docs/engineering.md, "Executors"). A fixed ``logging_dir`` per (tasks, config) is what makes datatrove's
+completion markers skip finished ranks (docs/engineering.md, "Executors").
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ Conventions (docs/conventions.md is the long form):
   as ``scipy.spatial.transform.Rotation`` uses.
 * The 6-D rotation is the FIRST TWO ROWS of R, flattened row-major, exactly UMI's
   ``mat_to_rot6d`` (``diffusion_policy/common/pose_repr_util.py``). Some EgoDex ports use the
-  first two COLUMNS; never mix the two (research/formats.md section 2.4).
+  first two COLUMNS; never mix the two (docs/formats/public_sources.md, "UMI").
 * UMI's "relative" representation: forward ``inv(T_base) @ T``, backward ``T_base @ T_rel``.
 * Per-arm 10-D vector ``[dp(3), r6d(6), g(1)]``; bimanual 20-D = ``[left(10), right(10)]``
   (LEFT FIRST, see :data:`ARM_ORDER`).

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 FEATURE_LOSS_BETA = 0.2
-"""beta in l_f(a, b) = |a - b|_1 + beta (1 - cos(a, b)) (METHOD.md, Stage 1)."""
+"""beta in l_f(a, b) = |a - b|_1 + beta (1 - cos(a, b)) (docs/method.md, Eq. 3)."""
 
 
 def rot6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
@@ -43,7 +43,7 @@ def huber(pred: torch.Tensor, target: torch.Tensor, delta: float = 1.0, reductio
 def feature_residual_loss(
     pred: torch.Tensor, target: torch.Tensor, beta: float = FEATURE_LOSS_BETA, reduction: str = "mean"
 ) -> torch.Tensor:
-    """l_f(a, b) = ||a - b||_1 + beta (1 - cos(a, b)) over the last dim (METHOD.md, beta = 0.2).
+    """l_f(a, b) = ||a - b||_1 + beta (1 - cos(a, b)) over the last dim (docs/method.md, Eq. 3: beta = 0.2).
 
     The L1 term is the mean absolute error over the feature dimension so that the two terms
     have comparable scale for any feature width D.

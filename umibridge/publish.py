@@ -1,6 +1,6 @@
 """``umibridge publish <path> --repo-id ORG/NAME [--dry-run]``: push a finalized dataset or feature cache.
 
-Only publishable folders go up (research/aesthetics_reliability.md 2.6, items 7 and 11):
+Only publishable folders go up (docs/engineering.md, "Publishing"):
 
 * a LeRobot dataset (``meta/info.json``) that passes :func:`umibridge.converters.validate.validate_dataset`
   and carries its card (``README.md``, rendered by the converter); or
@@ -27,7 +27,7 @@ from umibridge.config import ConfigError, parse_config
 # depth but the top, hence the separate top-level forms.
 IGNORE_PATTERNS = ["images/**", "*.partial", "*.partial/**", ".staging/**", "*/.staging/**", "__pycache__/**",
                    "*/__pycache__/**"]
-LEROBOT_TAG = "v3.0"  # LeRobot readers resolve their revision from this tag (research/lerobot.md 1.6)
+LEROBOT_TAG = "v3.0"  # LeRobot readers resolve their revision from this tag (docs/engineering.md, "Publishing")
 
 
 class NotPublishable(RuntimeError):

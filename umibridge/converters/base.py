@@ -17,6 +17,7 @@ and the pipeline (:mod:`umibridge.converters.pipeline`) schedules, resumes and a
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -127,7 +128,7 @@ class ConvertConfig:
         fps: output frame rate; streams are resampled onto ``k / fps`` (integer: LeRobot's rule).
         resolution: output frame size ``HxW`` (or one number for square frames).
         vcodec: LeRobot video codec: ``libsvtav1`` (LeRobot's default, smallest files) or ``h264``
-            / ``hevc`` for datasets decoded on NVDEC GPUs (research/anchors.md C.4).
+            / ``hevc`` for datasets decoded on NVDEC GPUs (docs/engineering.md, "Performance anchors").
         workers: parallel conversion processes (datatrove local executor).
         tasks: number of datatrove shards (default: 1 for one worker, else ``4 * workers``; at most one per
             episode).
@@ -221,6 +222,13 @@ class Converter:
 
 
 CONVERTERS: dict[str, type[Converter]] = {}
+# The built-in readers by module name: the contract imports none of them (each imports this module),
+# and only the one asked for is loaded.
+BUILTIN_CONVERTERS = {
+    "egodex": "umibridge.converters.egodex.egodex",
+    "hifi_umi": "umibridge.converters.hifi_umi.hifi_umi",
+    "marvin": "umibridge.converters.marvin.marvin",
+}
 ALIASES = {"hifi-umi": "hifi_umi", "umi": "hifi_umi", "marvin-teleop": "marvin", "marvin_teleop": "marvin"}
 
 
@@ -234,13 +242,11 @@ def register_converter(cls: type[Converter]) -> type[Converter]:
 
 def get_converter(name: str) -> Converter:
     """An instance of the converter registered as ``name`` (``hifi-umi`` and ``hifi_umi`` both work)."""
-    import umibridge.converters.egodex.egodex  # noqa: F401 - registration side effects
-    import umibridge.converters.hifi_umi.hifi_umi  # noqa: F401
-    import umibridge.converters.marvin.marvin  # noqa: F401
-
     key = ALIASES.get(name, name)
+    if key not in CONVERTERS and key in BUILTIN_CONVERTERS:
+        importlib.import_module(BUILTIN_CONVERTERS[key])  # registers itself (@register_converter)
     if key not in CONVERTERS:
-        raise unknown_choice("source", name, list(CONVERTERS))
+        raise unknown_choice("source", name, sorted(set(CONVERTERS) | set(BUILTIN_CONVERTERS)))
     return CONVERTERS[key]()
 
 

@@ -1,6 +1,6 @@
 """``umibridge validate <dataset>``: integrity checks of any LeRobot v3 dataset, with named findings.
 
-Checks (research/aesthetics_reliability.md 2.6, item 5 "after packing"):
+Checks (docs/engineering.md, "Validation after packing"):
 
 * ``meta/info.json`` totals == the episodes index == the data parquet rows;
 * episode indices contiguous from 0, ``dataset_from_index``/``dataset_to_index`` spans

@@ -1,12 +1,12 @@
 """Write one validated :class:`~umibridge.converters.base.Episode` as its own LeRobot v3 dataset.
 
 Each episode becomes a complete, finalized LeRobot dataset inside its unit folder (the DROID
-port pattern, research/anchors.md E.1): LeRobot's writer is append-only, so a per-episode
+port pattern, docs/engineering.md): LeRobot's writer is append-only, so a per-episode
 dataset is the smallest thing that can be written, checked and committed atomically, and the
 committed units are later merged without re-encoding (:mod:`umibridge.converters.merge`).
 
 Frames go through ``LeRobotDataset.add_frame`` in streaming mode (no PNG round-trip,
-research/lerobot.md 1.4), but the encoder behind it is :class:`EpisodeVideoEncoder`, not
+docs/engineering.md), but the encoder behind it is :class:`EpisodeVideoEncoder`, not
 LeRobot's ``StreamingVideoEncoder``. Same PyAV encoder, same codec options
 (``_get_codec_options``: ``g=2``, ``crf=30``), same ``yuv420p``, same pts, so the mp4s are the
 ones LeRobot would write; two things differ, both measured on 224x224 frames:

@@ -33,7 +33,7 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 PROCESSOR_SHORTEST_EDGE_RATIO = 256 / 224
 
 # Random-weight presets: "tiny" for tests and the demo; the ViT-S/14 and ViT-B/14 sizes for benchmarks
-# (same FLOPs as dinov2-small / dinov2-base, research/anchors.md C.1) without any download.
+# (same FLOPs as dinov2-small / dinov2-base, docs/engineering.md, "Performance anchors") without any download.
 RANDOM_PRESETS: dict[str, dict[str, int]] = {
     "tiny": {"hidden_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2, "mlp_ratio": 4, "patch_size": 14},
     "vit-s14": {

@@ -5,7 +5,7 @@ a shard whose manifest carries the same key digest and whose bytes still match i
 skipped, anything else (missing, stale, truncated, corrupted) is recomputed, and only those shards
 become datatrove tasks. The datatrove ``logging_dir`` is named after that exact task list, so its
 rank-keyed completion markers can never be reused for a different set of shards
-(research/verified_apis.md 4).
+(docs/engineering.md, "Executors").
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Reading the frames of a LeRobot v3 dataset straight from its mp4 files, and hashing their content.
 
-LeRobot's own reader decodes per item with a keyframe seek (research/anchors.md C.5); a whole
+LeRobot's own reader decodes per item with a keyframe seek (docs/engineering.md, "Performance anchors"); a whole
 episode decoded sequentially is one seek and a linear pass. Frame ``i`` of episode ``e`` is the
 frame whose presentation time is ``from_timestamp(e) + i / fps`` (the episode row's
 ``videos/<key>/from_timestamp``), the same rule LeRobot applies with the same tolerance, so row

@@ -1,6 +1,6 @@
 """EgoDex episode writer: ``<i>.hdf5`` (poses, intrinsics, language) + ``<i>.mp4`` (30 fps video).
 
-Field for field as research/formats.md section 1 and docs/formats/raw_layouts.md: 69 float32
+Field for field as docs/formats/public_sources.md (EgoDex) and docs/formats/raw_layouts.md: 69 float32
 ``transforms/<joint>`` (N,4,4) in the per-session ARKit world frame (``camera`` + 68 joints),
 optional ``confidences/<joint>`` (N,), ``camera/intrinsic`` (3,3) and the ``llm_*`` attributes.
 """

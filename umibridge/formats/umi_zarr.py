@@ -1,6 +1,6 @@
 """HiFi-UMI ``dataset.zarr.zip`` writer (UMI's ReplayBuffer layout, zarr v2 in a zip store).
 
-Layout (docs/formats/raw_layouts.md, research/verified_apis.md section 1): ``data/camera{i}_rgb``
+Layout (docs/formats/raw_layouts.md, docs/formats/public_sources.md "UMI"): ``data/camera{i}_rgb``
 uint8 (N,H,W,3) in one JPEG-XL chunk per frame, ``data/robot{k}_*`` low-dimensional arrays in
 the table-tag frame, ``meta/episode_ends`` int64. UMI's index convention: robot0/camera0 = RIGHT,
 robot1/camera1 = LEFT, camera2 = the HiFi-UMI head camera. Fps, task and camera roles live in

@@ -9,7 +9,7 @@ default they are first moved into the clip's first camera frame with ``observati
 so that head motion does not make a resting hand look active.
 
 An arm whose score is below ``threshold_m`` is excluded (m_{t,k} = 0 for every t of the episode;
-METHOD.md, L_align and L_policy-dyn). The data are read straight from
+docs/method.md, Eq. 9 and 10). The data are read straight from
 ``<dataset>/data/**/*.parquet`` (no video decode), one parquet file at a time.
 
 Outputs under ``out/``: ``masks.parquet`` and ``masks.json`` (dataset -> episode -> arm -> 0/1),

@@ -3,7 +3,7 @@
 tslearn computes each local squared distance inside its DP loop (a scalar O(T1*T2*D) loop), so
 at DINOv2 widths (D = 384..768) the distance loop is the whole cost. Here the cost matrix is
 ``|a|^2 + |b|^2 - 2 a b^T`` from ONE float64 GEMM (float32 gave 1 path mismatch in 20,
-research/verified_apis.md section 2), and only the O(T1*T2) recursion and the backtrack run in
+docs/engineering.md, "DTW numerics"), and only the O(T1*T2) recursion and the backtrack run in
 numba. The recursion, the Sakoe-Chiba band and the tie order of the backtrack (diagonal, up,
 left; the first minimum wins; row 0 goes left, column 0 goes up) are tslearn's, so the path is
 identical to ``tslearn.metrics.dtw_path`` and the distance agrees to ~1e-14 relative.

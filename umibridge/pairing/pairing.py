@@ -91,7 +91,7 @@ def read_episode_records(datasets_dir: Path, dataset: str) -> list[dict[str, Any
 def open_feature_store(features_dir: Path) -> FeatureStore:
     """Open the real feature cache through ``umibridge.features.FeatureStore``."""
     try:
-        from umibridge.features import FeatureStore as RealStore  # the features stage (issue 4)
+        from umibridge.features import FeatureStore as RealStore  # the features stage
     except ImportError as e:
         raise FeatureStoreUnavailableError(f"cannot import umibridge.features.FeatureStore ({e}); pass store=") from e
     opener = getattr(RealStore, "open", RealStore)

@@ -351,7 +351,7 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def _ego_attrs(spec, sess, take: str, old: bool) -> dict[str, str]:
     attrs = {"task": spec.name, "environment": sess["scene"], "object": spec.objects,
              "session_name": f"{sess['operator']}/{sess['scene']}/{sess['session']}", "take": take}
-    if old:  # older annotator versions: `description` only (research/formats.md 1.5)
+    if old:  # older annotator versions: `description` only (docs/formats/public_sources.md, EgoDex)
         attrs["description"] = spec.instruction
     else:
         attrs.update({"llm_type": "reversible" if spec.name != "stain_wiping" else "standard",

@@ -1,4 +1,4 @@
-"""Config of the EgoDex converter (hdf5 + mp4 per clip, research/formats.md section 1)."""
+"""Config of the EgoDex converter (hdf5 + mp4 per clip, docs/formats/public_sources.md)."""
 
 from __future__ import annotations
 

@@ -5,7 +5,7 @@
   keeps its central 1080x1080), so no whole mp4 is ever in memory.
 * Poses: wrists (and optionally fingertips) in the CAMERA frame ``inv(T_camera) @ T_joint``;
   the camera pose relative to the clip's first camera frame (the ARKit world origin differs
-  per session, research/formats.md 1.7). rot6d = first two ROWS.
+  per session, docs/formats/public_sources.md). rot6d = first two ROWS.
 * Language: ``llm_description`` / ``llm_description2`` chosen by ``which_llm_description`` for
   reversible tasks, else ``llm_description``, else the older ``description``, else the task name.
 * No ``action`` column: EgoDex has no action labels.

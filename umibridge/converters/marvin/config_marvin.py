@@ -29,6 +29,8 @@ class MarvinConfig(ConvertConfig):
         super().__post_init__()
         if self.coverage_tolerance_s < 0:
             raise ConfigError("coverage_tolerance_s must be >= 0")
+        if self.kinematics_config is not None and not Path(self.kinematics_config).is_file():
+            raise ConfigError(f"kinematics_config {self.kinematics_config} is not a file")
 
     @property
     def kinematics_path(self) -> Path:

@@ -22,7 +22,7 @@ class MarvinSafetyConfig:
 
     Every rejected command is held (the arms stay where they are) and logged with its reason.
     Defaults are conservative for table-top manipulation: UMI demonstrations move the TCP at
-    well under 0.5 m/s (research/formats.md section 2.5 runs 10 Hz chunks of 0.8 s).
+    well under 0.5 m/s (UMI's policy runs 10 Hz chunks of 0.8 s, docs/formats/public_sources.md).
     """
 
     joint_limit_margin_rad: float = 0.02  # keep ~1 deg off the hardware limits of the .MvKDCfg

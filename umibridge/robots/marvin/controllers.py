@@ -23,7 +23,7 @@ import numpy as np
 
 from umibridge.geometry import ARM_ORDER
 
-SDK_ARM = {"left": "A", "right": "B"}  # research/formats.md 3.1: A = serial 0 = left
+SDK_ARM = {"left": "A", "right": "B"}  # docs/formats/public_sources.md: A = serial 0 = left
 POSITION_STATE = 1  # Marvin control states: 0 idle, 1 position, 2 PVT, 3 torque, 4 release
 ERROR_STATE = 100
 
@@ -76,7 +76,7 @@ class SdkMarvinController:
     """The real Marvin controller through the ``pymarvin.Marvin_Robot`` facade.
 
     The facade has no gripper API (end tools are reached through a byte pass-through,
-    research/formats.md 3.1), so gripper commands go to ``gripper_writer`` when one is given
+    docs/formats/public_sources.md), so gripper commands go to ``gripper_writer`` when one is given
     and are otherwise only echoed back as feedback.
 
     Args:

@@ -3,7 +3,7 @@
 The SDK speaks degrees and millimetres in each arm's own base frame; everything here speaks
 radians and metres in the robot BODY frame (x forward, y left, z up, origin between the
 shoulders). Arm "A" (SDK serial 0) is the LEFT arm and "B" (serial 1) the RIGHT arm
-(docs/formats/marvin_teleop.md, "Arms").
+(docs/formats/public_sources.md, "Arms").
 
 Mounting (documented in docs/formats/marvin_teleop.md): the shoulder joints sit at
 y = +/-0.2145 m (the SDK's bundled interference model ``CordDef_CCSM6.Cord``), and each

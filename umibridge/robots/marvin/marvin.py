@@ -10,7 +10,7 @@ Execution: relative action -> absolute TCP target ``T_base @ T_rel``
 (:func:`umibridge.geometry.relative_backward`) -> IK seeded with the measured joints ->
 :class:`~umibridge.robots.marvin.safety.SafetyGate` -> joint position command. Chunks
 (:meth:`MarvinRobot.send_action_chunk`) follow UMI's timestamped execution
-(research/formats.md 2.5): waypoint i is due at ``t_obs + i * dt``, waypoints already due
+(docs/formats/public_sources.md, "UMI"): waypoint i is due at ``t_obs + i * dt``, waypoints already due
 within 10 ms are dropped, the rest are scheduled ``action_latency_s`` early and interpolated
 at the control rate by :meth:`MarvinRobot.control_step`.
 """
