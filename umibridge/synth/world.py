@@ -65,12 +65,11 @@ class SynthError(RuntimeError):
     """Bad input to ``synth`` (unknown preset, unwritable or occupied output); nothing was touched."""
 
 
-def marvin_config_path() -> Path | None:
-    """The CCS-M6 kinematics config (:func:`default_kinematics_config`), or None when it is absent."""
+def marvin_config_path() -> Path:
+    """The CCS-M6 kinematics config (:func:`default_kinematics_config`: the packaged one unless overridden)."""
     from umibridge.robots.marvin.kinematics import default_kinematics_config
 
-    p = default_kinematics_config()
-    return p if p.is_file() else None
+    return default_kinematics_config()
 
 
 def _check_output(out: Path, overwrite: bool, report: Path | None) -> None:
@@ -208,9 +207,8 @@ def _code_fingerprint() -> str:
 
 def _world_identity(scale: str, preset: ScalePreset, seed: int) -> dict[str, Any]:
     """What the world's bytes depend on: the preset's values, the seed, the generator and the robot config."""
-    cfg = marvin_config_path()
     identity = {"preset": scale, "preset_values": dataclasses.asdict(preset), "seed": seed,
-                "code_sha256": _code_fingerprint(), "marvin_config_sha256": sha256_file(cfg) if cfg else None}
+                "code_sha256": _code_fingerprint(), "marvin_config_sha256": sha256_file(marvin_config_path())}
     return json.loads(json.dumps(identity))  # as the manifest will read back (tuples become lists)
 
 
@@ -241,7 +239,7 @@ class _Job:
     ego: tuple[tuple[int, int, bool, bool], ...] = ()  # (take j, file number i, old attrs, with confidences)
 
 
-def _plan_jobs(world: dict[str, list[dict[str, Any]]], with_marvin: bool) -> list[_Job]:
+def _plan_jobs(world: dict[str, list[dict[str, Any]]]) -> list[_Job]:
     jobs, ego_counter, n_ego = [], {}, 0
     for s_i, sess in enumerate(world["sessions"]):
         part = "part1" if sess["kind"] == "unpaired" else "paired"
@@ -252,9 +250,7 @@ def _plan_jobs(world: dict[str, list[dict[str, Any]]], with_marvin: bool) -> lis
             ego.append((j, i, n_ego % 4 == 3, n_ego % 3 != 2))
             n_ego += 1
         jobs.append(_Job("session", s_i, tuple(ego)))
-    if with_marvin:
-        jobs += [_Job("marvin", m_i) for m_i in range(len(world["marvin"]))]
-    return jobs
+    return jobs + [_Job("marvin", m_i) for m_i in range(len(world["marvin"]))]
 
 
 class _RenderStep:
@@ -270,7 +266,7 @@ class _RenderStep:
 
     def __call__(self, data, rank: int = 0, world_size: int = 1):
         world = plan_world(self.preset, self.seed)
-        jobs = _plan_jobs(world, with_marvin=True)
+        jobs = _plan_jobs(world)
         result = _render_job(jobs[rank], world, self.tmp, self.preset)
         tiles = result.pop("tiles")
         jobs_dir = self.tmp / JOBS_DIR
@@ -416,7 +412,7 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
         _check_output(out, overwrite, report)
         figures, png = _render_world(out, scale, preset, seed, workers, identity, overwrite, report, t0)
     else:
-        figures = {k: kept[k] for k in ("scale", "seed", "sources", "pairs", "sessions", "skipped", "workers",
+        figures = {k: kept[k] for k in ("scale", "seed", "sources", "pairs", "sessions", "workers",
                                          "render_seconds", "frames_per_s")}
         figures["contact_sheet"] = str((report.parent if report is not None else out) / CONTACT_SHEET)
         figures["unchanged"] = True  # nothing rendered: the same world was already there
@@ -434,11 +430,7 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
 def _render_world(out: Path, scale: str, preset: ScalePreset, seed: int, workers: int, identity: dict[str, Any],
                   overwrite: bool, report: Path | None, t0: float) -> tuple[dict[str, Any], bytes]:
     world = plan_world(preset, seed)
-    skipped: dict[str, str] = {}
-    has_marvin = marvin_config_path() is not None
-    if world["marvin"] and not has_marvin:
-        skipped["marvin"] = "kinematics config ccs_m6.MvKDCfg not found (set UMIBRIDGE_MARVIN_CFG)"
-    jobs = _plan_jobs(world, with_marvin=has_marvin)
+    jobs = _plan_jobs(world)
     with atomic_path(out) as tmp:
         (tmp / "ground_truth" / "arrays").mkdir(parents=True)
         jobs_dir = tmp / JOBS_DIR
@@ -471,7 +463,7 @@ def _render_world(out: Path, scale: str, preset: ScalePreset, seed: int, workers
         n_frames = sum(c["frames"] for c in counts.values())
         figures = {
             "scale": scale, "seed": seed, "sources": counts, "pairs": len(pairs),
-            "sessions": sum(1 for s in world["sessions"] if s["kind"] != "unpaired"), "skipped": skipped,
+            "sessions": sum(1 for s in world["sessions"] if s["kind"] != "unpaired"),
             "workers": min(workers, len(jobs)), "render_seconds": round(render_s, 2),
             "frames_per_s": round(n_frames / render_s, 1),
             "contact_sheet": str((report.parent if report is not None else out) / CONTACT_SHEET),
@@ -493,7 +485,7 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def _ego_attrs(spec, sess, take: str, old: bool) -> dict[str, str]:
     attrs = {"task": spec.name, "environment": sess["scene"], "object": spec.objects,
              "session_name": f"{sess['operator']}/{sess['scene']}/{sess['session']}", "take": take}
-    if old:  # older annotator versions: `description` only (research/formats.md 1.5)
+    if old:  # older annotator versions: `description` only (docs/formats/public_sources.md, EgoDex)
         attrs["description"] = spec.instruction
     else:
         attrs.update({"llm_type": "reversible" if spec.name != "stain_wiping" else "standard",
