@@ -244,6 +244,50 @@ class FeatureStore:
             offset=k * st.stride[which],
         )
 
+    # ---- row-level API (samplers) -----------------------------------------------------------
+    def fingerprint(self) -> str:
+        """Content identity of the cache: the sha256 of its ``feature_store.json``.
+
+        The index lists every shard's sha256, the encoder identity and the pooling, so two stores
+        with the same fingerprint serve the same features; a local folder and its hub pull agree.
+        """
+        from umibridge.io import sha256_file
+
+        return sha256_file(self.root / STORE_INDEX)
+
+    def rows_at(
+        self, dataset: str, camera: str, episode_index: int, frames: np.ndarray, kind: str = "pooled"
+    ) -> np.ndarray:
+        """Features of the kept LeRobot frames ``frames`` (any order, repeats allowed) of one episode.
+
+        Raises:
+            FeatureStoreError: a frame is not a kept frame of the episode.
+        """
+        frames = np.asarray(frames, dtype=np.int64)
+        kept = self.frame_indices(dataset, camera, episode_index)
+        stride = self.stride(dataset, camera)
+        rows = frames // stride
+        bad = (frames % stride != 0) | (rows < 0) | (rows >= len(kept))
+        if bad.any():
+            raise FeatureStoreError(
+                f"frames {frames[bad][:5].tolist()} are not kept frames of {dataset}/{camera} episode {episode_index}"
+            )
+        return self._decode(self._rows(dataset, camera, episode_index, self._kind(kind))[rows])
+
+    def n_rows(self, dataset: str, camera: str, episode_index: int) -> int:
+        """Rows (kept frames) of one episode, without mapping its shard."""
+        self._camera(dataset, camera)
+        ep = self._episodes.get((dataset, camera, int(episode_index)))
+        if ep is None:
+            raise FeatureStoreError(f"{dataset}/{camera} has no episode {episode_index}")
+        return ep.row_end - ep.row_start
+
+    def valid_starts(self, dataset: str, camera: str, episode_index: int, delta_s: float) -> np.ndarray:
+        """LeRobot frame indices t of the episode whose t + Δ is also a kept frame of it (ascending)."""
+        k = self._row_offset(dataset, camera, delta_s)
+        n = self.n_rows(dataset, camera, episode_index)
+        return np.arange(max(0, n - k), dtype=np.int64) * self.stride(dataset, camera)
+
     def verify(self) -> list[str]:
         """sha256-check every pulled shard; returns the paths that fail (missing shards are skipped)."""
         bad = []

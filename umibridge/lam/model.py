@@ -1,0 +1,209 @@
+"""The Stage 1 latent action model: IDM Q_φ, FDM F_ω and the linear action decoder D_U.
+
+* ``encode(f_t, f_next) -> z (B, 2, d)``: the IDM reads the patch tokens of both cached pooled
+  grids (plus a learned time embedding telling t from t+Δ and a position embedding) and one
+  learned query token per arm (left, right); the query outputs are the per-arm latents. It is
+  view-agnostic (no view embedding): a head or ego view yields both arms' latents, a wrist view
+  is read at its own arm's query.
+* ``predict_residual(f_t, z, view, slots) -> Δf̂ (B, g², D)``: the FDM reads the tokens of f_t,
+  the view embedding e_v (v in E, UH, UW) and one token per present arm latent (``slots``
+  marks which of the two arm slots are filled: a wrist view fills only its own).
+* ``decode_actions(z) -> (…, H, 10)``: D_U, one linear map per latent to the arm's chunk
+  ``[dp, r6d, g]`` per step, with dp and g in normalised units (``ActionNormalizer``).
+
+Inputs are the store's pooled grids ``(B, n, n, D)``; the model average-pools them to its own
+``token_grid`` (a divisor of n) first, and its residual targets live on that grid too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from umibridge.geometry import ARM_DIM, ARM_ORDER
+from umibridge.lam.losses import stage1_losses
+
+VIEWS = ("ego", "head", "wrist")
+"""View embeddings e_v: EgoDex head camera (E), UMI head (UH), UMI wrist (UW)."""
+
+
+class ModelConfigError(ValueError):
+    """Model sizes that do not fit together (token grid not dividing the cache grid...)."""
+
+
+@dataclass
+class LamModelConfig:
+    """Sizes of the LAM (presets in :mod:`umibridge.lam.config_lam`).
+
+    Attributes:
+        feature_dim: D of the cached patch features (32 for the tiny encoder, 768 for ViT-B/14).
+        grid: side n of the cached pooled grid.
+        token_grid: side g of the grid the model reads (average-pooled from n; n % g == 0).
+        width: transformer width.
+        latent_dim: d of each per-arm latent z.
+        idm_layers / fdm_layers: transformer depth of Q_φ / F_ω.
+        heads: attention heads.
+        mlp_ratio: feed-forward width / width.
+        horizon: H, steps of the decoded action chunk.
+    """
+
+    feature_dim: int = 32
+    grid: int = 16
+    token_grid: int = 4
+    width: int = 64
+    latent_dim: int = 64
+    idm_layers: int = 2
+    fdm_layers: int = 2
+    heads: int = 4
+    mlp_ratio: int = 4
+    horizon: int = 10
+
+    def __post_init__(self) -> None:
+        if self.grid % self.token_grid:
+            raise ModelConfigError(f"token_grid {self.token_grid} must divide the cached grid {self.grid}")
+        if self.width % self.heads:
+            raise ModelConfigError(f"width {self.width} must be a multiple of heads {self.heads}")
+
+
+def _transformer(cfg: LamModelConfig, layers: int) -> nn.TransformerEncoder:
+    layer = nn.TransformerEncoderLayer(cfg.width, cfg.heads, cfg.mlp_ratio * cfg.width, dropout=0.0,
+                                       activation="gelu", batch_first=True, norm_first=True)
+    return nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(cfg.width), enable_nested_tensor=False)
+
+
+class ActionNormalizer(nn.Module):
+    """Per-(arm, step) mean and std of dp (3) and g (1), fitted on training chunks; saved with the model.
+
+    Huber on metres would be almost quadratic and vanishing (dp is centimetres per step);
+    normalising puts every dimension at unit scale, which is also the scale errors are reported in.
+    """
+
+    def __init__(self, horizon: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(len(ARM_ORDER), horizon, 4))
+        self.register_buffer("std", torch.ones(len(ARM_ORDER), horizon, 4))
+
+    @staticmethod
+    def linear_part(u: torch.Tensor) -> torch.Tensor:
+        """``[dp, g]`` of ``(..., 10)`` chunks."""
+        return torch.cat([u[..., :3], u[..., 9:10]], -1)
+
+    def fit(self, chunks: torch.Tensor) -> None:
+        """Fit on ``(N, 2, H, 10)`` chunks."""
+        lin = self.linear_part(chunks.double())
+        self.mean.copy_(lin.mean(0).float())
+        self.std.copy_(lin.std(0).clamp_min(1e-4).float())
+
+    def normalize(self, u: torch.Tensor, arm: int | slice = slice(None)) -> torch.Tensor:
+        """``(…, H, 10)`` chunks with dp, g normalised (r6d untouched); ``arm`` picks the stats."""
+        mean, std = self.mean[arm], self.std[arm]
+        lin = (self.linear_part(u) - mean) / std
+        return torch.cat([lin[..., :3], u[..., 3:9], lin[..., 3:4]], -1)
+
+    def denormalize(self, u: torch.Tensor, arm: int | slice = slice(None)) -> torch.Tensor:
+        """Inverse of :meth:`normalize`."""
+        mean, std = self.mean[arm], self.std[arm]
+        lin = self.linear_part(u) * std + mean
+        return torch.cat([lin[..., :3], u[..., 3:9], lin[..., 3:4]], -1)
+
+
+class LatentActionModel(nn.Module):
+    """Q_φ, F_ω and D_U (see the module docstring).
+
+    Args:
+        cfg: sizes.
+    """
+
+    def __init__(self, cfg: LamModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        tokens, w = cfg.token_grid**2, cfg.width
+        # ---- IDM Q_phi
+        self.idm_in = nn.Linear(cfg.feature_dim, w)
+        self.idm_pos = nn.Parameter(torch.randn(1, tokens, w) * 0.02)
+        self.idm_time = nn.Parameter(torch.randn(2, 1, w) * 0.02)  # t, t + delta
+        self.arm_queries = nn.Parameter(torch.randn(len(ARM_ORDER), w) * 0.02)
+        self.idm = _transformer(cfg, cfg.idm_layers)
+        self.to_latent = nn.Linear(w, cfg.latent_dim)
+        # ---- FDM F_omega
+        self.fdm_in = nn.Linear(cfg.feature_dim, w)
+        self.fdm_pos = nn.Parameter(torch.randn(1, tokens, w) * 0.02)
+        self.view_embedding = nn.Embedding(len(VIEWS), w)
+        self.from_latent = nn.Linear(cfg.latent_dim, w)
+        self.arm_slots = nn.Parameter(torch.randn(len(ARM_ORDER), w) * 0.02)
+        self.fdm = _transformer(cfg, cfg.fdm_layers)
+        self.fdm_out = nn.Linear(w, cfg.feature_dim)
+        # ---- D_U (linear)
+        self.action_decoder = nn.Linear(cfg.latent_dim, cfg.horizon * ARM_DIM)
+        self.action_norm = ActionNormalizer(cfg.horizon)
+
+    def config_dict(self) -> dict:
+        """The sizes, for checkpoints."""
+        return asdict(self.cfg)
+
+    def tokens(self, f: torch.Tensor) -> torch.Tensor:
+        """``(B, n, n, D)`` cached grid -> ``(B, g², D)`` tokens on the model's grid (average pool)."""
+        b, n, _, d = f.shape
+        if n != self.cfg.grid or d != self.cfg.feature_dim:
+            raise ModelConfigError(f"features {tuple(f.shape[1:])} do not match the model "
+                                   f"({self.cfg.grid}, {self.cfg.grid}, {self.cfg.feature_dim})")
+        g = self.cfg.token_grid
+        k = n // g
+        return f.float().reshape(b, g, k, g, k, d).mean((2, 4)).reshape(b, g * g, d)
+
+    def residual_target(self, f_t: torch.Tensor, f_next: torch.Tensor) -> torch.Tensor:
+        """Δf = f_{t+Δ} − f_t on the model's token grid, ``(B, g², D)``."""
+        return self.tokens(f_next) - self.tokens(f_t)
+
+    def encode(self, f_t: torch.Tensor, f_next: torch.Tensor) -> torch.Tensor:
+        """Q_φ: per-arm latents ``(B, 2, d)`` (left, right) from one view's ``(t, t+Δ)`` grids."""
+        a = self.idm_in(self.tokens(f_t)) + self.idm_pos + self.idm_time[0]
+        b = self.idm_in(self.tokens(f_next)) + self.idm_pos + self.idm_time[1]
+        q = self.arm_queries.expand(a.shape[0], -1, -1)
+        out = self.idm(torch.cat([q, a, b], 1))
+        return self.to_latent(out[:, : len(ARM_ORDER)])
+
+    def predict_residual(
+        self, f_t: torch.Tensor, z: torch.Tensor, view: str, slots: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """F_ω: Δf̂ ``(B, g², D)`` from f_t, the arm latents ``z (B, 2, d)`` and the view embedding.
+
+        Args:
+            f_t: ``(B, n, n, D)`` cached grid at t.
+            z: ``(B, 2, d)`` latents in arm slots (left, right).
+            view: one of :data:`VIEWS`.
+            slots: ``(2,)`` bool, which arm slots are present (default both); absent slots are
+                dropped from the sequence, so their content cannot matter.
+        """
+        x = self.fdm_in(self.tokens(f_t)) + self.fdm_pos
+        lat = self.from_latent(z) + self.arm_slots
+        if slots is not None:  # absent slots leave the sequence entirely, so they cannot matter
+            lat = lat[:, torch.as_tensor(slots, dtype=torch.bool, device=lat.device)]
+        seq = torch.cat([lat, x], 1) + self.view_embedding.weight[VIEWS.index(view)]
+        return self.fdm_out(self.fdm(seq)[:, lat.shape[1]:])
+
+    def forward(self, source: str, features: dict, actions: torch.Tensor | None, arm_mask: torch.Tensor,
+                variant: str = "full", weights=None) -> dict[str, torch.Tensor]:
+        """The L_S1 terms of one batch (:func:`umibridge.lam.losses.stage1_losses`); DDP calls this."""
+        return stage1_losses(self, source, features, actions, arm_mask, variant, weights)
+
+    def decode_actions(self, z: torch.Tensor) -> torch.Tensor:
+        """D_U: ``(…, d) -> (…, H, 10)`` chunk, dp and g normalised (``action_norm.denormalize`` for metres)."""
+        return self.action_decoder(z).unflatten(-1, (self.cfg.horizon, ARM_DIM))
+
+
+def parameter_count(model: nn.Module) -> dict[str, int]:
+    """Trainable parameters per part (idm, fdm, action_decoder) and in total."""
+    parts = {"idm": ("idm", "idm_in", "idm_pos", "idm_time", "arm_queries", "to_latent"),
+             "fdm": ("fdm", "fdm_in", "fdm_pos", "view_embedding", "from_latent", "arm_slots", "fdm_out"),
+             "action_decoder": ("action_decoder",)}
+    out = {k: 0 for k in parts}
+    for name, p in model.named_parameters():
+        top = name.split(".")[0]
+        for part, prefixes in parts.items():
+            if top in prefixes:
+                out[part] += p.numel()
+    out["total"] = sum(out.values())
+    return out
