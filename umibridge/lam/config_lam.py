@@ -44,6 +44,8 @@ class LamTrainConfig:
         val_fraction: UMI episodes held out of training (for the action-error check).
         log_every / checkpoint_every: metrics JSONL and checkpoint period, updates.
         resume: continue from ``out/checkpoints/latest``.
+        stop_at: end this run (with a checkpoint) after this update, e.g. to fit a job's time limit;
+            the schedule still spans ``steps`` and ``--resume`` continues.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         threads: CPU threads (0 = torch default).
         wandb / tensorboard: optional loggers, off by default.
@@ -86,6 +88,7 @@ class LamTrainConfig:
     log_every: int = 10
     checkpoint_every: int = 200
     resume: bool = False
+    stop_at: int | None = None
     device: str = "auto"
     threads: int = 0
     wandb: bool = False

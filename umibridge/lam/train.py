@@ -64,7 +64,8 @@ class Data:
 
 def build_data(cfg: LamTrainConfig, rank: int = 0, world_size: int = 1) -> Data:
     """Open the inputs and build the samplers of this rank (docs/lam.md, "Sampler")."""
-    store = FeatureStore.open(cfg.features)
+    # A hub pull fetches only the shards of the two datasets Stage 1 reads.
+    store = FeatureStore.open(cfg.features, allow_patterns=[f"{cfg.umi_dataset}/*", f"{cfg.ego_dataset}/*"])
     poses = PoseTable.open(Path(cfg.datasets) / cfg.umi_dataset, Path(cfg.out) / "cache")
     masks = ActivityMasks(cfg.filter)
     paired = read_paired_dataset(cfg.pairs) if cfg.pairs is not None else None
@@ -236,7 +237,8 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
     window: dict[str, list[float]] = {}
     last: dict[str, float] = {}
     t0 = time.perf_counter()
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc="train-lam",
+    end = cfg.steps if cfg.stop_at is None else min(cfg.steps, cfg.stop_at)
+    bar = tqdm(range(start, end), initial=start, total=cfg.steps, desc="train-lam",
                disable=not cfg.progress or rank != 0, dynamic_ncols=True)
     for step in bar:
         batch = to_torch(next(data.train), device)
@@ -249,12 +251,12 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
         scheduler.step()
         values = _reduce_mean({k: float(v.detach()) for k, v in terms.items()}, world)
         for k, v in values.items():
-            window.setdefault(k if k == "total" else k, []).append(v)
+            window.setdefault(k, []).append(v)
         window.setdefault(f"total_{batch['source']}", []).append(values["total"])
         last.update(values)
         bar.set_postfix({k: f"{v:.3f}" for k, v in values.items()}, refresh=False)
         done = step + 1
-        if done % cfg.log_every == 0 or done == cfg.steps:
+        if done % cfg.log_every == 0 or done == end:
             record = {"step": done, "lr": scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
                       "seconds": round(time.perf_counter() - t0, 3),
                       **{k: float(np.mean(v)) for k, v in window.items()}}
@@ -263,12 +265,12 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
                 append_jsonl(metrics_path, record)
                 for log in loggers:
                     log(record)
-        if rank == 0 and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
+        if rank == 0 and (done % cfg.checkpoint_every == 0 or done == end):
             save_checkpoint(out, done, model, optimizer, scheduler, data.train, cfg, fingerprint)
     seconds = time.perf_counter() - t0
     summary: dict[str, Any] = {}
     if rank == 0:
-        summary = _summarise(cfg, model, data, out, start, seconds, last, device)
+        summary = _summarise(cfg, model, data, out, start, end, seconds, last, device)
     if world > 1:
         torch.distributed.barrier()
     return summary
@@ -298,13 +300,13 @@ def _optional_loggers(cfg: LamTrainConfig, out: Path) -> list:
     return loggers
 
 
-def _summarise(cfg, model, data: Data, out: Path, start: int, seconds: float, last: dict[str, float],
+def _summarise(cfg, model, data: Data, out: Path, start: int, end: int, seconds: float, last: dict[str, float],
                device: torch.device) -> dict[str, Any]:
     from umibridge.lam.evaluate import held_out_action_error, plot_loss_curves
 
     summary: dict[str, Any] = {
-        "variant": cfg.variant, "preset": cfg.preset, "steps": cfg.steps, "steps_this_run": cfg.steps - start,
-        "seconds": round(seconds, 2), "steps_per_s": round((cfg.steps - start) / max(seconds, 1e-9), 3),
+        "variant": cfg.variant, "preset": cfg.preset, "steps": end, "steps_this_run": end - start,
+        "seconds": round(seconds, 2), "steps_per_s": round((end - start) / max(seconds, 1e-9), 3),
         "batch_size": cfg.batch_size, "parameters": parameter_count(model)["total"],
         "final_loss": {k: round(v, 5) for k, v in last.items()},
         "loss_png": plot_loss_curves(read_jsonl(out / "metrics.jsonl"), out / "plots/loss_curves.png"),
