@@ -139,8 +139,7 @@ class PoseTable:
             raise SamplerError(f"{dataset_dir}/data has no parquet files (not a converted dataset)")
         identity = {"version": POSE_TABLE_VERSION, "files": [[str(f.relative_to(dataset_dir)), f.stat().st_size,
                                                                f.stat().st_mtime_ns] for f in files]}
-        base = cache_dir / f"{dataset_dir.name}.poses"
-        meta_path, npy_path = base.with_suffix(".json"), base.with_suffix(".npy")
+        meta_path, npy_path = cache_dir / f"{dataset_dir.name}.poses.json", cache_dir / f"{dataset_dir.name}.poses.npy"
         if not (meta_path.is_file() and npy_path.is_file() and read_json(meta_path).get("identity") == identity):
             counts = [pq.read_metadata(f).num_rows for f in files]
             start: dict[int, int] = {}

@@ -66,7 +66,12 @@ def build_data(cfg: LamTrainConfig, rank: int = 0, world_size: int = 1) -> Data:
     """Open the inputs and build the samplers of this rank (docs/lam.md, "Sampler")."""
     # A hub pull fetches only the shards of the two datasets Stage 1 reads.
     store = FeatureStore.open(cfg.features, allow_patterns=[f"{cfg.umi_dataset}/*", f"{cfg.ego_dataset}/*"])
-    poses = PoseTable.open(Path(cfg.datasets) / cfg.umi_dataset, Path(cfg.out) / "cache")
+    pose_args = (Path(cfg.datasets) / cfg.umi_dataset, Path(cfg.out) / "cache")
+    if rank == 0:  # one rank builds the pose table; the others map it once it is there
+        PoseTable.open(*pose_args)
+    if world_size > 1:
+        torch.distributed.barrier()
+    poses = PoseTable.open(*pose_args)
     masks = ActivityMasks(cfg.filter)
     paired = read_paired_dataset(cfg.pairs) if cfg.pairs is not None else None
     weights = list(cfg.weights)

@@ -1,0 +1,226 @@
+"""Stage 1 on the tiny synthetic world: readers, mixture sampler, trainer (resume, DDP, hub, refusal)."""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import os
+import shutil
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from umibridge.features.store import FeatureStore
+from umibridge.geometry import pose9d_to_pose, pose_to_pose9d, relative_forward
+from umibridge.io import read_json, read_jsonl
+from umibridge.lam.config_lam import LamTrainConfig
+from umibridge.lam.sampling import SOURCES, MixtureSampler, PoseTable, SamplerConfig, feistel_permute
+from umibridge.lam.train import FeatureStoreMismatchError, train
+from umibridge.pairing.activity_masks import ActivityMaskError, ActivityMasks
+from umibridge.pairing.paired_dataset import PairedDatasetError, read_paired_dataset
+
+SMALL_MODEL = {"token_grid": 2, "width": 16, "latent_dim": 8, "idm_layers": 1, "fdm_layers": 1, "heads": 2}
+
+
+@pytest.fixture(scope="module")
+def lam_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
+    """Every camera of the tiny world's UMI and ego datasets (10 fps kept), its pairs and masks."""
+    from umibridge.features import extract_features
+    from umibridge.pairing import run_pairing
+    from umibridge.pairing.activity import run_filter
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("lam_world")
+    datasets = tiny_datasets["datasets"]
+    gt = tiny_datasets["raw"] / "ground_truth"
+    chosen = root / "datasets"  # the two datasets Stage 1 reads (the robot's cameras are not needed)
+    for name in ("egodex", "hifi_umi"):
+        (chosen / name).parent.mkdir(parents=True, exist_ok=True)
+        (chosen / name).symlink_to(datasets / name, target_is_directory=True)
+    extract_features(chosen, root / "features", keep_fps=10)
+    run_pairing(datasets, root / "features", root / "pairs", ground_truth=gt)
+    run_filter(datasets, root / "filter", ground_truth=gt)
+    return {"datasets": datasets, "features": root / "features", "pairs": root / "pairs", "filter": root / "filter",
+            "root": root}
+
+
+def sampler(world, tmp_path, rank=0, world_size=1, **cfg) -> MixtureSampler:
+    store = FeatureStore.open(world["features"])
+    return MixtureSampler(
+        store=store, cfg=SamplerConfig(**{"batch_size": 4, **cfg}), umi_dataset="hifi_umi", ego_dataset="egodex",
+        poses=PoseTable.open(world["datasets"] / "hifi_umi", tmp_path / "cache"),
+        masks=ActivityMasks(world["filter"]), paired=read_paired_dataset(world["pairs"]), rank=rank,
+        world_size=world_size)
+
+
+def config(world, out: Path, **kw) -> LamTrainConfig:
+    base = {"features": str(world["features"]), "datasets": world["datasets"], "pairs": world["pairs"],
+            "filter": world["filter"], "out": out, "steps": 4, "batch_size": 4, "warmup_steps": 1, "align_start": 0,
+            "log_every": 1, "checkpoint_every": 2, "progress": False, "threads": 1, **SMALL_MODEL}
+    return LamTrainConfig(**{**base, **kw})
+
+
+# ----------------------------------------------------------------------------- readers
+def test_store_row_api_matches_episode_rows(lam_world):
+    store = FeatureStore.open(lam_world["features"])
+    ep = store.episodes("hifi_umi", "left_wrist")[0]
+    frames = store.frame_indices("hifi_umi", "left_wrist", ep)
+    rows = store.get("hifi_umi", "left_wrist", ep, kind="pooled")
+    pick = frames[[3, 0, 3]]
+    np.testing.assert_array_equal(store.rows_at("hifi_umi", "left_wrist", ep, pick), rows[[3, 0, 3]])
+    starts = store.valid_starts("hifi_umi", "left_wrist", ep, 1.0)
+    assert starts[-1] + 10 * store.stride("hifi_umi", "left_wrist") == frames[-1]
+    assert store.fingerprint() == FeatureStore.open(lam_world["features"]).fingerprint()
+    with pytest.raises(LookupError):
+        store.rows_at("hifi_umi", "left_wrist", ep, [1])  # not a kept frame (stride 3)
+
+
+def test_paired_and_mask_readers(lam_world, tmp_path):
+    paired = read_paired_dataset(lam_world["pairs"])
+    assert len(paired) > 0 and paired.umi_dataset == "hifi_umi" and paired.camera == "head"
+    assert (paired.arrays["ego_frame_t_delta"] > paired.arrays["ego_frame_t"]).all()
+    masks = ActivityMasks(lam_world["filter"])
+    assert masks("hifi_umi", 0).shape == (2,)
+    with pytest.raises(ActivityMaskError):
+        masks("hifi_umi", 999)
+    with pytest.raises(PairedDatasetError):
+        read_paired_dataset(tmp_path)
+
+
+# ----------------------------------------------------------------------------- sampler
+def test_feistel_is_a_permutation():
+    for n in (1, 2, 7, 64, 1000, 4099):
+        out = feistel_permute(np.arange(n), n, np.uint64(12345))
+        assert sorted(out.tolist()) == list(range(n))
+    assert not np.array_equal(feistel_permute(np.arange(100), 100, np.uint64(1)), np.arange(100))
+
+
+def test_mixture_ratio_and_renormalisation(lam_world, tmp_path):
+    s = sampler(lam_world, tmp_path, align_start=90)
+    before = [s.source_at(k) for k in range(90)]
+    assert before.count("paired") == 0 and before.count("umi") == 2 * before.count("ego")
+    after = [s.source_at(90 + k) for k in range(10_000)]
+    for name, w in zip(SOURCES, (6, 3, 1), strict=True):
+        assert abs(after.count(name) / 10_000 - w / 10) < 0.01
+
+
+def test_ranks_draw_disjoint_samples_and_resume_continues(lam_world, tmp_path):
+    r0, r1 = sampler(lam_world, tmp_path, 0, 2), sampler(lam_world, tmp_path, 1, 2)
+    checked = 0
+    for _ in range(20):
+        a, b = next(r0), next(r1)
+        assert a.source == b.source
+        if r0.sizes[a.source] >= 2 * 4:  # a global batch larger than its source must wrap into a new epoch
+            assert not set(a.index.tolist()) & set(b.index.tolist())
+            checked += 1
+    assert checked >= 10
+    s = sampler(lam_world, tmp_path, seed=3)
+    for _ in range(7):
+        next(s)
+    state = s.state_dict()
+    expected = [next(s) for _ in range(5)]
+    fresh = sampler(lam_world, tmp_path, seed=3)
+    fresh.load_state_dict(state)
+    for want in expected:
+        got = next(fresh)
+        assert got.source == want.source
+        np.testing.assert_array_equal(got.index, want.index)
+        for v in want.features:
+            np.testing.assert_array_equal(got.features[v][0], want.features[v][0])
+
+
+def test_umi_batch_actions_follow_the_ee_pose(lam_world, tmp_path):
+    import pandas as pd
+
+    s = sampler(lam_world, tmp_path, horizon=10)
+    batch = next(b for b in s if b.source == "umi")
+    _, eps, t = s._locate(s.umi, batch.index[:1])
+    frame = pd.concat(pd.read_parquet(f) for f in sorted((lam_world["datasets"] / "hifi_umi/data").glob("**/*.parquet")))
+    ep = frame[frame["episode_index"] == eps[0]].sort_values("frame_index")
+    pose = np.stack(ep["observation.ee_pose"].to_numpy())
+    state = np.stack(ep["observation.state"].to_numpy())
+    T0 = pose9d_to_pose(pose[t[0], :9])
+    for k, off in enumerate(s.action_offsets):
+        rel = pose_to_pose9d(relative_forward(pose9d_to_pose(pose[t[0] + off, :9]), T0))
+        np.testing.assert_allclose(batch.actions[0, 0, k, :9], rel, atol=1e-5)
+        assert batch.actions[0, 0, k, 9] == pytest.approx(state[t[0] + off, 9], abs=1e-6)
+    # One step ahead is exactly the dataset's own action column.
+    one = s.poses.action_chunks(eps, t, np.array([1]))
+    np.testing.assert_allclose(one[0, 0, 0], ep["action"].iloc[t[0]][:10], atol=1e-5)
+    assert {v: a[0].shape for v, a in batch.features.items()}.keys() == {"head", "left_wrist", "right_wrist"}
+
+
+# ----------------------------------------------------------------------------- trainer
+def _model_bytes(out: Path) -> bytes:
+    latest = read_json(out / "checkpoints/latest.json")["path"]
+    return (out / "checkpoints" / latest / "model.safetensors").read_bytes()
+
+
+def test_resume_is_bit_for_bit_and_refuses_another_store(lam_world, tmp_path):
+    train(config(lam_world, tmp_path / "full"))
+    train(config(lam_world, tmp_path / "split", stop_at=2))
+    assert read_json(tmp_path / "split/checkpoints/latest.json")["step"] == 2
+    summary = train(config(lam_world, tmp_path / "split", resume=True))
+    assert _model_bytes(tmp_path / "full") == _model_bytes(tmp_path / "split")
+    assert [r["total"] for r in read_jsonl(tmp_path / "full/metrics.jsonl")] == \
+        [r["total"] for r in read_jsonl(tmp_path / "split/metrics.jsonl")]
+    assert summary["steps"] == 4 and Path(summary["loss_png"]).is_file()
+    assert {"rmse_wrist", "rmse_baseline"} <= set(summary["held_out"])
+    state_path = tmp_path / "split/checkpoints/step_0000004/state.json"
+    state = read_json(state_path)
+    state["feature_store_fingerprint"] = "0" * 64
+    state_path.write_text(__import__("json").dumps(state))
+    with pytest.raises(FeatureStoreMismatchError):
+        train(config(lam_world, tmp_path / "split", resume=True, steps=6))
+
+
+def _ddp_worker(rank: int, world_size: int, port: int, cfg: LamTrainConfig) -> None:
+    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world_size), "MASTER_ADDR": "127.0.0.1",
+                       "MASTER_PORT": str(port), "LOCAL_RANK": str(rank)})
+    try:
+        train(cfg)
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_ddp_two_cpu_ranks_match_one_process_with_double_batch(lam_world, tmp_path):
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    ddp_cfg = config(lam_world, tmp_path / "ddp", steps=3, val_fraction=0.0)
+    torch.multiprocessing.spawn(_ddp_worker, args=(2, port, ddp_cfg), nprocs=2, join=True)
+    train(dataclasses.replace(ddp_cfg, out=tmp_path / "single", batch_size=8))
+    ddp, single = read_jsonl(tmp_path / "ddp/metrics.jsonl"), read_jsonl(tmp_path / "single/metrics.jsonl")
+    assert len(ddp) == len(single) == 3
+    for a, b in zip(ddp, single, strict=True):
+        assert a["total"] == pytest.approx(b["total"], rel=1e-4, abs=1e-5)
+
+
+def test_cli_pulls_features_from_a_hub_repo(lam_world, tmp_path, monkeypatch, capsys):
+    from umibridge.cli import main
+
+    remote = lam_world["features"]
+
+    def fake_snapshot_download(repo_id, repo_type, allow_patterns, cache_dir, local_files_only, revision):
+        # Stands in for the Hub: copies the files of a local "remote" that match the patterns.
+        dest = tmp_path / "hf" / repo_id.replace("/", "--")
+        for f in Path(remote).rglob("*"):
+            rel = f.relative_to(remote).as_posix()
+            if f.is_file() and (allow_patterns is None or any(fnmatch.fnmatch(rel, p) for p in allow_patterns)):
+                (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(f, dest / rel)
+        return str(dest)
+
+    monkeypatch.setattr("huggingface_hub.snapshot_download", fake_snapshot_download)
+    args = ["train-lam", "--features", "org/feats", "--datasets", str(lam_world["datasets"]), "--pairs",
+            str(lam_world["pairs"]), "--filter", str(lam_world["filter"]), "--out", str(tmp_path / "run"),
+            "--steps", "2", "--batch_size", "2", "--variant", "no_eh", "--progress", "false",
+            "--report", str(tmp_path / "report.json"), *[f"--{k}={v}" for k, v in SMALL_MODEL.items()]]
+    assert main(args) == 0
+    assert "train-lam: 2 steps" in capsys.readouterr().out
+    assert read_json(tmp_path / "report.json")["lam"]["steps"] == 2
+    with pytest.raises(SystemExit):
+        main(["train-lam", "--variant", "nope"])
