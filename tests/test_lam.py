@@ -137,8 +137,9 @@ def test_umi_batch_actions_follow_the_ee_pose(lam_world, tmp_path):
 
     s = sampler(lam_world, tmp_path, horizon=10)
     batch = next(b for b in s if b.source == "umi")
-    _, eps, t = s._locate(s.umi, batch.index[:1])
-    frame = pd.concat(pd.read_parquet(f) for f in sorted((lam_world["datasets"] / "hifi_umi/data").glob("**/*.parquet")))
+    _, eps, t = s.locate(s.umi, batch.index[:1])
+    files = sorted((lam_world["datasets"] / "hifi_umi/data").glob("**/*.parquet"))
+    frame = pd.concat(pd.read_parquet(f) for f in files)
     ep = frame[frame["episode_index"] == eps[0]].sort_values("frame_index")
     pose = np.stack(ep["observation.ee_pose"].to_numpy())
     state = np.stack(ep["observation.state"].to_numpy())

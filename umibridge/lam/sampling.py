@@ -360,7 +360,7 @@ class MixtureSampler:
         if size == 0:
             raise SamplerError("no UMI sample to fit the action normalisation on")
         index = SampleStream(size, self.cfg.seed, len(SOURCES))(np.arange(min(n, size)))
-        _, eps, t = self._locate(self.umi, index)
+        _, eps, t = self.locate(self.umi, index)
         return self.poses.action_chunks(eps, t, self.action_offsets)
 
     def __iter__(self):
@@ -375,7 +375,8 @@ class MixtureSampler:
         self.step += 1
         return getattr(self, f"_draw_{source}")(index)
 
-    def _locate(self, idx: _UmiIndex, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def locate(self, idx: _UmiIndex, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(row in ``idx``, episode, frame t) of sample indices of the ``umi`` or ``ego`` index."""
         which = np.searchsorted(idx.cum, index, side="right") - 1
         return which, idx.episodes[which], (index - idx.cum[which]) * idx.stride
 
@@ -397,14 +398,14 @@ class MixtureSampler:
         return int(round(self.cfg.delta_s * fps)) * self.store.stride(dataset, "head")
 
     def _draw_umi(self, index: np.ndarray) -> Batch:
-        which, eps, t = self._locate(self.umi, index)
+        which, eps, t = self.locate(self.umi, index)
         t1 = t + self._delta_frames(self.umi_dataset)
         feats = {c: self._pairs(self.umi_dataset, c, eps, t, t1) for c in UMI_CAMERAS}
         actions = self.poses.action_chunks(eps, t, self.action_offsets)
         return Batch("umi", feats, actions, self.umi.masks[which].astype(np.float32), index)
 
     def _draw_ego(self, index: np.ndarray) -> Batch:
-        which, eps, t = self._locate(self.ego, index)
+        which, eps, t = self.locate(self.ego, index)
         t1 = t + self._delta_frames(self.ego_dataset)
         feats = {"ego": self._pairs(self.ego_dataset, "head", eps, t, t1)}
         return Batch("ego", feats, None, self.ego.masks[which].astype(np.float32), index)
