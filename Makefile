@@ -55,7 +55,9 @@ pairs: $(STAMP)
 		--ground_truth $(OUT)/raw/ground_truth --report $(OUT)/report.json
 
 lam: $(STAMP)
-	@echo "lam: Stage 1 trainer not implemented yet (no issue filed); see README 'Status'"
+	$(BIN)/umibridge train-lam --config_path pipelines/lam_cpu_small.yaml --features $(OUT)/features \
+		--datasets $(OUT)/datasets --pairs $(OUT)/pairs --filter $(OUT)/filter --out $(OUT)/lam \
+		--seed $(SEED) --threads $(WORKERS) --report $(OUT)/report.json
 
 policy: $(STAMP)
 	@echo "policy: Stage 2 trainer not implemented yet (no issue filed); see README 'Status'"

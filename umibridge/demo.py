@@ -26,10 +26,13 @@ class DemoConfig:
     seed: int = 0  # the whole demo is deterministic given the seed
     workers: int = 2  # local datatrove workers for conversion and extraction
     deploy_steps: int = 60  # closed-loop control steps of the final simulated deployment
+    lam_steps: int = 300  # Stage 1 updates of the cpu-small LAM (docs/lam.md: timing on 2 cores)
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise ConfigError(f"unknown scale {self.scale!r}; choose one of {SCALES}")
+        if self.lam_steps < 1:
+            raise ConfigError("lam_steps must be >= 1")
         if self.workers < 1:
             raise ConfigError("workers must be >= 1")
         self.out = Path(self.out)
@@ -73,9 +76,13 @@ def run_demo(cfg: DemoConfig) -> dict:
     stage("pair", run_pairing, datasets, features, out / "pairs", ground_truth=gt, report=report)
     stage("filter", run_filter, datasets, out / "filter", ground_truth=gt, report=report)
 
-    # Stage 1 / Stage 2 trainers have no issue yet: say so in the report instead of faking figures.
-    for name in ("train", "evaluate"):
-        update_report(report, name, {"status": "not implemented yet (Stage 1 LAM / Stage 2 trainers have no issue)"})
+    from umibridge.lam.cli import train_lam
+
+    # Stage 1 (writes the report's ``lam`` key); the steps keep the stage at about a minute on 2 cores.
+    stage("train", train_lam, features, datasets, out / "pairs", out / "filter", out / "lam", report=report,
+          preset="cpu-small", variant="full", seed=cfg.seed, steps=cfg.lam_steps, threads=cfg.workers)
+    # The evaluation stage has no issue yet: say so in the report instead of faking figures.
+    update_report(report, "evaluate", {"status": "not implemented yet (Table II evaluation has no issue)"})
 
     from umibridge.deploy import run_deploy
 

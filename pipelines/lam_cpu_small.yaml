@@ -1,0 +1,13 @@
+# `umibridge train-lam --config_path pipelines/lam_cpu_small.yaml`: what `make lam` runs.
+# Stage 1 `full` on the demo world, sized to train in a few minutes on 2 CPU cores (docs/lam.md).
+features: outputs/demo/features
+datasets: outputs/demo/datasets
+pairs: outputs/demo/pairs
+filter: outputs/demo/filter
+out: outputs/demo/lam
+preset: cpu-small
+variant: full
+delta_s: 1.0
+horizon: 10
+weights: [6, 3, 1]
+seed: 0
