@@ -252,7 +252,7 @@ class MixtureSampler:
     Args:
         store: the feature cache.
         cfg: the sampler settings.
-        umi_dataset / ego_dataset: dataset names in the store.
+        umi_dataset / ego_dataset: dataset names in the store (``ego_dataset`` None: no ego batches).
         poses: the UMI pose table (actions).
         masks: activity masks of both datasets.
         paired: D_EH^P, or None for no paired batches.
@@ -265,7 +265,7 @@ class MixtureSampler:
     store: FeatureStore
     cfg: SamplerConfig
     umi_dataset: str
-    ego_dataset: str
+    ego_dataset: str | None
     poses: PoseTable
     masks: ActivityMasks
     paired: PairedDataset | None = None
@@ -297,7 +297,9 @@ class MixtureSampler:
         self.streams = {s: SampleStream(max(1, self.sizes[s]), self.cfg.seed, i) for i, s in enumerate(SOURCES)}
         self._blocks: dict[tuple[int, int], list[int]] = {}
 
-    def _index(self, dataset: str, cameras: tuple[str, ...], episodes: list[int] | None) -> _UmiIndex:
+    def _index(self, dataset: str | None, cameras: tuple[str, ...], episodes: list[int] | None) -> _UmiIndex:
+        if dataset is None:
+            return _UmiIndex(np.zeros(0, np.int64), np.zeros(1, np.int64), 1, np.zeros((0, 2), bool))
         store, eps = self.store, self.store.episodes(dataset, cameras[0])
         if episodes is not None:
             eps = [e for e in eps if e in set(episodes)]

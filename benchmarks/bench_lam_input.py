@@ -1,0 +1,177 @@
+"""Stage 1 training throughput: fed from the feature cache vs decoding video and encoding online (CPU).
+
+Writes ``outputs/bench/lam_input.json``: ratio = LAM training steps/s fed by the mixture sampler
+from the feature cache (memory-mapped fp16 patch grids) / steps/s of the same model, batch and
+optimizer step fed the way UniVLA-style LAMs train: ``LeRobotDataset`` items at t and t+Δ for the
+three UMI cameras (pyav decode), then the frozen DINOv2 encoder online. Target >= 10 with the
+tiny encoder; the ViT-B/14-sized encoder with the ``paper`` LAM is reported beside it.
+
+Both arms run in this process on the same dataset, model, batch and samples. Each arm runs for at
+least ``MIN_SECONDS`` per repeat; ``REPEATS`` interleaved repeats give min / median / max steps/s
+and the ratio of the medians. A non-finite or non-positive ratio fails the run.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from umibridge.features.encoder import DinoEncoder  # noqa: E402
+from umibridge.features.store import FeatureStore  # noqa: E402
+from umibridge.lam.config_lam import PRESETS  # noqa: E402
+from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count  # noqa: E402
+from umibridge.lam.sampling import UMI_CAMERAS, MixtureSampler, PoseTable, SamplerConfig  # noqa: E402
+from umibridge.pairing.activity_masks import ActivityMasks  # noqa: E402
+from umibridge.schema import image_key, manipulation_features  # noqa: E402
+
+OUT = REPO / "outputs" / "bench"
+FPS, EPISODES, FRAMES, DELTA_S = 10, 2, 30, 1.0
+MIN_SECONDS, REPEATS = 2.0, 5
+ARMS = [  # (encoder, LAM preset, batch): the demo's tiny encoder, and the paper-size pair
+    ("tiny", "cpu-small", 16),
+    ("random-vit-b14", "paper", 2),
+]
+
+
+def make_dataset(root: Path) -> Path:
+    """A 224x224 h264 UMI dataset (three cameras) with textured, moving frames and a moving end effector."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset.create(repo_id="local/bench_lam", fps=FPS, root=root, robot_type="umi", use_videos=True,
+                               vcodec="h264", features=manipulation_features(resolution=(224, 224)))
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 256, (448, 448, 3), dtype=np.uint8)
+    for ep in range(EPISODES):
+        for i in range(FRAMES):
+            pose = np.tile([0.01 * i, 0.0, 0.02 * ep, 1, 0, 0, 0, 1, 0], 2).astype(np.float32)
+            state = np.tile([0, 0, 0, 1, 0, 0, 0, 1, 0, 0.05], 2).astype(np.float32)
+            frame = {"task": "bench", "observation.ee_pose": pose, "observation.state": state, "action": state}
+            for c, cam in enumerate(UMI_CAMERAS):
+                y, x = (7 * i + 50 * ep + 31 * c) % 224, (5 * i + 17 * c) % 224
+                frame[image_key(cam)] = texture[y : y + 224, x : x + 224]
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def build_cache(dataset: Path, out: Path, model: str) -> FeatureStore:
+    """The real feature stage on the bench dataset (same preset and seed as the online encoder)."""
+    from umibridge.features.config_features import FeatureConfig
+    from umibridge.features.extract import run_features
+
+    run_features(FeatureConfig(dataset=dataset, out=out, model=model, pool="full", dtype="fp16", progress=False))
+    return FeatureStore.open(out)
+
+
+def build_sampler(store: FeatureStore, dataset: Path, masks: ActivityMasks, tmp: Path, batch: int) -> MixtureSampler:
+    return MixtureSampler(store=store, cfg=SamplerConfig(delta_s=DELTA_S, batch_size=batch, weights=(1, 0, 0)),
+                          umi_dataset=dataset.name, ego_dataset=None, poses=PoseTable.open(dataset, tmp / "cache"),
+                          masks=masks)
+
+
+def train_step(model, optimizer, features: dict, actions: np.ndarray, mask: np.ndarray) -> None:
+    terms = model("umi", features, torch.from_numpy(actions), torch.from_numpy(mask))
+    optimizer.zero_grad(set_to_none=True)
+    terms["total"].backward()
+    optimizer.step()
+
+
+def from_cache(model, optimizer, sampler: MixtureSampler) -> float:
+    """Steps/s with batches from the cache."""
+    steps, t0 = 0, time.perf_counter()
+    while steps < 2 or time.perf_counter() - t0 < MIN_SECONDS:
+        b = next(sampler)
+        feats = {v: (torch.from_numpy(x), torch.from_numpy(y)) for v, (x, y) in b.features.items()}
+        train_step(model, optimizer, feats, b.actions, b.arm_mask)
+        steps += 1
+    return steps / (time.perf_counter() - t0)
+
+
+def from_video(model, optimizer, sampler: MixtureSampler, ds, encoder: DinoEncoder) -> float:
+    """Steps/s with the same samples decoded from the LeRobot videos and encoded online."""
+    step_frames = int(DELTA_S * FPS)
+    steps, t0 = 0, time.perf_counter()
+    while steps < 2 or time.perf_counter() - t0 < MIN_SECONDS:
+        b = next(sampler)
+        _, eps, t = sampler.locate(sampler.umi, b.index)
+        starts = [ds.meta.episodes[int(e)]["dataset_from_index"] + int(f) for e, f in zip(eps, t, strict=True)]
+        items = [(ds[s], ds[s + step_frames]) for s in starts]
+        feats = {}
+        with torch.no_grad():
+            for cam in UMI_CAMERAS:
+                pair = []
+                for which in range(2):
+                    frames = torch.stack([it[which][image_key(cam)] for it in items])
+                    pix = encoder.preprocess((frames.permute(0, 2, 3, 1) * 255).round().to(torch.uint8))
+                    pair.append(encoder.encode(pix, "full")[1].float())
+                feats[cam] = tuple(pair)
+        train_step(model, optimizer, feats, b.actions, b.arm_mask)
+        steps += 1
+    return steps / (time.perf_counter() - t0)
+
+
+def bench_arm(dataset: Path, masks: ActivityMasks, tmp: Path, encoder_name: str, preset: str, batch: int) -> dict:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    store = build_cache(dataset, tmp / f"features_{encoder_name}", encoder_name)
+    encoder = DinoEncoder.load(encoder_name)
+    n, _, d = store.index["pooled_shape"]
+    p = PRESETS[preset]
+    torch.manual_seed(0)
+    model = LatentActionModel(LamModelConfig(feature_dim=d, grid=n, token_grid=p["token_grid"], width=p["width"],
+                                             latent_dim=p["latent_dim"], idm_layers=p["idm_layers"],
+                                             fdm_layers=p["fdm_layers"], heads=p["heads"]))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    ds = LeRobotDataset("local/bench_lam", root=dataset, video_backend="pyav")
+    cache_sampler = build_sampler(store, dataset, masks, tmp, batch)
+    video_sampler = build_sampler(store, dataset, masks, tmp, batch)
+    from_cache(model, optimizer, cache_sampler)  # warm-up (allocator, page cache)
+    cache, video = [], []
+    for _ in range(REPEATS):  # interleaved, so drift in machine load hits both arms alike
+        cache.append(from_cache(model, optimizer, cache_sampler))
+        video.append(from_video(model, optimizer, video_sampler, ds, encoder))
+    ratio = float(np.median(cache) / np.median(video))
+    if not np.isfinite(ratio) or ratio <= 0:
+        raise SystemExit(f"lam_input: impossible ratio {ratio} for {encoder_name}")
+    summary = lambda xs: {"min": min(xs), "median": float(np.median(xs)), "max": max(xs)}  # noqa: E731
+    return {"encoder": encoder.identity.encoder_id, "preset": preset, "batch": batch,
+            "lam_parameters": parameter_count(model)["total"], "cache_steps_per_s": summary(cache),
+            "video_steps_per_s": summary(video), "ratio": ratio, "ratio_per_repeat": [c / v for c, v in
+                                                                                      zip(cache, video, strict=True)]}
+
+
+def main() -> int:
+    from umibridge.pairing.activity import run_filter
+
+    OUT.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        dataset = make_dataset(tmp / "datasets" / "bench_lam")
+        run_filter(tmp / "datasets", tmp / "filter", threshold_m=0.0)
+        masks = ActivityMasks(tmp / "filter")
+        arms = [bench_arm(dataset, masks, tmp, *arm) for arm in ARMS]
+    result = {"ratio": arms[0]["ratio"], "ratio_means": "median cache steps/s over median video+encoder steps/s",
+              "threads": torch.get_num_threads(), "device": "cpu", "min_seconds_per_repeat": MIN_SECONDS,
+              "repeats": REPEATS, "arms": arms}
+    (OUT / "lam_input.json").write_text(json.dumps(result, indent=2) + "\n")
+    paper = arms[1]
+    print(f"  paper-size: {paper['encoder']} + {paper['preset']} LAM ({paper['lam_parameters']:,} params), batch "
+          f"{paper['batch']}: ratio {paper['ratio']:.1f}")
+    print(f"lam_input: ratio={result['ratio']:.1f} (Stage 1 steps/s from the feature cache over steps/s decoding "
+          f"LeRobot video + the tiny encoder online, batch {arms[0]['batch']})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
