@@ -70,3 +70,27 @@ def converted_world(tmp_path_factory) -> dict:
     truth = build_world(root / "raw")
     figures = convert_all(root / "raw", root / "datasets", workers=1, resolution=CONVERT_RES, kinematics_config=KIN_CFG)
     return {"root": root, "raw": root / "raw", "datasets": root / "datasets", "truth": truth, "figures": figures}
+
+
+@pytest.fixture(scope="session")
+def lam_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
+    """Every camera of the tiny world's UMI and ego datasets (10 fps kept), its pairs and masks (Stage 1 tests)."""
+    import torch
+
+    from umibridge.features import extract_features
+    from umibridge.pairing import run_pairing
+    from umibridge.pairing.activity import run_filter
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("lam_world")
+    datasets = tiny_datasets["datasets"]
+    gt = tiny_datasets["raw"] / "ground_truth"
+    chosen = root / "datasets"  # the two datasets Stage 1 reads (the robot's cameras are not needed)
+    for name in ("egodex", "hifi_umi"):
+        (chosen / name).parent.mkdir(parents=True, exist_ok=True)
+        (chosen / name).symlink_to(datasets / name, target_is_directory=True)
+    extract_features(chosen, root / "features", keep_fps=10)
+    run_pairing(datasets, root / "features", root / "pairs", ground_truth=gt)
+    run_filter(datasets, root / "filter", ground_truth=gt)
+    return {"datasets": datasets, "features": root / "features", "pairs": root / "pairs", "filter": root / "filter",
+            "root": root}

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lam_fixtures import SMALL_MODEL, config  # noqa: I001 - sibling test helpers
 
 from umibridge.features.store import FeatureStore
 from umibridge.geometry import pose9d_to_pose, pose_to_pose9d, relative_forward
@@ -22,30 +23,6 @@ from umibridge.lam.train import FeatureStoreMismatchError, train
 from umibridge.pairing.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.pairing.paired_dataset import PairedDatasetError, read_paired_dataset
 
-SMALL_MODEL = {"token_grid": 2, "width": 16, "latent_dim": 8, "idm_layers": 1, "fdm_layers": 1, "heads": 2}
-
-
-@pytest.fixture(scope="module")
-def lam_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
-    """Every camera of the tiny world's UMI and ego datasets (10 fps kept), its pairs and masks."""
-    from umibridge.features import extract_features
-    from umibridge.pairing import run_pairing
-    from umibridge.pairing.activity import run_filter
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("lam_world")
-    datasets = tiny_datasets["datasets"]
-    gt = tiny_datasets["raw"] / "ground_truth"
-    chosen = root / "datasets"  # the two datasets Stage 1 reads (the robot's cameras are not needed)
-    for name in ("egodex", "hifi_umi"):
-        (chosen / name).parent.mkdir(parents=True, exist_ok=True)
-        (chosen / name).symlink_to(datasets / name, target_is_directory=True)
-    extract_features(chosen, root / "features", keep_fps=10)
-    run_pairing(datasets, root / "features", root / "pairs", ground_truth=gt)
-    run_filter(datasets, root / "filter", ground_truth=gt)
-    return {"datasets": datasets, "features": root / "features", "pairs": root / "pairs", "filter": root / "filter",
-            "root": root}
-
 
 def sampler(world, tmp_path, rank=0, world_size=1, **cfg) -> MixtureSampler:
     store = FeatureStore.open(world["features"])
@@ -54,13 +31,6 @@ def sampler(world, tmp_path, rank=0, world_size=1, **cfg) -> MixtureSampler:
         poses=PoseTable.open(world["datasets"] / "hifi_umi", tmp_path / "cache"),
         masks=ActivityMasks(world["filter"]), paired=read_paired_dataset(world["pairs"]), rank=rank,
         world_size=world_size)
-
-
-def config(world, out: Path, **kw) -> LamTrainConfig:
-    base = {"features": str(world["features"]), "datasets": world["datasets"], "pairs": world["pairs"],
-            "filter": world["filter"], "out": out, "steps": 4, "batch_size": 4, "warmup_steps": 1, "align_start": 0,
-            "log_every": 1, "checkpoint_every": 2, "progress": False, "threads": 1, **SMALL_MODEL}
-    return LamTrainConfig(**{**base, **kw})
 
 
 # ----------------------------------------------------------------------------- readers

@@ -36,6 +36,8 @@ def _link(target: str, base: Path | None) -> str:
 def render_markdown(report: dict[str, Any], base: Path | None = None) -> str:
     """Human-readable rendering: one section per stage, scalars in a table, images inline.
 
+    A string figure whose key ends in ``_md`` (e.g. a results table) is markdown and goes in verbatim.
+
     Args:
         report: the report dict.
         base: the folder of the markdown file; PNG links under it are made relative.
@@ -49,8 +51,10 @@ def render_markdown(report: dict[str, Any], base: Path | None = None) -> str:
         scalars = {k: v for k, v in figures.items() if isinstance(v, (int, float, str, bool)) or v is None}
         if scalars:
             lines += ["| figure | value |", "|---|---|"]
-            lines += [f"| {k} | {_fmt(v)} |" for k, v in scalars.items() if not str(v).endswith(".png")]
+            lines += [f"| {k} | {_fmt(v)} |" for k, v in scalars.items()
+                      if not str(v).endswith(".png") and not k.endswith("_md")]
             lines.append("")
+        lines += [f"{v}\n" for k, v in figures.items() if k.endswith("_md") and isinstance(v, str)]  # verbatim
         for k, v in figures.items():
             if isinstance(v, str) and v.endswith(".png"):
                 lines += [f"![{k}]({_link(v, base)})", ""]

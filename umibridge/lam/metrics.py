@@ -4,10 +4,10 @@ Nothing here knows about the model: the evaluator (:mod:`umibridge.lam.evaluate`
 samples and hands latents, decoded actions and predicted residuals to these functions. Each metric
 is defined in ``docs/method.md`` ("Stage 1 evaluation"); the choices the paper leaves open are:
 
-* **Action normalization.** Every action dimension is z-scored by the *training split's* per-dimension
-  mean and standard deviation before the error is taken, so an error of 1.0 is one standard deviation
-  and predicting the training mean scores ~1.0 (:func:`mean_action_rmse` is that baseline). The same
-  statistics are used for every variant.
+* **Action normalization.** Every action dimension is centred on the *training split's* mean and
+  divided by its group's pooled training standard deviation (dp, r6d, g; per chunk step) before the
+  error is taken (:class:`ActionNormalizer`), so predicting the training mean scores 1.0
+  (:func:`mean_action_rmse` is that baseline). The same statistics are used for every variant.
 * **Pose RMSE** is over the 9 pose dimensions of one arm (Δp and r6d, all steps of the chunk);
   **gripper error** is the RMSE of the gripper dimension alone.
 * **FDM score** is the mean cosine between the predicted and the true patch-feature residual
@@ -56,23 +56,49 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
     return float(centre - half), float(centre + half)
 
 
+ARM_GROUPS = (slice(0, 3), slice(3, POSE_DIMS), slice(POSE_DIMS, ARM_DIMS))  # dp, r6d, g of one step
+# Smallest spread each group is divided by: 1 mm for dp and g, 0.01 for r6d entries (~0.6 degrees). An arm
+# that barely rotates in the training split would otherwise turn a 5-degree error into thousands of units.
+ARM_GROUP_FLOORS = (1e-3, 1e-2, 1e-3)
+
+
 @dataclass(frozen=True)
 class ActionNormalizer:
-    """Per-dimension z-scoring of action chunks, fit on the training split only.
+    """Z-scoring of action chunks, fit on the training split only.
+
+    Each dimension is centred on its own training mean and divided by the pooled standard deviation of
+    its group (dp, r6d or g) at the same chunk step: the root of the group's mean per-dimension variance.
+    Per-dimension scaling would divide the near-constant r6d entries of small relative rotations by a
+    near-zero spread and let them dominate; pooled, predicting the training mean scores exactly 1.0 in
+    every group.
 
     Attributes:
         mean: ``(D,)`` training mean of each flattened action dimension.
-        std: ``(D,)`` training standard deviation (floored so constant dimensions do not divide by 0).
+        std: ``(D,)`` the pooled group standard deviation each dimension is divided by.
     """
 
     mean: np.ndarray
     std: np.ndarray
 
     @classmethod
-    def fit(cls, actions: np.ndarray, floor: float = 1e-6) -> ActionNormalizer:
-        """Fit on ``(N, ...)`` training actions (trailing axes are flattened)."""
-        flat = actions.reshape(len(actions), -1).astype(np.float64)
-        return cls(mean=flat.mean(0), std=np.maximum(flat.std(0), floor))
+    def fit(cls, actions: np.ndarray, groups: tuple[slice, ...] | None = ARM_GROUPS,
+            floors: tuple[float, ...] = ARM_GROUP_FLOORS) -> ActionNormalizer:
+        """Fit on ``(N, ..., C)`` training actions.
+
+        Args:
+            actions: training actions; the last axis is split by ``groups``.
+            groups: slices of the last axis pooled together (None: every dimension on its own).
+            floors: the smallest standard deviation of each group (the first one when ``groups`` is None).
+        """
+        a = actions.astype(np.float64)
+        var = a.var(0)
+        if groups is None:
+            std = np.maximum(np.sqrt(var), floors[0])
+        else:
+            std = np.empty_like(var)
+            for g, floor in zip(groups, floors, strict=True):
+                std[..., g] = np.maximum(np.sqrt(var[..., g].mean(-1, keepdims=True)), floor)
+        return cls(mean=a.mean(0).ravel(), std=std.ravel())
 
     def __call__(self, actions: np.ndarray) -> np.ndarray:
         """Normalize ``(N, ...)`` actions; returns the same shape."""
@@ -165,6 +191,8 @@ def recall_curve(ranks: np.ndarray, ks: range | list[int] = range(1, 21)) -> dic
 
 def chance_recall_at_k(n_gallery: int, n_hits: np.ndarray, k: int) -> float:
     """Expected R@k of a random ranking: mean over queries of 1 − C(N − m, k) / C(N, k), m hits each."""
+    if k >= n_gallery:
+        return 1.0  # every item is in the top k
     total = comb(n_gallery, k)
     return float(np.mean([1.0 - comb(n_gallery - int(m), k) / total for m in n_hits]))
 

@@ -377,6 +377,18 @@ class MixtureSampler:
         self.step += 1
         return getattr(self, f"_draw_{source}")(index)
 
+    def draw(self, source: str, index: np.ndarray) -> Batch:
+        """The batch of samples ``index`` of ``source`` (``umi``, ``ego``, ``paired``), outside the stream.
+
+        Evaluation enumerates every held-out sample this way; the training stream is not advanced.
+        """
+        if source not in SOURCES:
+            raise SamplerError(f"unknown source {source!r}; expected one of {SOURCES}")
+        index = np.asarray(index, dtype=np.int64)
+        if len(index) and (index.min() < 0 or index.max() >= self.sizes[source]):
+            raise SamplerError(f"{source} sample index outside [0, {self.sizes[source]})")
+        return getattr(self, f"_draw_{source}")(index)
+
     def locate(self, idx: _UmiIndex, index: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(row in ``idx``, episode, frame t) of sample indices of the ``umi`` or ``ego`` index."""
         which = np.searchsorted(idx.cum, index, side="right") - 1

@@ -1,0 +1,70 @@
+"""``umibridge eval-lam`` on tiny trained runs: every Table II column, the † probe rows, the reused split."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from lam_fixtures import config  # noqa: I001 - sibling test helpers
+
+from umibridge.lam.cli_eval import main as eval_main
+from umibridge.lam.table2 import LamEvalConfig, SplitMismatchError, evaluate, table_markdown
+from umibridge.lam.train import train
+
+
+@pytest.fixture(scope="module")
+def runs(lam_world, tmp_path_factory):
+    root = tmp_path_factory.mktemp("lam_runs")
+    out = {}
+    for variant in ("full", "dynamics_only"):
+        train(config(lam_world, root / variant, variant=variant, steps=6, val_fraction=0.5))
+        out[variant] = root / variant
+    return out
+
+
+def test_every_column_is_reported_and_within_range(runs):
+    result = evaluate(LamEvalConfig(run=runs["full"], max_samples=200, probe_samples=200))
+    assert result["samples"] > 0 and result["actions"]["left"]["source"] == "decoder"
+    for arm in ("left", "right"):
+        a = result["actions"][arm]
+        for key in ("wrist", "head", "wrist_probe", "head_probe", "mean_action", "task_phase"):
+            assert np.isfinite(a[key]["pose_rmse"]) or a[key]["n"] == 0
+        hw = result["hw"][arm]
+        if hw["pool"]:
+            assert 0.0 <= hw["recall"]["5"] <= 1.0 and hw["recall"]["20"] >= hw["recall"]["1"]
+    assert -1.0 <= result["fdm"]["score"] <= 1.0
+    eh = result["eh"]
+    if eh["pool"]:
+        assert eh["ci95"][0] <= eh["r_at_5"] <= eh["ci95"][1]
+    out = runs["full"] / "eval"
+    assert json.loads((out / "eval.json").read_text())["variant"] == "full"
+    assert (out / "recall.png").stat().st_size > 0
+    table = (out / "table.md").read_text()
+    assert table.splitlines()[0].startswith("| Variant | Wrist RMSE") and "task + phase (baseline)" in table
+
+
+def test_variants_without_l_u_are_read_by_a_linear_probe(runs):
+    full = evaluate(LamEvalConfig(run=runs["full"], max_samples=200, probe_samples=200))
+    dyn = evaluate(LamEvalConfig(run=runs["dynamics_only"], max_samples=200, probe_samples=200))
+    assert dyn["actions"]["left"]["source"] == "probe"
+    assert dyn["actions"]["left"]["wrist"] == dyn["actions"]["left"]["wrist_probe"]
+    table = table_markdown([full, dyn])
+    assert "| dynamics_only† |" in table and "| full |" in table
+    assert full["held_out_episodes"] == dyn["held_out_episodes"]  # same seed and data: the same split
+
+
+def test_the_split_is_written_once_and_a_different_one_is_refused(runs, tmp_path):
+    cfg = LamEvalConfig(run=runs["full"], out=tmp_path / "eval", max_samples=50, probe_samples=50)
+    evaluate(cfg)
+    split_path = runs["full"] / "split.json"
+    split = json.loads(split_path.read_text())
+    assert split["held_out"] and not set(split["held_out"]) & set(split["train"])
+    tampered = {**split, "held_out": split["train"][:1], "train": split["held_out"] + split["train"][1:]}
+    split_path.write_text(json.dumps(tampered))
+    try:
+        with pytest.raises(SplitMismatchError):
+            evaluate(cfg)
+        assert eval_main(["--run", str(runs["full"]), "--out", str(tmp_path / "cli")]) == 2
+    finally:
+        split_path.write_text(json.dumps(split))
