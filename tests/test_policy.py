@@ -1,0 +1,257 @@
+"""Stage 2 regularizer on a real tiny SmolVLA: frozen teacher, gradients, λ schedule, masks, export."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from umibridge.config import ConfigError
+from umibridge.policy.adapters import PolicyAdapterError, adapt, make_policy, pi05_available
+from umibridge.policy.export import ExportError, save_policy_folder
+from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, ramp_weight, stage2_loss
+from umibridge.policy.teacher import LamTeacher, TeacherLoadError, load_teacher
+from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+
+WRIST_KEYS = ("observation.images.left_wrist", "observation.images.right_wrist")
+FEATURE_DIM = 24
+LATENT_DIM = 16
+
+
+class TinyLam(nn.Module):
+    """A small real Stage 1 model (MLP IDM + view-conditioned MLP FDM) satisfying ``Stage1Model``."""
+
+    views = ("E", "UH", "UW")
+
+    def __init__(self, feature_dim: int = FEATURE_DIM, latent_dim: int = LATENT_DIM) -> None:
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.idm = nn.Sequential(nn.Linear(2 * feature_dim, 32), nn.GELU(), nn.Linear(32, latent_dim))
+        self.view_embedding = nn.Embedding(len(self.views), 8)
+        self.fdm = nn.Sequential(nn.Linear(feature_dim + latent_dim + 8, 32), nn.GELU(), nn.Linear(32, feature_dim))
+
+    def encode(self, view: str, f_t: torch.Tensor, f_next: torch.Tensor) -> torch.Tensor:
+        return self.idm(torch.cat([f_t, f_next], -1))
+
+    def predict_residual(self, f_t: torch.Tensor, z: torch.Tensor, view: str) -> torch.Tensor:
+        e = self.view_embedding.weight[self.views.index(view)].expand(f_t.shape[0], -1)
+        return self.fdm(torch.cat([f_t, z, e], -1))
+
+
+def make_batch(batch_size: int = 2, seed: int = 0) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    batch = {k: torch.rand(batch_size, 3, 64, 64, generator=g) for k in WRIST_KEYS}
+    batch["observation.state"] = torch.randn(batch_size, 20, generator=g)
+    batch["action"] = torch.randn(batch_size, 10, 20, generator=g)
+    batch["task"] = ["fold the shirt", "put the snack in the tray"][:batch_size]
+    return batch
+
+
+def wrist_features(batch_size: int = 2, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(batch_size, 2, FEATURE_DIM, generator=g), torch.randn(batch_size, 2, FEATURE_DIM, generator=g)
+
+
+@pytest.fixture(scope="module")
+def tiny_vlm(tmp_path_factory):
+    return build_tiny_vlm(tmp_path_factory.mktemp("tiny_vlm"))
+
+
+@pytest.fixture
+def policy_setup(tiny_vlm):
+    """A fresh tiny SmolVLA, its processors, adapter and a regularizer with a frozen TinyLam teacher."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    torch.manual_seed(0)
+    cfg = tiny_smolvla_config(tiny_vlm, WRIST_KEYS)
+    policy = make_policy("smolvla", cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=None)
+    teacher = LamTeacher(TinyLam())
+    reg = LatentRegularizer(64, teacher, RegularizerConfig(head_width=32, warmup_steps=0, ramp_steps=0))
+    adapter = adapt(policy)
+    yield {"cfg": cfg, "policy": policy, "pre": pre, "post": post, "teacher": teacher, "reg": reg, "adapter": adapter}
+    adapter.close()
+
+
+def test_lambda_schedule_paper_defaults():
+    cfg = RegularizerConfig()
+    assert (cfg.warmup_steps, cfg.ramp_steps, cfg.lambda_align, cfg.lambda_dyn) == (3000, 2000, 1.0, 1.0)
+    got = {s: ramp_weight(s, 1.0, cfg.warmup_steps, cfg.ramp_steps) for s in (0, 2999, 3000, 4000, 5000, 5001, 60000)}
+    assert got == {0: 0.0, 2999: 0.0, 3000: 0.0, 4000: 0.5, 5000: 1.0, 5001: 1.0, 60000: 1.0}
+    assert ramp_weight(3500, 2.0, 3000, 2000) == pytest.approx(0.5)
+    assert ramp_weight(10, 1.0, 10, 0) == 1.0  # no ramp: a step change at the end of warm-up
+
+
+def test_regularizer_config_rejects_bad_values():
+    with pytest.raises(ConfigError, match="divisible"):
+        RegularizerConfig(head_width=30, head_heads=4)
+    with pytest.raises(ConfigError, match=">= 0"):
+        RegularizerConfig(gamma=-1.0)
+    with pytest.raises(ConfigError, match="use_align or use_dynamics"):
+        RegularizerConfig(use_align=False, use_dynamics=False)
+
+
+def test_adapter_gives_loss_and_prefix_of_the_same_forward(policy_setup):
+    s = policy_setup
+    out = s["adapter"].forward(s["pre"](make_batch()))
+    assert out.loss.ndim == 0 and out.loss.requires_grad
+    # 2 wrist cameras x 4 image tokens + language + 1 state token, width 64
+    assert out.prefix.shape[0] == 2 and out.prefix.shape[2] == 64 and out.prefix.shape[1] > 9
+    assert out.prefix_mask.dtype == torch.bool and out.prefix_mask.shape == out.prefix.shape[:2]
+    assert not out.prefix_mask.all()  # the shorter instruction is padded
+    s["adapter"].close()
+    assert "embed_prefix" not in vars(s["policy"].model)  # the policy is left as LeRobot built it
+
+
+def test_frozen_teacher_gets_no_gradient_and_z_hat_gets_dynamics_gradient(policy_setup):
+    s = policy_setup
+    out = s["adapter"].forward(s["pre"](make_batch()))
+    f_t, f_next = wrist_features()
+    terms = s["reg"](out.prefix, out.prefix_mask, f_t, f_next, torch.ones(2, 2))
+    terms.z_hat.retain_grad()
+    terms.dynamics.backward()
+    assert all(p.grad is None and not p.requires_grad for p in s["teacher"].model.parameters())
+    assert terms.z_hat.grad is not None and terms.z_hat.grad.abs().sum() > 0
+    assert all(p.grad is not None for p in s["reg"].head.parameters())
+    # through H_t into the policy's trainable prefix path (state_proj feeds the prefix)
+    assert s["policy"].model.state_proj.weight.grad.abs().sum() > 0
+    # the teacher is outside every module tree: never saved, never optimised
+    assert not any(k.startswith("teacher") for k in s["reg"].state_dict())
+    assert s["teacher"].model not in list(s["reg"].modules())
+
+
+def test_align_target_carries_no_graph(policy_setup):
+    s = policy_setup
+    f_t, f_next = wrist_features()
+    f_t.requires_grad_(True)
+    z_star = s["teacher"].wrist_latent(f_t, f_next)
+    assert not z_star.requires_grad
+
+
+def test_masked_arms_contribute_exactly_zero(policy_setup):
+    s = policy_setup
+    out = s["adapter"].forward(s["pre"](make_batch()))
+    prefix = out.prefix.detach()
+    f_t, f_next = wrist_features()
+    mask = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    base = s["reg"](prefix, out.prefix_mask, f_t, f_next, mask)
+    # Whatever sits in a masked arm's features (even NaN) changes nothing.
+    f_t2, f_next2 = f_t.clone(), f_next.clone()
+    f_t2[0, 1] = float("nan")
+    f_next2[1, 0] = 1e6
+    f_t2.requires_grad_(True)
+    other = s["reg"](prefix, out.prefix_mask, f_t2, f_next2, mask)
+    assert torch.equal(base.align, other.align) and torch.equal(base.dynamics, other.dynamics)
+    other.dynamics.backward()
+    assert torch.all(f_t2.grad[0, 1] == 0) and torch.all(f_t2.grad[1, 0] == 0)
+    # No active arm: both terms are exactly zero, yet every head parameter still gets a gradient.
+    s["reg"].zero_grad()
+    none = s["reg"](prefix, out.prefix_mask, f_t, f_next, torch.zeros(2, 2))
+    assert none.align.item() == 0.0 and none.dynamics.item() == 0.0 and none.active_arms == 0
+    (none.align + none.dynamics).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() == 0 for p in s["reg"].head.parameters())
+    # Sum over arms, mean over the batch: one active arm per sample = mean of the two per-arm terms.
+    single = s["reg"](prefix[:1], out.prefix_mask[:1], f_t[:1], f_next[:1], mask[:1])
+    assert single.align.item() == pytest.approx(
+        2 * base.align.item() - s["reg"](prefix[1:], out.prefix_mask[1:], f_t[1:], f_next[1:], mask[1:]).align.item(),
+        rel=1e-5)
+
+
+def test_stage2_loss_weights_and_naive_cotraining(policy_setup):
+    s = policy_setup
+    out = s["adapter"].forward(s["pre"](make_batch()))
+    f_t, f_next = wrist_features()
+    terms = s["reg"](out.prefix, out.prefix_mask, f_t, f_next, torch.ones(2, 2))
+    full = stage2_loss(out.loss, terms, (1.0, 0.5))
+    expect = out.loss + terms.align + 0.5 * terms.dynamics
+    assert full.total.item() == pytest.approx(expect.item())
+    assert set(full.metrics) >= {"loss", "loss_R", "loss_align", "loss_policy_dyn", "lambda_align", "lambda_dyn"}
+    naive = stage2_loss(out.loss, None, (0.0, 0.0))
+    assert naive.total is out.loss and naive.metrics["loss"] == naive.metrics["loss_R"]
+    warm = RegularizerConfig(warmup_steps=3000, ramp_steps=2000, use_align=False)
+    reg = LatentRegularizer(64, s["teacher"], warm)
+    assert reg.weights(0) == (0.0, 0.0) and reg.weights(4000) == (0.0, 0.5)
+
+
+def test_saved_policy_is_stock_and_runs_select_action(policy_setup, tmp_path):
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    s = policy_setup
+    params = list(s["policy"].parameters()) + list(s["reg"].parameters())
+    opt = torch.optim.AdamW([p for p in params if p.requires_grad], lr=1e-3)
+    f_t, f_next = wrist_features()
+    for step in range(2):
+        out = s["adapter"].forward(s["pre"](make_batch(seed=step)))
+        terms = s["reg"](out.prefix, out.prefix_mask, f_t, f_next, torch.ones(2, 2))
+        stage2_loss(out.loss, terms, s["reg"].weights(step)).total.backward()
+        opt.step()
+        opt.zero_grad()
+    s["adapter"].close()
+    folder = save_policy_folder(s["policy"], tmp_path / "policy", s["pre"], s["post"])
+    trained = s["policy"].state_dict()
+    combined = {**trained, **{f"head.{k}": v for k, v in s["reg"].head.state_dict().items()}}
+    loaded = SmolVLAPolicy.from_pretrained(folder, strict=True)
+    saved = loaded.state_dict()
+    assert set(saved) == {k for k in combined if not k.startswith("head.")}
+    assert all(torch.equal(saved[k], trained[k]) for k in saved)
+    pre, post = make_pre_post_processors(loaded.config, pretrained_path=str(folder))
+    obs = {k: v[:1] for k, v in make_batch().items() if k != "action"}
+    obs["task"] = ["fold the shirt"]
+    action = post(loaded.select_action(pre(obs)))
+    assert action.shape == (1, 20) and torch.isfinite(action).all()
+
+
+def test_export_refuses_a_policy_carrying_the_head(policy_setup, tmp_path):
+    s = policy_setup
+    s["policy"].head = s["reg"].head  # as if someone registered the head on the policy
+    with pytest.raises(ExportError, match="training-only"):
+        save_policy_folder(s["policy"], tmp_path / "bad")
+    assert not (tmp_path / "bad").exists()
+
+
+def test_teacher_rejects_non_lam_and_missing_checkpoint(tmp_path):
+    with pytest.raises(TeacherLoadError, match="lacks"):
+        LamTeacher(nn.Linear(2, 2))
+    with pytest.raises(TeacherLoadError, match="no Stage 1 checkpoint"):
+        load_teacher(tmp_path / "missing")
+
+
+def test_unknown_policy_type_is_named():
+    with pytest.raises(PolicyAdapterError, match="unknown policy type"):
+        make_policy("act", None)
+
+
+PI05_OK, PI05_REASON = pi05_available()
+
+
+def test_pi05_without_its_transformers_fork_says_how_to_install():
+    if PI05_OK:
+        pytest.skip("LeRobot's transformers fork is installed here")
+    with pytest.raises(PolicyAdapterError, match="fix/lerobot_openpi"):
+        make_policy("pi05", None)
+
+
+@pytest.mark.skipif(not PI05_OK, reason=f"pi0.5 unavailable: {PI05_REASON}")
+def test_pi05_adapter_gives_prefix(monkeypatch):
+    """Runs only with LeRobot's transformers fork; Gemma is shrunk to keep it small."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.pi05 import modeling_pi05
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+
+    tiny = modeling_pi05.GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=2, num_kv_heads=1, head_dim=32)
+    monkeypatch.setattr(modeling_pi05, "get_gemma_config", lambda variant: tiny)
+    cfg = PI05Config(
+        input_features={WRIST_KEYS[0]: PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224)),
+                        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(20,))},
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(20,))},
+        device="cpu", chunk_size=10, n_action_steps=10,
+    )
+    policy = make_policy("pi05", cfg)
+    adapter = adapt(policy)
+    tokens = torch.ones(1, 8, dtype=torch.long)
+    batch = {WRIST_KEYS[0]: torch.rand(1, 3, 224, 224), "observation.language.tokens": tokens,
+             "observation.language.attention_mask": torch.ones(1, 8, dtype=torch.bool),
+             "action": torch.randn(1, 10, 20)}
+    out = adapter.forward(batch)
+    assert out.prefix.shape[:2] == out.prefix_mask.shape and out.loss.requires_grad

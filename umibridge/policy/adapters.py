@@ -1,0 +1,194 @@
+"""Policy adapters: a LeRobot policy's own loss L_R and the VLM prefix hidden states H_t of THAT forward.
+
+The Stage 2 regularizer reads H_t (images, instruction and state, never the action suffix) from the
+same forward pass that computes the flow-matching loss, so it costs no extra VLM pass and the
+deployed policy is the unmodified LeRobot class. Nothing in LeRobot is patched at class level:
+
+* H_t is taken by a forward hook on the VLM text model's final norm. In SmolVLA and pi0.5 the
+  VLM layers only ever see the prefix stream (the action expert has its own layers), so this norm
+  fires once per training forward with the prefix alone. The policy's training forward calls the
+  joint VLM+expert model as a method, not a module, so a hook on that wrapper would never fire.
+* The prefix padding mask is taken by wrapping the instance's ``embed_prefix`` (an instance
+  attribute, removed by :meth:`HookedPrefixAdapter.close`; never saved in the state dict).
+  Padded language positions hold garbage (their attention rows are fully masked), so every
+  consumer of H_t must use this mask.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from torch import Tensor, nn
+
+PI05_INSTALL_HINT = (
+    "pi0.5 needs LeRobot's patched transformers: "
+    "pip install 'transformers @ git+https://github.com/huggingface/transformers.git@fix/lerobot_openpi' "
+    "(in a LeRobot source checkout: pip install -e '.[pi]'); stock transformers lacks "
+    "transformers.models.siglip.check and PI05Policy refuses to build"
+)
+
+
+class PolicyAdapterError(RuntimeError):
+    """The policy cannot be adapted (unsupported type, missing dependency, hook did not fire)."""
+
+
+@dataclass
+class PolicyForward:
+    """One training forward of a policy.
+
+    Attributes:
+        loss: the policy's own loss L_R (scalar, flow matching for SmolVLA / pi0.5).
+        loss_dict: the policy's logging dict.
+        prefix: VLM prefix hidden states H_t ``(B, L, D)`` from the same forward.
+        prefix_mask: ``(B, L)`` bool, True where the prefix token is real (not padding).
+    """
+
+    loss: Tensor
+    loss_dict: dict[str, Any]
+    prefix: Tensor
+    prefix_mask: Tensor
+
+
+class PolicyAdapter(Protocol):
+    """The two capabilities Stage 2 needs from a policy."""
+
+    policy: nn.Module
+    hidden_size: int
+
+    def forward(self, batch: dict[str, Any]) -> PolicyForward:
+        """L_R of ``batch`` and the prefix hidden states of that forward."""
+        ...
+
+    def close(self) -> None:
+        """Remove every hook; the policy is left exactly as LeRobot built it."""
+        ...
+
+
+class HookedPrefixAdapter:
+    """Adapter for LeRobot flow-matching VLAs whose VLM text model ends in a ``norm`` module.
+
+    Args:
+        policy: the LeRobot policy (``forward(batch) -> (loss, loss_dict)``).
+        flow_model: the submodule that owns ``embed_prefix`` (``policy.model``).
+        final_norm: the VLM text model's final norm (fires on the prefix stream only).
+        hidden_size: width of H_t.
+    """
+
+    def __init__(self, policy: nn.Module, flow_model: nn.Module, final_norm: nn.Module, hidden_size: int) -> None:
+        self.policy = policy
+        self.hidden_size = hidden_size
+        self._flow_model = flow_model
+        self._store: dict[str, Tensor] = {}
+        self._handle = final_norm.register_forward_hook(self._keep_prefix)
+        original = flow_model.embed_prefix
+
+        def embed_prefix(*args, **kwargs):
+            out = original(*args, **kwargs)
+            self._store["prefix_mask"] = out[1]
+            return out
+
+        flow_model.embed_prefix = embed_prefix
+
+    def _keep_prefix(self, module: nn.Module, args: tuple, output: Any) -> None:
+        # pi0.5's adaRMS norm returns (hidden, gate); SmolVLA's RMSNorm returns the tensor.
+        self._store["prefix"] = output[0] if isinstance(output, tuple) else output
+
+    def forward(self, batch: dict[str, Any]) -> PolicyForward:
+        """Run the policy's training forward; see :class:`PolicyForward`.
+
+        Raises:
+            PolicyAdapterError: the hooks did not capture the prefix (e.g. a compiled model).
+        """
+        self._store.clear()
+        loss, loss_dict = self.policy.forward(batch)
+        if "prefix" not in self._store or "prefix_mask" not in self._store:
+            raise PolicyAdapterError("the prefix hooks did not fire during the policy forward "
+                                     "(compile_model=True is not supported)")
+        prefix, mask = self._store.pop("prefix"), self._store.pop("prefix_mask")
+        if prefix.shape[:2] != mask.shape:
+            raise PolicyAdapterError(f"prefix {tuple(prefix.shape)} and its mask {tuple(mask.shape)} disagree")
+        return PolicyForward(loss=loss, loss_dict=dict(loss_dict), prefix=prefix, prefix_mask=mask.bool())
+
+    def close(self) -> None:
+        """Remove the hook and the ``embed_prefix`` wrapper."""
+        self._handle.remove()
+        self._flow_model.__dict__.pop("embed_prefix", None)
+        self._store.clear()
+
+
+def smolvla_adapter(policy: nn.Module) -> HookedPrefixAdapter:
+    """Adapter for ``lerobot.policies.smolvla.SmolVLAPolicy`` (H_t = the SmolVLM text model's final norm)."""
+    text_model = policy.model.vlm_with_expert.get_vlm_model().text_model
+    return HookedPrefixAdapter(policy, policy.model, text_model.norm, int(text_model.config.hidden_size))
+
+
+def pi05_available() -> tuple[bool, str]:
+    """Whether LeRobot's pi0.5 can be built here: ``(ok, reason)`` (the reason is the install hint)."""
+    try:
+        if importlib.util.find_spec("transformers.models.siglip.check") is None:
+            return False, PI05_INSTALL_HINT
+    except ModuleNotFoundError:
+        return False, PI05_INSTALL_HINT
+    return True, ""
+
+
+def pi05_adapter(policy: nn.Module) -> HookedPrefixAdapter:
+    """Adapter for ``lerobot.policies.pi05.PI05Policy`` (H_t = PaliGemma's language model final norm)."""
+    language_model = policy.model.paligemma_with_expert.paligemma.language_model
+    return HookedPrefixAdapter(policy, policy.model, language_model.norm, int(language_model.config.hidden_size))
+
+
+ADAPTERS = {"smolvla": smolvla_adapter, "pi05": pi05_adapter}
+
+
+def adapt(policy: nn.Module) -> HookedPrefixAdapter:
+    """The adapter for a LeRobot policy, chosen by its registered ``name``.
+
+    Raises:
+        PolicyAdapterError: the policy type has no adapter, or pi0.5 lacks its transformers fork.
+    """
+    name = getattr(policy, "name", None)
+    if name not in ADAPTERS:
+        raise PolicyAdapterError(f"no Stage 2 adapter for policy type {name!r}; supported: {sorted(ADAPTERS)}")
+    if name == "pi05":
+        ok, reason = pi05_available()
+        if not ok:
+            raise PolicyAdapterError(reason)
+    return ADAPTERS[name](policy)
+
+
+def make_policy(policy_type: str, config: Any) -> nn.Module:
+    """Build a LeRobot policy of ``policy_type`` ("smolvla" | "pi05") from its config.
+
+    Raises:
+        PolicyAdapterError: unknown type, or pi0.5 where LeRobot's transformers fork is absent
+            (checked before the multi-minute build, with the install command).
+    """
+    if policy_type == "smolvla":
+        from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+        return SmolVLAPolicy(config)
+    if policy_type == "pi05":
+        ok, reason = pi05_available()
+        if not ok:
+            raise PolicyAdapterError(reason)
+        from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+        return PI05Policy(config)
+    raise PolicyAdapterError(f"unknown policy type {policy_type!r}; supported: {sorted(ADAPTERS)}")
+
+
+__all__ = [
+    "PI05_INSTALL_HINT",
+    "HookedPrefixAdapter",
+    "PolicyAdapter",
+    "PolicyAdapterError",
+    "PolicyForward",
+    "adapt",
+    "make_policy",
+    "pi05_adapter",
+    "pi05_available",
+    "smolvla_adapter",
+]

@@ -1,0 +1,227 @@
+"""The Stage 2 regularizer: query head P_psi over H_t, L_align, L_policy-dyn and the lambda schedule.
+
+    ẑ_{t,k} = P_psi(H_t, q_k)                                   (one learned query per arm)
+    L_align      = E[ Σ_k m_{t,k} (1 − cos(ẑ, z*) + γ ‖ẑ − z*‖²) ]
+    L_policy-dyn = E[ Σ_k m_{t,k} ℓ_f(F_omega(f^W_{t,k}, ẑ_{t,k}, e_UW), Δf^W_{t,k}) ]
+    L_S2 = L_R + λ_A L_align + λ_D L_policy-dyn
+
+ẑ is never an input of the action expert: the head only reads H_t, so dropping it at export
+leaves the stock policy. E[·] is the batch mean of the per-sample sum over arms; a masked arm
+(m = 0) is not computed at all, so it contributes exactly zero and no gradient.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from umibridge.config import ConfigError
+from umibridge.losses import FEATURE_LOSS_BETA, feature_residual_loss
+from umibridge.policy.teacher import FrozenTeacher
+
+
+@dataclass
+class RegularizerConfig:
+    """Query head and loss weights.
+
+    Attributes:
+        enabled: False = Naive Co-training (L_R only; no head is built).
+        use_align: include L_align (False = the Dynamics-Only-LAM teacher arm keeps only L_policy-dyn).
+        use_dynamics: include L_policy-dyn.
+        head_width: width of the query head's attention (H_t is projected to it).
+        head_layers: cross-attention layers (two in the paper).
+        head_heads: attention heads per layer.
+        gamma: weight of ‖ẑ − z*‖² in L_align. The paper only states γ ≥ 0; 0 keeps the
+            scale-free cosine term alone (the squared norm of a 512-D latent grows with its scale).
+        beta: cosine weight in ℓ_f (0.2, as Stage 1).
+        lambda_align: final λ_A.
+        lambda_dyn: final λ_D.
+        warmup_steps: updates with L_R alone (3k in the paper).
+        ramp_steps: updates over which λ rises linearly 0 → final (2k in the paper).
+    """
+
+    enabled: bool = True
+    use_align: bool = True
+    use_dynamics: bool = True
+    head_width: int = 256
+    head_layers: int = 2
+    head_heads: int = 4
+    gamma: float = 0.0
+    beta: float = FEATURE_LOSS_BETA
+    lambda_align: float = 1.0
+    lambda_dyn: float = 1.0
+    warmup_steps: int = 3000
+    ramp_steps: int = 2000
+
+    def __post_init__(self) -> None:
+        if self.head_width <= 0 or self.head_layers <= 0 or self.head_heads <= 0:
+            raise ConfigError("head_width, head_layers and head_heads must be positive")
+        if self.head_width % self.head_heads:
+            raise ConfigError(f"head_width {self.head_width} is not divisible by head_heads {self.head_heads}")
+        if min(self.gamma, self.beta, self.lambda_align, self.lambda_dyn) < 0:
+            raise ConfigError("gamma, beta, lambda_align and lambda_dyn must be >= 0")
+        if self.warmup_steps < 0 or self.ramp_steps < 0:
+            raise ConfigError("warmup_steps and ramp_steps must be >= 0")
+        if self.enabled and not (self.use_align or self.use_dynamics):
+            raise ConfigError("an enabled regularizer needs use_align or use_dynamics (or set enabled=false)")
+
+
+def ramp_weight(step: int, final: float, warmup_steps: int, ramp_steps: int) -> float:
+    """λ at update ``step`` (0-based): 0 for ``step < warmup``, then linear to ``final`` over ``ramp`` updates.
+
+    With the paper's 3k / 2k: λ(0) = λ(2999) = λ(3000) = 0, λ(4000) = final / 2, λ(≥5000) = final.
+    """
+    if step < warmup_steps:
+        return 0.0
+    if ramp_steps == 0:
+        return float(final)
+    return float(final) * min(1.0, (step - warmup_steps) / ramp_steps)
+
+
+class CrossAttentionBlock(nn.Module):
+    """Pre-norm cross-attention of the arm queries over H_t, then an MLP, both residual."""
+
+    def __init__(self, width: int, heads: int) -> None:
+        super().__init__()
+        self.norm_q = nn.LayerNorm(width)
+        self.norm_kv = nn.LayerNorm(width)
+        self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm_mlp = nn.LayerNorm(width)
+        self.mlp = nn.Sequential(nn.Linear(width, 4 * width), nn.GELU(), nn.Linear(4 * width, width))
+
+    def forward(self, queries: Tensor, keys: Tensor, pad: Tensor) -> Tensor:
+        """``(B, K, W), (B, L, W), (B, L) bool (True = padding) -> (B, K, W)``."""
+        kv = self.norm_kv(keys)
+        queries = queries + self.attn(self.norm_q(queries), kv, kv, key_padding_mask=pad, need_weights=False)[0]
+        return queries + self.mlp(self.norm_mlp(queries))
+
+
+class QueryHead(nn.Module):
+    """P_psi: one learned query per arm, cross-attending over the real tokens of H_t, to ẑ ∈ R^latent_dim.
+
+    Args:
+        prefix_width: width D of H_t.
+        latent_dim: width of ẑ (the teacher's latent, 512 in the paper).
+        num_arms: number of arms (queries).
+        width: attention width.
+        layers: number of cross-attention blocks.
+        heads: attention heads.
+    """
+
+    def __init__(self, prefix_width: int, latent_dim: int, num_arms: int = 2, width: int = 256, layers: int = 2,
+                 heads: int = 4) -> None:
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(num_arms, width) * width**-0.5)
+        self.proj_in = nn.Linear(prefix_width, width)
+        self.blocks = nn.ModuleList(CrossAttentionBlock(width, heads) for _ in range(layers))
+        self.norm_out = nn.LayerNorm(width)
+        self.proj_out = nn.Linear(width, latent_dim)
+
+    def forward(self, prefix: Tensor, prefix_mask: Tensor) -> Tensor:
+        """``(B, L, D), (B, L) bool (True = real token) -> (B, num_arms, latent_dim)``."""
+        keys = self.proj_in(prefix.float())  # H_t is bf16 under autocast / load_vlm_weights; the head is fp32
+        q = self.queries.unsqueeze(0).expand(prefix.shape[0], -1, -1)
+        pad = ~prefix_mask.bool()
+        for block in self.blocks:
+            q = block(q, keys, pad)
+        return self.proj_out(self.norm_out(q))
+
+
+@dataclass
+class RegularizerTerms:
+    """The unweighted regularizer terms of one batch and the head's prediction."""
+
+    align: Tensor
+    dynamics: Tensor
+    z_hat: Tensor
+    active_arms: int
+
+
+class LatentRegularizer(nn.Module):
+    """The trainable query head plus the frozen teacher (held outside the module tree, never saved).
+
+    Args:
+        prefix_width: width of H_t.
+        teacher: the frozen Stage 1 teacher.
+        config: head sizes and loss options.
+        num_arms: arms per sample.
+    """
+
+    def __init__(self, prefix_width: int, teacher: FrozenTeacher, config: RegularizerConfig, num_arms: int = 2) -> None:
+        super().__init__()
+        self.config = config
+        self.head = QueryHead(prefix_width, teacher.latent_dim, num_arms, config.head_width, config.head_layers,
+                              config.head_heads)
+        self.__dict__["teacher"] = teacher  # bypasses nn.Module registration: not a submodule, not in state_dict
+
+    def forward(self, prefix: Tensor, prefix_mask: Tensor, f_t: Tensor, f_next: Tensor, arm_mask: Tensor
+                ) -> RegularizerTerms:
+        """L_align and L_policy-dyn of a batch.
+
+        Args:
+            prefix: H_t ``(B, L, D)`` from the policy forward.
+            prefix_mask: ``(B, L)`` bool, True = real token.
+            f_t: wrist features at t per arm, ``(B, K, *F)``.
+            f_next: wrist features at t + Δ, same shape.
+            arm_mask: ``(B, K)`` activity mask m_{t,k} (0/1 or bool).
+        """
+        z_hat = self.head(prefix, prefix_mask)
+        batch = z_hat.shape[0]
+        active = arm_mask.bool()
+        rows = active.nonzero(as_tuple=True)
+        # Zero-valued but graph-connected: every head parameter gets a (zero) gradient even in a
+        # batch with no active arm, which DDP's gradient reducer requires.
+        zero = z_hat.sum() * 0.0
+        align = dynamics = zero
+        if rows[0].numel():
+            z_sel = z_hat[rows]
+            f_t_sel, f_next_sel = f_t[rows].float(), f_next[rows].float()
+            if self.config.use_align:
+                z_star = self.teacher.wrist_latent(f_t_sel, f_next_sel)
+                per_arm = 1.0 - F.cosine_similarity(z_sel, z_star, dim=-1)
+                if self.config.gamma:
+                    per_arm = per_arm + self.config.gamma * (z_sel - z_star).pow(2).sum(-1)
+                align = per_arm.sum() / batch + zero
+            if self.config.use_dynamics:
+                delta_hat = self.teacher.wrist_residual(f_t_sel, z_sel)
+                per_arm = feature_residual_loss(delta_hat, f_next_sel - f_t_sel, beta=self.config.beta,
+                                                reduction="none")
+                dynamics = per_arm.reshape(per_arm.shape[0], -1).mean(-1).sum() / batch + zero
+        return RegularizerTerms(align=align, dynamics=dynamics, z_hat=z_hat, active_arms=int(rows[0].numel()))
+
+    def weights(self, step: int) -> tuple[float, float]:
+        """(λ_A, λ_D) at update ``step``; a disabled term has weight 0."""
+        c = self.config
+        lam_a = ramp_weight(step, c.lambda_align, c.warmup_steps, c.ramp_steps) if c.use_align else 0.0
+        lam_d = ramp_weight(step, c.lambda_dyn, c.warmup_steps, c.ramp_steps) if c.use_dynamics else 0.0
+        return lam_a, lam_d
+
+
+@dataclass
+class StageTwoLoss:
+    """L_S2 of one batch and its parts (floats for logging)."""
+
+    total: Tensor
+    metrics: dict[str, float]
+
+
+def stage2_loss(policy_loss: Tensor, terms: RegularizerTerms | None, weights: tuple[float, float]) -> StageTwoLoss:
+    """L_S2 = L_R + λ_A L_align + λ_D L_policy-dyn (``terms=None``: L_R alone, Naive Co-training)."""
+    metrics = {"loss_R": float(policy_loss.detach())}
+    if terms is None:
+        metrics["loss"] = metrics["loss_R"]
+        return StageTwoLoss(total=policy_loss, metrics=metrics)
+    lam_a, lam_d = weights
+    total = policy_loss + lam_a * terms.align + lam_d * terms.dynamics
+    metrics.update(
+        loss=float(total.detach()),
+        loss_align=float(terms.align.detach()),
+        loss_policy_dyn=float(terms.dynamics.detach()),
+        lambda_align=lam_a,
+        lambda_dyn=lam_d,
+        active_arms=float(terms.active_arms),
+    )
+    return StageTwoLoss(total=total, metrics=metrics)
