@@ -1,0 +1,367 @@
+"""The Stage 2 data mixture: UMI + robot LeRobot datasets joined with cached wrist features and masks.
+
+Each sample is the policy's own LeRobot item (images, ``task``, 20-D state, the action chunk through
+``delta_timestamps``) plus, per arm k (left, right), the same demonstration's cached wrist features
+``f^W_t``, ``f^W_{t+Δ}`` and the mask ``m_{t,k}`` = activity-filter verdict AND "t + Δ is inside the
+episode". Robot samples read the robot wrist cameras' features, UMI samples the UMI wrist cameras'
+(both are ``left_wrist`` / ``right_wrist`` in their own dataset); the teacher gives both e_UW.
+
+Frames: a domain with a feature cache is sampled on the cache's kept frames (the frames the
+regularizer can supervise); without one, on every frame (the regularizer is then off).
+
+Sampling (:class:`MixtureSampler`) is with replacement and a pure function of
+``(seed, step, rank)``: resuming at step s replays exactly the batches an uninterrupted run
+would have drawn from s on, and every rank draws its own batches.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from umibridge.config import ConfigError
+from umibridge.geometry import ARM_ORDER
+from umibridge.io import atomic_write_json, read_json
+
+log = logging.getLogger(__name__)
+
+DOMAINS = ("umi", "robot")
+WRIST_CAMERAS = tuple(f"{arm}_wrist" for arm in ARM_ORDER)
+ROBOT_BUDGETS = (0.25, 0.5, 1.0)
+MASKS_JSON = "masks.json"
+
+
+class MixtureError(ValueError):
+    """The mixture cannot be built (missing dataset, empty selection, features or masks not covering it)."""
+
+
+@dataclass
+class MixtureConfig:
+    """Which data Stage 2 trains on.
+
+    Attributes:
+        datasets: folder of converted LeRobot datasets (one sub-folder per dataset).
+        umi_dataset: sub-folder name of the UMI dataset.
+        robot_dataset: sub-folder name of the robot dataset.
+        umi_weight: relative sampling weight of UMI samples (0 = Robot-only).
+        robot_weight: relative sampling weight of robot samples (0 = UMI-only). UMI : robot =
+            umi_weight : robot_weight per drawn sample, whatever the datasets' sizes.
+        robot_budget: fraction of robot episodes used (0.25 / 0.5 / 1.0), chosen by ``seed``.
+        tasks: keep only episodes of these tasks, both domains (empty = all).
+        umi_only_tasks: tasks whose ROBOT episodes are dropped (the transfer setting: target tasks
+            with UMI data only).
+        features: feature cache folder with the wrist cameras of both datasets (None = no
+            regularizer data; L_R only).
+        filter: ``umibridge filter`` output folder (``masks.json``); None = every arm active.
+        feature_kind: "pooled" (patch grid) or "cls" rows of the cache, as the teacher expects.
+        delta_s: the LAM interval Δ in seconds (must match the Stage 1 teacher).
+        seed: selects the robot budget's episodes and seeds the sampler.
+    """
+
+    datasets: Path = Path("outputs/demo/datasets")
+    umi_dataset: str = "hifi_umi"
+    robot_dataset: str = "marvin"
+    umi_weight: float = 1.0
+    robot_weight: float = 1.0
+    robot_budget: float = 1.0
+    tasks: list[str] = field(default_factory=list)
+    umi_only_tasks: list[str] = field(default_factory=list)
+    features: Path | None = None
+    filter: Path | None = None
+    feature_kind: str = "pooled"
+    delta_s: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("datasets", "features", "filter"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                setattr(self, name, Path(value))
+        if self.umi_weight < 0 or self.robot_weight < 0 or self.umi_weight + self.robot_weight == 0:
+            raise ConfigError("umi_weight and robot_weight must be >= 0 and not both 0")
+        if self.robot_budget not in ROBOT_BUDGETS:
+            raise ConfigError(f"robot_budget must be one of {ROBOT_BUDGETS}, got {self.robot_budget}")
+        if self.feature_kind not in ("pooled", "cls"):
+            raise ConfigError(f"feature_kind must be 'pooled' or 'cls', got {self.feature_kind!r}")
+        if self.delta_s <= 0:
+            raise ConfigError(f"delta_s must be > 0, got {self.delta_s}")
+
+    def weights(self) -> dict[str, float]:
+        """Sampling probability of each used domain."""
+        raw = {"umi": self.umi_weight, "robot": self.robot_weight}
+        total = sum(raw.values())
+        return {d: w / total for d, w in raw.items() if w > 0}
+
+
+def read_activity_masks(filter_dir: str | Path, dataset: str) -> dict[int, np.ndarray]:
+    """Per-episode ``(2,)`` bool activity (left, right) of one dataset from ``<filter>/masks.json``.
+
+    Raises:
+        MixtureError: no masks file, or the dataset is not in it.
+    """
+    path = Path(filter_dir) / MASKS_JSON
+    if not path.is_file():
+        raise MixtureError(f"{path} not found (run `umibridge filter` first)")
+    nested = read_json(path)
+    if dataset not in nested:
+        raise MixtureError(f"{path} has no masks for dataset {dataset!r} (it has {sorted(nested)})")
+    return {int(ep): np.array([bool(arms.get(a, 0)) for a in ARM_ORDER]) for ep, arms in nested[dataset].items()}
+
+
+def select_episodes(episodes: Sequence[int], budget: float, seed: int) -> list[int]:
+    """A reproducible ``budget`` fraction of ``episodes`` (at least one), sorted.
+
+    The draw is a seeded permutation, so the 25 % set is a subset of the 50 % set for one seed.
+    """
+    episodes = sorted(int(e) for e in episodes)
+    if not episodes:
+        return []
+    keep = max(1, math.ceil(budget * len(episodes)))
+    order = np.random.default_rng([seed, 0x5EED]).permutation(len(episodes))
+    return sorted(episodes[i] for i in order[:keep])
+
+
+@dataclass
+class DomainIndex:
+    """The samplable frames of one domain.
+
+    Attributes:
+        name: "umi" or "robot".
+        dataset: LeRobot dataset folder name.
+        episodes: the selected episodes.
+        episode: ``(N,)`` episode index of each frame.
+        frame: ``(N,)`` LeRobot ``frame_index``.
+        row: ``(N,)`` feature-cache row of the frame (-1 without a cache).
+        next_row: ``(N,)`` row of t + Δ (-1 where it leaves the episode or there is no cache).
+    """
+
+    name: str
+    dataset: str
+    episodes: list[int]
+    episode: np.ndarray
+    frame: np.ndarray
+    row: np.ndarray
+    next_row: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+
+class Stage2Dataset(torch.utils.data.Dataset):
+    """Map-style dataset over the used domains; global index = domain offset + frame position.
+
+    Args:
+        config: the mixture.
+        action_delta_indices: the policy's action chunk offsets in frames (``config.action_delta_indices``);
+            turned into each dataset's ``delta_timestamps`` at its own fps.
+        video_backend: LeRobot video backend (None = its default).
+    """
+
+    def __init__(self, config: MixtureConfig, action_delta_indices: Sequence[int] | None = None,
+                 video_backend: str | None = None) -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+        from umibridge.features.store import FeatureStore
+
+        self.config = config
+        self.store = FeatureStore(config.features) if config.features is not None else None
+        self.datasets: dict[str, Any] = {}
+        self.domains: list[DomainIndex] = []
+        self.masks: dict[str, dict[int, np.ndarray]] = {}
+        names = {"umi": config.umi_dataset, "robot": config.robot_dataset}
+        for domain in config.weights():
+            root = config.datasets / names[domain]
+            if not (root / "meta/info.json").is_file():
+                raise MixtureError(f"{root}: not a LeRobot dataset (no meta/info.json)")
+            fps = LeRobotDatasetMetadata(names[domain], root=root).fps
+            delta = None if action_delta_indices is None else {"action": [i / fps for i in action_delta_indices]}
+            ds = LeRobotDataset(names[domain], root=root, delta_timestamps=delta, video_backend=video_backend)
+            self.datasets[domain] = ds
+            episodes = self._episodes(domain, ds)
+            self.domains.append(self._index(domain, names[domain], episodes, ds))
+            if config.filter is not None:
+                self.masks[domain] = read_activity_masks(config.filter, names[domain])
+                missing = [e for e in episodes if e not in self.masks[domain]]
+                if missing:
+                    raise MixtureError(f"activity masks of {names[domain]} miss episodes {missing[:10]}")
+        self.offsets = np.cumsum([0] + [len(d) for d in self.domains])
+
+    # ---- building ------------------------------------------------------------------------------
+    def _episodes(self, domain: str, ds: Any) -> list[int]:
+        cfg = self.config
+        table = ds.meta.episodes
+        keep = []
+        for ep, tasks in zip(table["episode_index"], table["tasks"], strict=True):
+            if cfg.tasks and not set(tasks) & set(cfg.tasks):
+                continue
+            if domain == "robot" and set(tasks) & set(cfg.umi_only_tasks):
+                continue
+            keep.append(int(ep))
+        if domain == "robot":
+            keep = select_episodes(keep, cfg.robot_budget, cfg.seed)
+        if not keep:
+            raise MixtureError(f"no {domain} episodes left in {ds.root} after the task filter "
+                               f"(tasks={cfg.tasks}, umi_only_tasks={cfg.umi_only_tasks})")
+        return keep
+
+    def _index(self, domain: str, dataset: str, episodes: list[int], ds: Any) -> DomainIndex:
+        parts: dict[str, list[np.ndarray]] = {"episode": [], "frame": [], "row": [], "next_row": []}
+        for ep in episodes:
+            if self.store is None:
+                length = int(ds.meta.episodes[ep]["length"])
+                frames, rows, nxt = np.arange(length), np.full(length, -1), np.full(length, -1)
+            else:
+                frames, rows, nxt = self._cached_frames(dataset, ep)
+            parts["episode"].append(np.full(len(frames), ep))
+            parts["frame"].append(frames)
+            parts["row"].append(rows)
+            parts["next_row"].append(nxt)
+        arrays = {k: np.concatenate(v).astype(np.int64) for k, v in parts.items()}
+        return DomainIndex(name=domain, dataset=dataset, episodes=episodes, **arrays)
+
+    def _cached_frames(self, dataset: str, episode: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        from umibridge.features.store import FeatureStoreError
+
+        store = self.store
+        try:
+            frames = [np.asarray(store.frame_indices(dataset, c, episode)) for c in WRIST_CAMERAS]
+        except FeatureStoreError as e:
+            raise MixtureError(f"the feature cache {self.config.features} lacks {dataset} wrist features: {e}") from e
+        if not np.array_equal(frames[0], frames[1]):
+            raise MixtureError(f"{dataset} episode {episode}: left and right wrist caches keep different frames")
+        steps = self.config.delta_s * store.fps(dataset, WRIST_CAMERAS[0])
+        if abs(steps - round(steps)) > 1e-6:
+            raise MixtureError(f"delta_s={self.config.delta_s} is not a whole number of cached rows of {dataset}")
+        rows = np.arange(len(frames[0]))
+        nxt = rows + int(round(steps))
+        nxt[nxt >= len(rows)] = -1
+        return frames[0], rows, nxt
+
+    # ---- access --------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def locate(self, index: int) -> tuple[DomainIndex, int]:
+        """The domain and in-domain position of a global index."""
+        which = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        if not 0 <= which < len(self.domains):
+            raise IndexError(f"index {index} outside [0, {len(self)})")
+        return self.domains[which], int(index - self.offsets[which])
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        dom, j = self.locate(index)
+        ds = self.datasets[dom.name]
+        ep, frame = int(dom.episode[j]), int(dom.frame[j])
+        item = ds[int(ds.meta.episodes[ep]["dataset_from_index"]) + frame]
+        if int(item["episode_index"]) != ep or int(item["frame_index"]) != frame:
+            raise MixtureError(f"{dom.dataset}: item for episode {ep} frame {frame} came back as "
+                               f"episode {int(item['episode_index'])} frame {int(item['frame_index'])}")
+        item["domain_index"] = torch.tensor(DOMAINS.index(dom.name))
+        item.update(self._wrist(dom, j))
+        return item
+
+    def _wrist(self, dom: DomainIndex, j: int) -> dict[str, torch.Tensor]:
+        if self.store is None:
+            return {"wrist.mask": torch.zeros(len(ARM_ORDER))}
+        ep, row, nxt = int(dom.episode[j]), int(dom.row[j]), int(dom.next_row[j])
+        active = self.masks[dom.name][ep] if dom.name in self.masks else np.ones(len(ARM_ORDER), dtype=bool)
+        first, second = [], []
+        for cam in WRIST_CAMERAS:
+            rows = self.store.get(dom.dataset, cam, ep, self.config.feature_kind)
+            first.append(np.asarray(rows[row], dtype=np.float32))
+            second.append(np.asarray(rows[nxt] if nxt >= 0 else rows[row], dtype=np.float32))
+        mask = active & (nxt >= 0)  # no t + Δ inside the episode: no teacher target
+        return {
+            "wrist.f_t": torch.from_numpy(np.stack(first)),
+            "wrist.f_next": torch.from_numpy(np.stack(second)),
+            "wrist.mask": torch.from_numpy(mask.astype(np.float32)),
+        }
+
+    # ---- bookkeeping ---------------------------------------------------------------------------
+    def selection(self) -> dict[str, Any]:
+        """The chosen episodes per domain and the sampling weights (saved next to the run)."""
+        return {
+            "weights": self.config.weights(),
+            "robot_budget": self.config.robot_budget,
+            "seed": self.config.seed,
+            "tasks": list(self.config.tasks),
+            "umi_only_tasks": list(self.config.umi_only_tasks),
+            "episodes": {d.name: {"dataset": d.dataset, "episodes": d.episodes, "frames": len(d)}
+                         for d in self.domains},
+        }
+
+    def save_selection(self, path: str | Path) -> Path:
+        """Write :meth:`selection` as JSON (atomic)."""
+        atomic_write_json(path, self.selection())
+        return Path(path)
+
+    def stats(self) -> dict[str, dict[str, Any]]:
+        """Normalization statistics pooled over the used datasets (LeRobot's own aggregation)."""
+        from lerobot.datasets.compute_stats import aggregate_stats
+
+        return aggregate_stats([ds.meta.stats for ds in self.datasets.values()])
+
+
+class MixtureSampler(torch.utils.data.Sampler):
+    """Infinite batch sampler: batch ``s`` of rank ``r`` is a pure function of ``(seed, s, r)``.
+
+    Each sample's domain is drawn with the mixture weights, then a frame uniformly within that
+    domain. Start from ``start_step`` to resume.
+
+    Args:
+        dataset: the :class:`Stage2Dataset`.
+        batch_size: samples per batch on this rank.
+        seed: sampler seed.
+        rank: this process's rank.
+        world_size: number of processes.
+        start_step: first batch to yield.
+    """
+
+    def __init__(self, dataset: Stage2Dataset, batch_size: int, seed: int = 0, rank: int = 0, world_size: int = 1,
+                 start_step: int = 0) -> None:
+        if batch_size <= 0 or not 0 <= rank < world_size:
+            raise ConfigError(f"bad sampler setup: batch_size={batch_size}, rank={rank}, world_size={world_size}")
+        self.sizes = np.array([len(d) for d in dataset.domains])
+        if (self.sizes == 0).any():
+            raise MixtureError(f"an empty domain: {[(d.name, len(d)) for d in dataset.domains]}")
+        weights = dataset.config.weights()
+        self.probs = np.array([weights[d.name] for d in dataset.domains])
+        self.offsets = dataset.offsets[:-1]
+        self.batch_size, self.seed, self.rank, self.world_size = batch_size, seed, rank, world_size
+        self.start_step = start_step
+
+    def batch(self, step: int) -> list[int]:
+        """Global dataset indices of batch ``step`` on this rank."""
+        rng = np.random.default_rng([self.seed, step, self.rank])
+        domain = rng.choice(len(self.probs), size=self.batch_size, p=self.probs)
+        position = (rng.random(self.batch_size) * self.sizes[domain]).astype(np.int64)
+        return (self.offsets[domain] + position).tolist()
+
+    def __iter__(self) -> Iterator[list[int]]:
+        step = self.start_step
+        while True:
+            yield self.batch(step)
+            step += 1
+
+    def state_dict(self) -> dict[str, int]:
+        """What a checkpoint needs to replay the stream (the trainer sets ``start_step``)."""
+        return {"seed": self.seed, "start_step": self.start_step, "rank": self.rank, "world_size": self.world_size,
+                "batch_size": self.batch_size}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        """Resume; a different seed / world size / batch size would not replay the same stream.
+
+        Raises:
+            MixtureError: the saved stream does not match this sampler's setup.
+        """
+        for key in ("seed", "world_size", "batch_size"):
+            if int(state[key]) != getattr(self, key):
+                raise MixtureError(f"checkpoint sampler {key}={state[key]} != this run's {getattr(self, key)}")
+        self.start_step = int(state["start_step"])

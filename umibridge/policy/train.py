@@ -1,0 +1,432 @@
+"""Stage 2 trainer: LAM-regularized post-training of a LeRobot VLA on the UMI + robot mixture.
+
+One file, in order: config, data, model, loop, checkpoint.
+
+    L_S2 = L_R + λ_A L_align + λ_D L_policy-dyn       (regularizer.py; λ schedule 3k warm-up, 2k ramp)
+
+* Optimizer: AdamW with the policy's own LeRobot preset (lr, betas, eps, weight decay, grad clip)
+  and its scheduler preset; the query head joins the same param groups.
+* bf16 autocast on CUDA, float32 on CPU; ``torchrun --nproc_per_node N -m umibridge.cli
+  train-policy ...`` runs DDP (each rank draws its own batches; rank 0 writes).
+* Checkpoints (``<out>/checkpoints/step_XXXXXX/``): ``model.safetensors`` (policy + head),
+  ``optimizer.safetensors`` + ``training_state.json`` (optimizer scalars, scheduler, sampler,
+  step) and ``rng.safetensors`` (torch CPU/CUDA generators). ``--resume`` continues from the last
+  one and reproduces an uninterrupted run exactly (same batches, same noise).
+* Metrics: ``metrics.jsonl`` one record per update; ``plots/losses.png``.
+* Artifact: ``<out>/policy``, a plain LeRobot policy folder (no query head, no teacher).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from umibridge.config import ConfigError
+from umibridge.io import PartialPath, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
+from umibridge.policy.adapters import adapt, make_policy
+from umibridge.policy.data import MixtureConfig, MixtureSampler, Stage2Dataset
+from umibridge.policy.export import save_policy_folder
+from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, stage2_loss
+from umibridge.policy.teacher import FrozenTeacher, load_teacher
+
+log = logging.getLogger(__name__)
+
+WRIST_KEYS = ("wrist.f_t", "wrist.f_next", "wrist.mask")
+CHECKPOINTS = "checkpoints"
+LAST_CHECKPOINT = "last.json"
+
+
+# ---- config -------------------------------------------------------------------------------------
+@dataclass
+class PolicyTrainConfig:
+    """``umibridge train-policy``.
+
+    Attributes:
+        out: run folder (checkpoints, metrics, plots, the exported ``policy``).
+        policy_type: "smolvla" or "pi05".
+        policy_path: a LeRobot policy folder to post-train (None = a fresh tiny offline SmolVLA,
+            whose VLM folder is written under ``out/tiny_vlm``).
+        teacher: Stage 1 checkpoint folder (required unless ``regularizer.enabled=false``).
+        data: the UMI + robot mixture.
+        regularizer: query head, loss weights and λ schedule.
+        steps: optimizer updates.
+        batch_size: samples per update per rank.
+        lr: learning rate (None = the policy preset's).
+        seed: torch seed (flow-matching noise, head init) and sampler seed.
+        num_workers: DataLoader workers.
+        save_every: checkpoint period in updates (the last update is always saved).
+        device: "auto" (CUDA if available), "cpu" or "cuda".
+        video_backend: LeRobot video decoder ("pyav", "torchcodec"; None = LeRobot's default).
+        resume: continue from ``out/checkpoints/last.json``.
+        progress: show a tqdm progress bar.
+    """
+
+    out: Path = Path("outputs/policy")
+    policy_type: str = "smolvla"
+    policy_path: Path | None = None
+    teacher: Path | None = None
+    data: MixtureConfig = field(default_factory=MixtureConfig)
+    regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
+    steps: int = 300
+    batch_size: int = 8
+    lr: float | None = None
+    seed: int = 0
+    num_workers: int = 0
+    save_every: int = 100
+    device: str = "auto"
+    video_backend: str | None = "pyav"
+    resume: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("out", "policy_path", "teacher"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                setattr(self, name, Path(value))
+        if self.policy_type not in ("smolvla", "pi05"):
+            raise ConfigError(f"policy_type must be 'smolvla' or 'pi05', got {self.policy_type!r}")
+        if self.policy_path is None and self.policy_type != "smolvla":
+            raise ConfigError("only smolvla has a built-in tiny variant; give policy_path for pi05")
+        if self.regularizer.enabled and self.teacher is None:
+            raise ConfigError("the regularizer needs a Stage 1 teacher checkpoint (--teacher=DIR), "
+                              "or --regularizer.enabled=false for Naive Co-training")
+        if self.regularizer.enabled and self.data.features is None:
+            raise ConfigError("the regularizer needs cached wrist features (--data.features=DIR)")
+        if self.steps <= 0 or self.batch_size <= 0 or self.save_every <= 0 or self.num_workers < 0:
+            raise ConfigError("steps, batch_size and save_every must be > 0, num_workers >= 0")
+        if self.lr is not None and self.lr <= 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
+
+
+@dataclass
+class Distributed:
+    """Where this process sits in a ``torchrun`` job (world_size 1 without one)."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        """Rank 0 writes checkpoints, metrics and the artifact."""
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> Distributed:
+    """Join the ``torchrun`` process group if the environment names one."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world == 1:
+        return Distributed()
+    import torch.distributed as dist
+
+    dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Distributed(rank=dist.get_rank(), world_size=world, local_rank=int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def pick_device(name: str) -> torch.device:
+    """The torch device for ``name`` ("auto" = CUDA when available); one GPU per local rank."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda":
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return torch.device("cpu")
+
+
+# ---- data ---------------------------------------------------------------------------------------
+def split_batch(batch: dict[str, Any], device: torch.device) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """Separate the wrist features / masks (LeRobot's preprocessor would drop them) from the policy batch."""
+    wrist = {k: batch.pop(k).to(device) for k in WRIST_KEYS if k in batch}
+    return batch, wrist
+
+
+# ---- model --------------------------------------------------------------------------------------
+class Stage2Model(nn.Module):
+    """Policy + query head in one module (what DDP wraps); the teacher stays outside.
+
+    Args:
+        policy: the LeRobot policy.
+        regularizer: the query head and losses (None = Naive Co-training).
+    """
+
+    def __init__(self, policy: nn.Module, regularizer: LatentRegularizer | None) -> None:
+        super().__init__()
+        self.policy = policy
+        self.regularizer = regularizer
+        self.adapter = adapt(policy)
+
+    def forward(self, batch: dict[str, Any], wrist: dict[str, torch.Tensor], weights: tuple[float, float]):
+        """L_S2 of a preprocessed policy batch and its wrist features at weights (λ_A, λ_D)."""
+        out = self.adapter.forward(batch)
+        terms = None
+        if self.regularizer is not None:
+            terms = self.regularizer(out.prefix, out.prefix_mask, wrist["wrist.f_t"], wrist["wrist.f_next"],
+                                     wrist["wrist.mask"])
+        return stage2_loss(out.loss, terms, weights)
+
+
+def _metadata(cfg: PolicyTrainConfig) -> list[Any]:
+    """LeRobot metadata of the used datasets (cheap: no frames are read)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    names = {"umi": cfg.data.umi_dataset, "robot": cfg.data.robot_dataset}
+    return [LeRobotDatasetMetadata(names[d], root=cfg.data.datasets / names[d]) for d in cfg.data.weights()]
+
+
+def build_policy(cfg: PolicyTrainConfig, device: torch.device) -> nn.Module:
+    """The policy to post-train: a pretrained folder, or a fresh tiny SmolVLA over the datasets' shared cameras."""
+    if cfg.policy_path is not None:
+        from lerobot.configs.policies import PreTrainedConfig
+        from lerobot.policies.factory import get_policy_class
+
+        pcfg = PreTrainedConfig.from_pretrained(cfg.policy_path)
+        pcfg.device = device.type
+        return get_policy_class(cfg.policy_type).from_pretrained(cfg.policy_path, config=pcfg).to(device)
+    from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+
+    metas = _metadata(cfg)
+    image_keys = sorted(set.intersection(*[set(m.camera_keys) for m in metas]))
+    tasks = [t for m in metas for t in m.tasks.index]
+    vlm = cfg.out / "tiny_vlm"
+    if not (vlm / "config.json").is_file():
+        build_tiny_vlm(vlm, corpus=tasks)
+    return make_policy("smolvla", tiny_smolvla_config(vlm, image_keys, device=device.type)).to(device)
+
+
+def build_optimizer(cfg: PolicyTrainConfig, model: Stage2Model):
+    """AdamW + LR scheduler from the policy's LeRobot presets; returns (optimizer, scheduler, grad_clip)."""
+    preset = model.policy.config.get_optimizer_preset()
+    if cfg.lr is not None:
+        preset.lr = cfg.lr
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=preset.lr, betas=tuple(preset.betas), eps=preset.eps,
+                                  weight_decay=preset.weight_decay)
+    scheduler = None
+    sched_preset = model.policy.config.get_scheduler_preset()
+    if sched_preset is not None:
+        if cfg.lr is not None and hasattr(sched_preset, "peak_lr"):
+            sched_preset.peak_lr = cfg.lr
+        scheduler = sched_preset.build(optimizer, cfg.steps)
+    return optimizer, scheduler, float(preset.grad_clip_norm)
+
+
+# ---- checkpoint ---------------------------------------------------------------------------------
+def _optimizer_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Split an optimizer state dict into safetensors-able tensors and JSON-able rest."""
+    state = optimizer.state_dict()
+    tensors, scalars = {}, {}
+    for idx, slots in state["state"].items():
+        for name, value in slots.items():
+            if torch.is_tensor(value):
+                tensors[f"{idx}.{name}"] = value.detach().cpu().contiguous()
+            else:
+                scalars[f"{idx}.{name}"] = value
+    return tensors, {"param_groups": state["param_groups"], "scalars": scalars}
+
+
+def _load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    state: dict[int, dict[str, Any]] = {}
+    for key, value in {**tensors, **meta["scalars"]}.items():
+        idx, name = key.split(".", 1)
+        state.setdefault(int(idx), {})[name] = value
+    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def save_checkpoint(out: Path, step: int, model: Stage2Model, optimizer, scheduler, sampler: MixtureSampler) -> Path:
+    """Write checkpoint ``step`` (updates done) atomically, then point ``last.json`` at it."""
+    folder = out / CHECKPOINTS / f"step_{step:06d}"
+    partial = PartialPath(folder)
+    partial.tmp.mkdir(parents=True)
+    try:
+        weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+        save_file(weights, str(partial.tmp / "model.safetensors"))
+        opt_tensors, opt_meta = _optimizer_tensors(optimizer)
+        save_file(opt_tensors, str(partial.tmp / "optimizer.safetensors"))
+        rng = {"torch_cpu": torch.get_rng_state()}
+        if torch.cuda.is_available():
+            rng.update({f"torch_cuda_{i}": s for i, s in enumerate(torch.cuda.get_rng_state_all())})
+        save_file(rng, str(partial.tmp / "rng.safetensors"))
+        sampler.start_step = step
+        state = {"step": step, "optimizer": opt_meta, "sampler": sampler.state_dict(),
+                 "scheduler": None if scheduler is None else scheduler.state_dict()}
+        (partial.tmp / "training_state.json").write_text(json.dumps(state, indent=2))
+        partial.commit()
+    except BaseException:
+        partial.discard()
+        raise
+    atomic_write_json(out / CHECKPOINTS / LAST_CHECKPOINT, {"step": step, "path": folder.name})
+    return folder
+
+
+def load_checkpoint(out: Path, model: Stage2Model, optimizer, scheduler, sampler: MixtureSampler) -> int:
+    """Restore the last checkpoint into the live objects; returns the number of updates done."""
+    last = read_json(out / CHECKPOINTS / LAST_CHECKPOINT)
+    folder = out / CHECKPOINTS / last["path"]
+    model.load_state_dict(load_file(str(folder / "model.safetensors")), strict=True)
+    state = read_json(folder / "training_state.json")
+    _load_optimizer(optimizer, load_file(str(folder / "optimizer.safetensors")), state["optimizer"])
+    if scheduler is not None and state["scheduler"] is not None:
+        scheduler.load_state_dict(state["scheduler"])
+    sampler.load_state_dict(state["sampler"])
+    rng = load_file(str(folder / "rng.safetensors"))
+    torch.set_rng_state(rng["torch_cpu"])
+    cuda = [rng[k] for k in sorted(rng) if k.startswith("torch_cuda_")]
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda)
+    return int(state["step"])
+
+
+def plot_losses(path: Path, records: list[dict[str, Any]]) -> str:
+    """PNG: L_R, L_align, L_policy-dyn (left) and the λ schedule (right) against the update."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in records]
+    fig, (ax_loss, ax_lam) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for key, label in (("loss_R", "L_R"), ("loss_align", "L_align"), ("loss_policy_dyn", "L_policy-dyn")):
+        if any(key in r for r in records):
+            ax_loss.plot(steps, [r.get(key, np.nan) for r in records], label=label)
+    ax_loss.set(xlabel="update", ylabel="loss", title="Stage 2 losses")
+    ax_loss.legend()
+    for key, label in (("lambda_align", "λ_A"), ("lambda_dyn", "λ_D")):
+        if any(key in r for r in records):
+            ax_lam.plot(steps, [r.get(key, np.nan) for r in records], label=label)
+    ax_lam.set(xlabel="update", ylabel="weight", title="λ schedule", ylim=(-0.05, 1.05 * max(
+        [1.0] + [r.get("lambda_align", 0.0) for r in records] + [r.get("lambda_dyn", 0.0) for r in records])))
+    ax_lam.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return str(path)
+
+
+# ---- loop ---------------------------------------------------------------------------------------
+def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[str, Any]:
+    """Run Stage 2; returns the summary (also written to ``out/summary.json``).
+
+    Args:
+        cfg: the run.
+        teacher: an already-built frozen teacher (None = load ``cfg.teacher``).
+    """
+    from tqdm import tqdm
+
+    device = pick_device(cfg.device)
+    dist_info = init_distributed(device)
+    torch.manual_seed(cfg.seed + dist_info.rank)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    # data
+    policy = build_policy(cfg, device)
+    dataset = Stage2Dataset(cfg.data, action_delta_indices=policy.config.action_delta_indices,
+                            video_backend=cfg.video_backend)
+    sampler = MixtureSampler(dataset, cfg.batch_size, seed=cfg.data.seed, rank=dist_info.rank,
+                             world_size=dist_info.world_size)
+    from lerobot.policies.factory import make_pre_post_processors
+
+    preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.stats())
+
+    # model
+    regularizer = None
+    if cfg.regularizer.enabled:
+        teacher = teacher if teacher is not None else load_teacher(cfg.teacher, device)
+        prefix_width = adapt_width(policy)
+        regularizer = LatentRegularizer(prefix_width, teacher, cfg.regularizer).to(device)
+    model = Stage2Model(policy, regularizer)
+    optimizer, scheduler, grad_clip = build_optimizer(cfg, model)
+    start = 0
+    if cfg.resume and (out / CHECKPOINTS / LAST_CHECKPOINT).is_file():
+        start = load_checkpoint(out, model, optimizer, scheduler, sampler)
+    train_model: nn.Module = model
+    if dist_info.world_size > 1:
+        train_model = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+    if dist_info.main:
+        dataset.save_selection(out / "episodes.json")
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers)
+    metrics_path = out / "metrics.jsonl"
+    records = [r for r in read_jsonl(metrics_path) if r["step"] < start] if start and metrics_path.is_file() else []
+
+    # loop
+    model.train()
+    if regularizer is not None:
+        regularizer.teacher.model.eval()
+    weights_fn = regularizer.weights if regularizer is not None else (lambda step: (0.0, 0.0))
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
+    bar = tqdm(total=cfg.steps, initial=start, desc="train-policy", disable=not (cfg.progress and dist_info.main))
+    t0, step = time.perf_counter(), start
+    batches = iter(loader)
+    while step < cfg.steps:
+        batch, wrist = split_batch(next(batches), device)
+        batch = preprocessor(batch)
+        lams = weights_fn(step)
+        with autocast:
+            result = train_model(batch, wrist, lams)
+        optimizer.zero_grad(set_to_none=True)
+        result.total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], grad_clip)
+        optimizer.step()
+        if scheduler is not None:
+            scheduler.step()
+        step += 1
+        record = {"step": step - 1, **result.metrics, "grad_norm": float(grad_norm),
+                  "lr": optimizer.param_groups[0]["lr"]}
+        records.append(record)
+        bar.update(1)
+        bar.set_postfix(loss=f"{record['loss']:.3f}", L_R=f"{record['loss_R']:.3f}")
+        if dist_info.main and (step % cfg.save_every == 0 or step == cfg.steps):
+            save_checkpoint(out, step, model, optimizer, scheduler, sampler)
+            atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    model.adapter.close()
+    summary: dict[str, Any] = {}
+    if dist_info.main:
+        policy_dir = save_policy_folder(policy, out / "policy", preprocessor, postprocessor)
+        last = records[-1] if records else {}
+        summary = {
+            "steps": cfg.steps,
+            "resumed_from": start,
+            "steps_per_s": (cfg.steps - start) / elapsed if elapsed > 0 else math.nan,
+            "world_size": dist_info.world_size,
+            "final": {k: last[k] for k in ("loss", "loss_R", "loss_align", "loss_policy_dyn") if k in last},
+            "policy": str(policy_dir),
+            "policy_type": cfg.policy_type,
+            "regularizer": cfg.regularizer.enabled,
+            "metrics": str(metrics_path),
+            "losses_png": plot_losses(out / "plots/losses.png", records),
+            "config": _jsonable(dataclasses.asdict(cfg)),
+        }
+        atomic_write_json(out / "summary.json", summary)
+    return summary
+
+
+def adapt_width(policy: nn.Module) -> int:
+    """Width of the policy's prefix hidden states H_t."""
+    adapter = adapt(policy)
+    try:
+        return adapter.hidden_size
+    finally:
+        adapter.close()
+
+
+def _jsonable(obj: Any) -> Any:
+    return json.loads(json.dumps(obj, default=str))
