@@ -71,6 +71,8 @@ class PolicyTrainConfig:
         device: "auto" (CUDA if available), "cpu" or "cuda".
         video_backend: LeRobot video decoder ("pyav", "torchcodec"; None = LeRobot's default).
         resume: continue from ``out/checkpoints/last.json``.
+        stop_at: end this invocation after this many updates (checkpointed; continue with
+            ``resume``), for time-sliced jobs. None = run to ``steps``.
         progress: show a tqdm progress bar.
     """
 
@@ -89,6 +91,7 @@ class PolicyTrainConfig:
     device: str = "auto"
     video_backend: str | None = "pyav"
     resume: bool = False
+    stop_at: int | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -109,6 +112,8 @@ class PolicyTrainConfig:
             raise ConfigError("steps, batch_size and save_every must be > 0, num_workers >= 0")
         if self.lr is not None and self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.stop_at is not None and not 0 < self.stop_at <= self.steps:
+            raise ConfigError(f"stop_at must be in (0, steps={self.steps}], got {self.stop_at}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
 
@@ -309,7 +314,8 @@ def plot_losses(path: Path, records: list[dict[str, Any]]) -> str:
             ax_lam.plot(steps, [r.get(key, np.nan) for r in records], label=label)
     ax_lam.set(xlabel="update", ylabel="weight", title="λ schedule", ylim=(-0.05, 1.05 * max(
         [1.0] + [r.get("lambda_align", 0.0) for r in records] + [r.get("lambda_dyn", 0.0) for r in records])))
-    ax_lam.legend()
+    if ax_lam.lines:
+        ax_lam.legend()
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
@@ -361,7 +367,10 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
             model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
     if dist_info.main:
         dataset.save_selection(out / "episodes.json")
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers)
+    # A private generator: creating the loader's iterator must not draw from the global torch RNG,
+    # or a resumed run's flow-matching noise would be shifted by one draw.
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers,
+                                         generator=torch.Generator().manual_seed(cfg.seed))
     metrics_path = out / "metrics.jsonl"
     records = [r for r in read_jsonl(metrics_path) if r["step"] < start] if start and metrics_path.is_file() else []
 
@@ -373,8 +382,9 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
     bar = tqdm(total=cfg.steps, initial=start, desc="train-policy", disable=not (cfg.progress and dist_info.main))
     t0, step = time.perf_counter(), start
+    end = cfg.steps if cfg.stop_at is None else max(start, cfg.stop_at)
     batches = iter(loader)
-    while step < cfg.steps:
+    while step < end:
         batch, wrist = split_batch(next(batches), device)
         batch = preprocessor(batch)
         lams = weights_fn(step)
@@ -392,7 +402,7 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
         records.append(record)
         bar.update(1)
         bar.set_postfix(loss=f"{record['loss']:.3f}", L_R=f"{record['loss_R']:.3f}")
-        if dist_info.main and (step % cfg.save_every == 0 or step == cfg.steps):
+        if dist_info.main and (step % cfg.save_every == 0 or step == end):
             save_checkpoint(out, step, model, optimizer, scheduler, sampler)
             atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
     bar.close()
@@ -403,9 +413,9 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
         policy_dir = save_policy_folder(policy, out / "policy", preprocessor, postprocessor)
         last = records[-1] if records else {}
         summary = {
-            "steps": cfg.steps,
+            "steps": step,
             "resumed_from": start,
-            "steps_per_s": (cfg.steps - start) / elapsed if elapsed > 0 else math.nan,
+            "steps_per_s": (step - start) / elapsed if elapsed > 0 else math.nan,
             "world_size": dist_info.world_size,
             "final": {k: last[k] for k in ("loss", "loss_R", "loss_align", "loss_policy_dyn") if k in last},
             "policy": str(policy_dir),
