@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import pytest
 import torch
 from torch import nn
@@ -19,23 +21,34 @@ LATENT_DIM = 16
 
 
 class TinyLam(nn.Module):
-    """A small real Stage 1 model (MLP IDM + view-conditioned MLP FDM) satisfying ``Stage1Model``."""
+    """A small real Stage 1 model with the LAM's interface (per-arm IDM latents, slot-conditioned FDM).
 
-    views = ("E", "UH", "UW")
+    Features of any shape ``(N, *F)`` are flattened; ``feature_dim`` is their flattened width.
+    """
+
+    views = ("ego", "head", "wrist")
 
     def __init__(self, feature_dim: int = FEATURE_DIM, latent_dim: int = LATENT_DIM) -> None:
         super().__init__()
         self.latent_dim = latent_dim
-        self.idm = nn.Sequential(nn.Linear(2 * feature_dim, 32), nn.GELU(), nn.Linear(32, latent_dim))
+        self.idm = nn.Sequential(nn.Linear(2 * feature_dim, 32), nn.GELU(), nn.Linear(32, 2 * latent_dim))
         self.view_embedding = nn.Embedding(len(self.views), 8)
+        self.slot_embedding = nn.Parameter(torch.randn(2, latent_dim))
         self.fdm = nn.Sequential(nn.Linear(feature_dim + latent_dim + 8, 32), nn.GELU(), nn.Linear(32, feature_dim))
+        self.dropout = nn.Dropout(0.5)  # must be off in the frozen teacher
 
-    def encode(self, view: str, f_t: torch.Tensor, f_next: torch.Tensor) -> torch.Tensor:
-        return self.idm(torch.cat([f_t, f_next], -1))
+    def encode(self, f_t: torch.Tensor, f_next: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([f_t.flatten(1), f_next.flatten(1)], -1)
+        return self.dropout(self.idm(x)).unflatten(-1, (2, self.latent_dim))
 
-    def predict_residual(self, f_t: torch.Tensor, z: torch.Tensor, view: str) -> torch.Tensor:
+    def predict_residual(self, f_t, z, view, slots=None):
+        slots = torch.ones(2, dtype=torch.bool) if slots is None else slots
+        lat = ((z + self.slot_embedding) * slots[None, :, None]).sum(1)
         e = self.view_embedding.weight[self.views.index(view)].expand(f_t.shape[0], -1)
-        return self.fdm(torch.cat([f_t, z, e], -1))
+        return self.fdm(torch.cat([f_t.flatten(1), lat, e], -1)).view_as(f_t)
+
+    def residual_target(self, f_t, f_next):
+        return f_next - f_t
 
 
 def make_batch(batch_size: int = 2, seed: int = 0) -> dict:
@@ -124,8 +137,54 @@ def test_align_target_carries_no_graph(policy_setup):
     s = policy_setup
     f_t, f_next = wrist_features()
     f_t.requires_grad_(True)
-    z_star = s["teacher"].wrist_latent(f_t, f_next)
-    assert not z_star.requires_grad
+    z_star = s["teacher"].wrist_latent(f_t[:, 0], f_next[:, 0], torch.tensor([0, 1]))
+    assert not z_star.requires_grad and z_star.shape == (2, LATENT_DIM)
+    s["teacher"].model.train()  # a stray .train() must not turn dropout on in the target
+    again = s["teacher"].wrist_latent(f_t[:, 0], f_next[:, 0], torch.tensor([0, 1]))
+    assert torch.equal(z_star, again) and not s["teacher"].model.training
+
+
+def test_wrist_residual_puts_each_latent_in_its_own_arm_slot(policy_setup):
+    teacher = policy_setup["teacher"]
+    f_t, _ = wrist_features(batch_size=3)
+    z = torch.randn(3, LATENT_DIM, requires_grad=True)
+    arm = torch.tensor([1, 0, 1])
+    mixed = teacher.wrist_residual(f_t[:, 0], z, arm)
+    for i, k in enumerate(arm.tolist()):
+        slots = torch.zeros(2, 2, LATENT_DIM)
+        slots[0, k] = z[i].detach()
+        one = teacher.model.predict_residual(f_t[i:i + 1, 0], slots[:1], "wrist", torch.arange(2) == k)
+        assert torch.allclose(mixed[i:i + 1], one, atol=1e-6)
+    mixed.sum().backward()
+    assert z.grad.abs().sum(-1).gt(0).all()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("umibridge.lam.model") is None,
+                    reason="the Stage 1 model (umibridge.lam.model) is not on this branch yet")
+def test_load_teacher_from_a_stage1_checkpoint(tmp_path):
+    from safetensors.torch import save_file
+
+    from umibridge.io import atomic_write_json
+
+    lam = importlib.import_module("umibridge.lam.model")  # by name: absent until the Stage 1 model is merged
+    model = lam.LatentActionModel(lam.LamModelConfig(feature_dim=8, grid=4, token_grid=2, width=16, latent_dim=12))
+    step = tmp_path / "checkpoints/step_0000003"
+    step.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(step / "model.safetensors"))
+    atomic_write_json(step / "state.json", {"model_config": model.config_dict(), "config": {"delta_s": 1.0}})
+    atomic_write_json(tmp_path / "checkpoints/latest.json", {"step": 3, "path": step.name})
+    teacher = load_teacher(tmp_path)
+    assert teacher.latent_dim == 12 and teacher.delta_s == 1.0
+    assert all(not p.requires_grad for p in teacher.model.parameters())
+    f_t, f_next = torch.randn(3, 4, 4, 8), torch.randn(3, 4, 4, 8)
+    arm = torch.tensor([0, 1, 1])
+    z = teacher.wrist_latent(f_t, f_next, arm)
+    assert torch.allclose(z, model.eval().encode(f_t, f_next)[torch.arange(3), arm], atol=1e-5)  # fast path differs
+    z_hat = torch.randn(3, 12, requires_grad=True)
+    pred = teacher.wrist_residual(f_t, z_hat, arm)
+    assert pred.shape == teacher.residual_target(f_t, f_next).shape
+    pred.sum().backward()
+    assert z_hat.grad is not None and all(p.grad is None for p in teacher.model.parameters())
 
 
 def test_masked_arms_contribute_exactly_zero(policy_setup):

@@ -177,18 +177,18 @@ class LatentRegularizer(nn.Module):
         zero = z_hat.sum() * 0.0
         align = dynamics = zero
         if rows[0].numel():
-            z_sel = z_hat[rows]
+            z_sel, arm = z_hat[rows], rows[1]
             f_t_sel, f_next_sel = f_t[rows].float(), f_next[rows].float()
             if self.config.use_align:
-                z_star = self.teacher.wrist_latent(f_t_sel, f_next_sel)
+                z_star = self.teacher.wrist_latent(f_t_sel, f_next_sel, arm)
                 per_arm = 1.0 - F.cosine_similarity(z_sel, z_star, dim=-1)
                 if self.config.gamma:
                     per_arm = per_arm + self.config.gamma * (z_sel - z_star).pow(2).sum(-1)
                 align = per_arm.sum() / batch + zero
             if self.config.use_dynamics:
-                delta_hat = self.teacher.wrist_residual(f_t_sel, z_sel)
-                per_arm = feature_residual_loss(delta_hat, f_next_sel - f_t_sel, beta=self.config.beta,
-                                                reduction="none")
+                delta_hat = self.teacher.wrist_residual(f_t_sel, z_sel, arm)
+                target = self.teacher.residual_target(f_t_sel, f_next_sel)
+                per_arm = feature_residual_loss(delta_hat, target, beta=self.config.beta, reduction="none")
                 dynamics = per_arm.reshape(per_arm.shape[0], -1).mean(-1).sum() / batch + zero
         return RegularizerTerms(align=align, dynamics=dynamics, z_hat=z_hat, active_arms=int(rows[0].numel()))
 

@@ -14,12 +14,19 @@ so it is never saved with the policy, never switched to train mode and never see
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
+from safetensors.torch import load_file
 from torch import Tensor, nn
 
-UMI_WRIST_VIEW = "UW"
+from umibridge.io import read_json
+
+UMI_WRIST_VIEW = "wrist"
+"""Name of the UMI wrist view embedding e_UW in the Stage 1 model's view table."""
+LATEST = "latest.json"
+STATE = "state.json"
+WEIGHTS = "model.safetensors"
 
 
 class TeacherLoadError(RuntimeError):
@@ -28,80 +35,136 @@ class TeacherLoadError(RuntimeError):
 
 @runtime_checkable
 class Stage1Model(Protocol):
-    """What Stage 2 needs from a Stage 1 latent action model (an ``nn.Module``)."""
+    """What Stage 2 needs from a Stage 1 latent action model (an ``nn.Module``).
 
-    latent_dim: int
+    Features are the cache's pooled grids ``(N, n, n, D)``; residuals live on the model's own token
+    grid, hence :meth:`residual_target`.
+    """
 
-    def encode(self, view: str, f_t: Tensor, f_next: Tensor) -> Tensor:
-        """IDM: ``z = Q_phi(f_t, f_{t+Δ})``, ``(N, *F), (N, *F) -> (N, latent_dim)``."""
+    def encode(self, f_t: Tensor, f_next: Tensor) -> Tensor:
+        """IDM Q_phi: per-arm latents ``(N, 2, d)`` (left, right) from one view's ``(t, t+Δ)``."""
         ...
 
-    def predict_residual(self, f_t: Tensor, z: Tensor, view: str) -> Tensor:
-        """FDM: ``Δf̂ = F_omega(f_t, z, e_view)``, ``(N, *F), (N, latent_dim) -> (N, *F)``."""
+    def predict_residual(self, f_t: Tensor, z: Tensor, view: str, slots: Tensor | None = None) -> Tensor:
+        """FDM F_omega: Δf̂ from f_t, the latents in arm slots ``(N, 2, d)`` and e_view; ``slots`` = present arms."""
+        ...
+
+    def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
+        """Δf = f_{t+Δ} − f_t in the FDM's output space."""
         ...
 
 
 class FrozenTeacher(Protocol):
-    """The teacher as Stage 2 uses it (see :class:`LamTeacher`)."""
+    """The teacher as Stage 2 uses it, one wrist view of one arm per row (see :class:`LamTeacher`)."""
 
     latent_dim: int
 
-    def wrist_latent(self, f_t: Tensor, f_next: Tensor) -> Tensor:
-        """``z* = sg[Q_phi(f^W_t, f^W_{t+Δ})]``, no graph."""
+    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor) -> Tensor:
+        """``z*_k = sg[Q_phi(f^W_t, f^W_{t+Δ})]_k`` of arm ``arm`` per row, ``(N, d)``, no graph."""
         ...
 
-    def wrist_residual(self, f_t: Tensor, z: Tensor) -> Tensor:
-        """``F_omega(f^W_t, z, e_UW)``; gradients reach ``z`` only."""
+    def wrist_residual(self, f_t: Tensor, z: Tensor, arm: Tensor) -> Tensor:
+        """``F_omega(f^W_t, z, e_UW)`` with ``z (N, d)`` in slot ``arm``; gradients reach ``z`` only."""
+        ...
+
+    def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
+        """``Δf^W`` in the space :meth:`wrist_residual` predicts."""
         ...
 
 
 class LamTeacher:
     """A Stage 1 model frozen for Stage 2: eval mode, ``requires_grad=False`` on every parameter.
 
+    A wrist camera sees one arm, so its latent is read at that arm's IDM query and the FDM gets
+    only that arm's slot, as in Stage 1.
+
     Args:
         model: a :class:`Stage1Model`.
         wrist_view: the view embedding used for BOTH domains' wrist features (e_UW).
+        delta_s: the Stage 1 interval Δ, if known (the trainer checks the data against it).
     """
 
-    def __init__(self, model: nn.Module, wrist_view: str = UMI_WRIST_VIEW) -> None:
+    def __init__(self, model: nn.Module, wrist_view: str = UMI_WRIST_VIEW, delta_s: float | None = None) -> None:
         if not isinstance(model, Stage1Model):
-            raise TeacherLoadError(f"{type(model).__name__} lacks latent_dim / encode / predict_residual")
+            raise TeacherLoadError(f"{type(model).__name__} lacks encode / predict_residual / residual_target")
         self.model = model.eval().requires_grad_(False)
         self.wrist_view = wrist_view
-        self.latent_dim = int(model.latent_dim)
+        self.delta_s = delta_s
+        cfg = getattr(model, "cfg", None)
+        self.latent_dim = int(getattr(model, "latent_dim", None) or cfg.latent_dim)
 
     def to(self, device: torch.device | str) -> LamTeacher:
         """Move the frozen model (dtype unchanged: the teacher runs in float32)."""
         self.model.to(device)
         return self
 
-    def wrist_latent(self, f_t: Tensor, f_next: Tensor) -> Tensor:
-        """z* under ``no_grad``: the target carries no graph into the teacher or the features."""
-        with torch.no_grad():
-            return self.model.encode(self.wrist_view, f_t, f_next).float()
-
-    def wrist_residual(self, f_t: Tensor, z: Tensor) -> Tensor:
-        """Δf̂ with the graph through the frozen FDM into ``z`` (the teacher's weights need no grad)."""
-        if self.model.training:  # someone called .train() on it: dropout would make the target noisy
+    def _frozen(self) -> nn.Module:
+        if self.model.training:  # someone called .train() on it: dropout would make the targets noisy
             self.model.eval()
-        return self.model.predict_residual(f_t, z, self.wrist_view)
+        return self.model
+
+    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor) -> Tensor:
+        """z* under ``no_grad``: the target carries no graph into the teacher or the features."""
+        self._frozen()
+        with torch.no_grad():
+            z = self.model.encode(f_t, f_next)
+            return z[torch.arange(z.shape[0], device=z.device), arm].float()
+
+    def wrist_residual(self, f_t: Tensor, z: Tensor, arm: Tensor) -> Tensor:
+        """Δf̂ with the graph through the frozen FDM into ``z`` (the teacher's weights need no grad)."""
+        self._frozen()
+        out: Tensor | None = None
+        for k in torch.unique(arm).tolist():
+            rows = (arm == k).nonzero(as_tuple=True)[0]
+            slots = torch.zeros(2, dtype=torch.bool, device=z.device)
+            slots[k] = True
+            in_slots = z.new_zeros(len(rows), 2, z.shape[-1]).index_copy(1, torch.tensor([k], device=z.device),
+                                                                          z[rows].unsqueeze(1))
+            pred = self.model.predict_residual(f_t[rows], in_slots, self.wrist_view, slots)
+            if out is None:
+                out = pred.new_zeros(f_t.shape[0], *pred.shape[1:])
+            out = out.index_copy(0, rows, pred)
+        return out
+
+    def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
+        """Δf^W on the FDM's grid (no graph)."""
+        self._frozen()
+        with torch.no_grad():
+            return self.model.residual_target(f_t, f_next).float()
+
+
+def checkpoint_folder(path: str | Path) -> Path:
+    """The Stage 1 checkpoint step folder for a run folder, its ``checkpoints/`` or a step folder.
+
+    Raises:
+        TeacherLoadError: nothing there looks like a Stage 1 checkpoint.
+    """
+    path = Path(path)
+    if (path / WEIGHTS).is_file() and (path / STATE).is_file():
+        return path
+    for latest in (path / "checkpoints" / LATEST, path / LATEST):
+        if latest.is_file():
+            return latest.parent / read_json(latest)["path"]
+    raise TeacherLoadError(f"{path}: no Stage 1 checkpoint there ({WEIGHTS} + {STATE}, or checkpoints/{LATEST}); "
+                           "train one with `umibridge train-lam`")
 
 
 def load_teacher(checkpoint: str | Path, device: torch.device | str = "cpu") -> LamTeacher:
-    """A frozen teacher from a Stage 1 checkpoint folder (safetensors weights + JSON config).
+    """A frozen teacher from a Stage 1 checkpoint (``model.safetensors`` + ``state.json``'s ``model_config``).
 
     Raises:
-        TeacherLoadError: the folder is missing, or the Stage 1 model code cannot load it.
+        TeacherLoadError: no checkpoint, the Stage 1 model code is absent, or the weights do not fit.
     """
-    path = Path(checkpoint)
-    if not path.exists():
-        raise TeacherLoadError(f"{path}: no Stage 1 checkpoint there (train one with `umibridge train-lam`)")
+    folder = checkpoint_folder(checkpoint)
     try:
-        from umibridge.lam.model import load_lam
+        from umibridge.lam.model import LamModelConfig, LatentActionModel
     except ImportError as e:
-        raise TeacherLoadError(f"the Stage 1 model code (umibridge.lam.model.load_lam) is not available: {e}") from e
+        raise TeacherLoadError(f"the Stage 1 model code (umibridge.lam.model) is not available: {e}") from e
+    state: dict[str, Any] = read_json(folder / STATE)
     try:
-        model = load_lam(path)
-    except (OSError, ValueError, KeyError) as e:
-        raise TeacherLoadError(f"{path}: cannot load the Stage 1 model: {e}") from e
-    return LamTeacher(model).to(device)
+        model = LatentActionModel(LamModelConfig(**state["model_config"]))
+        model.load_state_dict(load_file(str(folder / WEIGHTS)), strict=True)
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise TeacherLoadError(f"{folder}: cannot load the Stage 1 model: {e}") from e
+    delta_s = state.get("config", {}).get("delta_s")
+    return LamTeacher(model, delta_s=None if delta_s is None else float(delta_s)).to(device)

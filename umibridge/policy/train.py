@@ -354,6 +354,10 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
     regularizer = None
     if cfg.regularizer.enabled:
         teacher = teacher if teacher is not None else load_teacher(cfg.teacher, device)
+        teacher_delta = getattr(teacher, "delta_s", None)
+        if teacher_delta is not None and abs(teacher_delta - cfg.data.delta_s) > 1e-9:
+            raise ConfigError(f"the teacher was trained with delta_s={teacher_delta}, the data use "
+                              f"{cfg.data.delta_s}: set --data.delta_s={teacher_delta}")
         prefix_width = adapt_width(policy)
         regularizer = LatentRegularizer(prefix_width, teacher, cfg.regularizer).to(device)
     model = Stage2Model(policy, regularizer)
