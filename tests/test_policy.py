@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+from pathlib import Path
 
 import pytest
 import torch
@@ -314,3 +315,30 @@ def test_pi05_adapter_gives_prefix(monkeypatch):
              "action": torch.randn(1, 10, 20)}
     out = adapter.forward(batch)
     assert out.prefix.shape[:2] == out.prefix_mask.shape and out.loss.requires_grad
+
+
+PIPELINES = Path(__file__).parents[1] / "pipelines"
+
+
+@pytest.mark.parametrize("preset", sorted(p.name for p in PIPELINES.glob("policy_*.yaml")))
+def test_policy_presets_parse_and_validate(preset):
+    from umibridge.config import parse_config
+    from umibridge.policy.train import PolicyTrainConfig
+
+    path = PIPELINES / preset
+    cfg = parse_config(PolicyTrainConfig, ["--config_path", str(path)], prog="train-policy")
+    assert cfg.regularizer.enabled == (cfg.teacher is not None)
+    if "robot_only" in preset:
+        assert cfg.data.weights() == {"robot": 1.0}
+    if "budget25" in preset:
+        assert cfg.data.robot_budget == 0.25
+    if "transfer" in preset:
+        assert cfg.data.umi_only_tasks
+
+
+def test_train_policy_cli_rejects_a_regularizer_without_teacher(capsys):
+    from umibridge.policy.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--steps", "2"])
+    assert e.value.code == 2 and "teacher" in capsys.readouterr().err

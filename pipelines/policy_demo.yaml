@@ -1,0 +1,25 @@
+# Stage 2 on the demo: the tiny offline SmolVLA post-trained for a few hundred updates with the
+# Stage 1 teacher (λ warm-up and ramp shortened in proportion: 5 % / 3 % of the run, as 3k / 2k of 60k).
+out: outputs/demo/policy
+policy_type: smolvla
+teacher: outputs/demo/lam
+data:
+  datasets: outputs/demo/datasets
+  umi_dataset: hifi_umi
+  robot_dataset: marvin
+  features: outputs/demo/features
+  filter: outputs/demo/filter
+  feature_kind: pooled
+  delta_s: 1.0
+  seed: 0
+  umi_weight: 1.0
+  robot_weight: 1.0
+  robot_budget: 1.0
+regularizer:
+  enabled: true
+  head_width: 64
+  warmup_steps: 15
+  ramp_steps: 10
+steps: 300
+batch_size: 8
+save_every: 100

@@ -1,0 +1,20 @@
+# Stage 2, "Naive Co-training" with 50 % of the robot episodes.
+out: outputs/policy/naive_budget50
+policy_type: smolvla
+data:
+  datasets: outputs/demo/datasets
+  umi_dataset: hifi_umi
+  robot_dataset: marvin
+  features: outputs/demo/features
+  filter: outputs/demo/filter
+  feature_kind: pooled
+  delta_s: 1.0
+  seed: 0
+  umi_weight: 1.0
+  robot_weight: 1.0
+  robot_budget: 0.5
+regularizer:
+  enabled: false
+steps: 60000
+batch_size: 32
+save_every: 5000

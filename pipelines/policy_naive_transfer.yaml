@@ -1,0 +1,23 @@
+# Stage 2, "Naive Co-training", transfer setting (cup and snack placement: UMI data only).
+out: outputs/policy/naive_transfer
+policy_type: smolvla
+data:
+  datasets: outputs/demo/datasets
+  umi_dataset: hifi_umi
+  robot_dataset: marvin
+  features: outputs/demo/features
+  filter: outputs/demo/filter
+  feature_kind: pooled
+  delta_s: 1.0
+  seed: 0
+  umi_weight: 1.0
+  robot_weight: 1.0
+  robot_budget: 1.0
+  umi_only_tasks:
+    - place the cup on the coaster
+    - put the snacks into the tray
+regularizer:
+  enabled: false
+steps: 60000
+batch_size: 32
+save_every: 5000

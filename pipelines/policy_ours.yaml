@@ -1,0 +1,28 @@
+# Stage 2, "Ours": L_R + λ_A L_align + λ_D L_policy-dyn on UMI + 100 % robot data, Stage 1 teacher.
+# umibridge train-policy --config_path pipelines/policy_ours.yaml   (override any field on the command line)
+out: outputs/policy/ours
+policy_type: smolvla
+teacher: outputs/demo/lam
+data:
+  datasets: outputs/demo/datasets
+  umi_dataset: hifi_umi
+  robot_dataset: marvin
+  features: outputs/demo/features
+  filter: outputs/demo/filter
+  feature_kind: pooled
+  delta_s: 1.0
+  seed: 0
+  umi_weight: 1.0
+  robot_weight: 1.0
+  robot_budget: 1.0
+regularizer:
+  enabled: true
+  use_align: true
+  use_dynamics: true
+  lambda_align: 1.0
+  lambda_dyn: 1.0
+  warmup_steps: 3000
+  ramp_steps: 2000
+steps: 60000
+batch_size: 32
+save_every: 5000

@@ -1,0 +1,23 @@
+# Stage 2, "Ours" with 25 % of the robot episodes.
+out: outputs/policy/ours_budget25
+policy_type: smolvla
+teacher: outputs/demo/lam
+data:
+  datasets: outputs/demo/datasets
+  umi_dataset: hifi_umi
+  robot_dataset: marvin
+  features: outputs/demo/features
+  filter: outputs/demo/filter
+  feature_kind: pooled
+  delta_s: 1.0
+  seed: 0
+  umi_weight: 1.0
+  robot_weight: 1.0
+  robot_budget: 0.25
+regularizer:
+  enabled: true
+  warmup_steps: 3000
+  ramp_steps: 2000
+steps: 60000
+batch_size: 32
+save_every: 5000

@@ -1,0 +1,20 @@
+# Stage 2, "UMI-only": L_R on the UMI data alone (zero-shot on the robot).
+out: outputs/policy/umi_only
+policy_type: smolvla
+data:
+  datasets: outputs/demo/datasets
+  umi_dataset: hifi_umi
+  robot_dataset: marvin
+  features: outputs/demo/features
+  filter: outputs/demo/filter
+  feature_kind: pooled
+  delta_s: 1.0
+  seed: 0
+  umi_weight: 1.0
+  robot_weight: 0.0
+  robot_budget: 1.0
+regularizer:
+  enabled: false
+steps: 60000
+batch_size: 32
+save_every: 5000
