@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -184,3 +185,110 @@ def test_naive_cotraining_needs_no_teacher(world, tmp_path):
     assert summary["regularizer"] is False and set(summary["final"]) == {"loss", "loss_R"}
     with pytest.raises(ConfigError, match="teacher"):
         PolicyTrainConfig(out=tmp_path, data=mixture(world))
+
+
+def test_wrist_lookup_from_index_matches_the_mixture(world):
+    """lerobot-train batches carry index + episode_index only; the lookup finds the same features and masks."""
+    from umibridge.policy.data import WristFeatureLookup
+
+    ds = Stage2Dataset(mixture(world, umi_weight=0.0))
+    lookup = WristFeatureLookup(world["features"], world["datasets"] / "marvin", "marvin", world["filter"], 1.0, "cls")
+    robot = ds.domains[0]
+    picks = [0, 5, len(robot) - 1]
+    items = [ds[j] for j in picks]
+    got = lookup(torch.stack([it["episode_index"] for it in items]), torch.stack([it["index"] for it in items]))
+    for i, it in enumerate(items):
+        assert torch.equal(got["wrist.f_t"][i], it["wrist.f_t"]) and torch.equal(got["wrist.mask"][i], it["wrist.mask"])
+    not_cached = lookup(items[0]["episode_index"][None], items[0]["index"][None] + 1)  # stride 3: frame 1 is not kept
+    assert not_cached["wrist.mask"].sum() == 0
+
+
+def test_plugin_policy_forward_adds_the_regularizer_and_exports_stock(world, tmp_path):
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    from umibridge.policy.data import WristFeatureLookup
+    from umibridge.policy.lerobot_plugin import UmibridgeSmolVLAConfig, UmibridgeSmolVLAPolicy, export_stock_smolvla
+    from umibridge.policy.regularizer import LatentRegularizer
+    from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+
+    stock = tiny_smolvla_config(build_tiny_vlm(tmp_path / "vlm"), ["observation.images.left_wrist",
+                                                                   "observation.images.right_wrist"])
+    cfg = UmibridgeSmolVLAConfig(**{f: getattr(stock, f) for f in ("vlm_model_name", "load_vlm_weights",
+        "num_vlm_layers", "num_expert_layers", "self_attn_every_n_layers", "expert_width_multiplier",
+        "resize_imgs_with_padding", "chunk_size", "n_action_steps", "num_steps", "input_features",
+        "output_features", "device", "push_to_hub")})
+    policy = UmibridgeSmolVLAPolicy(cfg)
+    dim = FeatureStore(world["features"]).get("marvin", "left_wrist", 0, "cls").shape[-1]
+    policy.regularizer = LatentRegularizer(64, LamTeacher(TinyLam(feature_dim=dim)),
+                                           RegularizerConfig(head_width=32, warmup_steps=0, ramp_steps=0))
+    policy.__dict__["_lookup"] = WristFeatureLookup(world["features"], world["datasets"] / "marvin", "marvin",
+                                                    world["filter"], 1.0, "cls")
+    data = Stage2Dataset(mixture(world, umi_weight=0.0), action_delta_indices=list(range(10)))
+    pre, post = make_pre_post_processors(cfg, dataset_stats=data.stats())
+    batch = torch.utils.data.default_collate([data[0], data[3]])
+    for k in ("wrist.f_t", "wrist.f_next", "wrist.mask"):
+        batch.pop(k)
+    policy.train()
+    loss, info = policy.forward(pre(batch))
+    assert {"loss_R", "loss_align", "loss_policy_dyn"} <= set(info) and int(policy.reg_step) == 1
+    assert loss.item() == pytest.approx(info["loss_R"] + info["loss_align"] + info["loss_policy_dyn"], rel=1e-5)
+    loss.backward()
+    assert policy.regularizer.head.proj_out.weight.grad is not None
+    policy.save_pretrained(tmp_path / "plugin_ckpt")
+    pre.save_pretrained(tmp_path / "plugin_ckpt")
+    post.save_pretrained(tmp_path / "plugin_ckpt")
+    out = export_stock_smolvla(tmp_path / "plugin_ckpt", tmp_path / "stock")
+    loaded = SmolVLAPolicy.from_pretrained(out, strict=True)
+    trained = {k: v for k, v in policy.state_dict().items() if not k.startswith(("regularizer.", "reg_step"))}
+    assert loaded.state_dict().keys() == trained.keys()
+    assert all(torch.equal(loaded.state_dict()[k], trained[k]) for k in trained)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("umibridge.lam.model") is None,
+                    reason="the Stage 1 model (umibridge.lam.model) is not on this branch yet")
+def test_stock_lerobot_train_runs_the_plugin(world, tmp_path):
+    """``lerobot-train`` itself (subprocess, unmodified) trains the regularized policy for 2 updates."""
+    import os
+    import subprocess
+    import sys
+
+    from safetensors.torch import save_file
+
+    from umibridge.io import atomic_write_json
+    from umibridge.policy.tiny_smolvla import build_tiny_vlm
+
+    lam = importlib.import_module("umibridge.lam.model")
+    grid = FeatureStore(world["features"]).get("marvin", "left_wrist", 0, "pooled").shape
+    model = lam.LatentActionModel(lam.LamModelConfig(feature_dim=grid[-1], grid=grid[1]))
+    step = tmp_path / "lam/checkpoints/step_0000001"
+    step.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(step / "model.safetensors"))
+    atomic_write_json(step / "state.json", {"model_config": model.config_dict(), "config": {"delta_s": 1.0}})
+    atomic_write_json(step.parent / "latest.json", {"step": 1, "path": step.name})
+    vlm = build_tiny_vlm(tmp_path / "vlm")
+    marvin = world["datasets"] / "marvin"
+    args = [
+        "--policy.discover_packages_path=umibridge.policy.lerobot_plugin", "--policy.type=umibridge_smolvla",
+        f"--policy.vlm_model_name={vlm}", "--policy.load_vlm_weights=false", "--policy.num_vlm_layers=4",
+        "--policy.num_expert_layers=-1", "--policy.self_attn_every_n_layers=2",
+        "--policy.expert_width_multiplier=0.75", "--policy.resize_imgs_with_padding=[64,64]",
+        "--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.num_steps=4",
+        f"--policy.teacher_path={tmp_path / 'lam'}", f"--policy.features_path={world['features']}",
+        f"--policy.dataset_root={marvin}", f"--policy.filter_path={world['filter']}",
+        "--policy.reg_head_width=32", "--policy.reg_warmup_steps=0", "--policy.reg_ramp_steps=1",
+        "--policy.device=cpu", "--policy.push_to_hub=false", "--dataset.repo_id=local/marvin",
+        f"--dataset.root={marvin}", "--dataset.video_backend=pyav", "--steps=2", "--batch_size=2",
+        "--num_workers=0", "--save_freq=2", "--wandb.enable=false", f"--output_dir={tmp_path / 'run'}",
+    ]
+    repo = Path(__file__).parents[1]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": f"{repo}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    script = "import sys; from lerobot.scripts.lerobot_train import main; sys.argv[0] = 'lerobot-train'; main()"
+    proc = subprocess.run([sys.executable, "-c", script, *args], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = tmp_path / "run/checkpoints/000002/pretrained_model"
+    weights = load_file(str(ckpt / "model.safetensors"))
+    assert int(weights["reg_step"]) == 2 and any(k.startswith("regularizer.head.") for k in weights)
+    assert json.loads((ckpt / "config.json").read_text())["type"] == "umibridge_smolvla"

@@ -17,6 +17,7 @@ deployed policy is the unmodified LeRobot class. Nothing in LeRobot is patched a
 from __future__ import annotations
 
 import importlib.util
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -74,11 +75,16 @@ class HookedPrefixAdapter:
         flow_model: the submodule that owns ``embed_prefix`` (``policy.model``).
         final_norm: the VLM text model's final norm (fires on the prefix stream only).
         hidden_size: width of H_t.
+        forward_fn: the policy's own loss forward (default ``policy.forward``); a policy subclass that
+            overrides ``forward`` to add the regularizer passes its parent's, e.g.
+            ``functools.partial(SmolVLAPolicy.forward, self)``.
     """
 
-    def __init__(self, policy: nn.Module, flow_model: nn.Module, final_norm: nn.Module, hidden_size: int) -> None:
+    def __init__(self, policy: nn.Module, flow_model: nn.Module, final_norm: nn.Module, hidden_size: int,
+                 forward_fn: Callable[[dict[str, Any]], tuple[Tensor, dict]] | None = None) -> None:
         self.policy = policy
         self.hidden_size = hidden_size
+        self._forward_fn = forward_fn or policy.forward
         self._flow_model = flow_model
         self._store: dict[str, Tensor] = {}
         self._handle = final_norm.register_forward_hook(self._keep_prefix)
@@ -102,7 +108,7 @@ class HookedPrefixAdapter:
             PolicyAdapterError: the hooks did not capture the prefix (e.g. a compiled model).
         """
         self._store.clear()
-        loss, loss_dict = self.policy.forward(batch)
+        loss, loss_dict = self._forward_fn(batch)
         if "prefix" not in self._store or "prefix_mask" not in self._store:
             raise PolicyAdapterError("the prefix hooks did not fire during the policy forward "
                                      "(compile_model=True is not supported)")
@@ -118,10 +124,10 @@ class HookedPrefixAdapter:
         self._store.clear()
 
 
-def smolvla_adapter(policy: nn.Module) -> HookedPrefixAdapter:
+def smolvla_adapter(policy: nn.Module, forward_fn: Callable | None = None) -> HookedPrefixAdapter:
     """Adapter for ``lerobot.policies.smolvla.SmolVLAPolicy`` (H_t = the SmolVLM text model's final norm)."""
     text_model = policy.model.vlm_with_expert.get_vlm_model().text_model
-    return HookedPrefixAdapter(policy, policy.model, text_model.norm, int(text_model.config.hidden_size))
+    return HookedPrefixAdapter(policy, policy.model, text_model.norm, int(text_model.config.hidden_size), forward_fn)
 
 
 def pi05_available() -> tuple[bool, str]:

@@ -270,19 +270,10 @@ class Stage2Dataset(torch.utils.data.Dataset):
     def _wrist(self, dom: DomainIndex, j: int) -> dict[str, torch.Tensor]:
         if self.store is None:
             return {"wrist.mask": torch.zeros(len(ARM_ORDER))}
-        ep, row, nxt = int(dom.episode[j]), int(dom.row[j]), int(dom.next_row[j])
+        ep = int(dom.episode[j])
         active = self.masks[dom.name][ep] if dom.name in self.masks else np.ones(len(ARM_ORDER), dtype=bool)
-        first, second = [], []
-        for cam in WRIST_CAMERAS:
-            rows = self.store.get(dom.dataset, cam, ep, self.config.feature_kind)
-            first.append(np.asarray(rows[row], dtype=np.float32))
-            second.append(np.asarray(rows[nxt] if nxt >= 0 else rows[row], dtype=np.float32))
-        mask = active & (nxt >= 0)  # no t + Δ inside the episode: no teacher target
-        return {
-            "wrist.f_t": torch.from_numpy(np.stack(first)),
-            "wrist.f_next": torch.from_numpy(np.stack(second)),
-            "wrist.mask": torch.from_numpy(mask.astype(np.float32)),
-        }
+        return wrist_sample(self.store, dom.dataset, ep, int(dom.row[j]), int(dom.next_row[j]), active,
+                            self.config.feature_kind)
 
     # ---- bookkeeping ---------------------------------------------------------------------------
     def selection(self) -> dict[str, Any]:
@@ -307,6 +298,76 @@ class Stage2Dataset(torch.utils.data.Dataset):
         from lerobot.datasets.compute_stats import aggregate_stats
 
         return aggregate_stats([ds.meta.stats for ds in self.datasets.values()])
+
+
+def wrist_sample(store: Any, dataset: str, episode: int, row: int, next_row: int, active: np.ndarray,
+                 kind: str) -> dict[str, torch.Tensor]:
+    """Both wrist cameras' cached features at rows ``row`` and ``next_row`` of one episode, with the mask.
+
+    ``next_row = -1`` (t + Δ leaves the episode) or ``row = -1`` (t is not a cached frame) give
+    m = 0 for both arms; the feature slots then hold a valid row so shapes stay fixed.
+    """
+    first, second = [], []
+    for cam in WRIST_CAMERAS:
+        rows = store.get(dataset, cam, episode, kind)
+        first.append(np.asarray(rows[max(row, 0)], dtype=np.float32))
+        second.append(np.asarray(rows[next_row] if next_row >= 0 else rows[max(row, 0)], dtype=np.float32))
+    mask = np.asarray(active, dtype=bool) & (row >= 0) & (next_row >= 0)  # no t + Δ: no teacher target
+    return {
+        "wrist.f_t": torch.from_numpy(np.stack(first)),
+        "wrist.f_next": torch.from_numpy(np.stack(second)),
+        "wrist.mask": torch.from_numpy(mask.astype(np.float32)),
+    }
+
+
+class WristFeatureLookup:
+    """Wrist features + masks for a batch that carries only LeRobot ``episode_index`` and ``index``.
+
+    ``lerobot-train`` batches keep ``index`` (the dataset's global frame index) and ``episode_index``
+    but drop ``frame_index``; ``frame_index = index - dataset_from_index[episode]``. Frames that are
+    not cached (the cache keeps every ``stride``-th frame) get m = 0.
+
+    Args:
+        features: feature cache folder.
+        dataset_root: the LeRobot dataset being trained on.
+        dataset: its name in the feature cache.
+        filter_dir: ``umibridge filter`` output (None = every arm active).
+        delta_s: Δ in seconds.
+        kind: "pooled" or "cls".
+    """
+
+    def __init__(self, features: str | Path, dataset_root: str | Path, dataset: str, filter_dir: str | Path | None,
+                 delta_s: float, kind: str = "pooled") -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        from umibridge.features.store import FeatureStore
+
+        self.store, self.dataset, self.kind = FeatureStore(features), dataset, kind
+        meta = LeRobotDatasetMetadata(dataset, root=dataset_root)
+        self.from_index = dict(zip((int(e) for e in meta.episodes["episode_index"]),
+                                   (int(f) for f in meta.episodes["dataset_from_index"]), strict=True))
+        self.masks = read_activity_masks(filter_dir, dataset) if filter_dir is not None else {}
+        steps = delta_s * self.store.fps(dataset, WRIST_CAMERAS[0])
+        if abs(steps - round(steps)) > 1e-6:
+            raise MixtureError(f"delta_s={delta_s} is not a whole number of cached rows of {dataset}")
+        self.offset = int(round(steps))
+        self.stride = self.store.stride(dataset, WRIST_CAMERAS[0])
+
+    def __call__(self, episode_index: torch.Tensor, index: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``(B,)``, ``(B,)`` -> ``wrist.f_t`` / ``wrist.f_next`` ``(B, 2, *F)`` and ``wrist.mask`` ``(B, 2)``."""
+        samples = []
+        for ep, idx in zip(episode_index.reshape(-1).tolist(), index.reshape(-1).tolist(), strict=True):
+            frame = int(idx) - self.from_index[int(ep)]
+            frames = self.store.frame_indices(self.dataset, WRIST_CAMERAS[0], int(ep))
+            row = frame // self.stride if frame % self.stride == 0 else -1
+            if row >= len(frames) or (row >= 0 and int(frames[row]) != frame):
+                row = -1
+            nxt = row + self.offset if row >= 0 and row + self.offset < len(frames) else -1
+            if self.masks and int(ep) not in self.masks:
+                raise MixtureError(f"no activity mask for {self.dataset} episode {ep}; re-run `umibridge filter`")
+            active = self.masks.get(int(ep), np.ones(len(ARM_ORDER), dtype=bool))
+            samples.append(wrist_sample(self.store, self.dataset, int(ep), row, nxt, active, self.kind))
+        return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
 
 
 class MixtureSampler(torch.utils.data.Sampler):

@@ -1,0 +1,55 @@
+"""``--policy.type=umibridge_smolvla``: SmolVLA's config plus where the teacher and the wrist features are.
+
+Every field is a ``lerobot-train`` flag (``--policy.teacher_path=...``) and is saved in the
+checkpoint's ``config.json``; :func:`export_stock_smolvla` drops them again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+from umibridge.losses import FEATURE_LOSS_BETA
+from umibridge.policy.tiny_smolvla import ensure_num2words
+
+ensure_num2words()
+
+
+@PreTrainedConfig.register_subclass("umibridge_smolvla")
+@dataclass
+class UmibridgeSmolVLAConfig(SmolVLAConfig):
+    """SmolVLA + the Stage 2 regularizer (fields as :class:`umibridge.policy.regularizer.RegularizerConfig`).
+
+    Attributes:
+        teacher_path: Stage 1 checkpoint (None = plain SmolVLA training).
+        features_path: feature cache with the dataset's wrist cameras.
+        dataset_root: the LeRobot dataset trained on (maps ``index`` to ``frame_index``).
+        feature_dataset: that dataset's name in the feature cache.
+        filter_path: ``umibridge filter`` output (None = every arm active).
+        feature_kind: "pooled" or "cls".
+        delta_s: Δ of the teacher, seconds.
+    """
+
+    teacher_path: str | None = None
+    features_path: str | None = None
+    dataset_root: str | None = None
+    feature_dataset: str = "marvin"
+    filter_path: str | None = None
+    feature_kind: str = "pooled"
+    delta_s: float = 1.0
+    reg_head_width: int = 256
+    reg_head_layers: int = 2
+    reg_head_heads: int = 4
+    reg_gamma: float = 0.0
+    reg_beta: float = FEATURE_LOSS_BETA
+    reg_lambda_align: float = 1.0
+    reg_lambda_dyn: float = 1.0
+    reg_warmup_steps: int = 3000
+    reg_ramp_steps: int = 2000
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.teacher_path is not None and (self.features_path is None or self.dataset_root is None):
+            raise ValueError("umibridge_smolvla with a teacher needs features_path and dataset_root")
