@@ -320,20 +320,26 @@ def test_pi05_adapter_gives_prefix(monkeypatch):
 PIPELINES = Path(__file__).parents[1] / "pipelines"
 
 
-@pytest.mark.parametrize("preset", sorted(p.name for p in PIPELINES.glob("policy_*.yaml")))
-def test_policy_presets_parse_and_validate(preset):
-    from umibridge.config import parse_config
+def test_policy_presets_parse_and_validate():
+    """Every preset decodes into PolicyTrainConfig and passes its validation (draccus.load, as --config_path)."""
+    import draccus
+
     from umibridge.policy.train import PolicyTrainConfig
 
-    path = PIPELINES / preset
-    cfg = parse_config(PolicyTrainConfig, ["--config_path", str(path)], prog="train-policy")
-    assert cfg.regularizer.enabled == (cfg.teacher is not None)
-    if "robot_only" in preset:
-        assert cfg.data.weights() == {"robot": 1.0}
-    if "budget25" in preset:
-        assert cfg.data.robot_budget == 0.25
-    if "transfer" in preset:
-        assert cfg.data.umi_only_tasks
+    presets = sorted(PIPELINES.glob("policy_*.yaml"))
+    assert len(presets) >= 10
+    for path in presets:
+        with open(path) as f:
+            cfg = draccus.load(PolicyTrainConfig, f)
+        assert cfg.regularizer.enabled == (cfg.teacher is not None), path.name
+        if "robot_only" in path.name:
+            assert cfg.data.weights() == {"robot": 1.0}
+        if "umi_only" in path.name:
+            assert cfg.data.weights() == {"umi": 1.0}
+        if "budget25" in path.name:
+            assert cfg.data.robot_budget == 0.25
+        if "transfer" in path.name:
+            assert cfg.data.umi_only_tasks
 
 
 def test_train_policy_cli_rejects_a_regularizer_without_teacher(capsys):
