@@ -29,8 +29,8 @@ class RegularizerConfig:
 
     Attributes:
         enabled: False = Naive Co-training (L_R only; no head is built).
-        use_align: include L_align (False = the Dynamics-Only-LAM teacher arm keeps only L_policy-dyn).
-        use_dynamics: include L_policy-dyn.
+        use_align: include L_align (False: an ablation with L_policy-dyn alone).
+        use_dynamics: include L_policy-dyn (False: an ablation with L_align alone).
         head_width: width of the query head's attention (H_t is projected to it).
         head_layers: cross-attention layers (two in the paper).
         head_heads: attention heads per layer.
