@@ -1,0 +1,294 @@
+"""Stage 2 data mixture and trainer on the tiny synthetic world (real LeRobot datasets, real feature cache)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from test_policy import TinyLam
+
+from umibridge.config import ConfigError
+from umibridge.features.store import FeatureStore
+from umibridge.policy.data import (
+    MixtureConfig,
+    MixtureError,
+    MixtureSampler,
+    Stage2Dataset,
+    read_activity_masks,
+    select_episodes,
+)
+from umibridge.policy.regularizer import RegularizerConfig
+from umibridge.policy.teacher import LamTeacher
+from umibridge.policy.train import PolicyTrainConfig, train_policy
+
+
+@pytest.fixture(scope="module")
+def world(tiny_datasets, tmp_path_factory):
+    """The tiny world's datasets + wrist-camera features (10 fps kept) + activity masks."""
+    from umibridge.features import extract_features
+    from umibridge.pairing.activity import run_filter
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("policy_world")
+    extract_features(tiny_datasets["datasets"], root / "features", cameras=["left_wrist", "right_wrist"],
+                     keep_fps=10)
+    run_filter(tiny_datasets["datasets"], root / "filter")
+    return {"datasets": tiny_datasets["datasets"], "features": root / "features", "filter": root / "filter"}
+
+
+def mixture(world, **kw) -> MixtureConfig:
+    base = {"datasets": world["datasets"], "features": world["features"], "filter": world["filter"],
+            "feature_kind": "cls"}
+    return MixtureConfig(**{**base, **kw})
+
+
+def test_mixture_config_validation():
+    with pytest.raises(ConfigError, match="robot_budget"):
+        MixtureConfig(robot_budget=0.3)
+    with pytest.raises(ConfigError, match="not both 0"):
+        MixtureConfig(umi_weight=0.0, robot_weight=0.0)
+    assert MixtureConfig(umi_weight=3, robot_weight=1).weights() == {"umi": 0.75, "robot": 0.25}
+    assert MixtureConfig(umi_weight=0).weights() == {"robot": 1.0}
+
+
+def test_robot_budget_is_seeded_nested_and_nonempty():
+    eps = list(range(20))
+    quarter, half = select_episodes(eps, 0.25, seed=3), select_episodes(eps, 0.5, seed=3)
+    assert len(quarter) == 5 and len(half) == 10 and set(quarter) <= set(half)
+    assert quarter == select_episodes(eps, 0.25, seed=3) and quarter != select_episodes(eps, 0.25, seed=4)
+    assert select_episodes(eps, 1.0, seed=0) == eps
+    assert len(select_episodes([7, 9], 0.25, seed=0)) == 1
+
+
+def test_sample_joins_lerobot_item_with_its_wrist_features_and_mask(world, tmp_path):
+    ds = Stage2Dataset(mixture(world), action_delta_indices=list(range(10)))
+    store = FeatureStore(world["features"])
+    masks = read_activity_masks(world["filter"], "marvin")
+    robot = next(d for d in ds.domains if d.name == "robot")
+    offset = int(ds.offsets[[d.name for d in ds.domains].index("robot")])
+    checked_mask = checked_end = 0
+    for j in range(len(robot)):
+        ep, frame, row, nxt = (int(robot.episode[j]), int(robot.frame[j]), int(robot.row[j]),
+                               int(robot.next_row[j]))
+        if not (j % 37 == 0 or nxt < 0 and checked_end < 1):
+            continue
+        item = ds[offset + j]
+        assert int(item["episode_index"]) == ep and int(item["frame_index"]) == frame
+        assert item["action"].shape == (10, 20) and item["observation.state"].shape == (20,)
+        assert item["domain_index"].item() == 1
+        for k, cam in enumerate(("left_wrist", "right_wrist")):
+            rows = store.get("marvin", cam, ep, "cls")
+            assert store.frame_indices("marvin", cam, ep)[row] == frame
+            assert torch.equal(item["wrist.f_t"][k], torch.from_numpy(np.asarray(rows[row], np.float32)))
+            if nxt >= 0:
+                assert nxt == row + 10  # Δ = 1 s at 10 kept rows per second
+                assert torch.equal(item["wrist.f_next"][k], torch.from_numpy(np.asarray(rows[nxt], np.float32)))
+        expect = masks[ep] & (nxt >= 0)
+        assert item["wrist.mask"].tolist() == expect.astype(float).tolist()
+        checked_mask += int(not masks[ep].all())
+        checked_end += int(nxt < 0)
+    assert checked_end == 1 and checked_mask >= 1  # an idle arm and an episode end were both exercised
+    saved = json.loads(ds.save_selection(tmp_path / "episodes.json").read_text())
+    assert saved["episodes"]["robot"]["episodes"] == robot.episodes
+
+
+def test_task_filters_and_budget(world):
+    full = Stage2Dataset(mixture(world))
+    robot_task = full.datasets["robot"].meta.episodes[0]["tasks"][0]
+    with pytest.raises(MixtureError, match="no robot episodes left"):
+        Stage2Dataset(mixture(world, umi_only_tasks=[robot_task], tasks=[robot_task]))
+    quarter = Stage2Dataset(mixture(world, robot_budget=0.25, seed=1))
+    assert len(quarter.domains[1].episodes) == max(1, int(np.ceil(0.25 * len(full.domains[1].episodes))))
+    umi_only = Stage2Dataset(mixture(world, robot_weight=0.0))
+    assert [d.name for d in umi_only.domains] == ["umi"]
+
+
+def test_missing_masks_and_features_are_named(world, tmp_path):
+    (tmp_path / "masks.json").write_text(json.dumps({"hifi_umi": {}, "marvin": {}}))
+    with pytest.raises(MixtureError, match="miss episodes"):
+        Stage2Dataset(mixture(world, filter=tmp_path))
+    with pytest.raises(MixtureError, match="not found"):
+        read_activity_masks(tmp_path / "nowhere", "marvin")
+    with pytest.raises(MixtureError, match="not a LeRobot dataset"):
+        Stage2Dataset(mixture(world, robot_dataset="no_such"))
+
+
+def test_sampler_is_deterministic_resumable_rank_aware_and_weighted(world):
+    ds = Stage2Dataset(mixture(world, umi_weight=3.0, robot_weight=1.0))
+    a = MixtureSampler(ds, 8, seed=5)
+    stream = [b for _, b in zip(range(6), a, strict=False)]
+    resumed = MixtureSampler(ds, 8, seed=5)
+    resumed.load_state_dict({**a.state_dict(), "start_step": 4})
+    assert [b for _, b in zip(range(2), resumed, strict=False)] == stream[4:6]
+    assert MixtureSampler(ds, 8, seed=5, rank=1, world_size=2).batch(0) != MixtureSampler(
+        ds, 8, seed=5, rank=0, world_size=2).batch(0)
+    draws = np.concatenate([a.batch(s) for s in range(500)])
+    umi_fraction = float(np.mean(draws < ds.offsets[1]))
+    assert abs(umi_fraction - 0.75) < 0.03  # 4000 draws: 3 sigma of a binomial is 0.02
+    with pytest.raises(MixtureError, match="seed"):
+        MixtureSampler(ds, 8, seed=6).load_state_dict(a.state_dict())
+
+
+def run_config(world, out: Path, regularizer: RegularizerConfig | None = None, **kw) -> PolicyTrainConfig:
+    """Two updates of batch 2; the teacher is passed to ``train_policy`` directly (the path is never read)."""
+    kw.setdefault("teacher", out / "unused")
+    regularizer = regularizer or RegularizerConfig(head_width=32, warmup_steps=1, ramp_steps=1)
+    return PolicyTrainConfig(out=out, data=mixture(world), regularizer=regularizer, steps=2, batch_size=2,
+                             save_every=1, progress=False, **kw)
+
+
+def test_resume_after_one_step_equals_uninterrupted_two_steps(world, tmp_path):
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    def teacher():
+        torch.manual_seed(123)
+        return LamTeacher(TinyLam(feature_dim=FeatureStore(world["features"]).get("marvin", "left_wrist", 0).shape[-1]))
+
+    straight = train_policy(run_config(world, tmp_path / "a"), teacher=teacher())
+    first = train_policy(run_config(world, tmp_path / "b", stop_at=1), teacher=teacher())
+    assert first["steps"] == 1
+    second = train_policy(run_config(world, tmp_path / "b", resume=True), teacher=teacher())
+    assert second["resumed_from"] == 1 and second["steps"] == 2
+    a = load_file(str(tmp_path / "a/checkpoints/step_000002/model.safetensors"))
+    b = load_file(str(tmp_path / "b/checkpoints/step_000002/model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    opt_a = load_file(str(tmp_path / "a/checkpoints/step_000002/optimizer.safetensors"))
+    opt_b = load_file(str(tmp_path / "b/checkpoints/step_000002/optimizer.safetensors"))
+    assert all(torch.equal(opt_a[k], opt_b[k]) for k in opt_a)
+    metrics_a = [json.loads(x) for x in (tmp_path / "a/metrics.jsonl").read_text().splitlines()]
+    metrics_b = [json.loads(x) for x in (tmp_path / "b/metrics.jsonl").read_text().splitlines()]
+    assert metrics_a == metrics_b and [m["step"] for m in metrics_a] == [0, 1]
+    assert metrics_a[1]["lambda_align"] == 0.0 and "loss_policy_dyn" in metrics_a[1]
+    assert Path(straight["losses_png"]).stat().st_size > 0
+    # The artifact is the stock policy: no head keys, loads with the stock class, acts on a real frame.
+    policy_dir = Path(straight["policy"])
+    head = {k for k in a if k.startswith("regularizer.")}
+    assert head and set(load_file(str(policy_dir / "model.safetensors"))) == {
+        k.removeprefix("policy.") for k in a if k.startswith("policy.")}
+    policy = SmolVLAPolicy.from_pretrained(policy_dir, strict=True)
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(policy_dir))
+    frame = Stage2Dataset(mixture(world)).datasets["robot"][5]
+    obs = {k: v for k, v in frame.items() if k.startswith("observation.")}
+    obs["task"] = frame["task"]
+    action = post(policy.select_action(pre(obs)))
+    assert action.shape == (1, 20) and torch.isfinite(action).all()
+
+
+def test_naive_cotraining_needs_no_teacher(world, tmp_path):
+    summary = train_policy(run_config(world, tmp_path / "naive", RegularizerConfig(enabled=False), teacher=None))
+    assert summary["regularizer"] is False and set(summary["final"]) == {"loss", "loss_R"}
+    with pytest.raises(ConfigError, match="teacher"):
+        PolicyTrainConfig(out=tmp_path, data=mixture(world))
+
+
+def test_wrist_lookup_from_index_matches_the_mixture(world):
+    """lerobot-train batches carry index + episode_index only; the lookup finds the same features and masks."""
+    from umibridge.policy.data import WristFeatureLookup
+
+    ds = Stage2Dataset(mixture(world, umi_weight=0.0))
+    lookup = WristFeatureLookup(world["features"], world["datasets"] / "marvin", "marvin", world["filter"], 1.0, "cls")
+    robot = ds.domains[0]
+    picks = [0, 5, len(robot) - 1]
+    items = [ds[j] for j in picks]
+    got = lookup(torch.stack([it["episode_index"] for it in items]), torch.stack([it["index"] for it in items]))
+    for i, it in enumerate(items):
+        assert torch.equal(got["wrist.f_t"][i], it["wrist.f_t"]) and torch.equal(got["wrist.mask"][i], it["wrist.mask"])
+    not_cached = lookup(items[0]["episode_index"][None], items[0]["index"][None] + 1)  # stride 3: frame 1 is not kept
+    assert not_cached["wrist.mask"].sum() == 0
+
+
+def test_plugin_policy_forward_adds_the_regularizer_and_exports_stock(world, tmp_path):
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    from umibridge.policy.data import WristFeatureLookup
+    from umibridge.policy.lerobot_plugin import UmibridgeSmolVLAConfig, UmibridgeSmolVLAPolicy, export_stock_smolvla
+    from umibridge.policy.regularizer import LatentRegularizer
+    from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+
+    stock = tiny_smolvla_config(build_tiny_vlm(tmp_path / "vlm"), ["observation.images.left_wrist",
+                                                                   "observation.images.right_wrist"])
+    cfg = UmibridgeSmolVLAConfig(**{f: getattr(stock, f) for f in ("vlm_model_name", "load_vlm_weights",
+        "num_vlm_layers", "num_expert_layers", "self_attn_every_n_layers", "expert_width_multiplier",
+        "resize_imgs_with_padding", "chunk_size", "n_action_steps", "num_steps", "input_features",
+        "output_features", "device", "push_to_hub")})
+    policy = UmibridgeSmolVLAPolicy(cfg)
+    dim = FeatureStore(world["features"]).get("marvin", "left_wrist", 0, "cls").shape[-1]
+    policy.regularizer = LatentRegularizer(64, LamTeacher(TinyLam(feature_dim=dim)),
+                                           RegularizerConfig(head_width=32, warmup_steps=0, ramp_steps=0))
+    policy.__dict__["_lookup"] = WristFeatureLookup(world["features"], world["datasets"] / "marvin", "marvin",
+                                                    world["filter"], 1.0, "cls")
+    data = Stage2Dataset(mixture(world, umi_weight=0.0), action_delta_indices=list(range(10)))
+    pre, post = make_pre_post_processors(cfg, dataset_stats=data.stats())
+    batch = torch.utils.data.default_collate([data[0], data[3]])
+    for k in ("wrist.f_t", "wrist.f_next", "wrist.mask"):
+        batch.pop(k)
+    policy.train()
+    loss, info = policy.forward(pre(batch))
+    assert {"loss_R", "loss_align", "loss_policy_dyn"} <= set(info) and int(policy.reg_step) == 1
+    assert loss.item() == pytest.approx(info["loss_R"] + info["loss_align"] + info["loss_policy_dyn"], rel=1e-5)
+    loss.backward()
+    assert policy.regularizer.head.proj_out.weight.grad is not None
+    policy.save_pretrained(tmp_path / "plugin_ckpt")
+    pre.save_pretrained(tmp_path / "plugin_ckpt")
+    post.save_pretrained(tmp_path / "plugin_ckpt")
+    out = export_stock_smolvla(tmp_path / "plugin_ckpt", tmp_path / "stock")
+    loaded = SmolVLAPolicy.from_pretrained(out, strict=True)
+    trained = {k: v for k, v in policy.state_dict().items() if not k.startswith(("regularizer.", "reg_step"))}
+    assert loaded.state_dict().keys() == trained.keys()
+    assert all(torch.equal(loaded.state_dict()[k], trained[k]) for k in trained)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(importlib.util.find_spec("umibridge.lam.model") is None,
+                    reason="the Stage 1 model (umibridge.lam.model) is not on this branch yet")
+def test_stock_lerobot_train_runs_the_plugin(world, tmp_path):
+    """``lerobot-train`` itself (subprocess, unmodified) trains the regularized policy for 2 updates."""
+    import os
+    import subprocess
+    import sys
+
+    from safetensors.torch import save_file
+
+    from umibridge.io import atomic_write_json
+    from umibridge.policy.tiny_smolvla import build_tiny_vlm
+
+    lam = importlib.import_module("umibridge.lam.model")
+    grid = FeatureStore(world["features"]).get("marvin", "left_wrist", 0, "pooled").shape
+    model = lam.LatentActionModel(lam.LamModelConfig(feature_dim=grid[-1], grid=grid[1]))
+    step = tmp_path / "lam/checkpoints/step_0000001"
+    step.mkdir(parents=True)
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(step / "model.safetensors"))
+    atomic_write_json(step / "state.json", {"model_config": model.config_dict(), "config": {"delta_s": 1.0}})
+    atomic_write_json(step.parent / "latest.json", {"step": 1, "path": step.name})
+    vlm = build_tiny_vlm(tmp_path / "vlm")
+    marvin = world["datasets"] / "marvin"
+    args = [
+        "--policy.discover_packages_path=umibridge.policy.lerobot_plugin", "--policy.type=umibridge_smolvla",
+        f"--policy.vlm_model_name={vlm}", "--policy.load_vlm_weights=false", "--policy.num_vlm_layers=4",
+        "--policy.num_expert_layers=-1", "--policy.self_attn_every_n_layers=2",
+        "--policy.expert_width_multiplier=0.75", "--policy.resize_imgs_with_padding=[64,64]",
+        "--policy.chunk_size=10", "--policy.n_action_steps=10", "--policy.num_steps=4",
+        f"--policy.teacher_path={tmp_path / 'lam'}", f"--policy.features_path={world['features']}",
+        f"--policy.dataset_root={marvin}", f"--policy.filter_path={world['filter']}",
+        "--policy.reg_head_width=32", "--policy.reg_warmup_steps=0", "--policy.reg_ramp_steps=1",
+        "--policy.device=cpu", "--policy.push_to_hub=false", "--dataset.repo_id=local/marvin",
+        f"--dataset.root={marvin}", "--dataset.video_backend=pyav", "--steps=2", "--batch_size=2",
+        "--num_workers=0", "--save_freq=2", "--wandb.enable=false", f"--output_dir={tmp_path / 'run'}",
+    ]
+    repo = Path(__file__).parents[1]
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": f"{repo}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    script = "import sys; from lerobot.scripts.lerobot_train import main; sys.argv[0] = 'lerobot-train'; main()"
+    proc = subprocess.run([sys.executable, "-c", script, *args], env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = tmp_path / "run/checkpoints/000002/pretrained_model"
+    weights = load_file(str(ckpt / "model.safetensors"))
+    assert int(weights["reg_step"]) == 2 and any(k.startswith("regularizer.head.") for k in weights)
+    assert json.loads((ckpt / "config.json").read_text())["type"] == "umibridge_smolvla"
