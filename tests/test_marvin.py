@@ -215,3 +215,44 @@ def test_sdk_controller_against_fake_facade(tmp_path):
     i = names.index("set_joint_cmd_pose")
     assert names[i - 1] == "clear_set" and names[i + 2] == "send_cmd"
     assert ("soft_stop", "AB") in fake.calls and names[-1] == "release_robot"
+
+
+@pytest.mark.parametrize(("gripper", "reason"), [(float("nan"), "non_finite"), (float("inf"), "non_finite"),
+                                                 (5.0, "gripper_range"), (-5.0, "gripper_range")])
+def test_bad_gripper_command_is_held_with_an_event(tmp_path, cfg_path, gripper, reason):
+    robot = make_robot(tmp_path, cfg_path)
+    g_before = dict(robot._g_cmd)
+    action = rel_action((0.001, 0, 0), (0.001, 0, 0))
+    action["right.gripper"] = gripper
+    assert robot.send_action(action) == robot.hold_action()
+    events = [e for e in robot.safety_log.events if e.reason == reason]
+    assert events and events[0].arm == "right" and events[0].detail["field"] == "gripper"
+    # the rejected width never reached the controller: it still holds the last accepted command
+    assert robot.controller.g_cmd == g_before and np.isfinite(list(robot.controller.g_cmd.values())).all()
+    q = {a: robot._q_cmd[a].copy() for a in ARM_ORDER}
+    assert not robot.send_joint_positions(q, {"left": 0.05, "right": gripper})
+    assert robot.controller.g_cmd == g_before
+
+
+def test_gripper_noise_within_the_slack_is_clipped_and_sent(tmp_path, cfg_path):
+    robot = make_robot(tmp_path, cfg_path)
+    action = rel_action(g=0.0)
+    action["left.gripper"] = -0.002  # a policy's regression noise just below "closed"
+    assert robot.send_action(action) == action
+    assert robot.controller.g_cmd["left"] == 0.0 and not robot.safety_log.events
+
+
+def test_sdk_controller_refuses_non_finite_values(tmp_path):
+    from fake_marvin import FakeMarvinController
+
+    from umibridge.robots.marvin.controllers import SdkMarvinController
+
+    fake = FakeMarvinController()
+    written = []
+    c = SdkMarvinController("10.0.0.2", facade=fake, gripper_writer=lambda arm, w: written.append((arm, w)))
+    c.connect()
+    with pytest.raises(ValueError, match="gripper"):
+        c.command({"left": np.zeros(7), "right": np.zeros(7)}, {"left": 0.05, "right": float("nan")})
+    with pytest.raises(ValueError, match="joint"):
+        c.command({"left": np.full(7, np.nan), "right": np.zeros(7)}, {"left": 0.05, "right": 0.05})
+    assert not written and not [call for call in fake.calls if call[0] == "set_joint_cmd_pose"]

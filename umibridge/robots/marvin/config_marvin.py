@@ -35,6 +35,8 @@ class MarvinSafetyConfig:
     command_timeout_s: float = 0.5  # no new action for this long -> hold position
     max_base_divergence_m: float = 0.02  # commanded vs measured TCP gap that re-anchors relative actions
     gripper_max_width_m: float = 0.09  # UMI gripper opening range 0..~0.09 m
+    # A width this far outside 0..gripper_max_width_m is clipped (policy noise); farther is refused.
+    gripper_range_slack_m: float = 0.01
     interference_threshold_mm: float = 10.0  # the SDK showcase's per-pair threshold
     check_interference: bool = True
 
@@ -43,6 +45,9 @@ class MarvinSafetyConfig:
                      "max_observation_age_s", "command_timeout_s", "gripper_max_width_m"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"safety.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.gripper_range_slack_m < self.gripper_max_width_m:
+            raise ConfigError(f"safety.gripper_range_slack_m must be in [0, gripper_max_width_m), "
+                              f"got {self.gripper_range_slack_m}")
         if any(lo >= hi for lo, hi in zip(self.workspace_min_m, self.workspace_max_m, strict=True)):
             raise ConfigError(f"workspace_min_m {self.workspace_min_m} must be below "
                               f"workspace_max_m {self.workspace_max_m}")

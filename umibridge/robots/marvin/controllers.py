@@ -72,6 +72,19 @@ class MarvinController(Protocol):
     def now(self) -> float:
         """Controller clock, seconds."""
 
+def require_finite_command(q: dict[str, np.ndarray], gripper: dict[str, float]) -> None:
+    """Last line of defence below the safety gate: no NaN or inf reaches the wire.
+
+    Raises:
+        ValueError: naming the arm and whether its joints or its gripper are not finite.
+    """
+    for arm in ARM_ORDER:
+        if not np.isfinite(np.asarray(q[arm], dtype=np.float64)).all():
+            raise ValueError(f"{arm} joint command is not finite: {np.asarray(q[arm]).tolist()}")
+        if not np.isfinite(float(gripper[arm])):
+            raise ValueError(f"{arm} gripper command is not finite: {gripper[arm]}")
+
+
 class SdkMarvinController:
     """The real Marvin controller through the ``pymarvin.Marvin_Robot`` facade.
 
@@ -135,6 +148,7 @@ class SdkMarvinController:
 
     def command(self, q: dict[str, np.ndarray], gripper: dict[str, float]) -> None:
         """One clear-set-send batch holding both arms' joint targets (degrees on the wire)."""
+        require_finite_command(q, gripper)
         self.robot.clear_set()
         for arm, sdk in SDK_ARM.items():
             self.robot.set_joint_cmd_pose(sdk, [float(x) for x in np.rad2deg(q[arm])])
@@ -233,6 +247,7 @@ class SimMarvinController:
             self._fail_in -= 1
         if self.soft_stopped:
             raise MarvinConnectionError("simulated Marvin is soft-stopped; reconnect to move")
+        require_finite_command(q, gripper)
         self.q_cmd = {a: np.asarray(q[a], dtype=np.float64).copy() for a in ARM_ORDER}
         self.g_cmd = {a: float(gripper[a]) for a in ARM_ORDER}
         self.commands.append({a: v.copy() for a, v in self.q_cmd.items()})

@@ -373,6 +373,7 @@ class MarvinRobot(Robot):
         return self._commit_or_hold(rej, q, grip, targets)
 
     def _commit_or_hold(self, rej: Rejection, q, grip, targets) -> bool:
+        self.gate.check_gripper(grip, rej)
         if rej:
             for reason, arm, detail in rej.reasons:
                 self._event(reason, arm, **detail)

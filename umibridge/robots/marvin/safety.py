@@ -1,9 +1,10 @@
 """The safety gate between a policy's targets and the Marvin controller.
 
 Every candidate command passes :meth:`SafetyGate.check_cartesian` (finite values, workspace,
-TCP linear and angular speed) and :meth:`SafetyGate.check_joints` (joint limits with a margin,
-per-step joint speed, the SDK's interference model). A failing command is never sent: the
-adapter holds the last accepted command and records a :class:`SafetyEvent` per reason.
+TCP linear and angular speed), :meth:`SafetyGate.check_joints` (joint limits with a margin,
+per-step joint speed, the SDK's interference model) and :meth:`SafetyGate.check_gripper`
+(finite, inside the gripper's opening range). A failing command is never sent: the adapter
+holds the last accepted command and records a :class:`SafetyEvent` per reason.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ log = logging.getLogger(__name__)
 
 REASONS = (
     "non_finite", "workspace", "tcp_speed", "tcp_angular_speed", "ik_failure", "joint_limit", "joint_speed",
-    "collision", "stale_observation", "command_timeout", "controller_error", "soft_stop", "base_reanchored",
+    "gripper_range", "collision", "stale_observation", "command_timeout", "controller_error", "soft_stop",
+    "base_reanchored",
 )
 """Every reason a safety event can carry (``soft_stop`` and ``base_reanchored`` are notices)."""
 
@@ -140,3 +142,19 @@ class SafetyGate:
         if hits:
             out.add("collision", None, pairs=[[a, b, round(s, 1)] for a, b, s in hits],
                     backend=self.interference.backend)
+
+    def check_gripper(self, grip: dict[str, float], out: Rejection) -> None:
+        """Finite, and inside ``[0, gripper_max_width_m]`` up to ``gripper_range_slack_m``.
+
+        Widths within the slack are regression noise of a policy and are clipped by the caller;
+        anything farther out (a unit mix-up, a diverged policy) is refused rather than clipped,
+        because clipping would turn it into a full open or close nobody asked for.
+        """
+        lo = -self.config.gripper_range_slack_m
+        hi = self.config.gripper_max_width_m + self.config.gripper_range_slack_m
+        for arm in ARM_ORDER:
+            g = float(grip[arm])
+            if not np.isfinite(g):
+                out.add("non_finite", arm, field="gripper", value=str(g))
+            elif not lo <= g <= hi:
+                out.add("gripper_range", arm, field="gripper", value=round(g, 6), range_m=[round(lo, 6), round(hi, 6)])
