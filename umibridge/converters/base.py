@@ -44,6 +44,12 @@ REJECTION_REASONS: frozenset[str] = frozenset(
         "kinematics_config_mismatch",  # the Marvin file names a kinematics config we do not have
         "too_short",  # fewer than 2 frames after resampling (no action can be formed)
         "unreadable_input",  # any other read failure of the raw input (message in `detail`)
+        "joint_out_of_limits",  # a joint angle outside the kinematics config's limits
+        "non_rigid_transform",  # a 4x4 transform whose rotation block is not a rotation (scale, shear, mirror)
+        "bad_intrinsics",  # a camera matrix of the wrong shape, non-finite or with a non-positive focal length
+        "bad_fps",  # a frame rate that is not finite or outside PLAUSIBLE_FPS
+        "fps_mismatch",  # two files of one episode disagree on the frame rate
+        "hdf5_missing",  # an EgoDex mp4 without its paired hdf5
     }
 )
 
@@ -252,6 +258,51 @@ def check_finite(name: str, arr: np.ndarray, reason: str = "nan_pose") -> None:
         bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1) if a.ndim else ~np.isfinite(a)
         if np.any(bad):
             raise RejectedEpisode(reason, f"{name}: non-finite values at rows {np.flatnonzero(bad)[:5].tolist()}")
+
+
+RIGID_ATOL = 1e-2
+"""Largest ``|R^T R - I|`` entry accepted as a rotation: float32 poses are orthonormal to ~1e-6; a
+1 % scale error gives 2e-2, so scaled, sheared or mirrored transforms are caught with room to spare."""
+
+PLAUSIBLE_FPS = (1.0, 1000.0)
+"""Frame rates a recording can declare; outside this an ``fps`` field is a corrupt header, not a camera."""
+
+
+def check_rigid(name: str, T: np.ndarray, atol: float = RIGID_ATOL) -> None:
+    """Raise ``non_rigid_transform`` unless every ``(..., 4, 4)`` transform is a rotation + translation.
+
+    The rotation block must be orthonormal within ``atol`` with determinant +1, and the last row
+    ``[0, 0, 0, 1]``; the message names the first failing transform and how far off it is.
+    """
+    T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+    R = T[:, :3, :3]
+    ortho = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    row = np.abs(T[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1)
+    bad = (ortho > atol) | (det <= 0) | (row > atol)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise RejectedEpisode("non_rigid_transform",
+                              f"{name}[{i}] is not a rigid transform: |R^T R - I| = {ortho[i]:.3g} (tolerance {atol}), "
+                              f"det R = {det[i]:.3g}, last row {T[i, 3].round(4).tolist()} "
+                              f"({int(bad.sum())} of {len(T)} transforms)")
+
+
+def check_intrinsics(name: str, K: Any) -> None:
+    """Raise ``bad_intrinsics`` unless ``K`` is a finite 3x3 pinhole matrix with positive focal lengths."""
+    K = np.asarray(K)
+    if K.shape != (3, 3) or K.dtype.kind not in "fi":
+        raise RejectedEpisode("bad_intrinsics", f"{name}: expected a (3, 3) float matrix, got {K.dtype} {K.shape}")
+    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]):
+        raise RejectedEpisode("bad_intrinsics", f"{name}: expected finite [[fx,s,cx],[0,fy,cy],[0,0,1]] with "
+                                                f"fx, fy > 0, got {K.round(4).tolist()}")
+
+
+def check_fps(name: str, fps: float) -> None:
+    """Raise ``bad_fps`` unless ``fps`` is finite and inside :data:`PLAUSIBLE_FPS`."""
+    lo, hi = PLAUSIBLE_FPS
+    if not (np.isfinite(fps) and lo <= fps <= hi):
+        raise RejectedEpisode("bad_fps", f"{name} = {fps}, expected a frame rate in [{lo:g}, {hi:g}] Hz")
 
 
 def check_increasing(name: str, t: np.ndarray) -> None:

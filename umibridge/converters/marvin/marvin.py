@@ -26,6 +26,9 @@ from umibridge.converters.base import (
     EpisodeRef,
     RejectedEpisode,
     check_finite,
+    check_fps,
+    check_intrinsics,
+    check_rigid,
     decode_cameras_ahead,
     manipulation_columns,
     natural_key,
@@ -51,7 +54,7 @@ class MarvinConverter(Converter):
     """Tianji Marvin bimanual teleop logs."""
 
     name = "marvin"
-    version = "3"  # 3: video stats over LeRobot's frame sample (writer.EpisodeVideoEncoder); 2: exact stats
+    version = "4"  # 4: joint limits, calibration and fps checked; 3: video stats over LeRobot's frame sample
     config_class = MarvinConfig
     robot_type = "tianji_marvin_ccs_m6"
     card_kind = "marvin_teleop"
@@ -80,7 +83,13 @@ class MarvinConverter(Converter):
             raise RejectedEpisode(e.reason, str(e)) from None
         except OSError as e:
             raise RejectedEpisode("truncated_hdf5", f"{path.name}: {e}") from None
+        check_fps("@fps", ep.fps)
+        for cam, c in ep.cameras.items():
+            check_intrinsics(f"cameras/{cam}/K", c.K)
+            check_finite(f"cameras/{cam}/dist", np.asarray(c.dist)[None], reason="bad_intrinsics")
+            check_rigid(f"cameras/{cam}/{'T_flange_cam' if c.mount == 'flange' else 'T_body_cam'}", c.T_mount_cam)
         kin = self._kinematics(ep, cfg)
+        check_joint_limits(ep.qpos, kin)
 
         head_ns = np.asarray(ep.images["head"].timestamp_ns, dtype=np.int64)
         if len(head_ns) < 2:
@@ -133,8 +142,29 @@ class MarvinConverter(Converter):
                                   f"{path.name} sha256 differs from the file's @kinematics_config_sha256")
         T_body_base = np.asarray(ep.T_body_base, dtype=np.float64)
         check_finite("robot/T_body_base", T_body_base, reason="bad_shape")
+        check_rigid("robot/T_body_base", T_body_base)
+        check_rigid("robot/T_flange_tcp", ep.T_flange_tcp)
         return MarvinKinematics(path, mounts={"left": T_body_base[0], "right": T_body_base[1]},
                                 tool=np.asarray(ep.T_flange_tcp, dtype=np.float64))
+
+
+def check_joint_limits(qpos_deg: np.ndarray, kin) -> None:
+    """Raise ``joint_out_of_limits`` naming the worst joint sample outside the kinematics config's range.
+
+    The measured joints of a real arm never leave its hardware range, so a sample outside it is a
+    corrupt log or a file of another robot; FK would still turn it into a plausible-looking pose.
+    """
+    for a, arm in enumerate(ARM_ORDER):
+        lim = kin.limits[arm]
+        lo, hi = np.rad2deg(lim.lower), np.rad2deg(lim.upper)
+        q = np.asarray(qpos_deg[:, 7 * a: 7 * a + 7], dtype=np.float64)
+        excess = np.maximum(lo - q, q - hi)
+        if np.any(excess > 0):
+            i, j = np.unravel_index(int(np.argmax(excess)), excess.shape)
+            raise RejectedEpisode(
+                "joint_out_of_limits",
+                f"observations/arms/qpos: {arm} J{j + 1} = {q[i, j]:g} deg at sample {i}, limit "
+                f"[{lo[j]:g}, {hi[j]:g}] deg ({int((excess > 0).sum())} samples out of range)")
 
 
 def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterator[dict[str, np.ndarray]]:
