@@ -7,7 +7,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from test_convert_world import KIN_CFG, write_marvin_file
+from test_convert_world import KIN_CFG, frame_image, write_egodex_clip, write_marvin_file
 
 from umibridge.converters.base import EpisodeRef, RejectedEpisode
 
@@ -69,3 +69,68 @@ def test_marvin_bad_calibration_is_rejected_by_name(tmp_path, edit, reason, name
     with pytest.raises(RejectedEpisode) as e:
         load_marvin(p)
     assert e.value.reason == reason and named in e.value.detail, e.value.detail
+
+
+def egodex_refs(src: Path):
+    from umibridge.converters.egodex.config_egodex import EgoDexConfig
+    from umibridge.converters.egodex.egodex import EgoDexConverter
+
+    cfg = EgoDexConfig(src=src)
+    return EgoDexConverter(), cfg, {r.episode_id: r for r in EgoDexConverter().discover(cfg)}
+
+
+def egodex_rejection(src: Path, episode_id: str) -> RejectedEpisode:
+    conv, cfg, refs = egodex_refs(src)
+    with pytest.raises(RejectedEpisode) as e:
+        conv.load(refs[episode_id], cfg)
+    return e.value
+
+
+def test_egodex_scaled_rotation_is_a_named_non_rigid_transform(tmp_path):
+    d = tmp_path / "part1/pour"
+    write_egodex_clip(d, 0)
+    with h5py.File(d / "0.hdf5", "a") as f:
+        T = f["transforms/rightHand"][()]
+        T[:, :3, :3] *= 5
+        f["transforms/rightHand"][...] = T
+    e = egodex_rejection(tmp_path, "egodex:part1/pour/0")
+    assert e.reason == "non_rigid_transform" and "transforms/rightHand[0]" in e.detail, e.detail
+
+
+@pytest.mark.parametrize(("intrinsic", "reason"), [(np.eye(4), "bad_intrinsics"), (np.ones(3), "bad_intrinsics"),
+                                                   (np.full((3, 3), np.nan), "bad_intrinsics"), (None, "missing_key")])
+def test_egodex_intrinsic_is_read_and_checked(tmp_path, intrinsic, reason):
+    d = tmp_path / "part1/pour"
+    write_egodex_clip(d, 0)
+    with h5py.File(d / "0.hdf5", "a") as f:
+        del f["camera/intrinsic"]
+        if intrinsic is not None:
+            f["camera/intrinsic"] = intrinsic.astype(np.float32)
+    e = egodex_rejection(tmp_path, "egodex:part1/pour/0")
+    assert e.reason == reason and "camera/intrinsic" in e.detail, e.detail
+
+
+def test_egodex_mp4_at_another_rate_than_the_poses_is_a_named_mismatch(tmp_path):
+    from umibridge.formats.egodex import write_egodex_mp4
+
+    d = tmp_path / "part1/pour"
+    write_egodex_clip(d, 0)
+    write_egodex_mp4(d / "0.mp4", (frame_image(54, 96, i, 0) for i in range(20)), fps=25.0)
+    e = egodex_rejection(tmp_path, "egodex:part1/pour/0")
+    assert e.reason == "fps_mismatch" and "25" in e.detail and "30" in e.detail, e.detail
+
+
+def test_egodex_orphan_files_get_a_rejection_record(tmp_path):
+    d = tmp_path / "part1/pour"
+    for i in (6, 7, 8):
+        write_egodex_clip(d, i, n=4)
+    (d / "7.hdf5").unlink()
+    (d / "8.mp4").unlink()
+    (d / "8.hdf5").rename(d / "8.HDF5")
+    conv, cfg, refs = egodex_refs(tmp_path)
+    assert sorted(refs) == ["egodex:part1/pour/6", "egodex:part1/pour/7", "egodex:part1/pour/8"]
+    assert refs["egodex:part1/pour/7"].input_files == ("part1/pour/7.mp4",)
+    assert egodex_rejection(tmp_path, "egodex:part1/pour/7").reason == "hdf5_missing"
+    e = egodex_rejection(tmp_path, "egodex:part1/pour/8")
+    assert e.reason == "mp4_missing" and "8.HDF5" in e.detail
+    assert conv.load(refs["egodex:part1/pour/6"], cfg).n_frames == 4

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
-from umibridge.converters.base import ConvertConfig
+from umibridge.config import ConfigError
+from umibridge.converters.base import PLAUSIBLE_FPS, ConvertConfig
 
 
 @dataclass
@@ -18,3 +20,9 @@ class EgoDexConfig(ConvertConfig):
 
     fingertips: bool = False
     source_fps: float = 30.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        lo, hi = PLAUSIBLE_FPS
+        if not (math.isfinite(self.source_fps) and lo <= self.source_fps <= hi):
+            raise ConfigError(f"source_fps must be a frame rate in [{lo:g}, {hi:g}] Hz, got {self.source_fps}")

@@ -25,6 +25,8 @@ from umibridge.converters.base import (
     RejectedEpisode,
     attr_str,
     check_finite,
+    check_intrinsics,
+    check_rigid,
     check_shape,
     natural_key,
     nearest_indices,
@@ -72,6 +74,9 @@ def probe_mp4(path: Path) -> tuple[int, float | None]:
 # size) one thread takes 11.3 ms per frame and frame threads 7.0 ms, so large sources keep them.
 SINGLE_THREAD_DECODE_PIXELS = 500_000
 
+FPS_MISMATCH_TOLERANCE = 0.005
+"""Relative gap between the mp4's rate and the poses' rate still taken as one rate (29.97 against 30 is 0.1 %)."""
+
 
 def decode_frames(path: Path, wanted: np.ndarray, hw: tuple[int, int], key: str) -> Iterator[dict[str, np.ndarray]]:
     """Yield ``{key: frame}`` for each source index in the non-decreasing ``wanted`` (streaming decode)."""
@@ -105,7 +110,7 @@ class EgoDexConverter(Converter):
     """EgoDex hdf5 + mp4 clips."""
 
     name = "egodex"
-    version = "4"  # 4: video stats over LeRobot's frame sample; 3: frames scaled in YUV first; 2: exact stats
+    version = "5"  # 5: rigid transforms, intrinsic, fps, orphans checked; 4: video stats over a frame sample
     config_class = EgoDexConfig
     robot_type = "egodex_hands"
     card_kind = "egodex"
@@ -114,19 +119,27 @@ class EgoDexConverter(Converter):
         return egodex_features(cfg.hw, fingertips=cfg.fingertips)
 
     def discover(self, cfg: EgoDexConfig) -> list[EpisodeRef]:  # noqa: D102
+        # Pair by stem, extensions in any case, so a lone ``7.mp4`` or ``8.HDF5`` becomes a unit that
+        # load() rejects by name instead of a file nobody ever mentions.
+        clips: dict[Path, dict[str, Path]] = {}
+        for p in sorted(Path(cfg.src).rglob("*")):
+            kind = p.suffix.lower()
+            if kind in (".hdf5", ".mp4") and p.is_file():
+                clips.setdefault(p.with_suffix(""), {}).setdefault(kind, p)
         refs = []
-        for h5 in Path(cfg.src).rglob("*.hdf5"):
-            name = rel(h5, cfg.src)
-            mp4 = h5.with_suffix(".mp4")
-            files = (name, rel(mp4, cfg.src)) if mp4.is_file() else (name,)
-            refs.append(EpisodeRef(f"egodex:{name[: -len('.hdf5')]}", name, files))
+        for stem, files in clips.items():
+            primary = files.get(".hdf5", files.get(".mp4"))
+            names = tuple(rel(files[k], cfg.src) for k in (".hdf5", ".mp4") if k in files)
+            refs.append(EpisodeRef(f"egodex:{rel(stem, cfg.src)}", rel(primary, cfg.src), names))
         return sorted(refs, key=lambda r: natural_key(r.episode_id))
 
     def load(self, ref: EpisodeRef, cfg: EgoDexConfig) -> Episode:  # noqa: D102
         import h5py
 
         h5_path = Path(cfg.src) / ref.source_file
-        mp4 = h5_path.with_suffix(".mp4")
+        if h5_path.suffix.lower() == ".mp4":
+            raise RejectedEpisode("hdf5_missing", f"{h5_path.name} has no {h5_path.stem}.hdf5 beside it")
+        mp4 = Path(cfg.src) / ref.input_files[1] if len(ref.input_files) > 1 else h5_path.with_suffix(".mp4")
         if not mp4.is_file():
             raise RejectedEpisode("mp4_missing", f"{mp4.name} not found beside {h5_path.name}")
         joints = list(HAND_ORDER) + ([t for h in HAND_ORDER for t in FINGERTIPS[h[:-4]]] if cfg.fingertips else [])
@@ -135,6 +148,9 @@ class EgoDexConverter(Converter):
                 missing = [f"transforms/{j}" for j in ["camera", *joints] if f"transforms/{j}" not in f]
                 if missing:
                     raise RejectedEpisode("missing_key", f"{h5_path.name}: {missing[:4]}")
+                if "camera/intrinsic" not in f:
+                    raise RejectedEpisode("missing_key", f"{h5_path.name}: camera/intrinsic")
+                intrinsic = f["camera/intrinsic"][()]
                 attrs = dict(f.attrs)
                 T = {j: f[f"transforms/{j}"][()] for j in ["camera", *joints]}
                 has_conf = all(f"confidences/{h}" in f for h in HAND_ORDER)
@@ -147,6 +163,8 @@ class EgoDexConverter(Converter):
                 raise RejectedEpisode("stream_length_mismatch", f"transforms/{j} has {len(a)} rows, camera {n}")
             check_shape(f"transforms/{j}", a, (n, 4, 4))
             check_finite(f"transforms/{j}", a)
+            check_rigid(f"transforms/{j}", a)
+        check_intrinsics("camera/intrinsic", intrinsic)
         if conf is not None:
             for h, a in conf.items():
                 if a.shape != (n,):
@@ -154,6 +172,10 @@ class EgoDexConverter(Converter):
                                           f"confidences/{h} has shape {a.shape}, expected ({n},)")
                 check_finite(f"confidences/{h}", a, reason="nan_pose")
         n_video, video_fps = probe_mp4(mp4)
+        # The hdf5 has no clock: pose row i belongs to video frame i at the format's rate (source_fps).
+        if video_fps and abs(video_fps - cfg.source_fps) > FPS_MISMATCH_TOLERANCE * cfg.source_fps:
+            raise RejectedEpisode("fps_mismatch", f"{mp4.name} plays at {video_fps:g} fps; the hdf5's poses are one "
+                                                  f"per frame at {cfg.source_fps:g} Hz")
         if n_video != n:
             raise RejectedEpisode("stream_length_mismatch", f"{mp4.name} has {n_video} frames, hdf5 {n} poses")
         if n < 2:
