@@ -34,7 +34,6 @@ from umibridge.synth.render import (
 from umibridge.synth.scene import SceneStyle
 from umibridge.synth.tasks import TaskPlan, TimeWarp
 
-ARKIT_FROM_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # OpenCV camera axes -> ARKit (x right, y up, z back)
 Sampler = Callable[[str, str, int, np.ndarray], None]  # contact-sheet hook: (source, view, frame, image)
 
 
@@ -98,7 +97,9 @@ def write_egodex(hdf5: Path, mp4: Path, take: Take, warp: TimeWarp, *, size: tup
             poses, wipe = _state(take, u[i], T, w)
             img = world.render(world.mesh(t[i], "hand", T, w, poses, hand_joints=joints, wipe=wipe),
                                {"ego": (cam, T_head, -1)})["ego"]
-            tf["camera"][i] = T_world_table @ T_head @ ARKIT_FROM_CV
+            # OpenCV camera axes (x right, y down, z forward), as the real files: Apple's reprojection code
+            # projects inv(T_camera) @ T_joint with K and no axis flip (a z-backwards camera puts every hand behind it).
+            tf["camera"][i] = T_world_table @ T_head
             for k in egx.EGODEX_JOINTS:
                 tf[k][i] = T_world_table @ joints[k]
             if sample is not None:
