@@ -8,7 +8,10 @@ draccus config (``--help`` lists every field). Modules are imported lazily so th
 from __future__ import annotations
 
 import importlib
+import os
 import sys
+
+from umibridge.config import DEBUG_ENV, InputError, debug_enabled, one_line
 
 # name -> (module, one-line help). Order is the order of the pipeline.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -30,12 +33,20 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def _usage() -> str:
     width = max(map(len, COMMANDS))
     rows = "\n".join(f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items())
-    return f"usage: umibridge <command> [options]\n\ncommands:\n{rows}\n\n`umibridge <command> --help` for options."
+    return (f"usage: umibridge [--debug] <command> [options]\n\ncommands:\n{rows}\n\n"
+            "`umibridge <command> --help` for options; `--debug` shows the traceback of an input error.")
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Dispatch ``umibridge <command> ...`` to the stage's ``main``."""
+    """Dispatch ``umibridge [--debug] <command> ...`` to the stage's ``main``.
+
+    An :class:`~umibridge.config.InputError` (bad value, path or file) prints one line and returns 2;
+    ``--debug`` (or ``UMIBRIDGE_DEBUG=1``) lets it propagate with its traceback.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "--debug":
+        os.environ[DEBUG_ENV] = "1"
+        argv = argv[1:]
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
@@ -56,7 +67,13 @@ def main(argv: list[str] | None = None) -> int:
             print(f"umibridge {name}: this stage is not implemented yet ({module_name})", file=sys.stderr)
             return 3
         raise
-    return int(module.main(rest) or 0)
+    try:
+        return int(module.main(rest) or 0)
+    except InputError as e:
+        if debug_enabled():
+            raise
+        print(f"umibridge {name}: error: {one_line(e)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

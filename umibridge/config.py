@@ -2,15 +2,57 @@
 
 from __future__ import annotations
 
+import os
+import sys
+from pathlib import Path
 from typing import TypeVar
 
 import draccus
+import yaml
+from draccus.utils import ParsingError
 
 C = TypeVar("C")
 
+DEBUG_ENV = "UMIBRIDGE_DEBUG"
+"""Set to ``1`` (or pass ``umibridge --debug``) to get the traceback of an input error."""
 
-class ConfigError(ValueError):
-    """A config failed validation in ``__post_init__`` (bad value, unknown preset, ...)."""
+
+class InputError(Exception):
+    """The user's input is wrong: a value, a path or a file that is not what the stage expects.
+
+    The message names the bad value and what was expected. The ``umibridge`` command prints it
+    on one line and exits 2; tracebacks are for bugs (see :data:`DEBUG_ENV`).
+    """
+
+
+class ConfigError(InputError, ValueError):
+    """A config failed validation in ``__post_init__`` (bad value, unknown preset, missing path, ...)."""
+
+
+def debug_enabled() -> bool:
+    """Whether input errors should propagate with their traceback (``UMIBRIDGE_DEBUG=1``)."""
+    return os.environ.get(DEBUG_ENV, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def one_line(text: object) -> str:
+    """``text`` with its line breaks and runs of spaces folded, so an error prints on one line."""
+    return " ".join(str(text).split())
+
+
+def require_dir(flag: str, path: Path, expected: str) -> None:
+    """Raise :class:`ConfigError` unless ``path`` is an existing folder; ``expected`` says what it should hold."""
+    if not Path(path).is_dir():
+        state = "is not a folder" if Path(path).exists() else "does not exist"
+        raise ConfigError(f"{flag} {path} {state}: expected {expected}")
+
+
+def _config_path_of(argv: list[str]) -> Path | None:
+    for i, arg in enumerate(argv):
+        if arg == "--config_path" and i + 1 < len(argv):
+            return Path(argv[i + 1])
+        if arg.startswith("--config_path="):
+            return Path(arg.partition("=")[2])
+    return None
 
 
 def normalise_flags(cls: type, argv: list[str]) -> list[str]:
@@ -38,19 +80,31 @@ def normalise_flags(cls: type, argv: list[str]) -> list[str]:
 
 
 def parse_config(cls: type[C], argv: list[str], prog: str) -> C:
-    """Parse ``argv`` into ``cls`` with draccus; validation errors exit with status 2 and a message."""
-    import sys
+    """Parse ``argv`` into ``cls`` with draccus; bad input exits with status 2 and a one-line message.
 
-    from draccus.utils import ParsingError
-
+    Covered: ``__post_init__`` validation, a ``--config_path`` that does not exist or is not plain
+    YAML data (tags such as ``!!python/object`` are refused by the safe loader, never run), and
+    draccus' own parsing errors. With :func:`debug_enabled` the original exception propagates.
+    """
+    argv = normalise_flags(cls, list(argv))
     try:
-        return draccus.parse(config_class=cls, args=normalise_flags(cls, list(argv)), prog=prog)
+        preset = _config_path_of(argv)
+        if preset is not None and not preset.is_file():
+            raise ConfigError(f"--config_path {preset} does not exist: expected a YAML preset file "
+                              f"(e.g. one of pipelines/*.yaml)")
+        try:
+            return draccus.parse(config_class=cls, args=argv, prog=prog)
+        except yaml.YAMLError as e:
+            raise ConfigError(f"--config_path {preset}: not plain YAML data ({one_line(e)}); presets hold values "
+                              f"only, tags such as !!python are refused") from e
     except (ConfigError, ParsingError) as e:
+        if debug_enabled():
+            raise
         # draccus wraps __post_init__ errors in ParsingError: report the validation message itself.
         cause = e
         while cause.__cause__ is not None and not isinstance(cause, ConfigError):
             cause = cause.__cause__
-        print(f"{prog}: error: {cause}", file=sys.stderr)
+        print(f"{prog}: error: {one_line(cause)}", file=sys.stderr)
         raise SystemExit(2) from None
 
 

@@ -18,14 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from umibridge.config import ConfigError
+from umibridge.config import ConfigError, InputError
 from umibridge.geometry import ARM_ORDER, geodesic_distance_np, pose9d_to_pose
+from umibridge.io import read_json
 from umibridge.schema import ACTION_KEY, EE_POSE_KEY
 
 log = logging.getLogger(__name__)
 
 
-class DeployError(RuntimeError):
+class DeployError(InputError, RuntimeError):
     """The deploy run could not start (bad policy spec, missing episode, unreachable start pose)."""
 
 
@@ -52,8 +53,14 @@ class ReplayPolicy:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         root = Path(root)
-        if not (root / "meta" / "info.json").is_file():
-            raise DeployError(f"{root} is not a LeRobot dataset (no meta/info.json)")
+        info_path = root / "meta" / "info.json"
+        if not info_path.is_file():
+            state = "has no meta/info.json" if root.is_dir() else "does not exist"
+            raise DeployError(f"replay dataset {root} {state}: expected a converted Marvin LeRobot dataset "
+                              f"(a folder with meta/info.json)")
+        n_episodes = int(read_json(info_path).get("total_episodes", 0))
+        if not 0 <= episode < n_episodes:
+            raise DeployError(f"episode {episode} not found in {root}: it has episodes 0..{n_episodes - 1}")
         ds = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=[episode], video_backend="pyav")
         if ACTION_KEY not in ds.features or EE_POSE_KEY not in ds.features:
             raise DeployError(f"{root} lacks {ACTION_KEY!r} or {EE_POSE_KEY!r}; is it a Marvin dataset?")

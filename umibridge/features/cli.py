@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import json
 
-from umibridge.config import parse_config
+from umibridge.config import InputError, parse_config
 from umibridge.features.config_features import FeatureConfig
+from umibridge.features.encoder import EncoderError
+from umibridge.features.source import FeatureSourceError
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -18,6 +20,9 @@ def main(argv: list[str] | None = None) -> int:
     from umibridge.features.extract import run_features
 
     cfg = parse_config(FeatureConfig, list(argv or []), prog="umibridge features")
-    figures = run_features(cfg)
+    try:
+        figures = run_features(cfg)
+    except (FeatureSourceError, EncoderError) as e:  # a dataset or setting the stage cannot use
+        raise InputError(str(e)) from e
     print(json.dumps(figures, indent=2, sort_keys=True, default=str))
     return 0

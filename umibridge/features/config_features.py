@@ -6,7 +6,7 @@ import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from umibridge.config import ConfigError
+from umibridge.config import ConfigError, require_dir
 from umibridge.executors import EXECUTORS
 from umibridge.features.cache import STORAGE_DTYPES
 from umibridge.features.encoder import DEFAULT_MODEL, PRECISIONS, EncoderError, Preprocessing
@@ -81,6 +81,18 @@ class FeatureConfig:
     def __post_init__(self) -> None:
         if self.datasets is None and self.dataset is None:
             raise ConfigError("give --datasets DIR (a folder of LeRobot datasets) or --dataset PATH")
+        if self.datasets is not None:
+            self.datasets = Path(self.datasets)
+            require_dir("--datasets", self.datasets, "a folder of LeRobot datasets")
+            if not any((p / "meta" / "info.json").is_file() for p in self.datasets.iterdir()):
+                raise ConfigError(f"--datasets {self.datasets} holds no LeRobot dataset: expected sub-folders "
+                                  f"with meta/info.json (the output folder of `umibridge convert`)")
+        if self.dataset is not None:
+            self.dataset = Path(self.dataset)
+            if not (self.dataset / "meta" / "info.json").is_file():
+                state = "has no meta/info.json" if self.dataset.is_dir() else "does not exist"
+                raise ConfigError(f"--dataset {self.dataset} {state}: expected a LeRobot dataset folder "
+                                  f"(with meta/info.json)")
         for cam in self.cameras or ():
             if cam not in CAMERA_ROLES:
                 raise ConfigError(f"unknown camera {cam!r}; choose from {CAMERA_ROLES}")
