@@ -127,6 +127,8 @@ def test_egodex_orphan_files_get_a_rejection_record(tmp_path):
     (d / "7.hdf5").unlink()
     (d / "8.mp4").unlink()
     (d / "8.hdf5").rename(d / "8.HDF5")
+    (d / "9.mp4.partial").mkdir()  # an interrupted write is not a clip
+    (d / "9.mp4.partial/video.mp4").write_bytes(b"")
     conv, cfg, refs = egodex_refs(tmp_path)
     assert sorted(refs) == ["egodex:part1/pour/6", "egodex:part1/pour/7", "egodex:part1/pour/8"]
     assert refs["egodex:part1/pour/7"].input_files == ("part1/pour/7.mp4",)

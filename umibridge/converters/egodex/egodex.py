@@ -39,6 +39,7 @@ from umibridge.converters.base import (
 from umibridge.converters.egodex.config_egodex import EgoDexConfig
 from umibridge.formats.egodex import FINGERTIPS
 from umibridge.geometry import interpolate_poses, pose_inv, pose_to_pose9d
+from umibridge.io import PARTIAL_SUFFIX
 from umibridge.schema import HAND_ORDER, egodex_features, image_key
 
 
@@ -120,11 +121,12 @@ class EgoDexConverter(Converter):
 
     def discover(self, cfg: EgoDexConfig) -> list[EpisodeRef]:  # noqa: D102
         # Pair by stem, extensions in any case, so a lone ``7.mp4`` or ``8.HDF5`` becomes a unit that
-        # load() rejects by name instead of a file nobody ever mentions.
+        # load() rejects by name instead of a file nobody ever mentions. Unfinished writes (``.partial``) are not clips.
         clips: dict[Path, dict[str, Path]] = {}
         for p in sorted(Path(cfg.src).rglob("*")):
             kind = p.suffix.lower()
-            if kind in (".hdf5", ".mp4") and p.is_file():
+            partial = any(part.endswith(PARTIAL_SUFFIX) for part in p.relative_to(cfg.src).parts)
+            if kind in (".hdf5", ".mp4") and not partial and p.is_file():
                 clips.setdefault(p.with_suffix(""), {}).setdefault(kind, p)
         refs = []
         for stem, files in clips.items():
