@@ -72,6 +72,7 @@ class MarvinController(Protocol):
     def now(self) -> float:
         """Controller clock, seconds."""
 
+
 def require_finite_command(q: dict[str, np.ndarray], gripper: dict[str, float]) -> None:
     """Last line of defence below the safety gate: no NaN or inf reaches the wire.
 
