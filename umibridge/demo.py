@@ -59,7 +59,7 @@ def run_demo(cfg: DemoConfig) -> dict:
 
     from umibridge.synth import generate
 
-    stage("synth", generate, raw, scale=cfg.scale, seed=cfg.seed, overwrite=True, report=report)
+    stage("synth", generate, raw, scale=cfg.scale, seed=cfg.seed, overwrite=True, report=report, workers=cfg.workers)
 
     from umibridge.converters import convert_all
 
@@ -81,8 +81,10 @@ def run_demo(cfg: DemoConfig) -> dict:
     # Stage 1 (writes the report's ``lam`` key); the steps keep the stage at about a minute on 2 cores.
     stage("train", train_lam, features, datasets, out / "pairs", out / "filter", out / "lam", report=report,
           preset="cpu-small", variant="full", seed=cfg.seed, steps=cfg.lam_steps, threads=cfg.workers)
-    # Table II evaluation lands with `eval-lam`; until then the report says so instead of faking figures.
-    update_report(report, "evaluate", {"status": "not implemented yet (Table II evaluation: eval-lam)"})
+    from umibridge.lam.cli_eval import eval_lam
+
+    # Table II of the trained LAM on its held-out UMI episodes (writes the report's ``evaluate`` key).
+    stage("evaluate", eval_lam, out / "lam", report=report)
 
     from umibridge.deploy import run_deploy
 
