@@ -43,6 +43,10 @@ PRESETS: dict[str, ScalePreset] = {
     # Enough for `make demo` to train something in minutes: ~24 UMI and ~30 EgoDex episodes.
     "small": ScalePreset(pair_sessions=8, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=10, distractor_sessions=3,
                          marvin_episodes=10, idle_prob=0.2, tempo=0.8),
+    # The Stage 1 ablation study's world (`umibridge study stage1-ablation`): ~180 UMI episodes, ~170
+    # true ego-UMI pairs (an EH pool of several hundred held-out samples), no robot episodes.
+    "study": ScalePreset(pair_sessions=60, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=30, distractor_sessions=10,
+                         marvin_episodes=0, idle_prob=0.2, tempo=0.8),
     # Documents paper-scale counts (EgoDex-like thousands of clips, hundreds of UMI sessions);
     # never run in tests, hours on a workstation.
     "full": ScalePreset(pair_sessions=400, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=3000,

@@ -1,0 +1,62 @@
+"""``umibridge study stage1-ablation``: aggregation, the verdict rules, and a resumable run on the tiny world."""
+
+from __future__ import annotations
+
+import pytest
+
+from umibridge.lam import study
+
+
+def _columns(**cells):
+    base = {"wrist_rmse": (0.2, 0.01), "gripper": (0.2, 0.01), "head_rmse": (0.3, 0.01), "fdm": (0.5, 0.01),
+            "hw_r5": (0.4, 0.02), "eh_r5": (0.5, 0.02)}
+    out = {}
+    for variant, overrides in cells.items():
+        c = {**base, **overrides}
+        out[variant] = {k: {"mean": m, "std": s, "n": 3} for k, (m, s) in c.items()}
+    return out
+
+
+def test_verdicts_follow_the_noise_rule():
+    cols = _columns(full={}, dynamics_only={"wrist_rmse": (0.6, 0.05), "fdm": (0.505, 0.01)},
+                    no_hw={"wrist_rmse": (0.205, 0.01), "hw_r5": (0.1, 0.02), "eh_r5": (0.6, 0.02)})
+    got = {(v["variant"], v["column"]): v["verdict"] for v in study.verdicts(cols)}
+    assert got[("dynamics_only", "wrist_rmse")] == "reproduced"  # far worse than full
+    assert got[("dynamics_only", "fdm")] == "within noise"  # +0.005 with a spread of 0.01
+    assert got[("no_hw", "wrist_rmse")] == "reproduced"  # "keeps": within noise counts
+    assert got[("no_hw", "hw_r5")] == "reproduced"
+    assert got[("no_hw", "eh_r5")] == "not reproduced"  # better, not worse
+    assert ("no_action", "wrist_rmse") not in got  # a variant that was not run gets no verdict
+
+
+def test_config_rejects_studies_without_full_or_with_unknown_variants():
+    with pytest.raises(Exception, match="full"):
+        study.StudyConfig(variants=["no_hw"])
+    with pytest.raises(Exception, match="from"):
+        study.StudyConfig(variants=["full", "no_vq"])
+
+
+def test_study_runs_every_cell_then_resumes_without_training(lam_world, tmp_path, monkeypatch):
+    monkeypatch.setattr(study, "prepare_world", lambda cfg: lam_world)
+    from lam_fixtures import SMALL_MODEL  # noqa: I001 - sibling test helpers
+
+    import umibridge.lam.cli as lam_cli
+
+    real_train = lam_cli.train_lam
+    calls = []
+
+    def small_train(*args, **kw):
+        calls.append(kw["variant"])
+        return real_train(*args, **{**kw, **SMALL_MODEL, "batch_size": 4, "warmup_steps": 1, "align_start": 0,
+                                    "val_fraction": 0.5, "log_every": 1})
+
+    monkeypatch.setattr(lam_cli, "train_lam", small_train)
+    cfg = study.StudyConfig(out=tmp_path / "study", variants=["full", "dynamics_only"], seeds=[0], steps=3,
+                            workers=1, results_md=tmp_path / "stage1.md", eval_max_samples=100)
+    summary = study.run_study(cfg, ["--steps", "3"])
+    assert sorted(calls) == ["dynamics_only", "full"]
+    assert set(summary["columns"]) == {"full", "dynamics_only"}
+    page = (tmp_path / "stage1.md").read_text()
+    assert "| dynamics_only† |" in page and "The paper's orderings" in page and "--steps 3" in page
+    study.run_study(cfg)  # every cell is finished: nothing is trained or evaluated again
+    assert len(calls) == 2

@@ -1,0 +1,239 @@
+"""``umibridge study stage1-ablation``: the five Stage 1 variants × seeds on one synthetic world, as Table II.
+
+One command runs the whole study and is resumable at every level: the world (``synth`` keeps an
+unchanged world), its datasets, features, pairs and masks (each stage skips finished work), and each
+(variant, seed) run — a run whose checkpoint reached its steps and whose ``eval/eval.json`` exists is
+not trained or evaluated again. Every variant trains on the same data, schedule and feature cache;
+seed ``k`` sets both the held-out split and the initialization, so the spread over seeds is the
+split-to-split plus training noise. A difference smaller than the larger of the two variants' spreads
+is reported as none ("within noise").
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from umibridge.config import ConfigError, parse_config
+from umibridge.io import atomic_write_text, read_json
+from umibridge.lam.losses import VARIANTS
+from umibridge.lam.table2 import ARMS
+
+STUDIES = ("stage1-ablation",)
+COLUMNS = {  # column -> (how to read it from an eval.json, lower is better)
+    "wrist_rmse": (lambda r: np.mean([r["actions"][a]["wrist"]["pose_rmse"] for a in ARMS]), True),
+    "gripper": (lambda r: np.mean([r["actions"][a]["wrist"]["gripper_rmse"] for a in ARMS]), True),
+    "head_rmse": (lambda r: np.mean([r["actions"][a]["head"]["pose_rmse"] for a in ARMS]), True),
+    "fdm": (lambda r: r["fdm"]["score"], False),
+    "hw_r5": (lambda r: r["hw"]["r_at_5"], False),
+    "eh_r5": (lambda r: r["eh"]["r_at_5"], False),
+}
+# The paper's qualitative findings (Table II): (claim, variant, column, relation to `full`).
+# "worse"/"better" compare against full; "same" holds when the difference is within noise.
+ORDERINGS = (
+    ("full beats dynamics-only on wrist action RMSE", "dynamics_only", "wrist_rmse", "worse"),
+    ("dynamics-only has the higher FDM score", "dynamics_only", "fdm", "better"),
+    ("w/o L_U has worse action RMSE", "no_action", "wrist_rmse", "worse"),
+    ("w/o L_U has worse HW R@5", "no_action", "hw_r5", "worse"),
+    ("w/o L_HW keeps action RMSE", "no_hw", "wrist_rmse", "same"),
+    ("w/o L_HW loses HW R@5", "no_hw", "hw_r5", "worse"),
+    ("w/o L_HW loses EH R@5", "no_hw", "eh_r5", "worse"),
+    ("w/o L_EH loses EH R@5", "no_eh", "eh_r5", "worse"),
+    ("w/o L_EH keeps UMI wrist RMSE (or improves it)", "no_eh", "wrist_rmse", "same_or_better"),
+)
+
+
+@dataclass
+class StudyConfig:
+    """The Stage 1 ablation study (``umibridge study stage1-ablation --help``).
+
+    Attributes:
+        out: study folder (raw/, datasets/, features/, pairs/, filter/, runs/<variant>/seed<k>/).
+        scale: synthetic world preset (``study``: ~180 UMI episodes, ~170 true pairs).
+        world_seed: seed of the world (fixed across the study).
+        seeds: training seeds (each also draws its held-out split).
+        variants: Stage 1 variants to train.
+        preset: LAM size preset.
+        steps: LAM updates per run (None: the preset's).
+        workers: processes for synthesis, conversion and training threads.
+        results_md: where the table and verdicts go.
+        eval_max_samples: held-out UMI samples per evaluation.
+    """
+
+    out: Path = Path("outputs/study")
+    scale: str = "study"
+    world_seed: int = 0
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+    preset: str = "cpu-small"
+    steps: int | None = None
+    workers: int = 2
+    results_md: Path = Path("docs/results/stage1_synthetic.md")
+    eval_max_samples: int = 4000
+
+    def __post_init__(self) -> None:
+        self.out, self.results_md = Path(self.out), Path(self.results_md)
+        unknown = sorted(set(self.variants) - set(VARIANTS))
+        if unknown or "full" not in self.variants:
+            raise ConfigError(f"variants must include 'full' and come from {list(VARIANTS)}; got {self.variants}")
+        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"seeds must be distinct and non-empty, got {self.seeds}")
+        if self.workers < 1:
+            raise ConfigError("workers must be >= 1")
+
+
+def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
+    """Synthesize, convert, encode, pair and filter the study's world (each step resumes or skips)."""
+    from umibridge.converters import convert_all
+    from umibridge.features import extract_features
+    from umibridge.pairing import run_pairing
+    from umibridge.pairing.activity import run_filter
+    from umibridge.synth import generate
+
+    out = cfg.out
+    raw, datasets = out / "raw", out / "datasets"
+    generate(raw, scale=cfg.scale, seed=cfg.world_seed, overwrite=True, workers=cfg.workers)
+    convert_all(raw, datasets, workers=cfg.workers)
+    extract_features(datasets, out / "features", model="tiny", progress=False)
+    gt = raw / "ground_truth"
+    run_pairing(datasets, out / "features", out / "pairs", ground_truth=gt)
+    run_filter(datasets, out / "filter", ground_truth=gt)
+    return {"datasets": datasets, "features": out / "features", "pairs": out / "pairs", "filter": out / "filter"}
+
+
+def _trained_step(run: Path) -> int:
+    latest = run / "checkpoints" / "latest.json"
+    return int(read_json(latest)["step"]) if latest.is_file() and (run / "summary.json").is_file() else -1
+
+
+def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]:
+    """Run (or resume) every (variant, seed), evaluate each, write ``results_md``; returns the aggregate."""
+    from umibridge.lam.cli import train_lam
+    from umibridge.lam.cli_eval import eval_lam
+
+    t0 = time.perf_counter()
+    world = prepare_world(cfg)
+    results: dict[str, list[dict[str, Any]]] = {}
+    for variant in cfg.variants:
+        for seed in cfg.seeds:
+            run = cfg.out / "runs" / variant / f"seed{seed}"
+            step = _trained_step(run)
+            extra = {} if cfg.steps is None else {"steps": cfg.steps}
+            if step < 0 or (cfg.steps is not None and step < cfg.steps):  # absent, killed or shorter: (re)train
+                partial = (run / "checkpoints" / "latest.json").is_file()
+                train_lam(world["features"], world["datasets"], world["pairs"], world["filter"], run,
+                          preset=cfg.preset, variant=variant, seed=seed, threads=cfg.workers, progress=False,
+                          resume=partial, **extra)
+                (run / "eval" / "eval.json").unlink(missing_ok=True)
+            if not (run / "eval" / "eval.json").is_file():
+                eval_lam(run, max_samples=cfg.eval_max_samples)
+            results.setdefault(variant, []).append(read_json(run / "eval" / "eval.json"))
+    summary = aggregate(results)
+    summary["verdicts"] = verdicts(summary["columns"])
+    summary["seconds"] = round(time.perf_counter() - t0, 1)
+    cfg.results_md.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(cfg.results_md, results_markdown(cfg, summary, results, argv))
+    return summary
+
+
+def aggregate(results: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
+    """Mean and standard deviation over seeds of every column, per variant."""
+    columns: dict[str, dict[str, dict[str, float]]] = {}
+    for variant, runs in results.items():
+        columns[variant] = {}
+        for col, (read, _) in COLUMNS.items():
+            values = np.array([float(read(r)) for r in runs], dtype=np.float64)
+            values = values[np.isfinite(values)]
+            columns[variant][col] = {"mean": float(values.mean()) if len(values) else float("nan"),
+                                     "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
+                                     "n": int(len(values))}
+    return {"columns": columns}
+
+
+def verdicts(columns: dict[str, dict[str, dict[str, float]]]) -> list[dict[str, Any]]:
+    """Each of the paper's orderings: ``reproduced``, ``not reproduced`` or ``within noise``."""
+    out = []
+    for claim, variant, col, relation in ORDERINGS:
+        if variant not in columns or "full" not in columns:
+            continue
+        a, f = columns[variant][col], columns["full"][col]
+        lower_better = COLUMNS[col][1]
+        diff = a["mean"] - f["mean"]
+        better = -diff if lower_better else diff  # > 0: the variant is better than full
+        noise = max(a["std"], f["std"])
+        if not np.isfinite(diff):
+            verdict = "not measurable"
+        elif abs(diff) <= noise:
+            verdict = "reproduced" if relation in ("same", "same_or_better") else "within noise"
+        elif relation == "worse":
+            verdict = "reproduced" if better < 0 else "not reproduced"
+        elif relation == "better":
+            verdict = "reproduced" if better > 0 else "not reproduced"
+        elif relation == "same_or_better":
+            verdict = "reproduced" if better > 0 else "not reproduced"
+        else:  # "same", but the difference is larger than the noise
+            verdict = "not reproduced"
+        out.append({"claim": claim, "variant": variant, "column": col, "variant_mean": a["mean"],
+                    "full_mean": f["mean"], "noise": noise, "verdict": verdict})
+    return out
+
+
+def _cell(c: dict[str, float]) -> str:
+    return f"{c['mean']:.3f} ± {c['std']:.3f}" if np.isfinite(c["mean"]) else "–"
+
+
+def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[str, list[dict[str, Any]]],
+                     argv: list[str] | None) -> str:
+    """The study's page: how it was run, the table (mean ± std over seeds), the verdicts."""
+    cols = summary["columns"]
+    first = next(iter(results.values()))[0]
+    pools = f"HW pool {first['hw']['left'].get('pool', 0)} / {first['hw']['right'].get('pool', 0)} (left / right), " \
+            f"EH pool n = {first['eh'].get('pool', 0)}, tolerance ±{first['tolerance_s']} s"
+    lines = [
+        "# Stage 1 ablation on the synthetic world", "",
+        f"- command: `umibridge study stage1-ablation {' '.join(argv or [])}`".rstrip(),
+        f"- world: preset `{cfg.scale}`, world seed {cfg.world_seed}; LAM preset `{cfg.preset}`, "
+        f"steps {cfg.steps or 'preset default'}; training seeds {cfg.seeds}",
+        f"- wall time: {summary['seconds']:.0f} s on {platform.machine()} with {os.cpu_count()} cores "
+        f"({platform.processor() or platform.platform()}); Python {sys.version.split()[0]}",
+        f"- pools (seed {cfg.seeds[0]}): {pools}", "",
+        "Mean ± standard deviation over seeds; action errors z-scored by the training split (1.0 = the "
+        "training mean); † = linear probe on the frozen latents. Wrist / head / gripper errors are the mean "
+        "of both arms.", "",
+        "| variant | wrist RMSE ↓ | gripper ↓ | head RMSE ↓ | FDM ↑ | HW R@5 ↑ | EH R@5 ↑ |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for variant, c in cols.items():
+        mark = "†" if not VARIANTS[variant][1] else ""
+        lines.append(f"| {variant}{mark} | " + " | ".join(_cell(c[k]) for k in COLUMNS) + " |")
+    base = {k: np.mean([r["actions"][a][k]["pose_rmse"] for r in results["full"] for a in ARMS])
+            for k in ("mean_action", "task_phase")}
+    lines += [f"| mean action (baseline) | {base['mean_action']:.3f} | | | | | |",
+              f"| task + phase (baseline) | {base['task_phase']:.3f} | | | | | |", "",
+              "## The paper's orderings", "", "| claim | variant | full | verdict |", "|---|---|---|---|"]
+    for v in summary["verdicts"]:
+        lines.append(f"| {v['claim']} | {v['variant_mean']:.3f} | {v['full_mean']:.3f} | {v['verdict']} "
+                     f"(noise {v['noise']:.3f}) |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry: ``umibridge study stage1-ablation [--out DIR] [--seeds [0,1,2]] ...``."""
+    argv = list(argv or [])
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in STUDIES:
+        print(f"usage: umibridge study {{{','.join(STUDIES)}}} [options]   (`umibridge study stage1-ablation "
+              f"--help` lists them)", file=sys.stderr if argv and argv[0] not in ("-h", "--help") else sys.stdout)
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    cfg = parse_config(StudyConfig, argv[1:], prog=f"umibridge study {argv[0]}")
+    summary = run_study(cfg, argv)
+    for v in summary["verdicts"]:
+        print(f"{v['verdict']:>15}: {v['claim']}")
+    print(f"study: wrote {cfg.results_md} in {summary['seconds']:.0f} s")
+    return 0
