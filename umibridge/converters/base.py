@@ -43,6 +43,7 @@ REJECTION_REASONS: frozenset[str] = frozenset(
         "image_unreadable",  # a stored JPEG / JPEG-XL frame does not decode
         "kinematics_config_mismatch",  # the Marvin file names a kinematics config we do not have
         "too_short",  # fewer than 2 frames after resampling (no action can be formed)
+        "bad_metadata",  # a metadata sidecar is not JSON, has a field of the wrong type, or an implausible fps
         "unreadable_input",  # any other read failure of the raw input (message in `detail`)
     }
 )

@@ -4,7 +4,7 @@ Templates are plain Markdown with ``{{ name }}`` placeholders (no code runs from
 Every kind gets the same computed values, so any template in ``dataset_cards/`` renders:
 
 ``repo_id, kind, license, command, total_episodes, total_frames, total_tasks, fps, codec,
-resolution, robot_type, duration_h, schema_table, statistics_table, tasks_list, rejections,
+resolution, cameras, robot_type, duration_h, schema_table, statistics_table, tasks_list, rejections,
 conventions`` plus anything passed as ``extra``.
 """
 
@@ -85,6 +85,8 @@ def card_values(root: Path, *, command: str, repo_id: str, kind: str, license: s
         "codec": vinfo.get("video.codec", "n/a"),
         "resolution": f"{vinfo.get('video.height', '?')}x{vinfo.get('video.width', '?')}" if videos else "n/a",
         "duration_h": f"{info.get('total_frames', 0) / fps / 3600:.3f}",
+        "cameras": ", ".join(k.rsplit(".", 1)[-1].replace("_", " ") for k, v in feats.items()
+                             if v.get("dtype") == "video") or "none",
         "schema_table": _schema_table(feats), "statistics_table": _stats_table(stats, feats),
         "tasks_list": "\n".join(f"- {t}" for t in tasks) or "- (none)",
         "rejections": (", ".join(f"{k}: {v}" for k, v in sorted(reasons.items())) or "none"),

@@ -28,6 +28,9 @@ LOWDIM_KEYS = {
     "demo_end_pose": (6, np.float64),
 }
 META_FORMAT = "umibridge.hifi_umi_meta"
+STORE_EVERY_CHUNK = {"write_empty_chunks": True}
+"""zarr 3 skips a chunk equal to the fill value (an all-black frame, a closed gripper); zarr 2, which UMI
+uses, stores it. Readers reject an absent chunk (it would read as zeros), so every chunk is written."""
 
 
 @functools.cache
@@ -87,7 +90,7 @@ class UmiZarrWriter:
         codec = jpegxl_codec(effort)
         self._cams = [
             self._data.create_array(f"camera{i}_rgb", shape=(self.total, h, w, 3), chunks=(1, h, w, 3),
-                                    dtype="uint8", compressors=codec)
+                                    dtype="uint8", compressors=codec, config=STORE_EVERY_CHUNK)
             for i in range(n_cameras)
         ]
         self._lowdim: dict[str, list[np.ndarray]] = {}
@@ -138,8 +141,9 @@ class UmiZarrWriter:
             raise ValueError(f"wrote {self._cursor} of {self.total} frames in closed episodes")
         for name in sorted(self._lowdim):
             arr = np.concatenate(self._lowdim[name])
-            self._data.create_array(name, data=arr, chunks=arr.shape, compressors=None)
-        self._meta.create_array("episode_ends", data=np.asarray(self._ends, dtype=np.int64), compressors=None)
+            self._data.create_array(name, data=arr, chunks=arr.shape, compressors=None, config=STORE_EVERY_CHUNK)
+        self._meta.create_array("episode_ends", data=np.asarray(self._ends, dtype=np.int64), compressors=None,
+                                config=STORE_EVERY_CHUNK)
         self._store.close()
         self._partial.commit()
 

@@ -1,7 +1,14 @@
-"""HiFi-UMI sessions (``<task>/<session>/dataset.zarr.zip``) -> LeRobot (``manipulation_features``).
+"""HiFi-UMI and UMI sessions (``<task>/<session>/dataset.zarr.zip``) -> LeRobot (``manipulation_features``).
 
+* Any ``*.zarr.zip`` under ``--src`` is a session: HiFi-UMI's ``dataset.zarr.zip`` with its optional
+  ``dataset_meta.json`` sidecar, or a plain UMI replay buffer as UMI's own pipeline writes it (no
+  sidecar: the task comes from the folder or zip name or ``--task``, the rate from ``--source_fps``).
+* Views: HiFi-UMI has a head camera, the standard UMI rig only the two wrist cameras. ``--views auto``
+  takes what the sessions hold; a dataset without a head camera has NO head feature (not a blank one).
 * Episodes are split by ``meta/episode_ends`` (cumulative exclusive ends), which must agree
-  with the data arrays; the JPEG-XL codec is registered before the zip is opened.
+  with the data arrays; the JPEG-XL codec is registered before the zip is opened. A chunk the
+  episode needs that is absent from the zip is rejected: zarr would read it as its fill value
+  (all-zero poses).
 * Only the frames an episode needs are decoded (one chunk per frame, read with the array's codec
   straight from the zip: :class:`FrameChunks`), never a whole array.
 * The ~59.94 Hz capture is resampled onto ``k / fps``: poses by lerp + slerp
@@ -13,7 +20,9 @@
 from __future__ import annotations
 
 import functools
+import itertools
 import json
+import math
 import os
 import threading
 import zipfile
@@ -40,18 +49,103 @@ from umibridge.converters.base import (
     resample_grid,
     resize_frame,
 )
-from umibridge.converters.hifi_umi.config_hifi_umi import HiFiUmiConfig, check_roles
+from umibridge.converters.hifi_umi.config_hifi_umi import HiFiUmiConfig, check_fps, check_roles
 from umibridge.geometry import interpolate_poses, pos_rotvec_to_pose
-from umibridge.schema import image_key, manipulation_features
+from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
 
 META_NAME = "dataset_meta.json"
 ZIP_NAME = "dataset.zarr.zip"
+ZIP_SUFFIX = ".zarr.zip"
+WRIST_ROLES = tuple(r for r in CAMERA_ROLES if r != "head")
+_META_TYPES = {"fps": (int, float), "episodes": list, "camera_roles": dict, "robot_roles": dict,
+               "task": str, "task_name": str, "scene": str, "operator": str, "session": str}
 
 
 def read_session_meta(zip_path: Path) -> dict[str, Any]:
-    """``dataset_meta.json`` beside the zip ({} when absent)."""
+    """``dataset_meta.json`` beside a ``dataset.zarr.zip`` ({} when absent, always for other zip names).
+
+    Raises ``bad_metadata`` for a sidecar that is not JSON, not an object, or has a field of the wrong
+    type: the episodes of THAT session are rejected, the other sessions convert.
+    """
     p = zip_path.parent / META_NAME
-    return json.loads(p.read_text(encoding="utf-8")) if p.is_file() else {}
+    if zip_path.name != ZIP_NAME or not p.is_file():
+        return {}
+    try:
+        meta = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise RejectedEpisode("bad_metadata", f"{META_NAME}: {type(e).__name__}: {e}") from None
+    if not isinstance(meta, dict):
+        raise RejectedEpisode("bad_metadata", f"{META_NAME}: expected a JSON object, got {type(meta).__name__}")
+    for key, types in _META_TYPES.items():
+        value = meta.get(key)
+        if value is not None and (not isinstance(value, types) or isinstance(value, bool)):
+            raise RejectedEpisode("bad_metadata", f"{META_NAME}: {key!r} is {value!r}, expected {types}")
+    for key in ("camera_roles", "robot_roles"):
+        if not all(isinstance(v, str) for v in (meta.get(key) or {}).values()):
+            raise RejectedEpisode("bad_metadata", f"{META_NAME}: {key!r} must map array names to role names")
+    return meta
+
+
+def session_zips(src: Path) -> list[Path]:
+    """Every UMI replay buffer under ``src`` (``dataset.zarr.zip`` or ``<name>.zarr.zip``), sorted."""
+    return sorted(p for p in Path(src).rglob(f"*{ZIP_SUFFIX}") if p.is_file())
+
+
+def session_name(zip_path: Path, src: Path) -> str:
+    """The session's name in episode ids: its folder (``<task>/<session>``), plus the zip's stem unless
+    the zip is a ``dataset.zarr.zip``; a zip at the root of ``src`` is named after ``src`` or its stem.
+    """
+    folder = rel(zip_path.parent, src)
+    parts = [] if folder == "." else [folder]
+    if zip_path.name != ZIP_NAME:
+        parts.append(zip_path.name[: -len(ZIP_SUFFIX)])
+    return "/".join(parts) or Path(src).resolve().name
+
+
+def _camera_roles(zip_path: Path, cfg: HiFiUmiConfig) -> dict[str, str]:
+    try:
+        meta = read_session_meta(zip_path)
+    except RejectedEpisode:
+        meta = {}
+    return meta.get("camera_roles") or cfg.camera_roles
+
+
+@functools.lru_cache(maxsize=4096)
+def _zip_has(path: str, size: int, mtime_ns: int, member: str) -> bool | None:
+    """Whether the zip holds ``member`` (None when the zip cannot be read); keyed by size and mtime."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return member in zf.NameToInfo
+    except (OSError, zipfile.BadZipFile):
+        return None
+
+
+def session_has_head(zip_path: Path, cfg: HiFiUmiConfig) -> bool | None:
+    """Whether the session holds its head camera's array (None: the zip is unreadable, its units are rejected)."""
+    head = [key for key, role in _camera_roles(zip_path, cfg).items() if role == "head"]
+    if not head:
+        return False
+    st = zip_path.stat()
+    return _zip_has(str(zip_path), st.st_size, st.st_mtime_ns, f"data/{head[0]}/.zarray")
+
+
+def camera_views(cfg: HiFiUmiConfig) -> tuple[str, ...]:
+    """The camera roles the dataset holds: all three, or the wrists only (standard UMI rig).
+
+    ``auto`` takes the sessions' own: a tree where some sessions have a head camera and others do not is a
+    :class:`ConfigError` (one dataset has one schema), naming ``--views all`` / ``--views wrists``.
+    """
+    if cfg.views != "auto":
+        return CAMERA_ROLES if cfg.views == "all" else WRIST_ROLES
+    has = {rel(zp, cfg.src): session_has_head(zp, cfg) for zp in session_zips(cfg.src)}
+    with_head = sorted(k for k, v in has.items() if v is True)
+    without = sorted(k for k, v in has.items() if v is False)
+    if with_head and without:
+        raise ConfigError(
+            f"{len(with_head)} sessions have a head camera ({', '.join(with_head[:3])}...) and {len(without)} do "
+            f"not ({', '.join(without[:3])}...): pass --views all (reject the sessions without one) or --views "
+            "wrists (convert the wrist cameras of every session)")
+    return WRIST_ROLES if without else CAMERA_ROLES
 
 
 def _identity(path: Path) -> tuple[str, int, int, int]:
@@ -106,6 +200,10 @@ class SharedZip:
         self._zip = zipfile.ZipFile(path)
         self._lock = threading.Lock()
 
+    def has(self, name: str) -> bool:
+        """Whether member ``name`` is in the zip (the central directory is read at open)."""
+        return name in self._zip.NameToInfo
+
     def read(self, name: str) -> bytes:
         """The bytes of member ``name`` (``KeyError`` when absent, as ``ZipFile.read``)."""
         with self._lock:
@@ -124,37 +222,62 @@ def _array(root, key: str):
         raise RejectedEpisode("missing_key", f"zarr array {key!r} not found") from None
 
 
+def check_chunks_stored(zf: SharedZip, arr, start: int, end: int) -> None:
+    """Every chunk holding rows ``[start, end)`` of ``arr`` is in the zip; else ``missing_key``.
+
+    Why: zarr reads an absent chunk as the array's fill value, so a chunk dropped from the zip would
+    convert as all-zero poses. (Our writer and UMI's zarr 2 store every chunk, even all-zero ones.)
+    """
+    grid = [math.ceil(s / c) for s, c in zip(arr.shape, arr.chunks, strict=True)]
+    c0 = arr.chunks[0]
+    for coords in itertools.product(range(start // c0, math.ceil(end / c0)), *(range(g) for g in grid[1:])):
+        key = f"{arr.path}/{arr.metadata.encode_chunk_key(coords)}"
+        if not zf.has(key):
+            raise RejectedEpisode("missing_key", f"{arr.path}: chunk {key.rsplit('/', 1)[1]} (rows from "
+                                  f"{coords[0] * c0}) is not in the zip")
+
+
 @register_converter
 class HiFiUmiConverter(Converter):
     """HiFi-UMI bimanual gripper demos with a head camera."""
 
     name = "hifi_umi"
-    version = "3"  # 3: video stats over LeRobot's frame sample (writer.EpisodeVideoEncoder); 2: exact stats
+    # 4: plain UMI replay buffers (no sidecar, wrist views only, chunked lowdim); 3: video stats over
+    # LeRobot's frame sample (writer.EpisodeVideoEncoder); 2: exact stats
+    version = "4"
     config_class = HiFiUmiConfig
     robot_type = "hifi_umi"
     card_kind = "hifi_umi"
 
     def features(self, cfg: HiFiUmiConfig) -> dict:  # noqa: D102
-        return manipulation_features(cfg.hw)
+        return manipulation_features(cfg.hw, cameras=camera_views(cfg))
+
+    def config_extras(self, cfg: HiFiUmiConfig) -> dict[str, Any]:  # noqa: D102 - the views ``auto`` resolved to
+        return {"camera_views": list(camera_views(cfg))}
 
     def discover(self, cfg: HiFiUmiConfig) -> list[EpisodeRef]:  # noqa: D102
+        camera_views(cfg)  # a tree mixing sessions with and without a head camera fails here, before any work
         refs = []
-        for zp in Path(cfg.src).rglob(ZIP_NAME):
-            folder = rel(zp.parent, cfg.src)
+        for zp in session_zips(cfg.src):
+            name = session_name(zp, cfg.src)
             meta = zp.parent / META_NAME
-            files = (rel(zp, cfg.src), *((rel(meta, cfg.src),) if meta.is_file() else ()))
+            sidecar = zp.name == ZIP_NAME and meta.is_file()
+            files = (rel(zp, cfg.src), *((rel(meta, cfg.src),) if sidecar else ()))
             n = self._episode_count(zp)
             for k in range(max(n, 1)):
-                refs.append(EpisodeRef(f"hifi_umi:{folder}#{k}", files[0], files, index_in_file=k))
+                refs.append(EpisodeRef(f"hifi_umi:{name}#{k}", files[0], files, index_in_file=k))
         return sorted(refs, key=lambda r: natural_key(r.episode_id))
 
     @staticmethod
     def _episode_count(zip_path: Path) -> int:
-        meta = read_session_meta(zip_path)
+        try:  # a malformed sidecar: count from episode_ends, and every episode of it is rejected in load
+            meta = read_session_meta(zip_path)
+        except RejectedEpisode:
+            meta = {}
         if isinstance(meta.get("episodes"), list) and meta["episodes"]:
             return len(meta["episodes"])
-        try:  # no sidecar list: read the (tiny) episode_ends array; an unreadable zip becomes one rejected unit
-            return len(_array(open_replay_buffer(zip_path), "meta/episode_ends"))
+        try:  # no sidecar list: read the (tiny) episode_ends array's shape; an unreadable zip becomes one rejected unit
+            return int(_array(open_replay_buffer(zip_path), "meta/episode_ends").shape[0])
         except RejectedEpisode:
             return 1
 
@@ -165,11 +288,15 @@ class HiFiUmiConverter(Converter):
         robot_roles = meta.get("robot_roles") or cfg.robot_roles
         try:
             check_roles(cam_roles, robot_roles)
+            src_fps = check_fps(meta["fps"], f"{META_NAME} fps") if meta.get("fps") is not None else cfg.source_fps
         except ConfigError as e:
-            raise RejectedEpisode("bad_shape", f"{META_NAME}: {e}") from None
-        src_fps = float(meta.get("fps") or cfg.source_fps)
+            raise RejectedEpisode("bad_metadata", f"{META_NAME}: {e}") from None
+        views = camera_views(cfg)
+        if "head" in views and "head" not in cam_roles.values():
+            raise RejectedEpisode("missing_key", f"no head camera in camera_roles {cam_roles} (--views wrists "
+                                  "converts the wrist cameras only)")
         root = open_replay_buffer(zip_path)
-        cams = {role: _array(root, f"data/{key}") for key, role in cam_roles.items()}
+        cams = {role: _array(root, f"data/{key}") for key, role in cam_roles.items() if role in views}
         low = {arm: {q: _array(root, f"data/{robot}_{q}") for q in ("eef_pos", "eef_rot_axis_angle", "gripper_width")}
                for robot, arm in robot_roles.items()}
         ends = np.asarray(_array(root, "meta/episode_ends")[:], dtype=np.int64)
@@ -189,11 +316,14 @@ class HiFiUmiConverter(Converter):
             raise RejectedEpisode("episode_ends_mismatch", f"episode {k} not in episode_ends (E={len(ends)})")
         start, end = (int(ends[k - 1]) if k else 0), int(ends[k])
         for role, a in cams.items():
-            if tuple(a.shape[1:]) != (a.shape[1], a.shape[2], 3) or a.dtype != np.uint8:
+            if a.ndim != 4 or a.shape[3] != 3 or a.dtype != np.uint8:
                 raise RejectedEpisode("bad_shape", f"camera {role}: {a.dtype} {a.shape}, expected uint8 (N,H,W,3)")
 
+        zf = _shared_zip(*_identity(zip_path))
         T, grip = {}, {}
         for arm, d in low.items():
+            for a in d.values():
+                check_chunks_stored(zf, a, start, end)
             pos, rv, g = (np.asarray(d[q][start:end], dtype=np.float64) for q in ("eef_pos", "eef_rot_axis_angle",
                                                                                   "gripper_width"))
             if pos.shape != (end - start, 3) or rv.shape != (end - start, 3) or g.reshape(len(g), -1).shape[1] != 1:
@@ -217,14 +347,13 @@ class HiFiUmiConverter(Converter):
         T_out = {arm: interpolate_poses(src_t, T[arm], t_out) for arm in T}
         g_out = {arm: np.interp(t_out, src_t, grip[arm]) for arm in grip}
         labels = {k2: meta.get(k2) for k2 in ("task_name", "scene", "operator", "session")}
-        task_folder = Path(ref.source_file).parts[0]
-        labels["task_name"] = labels["task_name"] or task_folder
+        labels["task_name"] = labels["task_name"] or session_name(zip_path, cfg.src).split("/")[0]
         take = None
         if isinstance(listed, list) and k < len(listed) and isinstance(listed[k], dict):
             take = listed[k].get("take")
         identity = {**labels, "episode_in_file": k, "take": take, "source_fps": src_fps, "source_frames": n,
                     "source_frame_range": [start, end]}
-        task = meta.get("task") or labels["task_name"].replace("_", " ")
+        task = meta.get("task") or cfg.task or labels["task_name"].replace("_", " ")
         return Episode(ref=ref, task=task, identity=identity, columns=manipulation_columns(T_out, g_out),
                        images=lambda: _frames(chunks, zip_path, idx, cfg.hw))
 
@@ -249,9 +378,11 @@ class FrameChunks:
         sep = getattr(m, "dimension_separator", ".") or "."
         self.key = f"{arr.path}/{{}}" + sep.join(["", *("0" * len(self.shape))])
 
-    def read(self, zf, indices: list[int]) -> list[np.ndarray]:
-        """Decoded ``(H, W, 3)`` frames at ``indices`` (``zf``: a ``ZipFile`` or :class:`SharedZip`)."""
+    def read(self, zf: SharedZip, indices: list[int]) -> list[np.ndarray]:
+        """Decoded ``(H, W, 3)`` frames at ``indices``."""
         if not self.direct:
+            for i in indices:
+                check_chunks_stored(zf, self.arr, i, i + 1)
             return list(np.asarray(self.arr.oindex[indices]))
         codec = self.arr.metadata.compressor
         out = []
