@@ -154,3 +154,29 @@ def test_our_writer_stores_all_zero_chunks(tmp_path):
     names = zipfile.ZipFile(raw / "wipe/s001/dataset.zarr.zip").namelist()
     assert "data/robot0_demo_start_pose/0.0" in names  # written as zeros by write_umi_session
     shutil.rmtree(raw)
+
+
+def test_downstream_stages_cope_with_a_dataset_without_head_camera(headless_tree, tmp_path):
+    """features encodes the wrist views it finds, filter reads poses only, pair names the missing view."""
+    import torch
+    from test_convert_world import write_egodex_clip
+
+    from umibridge.features import extract_features
+    from umibridge.features.store import FeatureStore
+    from umibridge.pairing.activity import run_filter
+    from umibridge.pairing.descriptors import MissingFeaturesError
+    from umibridge.pairing.pairing import run_pairing
+
+    torch.set_num_threads(1)
+    datasets = tmp_path / "datasets"
+    shutil.copytree(headless_tree["out"], datasets / "hifi_umi")
+    for i in range(2):
+        write_egodex_clip(tmp_path / "ego/part1/cup", i, seed=i)
+    convert_source("egodex", tmp_path / "ego", datasets / "egodex", resolution=RES, vcodec="h264")
+    extract_features(datasets, tmp_path / "features", keep_fps=10)
+    store = FeatureStore(tmp_path / "features")
+    assert store.cameras("hifi_umi") == ["left_wrist", "right_wrist"] and store.cameras("egodex") == ["head"]
+    fig = run_filter(datasets, tmp_path / "filter")
+    assert fig["n_arm_trajectories"] == 2 * 7 + 2 * 2
+    with pytest.raises(MissingFeaturesError, match="hifi_umi has no camera 'head'"):
+        run_pairing(datasets, tmp_path / "features", tmp_path / "pairs")

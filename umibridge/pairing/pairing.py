@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from umibridge import __version__
 from umibridge.features.cache import STORE_INDEX
+from umibridge.features.store import FeatureStoreError
 from umibridge.io import (
     atomic_path,
     atomic_write_json,
@@ -135,7 +136,10 @@ class _Descriptors:
 
     def __init__(self, store: FeatureStore, cfg: PairConfig, projection: PCAProjection | None):
         self.store, self.cfg, self.projection = store, cfg, projection
-        self.store_fps = {d: float(store.fps(d, cfg.camera)) for d in (cfg.ego_dataset, cfg.umi_dataset)}
+        try:
+            self.store_fps = {d: float(store.fps(d, cfg.camera)) for d in (cfg.ego_dataset, cfg.umi_dataset)}
+        except FeatureStoreError as e:  # e.g. a standard UMI rig's dataset: wrist views only, no head camera
+            raise MissingFeaturesError(f"pairing compares the {cfg.camera!r} view of both datasets: {e}") from None
         if cfg.resample_hz == 0 and not np.isclose(*self.store_fps.values(), rtol=1e-3):
             raise RateMismatchError(
                 f"feature rates differ ({self.store_fps}) and resample_hz=0: "
