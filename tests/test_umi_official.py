@@ -117,6 +117,10 @@ def test_sessions_with_and_without_a_head_camera_need_a_views_choice(tmp_path):
     conv = get_converter("hifi_umi")
     with pytest.raises(ConfigError, match="--views"):
         conv.discover(make_config("hifi_umi", raw, tmp_path / "out", resolution=RES))
+    from umibridge.converters.cli import main
+
+    assert main(["hifi-umi", "--src", str(raw), "--out", str(tmp_path / "out")]) == 2  # one line, no traceback
+    assert not (tmp_path / "out").exists()
     wrists = make_config("hifi_umi", raw, tmp_path / "out", resolution=RES, views="wrists")
     assert len(conv.discover(wrists)) == 4 and "observation.images.head" not in conv.features(wrists)
     ep = conv.load(conv.discover(wrists)[0], wrists)  # our 3-camera session, its head view dropped

@@ -71,7 +71,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"umibridge convert: {e}", file=sys.stderr)
             return 2
         cfg = parse_config(conv.config_class, rest, prog=f"umibridge convert {source}")
-        figures = run_source(conv.name, cfg, command=canonical_command(conv, cfg))
+        try:  # a tree the converter refuses as a whole (e.g. UMI sessions with and without a head camera)
+            figures = run_source(conv.name, cfg, command=canonical_command(conv, cfg))
+        except ConfigError as e:
+            print(f"umibridge convert {source}: {e}", file=sys.stderr)
+            return 2
         if cfg.report is not None:
             from umibridge.report import update_report
 
