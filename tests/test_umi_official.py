@@ -108,6 +108,13 @@ def test_three_camera_zip_at_the_src_root_keeps_the_head_and_takes_task_from_the
                              "observation.images.right_wrist"]
     no_flag = conv.load(refs[0], make_config("hifi_umi", raw, tmp_path / "out", resolution=RES))
     assert no_flag.task == "fold cloth"  # not "dataset.zarr.zip"
+    fig = convert_source("hifi_umi", raw, tmp_path / "out", resolution=RES, vcodec="h264", task="fold the cloth")
+    assert fig["episodes"] == 2 and fig["rejections"] == 0
+    videos = [k for k, v in read_json(tmp_path / "out/meta/info.json")["features"].items() if v["dtype"] == "video"]
+    assert sorted(videos) == ["observation.images.head", "observation.images.left_wrist",
+                              "observation.images.right_wrist"]
+    assert {r["task"] for r in read_jsonl(tmp_path / "out/meta/umibridge/episodes.jsonl")} == {"fold the cloth"}
+    assert validate_dataset(tmp_path / "out") == []
 
 
 def test_sessions_with_and_without_a_head_camera_need_a_views_choice(tmp_path):
