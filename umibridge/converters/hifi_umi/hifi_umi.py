@@ -333,6 +333,7 @@ class HiFiUmiConverter(Converter):
             T[arm], grip[arm] = pos_rotvec_to_pose(pos, rv), g.reshape(-1)
         n = end - start
         if "data/timestamp" in root:
+            check_chunks_stored(zf, root["data/timestamp"], start, end)
             src_t = np.asarray(root["data/timestamp"][start:end], dtype=np.float64)
             check_finite("timestamp", src_t, reason="non_monotonic_timestamps")
             check_increasing("timestamp", src_t)
