@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-STAGES = ("synth", "convert", "features", "pair", "filter", "train", "evaluate", "deploy", "demo")
+STAGES = ("synth", "convert", "features", "pair", "filter", "lam", "evaluate", "deploy", "demo")
 ERROR_KEYS = ("error", "errors", "exception", "traceback")
 
 
