@@ -1,9 +1,9 @@
 """DTW speed: our GEMM-cost + numba DP vs tslearn.metrics.dtw, and pairing wall time as groups grow.
 
-ratio = tslearn time / ours (best of interleaved repeats, full DTW incl. the cost matrix and the backtrack),
-the SMALLEST over D in {384, 768} x T in {300, 900}, BLAS pinned to one thread (threadpoolctl), with
-the warping path checked identical to tslearn.metrics.dtw_path in every case. Writes
-outputs/bench/dtw.json and outputs/bench/dtw_pairing_scaling.png.
+ratio = tslearn time / ours (the median over 5 interleaved rounds of >= 2 s per arm, full DTW incl. the
+cost matrix and the backtrack; benchmarks/timing.py), the SMALLEST over D in {384, 768} x T in {300, 900},
+BLAS pinned to one thread (threadpoolctl), with the warping path checked identical to
+tslearn.metrics.dtw_path in every case. Writes outputs/bench/dtw.json and outputs/bench/dtw_pairing_scaling.png.
 """
 
 import json
@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 from threadpoolctl import threadpool_limits
+from timing import check, compare  # benchmarks/timing.py: the bench contract
 from tslearn.metrics import dtw as tslearn_dtw
 from tslearn.metrics import dtw_path as tslearn_dtw_path
 
@@ -21,20 +22,10 @@ from umibridge.pairing.dtw import dtw
 from umibridge.pairing.sim import make_sim_world
 
 OUT = Path("outputs/bench")
-REPEATS = {300: (7, 21), 900: (3, 9)}  # (tslearn, ours): fewer at T=900 keeps the run under ~3 min
-
-
-def _interleaved_best(fn_a, fn_b, repeats_a, repeats_b):
-    """Best-of-N wall times of two functions, measured alternately so that load bursts on the shared
-    2-core box hit both arms alike; best-of (not the median) is the least contention-sensitive."""
-    times_a, times_b = [], []
-    for k in range(max(repeats_a, repeats_b)):
-        for fn, times, n in ((fn_a, times_a, repeats_a), (fn_b, times_b, repeats_b)):
-            if k < n:
-                t0 = time.perf_counter()
-                fn()
-                times.append(time.perf_counter() - t0)
-    return min(times_a), min(times_b), float(np.median(times_a)), float(np.median(times_b))
+# Both arms fill the same T x T table; ours builds the cost matrix with one GEMM (BLAS on one thread,
+# ~50 GFLOP/s at best) where tslearn computes each cell's distance in a compiled loop (~1-2 GFLOP/s):
+# a ratio above 200 would mean a cell was skipped, not computed faster.
+MAX_RATIO = 200.0
 
 
 def _sequences(rng, t, d):
@@ -56,26 +47,15 @@ def bench_dtw(rng):
             ours = dtw(a, b)
             identical = [tuple(p) for p in ours.path.tolist()] == path
             rel_err = abs(ours.distance - dist) / dist
-            n_ts, n_ours = REPEATS[t]
-            t_ts, t_ours, med_ts, med_ours = _interleaved_best(
-                lambda a=a, b=b: tslearn_dtw(a, b), lambda a=a, b=b: dtw(a, b), n_ts, n_ours
-            )
-            cases.append(
-                {
-                    "D": d,
-                    "T": t,
-                    "tslearn_s": t_ts,
-                    "ours_s": t_ours,
-                    "ratio": t_ts / t_ours,
-                    "tslearn_median_s": med_ts,
-                    "ours_median_s": med_ours,
-                    "identical_path": identical,
-                    "distance_rel_err": rel_err,
-                }
-            )
+            timed = compare(ours=lambda a=a, b=b: (dtw(a, b), 1)[1],
+                            baseline=lambda a=a, b=b: (tslearn_dtw(a, b), 1)[1])
+            ms = {k: 1e3 / timed[f"{k}_throughput"]["median"] for k in ("baseline", "ours")}
+            cases.append({"D": d, "T": t, "identical_path": identical, "distance_rel_err": rel_err,
+                          "tslearn_median_ms": ms["baseline"], "ours_median_ms": ms["ours"], **timed})
             print(
-                f"  D={d} T={t}: tslearn {t_ts * 1e3:.1f} ms, ours {t_ours * 1e3:.2f} ms, "
-                f"x{t_ts / t_ours:.1f}, identical path {identical}"
+                f"  D={d} T={t}: tslearn {ms['baseline']:.1f} ms, ours {ms['ours']:.2f} ms, "
+                f"x{timed['ratio']:.1f} (rounds {min(timed['ratios']):.1f}-{max(timed['ratios']):.1f}), "
+                f"identical path {identical}"
             )
     return cases
 
@@ -133,11 +113,13 @@ def main():
         cases = bench_dtw(rng)
         scaling = bench_pairing_scaling()
     plot_scaling(scaling, OUT / "dtw_pairing_scaling.png")
-    ratio = min(c["ratio"] for c in cases)
+    ratio = check(min(c["ratio"] for c in cases), high=MAX_RATIO, why="see MAX_RATIO")
+    if not all(c["identical_path"] for c in cases):
+        raise SystemExit("dtw: a warping path differs from tslearn's; the timing compares different work")
     result = {
         "name": "dtw",
         "ratio": ratio,
-        "ratio_definition": "tslearn.metrics.dtw best time / ours, min over D x T",
+        "ratio_definition": "tslearn.metrics.dtw time / ours (median of 5 interleaved rounds), min over D x T",
         "target": 10.0,
         "all_paths_identical": all(c["identical_path"] for c in cases),
         "blas_threads": 1,

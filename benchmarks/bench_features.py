@@ -9,8 +9,9 @@ Writes two files:
   (``FeatureStore.sample_pairs``, full patch grids, fp16) / the same pairs from the LeRobot dataset
   (``LeRobotDataset`` pyav decode of both frames + the encoder). Target >= 10. Also GB/s read.
 
-Both arms of each ratio run in this process on the same model, data and batch size; each arm is
-timed twice, interleaved, and the better run kept.
+Both arms of each ratio run in this process on the same model, data and batch size: >= 2 s of work
+per arm, 5 interleaved rounds, the median round ratio (benchmarks/timing.py). End to end runs the model
+on the same frames plus the decode and the write, so a ratio above 1.05 is impossible and fails the bench.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ from __future__ import annotations
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +26,8 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from timing import check, compare  # noqa: E402  (benchmarks/timing.py: the bench contract)
 
 from umibridge.features.cache import ShardKey  # noqa: E402
 from umibridge.features.encoder import DinoEncoder  # noqa: E402
@@ -35,7 +37,8 @@ from umibridge.features.store import FeatureStore  # noqa: E402
 
 OUT = REPO / "outputs" / "bench"
 FPS, EPISODES, FRAMES, BATCH, DELTA_S = 10, 2, 24, 8, 1.0
-BASELINE_PAIRS, CACHE_BATCH, CACHE_BATCHES = 12, 64, 50
+BASELINE_PAIRS, CACHE_BATCH = 4, 64
+MAX_END_TO_END_RATIO = 1.05  # end to end does the model-only work and more; 5 % for timer noise
 
 
 def make_dataset(root: Path) -> Path:
@@ -67,13 +70,11 @@ def make_dataset(root: Path) -> Path:
     return root
 
 
-def model_only(encoder: DinoEncoder, frames: np.ndarray) -> float:
-    """frames/s of preprocess + model + fp16 cast on pre-decoded uint8 frames."""
-    t0 = time.perf_counter()
+def model_only(encoder: DinoEncoder, frames: np.ndarray) -> None:
+    """Preprocess + model + fp16 cast on pre-decoded uint8 frames."""
     for s in range(0, len(frames), BATCH):
         cls_tok, grid = encoder.encode(encoder.preprocess(torch.from_numpy(frames[s : s + BATCH])), "full")
         cls_tok.half().numpy(), grid.half().numpy()
-    return len(frames) / (time.perf_counter() - t0)
 
 
 def end_to_end(encoder: DinoEncoder, videos: DatasetVideos, out: Path) -> tuple[float, dict]:
@@ -120,21 +121,21 @@ def main() -> int:
         videos = DatasetVideos.open(make_dataset(tmp / "bench"))
         encoder = DinoEncoder.load("random-vit-s14")
         frames = np.concatenate([f for ep in videos.episodes["head"] for _, f in decode_episode(ep, chunk=BATCH)])
-        model_only(encoder, frames[:BATCH])  # warm-up (allocator, kernels)
-        runs_m, runs_e = [], []
-        stages = {}
-        for r in range(2):
-            runs_m.append(model_only(encoder, frames))
-            fps_e, stages = end_to_end(encoder, videos, tmp / f"e2e{r}")
-            runs_e.append(fps_e)
-        ratio = max(runs_e) / max(runs_m)
+        rounds = iter(range(10**6))
+        stages: dict = {}
+
+        def e2e() -> float:
+            nonlocal stages
+            _, stages = end_to_end(encoder, videos, tmp / f"e2e{next(rounds)}")
+            return len(frames)
+
+        timed = compare(ours=e2e, baseline=lambda: (model_only(encoder, frames), len(frames))[1])
+        ratio = check(timed["ratio"], high=MAX_END_TO_END_RATIO, why="end to end includes the model-only work")
         features = {
+            **timed,
             "ratio": ratio,
-            "end_to_end_frames_per_s": max(runs_e),
-            "model_only_frames_per_s": max(runs_m),
-            "runs_end_to_end": runs_e,
-            "ratio_per_round": [e / m for e, m in zip(runs_e, runs_m, strict=True)],
-            "runs_model_only": runs_m,
+            "end_to_end_frames_per_s": timed["ours_throughput"]["median"],
+            "model_only_frames_per_s": timed["baseline_throughput"]["median"],
             "stages_last_end_to_end": stages,
             "model": encoder.identity.encoder_id,
             "image_size": 224,
@@ -148,22 +149,27 @@ def main() -> int:
 
         store = FeatureStore.open(write_store(videos, tmp / "store"))
         rng = np.random.default_rng(0)
-        store.sample_pairs(CACHE_BATCH, DELTA_S, rng=rng)  # warm-up: map the shard
-        best_cache, sample_bytes = 0.0, 0
-        for _ in range(2):
-            t0 = time.perf_counter()
-            for _ in range(CACHE_BATCHES):
-                batch = store.sample_pairs(CACHE_BATCH, DELTA_S, kind="pooled", rng=rng)
-                np.add(batch.first, batch.second, dtype=np.float32)  # touch every byte, as a trainer would
-            best_cache = max(best_cache, CACHE_BATCH * CACHE_BATCHES / (time.perf_counter() - t0))
+        sample_bytes = 0
+
+        def cache_batch() -> float:
+            nonlocal sample_bytes
+            batch = store.sample_pairs(CACHE_BATCH, DELTA_S, kind="pooled", rng=rng)
+            np.add(batch.first, batch.second, dtype=np.float32)  # touch every byte, as a trainer would
             sample_bytes = batch.first[0].nbytes * 2
-        baseline = lerobot_pairs(
-            videos, encoder, batch.episode_index[:BASELINE_PAIRS], batch.frame_index[:BASELINE_PAIRS]
-        )
+            return CACHE_BATCH
+
+        probe = store.sample_pairs(BASELINE_PAIRS, DELTA_S, kind="pooled", rng=np.random.default_rng(1))
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        ds = LeRobotDataset("local/bench", root=videos.root, video_backend="pyav")
+        read_timed = compare(ours=cache_batch,
+                             baseline=lambda: lerobot_pairs(ds, encoder, probe.episode_index, probe.frame_index))
+        best_cache = read_timed["ours_throughput"]["median"]
         reads = {
-            "ratio": best_cache / baseline,
+            **read_timed,
+            "ratio": check(read_timed["ratio"], low=1.0, why="the cache read is a subset of the baseline's work"),
             "cache_pairs_per_s": best_cache,
-            "lerobot_decode_encode_pairs_per_s": baseline,
+            "lerobot_decode_encode_pairs_per_s": read_timed["baseline_throughput"]["median"],
             "cache_gb_per_s": best_cache * sample_bytes / 1e9,
             "bytes_per_pair": sample_bytes,
             "delta_s": DELTA_S,
@@ -183,20 +189,16 @@ def main() -> int:
     return 0
 
 
-def lerobot_pairs(videos: DatasetVideos, encoder: DinoEncoder, episodes: np.ndarray, frames: np.ndarray) -> float:
-    """Pairs/s the usual way: LeRobotDataset items at t and t+Δ (pyav decode), then the encoder."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    ds = LeRobotDataset("local/bench", root=videos.root, video_backend="pyav")
+def lerobot_pairs(ds, encoder: DinoEncoder, episodes: np.ndarray, frames: np.ndarray) -> int:
+    """The usual way: LeRobotDataset items at t and t+Δ (pyav decode), then the encoder; returns the pairs."""
     step = int(DELTA_S * FPS)
-    t0 = time.perf_counter()
     for ep, t in zip(episodes, frames, strict=True):
         start = ds.meta.episodes[int(ep)]["dataset_from_index"]
         pair = torch.stack(
             [ds[start + int(t)]["observation.images.head"], ds[start + int(t) + step]["observation.images.head"]]
         )
         encoder.encode(encoder.preprocess((pair.permute(0, 2, 3, 1) * 255).round().to(torch.uint8)), "full")
-    return len(episodes) / (time.perf_counter() - t0)
+    return len(episodes)
 
 
 if __name__ == "__main__":
