@@ -23,6 +23,12 @@ teleop 20 s; 4 episodes per source, 224x224 output, three cameras where the sour
   headline's encode-alone and conversion alternate :data:`HEADLINE_REPEATS` times per source and
   each keeps its fastest run (``timeit``'s rule: slower runs measure other load, not the code). The
   other configurations run once.
+* The peers a user would pick instead, on the same episodes and codec (libsvtav1): LeRobot 0.4.4's own
+  ``add_frame`` / ``save_episode`` / ``finalize`` path fed by the converter's own loader, once with its
+  defaults (frames written as PNG by the image writer, encoded at ``save_episode``) and once with
+  ``streaming_encoding=True``. ``peer_ratio`` = the faster LeRobot path's time / ours (above 1: ours is
+  faster); the peers do none of the unit checks, manifests or resumability, so they are a lower bound on
+  the work. Alternated with our conversion :data:`HEADLINE_REPEATS` times, fastest of each kept.
 * Peak RSS of a conversion of 10 vs 50 HiFi-UMI episodes, each in its own subprocess (target
   growth < 10%).
 """
@@ -130,6 +136,11 @@ def write_marvin(folder: Path, n_episodes: int, n_frames: int) -> None:
             T_body_base=np.stack([m["left"], m["right"]]), T_flange_tcp=default_tool()))
 
 
+def source_options(name: str) -> dict[str, Path]:
+    """Options only some converters have (each converter refuses an option it does not know)."""
+    return {"kinematics_config": KIN_CFG} if name == "marvin" else {}
+
+
 def cpu_s() -> float:
     """CPU seconds of this process (every thread) and of its waited-for children (2-worker runs)."""
     t = os.times()
@@ -151,7 +162,7 @@ def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, floa
 
     av.logging.set_level(av.logging.WARNING)
     conv = get_converter(name)
-    cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, kinematics_config=KIN_CFG)
+    cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, **source_options(name))
     options = EpisodeVideoEncoder(cfg.fps, vcodec, cfg.encoder_threads).options
     fig = dict.fromkeys(("encode_s", "encode_cpu_s", "decode_s", "decode_cpu_s", "frames"), 0.0)
     out.mkdir(parents=True, exist_ok=True)
@@ -191,6 +202,45 @@ def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, floa
         fig["encode_s"] += time.perf_counter() - t0
         fig["encode_cpu_s"] += cpu_s() - c0
     return fig
+
+
+def lerobot_peer(name: str, src: Path, out: Path, vcodec: str, streaming: bool) -> tuple[int, float]:
+    """Convert with LeRobot's own writer path, fed by our loader; returns (frames, wall seconds)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from umibridge.converters import make_config
+    from umibridge.converters.base import get_converter
+
+    conv = get_converter(name)
+    cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, **source_options(name))
+    t0 = time.perf_counter()
+    ds = LeRobotDataset.create(repo_id=f"local/peer_{name}", fps=cfg.fps, features=conv.features(cfg), root=out,
+                               robot_type=conv.robot_type, use_videos=True, vcodec=vcodec,
+                               streaming_encoding=streaming)
+    frames = 0
+    for ref in conv.discover(cfg):
+        ep = conv.load(ref, cfg)
+        for i, imgs in enumerate(ep.images()):
+            ds.add_frame({"task": ep.task, **{k: v[i] for k, v in ep.columns.items()}, **imgs})
+        ds.save_episode()
+        frames += ep.n_frames
+    ds.finalize()
+    return frames, time.perf_counter() - t0
+
+
+def peer_figures(name: str, d: Path, convert) -> dict[str, float]:
+    """Our conversion against both LeRobot peer paths, alternating, fastest of each kept."""
+    best: dict[str, float] = {}
+    for attempt in range(HEADLINE_REPEATS):
+        for arm in ("ours", "lerobot_default", "lerobot_streaming"):
+            if arm == "ours":
+                _, seconds, _ = convert(name, "libsvtav1", 1, 100 + attempt)
+            else:
+                _, seconds = lerobot_peer(name, d / "raw" / name, d / f"peer-{arm}-{attempt}" / name, "libsvtav1",
+                                          streaming=arm == "lerobot_streaming")
+            best[arm] = min(best.get(arm, seconds), seconds)
+    faster = min(best["lerobot_default"], best["lerobot_streaming"])
+    return {**{f"{k}_s": round(v, 3) for k, v in best.items()}, "peer_ratio": round(faster / best["ours"], 3)}
 
 
 def peak_rss_kib() -> int:
@@ -268,7 +318,7 @@ def main() -> None:
             out = d / f"out-{vcodec}-{workers}-{attempt}" / name
             t0, c0 = time.perf_counter(), cpu_s()
             fig = convert_source(name, d / "raw" / name, out, resolution=RES, vcodec=vcodec,
-                                 kinematics_config=KIN_CFG, workers=workers)
+                                 workers=workers, **source_options(name))
             return fig["frames"], time.perf_counter() - t0, cpu_s() - c0
 
         for vcodec in VCODECS:
@@ -295,8 +345,16 @@ def main() -> None:
                 total = {k: sum(v[k] for v in run["sources"].values()) for k in ("convert_s", "encode_only_s")}
                 run["ratio"] = round(total["encode_only_s"] / total["convert_s"], 3)
                 result["runs"][f"{vcodec}/workers={workers}"] = run
+        result["peers"] = {name: peer_figures(name, d, convert) for name in sources}
     head = result["runs"][f"{HEADLINE[0]}/workers={HEADLINE[1]}"]
     result["ratio"] = head["ratio"]
+    peers = result["peers"]
+    result["peer_ratio"] = round(sum(min(p["lerobot_default_s"], p["lerobot_streaming_s"]) for p in peers.values())
+                                 / sum(p["ours_s"] for p in peers.values()), 3)
+    result["of_ceiling"] = round(head["ratio"] / (sum(v["encode_only_s"] for v in head["sources"].values())
+                                                  / sum(v["encode_only_s"] / v["ceiling"]
+                                                        for v in head["sources"].values())), 3)
+    result["of_ceiling_target"] = 0.9
     rss = {}
     for n in (10, 50):
         out = subprocess.run([sys.executable, __file__, "--rss-child", str(n)], check=True, capture_output=True,
@@ -313,8 +371,11 @@ def main() -> None:
                         f"{v['cores_busy']} cores busy)" for n, v in run["sources"].items())
         print(f"  {key}: ratio {run['ratio']}: {per}")
     growth = 100 * result["rss_growth_10_to_50"]
+    print(f"  peers (LeRobot add_frame path time / ours): {result['peer_ratio']}: "
+          + ", ".join(f"{n} {p['peer_ratio']}" for n, p in result["peers"].items()))
     print(f"convert: ratio={result['ratio']} (video encoding alone / whole conversion, same frames, "
-          f"{HEADLINE[0]}, {HEADLINE[1]} workers; RSS growth 10->50 episodes {growth:.1f}%)")
+          f"{HEADLINE[0]}, {HEADLINE[1]} workers; of ceiling {result['of_ceiling']}; LeRobot peer time / ours "
+          f"{result['peer_ratio']}; RSS growth 10->50 episodes {growth:.1f}%)")
 
 
 if __name__ == "__main__":
