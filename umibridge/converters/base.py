@@ -112,7 +112,7 @@ class Episode:
 # so changing them never invalidates finished work.
 RUN_FIELDS = frozenset(
     {"src", "out", "staging", "workers", "tasks", "executor", "report", "slurm_partition", "slurm_time",
-     "slurm_cpus_per_task", "slurm_mem_per_cpu", "encoder_threads"}
+     "slurm_cpus_per_task", "slurm_mem_per_cpu", "encoder_threads", "overwrite", "keep_units"}
 )
 VCODECS = ("libsvtav1", "h264", "hevc", "h264_nvenc", "hevc_nvenc", "auto")
 
@@ -137,6 +137,11 @@ class ConvertConfig:
         encoder_threads: threads per video encoder (None: the cores one rank has, see
             ``pipeline.default_encoder_threads``; the codec's default for one local worker).
         report: demo report to update (``umibridge.report``).
+        overwrite: allow a run to replace an existing dataset with one of fewer episodes (without it,
+            such a run is refused and the old dataset stays).
+        keep_units: keep each unit's one-episode dataset in staging after the assembly (only their
+            small manifests are kept otherwise): an added or changed episode then re-converts only
+            itself, at the cost of the staging holding a second copy of the dataset.
     """
 
     src: Path = Path("raw")
@@ -155,6 +160,8 @@ class ConvertConfig:
     slurm_time: str = "08:00:00"
     slurm_cpus_per_task: int = 4
     slurm_mem_per_cpu: str = "1950M"
+    overwrite: bool = False
+    keep_units: bool = False
 
     def __post_init__(self) -> None:
         self.src, self.out = Path(self.src), Path(self.out)

@@ -32,6 +32,7 @@ class ConvertAllConfig:
         workers: parallel conversion processes per source.
         fps / resolution / vcodec / kinematics_config / executor: applied to every source.
         report: the demo report to update with a ``convert`` entry.
+        overwrite / keep_units: see :class:`umibridge.converters.base.ConvertConfig`.
     """
 
     raw: Path = Path("raw")
@@ -43,25 +44,41 @@ class ConvertAllConfig:
     kinematics_config: Path | None = None
     executor: str = "local"
     report: Path | None = None
+    overwrite: bool = False
+    keep_units: bool = False
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``umibridge convert``."""
-    from umibridge.converters import convert_all
-    from umibridge.converters.base import get_converter
-    from umibridge.converters.pipeline import canonical_command, run_source
-
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0].startswith("-"):
         print(__doc__)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
+    from umibridge.converters.pipeline import ConversionError
+
     source, rest = argv[0], argv[1:]  # parse_config accepts --dashed-flags
+    try:
+        figures = _run(source, rest)
+    except ConversionError as e:  # a named refusal: one line, the traceback only helps us
+        print(f"umibridge convert {source}: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+    if figures is None:
+        return 2
+    print(json.dumps(figures, indent=2, sort_keys=True, default=str))
+    return 0
+
+
+def _run(source: str, rest: list[str]) -> dict | None:
+    from umibridge.converters import convert_all
+    from umibridge.converters.base import get_converter
+    from umibridge.converters.pipeline import canonical_command, run_source
+
     if source == "all":
         rest = ["--raw" if a == "--src" else a.replace("--src=", "--raw=") for a in rest]
         cfg = parse_config(ConvertAllConfig, rest, prog="umibridge convert all")
         figures = convert_all(cfg.raw, cfg.out, workers=cfg.workers, report=cfg.report, fps=cfg.fps,
                               resolution=cfg.resolution, vcodec=cfg.vcodec, kinematics_config=cfg.kinematics_config,
-                              executor=cfg.executor)
+                              executor=cfg.executor, overwrite=cfg.overwrite, keep_units=cfg.keep_units)
     else:
         from umibridge.config import ConfigError
 
@@ -69,12 +86,11 @@ def main(argv: list[str] | None = None) -> int:
             conv = get_converter(source)
         except ConfigError as e:
             print(f"umibridge convert: {e}", file=sys.stderr)
-            return 2
+            return None
         cfg = parse_config(conv.config_class, rest, prog=f"umibridge convert {source}")
         figures = run_source(conv.name, cfg, command=canonical_command(conv, cfg))
         if cfg.report is not None:
             from umibridge.report import update_report
 
             update_report(cfg.report, f"convert_{conv.name}", figures)
-    print(json.dumps(figures, indent=2, sort_keys=True, default=str))
-    return 0
+    return figures

@@ -61,6 +61,33 @@ class ConversionError(RuntimeError):
     """A conversion could not be completed (units missing after the run, or the output failed validation)."""
 
 
+class SourceNotFound(ConversionError):
+    """``src`` does not exist or holds no episode of the source's format; nothing was written."""
+
+
+class DatasetWouldShrink(ConversionError):
+    """The run would replace an existing dataset with one of fewer episodes (allowed with ``overwrite``)."""
+
+
+def existing_episodes(out: Path) -> int | None:
+    """Episode count of the dataset already at ``out`` (None: no dataset there)."""
+    info = out / "meta" / "info.json"
+    return int(read_json(info)["total_episodes"]) if info.is_file() else None
+
+
+def refuse_to_shrink(cfg: ConvertConfig, n_episodes: int, what: str) -> None:
+    """Raise :class:`DatasetWouldShrink` when ``n_episodes`` is fewer than the dataset at ``cfg.out`` holds.
+
+    A mistyped ``src`` or a partial copy of the raw tree would otherwise silently replace a finished
+    dataset with a smaller one.
+    """
+    old = existing_episodes(cfg.out)
+    if old is not None and n_episodes < old and not cfg.overwrite:
+        raise DatasetWouldShrink(
+            f"{cfg.out} holds {old} episodes and this run would shrink it from {old} to {n_episodes} ({what}); "
+            f"nothing was changed. Check --src {cfg.src}, or pass --overwrite to replace it.")
+
+
 # ----------------------------------------------------------------------------- identities
 def unit_key(episode_id: str) -> str:
     """A file-name-safe, collision-free folder name for an episode id."""
@@ -327,6 +354,7 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
 
     manifests = _unit_manifests(conv, cfg, refs)
     ok = [m for m in manifests if m["status"] == "ok"]
+    refuse_to_shrink(cfg, len(ok), f"{len(manifests) - len(ok)} of {len(manifests)} episodes were rejected")
     repo_id = cfg.repo_id or f"umibridge/{conv.name}"
     build = {
         "format": "umibridge.convert_build", "converter": conv.name, "converter_version": conv.version,
@@ -414,7 +442,13 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     """
     conv = get_converter(name)
     t0 = time.perf_counter()
+    if not cfg.src.is_dir():
+        raise SourceNotFound(f"{conv.name}: source folder {cfg.src} does not exist; nothing was written")
     refs = conv.discover(cfg)
+    if not refs:
+        raise SourceNotFound(f"{conv.name}: source folder {cfg.src} holds no {conv.name} episode "
+                             f"(see docs/formats/raw_layouts.md); nothing was written")
+    refuse_to_shrink(cfg, len(refs), f"{len(refs)} episodes found in {cfg.src}")
     command = command or canonical_command(conv, cfg)
     remove_orphan_partials(cfg.staging_dir / "units")
     chash = source_config_hash(conv, cfg)

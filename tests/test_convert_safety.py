@@ -1,0 +1,55 @@
+"""What a conversion must never do: lose a dataset already written, or differ after a resume."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+from test_convert_world import CONVERT_RES as RES  # noqa: I001 - sibling test helpers
+
+from umibridge.converters import convert_source
+from umibridge.converters.cli import main as convert_main
+from umibridge.converters.validate import validate_dataset
+from umibridge.io import read_json
+
+
+def _tree_bytes(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def egodex_dataset(converted_world, tmp_path) -> dict:
+    """A private copy of the world's EgoDex raw tree and its converted dataset."""
+    raw, out = tmp_path / "raw", tmp_path / "ds" / "egodex"
+    shutil.copytree(converted_world["raw"] / "egodex", raw)
+    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    return {"raw": raw, "out": out, "bytes": _tree_bytes(out)}
+
+
+def test_a_missing_or_empty_src_is_an_error_that_touches_nothing(egodex_dataset, tmp_path, capsys):
+    out = egodex_dataset["out"]
+    empty = tmp_path / "empty"
+    (empty / "part1").mkdir(parents=True)
+    (empty / "part1" / "notes.txt").write_text("no episode here")
+    for src in (tmp_path / "no" / "such" / "dir", empty):
+        code = convert_main(["egodex", "--src", str(src), "--out", str(out), "--resolution", RES, "--vcodec", "h264"])
+        assert code != 0
+        err = capsys.readouterr().err
+        assert str(src) in err and "Traceback" not in err
+        assert _tree_bytes(out) == egodex_dataset["bytes"]
+
+
+def test_a_run_that_would_shrink_a_dataset_is_refused_without_overwrite(egodex_dataset, capsys):
+    raw, out = egodex_dataset["raw"], egodex_dataset["out"]
+    n = read_json(out / "meta/info.json")["total_episodes"]
+    for p in sorted((raw / "part1/pick_place").glob("1.*")):
+        p.unlink()  # one episode fewer: a partial copy of the raw tree, say
+    args = ["egodex", "--src", str(raw), "--out", str(out), "--resolution", RES, "--vcodec", "h264"]
+    assert convert_main(args) != 0
+    err = capsys.readouterr().err
+    assert f"{n} to {n - 1}" in err and "--overwrite" in err
+    assert _tree_bytes(out) == egodex_dataset["bytes"]
+    assert convert_main([*args, "--overwrite"]) == 0
+    assert read_json(out / "meta/info.json")["total_episodes"] == n - 1
+    assert validate_dataset(out) == []
