@@ -49,6 +49,61 @@ def test_atomic_path_replaces_folder(tmp_path):
     assert (d / "f").read_text() == "2"
 
 
+class Killed(BaseException):
+    """Stands for a SIGKILL: nothing after it runs (no cleanup handler may rely on it)."""
+
+
+def _folder(d: Path, version: int, n_files: int = 3) -> None:
+    d.mkdir()
+    for i in range(n_files):
+        (d / f"f{i}").write_text(str(version))
+
+
+def _whole(d: Path) -> int:
+    """The one version every file of ``d`` holds (fails on a half-deleted or mixed folder)."""
+    versions = {p.read_text() for p in d.iterdir()}
+    assert len(list(d.iterdir())) == 3 and len(versions) == 1, sorted(p.name for p in d.iterdir())
+    return int(versions.pop())
+
+
+@pytest.mark.parametrize("kill_at", ["delete", "swap"])
+def test_a_folder_replaced_then_killed_is_whole_after_recovery(tmp_path, monkeypatch, kill_at):
+    """Killed while the old folder is deleted, or between the two renames: the next writer (or
+    ``recover_replaced``) finds the old folder or the new one whole, never a half-deleted one."""
+    d = tmp_path / "ds"
+    _folder(d, 1)
+    real_rmtree, real_replace = io.shutil.rmtree, io.os.replace
+    renames = []
+
+    def rmtree_then_die(path, *args, **kwargs):
+        if Path(path).name.startswith("ds") and not Path(path).name.endswith(io.PARTIAL_SUFFIX):
+            next(Path(path).iterdir()).unlink()  # some files of the old folder already gone
+            raise Killed
+        return real_rmtree(path, *args, **kwargs)
+
+    def replace_then_die(src, dst):
+        renames.append(dst)
+        if len(renames) == 2:
+            raise Killed
+        return real_replace(src, dst)
+
+    if kill_at == "delete":
+        monkeypatch.setattr(io.shutil, "rmtree", rmtree_then_die)
+    else:
+        monkeypatch.setattr(io.os, "replace", replace_then_die)
+    partial = io.PartialPath(d)
+    _folder(partial.tmp, 2)
+    with pytest.raises(Killed):
+        partial.commit()
+    monkeypatch.undo()
+    io.recover_replaced(d)
+    assert _whole(d) == (2 if kill_at == "delete" else 1)
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"] or kill_at == "swap"
+    with io.atomic_path(d) as tmp:  # the next writer works as usual and leaves no aside folder
+        _folder(tmp, 3)
+    assert _whole(d) == 3 and [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
 def test_jsonl_ignores_torn_last_line(tmp_path):
     p = tmp_path / "x.jsonl"
     io.append_jsonl(p, {"a": 1})

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 PARTIAL_SUFFIX = ".partial"
+REPLACED_SUFFIX = ".replaced"  # an old folder moved aside while its replacement is renamed in
 
 
 class PartialPath:
@@ -30,17 +31,27 @@ class PartialPath:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.tmp = self.path.with_name(self.path.name + PARTIAL_SUFFIX)
+        recover_replaced(self.path)
         _remove(self.tmp)
 
     def commit(self) -> None:
-        """Rename the temporary file (fsynced first) or folder onto the target."""
+        """Rename the temporary file (fsynced first) or folder onto the target.
+
+        A folder cannot be renamed over another one, and deleting the old one first left a
+        half-deleted folder to a kill in between; so the old folder is renamed aside
+        (``<name>.replaced``), the new one renamed in, and only then is the old one deleted.
+        :func:`recover_replaced` finishes or undoes a swap that a kill interrupted.
+        """
         if self.tmp.is_file():
             with open(self.tmp, "rb") as f:
                 os.fsync(f.fileno())
+        aside = _replaced_path(self.path)
         if self.path.is_dir() and self.tmp.is_dir():
-            shutil.rmtree(self.path)
+            _remove(aside)
+            os.replace(self.path, aside)
         os.replace(self.tmp, self.path)
         _fsync_dir(self.path.parent)
+        _remove(aside)
 
     def discard(self) -> None:
         """Delete whatever was written under the temporary name."""
@@ -57,6 +68,28 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except BaseException:
         partial.discard()
         raise
+
+
+def _replaced_path(path: Path) -> Path:
+    return path.with_name(path.name + REPLACED_SUFFIX)
+
+
+def recover_replaced(path: str | Path) -> None:
+    """Finish a folder swap of :meth:`PartialPath.commit` that was killed half-way.
+
+    Killed between the two renames, ``path`` is missing and the old folder, whole, is aside: it is
+    renamed back. Killed while the old folder was being deleted, ``path`` is the new folder, whole,
+    and what is left aside is deleted.
+    """
+    path = Path(path)
+    aside = _replaced_path(path)
+    if not (aside.exists() or aside.is_symlink()):
+        return
+    if path.exists():
+        _remove(aside)
+    else:
+        os.replace(aside, path)
+        _fsync_dir(path.parent)
 
 
 def _remove(p: Path) -> None:

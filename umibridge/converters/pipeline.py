@@ -46,6 +46,7 @@ from umibridge.io import (
     atomic_write_text,
     config_hash,
     read_json,
+    recover_replaced,
     remove_orphan_partials,
 )
 from umibridge.schema import IDENTITY_PATH
@@ -448,6 +449,7 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     if not refs:
         raise SourceNotFound(f"{conv.name}: source folder {cfg.src} holds no {conv.name} episode "
                              f"(see docs/formats/raw_layouts.md); nothing was written")
+    recover_replaced(cfg.out)  # a kill while an older run swapped its output in
     refuse_to_shrink(cfg, len(refs), f"{len(refs)} episodes found in {cfg.src}")
     command = command or canonical_command(conv, cfg)
     remove_orphan_partials(cfg.staging_dir / "units")
