@@ -203,14 +203,14 @@ def test_video_frames_are_scaled_then_cropped_like_resize_frame(src_hw, out_hw):
     assert np.abs(diff.reshape(-1, 3).mean(0)).max() < 1.0 and np.abs(diff).mean() < 1.2 and np.abs(diff).max() <= 6
 
 
-@pytest.mark.parametrize(("overrides", "concurrent", "expected"), [
-    ({}, 1, None),  # one local worker: the codec's own default (every core)
-    ({"workers": 2}, 2, "cores // 2"),
-    ({"workers": 64}, 64, 1),  # never below one thread
-    ({"workers": 2, "encoder_threads": 3}, 2, 3),  # an explicit setting wins
-    ({"executor": "slurm", "workers": 8, "slurm_cpus_per_task": 6}, 8, 6),
+@pytest.mark.parametrize(("overrides", "expected"), [
+    ({}, None),  # one local worker: the codec's own default (every core)
+    ({"workers": 2}, "cores // 2"),
+    ({"workers": 64}, 1),  # never below one thread
+    ({"workers": 2, "encoder_threads": 3}, 3),  # an explicit setting wins
+    ({"executor": "slurm", "workers": 8, "slurm_cpus_per_task": 6}, 6),
 ])
-def test_encoders_share_the_cores_between_workers(tmp_path, overrides, concurrent, expected):
+def test_encoders_share_the_cores_between_workers(tmp_path, overrides, expected):
     import os
 
     from umibridge.converters import make_config
@@ -220,9 +220,13 @@ def test_encoders_share_the_cores_between_workers(tmp_path, overrides, concurren
     cfg = make_config("egodex", tmp_path, tmp_path / "out", **overrides)
     if expected == "cores // 2":
         expected = max(1, len(os.sched_getaffinity(0)) // 2)
-    assert default_encoder_threads(cfg, concurrent) == expected
-    conv = get_converter("egodex")  # a run setting: finished units stay valid whatever it is
-    assert source_config_hash(conv, cfg) == source_config_hash(conv, make_config("egodex", tmp_path, tmp_path / "o"))
+    assert default_encoder_threads(cfg) == expected
+    # the threads change the bitstream: units stay valid exactly while the threads they get are the same
+    conv = get_converter("egodex")
+    same = make_config("egodex", tmp_path, tmp_path / "o", encoder_threads=expected)
+    assert source_config_hash(conv, cfg) == source_config_hash(conv, same)
+    other = make_config("egodex", tmp_path, tmp_path / "o", encoder_threads=(expected or 0) + 1)
+    assert source_config_hash(conv, cfg) != source_config_hash(conv, other)
 
 
 def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(converted_world, tmp_path, monkeypatch):

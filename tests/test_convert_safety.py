@@ -53,3 +53,27 @@ def test_a_run_that_would_shrink_a_dataset_is_refused_without_overwrite(egodex_d
     assert convert_main([*args, "--overwrite"]) == 0
     assert read_json(out / "meta/info.json")["total_episodes"] == n - 1
     assert validate_dataset(out) == []
+
+
+def test_a_resume_with_fewer_units_left_encodes_them_as_the_first_run_did(converted_world, tmp_path, monkeypatch):
+    """Two workers: a resumed run with one unit left to build must give it the encoder settings of the
+    uninterrupted run. The thread count changes the bitstream (libx264 at 224x224, 1 against 4 threads:
+    decoded frames differ by up to 149 levels), so it is part of every unit's config hash."""
+    from umibridge.converters import pipeline
+
+    raw, out = converted_world["raw"] / "egodex", tmp_path / "egodex"
+    threads = []
+    real_executor = pipeline._executor
+
+    def executor(cfg, steps, *args, **kwargs):
+        threads.append(steps[0].cfg.encoder_threads)
+        return real_executor(cfg, steps, *args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "_executor", executor)
+    convert_source("egodex", raw, out, resolution=RES, vcodec="h264", workers=2)
+    units = sorted((tmp_path / ".egodex.staging" / "units").iterdir())
+    hashes = {u.name: read_json(u / "manifest.json")["config_hash"] for u in units}
+    shutil.rmtree(units[0])  # as a kill leaves it: every unit but one committed
+    convert_source("egodex", raw, out, resolution=RES, vcodec="h264", workers=2)
+    assert threads[0] == threads[1]
+    assert {u.name: read_json(u / "manifest.json")["config_hash"] for u in units} == hashes

@@ -135,7 +135,8 @@ class ConvertConfig:
         staging: folder of per-episode units and manifests (default: ``.<out name>.staging`` beside out).
         repo_id: the repo id recorded in the dataset (and used by ``publish``).
         encoder_threads: threads per video encoder (None: the cores one rank has, see
-            ``pipeline.default_encoder_threads``; the codec's default for one local worker).
+            ``pipeline.default_encoder_threads``; the codec's default for one local worker). The
+            thread count changes the bitstream, so the resolved count is part of the units' config hash.
         report: demo report to update (``umibridge.report``).
         overwrite: allow a run to replace an existing dataset with one of fewer episodes (without it,
             such a run is refused and the old dataset stays).

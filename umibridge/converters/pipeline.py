@@ -97,8 +97,22 @@ def unit_key(episode_id: str) -> str:
 
 
 def source_config_hash(conv: Converter, cfg: ConvertConfig) -> str:
-    """Hash of everything that changes a unit's output except its input bytes and the code version."""
-    return config_hash({"converter": conv.name, **cfg.content_fields(), **conv.config_extras(cfg)})
+    """Hash of everything that changes a unit's output except its input bytes and the code version.
+
+    The encoder's thread count is a run setting to the user but changes the bitstream (libx264 at
+    224x224, 1 against 4 threads: decoded frames differ by up to 149 levels), so the threads a unit is
+    encoded with are hashed too: a resumed run keeps only units encoded as it would encode them.
+    """
+    return config_hash({"converter": conv.name, **cfg.content_fields(), **conv.config_extras(cfg),
+                        "encoder_threads": encoder_identity(cfg)})
+
+
+def encoder_identity(cfg: ConvertConfig) -> str:
+    """The encoder threads a unit of ``cfg`` gets (:func:`default_encoder_threads`); the codec's own
+    default depends on the machine's cores, so it is named with them.
+    """
+    threads = default_encoder_threads(cfg)
+    return f"codec default on {available_cores()} cores" if threads is None else str(threads)
 
 
 @lru_cache(maxsize=256)
@@ -412,7 +426,7 @@ def default_tasks(workers: int) -> int:
     return 1 if workers == 1 else 4 * workers
 
 
-def default_encoder_threads(cfg: ConvertConfig, concurrent: int) -> int | None:
+def default_encoder_threads(cfg: ConvertConfig) -> int | None:
     """Threads per video encoder when ``encoder_threads`` is unset: the cores one rank has.
 
     One local worker keeps the codec's default (SVT-AV1 and x264 size themselves for every core).
@@ -422,17 +436,17 @@ def default_encoder_threads(cfg: ConvertConfig, concurrent: int) -> int | None:
     -14% over 2 runs), HiFi-UMI and EgoDex within noise (+5% and 0%). Slurm and Ray ranks get the
     CPUs they ask for (``slurm_cpus_per_task``).
 
-    Args:
-        cfg: the source config.
-        concurrent: ranks running at once on this machine (local workers, capped at the task count).
+    The split counts the workers asked for, not those a run ends up starting (fewer when fewer
+    episodes are left): the thread count changes the bitstream, so a resumed run must encode its
+    units as the uninterrupted run would have.
     """
     if cfg.encoder_threads is not None:
         return cfg.encoder_threads
     if cfg.executor != "local":
         return cfg.slurm_cpus_per_task
-    if concurrent <= 1:
+    if cfg.workers <= 1:
         return None
-    return max(1, available_cores() // concurrent)
+    return max(1, available_cores() // cfg.workers)
 
 
 def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dict[str, Any]:
@@ -453,12 +467,12 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     refuse_to_shrink(cfg, len(refs), f"{len(refs)} episodes found in {cfg.src}")
     command = command or canonical_command(conv, cfg)
     remove_orphan_partials(cfg.staging_dir / "units")
+    cfg = dataclasses.replace(cfg, encoder_threads=default_encoder_threads(cfg))
     chash = source_config_hash(conv, cfg)
     # Only the episodes without a committed, current unit are scheduled (a deleted or stale unit too,
     # which datatrove's completion markers of an earlier run would skip), and they are what the shards split.
     todo = [ref for ref in refs if not unit_is_current(conv, cfg, ref, chash)]
     tasks = max(1, min(len(todo), cfg.tasks or default_tasks(cfg.workers)))
-    cfg = dataclasses.replace(cfg, encoder_threads=default_encoder_threads(cfg, min(cfg.workers, tasks)))
     fp = config_hash({"config": chash, "version": conv.version, "tasks": tasks, "inputs": _fingerprint(todo, cfg.src)})
     logging_dir = cfg.staging_dir / "datatrove" / f"convert-{fp}"
     if todo:
