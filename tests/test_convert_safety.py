@@ -77,3 +77,26 @@ def test_a_resume_with_fewer_units_left_encodes_them_as_the_first_run_did(conver
     convert_source("egodex", raw, out, resolution=RES, vcodec="h264", workers=2)
     assert threads[0] == threads[1]
     assert {u.name: read_json(u / "manifest.json")["config_hash"] for u in units} == hashes
+
+
+def test_two_uninterrupted_runs_write_identical_bytes(converted_world, tmp_path):
+    """Every file of the dataset and of its staging, byte for byte, from two processes with different
+    string-hash seeds (the order of a set of names depends on it). Only datatrove's own logs differ:
+    they hold timestamps and the run's timings."""
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "egodex"
+    cmd = [sys.executable, "-m", "umibridge.cli", "convert", "egodex", "--src", str(converted_world["raw"] / "egodex"),
+           "--out", str(out), "--resolution", RES, "--vcodec", "h264"]
+    runs = []
+    for seed in ("1", "2"):
+        subprocess.run(cmd, check=True, capture_output=True, cwd=tmp_path, env={**os.environ, "PYTHONHASHSEED": seed})
+        staging = tmp_path / ".egodex.staging"
+        runs.append({**_tree_bytes(out), **{f"staging/{k}": v for k, v in _tree_bytes(staging).items()
+                                            if not k.startswith("datatrove/")}})
+        shutil.rmtree(out)
+        shutil.rmtree(staging)
+    assert runs[0].keys() == runs[1].keys()
+    assert [k for k in runs[0] if runs[0][k] != runs[1][k]] == []

@@ -271,4 +271,6 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
     write_info(meta.info, out)
     running_stats = _fold_stats(running_stats, stats_block)
     if running_stats is not None:
-        write_stats(running_stats, out)
+        # aggregate_stats keys its result by a set of feature names, whose order follows the process's
+        # string-hash seed: two runs wrote stats.json (and the card's table) in different orders
+        write_stats({key: running_stats[key] for key in sorted(running_stats)}, out)

@@ -218,13 +218,13 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
     committed, in_sha, stat = unit_state(conv, cfg, ref, chash)
     if committed is not None:
         return committed
+    # no timing in here: two runs write the same bytes (datatrove's logs keep the timings)
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT, "episode_id": ref.episode_id, "source_file": ref.source_file,
         "input_files": list(ref.input_files), "index_in_file": ref.index_in_file, "source_sha256": in_sha,
         "input_stat": stat,
         "converter": conv.name, "converter_version": conv.version, "config_hash": chash,
     }
-    t0 = time.perf_counter()
     with atomic_path(unit_dir(cfg, ref.episode_id)) as tmp:
         tmp.mkdir(parents=True)
         try:
@@ -247,7 +247,6 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
             manifest.update(status="rejected", reason="unreadable_input", detail=f"{type(e).__name__}: {e}")
         if manifest["status"] != "ok":
             shutil.rmtree(tmp / "dataset", ignore_errors=True)
-        manifest["seconds"] = round(time.perf_counter() - t0, 3)
         atomic_write_json(tmp / "manifest.json", manifest)
     return manifest
 
@@ -338,7 +337,8 @@ IDENTITY_FIELDS = ("episode_index", "episode_id", "source_file", "source_sha256"
 
 def episode_records(manifests: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """``meta/umibridge/episodes.jsonl`` rows: the identity fields first, then source-specific extras."""
-    skip = {"format", "status", "input_files", "input_stat", "seconds", "converter", "reason", "detail"}
+    skip = {"format", "status", "input_files", "input_stat", "seconds", "converter", "reason", "detail",
+            "dataset"}
     rows = []
     for i, m in enumerate(m for m in manifests if m["status"] == "ok"):
         row = {"episode_index": i, **{k: m.get(k) for k in IDENTITY_FIELDS if k != "episode_index"}}
