@@ -100,3 +100,25 @@ def test_two_uninterrupted_runs_write_identical_bytes(converted_world, tmp_path)
         shutil.rmtree(staging)
     assert runs[0].keys() == runs[1].keys()
     assert [k for k in runs[0] if runs[0][k] != runs[1][k]] == []
+
+
+def test_a_touched_input_is_hashed_once_then_trusted_again(egodex_dataset, monkeypatch):
+    """Same bytes, new mtime: the next run hashes the input, finds it unchanged and records its new
+    size and mtime, so the run after that reads no input at all."""
+    import os
+
+    from umibridge.converters import pipeline
+
+    raw, out = egodex_dataset["raw"], egodex_dataset["out"]
+    for p in raw.rglob("*.*"):
+        os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 10**9))
+    pipeline._file_sha256.cache_clear()
+    real_hash, hashed = pipeline.input_sha256, []
+    monkeypatch.setattr(pipeline, "input_sha256", lambda ref, src: hashed.append(ref) or real_hash(ref, src))
+    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    assert len(hashed) == 2  # each unit's input hashed once (the parent's check trusts the refreshed stat)
+    pipeline._file_sha256.cache_clear()
+    hashed.clear()
+    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    assert hashed == []
+    assert _tree_bytes(out) == egodex_dataset["bytes"]

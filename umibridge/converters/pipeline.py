@@ -196,6 +196,11 @@ def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str,
     m = read_json(mpath) if mpath.is_file() else None
     in_sha, stat = current_input_sha256(ref, cfg.src, m, read_inputs)
     current = m is not None and in_sha is not None and _manifest_matches(m, in_sha, conv.version, chash)
+    if current and m.get("input_stat") != stat:
+        # the bytes were hashed and are unchanged (a `touch`, a copy): record the new size and mtime, or
+        # every later run hashes the input again (tiny world, egodex: 2 hashes per unit per run)
+        m["input_stat"] = stat
+        atomic_write_json(mpath, m)
     return (m if current else None), in_sha, stat
 
 
