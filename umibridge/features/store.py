@@ -34,6 +34,14 @@ class MissingShardError(FeatureStoreError):
     """The shard is listed in ``feature_store.json`` but was not pulled (outside ``allow_patterns``)."""
 
 
+class CorruptShardError(RuntimeError):
+    """A shard's size or sha256 differs from ``feature_store.json`` (re-run ``umibridge features`` to rebuild it).
+
+    Not a :class:`FeatureStoreError` (a ``LookupError``): readers turn those into per-episode records
+    (``missing_features``), and a damaged cache must stop the run instead of thinning its results.
+    """
+
+
 @dataclass(frozen=True)
 class _Episode:
     shard: int
@@ -278,6 +286,15 @@ class FeatureStore:
             if not path.is_file():
                 raise MissingShardError(
                     f"{self.shards[shard]['path']} was not pulled; widen allow_patterns to include it"
+                )
+            # checked once per shard and store: a damaged shard read without it gave wrong features
+            # silently (pairing found 0 of 4 pairs); the sha costs one read of the shard, the memmap
+            # then serves its rows from the page cache
+            record = self.shards[shard]
+            if not shard_intact(path, record["bytes"], record["sha256"]):
+                raise CorruptShardError(
+                    f"{record['path']}: size or sha256 differs from {STORE_INDEX}; re-run `umibridge features` "
+                    "to rebuild it"
                 )
             self._maps[shard] = memmap_shard(path)
         return self._maps[shard]

@@ -265,10 +265,24 @@ class PairingStage:
         return {"stage": STAGE, "code_version": __version__, "config_hash": config_hash(algo), "inputs": inputs}
 
     def _store_fingerprint(self) -> str | None:
-        """The store's own content identity, else the hash of the cache index; None disables skipping."""
+        """The store's own content identity, else its shards'; None disables skipping.
+
+        The shards' identity is each one's recorded sha256 and size, with the size and mtime of the
+        file on disk: the index alone stayed the same while a shard was damaged or rebuilt, and a run
+        that had read a damaged shard was then skipped onto forever. A changed file is read again
+        (and sha-checked by the store) instead of trusted.
+        """
         fingerprint = getattr(self.store, "fingerprint", None)
         if fingerprint is not None:
             return fingerprint() if callable(fingerprint) else str(fingerprint)
+        root, shards = getattr(self.store, "root", None), getattr(self.store, "shards", None)
+        if root is not None and shards is not None:
+            on_disk = []
+            for s in shards:
+                path = Path(root) / s["path"]
+                st = path.stat() if path.is_file() else None
+                on_disk.append([s["path"], s["sha256"], s["bytes"], *((st.st_size, st.st_mtime_ns) if st else ())])
+            return config_hash(on_disk)
         index = Path(self.cfg.features) / STORE_INDEX
         return sha256_file(index) if index.is_file() else None
 
