@@ -166,6 +166,40 @@ def _content(out: Path) -> dict:
     return c
 
 
+def descendants(pid: int) -> set[int]:
+    """Live (not zombie) processes below ``pid``, from /proc."""
+    parent_of = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z":
+            parent_of[int(stat.parent.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parent_of.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def assert_all_exit(pids: set[int]) -> None:
+    """Every one of ``pids`` exits (the kernel delivers their parent-death signal within moments;
+    the bound is only there so that a leak fails instead of hanging)."""
+    def running(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    deadline = time.monotonic() + 60
+    alive = set(pids)
+    while alive and time.monotonic() < deadline:
+        alive = {p for p in alive if running(p)}
+        time.sleep(0.05)
+    assert not alive, f"processes of the killed run still alive: {sorted(alive)}"
+
+
 def _committed(units: Path) -> int:
     return len([p for p in units.glob("*") if not p.name.endswith(".partial")]) if units.is_dir() else 0
 
@@ -177,11 +211,11 @@ def test_sigkill_at_random_points_then_resume_gives_identical_content(tmp_path, 
     write_umi_session(raw / "wipe/s002", (24, 30))
     rewrite_zip(raw / "wipe/s002/dataset.zarr.zip", drop_prefix="data/camera0_rgb")
     clean = tmp_path / "clean"
-    convert_source("hifi_umi", raw, clean, resolution=RES, vcodec=vcodec)
+    convert_source("hifi_umi", raw, clean, resolution=RES, vcodec=vcodec, workers=2)
 
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "umibridge.cli", "convert", "hifi-umi", "--src", str(raw), "--out", str(out),
-           "--resolution", RES, "--vcodec", vcodec]
+           "--resolution", RES, "--vcodec", vcodec, "--workers", "2"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     units = out.with_name(".killed.staging") / "units"
     rng = random.Random(0)
@@ -195,10 +229,12 @@ def test_sigkill_at_random_points_then_resume_gives_identical_content(tmp_path, 
         while proc.poll() is None and not trigger():
             time.sleep(0.01)
         time.sleep(rng.uniform(0.0, 0.3))
+        children = descendants(proc.pid)
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             kills += 1
         proc.wait()
+        assert_all_exit(children)  # no worker (nor datatrove's manager process) outlives the killed run
         # no reader ever sees a half dataset: the output is either absent or whole
         assert not out.exists() or validate_dataset(out, decode=False) == []
     assert kills >= 2

@@ -81,8 +81,8 @@ def test_a_resume_with_fewer_units_left_encodes_them_as_the_first_run_did(conver
 
 def test_two_uninterrupted_runs_write_identical_bytes(converted_world, tmp_path):
     """Every file of the dataset and of its staging, byte for byte, from two processes with different
-    string-hash seeds (the order of a set of names depends on it). Only datatrove's own logs differ:
-    they hold timestamps and the run's timings."""
+    string-hash seeds (the order of a set of names depends on it). Only datatrove's own logs differ
+    (they hold timestamps and the run's timings), and the run lock, which names the run's pid."""
     import os
     import subprocess
     import sys
@@ -95,7 +95,7 @@ def test_two_uninterrupted_runs_write_identical_bytes(converted_world, tmp_path)
         subprocess.run(cmd, check=True, capture_output=True, cwd=tmp_path, env={**os.environ, "PYTHONHASHSEED": seed})
         staging = tmp_path / ".egodex.staging"
         runs.append({**_tree_bytes(out), **{f"staging/{k}": v for k, v in _tree_bytes(staging).items()
-                                            if not k.startswith("datatrove/")}})
+                                            if not k.startswith("datatrove/") and k != "run.lock"}})
         shutil.rmtree(out)
         shutil.rmtree(staging)
     assert runs[0].keys() == runs[1].keys()
@@ -122,3 +122,27 @@ def test_a_touched_input_is_hashed_once_then_trusted_again(egodex_dataset, monke
     convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
     assert hashed == []
     assert _tree_bytes(out) == egodex_dataset["bytes"]
+
+
+def test_a_run_refuses_to_write_while_another_process_holds_the_output(converted_world, tmp_path, capsys):
+    """A worker left by a killed run (here: any process holding the lock) keeps a resumed run out."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "egodex"
+    lock = tmp_path / ".egodex.staging" / "run.lock"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import time\nfrom umibridge.executors import output_lock\n"
+         f"with output_lock({str(lock)!r}):\n    print('held', flush=True); time.sleep(600)\n"],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        args = ["egodex", "--src", str(converted_world["raw"] / "egodex"), "--out", str(out), "--resolution", RES,
+                "--vcodec", "h264"]
+        assert convert_main(args) == 1
+        assert "OutputLocked" in capsys.readouterr().err and not out.exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    assert convert_main(args) == 0  # the kernel dropped the dead holder's lock: nothing stale to clean
+    assert validate_dataset(out) == []

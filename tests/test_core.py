@@ -228,3 +228,59 @@ def test_cpu_start_method_forks_only_without_foreign_threads(tmp_path):
     finally:
         stop.set()
         other.join()
+
+
+def test_children_forked_inside_the_guard_die_with_their_parent(tmp_path):
+    """A SIGKILLed parent cannot stop its children; the kernel kills them (PR_SET_PDEATHSIG)."""
+    import signal
+    import time
+
+    script = (
+        "import os, sys, time\n"
+        "from umibridge.executors import children_die_with_this_process\n"
+        "with children_die_with_this_process():\n"
+        "    tied = os.fork()\n"
+        "    if tied == 0:\n"
+        "        time.sleep(600); os._exit(0)\n"
+        "free = os.fork()\n"  # outside the guard: nothing changes for other forks
+        "if free == 0:\n"
+        "    time.sleep(600); os._exit(0)\n"
+        "print(tied, free, flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    tied, free = map(int, proc.stdout.readline().split())
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 30  # a bound so a leak fails instead of hanging
+
+    def running(pid):
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    while running(tied) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        assert not running(tied) and running(free)
+    finally:
+        os.kill(free, signal.SIGKILL)
+
+
+def test_output_lock_refuses_a_second_holder_and_breaks_with_its_holder(tmp_path):
+    from umibridge.executors import OutputLocked, output_lock
+
+    lock = tmp_path / "staging" / "run.lock"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom umibridge.executors import output_lock\n"
+         f"with output_lock({str(lock)!r}):\n    print('held', flush=True); time.sleep(600)\n"],
+        stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(OutputLocked, match=str(holder.pid)):
+        with output_lock(lock):
+            pass
+    holder.kill()  # a killed holder leaves the file; its lock goes with it
+    holder.wait()
+    with output_lock(lock):
+        assert lock.read_text().strip() == str(os.getpid())

@@ -8,16 +8,107 @@ completion markers skip finished ranks (research/verified_apis.md section 4).
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import fcntl
+import os
+import signal
+import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 EXECUTORS = ("local", "slurm", "ray")
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+class OutputLocked(RuntimeError):
+    """Another run (or a worker process left by one) still writes into this output."""
+
+
+# resolved at import, in the parent: a dlopen in a forked child can deadlock on a loader lock that
+# another thread of the parent held at the fork
+_prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform == "linux" else None
+
+
+def die_with_parent(parent: int | None = None) -> None:
+    """Linux: have the kernel SIGKILL this process when the thread that started it exits.
+
+    A SIGKILLed launcher cannot stop its workers; without this they were re-parented to init and
+    kept running (460 MB each, alive 95 minutes later). Exits at once if ``parent`` (the pid that
+    forked this process) is already gone: it died between the fork and this call. No-op elsewhere.
+    """
+    if _prctl is None:
+        return
+    _prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if parent is not None and os.getppid() != parent:
+        os._exit(1)
+
+
+_fork_guard = {"active": 0, "from_main_thread": False, "parent": 0}
+
+
+def _before_fork() -> None:
+    _fork_guard["from_main_thread"] = threading.current_thread() is threading.main_thread()
+    _fork_guard["parent"] = os.getpid()
+
+
+def _after_fork_in_child() -> None:
+    # PDEATHSIG fires when the forking THREAD exits: only a fork from the main thread ties the
+    # child to the whole parent process (a pool's helper thread may end while its children live)
+    if _fork_guard["active"] and _fork_guard["from_main_thread"]:
+        _fork_guard["active"] = 0  # the child's own forks are not tied to it unless it asks
+        die_with_parent(_fork_guard["parent"])
+
+
+os.register_at_fork(before=_before_fork, after_in_child=_after_fork_in_child)
+
+
+@contextlib.contextmanager
+def children_die_with_this_process() -> Iterator[None]:
+    """Every process forked from the main thread inside this block dies when this process does.
+
+    See :func:`die_with_parent`; it covers datatrove's pool workers and its multiprocess manager.
+    """
+    _fork_guard["active"] += 1
+    try:
+        yield
+    finally:
+        _fork_guard["active"] -= 1
+
+
+@contextlib.contextmanager
+def output_lock(path: str | Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (created; it records the holder's pid) for the block.
+
+    The lock is the kernel's: it dies with its holders, so a lock left by a killed run is broken by
+    itself, never by guessing from a pid. Forked workers inherit the open file and so hold the lock
+    as long as any of them lives: a resumed run refuses to write while a worker of the previous one
+    still does.
+
+    Raises:
+        OutputLocked: another process holds it.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "?"
+            raise OutputLocked(f"{path} is held by another run (pid {holder}, or a worker process it started); "
+                               "wait for it to finish or stop it") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # the lock goes with the last open copy (a worker's, if one outlives this block)
 
 
 def available_cores() -> int:
     """CPUs this process may run on (its affinity mask: what a Slurm or container limit leaves)."""
-    import os
-
     return len(os.sched_getaffinity(0))
 
 
@@ -35,8 +126,6 @@ def cpu_start_method() -> str:
     loop (started by HF ``datasets`` reads) is reset in the child by fsspec's own at-fork hook.
     Any other thread keeps ``forkserver``.
     """
-    import sys
-    import threading
     import time
 
     if sys.platform != "linux":
@@ -56,8 +145,6 @@ def cpu_start_method() -> str:
 
 def _fork_unsafe_threads() -> list:
     """Live threads other than those whose library resets them in a forked child (the main thread counts)."""
-    import threading
-
     return [t for t in threading.enumerate() if t.name != "fsspecIO"]
 
 

@@ -55,11 +55,12 @@ def main(argv: list[str] | None = None) -> int:
         print(__doc__)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     from umibridge.converters.pipeline import ConversionError
+    from umibridge.executors import OutputLocked
 
     source, rest = argv[0], argv[1:]  # parse_config accepts --dashed-flags
     try:
         figures = _run(source, rest)
-    except ConversionError as e:  # a named refusal: one line, the traceback only helps us
+    except (ConversionError, OutputLocked) as e:  # a named refusal: one line, the traceback only helps us
         print(f"umibridge convert {source}: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
     if figures is None:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
+import os
 import re
 import shutil
 import time
@@ -39,7 +40,14 @@ from typing import Any
 
 from umibridge.converters.base import ConvertConfig, Converter, EpisodeRef, RejectedEpisode, get_converter
 from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
-from umibridge.executors import available_cores, cpu_start_method, make_executor
+from umibridge.executors import (
+    available_cores,
+    children_die_with_this_process,
+    cpu_start_method,
+    die_with_parent,
+    make_executor,
+    output_lock,
+)
 from umibridge.io import (
     atomic_path,
     atomic_write_json,
@@ -56,6 +64,7 @@ log = logging.getLogger(__name__)
 UMIBRIDGE_META = str(Path(IDENTITY_PATH).parent)  # our sidecar folder inside each dataset
 MANIFEST_FORMAT = "umibridge.convert_unit"
 VIDEO_CHECK = "decoded"  # an ok unit's videos decoded to its frame count before it was committed
+RUN_LOCK = "run.lock"  # in the staging folder: held by a run and its workers (executors.output_lock)
 
 
 class ConversionError(RuntimeError):
@@ -278,10 +287,13 @@ class ConvertShard(_pipeline_step_base()):
     def __init__(self, source: str, cfg: ConvertConfig, refs: list[EpisodeRef]) -> None:
         super().__init__()
         self.source, self.cfg, self.refs = source, cfg, refs
+        self.launcher_pid = os.getpid()
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):  # noqa: D102 - datatrove's signature
         from tqdm import tqdm
 
+        if self.cfg.executor == "local" and os.getpid() != self.launcher_pid:
+            die_with_parent()  # a worker started by a forkserver: forked children are tied at the fork
         conv = get_converter(self.source)
         chash = source_config_hash(conv, self.cfg)
         mine = self.refs[rank::world_size]
@@ -468,6 +480,14 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     if not refs:
         raise SourceNotFound(f"{conv.name}: source folder {cfg.src} holds no {conv.name} episode "
                              f"(see docs/formats/raw_layouts.md); nothing was written")
+    # One run at a time per output, and no worker outliving its launcher (a SIGKILLed run's workers kept
+    # converting into the staging a resumed run was writing). The lock is inherited by forked workers.
+    with output_lock(cfg.staging_dir / RUN_LOCK), children_die_with_this_process():
+        return _run_source(conv, cfg, refs, command, t0)
+
+
+def _run_source(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str | None,
+                t0: float) -> dict[str, Any]:
     recover_replaced(cfg.out)  # a kill while an older run swapped its output in
     refuse_to_shrink(cfg, len(refs), f"{len(refs)} episodes found in {cfg.src}")
     command = command or canonical_command(conv, cfg)
