@@ -36,7 +36,7 @@ def tiny_datasets(tiny_raw) -> dict:
     root = tiny_raw.parent
     kwargs = {"kinematics_config": KIN_CFG} if KIN_CFG.is_file() else {}
     figures = convert_all(tiny_raw, root / "datasets", workers=1, resolution=TINY_RESOLUTION,
-                          report=root / "report.json", **kwargs)
+                          report=root / "report.json", keep_units=True, **kwargs)  # units: test_convert_merge
     index = {r["episode_id"]: r for r in json.loads((tiny_raw / "ground_truth/index.json").read_text())}
     return {"raw": tiny_raw, "datasets": root / "datasets", "figures": figures, "index": index,
             "report": root / "report.json"}

@@ -140,11 +140,12 @@ def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(convert
     raw, out = tmp_path / "raw", tmp_path / "ds"
     shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
     shutil.copytree(converted_world["raw"] / "hifi_umi", raw / "hifi_umi")
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    kw = {"resolution": RES, "vcodec": "h264", "keep_units": True}  # kept: a change re-converts its unit only
+    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
     units = sorted((out / ".egodex.staging" / "units").iterdir())
     before = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     info_before = (out / "egodex/meta/info.json").read_bytes()
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
     assert {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units} == before
     assert (out / "egodex/meta/info.json").read_bytes() == info_before
     # one changed input rebuilds exactly its unit
@@ -153,14 +154,14 @@ def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(convert
 
     with h5py.File(clip, "a") as f:
         f.attrs["llm_description2"] = "lift the cup"
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
     after = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     changed = [k for k in before if after[k] != before[k]]
     assert len(changed) == 1 and "pick_place_1" in changed[0]
     recs = read_jsonl(out / "egodex/meta/umibridge/episodes.jsonl")
     assert recs[1]["task"] == "lift the cup"
     # a changed content config (fps) invalidates every unit of the source
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264", fps=15)
+    convert_source("egodex", raw / "egodex", out / "egodex", **kw, fps=15)
     final = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     assert all(final[k] != after[k] for k in after)
     assert json.loads((out / "egodex/meta/info.json").read_text())["fps"] == 15
@@ -242,7 +243,8 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
         return real_times(container, decode, threads)
 
     monkeypatch.setattr(validate, "container_frame_times", times)
-    convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
+    kw = {"resolution": RES, "vcodec": "h264", "keep_units": True}  # kept: a new episode converts only itself
+    convert_source("egodex", raw / "egodex", out, **kw)
     decoded = sorted(p for p, d in calls if d)
     units = out.with_name(".egodex.staging") / "units"
     n_units = len(list(units.iterdir()))
@@ -254,7 +256,7 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
     shutil.copy(src / "0.hdf5", src / "9.hdf5")
     shutil.copy(src / "0.mp4", src / "9.mp4")
     calls.clear()
-    convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
+    convert_source("egodex", raw / "egodex", out, **kw)
     decoded = [p for p, d in calls if d]
     assert len(decoded) == 1 and "pick_place_9" in decoded[0]
     assert validate_dataset(out) == []  # the full decode, as `umibridge validate` runs it

@@ -17,6 +17,16 @@ from umibridge.converters import convert_all, convert_source
 from umibridge.converters.validate import validate_dataset
 
 
+def same_content_but_encoder_threads(out: Path, reference: Path) -> bool:
+    """The datasets are equal except for the config hash, which holds the encoder's thread count
+    (a Slurm or Ray rank gets ``slurm_cpus_per_task`` threads, the local one-worker run the codec's
+    default; the frames are equal on these tiny images)."""
+    a, b = _content(out), _content(reference)
+    for c in (a, b):
+        c["identity"] = [{k: v for k, v in r.items() if k != "config_hash"} for r in c["identity"]]
+    return a == b
+
+
 def test_slurm_jobs_convert_the_shards_then_assemble_what_a_local_run_does(converted_world, tmp_path, monkeypatch):
     slurm = tmp_path / "slurm"
     bin_dir = install_fake_slurm(slurm)
@@ -39,7 +49,7 @@ def test_slurm_jobs_convert_the_shards_then_assemble_what_a_local_run_does(conve
     assert f"--dependency=afterok:{convert['job_id']}" in assemble["opts"] and assemble["returncodes"] == [0]
     assert not any(j["failed"] for j in jobs), jobs
     assert validate_dataset(out) == []
-    assert _content(out) == _content(converted_world["datasets"] / "hifi_umi")
+    assert same_content_but_encoder_threads(out, converted_world["datasets"] / "hifi_umi")
     # a re-launch finds every shard done: nothing to submit, the launcher assembles (no-op) itself
     again = convert_all(raw, tmp_path / "ds", **slurm_run)
     assert again["sources"]["hifi_umi"]["episodes"] == local["episodes"]
@@ -57,4 +67,4 @@ def test_ray_runs_the_shards_and_the_assembly_on_a_local_ray_cluster(converted_w
         ray.shutdown()
     assert got["episodes"] == converted_world["figures"]["sources"]["hifi_umi"]["episodes"]
     assert validate_dataset(out) == []
-    assert _content(out) == _content(converted_world["datasets"] / "hifi_umi")
+    assert same_content_but_encoder_threads(out, converted_world["datasets"] / "hifi_umi")

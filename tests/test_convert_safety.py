@@ -146,3 +146,27 @@ def test_a_run_refuses_to_write_while_another_process_holds_the_output(converted
         holder.wait()
     assert convert_main(args) == 0  # the kernel dropped the dead holder's lock: nothing stale to clean
     assert validate_dataset(out) == []
+
+
+def test_units_are_pruned_after_a_validated_assembly_unless_kept(egodex_dataset, tmp_path):
+    """By default staging keeps only the units' manifests (not a second copy of the dataset); a re-run
+    is still a no-op, and a grown source re-converts its pruned units and assembles what a run that
+    kept them assembles."""
+    from test_convert_faults import _content
+
+    raw, out = egodex_dataset["raw"], egodex_dataset["out"]
+    units = out.with_name(".egodex.staging") / "units"
+    assert sorted(p.name for u in units.iterdir() for p in u.iterdir()) == ["manifest.json"] * 2
+    manifests = {u.name: (u / "manifest.json").read_bytes() for u in units.iterdir()}
+    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    assert {u.name: (u / "manifest.json").read_bytes() for u in units.iterdir()} == manifests
+    assert _tree_bytes(out) == egodex_dataset["bytes"]
+    src = raw / "part1/pick_place"
+    shutil.copy(src / "0.hdf5", src / "9.hdf5")
+    shutil.copy(src / "0.mp4", src / "9.mp4")
+    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    assert not list(units.glob("*/dataset"))
+    kept = tmp_path / "kept" / "egodex"
+    convert_source("egodex", raw, kept, resolution=RES, vcodec="h264", keep_units=True)
+    assert len(list(kept.with_name(".egodex.staging").glob("units/*/dataset"))) == 3
+    assert validate_dataset(out) == [] and _content(out) == _content(kept)

@@ -34,7 +34,8 @@ import re
 import shutil
 import time
 import traceback
-from functools import lru_cache
+from collections.abc import Callable
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,7 @@ log = logging.getLogger(__name__)
 UMIBRIDGE_META = str(Path(IDENTITY_PATH).parent)  # our sidecar folder inside each dataset
 MANIFEST_FORMAT = "umibridge.convert_unit"
 VIDEO_CHECK = "decoded"  # an ok unit's videos decoded to its frame count before it was committed
+PRUNED = "pruned"  # a manifest's "dataset" once the unit's dataset was deleted after an assembly
 RUN_LOCK = "run.lock"  # in the staging folder: held by a run and its workers (executors.output_lock)
 
 
@@ -193,18 +195,25 @@ def _manifest_matches(m: dict[str, Any], in_sha: str, version: str, chash: str) 
     )
 
 
-def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str, read_inputs: bool = True
-               ) -> tuple[dict[str, Any] | None, str | None, list[list[Any]]]:
+def is_pruned(manifest: dict[str, Any]) -> bool:
+    """Whether an ok unit's one-episode dataset was deleted after an assembly (:func:`prune_units`)."""
+    return manifest.get("status") == "ok" and manifest.get("dataset") == PRUNED
+
+
+def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str, read_inputs: bool = True,
+               need_dataset: bool = False) -> tuple[dict[str, Any] | None, str | None, list[list[Any]]]:
     """The committed manifest of ``ref``'s unit (None: missing or stale), its input hash and :func:`input_stat`.
 
     Stale means another input hash, converter version or config hash, or an ok unit whose videos
     were not decoded before it was committed (an older umibridge). ``read_inputs=False`` never hashes
     an input: one whose size or mtime changed makes the unit stale (see :func:`unit_is_current`).
+    ``need_dataset``: a pruned unit counts as missing (an assembly needs its dataset again).
     """
     mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
     m = read_json(mpath) if mpath.is_file() else None
     in_sha, stat = current_input_sha256(ref, cfg.src, m, read_inputs)
     current = m is not None and in_sha is not None and _manifest_matches(m, in_sha, conv.version, chash)
+    current = current and not (need_dataset and is_pruned(m))
     if current and m.get("input_stat") != stat:
         # the bytes were hashed and are unchanged (a `touch`, a copy): record the new size and mtime, or
         # every later run hashes the input again (tiny world, egodex: 2 hashes per unit per run)
@@ -222,14 +231,16 @@ def unit_is_current(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash:
     return unit_state(conv, cfg, ref, chash, read_inputs=False)[0] is not None
 
 
-def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str | None = None) -> dict[str, Any]:
+def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str | None = None,
+                 need_dataset: bool = False) -> dict[str, Any]:
     """Build (or reuse) the unit of ``ref``; returns its manifest.
 
     A rejected episode is a committed unit too (status ``rejected``), so re-runs do not re-read it.
-    An ok unit is committed only after every frame of its videos has decoded.
+    An ok unit is committed only after every frame of its videos has decoded. ``need_dataset``
+    rebuilds a pruned unit's dataset (a current, pruned unit is reused otherwise).
     """
     chash = chash or source_config_hash(conv, cfg)
-    committed, in_sha, stat = unit_state(conv, cfg, ref, chash)
+    committed, in_sha, stat = unit_state(conv, cfg, ref, chash, need_dataset=need_dataset)
     if committed is not None:
         return committed
     # no timing in here: two runs write the same bytes (datatrove's logs keep the timings)
@@ -284,9 +295,9 @@ class ConvertShard(_pipeline_step_base()):
     name = "umibridge convert"
     type = "converter"
 
-    def __init__(self, source: str, cfg: ConvertConfig, refs: list[EpisodeRef]) -> None:
+    def __init__(self, source: str, cfg: ConvertConfig, refs: list[EpisodeRef], need_dataset: bool = False) -> None:
         super().__init__()
-        self.source, self.cfg, self.refs = source, cfg, refs
+        self.source, self.cfg, self.refs, self.need_dataset = source, cfg, refs, need_dataset
         self.launcher_pid = os.getpid()
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):  # noqa: D102 - datatrove's signature
@@ -298,7 +309,7 @@ class ConvertShard(_pipeline_step_base()):
         chash = source_config_hash(conv, self.cfg)
         mine = self.refs[rank::world_size]
         for ref in tqdm(mine, desc=f"{self.source} rank {rank}", unit="ep", disable=len(mine) < 2):
-            m = convert_unit(conv, self.cfg, ref, chash)
+            m = convert_unit(conv, self.cfg, ref, chash, need_dataset=self.need_dataset)
             self.stat_update(m["status"])
             if m["status"] == "ok":
                 self.stat_update("frames", value=m["n_frames"])
@@ -378,8 +389,37 @@ def _empty_dataset(conv: Converter, cfg: ConvertConfig, root: Path, repo_id: str
     ds.finalize()
 
 
-def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str) -> dict[str, Any]:
-    """Aggregate the committed units of ``refs`` into ``cfg.out`` (skipped when already up to date)."""
+def _rebuild_in_process(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef]) -> None:
+    chash = source_config_hash(conv, cfg)
+    for ref in refs:
+        convert_unit(conv, cfg, ref, chash, need_dataset=True)
+
+
+def prune_units(cfg: ConvertConfig, manifests: list[dict[str, Any]]) -> int:
+    """Delete the one-episode datasets of the ok units of an assembled output; returns how many.
+
+    The manifest is marked first, then the dataset deleted: a kill in between leaves a unit that a
+    later assembly rebuilds, never one that claims a half-deleted dataset.
+    """
+    pruned = 0
+    for m in manifests:
+        if m["status"] != "ok" or is_pruned(m):
+            continue
+        folder = unit_dir(cfg, m["episode_id"])
+        atomic_write_json(folder / "manifest.json", {**m, "dataset": PRUNED})
+        shutil.rmtree(folder / "dataset", ignore_errors=True)
+        pruned += 1
+    return pruned
+
+
+def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str,
+             rebuild: Callable[[list[EpisodeRef]], None] | None = None) -> dict[str, Any]:
+    """Aggregate the committed units of ``refs`` into ``cfg.out`` (skipped when already up to date).
+
+    Units pruned after an earlier assembly are rebuilt first, by ``rebuild`` (default: here, one
+    after another). Unless ``cfg.keep_units``, the units' datasets are deleted once the output is
+    in place (:func:`prune_units`).
+    """
     from umibridge.converters.cards import render_card
     from umibridge.converters.merge import merge_datasets
     from umibridge.converters.validate import DatasetInvalid, validate_dataset
@@ -396,7 +436,17 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
     build["build_hash"] = config_hash(build)
     build_path = cfg.out / UMIBRIDGE_META / "build.json"
     if build_path.is_file() and read_json(build_path).get("build_hash") == build["build_hash"]:
+        if not cfg.keep_units:
+            prune_units(cfg, manifests)
         return build
+    pruned = {m["episode_id"] for m in ok if is_pruned(m)}
+    if pruned:
+        # deterministic writer: a rebuilt unit has the bytes it had (same inputs, config and encoder threads)
+        (rebuild or partial(_rebuild_in_process, conv, cfg))([r for r in refs if r.episode_id in pruned])
+        manifests = _unit_manifests(conv, cfg, refs)
+        ok = [m for m in manifests if m["status"] == "ok"]
+        if any(is_pruned(m) for m in ok):
+            raise ConversionError(f"pruned units of {cfg.out} could not be rebuilt")
     with atomic_path(cfg.out) as tmp:
         if ok:
             roots = [unit_dir(cfg, m["episode_id"]) / "dataset" for m in ok]
@@ -417,6 +467,8 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
         if findings:
             raise DatasetInvalid(findings)
         atomic_write_json(meta / "build.json", build)
+    if not cfg.keep_units:
+        prune_units(cfg, manifests)
     return build
 
 
@@ -517,8 +569,19 @@ def _run_source(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], com
             if cfg.executor == "ray":  # Ray's executor returns once the assembly has run
                 return figures(cfg, time.perf_counter() - t0)
             return {"submitted": True, "episodes_planned": len(refs), "logging_dir": str(logging_dir)}
-    assemble(conv, cfg, refs, command)
+    rebuild = partial(_rebuild_locally, conv, cfg, chash) if cfg.executor == "local" else None
+    assemble(conv, cfg, refs, command, rebuild=rebuild)
     return figures(cfg, time.perf_counter() - t0)
+
+
+def _rebuild_locally(conv: Converter, cfg: ConvertConfig, chash: str, refs: list[EpisodeRef]) -> None:
+    """Rebuild pruned units on the run's own workers (an assembly after new or changed episodes)."""
+    tasks = max(1, min(len(refs), cfg.tasks or default_tasks(cfg.workers)))
+    # a fresh logging dir: the completion markers of an earlier rebuild of the same units (pruned again
+    # since) would skip them; a unit rebuilt before a kill is kept by convert_unit anyway
+    logging_dir = cfg.staging_dir / "datatrove" / "rebuild"
+    shutil.rmtree(logging_dir, ignore_errors=True)
+    _executor(cfg, [ConvertShard(conv.name, cfg, refs, need_dataset=True)], tasks, logging_dir).run()
 
 
 def figures(cfg: ConvertConfig, seconds: float) -> dict[str, Any]:
