@@ -4,9 +4,11 @@ Layout of one source's conversion::
 
     <out>                              # the finished LeRobot v3 dataset (replaced atomically)
     .<out name>.staging/               # resume state, kept between runs
+    ├── run.lock                       # flock held by the running conversion and its workers
     ├── units/<unit key>/              # one committed unit per episode (renamed from .partial)
     │   ├── manifest.json              # status ok|rejected, input sha256, converter version, config hash
-    │   └── dataset/                   # a finalized one-episode LeRobot dataset (status ok)
+    │   └── dataset/                   # a finalized one-episode LeRobot dataset (status ok; deleted
+    │                                  #   after the assembly unless keep_units: manifest "dataset": "pruned")
     └── datatrove/convert-<fingerprint>/   # datatrove logs and completions of this (tasks, config, inputs)
 
 1. ``discover`` lists the episodes; every unit whose manifest matches (input content hash,
@@ -21,7 +23,11 @@ Layout of one source's conversion::
    one streaming pass instead of one HF-datasets metadata load per unit; episode order = sorted
    episode ids, so every run yields the same indices), the umibridge metadata, exclusions and
    card are added, the result is validated (the videos by packet counts: their frames decoded in
-   step 2 and the merge copies packets), and only then renamed onto ``<out>``.
+   step 2 and the merge copies packets), and only then renamed onto ``<out>``. Units pruned after
+   an earlier assembly are converted again first; a run that would leave fewer episodes than
+   ``<out>`` holds is refused unless ``overwrite``.
+
+docs/convert.md lists what a run guarantees (no data loss, resumed == uninterrupted, byte for byte).
 """
 
 from __future__ import annotations
@@ -555,12 +561,7 @@ def _run_source(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], com
     if todo:
         step = ConvertShard(conv.name, cfg, todo)
         if cfg.executor == "local":
-            # Import LeRobot's writer (~6 s) once here, before the executor forks its workers, so they
-            # inherit it (executors.cpu_start_method) instead of each importing it again; the
-            # assembly below needs it in this process anyway.
-            import lerobot.datasets.lerobot_dataset  # noqa: F401
-
-            _executor(cfg, [step], tasks, logging_dir).run()
+            _run_local(cfg, step, tasks, logging_dir)
         else:  # cluster: the assembly is a dependent one-task job (Slurm: the launcher returns after submitting)
             convert_job = _executor(cfg, [step], tasks, logging_dir, job_name=f"convert-{conv.name}")
             _executor(cfg, [AssembleStep(conv.name, cfg, refs, command)], 1,
@@ -581,7 +582,16 @@ def _rebuild_locally(conv: Converter, cfg: ConvertConfig, chash: str, refs: list
     # since) would skip them; a unit rebuilt before a kill is kept by convert_unit anyway
     logging_dir = cfg.staging_dir / "datatrove" / "rebuild"
     shutil.rmtree(logging_dir, ignore_errors=True)
-    _executor(cfg, [ConvertShard(conv.name, cfg, refs, need_dataset=True)], tasks, logging_dir).run()
+    _run_local(cfg, ConvertShard(conv.name, cfg, refs, need_dataset=True), tasks, logging_dir)
+
+
+def _run_local(cfg: ConvertConfig, step: ConvertShard, tasks: int, logging_dir: Path) -> None:
+    # Import LeRobot's writer (~6 s) once here, before the executor forks its workers, so they
+    # inherit it (executors.cpu_start_method) instead of each importing it again; the
+    # assembly needs it in this process anyway.
+    import lerobot.datasets.lerobot_dataset  # noqa: F401
+
+    _executor(cfg, [step], tasks, logging_dir).run()
 
 
 def figures(cfg: ConvertConfig, seconds: float) -> dict[str, Any]:
