@@ -40,6 +40,14 @@ def test_a_missing_or_empty_src_is_an_error_that_touches_nothing(egodex_dataset,
         assert _tree_bytes(out) == egodex_dataset["bytes"]
 
 
+def test_convert_all_of_a_missing_or_foreign_raw_folder_is_an_error(tmp_path, capsys):
+    (tmp_path / "photos").mkdir()
+    for raw in (tmp_path / "no_such_raw", tmp_path):
+        assert convert_main(["all", "--raw", str(raw), "--out", str(tmp_path / "datasets")]) == 1
+        assert str(raw) in capsys.readouterr().err
+    assert not (tmp_path / "datasets").exists()
+
+
 def test_a_run_that_would_shrink_a_dataset_is_refused_without_overwrite(egodex_dataset, capsys):
     raw, out = egodex_dataset["raw"], egodex_dataset["out"]
     n = read_json(out / "meta/info.json")["total_episodes"]

@@ -69,9 +69,13 @@ def convert_all(raw: str | Path, out: str | Path, workers: int = 2, report: str 
         ``{"sources": {name: figures}, "episodes", "frames", "rejections", "seconds", "frames_per_s"}``,
         or ``{"submitted": True, "sources": ...}`` when Slurm jobs were queued (``executor="slurm"``).
     """
+    from umibridge.converters.pipeline import SourceNotFound
     from umibridge.report import update_report
 
     raw, out = Path(raw), Path(out)
+    if not any((raw / folder).is_dir() for folder in RAW_FOLDERS.values()):
+        raise SourceNotFound(f"raw folder {raw} {'has none of' if raw.is_dir() else 'does not exist; expected'} "
+                             f"the source folders {sorted(RAW_FOLDERS.values())}; nothing was written")
     overrides.setdefault("vcodec", DEMO_VCODEC)
     # staging beside the datasets folder, so OUT/ holds nothing but datasets
     staging_root = Path(overrides.pop("staging", None) or out.with_name(out.name + ".staging"))
