@@ -140,11 +140,12 @@ def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(convert
     raw, out = tmp_path / "raw", tmp_path / "ds"
     shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
     shutil.copytree(converted_world["raw"] / "hifi_umi", raw / "hifi_umi")
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    kw = {"resolution": RES, "vcodec": "h264", "keep_units": True}  # kept: a change re-converts its unit only
+    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
     units = sorted((out / ".egodex.staging" / "units").iterdir())
     before = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     info_before = (out / "egodex/meta/info.json").read_bytes()
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
     assert {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units} == before
     assert (out / "egodex/meta/info.json").read_bytes() == info_before
     # one changed input rebuilds exactly its unit
@@ -153,14 +154,14 @@ def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(convert
 
     with h5py.File(clip, "a") as f:
         f.attrs["llm_description2"] = "lift the cup"
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
     after = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     changed = [k for k in before if after[k] != before[k]]
     assert len(changed) == 1 and "pick_place_1" in changed[0]
     recs = read_jsonl(out / "egodex/meta/umibridge/episodes.jsonl")
     assert recs[1]["task"] == "lift the cup"
     # a changed content config (fps) invalidates every unit of the source
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264", fps=15)
+    convert_source("egodex", raw / "egodex", out / "egodex", **kw, fps=15)
     final = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     assert all(final[k] != after[k] for k in after)
     assert json.loads((out / "egodex/meta/info.json").read_text())["fps"] == 15
@@ -203,14 +204,14 @@ def test_video_frames_are_scaled_then_cropped_like_resize_frame(src_hw, out_hw):
     assert np.abs(diff.reshape(-1, 3).mean(0)).max() < 1.0 and np.abs(diff).mean() < 1.2 and np.abs(diff).max() <= 6
 
 
-@pytest.mark.parametrize(("overrides", "concurrent", "expected"), [
-    ({}, 1, None),  # one local worker: the codec's own default (every core)
-    ({"workers": 2}, 2, "cores // 2"),
-    ({"workers": 64}, 64, 1),  # never below one thread
-    ({"workers": 2, "encoder_threads": 3}, 2, 3),  # an explicit setting wins
-    ({"executor": "slurm", "workers": 8, "slurm_cpus_per_task": 6}, 8, 6),
+@pytest.mark.parametrize(("overrides", "expected"), [
+    ({}, None),  # one local worker: the codec's own default (every core)
+    ({"workers": 2}, "cores // 2"),
+    ({"workers": 64}, 1),  # never below one thread
+    ({"workers": 2, "encoder_threads": 3}, 3),  # an explicit setting wins
+    ({"executor": "slurm", "workers": 8, "slurm_cpus_per_task": 6}, 6),
 ])
-def test_encoders_share_the_cores_between_workers(tmp_path, overrides, concurrent, expected):
+def test_encoders_share_the_cores_between_workers(tmp_path, overrides, expected):
     import os
 
     from umibridge.converters import make_config
@@ -220,9 +221,13 @@ def test_encoders_share_the_cores_between_workers(tmp_path, overrides, concurren
     cfg = make_config("egodex", tmp_path, tmp_path / "out", **overrides)
     if expected == "cores // 2":
         expected = max(1, len(os.sched_getaffinity(0)) // 2)
-    assert default_encoder_threads(cfg, concurrent) == expected
-    conv = get_converter("egodex")  # a run setting: finished units stay valid whatever it is
-    assert source_config_hash(conv, cfg) == source_config_hash(conv, make_config("egodex", tmp_path, tmp_path / "o"))
+    assert default_encoder_threads(cfg) == expected
+    # the threads change the bitstream: units stay valid exactly while the threads they get are the same
+    conv = get_converter("egodex")
+    same = make_config("egodex", tmp_path, tmp_path / "o", encoder_threads=expected)
+    assert source_config_hash(conv, cfg) == source_config_hash(conv, same)
+    other = make_config("egodex", tmp_path, tmp_path / "o", encoder_threads=(expected or 0) + 1)
+    assert source_config_hash(conv, cfg) != source_config_hash(conv, other)
 
 
 def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(converted_world, tmp_path, monkeypatch):
@@ -238,7 +243,8 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
         return real_times(container, decode, threads)
 
     monkeypatch.setattr(validate, "container_frame_times", times)
-    convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
+    kw = {"resolution": RES, "vcodec": "h264", "keep_units": True}  # kept: a new episode converts only itself
+    convert_source("egodex", raw / "egodex", out, **kw)
     decoded = sorted(p for p, d in calls if d)
     units = out.with_name(".egodex.staging") / "units"
     n_units = len(list(units.iterdir()))
@@ -250,7 +256,7 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
     shutil.copy(src / "0.hdf5", src / "9.hdf5")
     shutil.copy(src / "0.mp4", src / "9.mp4")
     calls.clear()
-    convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
+    convert_source("egodex", raw / "egodex", out, **kw)
     decoded = [p for p, d in calls if d]
     assert len(decoded) == 1 and "pick_place_9" in decoded[0]
     assert validate_dataset(out) == []  # the full decode, as `umibridge validate` runs it

@@ -49,6 +49,61 @@ def test_atomic_path_replaces_folder(tmp_path):
     assert (d / "f").read_text() == "2"
 
 
+class Killed(BaseException):
+    """Stands for a SIGKILL: nothing after it runs (no cleanup handler may rely on it)."""
+
+
+def _folder(d: Path, version: int, n_files: int = 3) -> None:
+    d.mkdir()
+    for i in range(n_files):
+        (d / f"f{i}").write_text(str(version))
+
+
+def _whole(d: Path) -> int:
+    """The one version every file of ``d`` holds (fails on a half-deleted or mixed folder)."""
+    versions = {p.read_text() for p in d.iterdir()}
+    assert len(list(d.iterdir())) == 3 and len(versions) == 1, sorted(p.name for p in d.iterdir())
+    return int(versions.pop())
+
+
+@pytest.mark.parametrize("kill_at", ["delete", "swap"])
+def test_a_folder_replaced_then_killed_is_whole_after_recovery(tmp_path, monkeypatch, kill_at):
+    """Killed while the old folder is deleted, or between the two renames: the next writer (or
+    ``recover_replaced``) finds the old folder or the new one whole, never a half-deleted one."""
+    d = tmp_path / "ds"
+    _folder(d, 1)
+    real_rmtree, real_replace = io.shutil.rmtree, io.os.replace
+    renames = []
+
+    def rmtree_then_die(path, *args, **kwargs):
+        if Path(path).name.startswith("ds") and not Path(path).name.endswith(io.PARTIAL_SUFFIX):
+            next(Path(path).iterdir()).unlink()  # some files of the old folder already gone
+            raise Killed
+        return real_rmtree(path, *args, **kwargs)
+
+    def replace_then_die(src, dst):
+        renames.append(dst)
+        if len(renames) == 2:
+            raise Killed
+        return real_replace(src, dst)
+
+    if kill_at == "delete":
+        monkeypatch.setattr(io.shutil, "rmtree", rmtree_then_die)
+    else:
+        monkeypatch.setattr(io.os, "replace", replace_then_die)
+    partial = io.PartialPath(d)
+    _folder(partial.tmp, 2)
+    with pytest.raises(Killed):
+        partial.commit()
+    monkeypatch.undo()
+    io.recover_replaced(d)
+    assert _whole(d) == (2 if kill_at == "delete" else 1)
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"] or kill_at == "swap"
+    with io.atomic_path(d) as tmp:  # the next writer works as usual and leaves no aside folder
+        _folder(tmp, 3)
+    assert _whole(d) == 3 and [p.name for p in tmp_path.iterdir()] == ["ds"]
+
+
 def test_jsonl_ignores_torn_last_line(tmp_path):
     p = tmp_path / "x.jsonl"
     io.append_jsonl(p, {"a": 1})
@@ -173,3 +228,59 @@ def test_cpu_start_method_forks_only_without_foreign_threads(tmp_path):
     finally:
         stop.set()
         other.join()
+
+
+def test_children_forked_inside_the_guard_die_with_their_parent(tmp_path):
+    """A SIGKILLed parent cannot stop its children; the kernel kills them (PR_SET_PDEATHSIG)."""
+    import signal
+    import time
+
+    script = (
+        "import os, sys, time\n"
+        "from umibridge.executors import children_die_with_this_process\n"
+        "with children_die_with_this_process():\n"
+        "    tied = os.fork()\n"
+        "    if tied == 0:\n"
+        "        time.sleep(600); os._exit(0)\n"
+        "free = os.fork()\n"  # outside the guard: nothing changes for other forks
+        "if free == 0:\n"
+        "    time.sleep(600); os._exit(0)\n"
+        "print(tied, free, flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    tied, free = map(int, proc.stdout.readline().split())
+    proc.kill()
+    proc.wait()
+    deadline = time.monotonic() + 30  # a bound so a leak fails instead of hanging
+
+    def running(pid):
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    while running(tied) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        assert not running(tied) and running(free)
+    finally:
+        os.kill(free, signal.SIGKILL)
+
+
+def test_output_lock_refuses_a_second_holder_and_breaks_with_its_holder(tmp_path):
+    from umibridge.executors import OutputLocked, output_lock
+
+    lock = tmp_path / "staging" / "run.lock"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\nfrom umibridge.executors import output_lock\n"
+         f"with output_lock({str(lock)!r}):\n    print('held', flush=True); time.sleep(600)\n"],
+        stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(OutputLocked, match=str(holder.pid)):
+        with output_lock(lock):
+            pass
+    holder.kill()  # a killed holder leaves the file; its lock goes with it
+    holder.wait()
+    with output_lock(lock):
+        assert lock.read_text().strip() == str(os.getpid())

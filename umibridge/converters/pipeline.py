@@ -4,9 +4,11 @@ Layout of one source's conversion::
 
     <out>                              # the finished LeRobot v3 dataset (replaced atomically)
     .<out name>.staging/               # resume state, kept between runs
+    ├── run.lock                       # flock held by the running conversion and its workers
     ├── units/<unit key>/              # one committed unit per episode (renamed from .partial)
     │   ├── manifest.json              # status ok|rejected, input sha256, converter version, config hash
-    │   └── dataset/                   # a finalized one-episode LeRobot dataset (status ok)
+    │   └── dataset/                   # a finalized one-episode LeRobot dataset (status ok; deleted
+    │                                  #   after the assembly unless keep_units: manifest "dataset": "pruned")
     └── datatrove/convert-<fingerprint>/   # datatrove logs and completions of this (tasks, config, inputs)
 
 1. ``discover`` lists the episodes; every unit whose manifest matches (input content hash,
@@ -21,7 +23,11 @@ Layout of one source's conversion::
    one streaming pass instead of one HF-datasets metadata load per unit; episode order = sorted
    episode ids, so every run yields the same indices), the umibridge metadata, exclusions and
    card are added, the result is validated (the videos by packet counts: their frames decoded in
-   step 2 and the merge copies packets), and only then renamed onto ``<out>``.
+   step 2 and the merge copies packets), and only then renamed onto ``<out>``. Units pruned after
+   an earlier assembly are converted again first; a run that would leave fewer episodes than
+   ``<out>`` holds is refused unless ``overwrite``.
+
+docs/convert.md lists what a run guarantees (no data loss, resumed == uninterrupted, byte for byte).
 """
 
 from __future__ import annotations
@@ -29,23 +35,33 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import logging
+import os
 import re
 import shutil
 import time
 import traceback
-from functools import lru_cache
+from collections.abc import Callable
+from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
 
 from umibridge.converters.base import ConvertConfig, Converter, EpisodeRef, RejectedEpisode, get_converter
 from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
-from umibridge.executors import available_cores, cpu_start_method, make_executor
+from umibridge.executors import (
+    available_cores,
+    children_die_with_this_process,
+    cpu_start_method,
+    die_with_parent,
+    make_executor,
+    output_lock,
+)
 from umibridge.io import (
     atomic_path,
     atomic_write_json,
     atomic_write_text,
     config_hash,
     read_json,
+    recover_replaced,
     remove_orphan_partials,
 )
 from umibridge.schema import IDENTITY_PATH
@@ -55,10 +71,39 @@ log = logging.getLogger(__name__)
 UMIBRIDGE_META = str(Path(IDENTITY_PATH).parent)  # our sidecar folder inside each dataset
 MANIFEST_FORMAT = "umibridge.convert_unit"
 VIDEO_CHECK = "decoded"  # an ok unit's videos decoded to its frame count before it was committed
+PRUNED = "pruned"  # a manifest's "dataset" once the unit's dataset was deleted after an assembly
+RUN_LOCK = "run.lock"  # in the staging folder: held by a run and its workers (executors.output_lock)
 
 
 class ConversionError(RuntimeError):
     """A conversion could not be completed (units missing after the run, or the output failed validation)."""
+
+
+class SourceNotFound(ConversionError):
+    """``src`` does not exist or holds no episode of the source's format; nothing was written."""
+
+
+class DatasetWouldShrink(ConversionError):
+    """The run would replace an existing dataset with one of fewer episodes (allowed with ``overwrite``)."""
+
+
+def existing_episodes(out: Path) -> int | None:
+    """Episode count of the dataset already at ``out`` (None: no dataset there)."""
+    info = out / "meta" / "info.json"
+    return int(read_json(info)["total_episodes"]) if info.is_file() else None
+
+
+def refuse_to_shrink(cfg: ConvertConfig, n_episodes: int, what: str) -> None:
+    """Raise :class:`DatasetWouldShrink` when ``n_episodes`` is fewer than the dataset at ``cfg.out`` holds.
+
+    A mistyped ``src`` or a partial copy of the raw tree would otherwise silently replace a finished
+    dataset with a smaller one.
+    """
+    old = existing_episodes(cfg.out)
+    if old is not None and n_episodes < old and not cfg.overwrite:
+        raise DatasetWouldShrink(
+            f"{cfg.out} holds {old} episodes and this run would shrink it from {old} to {n_episodes} ({what}); "
+            f"nothing was changed. Check --src {cfg.src}, or pass --overwrite to replace it.")
 
 
 # ----------------------------------------------------------------------------- identities
@@ -69,8 +114,22 @@ def unit_key(episode_id: str) -> str:
 
 
 def source_config_hash(conv: Converter, cfg: ConvertConfig) -> str:
-    """Hash of everything that changes a unit's output except its input bytes and the code version."""
-    return config_hash({"converter": conv.name, **cfg.content_fields(), **conv.config_extras(cfg)})
+    """Hash of everything that changes a unit's output except its input bytes and the code version.
+
+    The encoder's thread count is a run setting to the user but changes the bitstream (libx264 at
+    224x224, 1 against 4 threads: decoded frames differ by up to 149 levels), so the threads a unit is
+    encoded with are hashed too: a resumed run keeps only units encoded as it would encode them.
+    """
+    return config_hash({"converter": conv.name, **cfg.content_fields(), **conv.config_extras(cfg),
+                        "encoder_threads": encoder_identity(cfg)})
+
+
+def encoder_identity(cfg: ConvertConfig) -> str:
+    """The encoder threads a unit of ``cfg`` gets (:func:`default_encoder_threads`); the codec's own
+    default depends on the machine's cores, so it is named with them.
+    """
+    threads = default_encoder_threads(cfg)
+    return f"codec default on {available_cores()} cores" if threads is None else str(threads)
 
 
 @lru_cache(maxsize=256)
@@ -142,18 +201,30 @@ def _manifest_matches(m: dict[str, Any], in_sha: str, version: str, chash: str) 
     )
 
 
-def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str, read_inputs: bool = True
-               ) -> tuple[dict[str, Any] | None, str | None, list[list[Any]]]:
+def is_pruned(manifest: dict[str, Any]) -> bool:
+    """Whether an ok unit's one-episode dataset was deleted after an assembly (:func:`prune_units`)."""
+    return manifest.get("status") == "ok" and manifest.get("dataset") == PRUNED
+
+
+def unit_state(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str, read_inputs: bool = True,
+               need_dataset: bool = False) -> tuple[dict[str, Any] | None, str | None, list[list[Any]]]:
     """The committed manifest of ``ref``'s unit (None: missing or stale), its input hash and :func:`input_stat`.
 
     Stale means another input hash, converter version or config hash, or an ok unit whose videos
     were not decoded before it was committed (an older umibridge). ``read_inputs=False`` never hashes
     an input: one whose size or mtime changed makes the unit stale (see :func:`unit_is_current`).
+    ``need_dataset``: a pruned unit counts as missing (an assembly needs its dataset again).
     """
     mpath = unit_dir(cfg, ref.episode_id) / "manifest.json"
     m = read_json(mpath) if mpath.is_file() else None
     in_sha, stat = current_input_sha256(ref, cfg.src, m, read_inputs)
     current = m is not None and in_sha is not None and _manifest_matches(m, in_sha, conv.version, chash)
+    current = current and not (need_dataset and is_pruned(m))
+    if current and m.get("input_stat") != stat:
+        # the bytes were hashed and are unchanged (a `touch`, a copy): record the new size and mtime, or
+        # every later run hashes the input again (tiny world, egodex: 2 hashes per unit per run)
+        m["input_stat"] = stat
+        atomic_write_json(mpath, m)
     return (m if current else None), in_sha, stat
 
 
@@ -166,23 +237,25 @@ def unit_is_current(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash:
     return unit_state(conv, cfg, ref, chash, read_inputs=False)[0] is not None
 
 
-def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str | None = None) -> dict[str, Any]:
+def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str | None = None,
+                 need_dataset: bool = False) -> dict[str, Any]:
     """Build (or reuse) the unit of ``ref``; returns its manifest.
 
     A rejected episode is a committed unit too (status ``rejected``), so re-runs do not re-read it.
-    An ok unit is committed only after every frame of its videos has decoded.
+    An ok unit is committed only after every frame of its videos has decoded. ``need_dataset``
+    rebuilds a pruned unit's dataset (a current, pruned unit is reused otherwise).
     """
     chash = chash or source_config_hash(conv, cfg)
-    committed, in_sha, stat = unit_state(conv, cfg, ref, chash)
+    committed, in_sha, stat = unit_state(conv, cfg, ref, chash, need_dataset=need_dataset)
     if committed is not None:
         return committed
+    # no timing in here: two runs write the same bytes (datatrove's logs keep the timings)
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT, "episode_id": ref.episode_id, "source_file": ref.source_file,
         "input_files": list(ref.input_files), "index_in_file": ref.index_in_file, "source_sha256": in_sha,
         "input_stat": stat,
         "converter": conv.name, "converter_version": conv.version, "config_hash": chash,
     }
-    t0 = time.perf_counter()
     with atomic_path(unit_dir(cfg, ref.episode_id)) as tmp:
         tmp.mkdir(parents=True)
         try:
@@ -205,7 +278,6 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
             manifest.update(status="rejected", reason="unreadable_input", detail=f"{type(e).__name__}: {e}")
         if manifest["status"] != "ok":
             shutil.rmtree(tmp / "dataset", ignore_errors=True)
-        manifest["seconds"] = round(time.perf_counter() - t0, 3)
         atomic_write_json(tmp / "manifest.json", manifest)
     return manifest
 
@@ -229,18 +301,21 @@ class ConvertShard(_pipeline_step_base()):
     name = "umibridge convert"
     type = "converter"
 
-    def __init__(self, source: str, cfg: ConvertConfig, refs: list[EpisodeRef]) -> None:
+    def __init__(self, source: str, cfg: ConvertConfig, refs: list[EpisodeRef], need_dataset: bool = False) -> None:
         super().__init__()
-        self.source, self.cfg, self.refs = source, cfg, refs
+        self.source, self.cfg, self.refs, self.need_dataset = source, cfg, refs, need_dataset
+        self.launcher_pid = os.getpid()
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):  # noqa: D102 - datatrove's signature
         from tqdm import tqdm
 
+        if self.cfg.executor == "local" and os.getpid() != self.launcher_pid:
+            die_with_parent()  # a worker started by a forkserver: forked children are tied at the fork
         conv = get_converter(self.source)
         chash = source_config_hash(conv, self.cfg)
         mine = self.refs[rank::world_size]
         for ref in tqdm(mine, desc=f"{self.source} rank {rank}", unit="ep", disable=len(mine) < 2):
-            m = convert_unit(conv, self.cfg, ref, chash)
+            m = convert_unit(conv, self.cfg, ref, chash, need_dataset=self.need_dataset)
             self.stat_update(m["status"])
             if m["status"] == "ok":
                 self.stat_update("frames", value=m["n_frames"])
@@ -296,7 +371,8 @@ IDENTITY_FIELDS = ("episode_index", "episode_id", "source_file", "source_sha256"
 
 def episode_records(manifests: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """``meta/umibridge/episodes.jsonl`` rows: the identity fields first, then source-specific extras."""
-    skip = {"format", "status", "input_files", "input_stat", "seconds", "converter", "reason", "detail"}
+    skip = {"format", "status", "input_files", "input_stat", "seconds", "converter", "reason", "detail",
+            "dataset"}
     rows = []
     for i, m in enumerate(m for m in manifests if m["status"] == "ok"):
         row = {"episode_index": i, **{k: m.get(k) for k in IDENTITY_FIELDS if k != "episode_index"}}
@@ -319,14 +395,44 @@ def _empty_dataset(conv: Converter, cfg: ConvertConfig, root: Path, repo_id: str
     ds.finalize()
 
 
-def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str) -> dict[str, Any]:
-    """Aggregate the committed units of ``refs`` into ``cfg.out`` (skipped when already up to date)."""
+def _rebuild_in_process(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef]) -> None:
+    chash = source_config_hash(conv, cfg)
+    for ref in refs:
+        convert_unit(conv, cfg, ref, chash, need_dataset=True)
+
+
+def prune_units(cfg: ConvertConfig, manifests: list[dict[str, Any]]) -> int:
+    """Delete the one-episode datasets of the ok units of an assembled output; returns how many.
+
+    The manifest is marked first, then the dataset deleted: a kill in between leaves a unit that a
+    later assembly rebuilds, never one that claims a half-deleted dataset.
+    """
+    pruned = 0
+    for m in manifests:
+        if m["status"] != "ok" or is_pruned(m):
+            continue
+        folder = unit_dir(cfg, m["episode_id"])
+        atomic_write_json(folder / "manifest.json", {**m, "dataset": PRUNED})
+        shutil.rmtree(folder / "dataset", ignore_errors=True)
+        pruned += 1
+    return pruned
+
+
+def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str,
+             rebuild: Callable[[list[EpisodeRef]], None] | None = None) -> dict[str, Any]:
+    """Aggregate the committed units of ``refs`` into ``cfg.out`` (skipped when already up to date).
+
+    Units pruned after an earlier assembly are rebuilt first, by ``rebuild`` (default: here, one
+    after another). Unless ``cfg.keep_units``, the units' datasets are deleted once the output is
+    in place (:func:`prune_units`).
+    """
     from umibridge.cards import render_card
     from umibridge.converters.merge import merge_datasets
     from umibridge.converters.validate import DatasetInvalid, validate_dataset
 
     manifests = _unit_manifests(conv, cfg, refs)
     ok = [m for m in manifests if m["status"] == "ok"]
+    refuse_to_shrink(cfg, len(ok), f"{len(manifests) - len(ok)} of {len(manifests)} episodes were rejected")
     repo_id = cfg.repo_id or f"umibridge/{conv.name}"
     build = {
         "format": "umibridge.convert_build", "converter": conv.name, "converter_version": conv.version,
@@ -336,7 +442,17 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
     build["build_hash"] = config_hash(build)
     build_path = cfg.out / UMIBRIDGE_META / "build.json"
     if build_path.is_file() and read_json(build_path).get("build_hash") == build["build_hash"]:
+        if not cfg.keep_units:
+            prune_units(cfg, manifests)
         return build
+    pruned = {m["episode_id"] for m in ok if is_pruned(m)}
+    if pruned:
+        # deterministic writer: a rebuilt unit has the bytes it had (same inputs, config and encoder threads)
+        (rebuild or partial(_rebuild_in_process, conv, cfg))([r for r in refs if r.episode_id in pruned])
+        manifests = _unit_manifests(conv, cfg, refs)
+        ok = [m for m in manifests if m["status"] == "ok"]
+        if any(is_pruned(m) for m in ok):
+            raise ConversionError(f"pruned units of {cfg.out} could not be rebuilt")
     with atomic_path(cfg.out) as tmp:
         if ok:
             roots = [unit_dir(cfg, m["episode_id"]) / "dataset" for m in ok]
@@ -357,6 +473,8 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
         if findings:
             raise DatasetInvalid(findings)
         atomic_write_json(meta / "build.json", build)
+    if not cfg.keep_units:
+        prune_units(cfg, manifests)
     return build
 
 
@@ -383,7 +501,7 @@ def default_tasks(workers: int) -> int:
     return 1 if workers == 1 else 4 * workers
 
 
-def default_encoder_threads(cfg: ConvertConfig, concurrent: int) -> int | None:
+def default_encoder_threads(cfg: ConvertConfig) -> int | None:
     """Threads per video encoder when ``encoder_threads`` is unset: the cores one rank has.
 
     One local worker keeps the codec's default (SVT-AV1 and x264 size themselves for every core).
@@ -393,17 +511,17 @@ def default_encoder_threads(cfg: ConvertConfig, concurrent: int) -> int | None:
     -14% over 2 runs), HiFi-UMI and EgoDex within noise (+5% and 0%). Slurm and Ray ranks get the
     CPUs they ask for (``slurm_cpus_per_task``).
 
-    Args:
-        cfg: the source config.
-        concurrent: ranks running at once on this machine (local workers, capped at the task count).
+    The split counts the workers asked for, not those a run ends up starting (fewer when fewer
+    episodes are left): the thread count changes the bitstream, so a resumed run must encode its
+    units as the uninterrupted run would have.
     """
     if cfg.encoder_threads is not None:
         return cfg.encoder_threads
     if cfg.executor != "local":
         return cfg.slurm_cpus_per_task
-    if concurrent <= 1:
+    if cfg.workers <= 1:
         return None
-    return max(1, available_cores() // concurrent)
+    return max(1, available_cores() // cfg.workers)
 
 
 def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dict[str, Any]:
@@ -414,26 +532,36 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     """
     conv = get_converter(name)
     t0 = time.perf_counter()
+    if not cfg.src.is_dir():
+        raise SourceNotFound(f"{conv.name}: source folder {cfg.src} does not exist; nothing was written")
     refs = conv.discover(cfg)
+    if not refs:
+        raise SourceNotFound(f"{conv.name}: source folder {cfg.src} holds no {conv.name} episode "
+                             f"(see docs/formats/raw_layouts.md); nothing was written")
+    # One run at a time per output, and no worker outliving its launcher (a SIGKILLed run's workers kept
+    # converting into the staging a resumed run was writing). The lock is inherited by forked workers.
+    with output_lock(cfg.staging_dir / RUN_LOCK), children_die_with_this_process():
+        return _run_source(conv, cfg, refs, command, t0)
+
+
+def _run_source(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str | None,
+                t0: float) -> dict[str, Any]:
+    recover_replaced(cfg.out)  # a kill while an older run swapped its output in
+    refuse_to_shrink(cfg, len(refs), f"{len(refs)} episodes found in {cfg.src}")
     command = command or canonical_command(conv, cfg)
     remove_orphan_partials(cfg.staging_dir / "units")
+    cfg = dataclasses.replace(cfg, encoder_threads=default_encoder_threads(cfg))
     chash = source_config_hash(conv, cfg)
     # Only the episodes without a committed, current unit are scheduled (a deleted or stale unit too,
     # which datatrove's completion markers of an earlier run would skip), and they are what the shards split.
     todo = [ref for ref in refs if not unit_is_current(conv, cfg, ref, chash)]
     tasks = max(1, min(len(todo), cfg.tasks or default_tasks(cfg.workers)))
-    cfg = dataclasses.replace(cfg, encoder_threads=default_encoder_threads(cfg, min(cfg.workers, tasks)))
     fp = config_hash({"config": chash, "version": conv.version, "tasks": tasks, "inputs": _fingerprint(todo, cfg.src)})
     logging_dir = cfg.staging_dir / "datatrove" / f"convert-{fp}"
     if todo:
         step = ConvertShard(conv.name, cfg, todo)
         if cfg.executor == "local":
-            # Import LeRobot's writer (~6 s) once here, before the executor forks its workers, so they
-            # inherit it (executors.cpu_start_method) instead of each importing it again; the
-            # assembly below needs it in this process anyway.
-            import lerobot.datasets.lerobot_dataset  # noqa: F401
-
-            _executor(cfg, [step], tasks, logging_dir).run()
+            _run_local(cfg, step, tasks, logging_dir)
         else:  # cluster: the assembly is a dependent one-task job (Slurm: the launcher returns after submitting)
             convert_job = _executor(cfg, [step], tasks, logging_dir, job_name=f"convert-{conv.name}")
             _executor(cfg, [AssembleStep(conv.name, cfg, refs, command)], 1,
@@ -442,8 +570,28 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
             if cfg.executor == "ray":  # Ray's executor returns once the assembly has run
                 return figures(cfg, time.perf_counter() - t0)
             return {"submitted": True, "episodes_planned": len(refs), "logging_dir": str(logging_dir)}
-    assemble(conv, cfg, refs, command)
+    rebuild = partial(_rebuild_locally, conv, cfg, chash) if cfg.executor == "local" else None
+    assemble(conv, cfg, refs, command, rebuild=rebuild)
     return figures(cfg, time.perf_counter() - t0)
+
+
+def _rebuild_locally(conv: Converter, cfg: ConvertConfig, chash: str, refs: list[EpisodeRef]) -> None:
+    """Rebuild pruned units on the run's own workers (an assembly after new or changed episodes)."""
+    tasks = max(1, min(len(refs), cfg.tasks or default_tasks(cfg.workers)))
+    # a fresh logging dir: the completion markers of an earlier rebuild of the same units (pruned again
+    # since) would skip them; a unit rebuilt before a kill is kept by convert_unit anyway
+    logging_dir = cfg.staging_dir / "datatrove" / "rebuild"
+    shutil.rmtree(logging_dir, ignore_errors=True)
+    _run_local(cfg, ConvertShard(conv.name, cfg, refs, need_dataset=True), tasks, logging_dir)
+
+
+def _run_local(cfg: ConvertConfig, step: ConvertShard, tasks: int, logging_dir: Path) -> None:
+    # Import LeRobot's writer (~6 s) once here, before the executor forks its workers, so they
+    # inherit it (executors.cpu_start_method) instead of each importing it again; the
+    # assembly needs it in this process anyway.
+    import lerobot.datasets.lerobot_dataset  # noqa: F401
+
+    _executor(cfg, [step], tasks, logging_dir).run()
 
 
 def figures(cfg: ConvertConfig, seconds: float) -> dict[str, Any]:
