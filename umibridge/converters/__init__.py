@@ -86,9 +86,6 @@ def convert_all(raw: str | Path, out: str | Path, workers: int = 2, report: str 
     from umibridge.report import update_report
 
     raw, out = Path(raw), Path(out)
-    if not any((raw / folder).is_dir() for folder in RAW_FOLDERS.values()):
-        raise SourceNotFound(f"raw folder {raw} {'has none of' if raw.is_dir() else 'does not exist; expected'} "
-                             f"the source folders {sorted(RAW_FOLDERS.values())}; nothing was written")
     overrides.setdefault("vcodec", DEMO_VCODEC)
     # staging beside the datasets folder, so OUT/ holds nothing but datasets
     staging_root = Path(overrides.pop("staging", None) or out.with_name(out.name + ".staging"))
@@ -96,6 +93,9 @@ def convert_all(raw: str | Path, out: str | Path, workers: int = 2, report: str 
     unknown = sorted(set(overrides) - set().union(*fields.values()))
     if unknown:  # an option no source has; one that only some have goes to those alone
         raise ConfigError(f"unknown convert option(s) {unknown}; valid: {sorted(set().union(*fields.values()))}")
+    if not any((raw / folder).is_dir() for folder in RAW_FOLDERS.values()):
+        raise SourceNotFound(f"raw folder {raw} {'has none of' if raw.is_dir() else 'does not exist; expected'} "
+                             f"the source folders {sorted(RAW_FOLDERS.values())}; nothing was written")
     t0 = time.perf_counter()
     per_source = {}
     for name, folder in RAW_FOLDERS.items():

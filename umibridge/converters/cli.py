@@ -93,7 +93,7 @@ def _run(source: str, rest: list[str]) -> dict | None:
             figures = run_source(conv.name, cfg, command=canonical_command(conv, cfg))
         except ConfigError as e:
             print(f"umibridge convert {source}: {e}", file=sys.stderr)
-            return 2
+            return None
         if cfg.report is not None:
             from umibridge.report import update_report
 

@@ -276,17 +276,17 @@ class PairingStage:
         that had read a damaged shard was then skipped onto forever. A changed file is read again
         (and sha-checked by the store) instead of trusted.
         """
-        fingerprint = getattr(self.store, "fingerprint", None)
-        if fingerprint is not None:
-            return fingerprint() if callable(fingerprint) else str(fingerprint)
         root, shards = getattr(self.store, "root", None), getattr(self.store, "shards", None)
-        if root is not None and shards is not None:
+        if root is not None and shards is not None:  # before the store's own fingerprint: that is the index's
             on_disk = []
             for s in shards:
                 path = Path(root) / s["path"]
                 st = path.stat() if path.is_file() else None
                 on_disk.append([s["path"], s["sha256"], s["bytes"], *((st.st_size, st.st_mtime_ns) if st else ())])
             return config_hash(on_disk)
+        fingerprint = getattr(self.store, "fingerprint", None)
+        if fingerprint is not None:
+            return fingerprint() if callable(fingerprint) else str(fingerprint)
         index = Path(self.cfg.features) / STORE_INDEX
         return sha256_file(index) if index.is_file() else None
 

@@ -416,7 +416,9 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
                                          "render_seconds", "frames_per_s")}
         figures["contact_sheet"] = str((report.parent if report is not None else out) / CONTACT_SHEET)
         figures["unchanged"] = True  # nothing rendered: the same world was already there
-        png = (out / CONTACT_SHEET).read_bytes() if (out / CONTACT_SHEET).is_file() else None
+        kept_sheet = out / CONTACT_SHEET
+        same = Path(figures["contact_sheet"]).resolve() == kept_sheet.resolve()
+        png = None if same or not kept_sheet.is_file() else kept_sheet.read_bytes()
     if png is not None:
         atomic_write_bytes(Path(figures["contact_sheet"]), png)
     figures["seconds"] = round(time.perf_counter() - t0, 2)
@@ -471,6 +473,7 @@ def _render_world(out: Path, scale: str, preset: ScalePreset, seed: int, workers
         png = sheet.png()
         atomic_write_bytes(tmp / CONTACT_SHEET, png)
         atomic_write_json(tmp / MANIFEST, {"format": "umibridge.synth_manifest", "code_version": CODE_VERSION,
+                                           "preset": scale, "preset_values": identity["preset_values"],
                                            "identity": identity, **figures})
         if out.exists() and overwrite:
             shutil.rmtree(out)
