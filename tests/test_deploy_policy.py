@@ -1,0 +1,82 @@
+"""Closed-loop deployment of a LeRobot policy folder on the simulated Marvin (``umibridge deploy --policy DIR``)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from marvin_fixtures import require_cfg, scripted_episode, write_dataset
+
+from umibridge.config import ConfigError
+
+CAMERAS = ("observation.images.head", "observation.images.left_wrist", "observation.images.right_wrist")
+
+
+@pytest.fixture(scope="module")
+def deploy_world(tmp_path_factory):
+    """A one-episode Marvin dataset (the held-out demonstration) and a tiny SmolVLA folder exported from it."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from umibridge.policy.adapters import make_policy
+    from umibridge.policy.export import save_policy_folder
+    from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+    from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+
+    root = tmp_path_factory.mktemp("deploy_policy")
+    _, T, g = scripted_episode(MarvinKinematics(require_cfg()), MarvinRobotConfig().home_joints_deg, n=20)
+    dataset = write_dataset(root / "marvin", T, g)
+    torch.manual_seed(0)
+    cfg = tiny_smolvla_config(build_tiny_vlm(root / "vlm", corpus=["test"]), CAMERAS)
+    policy = make_policy("smolvla", cfg)
+    stats = LeRobotDatasetMetadata("marvin", root=dataset).stats
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    return {"dataset": dataset, "policy": save_policy_folder(policy, root / "policy", pre, post)}
+
+
+def test_policy_folder_runs_closed_loop_through_the_safety_layer(deploy_world, tmp_path):
+    from umibridge.deploy import run_deploy
+
+    report = tmp_path / "report.json"
+    figures = run_deploy(deploy_world["dataset"], episode=0, steps=6, dry_run=True, report=report,
+                         policy_path=deploy_world["policy"])
+    assert figures["steps"] == 6 and not figures["soft_stopped"]
+    ident = figures["policy"]
+    assert ident["type"] == "smolvla" and ident["path"] == str(deploy_world["policy"])
+    assert len(ident["model_sha256"]) == 16 and ident["task"] == "test" and ident["mean_inference_ms"] > 0
+    # An untrained policy's actions are arbitrary: whatever the gate rejected is counted, nothing crashed,
+    # and the executed trajectory is compared with the demonstration.
+    assert isinstance(figures["safety_events"], dict)
+    assert figures["mean_tracking_error_m"] >= 0 and figures["final_tracking_error_m"] >= 0
+    assert figures["control_rate_hz"] > 0 and figures["loop_rate_hz_achieved"] > 0
+    assert json.loads(report.read_text())["deploy"]["policy"]["model_sha256"] == ident["model_sha256"]
+
+
+def test_cli_takes_a_policy_folder_and_needs_the_demonstration(deploy_world, tmp_path, capsys):
+    from umibridge.deploy import main
+
+    rc = main([f"--policy={deploy_world['policy']}", f"--dataset={deploy_world['dataset']}", "--episode=0",
+               "--robot.type=marvin", "--dry-run", "--steps=3", f"--robot.calibration_dir={tmp_path}"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert '"steps": 3' in out and '"model_sha256"' in out
+    with pytest.raises(ConfigError, match="--dataset"):
+        main([f"--policy={deploy_world['policy']}", "--robot.type=marvin", "--dry-run"])
+    with pytest.raises(ConfigError, match="policy folder"):
+        main([f"--policy={tmp_path}", "--robot.type=marvin", "--dry-run"])
+
+
+def test_a_policy_that_does_not_fit_the_marvin_is_named(deploy_world, tmp_path):
+    import shutil
+
+    from umibridge.deploy import DeployError, LeRobotPolicy
+
+    bad = tmp_path / "bad"
+    shutil.copytree(deploy_world["policy"], bad)
+    cfg = json.loads((bad / "config.json").read_text())
+    cfg["input_features"]["observation.images.top"] = cfg["input_features"].pop("observation.images.head")
+    (bad / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(DeployError, match="cameras"):
+        LeRobotPolicy(bad, task="test")
