@@ -14,12 +14,12 @@ from test_policy import TinyLam
 
 from umibridge.config import ConfigError
 from umibridge.features.store import FeatureStore
+from umibridge.pairing.activity_masks import ActivityMasks
 from umibridge.policy.data import (
     MixtureConfig,
     MixtureError,
     MixtureSampler,
     Stage2Dataset,
-    read_activity_masks,
     select_episodes,
 )
 from umibridge.policy.regularizer import RegularizerConfig
@@ -68,7 +68,7 @@ def test_robot_budget_is_seeded_nested_and_nonempty():
 def test_sample_joins_lerobot_item_with_its_wrist_features_and_mask(world, tmp_path):
     ds = Stage2Dataset(mixture(world), action_delta_indices=list(range(10)))
     store = FeatureStore(world["features"])
-    masks = read_activity_masks(world["filter"], "marvin")
+    activity = ActivityMasks(world["filter"])
     robot = next(d for d in ds.domains if d.name == "robot")
     offset = int(ds.offsets[[d.name for d in ds.domains].index("robot")])
     checked_mask = checked_end = 0
@@ -88,9 +88,9 @@ def test_sample_joins_lerobot_item_with_its_wrist_features_and_mask(world, tmp_p
             if nxt >= 0:
                 assert nxt == row + 10  # Δ = 1 s at 10 kept rows per second
                 assert torch.equal(item["wrist.f_next"][k], torch.from_numpy(np.asarray(rows[nxt], np.float32)))
-        expect = masks[ep] & (nxt >= 0)
+        expect = activity("marvin", ep) & (nxt >= 0)
         assert item["wrist.mask"].tolist() == expect.astype(float).tolist()
-        checked_mask += int(not masks[ep].all())
+        checked_mask += int(not activity("marvin", ep).all())
         checked_end += int(nxt < 0)
     assert checked_end == 1 and checked_mask >= 1  # an idle arm and an episode end were both exercised
     saved = json.loads(ds.save_selection(tmp_path / "episodes.json").read_text())
@@ -109,11 +109,15 @@ def test_task_filters_and_budget(world):
 
 
 def test_missing_masks_and_features_are_named(world, tmp_path):
-    (tmp_path / "masks.json").write_text(json.dumps({"hifi_umi": {}, "marvin": {}}))
-    with pytest.raises(MixtureError, match="miss episodes"):
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    scored = pq.read_table(world["filter"] / "masks.parquet")
+    pq.write_table(scored.filter(pc.not_equal(scored["episode_index"], 0)), tmp_path / "masks.parquet")
+    with pytest.raises(MixtureError, match=r"miss episodes \[0\]"):
         Stage2Dataset(mixture(world, filter=tmp_path))
     with pytest.raises(MixtureError, match="not found"):
-        read_activity_masks(tmp_path / "nowhere", "marvin")
+        Stage2Dataset(mixture(world, filter=tmp_path / "nowhere"))
     with pytest.raises(MixtureError, match="not a LeRobot dataset"):
         Stage2Dataset(mixture(world, robot_dataset="no_such"))
 

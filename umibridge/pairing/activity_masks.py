@@ -44,6 +44,10 @@ class ActivityMasks:
         """Datasets the masks cover."""
         return sorted({d for d, _ in self._masks})
 
+    def covers(self, dataset: str, episode_index: int) -> bool:
+        """Whether the filter scored this episode."""
+        return (dataset, int(episode_index)) in self._masks
+
     def __call__(self, dataset: str, episode_index: int) -> np.ndarray:
         """The ``(2,)`` boolean activity of (left, right) in one episode.
 

@@ -28,14 +28,14 @@ import torch
 
 from umibridge.config import ConfigError
 from umibridge.geometry import ARM_ORDER
-from umibridge.io import atomic_write_json, read_json
+from umibridge.io import atomic_write_json
+from umibridge.pairing.activity_masks import ActivityMaskError, ActivityMasks
 
 log = logging.getLogger(__name__)
 
 DOMAINS = ("umi", "robot")
 WRIST_CAMERAS = tuple(f"{arm}_wrist" for arm in ARM_ORDER)
 ROBOT_BUDGETS = (0.25, 0.5, 1.0)
-MASKS_JSON = "masks.json"
 
 
 class MixtureError(ValueError):
@@ -59,7 +59,7 @@ class MixtureConfig:
             with UMI data only).
         features: feature cache folder with the wrist cameras of both datasets (None = no
             regularizer data; L_R only).
-        filter: ``umibridge filter`` output folder (``masks.json``); None = every arm active.
+        filter: ``umibridge filter`` output folder (read by :class:`ActivityMasks`); None = every arm active.
         feature_kind: "pooled" (patch grid) or "cls" rows of the cache, as the teacher expects.
         delta_s: the LAM interval Δ in seconds (must match the Stage 1 teacher).
         seed: selects the robot budget's episodes and seeds the sampler.
@@ -98,21 +98,6 @@ class MixtureConfig:
         raw = {"umi": self.umi_weight, "robot": self.robot_weight}
         total = sum(raw.values())
         return {d: w / total for d, w in raw.items() if w > 0}
-
-
-def read_activity_masks(filter_dir: str | Path, dataset: str) -> dict[int, np.ndarray]:
-    """Per-episode ``(2,)`` bool activity (left, right) of one dataset from ``<filter>/masks.json``.
-
-    Raises:
-        MixtureError: no masks file, or the dataset is not in it.
-    """
-    path = Path(filter_dir) / MASKS_JSON
-    if not path.is_file():
-        raise MixtureError(f"{path} not found (run `umibridge filter` first)")
-    nested = read_json(path)
-    if dataset not in nested:
-        raise MixtureError(f"{path} has no masks for dataset {dataset!r} (it has {sorted(nested)})")
-    return {int(ep): np.array([bool(arms.get(a, 0)) for a in ARM_ORDER]) for ep, arms in nested[dataset].items()}
 
 
 def select_episodes(episodes: Sequence[int], budget: float, seed: int) -> list[int]:
@@ -174,7 +159,10 @@ class Stage2Dataset(torch.utils.data.Dataset):
         self.store = FeatureStore(config.features) if config.features is not None else None
         self.datasets: dict[str, Any] = {}
         self.domains: list[DomainIndex] = []
-        self.masks: dict[str, dict[int, np.ndarray]] = {}
+        try:
+            self.masks = ActivityMasks(config.filter) if config.filter is not None else None
+        except ActivityMaskError as e:
+            raise MixtureError(str(e)) from e
         names = {"umi": config.umi_dataset, "robot": config.robot_dataset}
         for domain in config.weights():
             root = config.datasets / names[domain]
@@ -186,9 +174,8 @@ class Stage2Dataset(torch.utils.data.Dataset):
             self.datasets[domain] = ds
             episodes = self._episodes(domain, ds)
             self.domains.append(self._index(domain, names[domain], episodes, ds))
-            if config.filter is not None:
-                self.masks[domain] = read_activity_masks(config.filter, names[domain])
-                missing = [e for e in episodes if e not in self.masks[domain]]
+            if self.masks is not None:
+                missing = [e for e in episodes if not self.masks.covers(names[domain], e)]
                 if missing:
                     raise MixtureError(f"activity masks of {names[domain]} miss episodes {missing[:10]}")
         self.offsets = np.cumsum([0] + [len(d) for d in self.domains])
@@ -271,7 +258,7 @@ class Stage2Dataset(torch.utils.data.Dataset):
         if self.store is None:
             return {"wrist.mask": torch.zeros(len(ARM_ORDER))}
         ep = int(dom.episode[j])
-        active = self.masks[dom.name][ep] if dom.name in self.masks else np.ones(len(ARM_ORDER), dtype=bool)
+        active = self.masks(dom.dataset, ep) if self.masks is not None else np.ones(len(ARM_ORDER), dtype=bool)
         return wrist_sample(self.store, dom.dataset, ep, int(dom.row[j]), int(dom.next_row[j]), active,
                             self.config.feature_kind)
 
@@ -332,6 +319,9 @@ class WristFeatureLookup:
         dataset_root: the LeRobot dataset being trained on.
         dataset: its name in the feature cache.
         filter_dir: ``umibridge filter`` output (None = every arm active).
+
+    Raises:
+        ActivityMaskError: no masks there (at construction) or an episode they miss (per call).
         delta_s: Δ in seconds.
         kind: "pooled" or "cls".
     """
@@ -346,7 +336,7 @@ class WristFeatureLookup:
         meta = LeRobotDatasetMetadata(dataset, root=dataset_root)
         self.from_index = dict(zip((int(e) for e in meta.episodes["episode_index"]),
                                    (int(f) for f in meta.episodes["dataset_from_index"]), strict=True))
-        self.masks = read_activity_masks(filter_dir, dataset) if filter_dir is not None else {}
+        self.masks = ActivityMasks(filter_dir) if filter_dir is not None else None
         steps = delta_s * self.store.fps(dataset, WRIST_CAMERAS[0])
         if abs(steps - round(steps)) > 1e-6:
             raise MixtureError(f"delta_s={delta_s} is not a whole number of cached rows of {dataset}")
@@ -363,9 +353,8 @@ class WristFeatureLookup:
             if row >= len(frames) or (row >= 0 and int(frames[row]) != frame):
                 row = -1
             nxt = row + self.offset if row >= 0 and row + self.offset < len(frames) else -1
-            if self.masks and int(ep) not in self.masks:
-                raise MixtureError(f"no activity mask for {self.dataset} episode {ep}; re-run `umibridge filter`")
-            active = self.masks.get(int(ep), np.ones(len(ARM_ORDER), dtype=bool))
+            # An episode the filter did not score raises ActivityMaskError naming it.
+            active = self.masks(self.dataset, int(ep)) if self.masks is not None else np.ones(len(ARM_ORDER), bool)
             samples.append(wrist_sample(self.store, self.dataset, int(ep), row, nxt, active, self.kind))
         return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
 
