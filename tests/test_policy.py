@@ -44,7 +44,8 @@ class TinyLam(nn.Module):
 
     def predict_residual(self, f_t, z, view, slots=None):
         slots = torch.ones(2, dtype=torch.bool) if slots is None else slots
-        lat = ((z + self.slot_embedding) * slots[None, :, None]).sum(1)
+        slots = slots.expand(z.shape[0], -1) if slots.ndim == 1 else slots  # (2,) for all rows or (N, 2) per row
+        lat = ((z + self.slot_embedding) * slots[:, :, None]).sum(1)
         e = self.view_embedding.weight[self.views.index(view)].expand(f_t.shape[0], -1)
         return self.fdm(torch.cat([f_t.flatten(1), lat, e], -1)).view_as(f_t)
 
@@ -184,6 +185,11 @@ def test_load_teacher_from_a_stage1_checkpoint(tmp_path):
     z_hat = torch.randn(3, 12, requires_grad=True)
     pred = teacher.wrist_residual(f_t, z_hat, arm)
     assert pred.shape == teacher.residual_target(f_t, f_next).shape
+    for i, k in enumerate(arm.tolist()):  # one batched call == one call per row with only its arm's slot
+        in_slot = torch.zeros(1, 2, 12)
+        in_slot[0, k] = z_hat[i].detach()
+        one = teacher.model.predict_residual(f_t[i:i + 1], in_slot, "wrist", torch.arange(2) == k)
+        assert torch.allclose(pred[i:i + 1], one, atol=1e-6)
     pred.sum().backward()
     assert z_hat.grad is not None and all(p.grad is None for p in teacher.model.parameters())
 

@@ -175,12 +175,21 @@ class LatentActionModel(nn.Module):
             z: ``(B, 2, d)`` latents in arm slots (left, right).
             view: one of :data:`VIEWS`.
             slots: ``(2,)`` bool, which arm slots are present (default both); absent slots are
-                dropped from the sequence, so their content cannot matter.
+                dropped from the sequence, so their content cannot matter. ``(B, 2)`` bool gives
+                each row its own present slots (the same number in every row), so rows with
+                different arms share one call.
         """
         x = self.fdm_in(self.tokens(f_t)) + self.fdm_pos
         lat = self.from_latent(z) + self.arm_slots
         if slots is not None:  # absent slots leave the sequence entirely, so they cannot matter
-            lat = lat[:, torch.as_tensor(slots, dtype=torch.bool, device=lat.device)]
+            slots = torch.as_tensor(slots, dtype=torch.bool, device=lat.device)
+            if slots.ndim == 1:
+                lat = lat[:, slots]
+            else:
+                present = slots.sum(1)
+                if bool((present != present[0]).any()):
+                    raise ModelConfigError("per-row slots must have the same number of present arms in every row")
+                lat = lat[slots].reshape(lat.shape[0], int(present[0]), lat.shape[-1])
         seq = torch.cat([lat, x], 1) + self.view_embedding.weight[VIEWS.index(view)]
         return self.fdm_out(self.fdm(seq)[:, lat.shape[1]:])
 

@@ -46,7 +46,10 @@ class Stage1Model(Protocol):
         ...
 
     def predict_residual(self, f_t: Tensor, z: Tensor, view: str, slots: Tensor | None = None) -> Tensor:
-        """FDM F_omega: Δf̂ from f_t, the latents in arm slots ``(N, 2, d)`` and e_view; ``slots`` = present arms."""
+        """FDM F_omega: Δf̂ from f_t, the latents in arm slots ``(N, 2, d)`` and e_view.
+
+        ``slots`` = present arms, ``(2,)`` bool for every row or ``(N, 2)`` bool per row.
+        """
         ...
 
     def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
@@ -106,31 +109,29 @@ class LamTeacher:
     def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor) -> Tensor:
         """z* under ``no_grad``: the target carries no graph into the teacher or the features."""
         self._frozen()
-        with torch.no_grad():
+        with torch.inference_mode():  # a target: no graph, no version counters
             z = self.model.encode(f_t, f_next)
-            return z[torch.arange(z.shape[0], device=z.device), arm].float()
+            z = z[torch.arange(z.shape[0], device=z.device), arm].float()
+        return z.clone()  # an ordinary tensor again, usable in the autograd graph of L_align
 
     def wrist_residual(self, f_t: Tensor, z: Tensor, arm: Tensor) -> Tensor:
-        """Δf̂ with the graph through the frozen FDM into ``z`` (the teacher's weights need no grad)."""
+        """Δf̂ with the graph through the frozen FDM into ``z`` (the teacher's weights need no grad).
+
+        One FDM call for every row: each row's latent sits in its own arm's slot and only that
+        slot is present (per-row slots), exactly as a call per arm would compute it; one call
+        instead of two halves the per-op overhead that dominates at Stage 2's batch sizes.
+        """
         self._frozen()
-        out: Tensor | None = None
-        for k in torch.unique(arm).tolist():
-            rows = (arm == k).nonzero(as_tuple=True)[0]
-            slots = torch.zeros(2, dtype=torch.bool, device=z.device)
-            slots[k] = True
-            in_slots = z.new_zeros(len(rows), 2, z.shape[-1]).index_copy(1, torch.tensor([k], device=z.device),
-                                                                          z[rows].unsqueeze(1))
-            pred = self.model.predict_residual(f_t[rows], in_slots, self.wrist_view, slots)
-            if out is None:
-                out = pred.new_zeros(f_t.shape[0], *pred.shape[1:])
-            out = out.index_copy(0, rows, pred)
-        return out
+        slots = torch.nn.functional.one_hot(arm, 2).bool()
+        in_slots = z.unsqueeze(1) * slots.unsqueeze(-1).to(z.dtype)  # the absent slot is dropped by the FDM
+        return self.model.predict_residual(f_t, in_slots, self.wrist_view, slots)
 
     def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
         """Δf^W on the FDM's grid (no graph)."""
         self._frozen()
-        with torch.no_grad():
-            return self.model.residual_target(f_t, f_next).float()
+        with torch.inference_mode():
+            target = self.model.residual_target(f_t, f_next).float()
+        return target.clone()
 
 
 def checkpoint_folder(path: str | Path) -> Path:
