@@ -59,8 +59,11 @@ lam: $(STAMP)
 		--datasets $(OUT)/datasets --pairs $(OUT)/pairs --filter $(OUT)/filter --out $(OUT)/lam \
 		--seed $(SEED) --threads $(WORKERS) --report $(OUT)/report.json
 
+# Stage 2 (needs `make lam`): the tiny SmolVLA on hifi_umi + marvin for 300 updates with the Stage 1 teacher.
 policy: $(STAMP)
-	@echo "policy: Stage 2 trainer not implemented yet (no issue filed); see README 'Status'"
+	$(BIN)/umibridge train-policy --config_path pipelines/policy_demo.yaml --teacher $(OUT)/lam \
+		--data.datasets $(OUT)/datasets --data.features $(OUT)/features --data.filter $(OUT)/filter \
+		--out $(OUT)/policy --seed $(SEED) --report $(OUT)/report.json
 
 publish: $(STAMP)
 	$(BIN)/umibridge publish $(OUT)/datasets/hifi_umi --repo-id local/umibridge-demo-hifi-umi --dry-run

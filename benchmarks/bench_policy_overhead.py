@@ -3,17 +3,19 @@
 ``ratio`` = updates/s of Ours (L_R + λ_A L_align + λ_D L_policy-dyn, λ = 1) ÷ updates/s of Naive
 Co-training (L_R alone), for the SAME preprocessed batch and the same tiny SmolVLA. Each update is
 forward + backward + AdamW step. The teacher is the real Stage 1 ``LatentActionModel`` (random
-weights, the demo's sizes) on cached-feature-shaped pooled grids, so the figure isolates the head,
-the frozen teacher's forward and the backward through its FDM; data loading is excluded because
-both arms read the same frames. Target: ratio >= 0.8.
+weights, the demo's cpu-small sizes) on cached-feature-shaped pooled grids, so the figure isolates
+the head, the frozen teacher's forward and the backward through its FDM; data loading is excluded
+because both arms read the same frames. Target: ratio >= 0.8.
 
-Measured (2 shared cores, 1 thread, batch 8): ratio 0.51 with the 256-wide head and 0.51 with
-the 64-wide one. So the frozen LAM's forward and its FDM backward dominate, not the head. On the
-0.44 M-parameter tiny SmolVLA, that fixed cost is as large as the policy's own update; it does
-not grow with the policy, so the ratio rises toward 1 for a real VLA.
+Each arm runs at least ``MIN_SECONDS`` of updates per repeat; ``REPEATS`` interleaved repeats
+(so drift in the shared machine's load hits both arms alike) give min / median / max updates/s
+and the ratio of the medians. Ours does strictly more work than Naive on the same batch, so a
+ratio above ``MAX_PLAUSIBLE_RATIO`` is physically impossible and fails the run, as does a
+non-finite one.
 
-The two arms alternate :data:`REPEATS` times and each keeps its fastest run (slower runs measure
-other load on this shared machine, not the code).
+Measured on 2 shared cores, 1 thread, batch 8 (docs/policy.md has the history): ratio 0.51 with
+one FDM call per arm and autograd-tracked teacher targets; with both arms in one FDM call
+(per-row slots) and the targets under ``inference_mode``, see the JSON.
 """
 
 from __future__ import annotations
@@ -24,13 +26,14 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "outputs/bench/policy_overhead.json"
 BATCH = 8
-UPDATES = 10
-REPEATS = 3
+MIN_SECONDS, REPEATS = 2.0, 5
+MAX_PLAUSIBLE_RATIO = 1.05  # Ours = Naive's update + the regularizer: it cannot be faster beyond noise
 GRID, FEATURE_DIM = 16, 32  # the demo cache's pooled wrist grids (tiny encoder)
 HEAD_WIDTH = 64  # pipelines/policy_demo.yaml: the head scaled to the 64-wide tiny VLM (256 for real VLMs)
 CAMERAS = ("observation.images.head", "observation.images.left_wrist", "observation.images.right_wrist")
@@ -79,31 +82,42 @@ def main() -> int:
             opt.zero_grad(set_to_none=True)
 
         update()  # warm-up
-        t0 = time.perf_counter()
-        for _ in range(UPDATES):
+        done, t0 = 0, time.perf_counter()
+        while done < 2 or time.perf_counter() - t0 < MIN_SECONDS:
             update()
+            done += 1
+        elapsed = time.perf_counter() - t0
         adapter.close()
-        return UPDATES / (time.perf_counter() - t0)
+        return done / elapsed
 
     naive, ours = [], []
-    for _ in range(REPEATS):
+    for _ in range(REPEATS):  # interleaved
         naive.append(updates_per_s(False))
         ours.append(updates_per_s(True))
+    ratio = float(np.median(ours) / np.median(naive))
+    summary = lambda xs: {"min": min(xs), "median": float(np.median(xs)), "max": max(xs)}  # noqa: E731
     result = {
-        "ratio": max(ours) / max(naive),
+        "ratio": ratio,
+        "ratio_means": "median Ours updates/s over median Naive Co-training updates/s",
         "target": 0.8,
-        "ours_updates_per_s": max(ours),
-        "naive_updates_per_s": max(naive),
-        "runs": {"ours": ours, "naive": naive},
+        "ours_updates_per_s": summary(ours),
+        "naive_updates_per_s": summary(naive),
+        "ratio_per_repeat": [o / n for o, n in zip(ours, naive, strict=True)],
+        "repeats": REPEATS,
+        "min_seconds_per_repeat": MIN_SECONDS,
         "batch_size": BATCH,
         "head_width": HEAD_WIDTH,
-        "updates_per_run": UPDATES,
         "teacher": "LatentActionModel(feature_dim=32, grid=16), random weights",
         "policy": "tiny SmolVLA (umibridge.policy.tiny_smolvla), 3 cameras, CPU, 1 thread",
     }
     OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(json.dumps(result, indent=2))
-    print(json.dumps(result, indent=2))
+    OUT.write_text(json.dumps(result, indent=2) + "\n")
+    if not np.isfinite(ratio) or not 0 < ratio <= MAX_PLAUSIBLE_RATIO:
+        raise SystemExit(f"policy_overhead: impossible ratio {ratio:.3f} (Ours cannot outrun Naive Co-training)")
+    print(f"  Ours {np.median(ours):.2f} vs Naive {np.median(naive):.2f} updates/s (median of {REPEATS}), "
+          f"batch {BATCH}")
+    print(f"policy_overhead: ratio={ratio:.2f} (Stage 2 updates/s of Ours over Naive Co-training, same batch "
+          f"and tiny SmolVLA, target 0.8)")
     return 0
 
 

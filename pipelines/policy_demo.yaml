@@ -15,6 +15,7 @@ data:
   umi_weight: 1.0
   robot_weight: 1.0
   robot_budget: 1.0
+  robot_held_out: 1  # the last Marvin episode: what `make demo` deploys the policy on
 regularizer:
   enabled: true
   head_width: 64

@@ -27,12 +27,13 @@ class DemoConfig:
     workers: int = 2  # local datatrove workers for conversion and extraction
     deploy_steps: int = 60  # closed-loop control steps of the final simulated deployment
     lam_steps: int = 300  # Stage 1 updates of the cpu-small LAM (docs/lam.md: timing on 2 cores)
+    policy_steps: int = 60  # Stage 2 updates of the tiny SmolVLA, batch 4 (docs/policy.md: timing on 2 cores)
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise ConfigError(f"unknown scale {self.scale!r}; choose one of {SCALES}")
-        if self.lam_steps < 1:
-            raise ConfigError("lam_steps must be >= 1")
+        if self.lam_steps < 1 or self.policy_steps < 1:
+            raise ConfigError("lam_steps and policy_steps must be >= 1")
         if self.workers < 1:
             raise ConfigError("workers must be >= 1")
         self.out = Path(self.out)
@@ -84,9 +85,18 @@ def run_demo(cfg: DemoConfig) -> dict:
     # Table II evaluation lands with `eval-lam`; until then the report says so instead of faking figures.
     update_report(report, "evaluate", {"status": "not implemented yet (Table II evaluation: eval-lam)"})
 
+    from umibridge.policy.cli import demo_config, train_policy_report
+
+    # Stage 2 (report key ``policy``): the tiny SmolVLA post-trained with the Stage 1 teacher just trained.
+    policy_cfg = demo_config(out / "policy", datasets, features, out / "filter", out / "lam", cfg.policy_steps,
+                             batch_size=4, seed=cfg.seed)
+    trained = stage("policy", train_policy_report, policy_cfg, report)
+
     from umibridge.deploy import run_deploy
 
-    stage("deploy", run_deploy, datasets / "marvin", episode=0, steps=cfg.deploy_steps, dry_run=True, report=report)
+    # That policy, in closed loop on the simulated Marvin, from the held-out Marvin episode it never saw.
+    stage("deploy", run_deploy, datasets / "marvin", episode=trained["held_out"]["robot"]["episodes"][0],
+          steps=cfg.deploy_steps, dry_run=True, report=report, policy_path=trained["policy"])
 
     update_report(report, "demo", {"scale": cfg.scale, "seed": cfg.seed, "seconds_per_stage": timings,
                                    "total_seconds": round(sum(timings.values()), 2)})

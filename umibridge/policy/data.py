@@ -54,6 +54,8 @@ class MixtureConfig:
         robot_weight: relative sampling weight of robot samples (0 = UMI-only). UMI : robot =
             umi_weight : robot_weight per drawn sample, whatever the datasets' sizes.
         robot_budget: fraction of robot episodes used (0.25 / 0.5 / 1.0), chosen by ``seed``.
+        robot_held_out: the last N robot episodes (by index) are never drawn: a test set for
+            deployment (``umibridge deploy --policy DIR --episode N``); the budget applies to the rest.
         tasks: keep only episodes of these tasks, both domains (empty = all).
         umi_only_tasks: tasks whose ROBOT episodes are dropped (the transfer setting: target tasks
             with UMI data only).
@@ -71,6 +73,7 @@ class MixtureConfig:
     umi_weight: float = 1.0
     robot_weight: float = 1.0
     robot_budget: float = 1.0
+    robot_held_out: int = 0
     tasks: list[str] = field(default_factory=list)
     umi_only_tasks: list[str] = field(default_factory=list)
     features: Path | None = None
@@ -88,6 +91,8 @@ class MixtureConfig:
             raise ConfigError("umi_weight and robot_weight must be >= 0 and not both 0")
         if self.robot_budget not in ROBOT_BUDGETS:
             raise ConfigError(f"robot_budget must be one of {ROBOT_BUDGETS}, got {self.robot_budget}")
+        if self.robot_held_out < 0:
+            raise ConfigError(f"robot_held_out must be >= 0, got {self.robot_held_out}")
         if self.feature_kind not in ("pooled", "cls"):
             raise ConfigError(f"feature_kind must be 'pooled' or 'cls', got {self.feature_kind!r}")
         if self.delta_s <= 0:
@@ -159,6 +164,7 @@ class Stage2Dataset(torch.utils.data.Dataset):
         self.store = FeatureStore(config.features) if config.features is not None else None
         self.datasets: dict[str, Any] = {}
         self.domains: list[DomainIndex] = []
+        self.held_out: list[int] = []
         try:
             self.masks = ActivityMasks(config.filter) if config.filter is not None else None
         except ActivityMaskError as e:
@@ -184,8 +190,16 @@ class Stage2Dataset(torch.utils.data.Dataset):
     def _episodes(self, domain: str, ds: Any) -> list[int]:
         cfg = self.config
         table = ds.meta.episodes
+        if domain == "robot" and cfg.robot_held_out:
+            every = sorted(int(e) for e in table["episode_index"])
+            if cfg.robot_held_out >= len(every):
+                raise MixtureError(f"robot_held_out={cfg.robot_held_out} leaves no robot episode of {ds.root} "
+                                   f"({len(every)} in all) to train on")
+            self.held_out = every[-cfg.robot_held_out:]
         keep = []
         for ep, tasks in zip(table["episode_index"], table["tasks"], strict=True):
+            if int(ep) in self.held_out and domain == "robot":
+                continue
             if cfg.tasks and not set(tasks) & set(cfg.tasks):
                 continue
             if domain == "robot" and set(tasks) & set(cfg.umi_only_tasks):
@@ -271,6 +285,7 @@ class Stage2Dataset(torch.utils.data.Dataset):
             "seed": self.config.seed,
             "tasks": list(self.config.tasks),
             "umi_only_tasks": list(self.config.umi_only_tasks),
+            "held_out": {"robot": {"dataset": self.config.robot_dataset, "episodes": self.held_out}},
             "episodes": {d.name: {"dataset": d.dataset, "episodes": d.episodes, "frames": len(d)}
                          for d in self.domains},
         }

@@ -74,6 +74,7 @@ class PolicyTrainConfig:
         stop_at: end this invocation after this many updates (checkpointed; continue with
             ``resume``), for time-sliced jobs. None = run to ``steps``.
         progress: show a tqdm progress bar.
+        report: demo report JSON to update under ``policy`` (None: none).
     """
 
     out: Path = Path("outputs/policy")
@@ -93,9 +94,10 @@ class PolicyTrainConfig:
     resume: bool = False
     stop_at: int | None = None
     progress: bool = True
+    report: Path | None = None
 
     def __post_init__(self) -> None:
-        for name in ("out", "policy_path", "teacher"):
+        for name in ("out", "policy_path", "teacher", "report"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 setattr(self, name, Path(value))
@@ -206,7 +208,7 @@ def build_policy(cfg: PolicyTrainConfig, device: torch.device) -> nn.Module:
     metas = _metadata(cfg)
     image_keys = sorted(set.intersection(*[set(m.camera_keys) for m in metas]))
     tasks = [t for m in metas for t in m.tasks.index]
-    vlm = cfg.out / "tiny_vlm"
+    vlm = (cfg.out / "tiny_vlm").resolve()  # absolute: the exported policy's config names it, from any cwd
     if not (vlm / "config.json").is_file():
         build_tiny_vlm(vlm, corpus=tasks)
     return make_policy("smolvla", tiny_smolvla_config(vlm, image_keys, device=device.type)).to(device)
@@ -423,6 +425,7 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
             "world_size": dist_info.world_size,
             "final": {k: last[k] for k in ("loss", "loss_R", "loss_align", "loss_policy_dyn") if k in last},
             "policy": str(policy_dir),
+            "held_out": dataset.selection()["held_out"],
             "policy_type": cfg.policy_type,
             "regularizer": cfg.regularizer.enabled,
             "metrics": str(metrics_path),
