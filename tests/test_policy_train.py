@@ -106,6 +106,12 @@ def test_task_filters_and_budget(world):
     assert len(quarter.domains[1].episodes) == max(1, int(np.ceil(0.25 * len(full.domains[1].episodes))))
     umi_only = Stage2Dataset(mixture(world, robot_weight=0.0))
     assert [d.name for d in umi_only.domains] == ["umi"]
+    every = full.domains[1].episodes
+    held = Stage2Dataset(mixture(world, robot_held_out=1))  # the deployment test set is never drawn
+    assert held.held_out == every[-1:] and held.domains[1].episodes == every[:-1]
+    assert held.selection()["held_out"]["robot"]["episodes"] == every[-1:]
+    with pytest.raises(MixtureError, match="leaves no robot episode"):
+        Stage2Dataset(mixture(world, robot_held_out=len(every)))
 
 
 def test_missing_masks_and_features_are_named(world, tmp_path):
