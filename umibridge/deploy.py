@@ -134,6 +134,10 @@ class LeRobotPolicy:
         self.device = torch.device(device)
         cfg = PreTrainedConfig.from_pretrained(self.path)
         cfg.device = self.device.type
+        if cfg.type == "smolvla":  # its VLM processor needs num2words (or the stand-in) to build
+            from umibridge.policy.tiny_smolvla import ensure_num2words
+
+            ensure_num2words()
         self.type = cfg.type
         self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg).to(self.device).eval()
         self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=str(self.path))

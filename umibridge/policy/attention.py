@@ -122,6 +122,9 @@ def load_policy(path: str | Path, device: str = "cpu"):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
+    from umibridge.policy.tiny_smolvla import ensure_num2words
+
+    ensure_num2words()  # SmolVLM's processor refuses to build without num2words (or the stand-in)
     cfg = PreTrainedConfig.from_pretrained(path)
     cfg.device = device
     policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg).eval()
@@ -152,17 +155,20 @@ def attention_figure(policies: list[str | Path], frame: dict[str, Any], out: str
     if HEAD_CAMERA not in frame:
         raise AttentionError(f"the frame has no {HEAD_CAMERA!r}")
     image = frame[HEAD_CAMERA].permute(1, 2, 0).float().clamp(0, 1).numpy()
-    labels = labels or [Path(p).name for p in policies]
-    fig, axes = plt.subplots(1, len(policies), figsize=(4 * len(policies), 4.3), squeeze=False)
-    for ax, path, label in zip(axes[0], policies, labels, strict=True):
+    labels = labels or [f"{Path(p).parent.name}/{Path(p).name}" for p in policies]
+    grids = []
+    for path in policies:
         policy, pre = load_policy(path)
         obs = {k: v for k, v in frame.items() if k.startswith("observation.")}
         obs["task"] = frame["task"]
         torch.manual_seed(seed)
-        grid = head_camera_attention(policy, pre(obs), layer, head)[0]
+        grids.append(head_camera_attention(policy, pre(obs), layer, head)[0])
+    top = max(float(g.max()) for g in grids)  # one colour scale, so the panels compare
+    fig, axes = plt.subplots(1, len(policies), figsize=(4 * len(policies), 4.3), squeeze=False)
+    for ax, grid, label in zip(axes[0], grids, labels, strict=True):
         ax.imshow(image)
         ax.imshow(grid, cmap="inferno", alpha=0.55, extent=(0, image.shape[1], image.shape[0], 0),
-                  interpolation="bilinear")
+                  interpolation="bilinear", vmin=0.0, vmax=top)
         ax.set(title=f"{label}\nhead-camera mass {grid.sum():.2f} (layer {layer}, head {head})")
         ax.axis("off")
     fig.suptitle(f"action-query attention on the head camera: {frame['task']}")
