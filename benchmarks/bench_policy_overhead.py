@@ -13,9 +13,11 @@ and the ratio of the medians. Ours does strictly more work than Naive on the sam
 ratio above ``MAX_PLAUSIBLE_RATIO`` is physically impossible and fails the run, as does a
 non-finite one.
 
-Measured on 2 shared cores, 1 thread, batch 8 (docs/policy.md has the history): ratio 0.51 with
-one FDM call per arm and autograd-tracked teacher targets; with both arms in one FDM call
-(per-row slots) and the targets under ``inference_mode``, see the JSON.
+Measured on 2 shared cores, 1 thread, batch 8, back to back (docs/policy.md has the table and a
+per-part breakdown): ratio 0.62 with one FDM call per arm, 0.63 with both arms in one FDM call
+(per-row slots) and the targets under ``inference_mode``. What remains is computed work: the IDM
+target, the FDM forward and backward into ẑ, the head, and the backward through the VLM layers
+that only H_t reaches. It is about 30 ms against a 50 ms update of the 0.44 M-parameter policy.
 """
 
 from __future__ import annotations
