@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-STAGES = ("synth", "convert", "features", "pair", "filter", "lam", "evaluate", "deploy", "demo")
+STAGES = ("synth", "convert", "features", "pair", "filter", "lam", "evaluate", "policy", "deploy", "demo")
 ERROR_KEYS = ("error", "errors", "exception", "traceback")
 
 
