@@ -1,8 +1,8 @@
 """The Stage 1 latent action model: IDM Q_φ, FDM F_ω and the linear action decoder D_U.
 
-* ``encode(f_t, f_next) -> z (B, 2, d)``: the IDM reads the patch tokens of both cached pooled
-  grids (plus a learned time embedding telling t from t+Δ and a position embedding) and one
-  learned query token per arm (left, right); the query outputs are the per-arm latents. It is
+* ``encode(f_t, f_next) -> z (B, 2, d)``: the IDM reads one token per patch of the cached pooled
+  grid, ``[f_t, f_{t+Δ} − f_t]`` projected, plus a position embedding, and one learned query
+  token per arm (left, right); the query outputs are the per-arm latents. It is
   view-agnostic (no view embedding): a head or ego view yields both arms' latents, a wrist view
   is read at its own arm's query.
 * ``predict_residual(f_t, z, view, slots) -> Δf̂ (B, g², D)``: the FDM reads the tokens of f_t,
@@ -121,9 +121,8 @@ class LatentActionModel(nn.Module):
         self.cfg = cfg
         tokens, w = cfg.token_grid**2, cfg.width
         # ---- IDM Q_phi
-        self.idm_in = nn.Linear(cfg.feature_dim, w)
+        self.idm_in = nn.Linear(2 * cfg.feature_dim, w)  # per patch: [f_t, f_{t+delta} - f_t]
         self.idm_pos = nn.Parameter(torch.randn(1, tokens, w) * 0.02)
-        self.idm_time = nn.Parameter(torch.randn(2, 1, w) * 0.02)  # t, t + delta
         self.arm_queries = nn.Parameter(torch.randn(len(ARM_ORDER), w) * 0.02)
         self.idm = _transformer(cfg, cfg.idm_layers)
         self.to_latent = nn.Linear(w, cfg.latent_dim)
@@ -137,6 +136,12 @@ class LatentActionModel(nn.Module):
         self.fdm_out = nn.Linear(w, cfg.feature_dim)
         # ---- D_U (linear)
         self.action_decoder = nn.Linear(cfg.latent_dim, cfg.horizon * ARM_DIM)
+        # Start D_U at the mean chunk (zero normalised dp and g, identity rotation): a random bias is a
+        # random rotation (~1.5 rad of geodesic error), and removing that error first drove every
+        # latent to one constant (measured: latent std over a batch 0.07 -> 0.01 in 30 updates).
+        with torch.no_grad():
+            self.action_decoder.weight.mul_(0.1)
+            self.action_decoder.bias.copy_(torch.tensor([0.0, 0, 0, 1, 0, 0, 0, 1, 0, 0]).repeat(cfg.horizon))
         self.action_norm = ActionNormalizer(cfg.horizon)
 
     def config_dict(self) -> dict:
@@ -159,10 +164,10 @@ class LatentActionModel(nn.Module):
 
     def encode(self, f_t: torch.Tensor, f_next: torch.Tensor) -> torch.Tensor:
         """Q_φ: per-arm latents ``(B, 2, d)`` (left, right) from one view's ``(t, t+Δ)`` grids."""
-        a = self.idm_in(self.tokens(f_t)) + self.idm_pos + self.idm_time[0]
-        b = self.idm_in(self.tokens(f_next)) + self.idm_pos + self.idm_time[1]
-        q = self.arm_queries.expand(a.shape[0], -1, -1)
-        out = self.idm(torch.cat([q, a, b], 1))
+        now = self.tokens(f_t)
+        x = self.idm_in(torch.cat([now, self.tokens(f_next) - now], -1)) + self.idm_pos
+        q = self.arm_queries.expand(x.shape[0], -1, -1)
+        out = self.idm(torch.cat([q, x], 1))
         return self.to_latent(out[:, : len(ARM_ORDER)])
 
     def predict_residual(
@@ -196,7 +201,7 @@ class LatentActionModel(nn.Module):
 
 def parameter_count(model: nn.Module) -> dict[str, int]:
     """Trainable parameters per part (idm, fdm, action_decoder) and in total."""
-    parts = {"idm": ("idm", "idm_in", "idm_pos", "idm_time", "arm_queries", "to_latent"),
+    parts = {"idm": ("idm", "idm_in", "idm_pos", "arm_queries", "to_latent"),
              "fdm": ("fdm", "fdm_in", "fdm_pos", "view_embedding", "from_latent", "arm_slots", "fdm_out"),
              "action_decoder": ("action_decoder",)}
     out = {k: 0 for k in parts}

@@ -250,6 +250,8 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
             terms = net(**batch, variant=cfg.variant, weights=weights)
         optimizer.zero_grad(set_to_none=True)
+        if not terms["total"].requires_grad:  # a batch none of the variant's terms reads: nothing to learn
+            raise RuntimeError(f"variant {cfg.variant!r} has no term for a {batch['source']!r} batch")
         terms["total"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         optimizer.step()
