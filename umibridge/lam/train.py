@@ -275,6 +275,9 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
         if rank == 0 and (done % cfg.checkpoint_every == 0 or done == end):
             save_checkpoint(out, done, model, optimizer, scheduler, data.train, cfg, fingerprint)
     seconds = time.perf_counter() - t0
+    records = read_jsonl(out / "metrics.jsonl")
+    skip = {"step", "lr", "grad_norm", "seconds"}
+    final = {k: round(v, 5) for k, v in records[-1].items() if k not in skip} if records else last
     summary: dict[str, Any] = {}
     if rank == 0:
         summary = _summarise(cfg, model, data, out, start, end, seconds, last, device)
@@ -315,8 +318,8 @@ def _summarise(cfg, model, data: Data, out: Path, start: int, end: int, seconds:
         "variant": cfg.variant, "preset": cfg.preset, "steps": end, "steps_this_run": end - start,
         "seconds": round(seconds, 2), "steps_per_s": round((end - start) / max(seconds, 1e-9), 3),
         "batch_size": cfg.batch_size, "parameters": parameter_count(model)["total"],
-        "final_loss": {k: round(v, 5) for k, v in last.items()},
-        "loss_png": plot_loss_curves(read_jsonl(out / "metrics.jsonl"), out / "plots/loss_curves.png"),
+        "final_loss": final,  # means over the last logging window (a single update sees one source only)
+        "loss_png": plot_loss_curves(records, out / "plots/loss_curves.png"),
         "checkpoint": str(out / CHECKPOINTS / read_json(out / CHECKPOINTS / LATEST)["path"]),
     }
     if data.held_out is not None:
