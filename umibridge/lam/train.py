@@ -275,9 +275,6 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
         if rank == 0 and (done % cfg.checkpoint_every == 0 or done == end):
             save_checkpoint(out, done, model, optimizer, scheduler, data.train, cfg, fingerprint)
     seconds = time.perf_counter() - t0
-    records = read_jsonl(out / "metrics.jsonl")
-    skip = {"step", "lr", "grad_norm", "seconds"}
-    final = {k: round(v, 5) for k, v in records[-1].items() if k not in skip} if records else last
     summary: dict[str, Any] = {}
     if rank == 0:
         summary = _summarise(cfg, model, data, out, start, end, seconds, last, device)
@@ -314,6 +311,9 @@ def _summarise(cfg, model, data: Data, out: Path, start: int, end: int, seconds:
                device: torch.device) -> dict[str, Any]:
     from umibridge.lam.evaluate import held_out_action_error, plot_loss_curves
 
+    records = read_jsonl(out / "metrics.jsonl")
+    skip = {"step", "lr", "grad_norm", "seconds"}
+    final = {k: round(v, 5) for k, v in records[-1].items() if k not in skip} if records else last
     summary: dict[str, Any] = {
         "variant": cfg.variant, "preset": cfg.preset, "steps": end, "steps_this_run": end - start,
         "seconds": round(seconds, 2), "steps_per_s": round((end - start) / max(seconds, 1e-9), 3),
