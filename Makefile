@@ -57,7 +57,7 @@ pairs: $(STAMP)
 lam: $(STAMP)
 	$(BIN)/umibridge train-lam --config_path pipelines/lam_cpu_small.yaml --features $(OUT)/features \
 		--datasets $(OUT)/datasets --pairs $(OUT)/pairs --filter $(OUT)/filter --out $(OUT)/lam \
-		--seed $(SEED) --threads $(WORKERS) --report $(OUT)/report.json
+		--seed $(SEED) --threads 1 --report $(OUT)/report.json
 
 policy: $(STAMP)
 	@echo "policy: Stage 2 trainer not implemented yet (no issue filed); see README 'Status'"

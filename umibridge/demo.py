@@ -78,9 +78,10 @@ def run_demo(cfg: DemoConfig) -> dict:
 
     from umibridge.lam.cli import train_lam
 
-    # Stage 1 (writes the report's ``lam`` key); the steps keep the stage at about a minute on 2 cores.
+    # Stage 1 (writes the report's ``lam`` key). One thread: the cpu-small matmuls are too small to split,
+    # and on a busy 2-core box two threads ran 7 s per update against 0.4 s for one (measured).
     stage("train", train_lam, features, datasets, out / "pairs", out / "filter", out / "lam", report=report,
-          preset="cpu-small", variant="full", seed=cfg.seed, steps=cfg.lam_steps, threads=cfg.workers)
+          preset="cpu-small", variant="full", seed=cfg.seed, steps=cfg.lam_steps, threads=1, progress=False)
     # The evaluation stage has no issue yet: say so in the report instead of faking figures.
     update_report(report, "evaluate", {"status": "not implemented yet (Table II evaluation has no issue)"})
 
