@@ -34,7 +34,7 @@ from umibridge.pairing.activity_masks import ActivityMasks  # noqa: E402
 from umibridge.schema import image_key, manipulation_features  # noqa: E402
 
 OUT = REPO / "outputs" / "bench"
-FPS, EPISODES, FRAMES, DELTA_S = 10, 2, 30, 1.0
+FPS, EPISODES, FRAMES, DELTA_S = 10, 2, 20, 1.0
 MIN_SECONDS, REPEATS = 2.0, 5
 ARMS = [  # (encoder, LAM preset, batch): the demo's tiny encoder, and the paper-size pair
     ("tiny", "cpu-small", 16),
@@ -160,7 +160,12 @@ def main() -> int:
         dataset = make_dataset(tmp / "datasets" / "bench_lam")
         run_filter(tmp / "datasets", tmp / "filter", threshold_m=0.0)
         masks = ActivityMasks(tmp / "filter")
-        arms = [bench_arm(dataset, masks, tmp, *arm) for arm in ARMS]
+        arms = []
+        for arm in ARMS:
+            arms.append(bench_arm(dataset, masks, tmp, *arm))
+            print(f"  {arm[0]} + {arm[1]}: cache {arms[-1]['cache_steps_per_s']['median']:.3g} steps/s, video + "
+                  f"encoder {arms[-1]['video_steps_per_s']['median']:.3g} steps/s, ratio {arms[-1]['ratio']:.1f}",
+                  flush=True)
     result = {"ratio": arms[0]["ratio"], "ratio_means": "median cache steps/s over median video+encoder steps/s",
               "threads": torch.get_num_threads(), "device": "cpu", "min_seconds_per_repeat": MIN_SECONDS,
               "repeats": REPEATS, "arms": arms}
