@@ -150,26 +150,34 @@ def bench_arm(dataset: Path, masks: ActivityMasks, tmp: Path, encoder_name: str,
                                                                                       zip(cache, video, strict=True)]}
 
 
+def write_result(arms: list[dict]) -> dict:
+    result = {"ratio": arms[0]["ratio"], "ratio_means": "median cache steps/s over median video+encoder steps/s",
+              "threads": torch.get_num_threads(), "device": "cpu", "min_seconds_per_repeat": MIN_SECONDS,
+              "repeats": REPEATS, "arms": arms}
+    (OUT / "lam_input.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
 def main() -> int:
     from umibridge.pairing.activity import run_filter
 
     OUT.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    # One thread, as the trainer runs cpu-small on CPU: two threads on a busy 2-core box made a cpu-small
+    # update 17x slower (7 s against 0.4 s, measured), which would measure the scheduler, not the input.
+    torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         dataset = make_dataset(tmp / "datasets" / "bench_lam")
         run_filter(tmp / "datasets", tmp / "filter", threshold_m=0.0)
         masks = ActivityMasks(tmp / "filter")
-        arms = []
+        arms: list[dict] = []
         for arm in ARMS:
             arms.append(bench_arm(dataset, masks, tmp, *arm))
+            write_result(arms)  # after each arm: the paper-size arm takes minutes on CPU
             print(f"  {arm[0]} + {arm[1]}: cache {arms[-1]['cache_steps_per_s']['median']:.3g} steps/s, video + "
                   f"encoder {arms[-1]['video_steps_per_s']['median']:.3g} steps/s, ratio {arms[-1]['ratio']:.1f}",
                   flush=True)
-    result = {"ratio": arms[0]["ratio"], "ratio_means": "median cache steps/s over median video+encoder steps/s",
-              "threads": torch.get_num_threads(), "device": "cpu", "min_seconds_per_repeat": MIN_SECONDS,
-              "repeats": REPEATS, "arms": arms}
-    (OUT / "lam_input.json").write_text(json.dumps(result, indent=2) + "\n")
+    result = write_result(arms)
     paper = arms[1]
     print(f"  paper-size: {paper['encoder']} + {paper['preset']} LAM ({paper['lam_parameters']:,} params), batch "
           f"{paper['batch']}: ratio {paper['ratio']:.1f}")
