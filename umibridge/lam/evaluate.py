@@ -47,7 +47,7 @@ def held_out_action_error(model, sampler, n_batches: int = 8, device: torch.devi
             goal = norm.normalize(actions[keep, arm], arm)
             preds = {"wrist": model.decode_actions(model.encode(*feats[view])[keep, arm]),
                      "head": model.decode_actions(z_head[keep, arm]),
-                     "baseline": _mean_chunk(norm, goal)}
+                     "baseline": _mean_chunk(goal)}
             for name, pred in preds.items():
                 key = f"{name}_{ARM_ORDER[arm]}"
                 lin = torch.cat([pred[..., :3] - goal[..., :3], pred[..., 9:] - goal[..., 9:]], -1)
@@ -66,7 +66,7 @@ def held_out_action_error(model, sampler, n_batches: int = 8, device: torch.devi
     return out
 
 
-def _mean_chunk(norm, goal: torch.Tensor) -> torch.Tensor:
+def _mean_chunk(goal: torch.Tensor) -> torch.Tensor:
     """The training-mean chunk: zero in normalised dp and g, the identity rotation (the mean relative rotation)."""
     base = torch.zeros_like(goal)
     base[..., 3] = 1.0
