@@ -250,6 +250,8 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
             terms = net(**batch, variant=cfg.variant, weights=weights)
         optimizer.zero_grad(set_to_none=True)
+        if not terms["total"].requires_grad:  # a batch none of the variant's terms reads: nothing to learn
+            raise RuntimeError(f"variant {cfg.variant!r} has no term for a {batch['source']!r} batch")
         terms["total"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         optimizer.step()
@@ -309,12 +311,15 @@ def _summarise(cfg, model, data: Data, out: Path, start: int, end: int, seconds:
                device: torch.device) -> dict[str, Any]:
     from umibridge.lam.evaluate import held_out_action_error, plot_loss_curves
 
+    records = read_jsonl(out / "metrics.jsonl")
+    skip = {"step", "lr", "grad_norm", "seconds"}
+    final = {k: round(v, 5) for k, v in records[-1].items() if k not in skip} if records else last
     summary: dict[str, Any] = {
         "variant": cfg.variant, "preset": cfg.preset, "steps": end, "steps_this_run": end - start,
         "seconds": round(seconds, 2), "steps_per_s": round((end - start) / max(seconds, 1e-9), 3),
         "batch_size": cfg.batch_size, "parameters": parameter_count(model)["total"],
-        "final_loss": {k: round(v, 5) for k, v in last.items()},
-        "loss_png": plot_loss_curves(read_jsonl(out / "metrics.jsonl"), out / "plots/loss_curves.png"),
+        "final_loss": final,  # means over the last logging window (a single update sees one source only)
+        "loss_png": plot_loss_curves(records, out / "plots/loss_curves.png"),
         "checkpoint": str(out / CHECKPOINTS / read_json(out / CHECKPOINTS / LATEST)["path"]),
     }
     if data.held_out is not None:
