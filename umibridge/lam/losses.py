@@ -77,13 +77,14 @@ def action_loss(model, z: torch.Tensor, target: torch.Tensor, arm: int, w: LossW
     return (w.position * dp + w.rotation * rot + w.gripper * grip).mean(-1)
 
 
-def _swap(z: torch.Tensor, arm: int, value: torch.Tensor) -> torch.Tensor:
+def swap_arm_latent(z: torch.Tensor, arm: int, value: torch.Tensor) -> torch.Tensor:
     """``z`` with arm slot ``arm`` replaced by ``value`` (the other arm keeps its own latent)."""
     parts = [value if a == arm else z[:, a] for a in range(len(ARM_ORDER))]
     return torch.stack(parts, 1)
 
 
-def _slot(arm: int) -> torch.Tensor:
+def arm_slot(arm: int) -> torch.Tensor:
+    """``(2,)`` bool: only arm slot ``arm`` present (a wrist view's FDM sees its own arm's latent alone)."""
     return torch.tensor([a == arm for a in range(len(ARM_ORDER))])
 
 
@@ -137,13 +138,13 @@ def _umi_terms(model, features, actions, arm_mask, use_u: bool, use_hw: bool, w:
         m = arm_mask[:, arm]
         w_t, w_n = features[view]
         z_wrist = model.encode(w_t, w_n)[:, arm]  # a wrist view is read at its own arm's query
-        own = _swap(z_head, arm, z_wrist)
-        dyn_wrist.append(m * residual_loss(model, w_t, w_n, own, "wrist", _slot(arm)))
+        own = swap_arm_latent(z_head, arm, z_wrist)
+        dyn_wrist.append(m * residual_loss(model, w_t, w_n, own, "wrist", arm_slot(arm)))
         if use_u:
             act_head.append(m * action_loss(model, z_head[:, arm], actions[:, arm], arm, w))
             act_wrist.append(m * action_loss(model, z_wrist, actions[:, arm], arm, w))
         if use_hw:  # latent exchange: the head's latent of this arm drives the wrist FDM, and back
-            hw_to_wrist.append(m * residual_loss(model, w_t, w_n, z_head, "wrist", _slot(arm)))
+            hw_to_wrist.append(m * residual_loss(model, w_t, w_n, z_head, "wrist", arm_slot(arm)))
             hw_to_head.append(m * residual_loss(model, h_t, h_n, own, "head"))
     terms["dyn_wrist"] = torch.stack(dyn_wrist).sum(0).sum() / batch
     if use_u:

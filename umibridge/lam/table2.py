@@ -28,7 +28,7 @@ from umibridge.features.store import FeatureStore
 from umibridge.io import atomic_write_json, atomic_write_text, read_json
 from umibridge.lam import metrics as m
 from umibridge.lam.config_lam import LamTrainConfig
-from umibridge.lam.losses import VARIANTS, WRIST_VIEWS, _slot, _swap
+from umibridge.lam.losses import VARIANTS, WRIST_VIEWS, arm_slot, swap_arm_latent
 from umibridge.lam.model import LamModelConfig, LatentActionModel
 from umibridge.lam.sampling import MixtureSampler, PoseTable, SamplerConfig
 from umibridge.lam.train import CHECKPOINTS, LATEST, FeatureStoreMismatchError, split_episodes
@@ -161,7 +161,7 @@ def encode_umi(model: LatentActionModel, sampler: MixtureSampler, index: np.ndar
         for arm, view in enumerate(WRIST_VIEWS):
             w_t, w_n = feats[view]
             z_wrist = model.encode(w_t, w_n)[:, arm]
-            pred = model.predict_residual(w_t, _swap(z_head, arm, z_wrist), "wrist", _slot(arm))
+            pred = model.predict_residual(w_t, swap_arm_latent(z_head, arm, z_wrist), "wrist", arm_slot(arm))
             put(f"fdm_{view}", _cosine(pred, model.residual_target(w_t, w_n)))
             put(f"z_{view}", z_wrist)
             put(f"pred_wrist_{arm}", decoded_chunk(model, z_wrist, arm))
