@@ -35,7 +35,7 @@ def _chunks(rng, n=200, h=4):
 def test_perfect_decoder_has_zero_error_and_mean_baseline_is_one_std():
     rng = np.random.default_rng(0)
     train, held = _chunks(rng, 5000), _chunks(rng, 5000)
-    norm = m.ActionNormalizer.fit(train)
+    norm = m.ErrorNormalizer.fit(train)
     true = norm(held)
     perfect = m.arm_errors(true, true)
     assert perfect["pose_rmse"] == 0.0 and perfect["gripper_rmse"] == 0.0

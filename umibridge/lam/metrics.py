@@ -6,7 +6,7 @@ is defined in ``docs/method.md`` ("Stage 1 evaluation"); the choices the paper l
 
 * **Action normalization.** Every action dimension is centred on the *training split's* mean and
   divided by its group's pooled training standard deviation (dp, r6d, g; per chunk step) before the
-  error is taken (:class:`ActionNormalizer`), so predicting the training mean scores 1.0
+  error is taken (:class:`ErrorNormalizer`), so predicting the training mean scores 1.0
   (:func:`mean_action_rmse` is that baseline). The same statistics are used for every variant.
 * **Pose RMSE** is over the 9 pose dimensions of one arm (Δp and r6d, all steps of the chunk);
   **gripper error** is the RMSE of the gripper dimension alone.
@@ -63,8 +63,11 @@ ARM_GROUP_FLOORS = (1e-3, 1e-2, 1e-3)
 
 
 @dataclass(frozen=True)
-class ActionNormalizer:
-    """Z-scoring of action chunks, fit on the training split only.
+class ErrorNormalizer:
+    """Z-scoring of action chunks for the evaluation's errors, fit on the training split only.
+
+    Not the model's own ``umibridge.lam.model.ActionNormalizer`` (its training targets): every variant is
+    scored with these same statistics, whatever its model learned.
 
     Each dimension is centred on its own training mean and divided by the pooled standard deviation of
     its group (dp, r6d or g) at the same chunk step: the root of the group's mean per-dimension variance.
@@ -82,7 +85,7 @@ class ActionNormalizer:
 
     @classmethod
     def fit(cls, actions: np.ndarray, groups: tuple[slice, ...] | None = ARM_GROUPS,
-            floors: tuple[float, ...] = ARM_GROUP_FLOORS) -> ActionNormalizer:
+            floors: tuple[float, ...] = ARM_GROUP_FLOORS) -> ErrorNormalizer:
         """Fit on ``(N, ..., C)`` training actions.
 
         Args:
@@ -104,10 +107,6 @@ class ActionNormalizer:
         """Normalize ``(N, ...)`` actions; returns the same shape."""
         flat = actions.reshape(len(actions), -1)
         return ((flat - self.mean) / self.std).reshape(actions.shape)
-
-    def to_dict(self) -> dict:
-        """JSON-serializable form (written beside the evaluation)."""
-        return {"mean": self.mean.tolist(), "std": self.std.tolist()}
 
 
 def arm_errors(pred: np.ndarray, true: np.ndarray, active: np.ndarray | None = None) -> dict[str, float]:

@@ -223,7 +223,7 @@ def action_columns(train: dict[str, np.ndarray], held: dict[str, np.ndarray], tr
     for arm, name in enumerate(ARMS):
         view = WRIST_VIEWS[arm]
         t_active = train["mask"][:, arm]
-        norm = m.ActionNormalizer.fit(train["actions"][t_active, arm])  # the same statistics for every variant
+        norm = m.ErrorNormalizer.fit(train["actions"][t_active, arm])  # the same statistics for every variant
         true = norm(held["actions"][:, arm])
         active = held["mask"][:, arm]
         shape = true.shape
