@@ -62,7 +62,9 @@ class StudyConfig:
         variants: Stage 1 variants to train.
         preset: LAM size preset.
         steps: LAM updates per run (None: the preset's).
-        workers: processes for synthesis, conversion and training threads.
+        workers: processes for synthesis and conversion.
+        threads: CPU threads per training run (1: on a shared 2-core machine two threads ran a
+            ``cpu-small`` update up to 17x slower than one, from oversubscription).
         results_md: where the table and verdicts go.
         eval_max_samples: held-out UMI samples per evaluation.
     """
@@ -75,6 +77,7 @@ class StudyConfig:
     preset: str = "cpu-small"
     steps: int | None = None
     workers: int = 2
+    threads: int = 1
     results_md: Path = Path("docs/results/stage1_synthetic.md")
     eval_max_samples: int = 4000
 
@@ -85,8 +88,8 @@ class StudyConfig:
             raise ConfigError(f"variants must include 'full' and come from {list(VARIANTS)}; got {self.variants}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ConfigError(f"seeds must be distinct and non-empty, got {self.seeds}")
-        if self.workers < 1:
-            raise ConfigError("workers must be >= 1")
+        if self.workers < 1 or self.threads < 0:
+            raise ConfigError("workers must be >= 1 and threads >= 0")
 
 
 def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
@@ -129,7 +132,7 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
             if step < 0 or (cfg.steps is not None and step < cfg.steps):  # absent, killed or shorter: (re)train
                 partial = (run / "checkpoints" / "latest.json").is_file()
                 train_lam(world["features"], world["datasets"], world["pairs"], world["filter"], run,
-                          preset=cfg.preset, variant=variant, seed=seed, threads=cfg.workers, progress=False,
+                          preset=cfg.preset, variant=variant, seed=seed, threads=cfg.threads, progress=False,
                           resume=partial, **extra)
                 (run / "eval" / "eval.json").unlink(missing_ok=True)
             if not (run / "eval" / "eval.json").is_file():
