@@ -185,15 +185,16 @@ def test_demo_presets_parse(preset):
 
 
 def test_make_executor_local_runs_every_rank_once(tmp_path):
-    from umibridge.executors import make_executor
+    from umibridge.config import ConfigError
+    from umibridge.executors import ExecutorConfig, make_executor
 
     def step(data, rank, world_size):
         (tmp_path / f"rank{rank}of{world_size}").write_text("done")
 
-    make_executor("local", [step], tasks=3, workers=1, logging_dir=tmp_path / "logs").run()
+    make_executor(ExecutorConfig(workers=1), [step], tasks=3, logging_dir=tmp_path / "logs").run()
     assert sorted(p.name for p in tmp_path.glob("rank*")) == ["rank0of3", "rank1of3", "rank2of3"]
-    with pytest.raises(ValueError, match="unknown executor"):
-        make_executor("kubernetes", [step], tasks=1, workers=1, logging_dir=tmp_path / "x")
+    with pytest.raises(ConfigError, match="unknown executor"):
+        ExecutorConfig(kind="kubernetes")
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="fork is only chosen on Linux")
@@ -204,7 +205,7 @@ def test_cpu_start_method_forks_only_without_foreign_threads(tmp_path):
     import zarr
     from tqdm import tqdm
 
-    from umibridge.executors import cpu_start_method, make_executor
+    from umibridge.executors import ExecutorConfig, cpu_start_method, make_executor
 
     zarr.save_array(str(tmp_path / "a.zarr"), np.arange(4))  # starts zarr's I/O threads, which are stopped first
     with open(os.devnull, "w") as sink:
@@ -216,7 +217,7 @@ def test_cpu_start_method_forks_only_without_foreign_threads(tmp_path):
     def step(data, rank, world_size):
         (tmp_path / f"rank{rank}").write_text("done")
 
-    make_executor("local", [step], tasks=2, workers=2, logging_dir=tmp_path / "logs",
+    make_executor(ExecutorConfig(workers=2), [step], tasks=2, logging_dir=tmp_path / "logs",
                   start_method=cpu_start_method()).run()
     assert sorted(p.name for p in tmp_path.glob("rank*")) == ["rank0", "rank1"]
 

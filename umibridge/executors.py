@@ -16,8 +16,11 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from umibridge.config import ConfigError
 
 EXECUTORS = ("local", "slurm", "ray")
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
@@ -148,57 +151,77 @@ def _fork_unsafe_threads() -> list:
     return [t for t in threading.enumerate() if t.name != "fsspecIO"]
 
 
+@dataclass
+class ExecutorConfig:
+    """Where a sharded stage's tasks run: one block every stage shares (``--executor.kind slurm`` ...).
+
+    Attributes:
+        kind: one of :data:`EXECUTORS` (datatrove's local, Slurm or Ray executor).
+        workers: concurrent tasks (local: processes, capped at the task count; Slurm: array jobs at
+            once; Ray: actors).
+        partition: Slurm partition (None: the cluster's default).
+        time: Slurm time limit per task.
+        cpus_per_task: CPUs per Slurm or Ray task.
+        mem_per_cpu: Slurm ``--mem-per-cpu`` (None: the cluster's default).
+        gpus_per_task: GPUs per Slurm or Ray task (None: none asked for).
+    """
+
+    kind: str = "local"
+    workers: int = 1
+    partition: str | None = None
+    time: str = "08:00:00"
+    cpus_per_task: int = 1
+    mem_per_cpu: str | None = None
+    gpus_per_task: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in EXECUTORS:
+            raise ConfigError(f"unknown executor {self.kind!r}; choose one of {list(EXECUTORS)}")
+        if self.workers < 1 or self.cpus_per_task < 1:
+            raise ConfigError(f"executor workers and cpus_per_task must be >= 1, got {self.workers}, "
+                              f"{self.cpus_per_task}")
+        if self.gpus_per_task is not None and self.gpus_per_task < 0:
+            raise ConfigError(f"executor gpus_per_task must be >= 0, got {self.gpus_per_task}")
+
+
 def make_executor(
-    kind: str,
+    cfg: ExecutorConfig,
     pipeline: list,
     tasks: int,
-    workers: int,
     logging_dir: str | Path,
     *,
     depends: Any = None,
     job_name: str = "umibridge",
-    slurm_time: str = "08:00:00",
-    slurm_partition: str | None = None,
-    cpus_per_task: int = 1,
-    gpus_per_task: int | None = None,
-    sbatch_args: dict[str, str] | None = None,
     start_method: str = "forkserver",
 ):
-    """Build the datatrove executor ``kind`` for ``pipeline`` over ``tasks`` ranks.
+    """Build the datatrove executor ``cfg.kind`` for ``pipeline`` over ``tasks`` ranks.
 
     Args:
-        kind: one of :data:`EXECUTORS`.
+        cfg: where and how wide the tasks run.
         pipeline: datatrove steps (or plain callables ``(data, rank, world_size)``).
         tasks: number of ranks (shards).
-        workers: concurrent ranks (local: processes, capped at ``tasks``; Slurm/Ray: jobs/actors).
         logging_dir: datatrove's logging and completion folder; keep it fixed across re-runs.
         depends: an executor that must finish first.
         job_name: Slurm job name.
-        slurm_time: Slurm time limit per job.
-        slurm_partition: Slurm partition.
-        cpus_per_task: CPUs per rank on Slurm and Ray.
-        gpus_per_task: GPUs per rank on Slurm and Ray (``None``: the executor's default, no GPU).
-        sbatch_args: extra ``sbatch`` options (Slurm).
         start_method: how the local executor starts its worker processes (``forkserver``, datatrove's
             default, or ``fork``: see :func:`cpu_start_method`).
     """
-    gpu = {} if gpus_per_task is None else {"gpus_per_task": gpus_per_task}
-    if kind == "local":
+    gpu = {} if cfg.gpus_per_task is None else {"gpus_per_task": cfg.gpus_per_task}
+    if cfg.kind == "local":
         from datatrove.executor import LocalPipelineExecutor
 
-        return LocalPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=min(workers, tasks),
+        return LocalPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=min(cfg.workers, tasks),
                                      logging_dir=str(logging_dir), depends=depends, start_method=start_method)
-    if kind == "slurm":
+    if cfg.kind == "slurm":
         from datatrove.executor import SlurmPipelineExecutor
 
+        sbatch_args = {} if cfg.mem_per_cpu is None else {"mem-per-cpu": cfg.mem_per_cpu}
         return SlurmPipelineExecutor(
-            pipeline=pipeline, tasks=tasks, workers=workers, time=slurm_time, partition=slurm_partition,
-            cpus_per_task=cpus_per_task, sbatch_args=sbatch_args or {}, logging_dir=str(logging_dir),
+            pipeline=pipeline, tasks=tasks, workers=cfg.workers, time=cfg.time, partition=cfg.partition,
+            cpus_per_task=cfg.cpus_per_task, sbatch_args=sbatch_args, logging_dir=str(logging_dir),
             depends=depends, job_name=job_name, **gpu,
         )
-    if kind == "ray":
-        from datatrove.executor import RayPipelineExecutor
+    from datatrove.executor import RayPipelineExecutor
 
-        return RayPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=workers, logging_dir=str(logging_dir),
-                                   depends=depends, cpus_per_task=cpus_per_task, **gpu)
-    raise ValueError(f"unknown executor {kind!r}; expected one of {EXECUTORS}")
+    return RayPipelineExecutor(pipeline=pipeline, tasks=tasks, workers=cfg.workers, logging_dir=str(logging_dir),
+                               depends=depends, cpus_per_task=cfg.cpus_per_task, **gpu)

@@ -48,6 +48,7 @@ from typing import Any
 from umibridge.converters.base import ConvertConfig, Converter, EpisodeRef, RejectedEpisode, get_converter
 from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
 from umibridge.executors import (
+    ExecutorConfig,
     available_cores,
     children_die_with_this_process,
     cpu_start_method,
@@ -327,12 +328,12 @@ def _executor(cfg: ConvertConfig, pipeline: list, tasks: int, logging_dir: Path,
     # imported, the probe waits up to 1 s for library threads to stop, and a process with any other
     # thread alive (a notebook kernel's) waited all of it: 1.01 s of idle before each conversion.
     forks = cfg.executor == "local" and min(cfg.workers, tasks) > 1
-    return make_executor(
-        cfg.executor, pipeline, tasks, cfg.workers, logging_dir, depends=depends,
-        job_name=job_name or "umibridge-convert", slurm_time=cfg.slurm_time, slurm_partition=cfg.slurm_partition,
-        cpus_per_task=cfg.slurm_cpus_per_task, sbatch_args={"mem-per-cpu": cfg.slurm_mem_per_cpu},
-        start_method=cpu_start_method() if forks else "forkserver",
-    )
+    executor = ExecutorConfig(kind=cfg.executor, workers=cfg.workers, partition=cfg.slurm_partition,
+                              time=cfg.slurm_time, cpus_per_task=cfg.slurm_cpus_per_task,
+                              mem_per_cpu=cfg.slurm_mem_per_cpu)
+    return make_executor(executor, pipeline, tasks, logging_dir, depends=depends,
+                         job_name=job_name or "umibridge-convert",
+                         start_method=cpu_start_method() if forks else "forkserver")
 
 
 class AssembleStep(_pipeline_step_base()):

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from umibridge.cards import load_template, render_template
-from umibridge.executors import make_executor
+from umibridge.executors import ExecutorConfig, make_executor
 from umibridge.features.cache import (
     CODE_VERSION,
     SHARD_FORMAT_VERSION,
@@ -167,11 +167,9 @@ class FeatureShardStep:
 
 
 def _executor(cfg: FeatureConfig, step: FeatureShardStep, tasks: int, logging_dir: Path):
-    return make_executor(
-        cfg.executor, [step], tasks, cfg.workers, logging_dir, job_name="umibridge-features",
-        slurm_time=cfg.slurm_time, slurm_partition=cfg.slurm_partition, cpus_per_task=cfg.cpus_per_task,
-        gpus_per_task=cfg.gpus_per_task,
-    )
+    executor = ExecutorConfig(kind=cfg.executor, workers=cfg.workers, partition=cfg.slurm_partition,
+                              time=cfg.slurm_time, cpus_per_task=cfg.cpus_per_task, gpus_per_task=cfg.gpus_per_task)
+    return make_executor(executor, [step], tasks, logging_dir, job_name="umibridge-features")
 
 
 def run_features(cfg: FeatureConfig) -> dict[str, Any]:

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from umibridge import __version__ as CODE_VERSION
-from umibridge.executors import available_cores, cpu_start_method, make_executor
+from umibridge.executors import ExecutorConfig, available_cores, cpu_start_method, make_executor
 from umibridge.formats.egodex import EGODEX_FPS
 from umibridge.formats.umi_zarr import UMI_FPS, write_umi_meta
 from umibridge.io import atomic_path, atomic_write_bytes, atomic_write_json, read_json, sha256_file, sha256_tree
@@ -438,7 +438,7 @@ def _render_world(out: Path, scale: str, preset: ScalePreset, seed: int, workers
         jobs_dir = tmp / JOBS_DIR
         step = _RenderStep(tmp, preset, seed)
         start = cpu_start_method() if min(workers, len(jobs)) > 1 else "forkserver"
-        make_executor("local", [step], tasks=len(jobs), workers=workers, logging_dir=jobs_dir / "logs",
+        make_executor(ExecutorConfig(workers=workers), [step], tasks=len(jobs), logging_dir=jobs_dir / "logs",
                       start_method=start).run()
         index, pairs, pair_arrays = [], [], {}
         sheet = _ContactSheet()
