@@ -40,7 +40,7 @@ setup: $(STAMP)
 
 # ---- the main job, stage by stage (each target is also runnable alone) ------------------
 synth: $(STAMP)
-	$(BIN)/umibridge synth --scale $(SCALE) --seed $(SEED) --out $(OUT)/raw --overwrite --report $(OUT)/report.json
+	$(BIN)/umibridge synth --scale $(SCALE) --seed $(SEED) --out $(OUT)/raw --overwrite
 
 datasets: $(STAMP)
 	$(BIN)/umibridge convert all --raw $(OUT)/raw --out $(OUT)/datasets --workers $(WORKERS) --report $(OUT)/report.json

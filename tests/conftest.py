@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from umibridge import synth
 from umibridge.robots.marvin.kinematics import default_kinematics_config
 
 KIN_CFG = default_kinematics_config()
@@ -21,10 +22,8 @@ TINY_RESOLUTION = "96x96"  # converted views; the feature encoder resizes to its
 @pytest.fixture(scope="session")
 def tiny_raw(tmp_path_factory) -> Path:
     """RAW tree of ``umibridge synth --scale tiny --seed 0`` (with ground_truth/)."""
-    from umibridge.synth import generate
-
     out = tmp_path_factory.mktemp("tiny_world") / "raw"
-    generate(out, scale="tiny", seed=0)
+    synth.run(synth.SynthConfig(out=out, scale="tiny", seed=0))
     return out
 
 

@@ -20,7 +20,7 @@ def dataset(tmp_path_factory):
 
 
 def test_replay_reproduces_recorded_trajectory(dataset, tmp_path, monkeypatch):
-    from umibridge.deploy import run_deploy
+    from umibridge.deploy import DeployConfig, run
     from umibridge.robots.marvin.kinematics import MarvinKinematics
 
     monkeypatch.setenv("HF_LEROBOT_CALIBRATION", str(tmp_path / "calib"))
@@ -33,8 +33,8 @@ def test_replay_reproduces_recorded_trajectory(dataset, tmp_path, monkeypatch):
 
     monkeypatch.setattr(MarvinKinematics, "__post_init__", counted_load)
     root, _ = dataset
-    report = tmp_path / "report.json"
-    figures = run_deploy(root, episode=0, dry_run=True, report=report)
+    cfg = DeployConfig(policy=f"replay:{root}#0", dry_run=True)
+    figures = run(cfg)
     assert len(loads) == 1  # the start-pose IK and the robot share one kinematics
     assert figures["steps"] == 40 and not figures["soft_stopped"]
     assert figures["safety_events"] == {}
@@ -42,11 +42,11 @@ def test_replay_reproduces_recorded_trajectory(dataset, tmp_path, monkeypatch):
     # (float32 actions integrate to < 0.1 mm).
     assert figures["max_tracking_error_m"] < 0.003, figures
     assert figures["max_rotation_error_deg"] < 1.0, figures
-    assert '"deploy"' in report.read_text()
+    assert figures["policy"] == {"type": "replay", "path": f"replay:{root}#0"} and figures["backend"] == "sim"
 
 
 def test_cli_dry_run(dataset, tmp_path, capsys):
-    from umibridge.deploy import main
+    from umibridge.deploy.cli import main
 
     root, _ = dataset
     rc = main([f"--policy=replay:{root}#0", "--robot.type=marvin", "--dry-run", "--steps=5",
@@ -64,16 +64,16 @@ def test_bad_policy_spec_is_named():
 
 
 def test_recording_path_is_readable(tmp_path):
+    from umibridge.deploy import make_robot
     from umibridge.formats.marvin_teleop import read_marvin_episode
     from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
-    from umibridge.robots.marvin.marvin import MarvinRobot
     from umibridge.robots.marvin.recording import MarvinTeleopRecorder
 
     cfg = MarvinRobotConfig(kinematics_config=require_cfg(), calibration_dir=tmp_path / "calib")
-    robot = MarvinRobot(cfg)
+    robot = make_robot(cfg)
     robot.connect()
     rec = MarvinTeleopRecorder(robot, task="wipe the stain")
-    start = {a: robot._q_cmd[a].copy() for a in ARM_ORDER}
+    start = robot.commanded_joints
     for k in range(6):  # a joint-space teleop stream
         obs = robot.get_observation()
         rec.sample(obs)
@@ -91,17 +91,17 @@ def test_recorded_teleop_converts_to_lerobot(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from umibridge.converters import convert_source
+    from umibridge.deploy import make_robot
     from umibridge.geometry import pose9d_to_pose
     from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
     from umibridge.robots.marvin.kinematics import MarvinKinematics
-    from umibridge.robots.marvin.marvin import MarvinRobot
     from umibridge.robots.marvin.recording import MarvinTeleopRecorder
 
     cfg = MarvinRobotConfig(kinematics_config=require_cfg(), calibration_dir=tmp_path / "calib")
-    robot = MarvinRobot(cfg)
+    robot = make_robot(cfg)
     robot.connect()
     rec = MarvinTeleopRecorder(robot, task="wipe the stain", task_name="stain_wiping")
-    start = {a: robot._q_cmd[a].copy() for a in ARM_ORDER}
+    start = robot.commanded_joints
     for k in range(12):
         rec.sample(robot.get_observation())
         robot.send_joint_positions({a: start[a] + 0.004 * k for a in ARM_ORDER}, {"left": 0.05, "right": 0.07})

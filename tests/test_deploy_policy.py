@@ -37,11 +37,10 @@ def deploy_world(tmp_path_factory):
 
 
 def test_policy_folder_runs_closed_loop_through_the_safety_layer(deploy_world, tmp_path):
-    from umibridge.deploy import run_deploy
+    from umibridge.deploy import DeployConfig, run
 
-    report = tmp_path / "report.json"
-    figures = run_deploy(deploy_world["dataset"], episode=0, steps=6, dry_run=True, report=report,
-                         policy_path=deploy_world["policy"])
+    figures = run(DeployConfig(policy=str(deploy_world["policy"]), dataset=deploy_world["dataset"], episode=0,
+                               steps=6, dry_run=True))
     assert figures["steps"] == 6 and not figures["soft_stopped"]
     ident = figures["policy"]
     assert ident["type"] == "smolvla" and ident["path"] == str(deploy_world["policy"])
@@ -51,21 +50,26 @@ def test_policy_folder_runs_closed_loop_through_the_safety_layer(deploy_world, t
     assert isinstance(figures["safety_events"], dict)
     assert figures["mean_tracking_error_m"] >= 0 and figures["final_tracking_error_m"] >= 0
     assert figures["control_rate_hz"] > 0 and figures["loop_rate_hz_achieved"] > 0
-    assert json.loads(report.read_text())["deploy"]["policy"]["model_sha256"] == ident["model_sha256"]
+    assert json.dumps(figures)  # the demo writes them into its JSON report as they are
 
 
 def test_cli_takes_a_policy_folder_and_needs_the_demonstration(deploy_world, tmp_path, capsys):
-    from umibridge.deploy import main
+    from umibridge.deploy import DeployConfig
+    from umibridge.deploy.cli import main
 
     rc = main([f"--policy={deploy_world['policy']}", f"--dataset={deploy_world['dataset']}", "--episode=0",
                "--robot.type=marvin", "--dry-run", "--steps=3", f"--robot.calibration_dir={tmp_path}"])
     assert rc == 0
     out = capsys.readouterr().out
     assert '"steps": 3' in out and '"model_sha256"' in out
-    with pytest.raises(ConfigError, match="--dataset"):
+    with pytest.raises(SystemExit) as e:
         main([f"--policy={deploy_world['policy']}", "--robot.type=marvin", "--dry-run"])
-    with pytest.raises(ConfigError, match="policy folder"):
+    assert e.value.code == 2 and "--dataset" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
         main([f"--policy={tmp_path}", "--robot.type=marvin", "--dry-run"])
+    assert e.value.code == 2 and "policy folder" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="--steps must be >= 1"):
+        DeployConfig(policy=str(deploy_world["policy"]), dataset=deploy_world["dataset"], steps=0)
 
 
 def test_a_policy_that_does_not_fit_the_marvin_is_named(deploy_world, tmp_path):

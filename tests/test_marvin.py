@@ -22,12 +22,12 @@ def kin(cfg_path):
 
 
 def make_robot(tmp_path, cfg_path, **safety):
+    from umibridge.deploy import make_robot as make_marvin
     from umibridge.robots.marvin.config_marvin import MarvinRobotConfig, MarvinSafetyConfig
-    from umibridge.robots.marvin.marvin import MarvinRobot
 
     cfg = MarvinRobotConfig(kinematics_config=cfg_path, calibration_dir=tmp_path / "calib",
                             safety=MarvinSafetyConfig(**safety), safety_log=tmp_path / "safety.jsonl")
-    robot = MarvinRobot(cfg)
+    robot = make_marvin(cfg)  # the sim backend, seeing the synthetic scene of cfg.sim
     robot.connect()
     return robot
 
@@ -191,6 +191,11 @@ def test_registry_and_plugin(tmp_path, cfg_path):
     assert cfg.robot.type == "marvin" and cfg.robot.control_rate_hz == 20
     robot = make_robot_from_config(cfg.robot)
     assert type(robot).__name__ == "MarvinRobot" and not robot.is_connected
+    from umibridge.robots.marvin.marvin import MarvinCameraError
+
+    with pytest.raises(MarvinCameraError, match="sim_cameras"):  # the simulator is injected, never built here
+        robot.connect()
+    assert not robot.is_connected
 
 
 def test_sdk_controller_against_fake_facade(tmp_path):

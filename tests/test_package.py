@@ -153,8 +153,6 @@ def test_no_import_cycle_between_modules():
     assert _cycles(_import_graph()) == []
 
 
-@pytest.mark.xfail(strict=True, reason="the simulated Marvin's cameras and recorder import umibridge.synth.render "
-                                       "while synth imports the robot's kinematics: robots <-> synth")
 def test_no_import_cycle_between_subpackages():
     graph: dict[str, set[str]] = {}
     for module, deps in _import_graph().items():

@@ -10,6 +10,7 @@ from test_convert_world import write_umi_session  # noqa: I001
 from umibridge import publish
 from umibridge.cards import CardError, render_card
 from umibridge.converters import convert_source
+from umibridge.publish.cli import main as publish_main
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def test_render_any_kind_and_unknown_placeholder(tmp_path, dataset):
 
 
 def test_dry_run_prints_exact_plan(dataset, capsys):
-    assert publish.main([str(dataset), "--repo-id", "me/umi-test", "--dry-run"]) == 0
+    assert publish_main([str(dataset), "--repo-id", "me/umi-test", "--dry-run"]) == 0
     plan = json.loads(capsys.readouterr().out)
     on_disk = sorted(p.relative_to(dataset).as_posix() for p in dataset.rglob("*") if p.is_file())
     assert [f["path"] for f in plan["files"]] == on_disk
@@ -65,7 +66,7 @@ def test_plan_leaves_out_what_the_upload_ignores_at_every_depth(tmp_path, datase
 
 
 def test_refuses_invalid_or_unfinished_folders(tmp_path, dataset, capsys):
-    assert publish.main([str(tmp_path), "--repo-id", "me/x", "--dry-run"]) == 1
+    assert publish_main([str(tmp_path), "--repo-id", "me/x", "--dry-run"]) == 1
     broken = tmp_path / "broken"
     import shutil
 
@@ -73,7 +74,7 @@ def test_refuses_invalid_or_unfinished_folders(tmp_path, dataset, capsys):
     info = json.loads((broken / "meta/info.json").read_text())
     info["total_frames"] += 1
     (broken / "meta/info.json").write_text(json.dumps(info))
-    assert publish.main([str(broken), "--repo-id", "me/x", "--dry-run"]) == 1
+    assert publish_main([str(broken), "--repo-id", "me/x", "--dry-run"]) == 1
     assert "frame_count_mismatch" in capsys.readouterr().err
 
 
@@ -87,12 +88,12 @@ def test_upload_uses_large_folder_with_env_token_only(dataset, monkeypatch, caps
         def __getattr__(self, name):
             return lambda *a, **k: calls.append((name, a, k))
 
-    monkeypatch.setattr("huggingface_hub.HfApi", RecordingHfApi)
+    monkeypatch.setattr("umibridge.publish.hub.HfApi", RecordingHfApi)
     monkeypatch.delenv("HF_TOKEN", raising=False)
-    assert publish.main([str(dataset), "--repo-id", "me/umi-test"]) == 1
+    assert publish_main([str(dataset), "--repo-id", "me/umi-test"]) == 1
     assert calls == []
     monkeypatch.setenv("HF_TOKEN", "hf_secret_value")
-    assert publish.main([str(dataset), "--repo-id", "me/umi-test"]) == 0
+    assert publish_main([str(dataset), "--repo-id", "me/umi-test"]) == 0
     names = [c[0] for c in calls]
     assert names == ["init", "create_repo", "upload_large_folder", "create_tag"]
     up = calls[2][2]

@@ -11,9 +11,10 @@ import h5py
 import numpy as np
 import pytest
 
+from umibridge.config import ConfigError
+from umibridge.executors import ExecutorConfig
 from umibridge.formats.egodex import EGODEX_JOINTS
-from umibridge.io import read_json
-from umibridge.synth import SynthError, generate
+from umibridge.synth import GroundTruthError, SynthConfig, SynthError, read_ground_truth, run
 from umibridge.synth.world import marvin_config_path
 
 pytestmark = pytest.mark.slow
@@ -26,12 +27,15 @@ def raw(tiny_raw) -> Path:
 
 @pytest.fixture(scope="session")
 def index(raw) -> list[dict]:
-    return json.loads((raw / "ground_truth/index.json").read_text())
+    return read_ground_truth(raw).episodes
 
 
 def _gt(raw: Path, rec: dict) -> dict[str, np.ndarray]:
-    with np.load(raw / "ground_truth" / rec["arrays"], allow_pickle=False) as z:
-        return dict(z)
+    return read_ground_truth(raw).arrays(rec)
+
+
+def _synth(out: Path, scale: str = "tiny", seed: int = 0, workers: int = 1, **kw) -> dict:
+    return run(SynthConfig(out=out, scale=scale, seed=seed, executor=ExecutorConfig(workers=workers), **kw))
 
 
 def test_manifest_and_counts(raw, index):
@@ -142,8 +146,8 @@ def test_marvin_cameras_come_from_the_robot_renderer(raw, index):
     """Synth episodes carry RobotSceneRenderer's calibrations and JPEGs, as the teleop recorder does."""
     if marvin_config_path() is None:
         pytest.skip("Marvin kinematics config not available")
-    from umibridge.formats.marvin_teleop import ImageStream, read_marvin_episode
-    from umibridge.synth.render import RobotSceneRenderer, encode_jpeg
+    from umibridge.formats.marvin_teleop import ImageStream, encode_jpeg, read_marvin_episode
+    from umibridge.synth.render import RobotSceneRenderer
 
     rec = next(r for r in index if r["source"] == "marvin")
     ep = read_marvin_episode(raw / rec["path"])
@@ -161,16 +165,15 @@ def test_marvin_cameras_come_from_the_robot_renderer(raw, index):
 
 
 def test_pairs_reference_episodes_and_are_monotonic(raw, index):
-    pairs = json.loads((raw / "ground_truth/pairs.json").read_text())
-    ids = {r["episode_id"]: r for r in index}
-    assert pairs
-    with np.load(raw / "ground_truth/pairs.npz", allow_pickle=False) as z:
-        for p in pairs:
-            ego, umi = ids[p["ego"]], ids[p["umi"]]
-            assert (ego["operator"], ego["scene"], ego["task"]) == (umi["operator"], umi["scene"], umi["task"])
-            corr = z[p["ego_to_umi_frame"].split(":")[1]]
-            assert corr.shape == (ego["n_frames"],) and np.all(np.diff(corr) > 0)
-            assert corr[-1] <= umi["n_frames"] - 1 and umi["n_frames"] / umi["fps"] > 1.15 * ego["n_frames"] / 30
+    truth = read_ground_truth(raw / "ground_truth")  # the RAW folder or its ground_truth folder alike
+    pairs = truth.pairs
+    assert pairs and pairs == json.loads((raw / "ground_truth/pairs.json").read_text())
+    for p in pairs:
+        ego, umi = truth.episode(p["ego"]), truth.episode(p["umi"])
+        assert (ego["operator"], ego["scene"], ego["task"]) == (umi["operator"], umi["scene"], umi["task"])
+        corr = truth.ego_to_umi_frame(p)
+        assert corr.shape == (ego["n_frames"],) and np.all(np.diff(corr) > 0)
+        assert corr[-1] <= umi["n_frames"] - 1 and umi["n_frames"] / umi["fps"] > 1.15 * ego["n_frames"] / 30
     paired = {p["ego"] for p in pairs} | {p["umi"] for p in pairs}
     distractors = [r for r in index if r["kind"] == "distractor"]
     assert distractors and not paired & {r["episode_id"] for r in distractors}
@@ -191,7 +194,7 @@ def _array_digest(raw: Path) -> str:
 
 
 def test_deterministic_by_seed(raw, tmp_path, monkeypatch):
-    import umibridge.synth.config as cfg
+    import umibridge.synth.config_synth as cfg
     import umibridge.synth.world as world
 
     # A smaller preset for the rerun: the same generator, fewer episodes (keeps the test file fast).
@@ -200,16 +203,16 @@ def test_deterministic_by_seed(raw, tmp_path, monkeypatch):
     monkeypatch.setitem(world.PRESETS, "test", small)
     monkeypatch.setitem(cfg.PRESETS, "test", small)
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
-    generate(a, scale="test", seed=3, workers=1)
-    generate(b, scale="test", seed=3, workers=2)
-    generate(c, scale="test", seed=4, workers=2)
+    _synth(a, scale="test", seed=3, workers=1)
+    _synth(b, scale="test", seed=3, workers=2)
+    _synth(c, scale="test", seed=4, workers=2)
     assert _array_digest(a) == _array_digest(b) != _array_digest(c)
     assert _tree_digest(a) == _tree_digest(b)  # every file: parallel rendering changes no byte
     mtimes = {p: p.stat().st_mtime_ns for p in b.rglob("*")}
-    kept = generate(b, scale="test", seed=3, overwrite=True, workers=2)
+    kept = _synth(b, scale="test", seed=3, overwrite=True, workers=2)
     assert kept["unchanged"] and {p: p.stat().st_mtime_ns for p in b.rglob("*")} == mtimes
-    (b / read_json(b / "ground_truth" / "index.json")[0]["path"]).unlink()  # a damaged world is drawn again
-    assert not generate(b, scale="test", seed=3, overwrite=True, workers=1).get("unchanged")
+    (b / read_ground_truth(b).episodes[0]["path"]).unlink()  # a damaged world is drawn again
+    assert not _synth(b, scale="test", seed=3, overwrite=True, workers=1).get("unchanged")
     assert _tree_digest(a) == _tree_digest(b)
 
 
@@ -231,22 +234,28 @@ def _tree_digest(raw: Path) -> dict[str, str]:
 def test_bad_input_touches_nothing(raw, tmp_path):
     from umibridge.synth.cli import main
 
-    with pytest.raises(SynthError, match="unknown preset"):
-        generate(tmp_path / "x", scale="huge")
+    with pytest.raises(ConfigError, match="unknown preset"):
+        SynthConfig(out=tmp_path / "x", scale="huge")
+    with pytest.raises(ConfigError, match="workers must be >= 1"):
+        SynthConfig(out=tmp_path / "x", executor=ExecutorConfig(workers=0))
     assert not (tmp_path / "x").exists()
     occupied = tmp_path / "occupied"
     occupied.mkdir()
     (occupied / "keep.txt").write_text("mine")
     with pytest.raises(SynthError, match="not empty"):
-        generate(occupied)
+        _synth(occupied)
     with pytest.raises(SynthError, match="not a synth output"):
-        generate(occupied, overwrite=True)
+        _synth(occupied, overwrite=True)
     assert [p.name for p in occupied.iterdir()] == ["keep.txt"]
     a_file = tmp_path / "a_file"
     a_file.write_text("")
     with pytest.raises(SynthError, match="cannot write"):
-        generate(a_file / "raw")
-    assert a_file.read_text() == ""
+        _synth(a_file / "raw")
+    with pytest.raises(SynthError, match="cannot write"):
+        _synth(tmp_path / "fresh", contact_sheet=a_file / "sheet.png")
+    assert a_file.read_text() == "" and not (tmp_path / "fresh").exists()
+    with pytest.raises(GroundTruthError, match="lacks index.json, pairs.json"):
+        read_ground_truth(occupied)
     assert main(["--scale", "tiny", "--out", str(occupied)]) == 2
     with pytest.raises(SystemExit) as e:
         main(["--scale", "huge", "--out", str(tmp_path / "y")])

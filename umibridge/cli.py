@@ -25,8 +25,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval-lam": ("umibridge.lam.cli_eval", "Stage 1: evaluate a LAM (Table II metrics)"),
     "study": ("umibridge.lam.study", "run a named study end to end (stage1-ablation)"),
     "train-policy": ("umibridge.policy.cli", "Stage 2: LAM-regularised VLA post-training"),
-    "deploy": ("umibridge.deploy", "run a policy in closed loop on the Marvin (or its simulator)"),
-    "publish": ("umibridge.publish", "publish a finalized dataset or feature cache to a hub"),
+    "deploy": ("umibridge.deploy.cli", "run a policy in closed loop on the Marvin (or its simulator)"),
+    "publish": ("umibridge.publish.cli", "publish a finalized dataset or feature cache to a hub"),
     "demo": ("umibridge.demo", "run the whole pipeline on the synthetic world"),
 }
 

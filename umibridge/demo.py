@@ -11,7 +11,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from umibridge import deploy, synth
 from umibridge.config import ConfigError, parse_config
+from umibridge.executors import ExecutorConfig
 from umibridge.report import update_report
 
 SCALES = ("tiny", "small", "full")
@@ -58,9 +60,9 @@ def run_demo(cfg: DemoConfig) -> dict:
         timings[name] = round(time.perf_counter() - t0, 2)
         return result
 
-    from umibridge.synth import generate
-
-    stage("synth", generate, raw, scale=cfg.scale, seed=cfg.seed, overwrite=True, report=report, workers=cfg.workers)
+    update_report(report, "synth", stage("synth", synth.run, synth.SynthConfig(
+        out=raw, scale=cfg.scale, seed=cfg.seed, overwrite=True, contact_sheet=out / synth.CONTACT_SHEET,
+        executor=ExecutorConfig(workers=cfg.workers))))
 
     from umibridge.converters import convert_all
 
@@ -96,11 +98,10 @@ def run_demo(cfg: DemoConfig) -> dict:
                              batch_size=4, seed=cfg.seed)
     trained = stage("policy", train_policy_report, policy_cfg, report)
 
-    from umibridge.deploy import run_deploy
-
     # That policy, in closed loop on the simulated Marvin, from the held-out Marvin episode it never saw.
-    stage("deploy", run_deploy, datasets / "marvin", episode=trained["held_out"]["robot"]["episodes"][0],
-          steps=cfg.deploy_steps, dry_run=True, report=report, policy_path=trained["policy"])
+    update_report(report, "deploy", stage("deploy", deploy.run, deploy.DeployConfig(
+        policy=str(trained["policy"]), dataset=datasets / "marvin", episode=trained["held_out"]["robot"]["episodes"][0],
+        steps=cfg.deploy_steps, dry_run=True)))
 
     update_report(report, "demo", {"scale": cfg.scale, "seed": cfg.seed, "seconds_per_stage": timings,
                                    "total_seconds": round(sum(timings.values()), 2)})

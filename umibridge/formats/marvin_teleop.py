@@ -23,6 +23,7 @@ SCHEMA_VERSION = 1
 CAMERAS = ("head", "left_wrist", "right_wrist")
 CAMERA_MODELS = ("pinhole", "fisheye_kb4")
 ROBOT_CONFIG = "tianji_marvin_ccs_m6"
+JPEG_QUALITY = 90  # the frames' JPEG quality (synthetic world and teleop recorder alike)
 
 
 class MarvinFormatError(ValueError):
@@ -71,6 +72,20 @@ class CameraCalibration:
     def mount(self) -> str:
         """``"body"`` or ``"flange"``."""
         return "flange" if self.model == "fisheye_kb4" else "body"
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
+    """One RGB uint8 frame as a 1-D uint8 JPEG, BGR-encoded by ``cv2.imencode`` as :class:`ImageStream` stores it.
+
+    Raises:
+        RuntimeError: OpenCV could not encode the frame.
+    """
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.reshape(-1)
 
 
 @dataclass

@@ -21,7 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from umibridge import synth
 from umibridge.config import ConfigError, parse_config
+from umibridge.executors import ExecutorConfig
 from umibridge.io import atomic_write_text, read_json
 from umibridge.lam.losses import VARIANTS
 from umibridge.lam.table2 import ARMS
@@ -98,11 +100,11 @@ def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
     from umibridge.features import extract_features
     from umibridge.pairing import run_pairing
     from umibridge.pairing.activity import run_filter
-    from umibridge.synth import generate
 
     out = cfg.out
     raw, datasets = out / "raw", out / "datasets"
-    generate(raw, scale=cfg.scale, seed=cfg.world_seed, overwrite=True, workers=cfg.workers)
+    synth.run(synth.SynthConfig(out=raw, scale=cfg.scale, seed=cfg.world_seed, overwrite=True,
+                                executor=ExecutorConfig(workers=cfg.workers)))
     convert_all(raw, datasets, workers=cfg.workers)
     extract_features(datasets, out / "features", model="tiny", progress=False)
     gt = raw / "ground_truth"

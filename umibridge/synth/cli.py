@@ -5,17 +5,15 @@ from __future__ import annotations
 import sys
 
 from umibridge.config import parse_config
-from umibridge.synth.config import SynthConfig
+from umibridge.synth.config_synth import SynthConfig
+from umibridge.synth.world import SynthError, run
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Parse a :class:`SynthConfig` and run :func:`umibridge.synth.generate`; exit 2 on bad input."""
-    from umibridge.synth.world import SynthError, generate
-
+    """Parse a :class:`SynthConfig` and :func:`run` it; exit 2 on bad input."""
     cfg = parse_config(SynthConfig, list(sys.argv[1:] if argv is None else argv), prog="umibridge synth")
     try:
-        figures = generate(cfg.out, scale=cfg.scale, seed=cfg.seed, overwrite=cfg.overwrite, report=cfg.report,
-                           workers=cfg.workers or None, regenerate=cfg.regenerate)
+        figures = run(cfg)
     except SynthError as e:
         print(f"umibridge synth: {e}", file=sys.stderr)
         return 2

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from umibridge.formats.marvin_teleop import CameraCalibration
 from umibridge.geometry import ARM_ORDER, make_pose, pose_inv
+from umibridge.robots.marvin.kinematics import SHOULDER_OFFSET_M
 from umibridge.synth import embodiment as emb
 from umibridge.synth.camera import FisheyeCamera, PinholeCamera, head_camera, look_at, wrist_fisheye
 from umibridge.synth.mesh import LAYER_DECAL, LAYER_FLOOR, LAYER_OBJECTS, LAYER_TABLE, Mesh, rasterize
@@ -21,27 +23,10 @@ T_BODY_TABLE = make_pose(np.eye(3), np.array([0.42, 0.0, -0.47]))
 pymarvin IK reaches the whole scripted workspace with the tool pointing 29 deg down."""
 ROBOT_HEAD_EYE_BODY = np.array([-0.02, 0.0, 0.36])
 HEAD_TARGET = np.array([0.06, 0.0, 0.0])
-JPEG_QUALITY = 90  # robot camera frames in Marvin teleop files (synth and the teleop recorder)
-
-
-def encode_jpeg(rgb: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
-    """One RGB uint8 frame as a 1-D uint8 JPEG (BGR-encoded by ``cv2.imencode``, as Marvin teleop files store it).
-
-    Raises:
-        RuntimeError: OpenCV could not encode the frame.
-    """
-    import cv2
-
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    return buf.reshape(-1)
 
 
 def robot_shoulders_table() -> dict[str, np.ndarray]:
     """Marvin shoulder joints (y = +/-0.2145 m in the body frame) in the table frame."""
-    from umibridge.robots.marvin.kinematics import SHOULDER_OFFSET_M
-
     T = pose_inv(T_BODY_TABLE)
     return {a: (T @ np.array([0.0, s * SHOULDER_OFFSET_M, 0.0, 1.0]))[:3] for a, s in (("left", 1), ("right", -1))}
 
@@ -267,8 +252,6 @@ class RobotSceneRenderer:
             T_flange_tcp: the arm's flange-to-TCP transform (``MarvinKinematics.tool``); the renderer
                 mounts the wrist cameras on the TCP, the file format on the flange.
         """
-        from umibridge.formats.marvin_teleop import CameraCalibration
-
         T_ft = np.asarray(T_flange_tcp, float)
         return {role: CameraCalibration(np.asarray(cam.K, float), np.asarray(cam.dist, float), cam.model,
                                         T_mount if role == "head" else T_ft @ T_mount)

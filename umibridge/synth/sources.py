@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,8 @@ from umibridge.formats import egodex as egx
 from umibridge.formats import marvin_teleop as mt
 from umibridge.formats.umi_zarr import UMI_FPS, UmiZarrWriter
 from umibridge.geometry import ARM_ORDER, make_pose, matrix_to_rotvec
+from umibridge.io import sha256_file
+from umibridge.robots.marvin.kinematics import IKFailure
 from umibridge.synth import embodiment as emb
 from umibridge.synth.camera import PinholeCamera, head_camera, look_at, wrist_fisheye
 from umibridge.synth.render import (
@@ -27,7 +30,6 @@ from umibridge.synth.render import (
     T_BODY_TABLE,
     RobotSceneRenderer,
     WorldRenderer,
-    encode_jpeg,
     object_poses_with_shirt,
     wipe_progress,
 )
@@ -195,8 +197,6 @@ def _clock(duration: float, hz: float, rng: np.random.Generator, offset: float =
 @contextlib.contextmanager
 def _quiet_stdout() -> Iterator[None]:
     """Silence the SDK's C-level "Inverse Kinematics Error" prints while we probe for failures."""
-    import sys
-
     sys.stdout.flush()
     fd = os.dup(1)
     null = os.open(os.devnull, os.O_WRONLY)
@@ -220,8 +220,6 @@ def solve_marvin_joints(kin, arms: dict[str, tuple[np.ndarray, np.ndarray]]) -> 
     Raises:
         umibridge.robots.marvin.kinematics.IKFailure: unreachable, out of limits, or a branch flip.
     """
-    from umibridge.robots.marvin.kinematics import IKFailure
-
     out = {}
     with _quiet_stdout():
         for arm in ARM_ORDER:
@@ -241,8 +239,6 @@ def write_marvin(path: Path, take: Take, warp: TimeWarp, kin, labels: dict[str, 
     Cameras, their calibrations and JPEG frames come from :class:`RobotSceneRenderer`, as in the
     simulated robot and its teleop recorder.
     """
-    from umibridge.io import sha256_file
-
     D = warp.total
     t_arm, t_grip, t_cmd = (_clock(D, ARM_HZ, rng), _clock(D, GRIPPER_HZ, rng, 0.002), _clock(D, CMD_HZ, rng, 0.001))
     arms_a = take.plan.sample(warp.inverse(t_arm / 1e9))  # TCP path at the joint-stream times: IK and ground truth
@@ -274,7 +270,7 @@ def write_marvin(path: Path, take: Take, warp: TimeWarp, kin, labels: dict[str, 
         for cam, img in renderer.render_table(T, w, ts[i], poses, wipe=wipe).items():
             if sample is not None:
                 sample("marvin", cam, i, img)
-            jpegs[cam].append(encode_jpeg(img))
+            jpegs[cam].append(mt.encode_jpeg(img))
     images = {cam: mt.ImageStream(cam_t[cam], jpegs[cam], size, size) for cam in mt.CAMERAS}
     T_flange_tcp = kin.tool
     cameras = renderer.calibrations(T_flange_tcp)

@@ -1,6 +1,6 @@
-"""``generate``: plan sessions, render every episode in the three raw formats, write the ground truth.
+"""``run``: plan sessions, render every episode in the three raw formats, write the ground truth.
 
-Session design (issue #2): a PAIRING session is one operator doing one task in one scene,
+Session design: a PAIRING session is one operator doing one task in one scene,
 first bare-handed (EgoDex, ``egodex/paired``) then with the UMI gripper (HiFi-UMI); take k of
 both sides shares take k's object layout, while the UMI side runs 1.2-1.6x slower with a
 non-uniform speed ripple (:class:`~umibridge.synth.tasks.TimeWarp`), so DTW has work to do.
@@ -24,12 +24,15 @@ import cv2
 import numpy as np
 
 from umibridge import __version__ as CODE_VERSION
-from umibridge.executors import ExecutorConfig, available_cores, cpu_start_method, make_executor
+from umibridge.config import InputError
+from umibridge.executors import cpu_start_method, make_executor
 from umibridge.formats.egodex import EGODEX_FPS
 from umibridge.formats.umi_zarr import UMI_FPS, write_umi_meta
 from umibridge.io import atomic_path, atomic_write_bytes, atomic_write_json, read_json, sha256_file, sha256_tree
+from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics, default_kinematics_config
 from umibridge.synth import sources as src
-from umibridge.synth.config import PRESETS, ScalePreset, SynthConfig
+from umibridge.synth.config_synth import PRESETS, ScalePreset, SynthConfig
+from umibridge.synth.ground_truth import GroundTruthError, read_ground_truth
 from umibridge.synth.scene import DISTRACTOR_NAMES, SceneStyle
 from umibridge.synth.tasks import TASKS, OperatorStyle, TimeWarp, plan_task, sample_layout
 
@@ -61,18 +64,16 @@ def _fit_robot_speed(kin, take, warp: TimeWarp) -> TimeWarp:
     return dataclasses.replace(warp, scale=warp.scale * factor * 1.05)  # 5 % headroom for the 150 Hz stream
 
 
-class SynthError(RuntimeError):
-    """Bad input to ``synth`` (unknown preset, unwritable or occupied output); nothing was touched."""
+class SynthError(InputError, RuntimeError):
+    """The output cannot take the world (unwritable, occupied, or not a synth output); nothing was touched."""
 
 
 def marvin_config_path() -> Path:
     """The CCS-M6 kinematics config (:func:`default_kinematics_config`: the packaged one unless overridden)."""
-    from umibridge.robots.marvin.kinematics import default_kinematics_config
-
     return default_kinematics_config()
 
 
-def _check_output(out: Path, overwrite: bool, report: Path | None) -> None:
+def _check_output(out: Path, overwrite: bool, contact_sheet: Path | None) -> None:
     if out.exists() and not out.is_dir():
         raise SynthError(f"output {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
@@ -80,7 +81,7 @@ def _check_output(out: Path, overwrite: bool, report: Path | None) -> None:
             raise SynthError(f"output {out} is not empty; pass --overwrite to replace it")
         if not (out / MANIFEST).is_file():
             raise SynthError(f"output {out} is not a synth output (no {MANIFEST}); refusing to replace it")
-    for target in [out] + ([report] if report is not None else []):
+    for target in [out] + ([contact_sheet] if contact_sheet is not None else []):
         anc = target if target.exists() else target.parent
         while not anc.exists():
             anc = anc.parent
@@ -216,12 +217,12 @@ def _unchanged_world(out: Path, identity: dict[str, Any]) -> dict[str, Any] | No
     """The manifest of an intact world at ``out`` drawn from the same identity, else None."""
     try:
         manifest = read_json(out / MANIFEST)
-        index = read_json(out / "ground_truth" / "index.json")
-    except (OSError, ValueError):
+        truth = read_ground_truth(out)
+    except (OSError, ValueError, GroundTruthError):
         return None
     if manifest.get("identity") != identity:
         return None
-    if not all((out / e["path"]).is_file() and (out / "ground_truth" / e["arrays"]).is_file() for e in index):
+    if not all((out / e["path"]).is_file() and (truth.root / e["arrays"]).is_file() for e in truth.episodes):
         return None
     return manifest
 
@@ -258,7 +259,7 @@ class _RenderStep:
 
     Each rank re-plans the world from the seed (cheap, no rendering) rather than receiving it, so a
     rank's bytes depend on nothing but (preset, seed, job) and the output equals a sequential run.
-    Its records go to ``.jobs/<rank>.json`` (+ contact-sheet tiles), merged by :func:`generate` in job order.
+    Its records go to ``.jobs/<rank>.json`` (+ contact-sheet tiles), merged by :func:`run` in job order.
     """
 
     def __init__(self, tmp: Path, preset: ScalePreset, seed: int) -> None:
@@ -334,8 +335,6 @@ def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, pr
                     pairs.append({"ego": ego_ids[j], "umi": uid, "take": sess["takes"][j].take,
                                   "speed_ratio": umi_warps[j].scale, "ego_to_umi_frame": corr.tolist()})
     else:
-        from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
-
         kin = MarvinKinematics(marvin_config_path())
         m = world["marvin"][job.item]
         rng = m["rng"]
@@ -374,47 +373,34 @@ def _read_job(jobs_dir: Path, rank: int) -> tuple[dict[str, Any], dict[tuple[str
     return result, tiles
 
 
-def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: bool = False,
-             report: Path | None = None, workers: int | None = None, regenerate: bool = False) -> dict:
-    """Write the synthetic world to ``out`` (see docs/formats/raw_layouts.md) and return its figures.
+def run(cfg: SynthConfig) -> dict[str, Any]:
+    """Write the synthetic world to ``cfg.out`` (see docs/formats/raw_layouts.md) and return its figures.
 
-    Sessions and Marvin episodes render in parallel, one datatrove task each (a forked local process,
-    ``workers`` at a time); the world is byte-identical for any ``workers``. A world already at ``out``
-    drawn from the same preset values, seed, generator code and robot config is kept as it is.
-
-    Args:
-        out: the RAW folder to create.
-        scale: preset name (:data:`umibridge.synth.config.PRESETS`).
-        seed: the world's seed; the same seed writes the same arrays.
-        overwrite: replace an existing synth output at ``out``.
-        report: demo ``report.json``; gets a ``synth`` entry, the contact sheet goes beside it.
-        workers: parallel rendering processes (default: every available core).
-        regenerate: render again even when ``out`` already holds the same world.
+    Sessions and Marvin episodes render in parallel, one datatrove task each (``cfg.executor``; locally a
+    forked process, ``cfg.executor.workers`` at a time); the world is byte-identical for any worker count.
+    A world already at ``out`` drawn from the same preset values, seed, generator code and robot config
+    is kept as it is (unless ``cfg.regenerate``).
 
     Returns:
-        Figures: episodes and frames per source, pairs, seconds, frames/s, contact sheet path.
+        Figures: episodes and frames per source, pairs, sessions, workers, seconds, frames/s, the
+        contact sheet's path (``cfg.contact_sheet`` when given), and ``unchanged`` when the world was kept.
 
     Raises:
-        SynthError: unknown preset, unwritable path, or a non-empty ``out`` without ``overwrite``;
-            raised before anything is written.
+        SynthError: unwritable path, or a non-empty ``out`` without ``overwrite``; raised before anything
+            is written.
     """
     t0 = time.perf_counter()
-    if scale not in PRESETS:
-        raise SynthError(f"unknown preset {scale!r}; choose one of {list(PRESETS)}")
-    out = Path(out)
-    report = Path(report) if report is not None else None
-    workers = available_cores() if workers is None else workers
-    SynthConfig(out=out, scale=scale, seed=seed, overwrite=overwrite, report=report, workers=workers)  # validates
-    preset = PRESETS[scale]
-    identity = _world_identity(scale, preset, seed)
-    kept = None if regenerate else _unchanged_world(out, identity)
+    out, contact_sheet = cfg.out, cfg.contact_sheet
+    preset = PRESETS[cfg.scale]
+    identity = _world_identity(cfg.scale, preset, cfg.seed)
+    kept = None if cfg.regenerate else _unchanged_world(out, identity)
     if kept is None:
-        _check_output(out, overwrite, report)
-        figures, png = _render_world(out, scale, preset, seed, workers, identity, overwrite, report, t0)
+        _check_output(out, cfg.overwrite, contact_sheet)
+        figures, png = _render_world(cfg, preset, identity, t0)
     else:
         figures = {k: kept[k] for k in ("scale", "seed", "sources", "pairs", "sessions", "workers",
                                          "render_seconds", "frames_per_s")}
-        figures["contact_sheet"] = str((report.parent if report is not None else out) / CONTACT_SHEET)
+        figures["contact_sheet"] = str(contact_sheet or out / CONTACT_SHEET)
         figures["unchanged"] = True  # nothing rendered: the same world was already there
         kept_sheet = out / CONTACT_SHEET
         same = Path(figures["contact_sheet"]).resolve() == kept_sheet.resolve()
@@ -422,23 +408,22 @@ def generate(out: str | Path, scale: str = "tiny", seed: int = 0, overwrite: boo
     if png is not None:
         atomic_write_bytes(Path(figures["contact_sheet"]), png)
     figures["seconds"] = round(time.perf_counter() - t0, 2)
-    if report is not None:
-        from umibridge.report import update_report
-
-        update_report(report, "synth", figures)
     return figures
 
 
-def _render_world(out: Path, scale: str, preset: ScalePreset, seed: int, workers: int, identity: dict[str, Any],
-                  overwrite: bool, report: Path | None, t0: float) -> tuple[dict[str, Any], bytes]:
+def _render_world(cfg: SynthConfig, preset: ScalePreset, identity: dict[str, Any],
+                  t0: float) -> tuple[dict[str, Any], bytes]:
+    """Render into a temporary world and commit it to ``cfg.out``; returns the figures and the contact sheet PNG."""
+    out, seed = cfg.out, cfg.seed
     world = plan_world(preset, seed)
     jobs = _plan_jobs(world)
     with atomic_path(out) as tmp:
         (tmp / "ground_truth" / "arrays").mkdir(parents=True)
         jobs_dir = tmp / JOBS_DIR
         step = _RenderStep(tmp, preset, seed)
-        start = cpu_start_method() if min(workers, len(jobs)) > 1 else "forkserver"
-        make_executor(ExecutorConfig(workers=workers), [step], tasks=len(jobs), logging_dir=jobs_dir / "logs",
+        workers = min(cfg.executor.workers, len(jobs))
+        start = cpu_start_method() if workers > 1 else "forkserver"
+        make_executor(cfg.executor, [step], tasks=len(jobs), logging_dir=jobs_dir / "logs",
                       start_method=start).run()
         index, pairs, pair_arrays = [], [], {}
         sheet = _ContactSheet()
@@ -464,18 +449,18 @@ def _render_world(out: Path, scale: str, preset: ScalePreset, seed: int, workers
         render_s = time.perf_counter() - t0
         n_frames = sum(c["frames"] for c in counts.values())
         figures = {
-            "scale": scale, "seed": seed, "sources": counts, "pairs": len(pairs),
+            "scale": cfg.scale, "seed": seed, "sources": counts, "pairs": len(pairs),
             "sessions": sum(1 for s in world["sessions"] if s["kind"] != "unpaired"),
-            "workers": min(workers, len(jobs)), "render_seconds": round(render_s, 2),
+            "workers": workers, "render_seconds": round(render_s, 2),
             "frames_per_s": round(n_frames / render_s, 1),
-            "contact_sheet": str((report.parent if report is not None else out) / CONTACT_SHEET),
+            "contact_sheet": str(cfg.contact_sheet or out / CONTACT_SHEET),
         }
         png = sheet.png()
         atomic_write_bytes(tmp / CONTACT_SHEET, png)
         atomic_write_json(tmp / MANIFEST, {"format": "umibridge.synth_manifest", "code_version": CODE_VERSION,
-                                           "preset": scale, "preset_values": identity["preset_values"],
+                                           "preset": cfg.scale, "preset_values": identity["preset_values"],
                                            "identity": identity, **figures})
-        if out.exists() and overwrite:
+        if out.exists() and cfg.overwrite:
             shutil.rmtree(out)
     return figures, png
 

@@ -19,20 +19,21 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from lerobot.cameras.utils import make_cameras_from_configs
 from lerobot.robots.robot import Robot
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
+from umibridge.formats.marvin_teleop import CameraCalibration
 from umibridge.geometry import ARM_ORDER, interpolate_poses, pack_arm, relative_backward, relative_forward, unpack_arm
 from umibridge.schema import ARM_FIELDS, CAMERA_ROLES
 
 from .config_marvin import MarvinRobotConfig
 from .controllers import MarvinConnectionError, MarvinController, SdkMarvinController, SimMarvinController
 from .interference import InterferenceChecker, shoulder_offset_for
-from .kinematics import IKFailure, MarvinKinematics
-from .rendering import SimCameras
+from .kinematics import IKFailure, MarvinKinematics, default_tool
 from .safety import Rejection, SafetyEvent, SafetyGate, SafetyLog
 
 log = logging.getLogger(__name__)
@@ -45,6 +46,29 @@ UMI_EXEC_MARGIN_S = 0.01  # UMI eval_real.py: actions due within 10 ms are dropp
 
 class MarvinSafetyStop(RuntimeError):
     """The robot was soft-stopped (controller fault or disconnect); reconnect to continue."""
+
+
+class MarvinCameraError(RuntimeError):
+    """The robot has no camera source for its backend (the sim backend needs simulated cameras)."""
+
+
+class SimulatedCameras(Protocol):
+    """What the sim backend sees through: the three robot views of a simulated scene.
+
+    The robot does not build them: whoever runs the simulation passes them in (``umibridge deploy``
+    passes the synthetic world's ``RobotSceneRenderer``), so the robot depends on no simulator.
+    """
+
+    def render(self, tcp_body: dict[str, np.ndarray], widths: dict[str, float], t: float) -> dict[str, np.ndarray]:
+        """The views at TCP poses (body frame, metres), gripper openings (metres) and scene time ``t`` (s).
+
+        Returns ``{"head", "left_wrist", "right_wrist"} -> (H, W, 3) uint8 RGB``.
+        """
+        ...
+
+    def calibrations(self, T_flange_tcp: np.ndarray) -> dict[str, CameraCalibration]:
+        """The views' intrinsics and mounts (head on the body, wrists on the flange)."""
+        ...
 
 
 def vector_to_dict(v: np.ndarray) -> dict[str, float]:
@@ -87,6 +111,8 @@ class MarvinRobot(Robot):
         start_joints: arm -> (7,) radians where the SIM starts (default ``config.home_joints_deg``).
         kinematics: the kinematics of ``config.kinematics_config`` when the caller already loaded it
             (deploy solves the start pose's IK before connecting); default: loaded on first connect.
+        sim_cameras: what the SIM backend's cameras see (required with ``backend="sim"``, unused
+            with the SDK, whose cameras come from ``config.cameras``).
     """
 
     config_class = MarvinRobotConfig
@@ -94,7 +120,7 @@ class MarvinRobot(Robot):
 
     def __init__(self, config: MarvinRobotConfig, controller: MarvinController | None = None,
                  start_joints: dict[str, np.ndarray] | None = None,
-                 kinematics: MarvinKinematics | None = None) -> None:
+                 kinematics: MarvinKinematics | None = None, sim_cameras: SimulatedCameras | None = None) -> None:
         super().__init__(config)
         self.config = config
         self.controller = controller
@@ -107,7 +133,7 @@ class MarvinRobot(Robot):
         self.stopped = False
         self._connected = False
         self.schedule: ChunkSchedule | None = None
-        self._sim_cameras: SimCameras | None = None
+        self.sim_cameras = sim_cameras
 
     # ------------------------------------------------------------------ features
     @property
@@ -139,6 +165,10 @@ class MarvinRobot(Robot):
         if self._connected:
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
         cfg = self.config
+        if cfg.backend == "sim" and self.sim_cameras is None:
+            raise MarvinCameraError("the sim backend sees through simulated cameras: pass "
+                                    "MarvinRobot(config, sim_cameras=...) (umibridge.deploy.make_robot passes the "
+                                    "synthetic world's RobotSceneRenderer)")
         if self.kinematics is None:
             self.kinematics = MarvinKinematics(cfg.kinematics_config)
         interference = None
@@ -217,11 +247,32 @@ class MarvinRobot(Robot):
             for role, cam in self.cameras.items():
                 obs[role] = cam.read_latest() if hasattr(cam, "read_latest") else cam.async_read()
         else:
-            if self._sim_cameras is None:
-                sim = self.config.sim
-                self._sim_cameras = SimCameras(sim.task, sim.scene, sim.seed, self.config.image_shape("head")[0])
-            obs.update(self._sim_cameras.render(T, fb.gripper, fb.timestamp_s))
+            obs.update(self.sim_cameras.render(T, fb.gripper, t=fb.timestamp_s))
         return obs
+
+    @property
+    def commanded_joints(self) -> dict[str, np.ndarray]:
+        """Arm -> (7,) radians of the last command that reached the controller (a copy)."""
+        self._require_connected()
+        return {a: self._q_cmd[a].copy() for a in ARM_ORDER}
+
+    @property
+    def commanded_gripper(self) -> dict[str, float]:
+        """Arm -> gripper opening (metres) of the last command that reached the controller."""
+        self._require_connected()
+        return dict(self._g_cmd)
+
+    def camera_calibrations(self) -> dict[str, CameraCalibration]:
+        """The cameras' calibrations as Marvin teleop files store them (wrists on the flange).
+
+        Raises:
+            MarvinCameraError: real cameras (their calibration is not known to the adapter yet).
+        """
+        if self.sim_cameras is None:
+            raise MarvinCameraError("camera calibrations are known only for the simulated cameras; "
+                                    "record real cameras with their calibration (not implemented yet)")
+        tool = self.kinematics.tool if self.kinematics is not None else default_tool()
+        return self.sim_cameras.calibrations(np.asarray(tool))
 
     def measured_tcp(self) -> dict[str, np.ndarray]:
         """TCP poses (body frame) of the latest feedback sample."""

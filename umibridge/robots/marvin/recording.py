@@ -13,10 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
+from umibridge.formats.marvin_teleop import JPEG_QUALITY, ImageStream, MarvinEpisode, encode_jpeg, write_marvin_episode
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import sha256_file
-
-from .kinematics import default_tool
 
 
 class MarvinTeleopRecorder:
@@ -26,7 +25,7 @@ class MarvinTeleopRecorder:
     """
 
     def __init__(self, robot, task: str, task_name: str = "teleop", scene: str = "sim", operator: str = "sim",
-                 session: str = "session_000", jpeg_quality: int = 90) -> None:
+                 session: str = "session_000", jpeg_quality: int = JPEG_QUALITY) -> None:
         self.robot, self.jpeg_quality = robot, jpeg_quality
         self.meta = {"task": task, "task_name": task_name, "scene": scene, "operator": operator, "session": session}
         self._t0: float | None = None
@@ -35,8 +34,6 @@ class MarvinTeleopRecorder:
 
     def sample(self, observation: dict) -> None:
         """Record the state behind ``observation`` (call right after ``robot.get_observation()``)."""
-        from umibridge.synth.render import encode_jpeg
-
         fb = self.robot.last_feedback
         if self._t0 is None:
             self._t0 = fb.timestamp_s
@@ -46,8 +43,9 @@ class MarvinTeleopRecorder:
         self._t.append(t_ns)
         self._q.append(np.rad2deg(np.concatenate([fb.q[a] for a in ARM_ORDER])))
         self._w.append([1000.0 * fb.gripper[a] for a in ARM_ORDER])
-        self._qc.append(np.rad2deg(np.concatenate([self.robot._q_cmd[a] for a in ARM_ORDER])))
-        self._wc.append([1000.0 * self.robot._g_cmd[a] for a in ARM_ORDER])
+        q_cmd, g_cmd = self.robot.commanded_joints, self.robot.commanded_gripper
+        self._qc.append(np.rad2deg(np.concatenate([q_cmd[a] for a in ARM_ORDER])))
+        self._wc.append([1000.0 * g_cmd[a] for a in ARM_ORDER])
         for role in ("head", "left_wrist", "right_wrist"):
             self._frames.setdefault(role, []).append(encode_jpeg(observation[role], self.jpeg_quality))
 
@@ -55,16 +53,19 @@ class MarvinTeleopRecorder:
         return len(self._t)
 
     def write(self, path: str | Path, success: bool = True) -> Path:
-        """Write the buffered episode atomically to ``path`` and return it."""
-        from umibridge.formats.marvin_teleop import ImageStream, MarvinEpisode, write_marvin_episode
+        """Write the buffered episode atomically to ``path`` and return it.
 
+        Raises:
+            ValueError: fewer than two samples.
+            umibridge.robots.marvin.marvin.MarvinCameraError: real cameras, whose calibration is unknown.
+        """
         if len(self._t) < 2:
             raise ValueError("a teleop episode needs at least two samples")
         t = np.asarray(self._t, dtype=np.int64)
         cfg = self.robot.config
         h, w = cfg.image_shape("head")[:2]
         images = {r: ImageStream(t.copy(), f, w, h) for r, f in self._frames.items()}
-        cams = self._calibrations()
+        cams = self.robot.camera_calibrations()  # wrists on the flange, as the file wants them
         kin = self.robot.kinematics
         ep = MarvinEpisode(
             **self.meta, success=success, fps=float(cfg.control_rate_hz),
@@ -76,11 +77,3 @@ class MarvinTeleopRecorder:
             T_flange_tcp=np.asarray(kin.tool))
         write_marvin_episode(path, ep)
         return Path(path)
-
-    def _calibrations(self) -> dict:
-        cams = getattr(self.robot, "_sim_cameras", None)
-        if cams is None:
-            raise ValueError("camera calibrations are known only for the simulated cameras; "
-                             "record real cameras with their calibration (not implemented yet)")
-        tool = np.asarray(self.robot.kinematics.tool) if self.robot.kinematics is not None else default_tool()
-        return cams.renderer.calibrations(tool)  # wrists on the flange, as the file wants them

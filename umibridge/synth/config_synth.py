@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from umibridge.config import ConfigError, unknown_choice
+from umibridge.executors import ExecutorConfig, available_cores
 
 
 @dataclass(frozen=True)
@@ -55,17 +56,24 @@ PRESETS: dict[str, ScalePreset] = {
 }
 
 
+def _every_core() -> ExecutorConfig:
+    return ExecutorConfig(workers=available_cores())
+
+
 @dataclass
 class SynthConfig:
     """Generate the synthetic world in the real raw formats.
 
     Attributes:
-        out: output RAW folder (egodex/, hifi_umi/, marvin/, ground_truth/, synth_manifest.json).
-        scale: preset name, one of tiny | small | full.
+        out: output RAW folder (egodex/, hifi_umi/, marvin/, ground_truth/, synth_manifest.json and the
+            contact sheet).
+        scale: preset name, one of :data:`PRESETS` (tiny | small | study | full).
         seed: random seed; the same seed gives the same arrays.
         overwrite: replace an existing synth output folder.
-        report: demo report.json to add a ``synth`` entry to (the contact sheet goes beside it).
-        workers: parallel rendering processes (0: every available core).
+        contact_sheet: a second copy of the contact sheet goes here (the demo puts it beside its
+            report); None: only the one inside ``out``.
+        executor: where the rendering jobs run, one per session or Marvin episode (default: local,
+            one process per available core); the world is byte-identical for any worker count.
         regenerate: render again even when ``out`` already holds the same world (same preset values,
             seed, generator code and robot config), which is otherwise kept as it is.
     """
@@ -74,8 +82,8 @@ class SynthConfig:
     scale: str = "tiny"
     seed: int = 0
     overwrite: bool = False
-    report: Path | None = None
-    workers: int = 0
+    contact_sheet: Path | None = None
+    executor: ExecutorConfig = field(default_factory=_every_core)
     regenerate: bool = False
 
     def __post_init__(self) -> None:
@@ -83,8 +91,6 @@ class SynthConfig:
             raise unknown_choice("preset", self.scale, PRESETS)
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
-        if self.workers < 0:
-            raise ConfigError(f"workers must be >= 0 (0: every core), got {self.workers}")
         self.out = Path(self.out)
-        if self.report is not None:
-            self.report = Path(self.report)
+        if self.contact_sheet is not None:
+            self.contact_sheet = Path(self.contact_sheet)

@@ -1,26 +1,16 @@
-"""``umibridge publish <path> --repo-id ORG/NAME [--dry-run]``: push a finalized dataset or feature cache.
-
-Only publishable folders go up (docs/engineering.md, "Publishing"):
-
-* a LeRobot dataset (``meta/info.json``) that passes :func:`umibridge.converters.validate.validate_dataset`
-  and carries its card (``README.md``, rendered by the converter); or
-* a feature cache: a folder holding ``feature_store.json`` (written by ``umibridge features``).
-
-The upload is ``huggingface_hub.HfApi.upload_large_folder`` (resumable, multi-worker). The
-token comes from the environment only (``HF_TOKEN``); it never enters a config, a log or the
-plan. ``--dry-run`` prints the exact plan as JSON (files, sizes, card) and touches nothing.
-"""
+"""The publish stage: what would be uploaded (the plan), the upload itself, and :func:`run` over both."""
 
 from __future__ import annotations
 
-import json
 import os
-import sys
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from umibridge.config import ConfigError, parse_config
+from huggingface_hub import HfApi
+from huggingface_hub.utils import DEFAULT_IGNORE_PATTERNS, filter_repo_objects
+
+from umibridge.converters.validate import validate_dataset
+from umibridge.publish.config_publish import PublishConfig
 
 # Never uploaded: LeRobot's temporary PNGs, our crash leftovers and staging state. huggingface_hub
 # matches these with fnmatch, where ``*`` and ``**`` alike also match ``/``: "*/x/**" covers every
@@ -34,47 +24,18 @@ class NotPublishable(RuntimeError):
     """The folder is not a finalized, valid dataset or feature cache (the message says why)."""
 
 
-@dataclass
-class PublishConfig:
-    """Options of ``umibridge publish``.
-
-    Attributes:
-        path: the dataset or feature-cache folder (also accepted as the first positional argument).
-        repo_id: the Hub dataset repo, ``org/name``.
-        dry_run: print the plan and stop.
-        private: create the repo private.
-        revision: branch to push to (None: the default branch).
-        num_workers: upload workers of ``upload_large_folder`` (None: the library's default).
-    """
-
-    path: Path = Path(".")
-    repo_id: str = ""
-    dry_run: bool = False
-    private: bool = False
-    revision: str | None = None
-    num_workers: int | None = None
-
-    def __post_init__(self) -> None:
-        if self.repo_id.count("/") != 1 or not all(self.repo_id.split("/")):
-            raise ConfigError(f"--repo_id must look like org/name, got {self.repo_id!r}")
-
-
 def _uploaded_files(root: Path) -> list[str]:
     """Paths under ``root`` (posix, relative) that ``upload_large_folder`` sends, sorted.
 
     Filtered by huggingface_hub's own matcher over :data:`IGNORE_PATTERNS` plus the defaults it
     adds (``.git/``, ``.cache/huggingface/``), so the plan cannot drift from the upload.
     """
-    from huggingface_hub.utils import DEFAULT_IGNORE_PATTERNS, filter_repo_objects
-
     on_disk = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
     return list(filter_repo_objects(on_disk, ignore_patterns=[*IGNORE_PATTERNS, *DEFAULT_IGNORE_PATTERNS]))
 
 
 def plan(path: str | Path, repo_id: str) -> dict[str, Any]:
     """What would be uploaded: kind, files with sizes, total, and the card; raises :class:`NotPublishable`."""
-    from umibridge.converters.validate import validate_dataset
-
     root = Path(path)
     if (root / "meta" / "info.json").is_file():
         kind = "lerobot_dataset"
@@ -103,8 +64,6 @@ def plan(path: str | Path, repo_id: str) -> dict[str, Any]:
 def upload(p: dict[str, Any], private: bool = False, revision: str | None = None,
            num_workers: int | None = None) -> None:
     """Create the repo and run the resumable large-folder upload of plan ``p`` (token: ``$HF_TOKEN``)."""
-    from huggingface_hub import HfApi
-
     token = os.environ.get("HF_TOKEN")
     if not token:
         raise NotPublishable("HF_TOKEN is not set: export it (tokens are read from the environment only)")
@@ -120,20 +79,13 @@ def upload(p: dict[str, Any], private: bool = False, revision: str | None = None
         api.create_tag(p["repo_id"], tag=p["tag"], repo_type="dataset", revision=revision, exist_ok=True)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``umibridge publish``."""
-    from umibridge.converters.validate import positional_first
+def run(cfg: PublishConfig) -> dict[str, Any]:
+    """Plan the upload of ``cfg.path`` and, unless ``cfg.dry_run``, run it; returns the plan.
 
-    argv = positional_first(list(sys.argv[1:] if argv is None else argv), "path")
-    cfg = parse_config(PublishConfig, argv, prog="umibridge publish")
-    try:
-        p = plan(cfg.path, cfg.repo_id)
-        if cfg.dry_run:
-            print(json.dumps(p, indent=2))
-            return 0
+    Raises:
+        NotPublishable: not a finalized, valid dataset or feature cache, or no ``HF_TOKEN``.
+    """
+    p = plan(cfg.path, cfg.repo_id)
+    if not cfg.dry_run:
         upload(p, private=cfg.private, revision=cfg.revision, num_workers=cfg.num_workers)
-    except NotPublishable as e:
-        print(f"umibridge publish: {e}", file=sys.stderr)
-        return 1
-    print(f"published {p['n_files']} files ({p['total_bytes']} bytes) to {p['repo_id']}")
-    return 0
+    return p

@@ -1,0 +1,150 @@
+"""The two kinds of policy ``umibridge deploy`` runs: a recorded episode's actions and a LeRobot policy folder."""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.utils.control_utils import predict_action
+
+from umibridge.config import InputError
+from umibridge.geometry import ARM_ORDER, pose9d_to_pose
+from umibridge.io import read_json
+from umibridge.policy.tiny_smolvla import ensure_num2words
+from umibridge.robots.marvin.marvin import VECTOR_KEYS, dict_to_vector, vector_to_dict
+from umibridge.schema import ACTION_KEY, CAMERA_ROLES, EE_POSE_KEY, STATE_KEY
+
+
+class DeployError(InputError, RuntimeError):
+    """The deploy run could not start (bad policy spec, missing episode, unreachable start pose)."""
+
+
+class ReplayPolicy:
+    """Replays one recorded episode's 20-D relative actions, one per ``select_action`` call.
+
+    Args:
+        actions: (N, 20) ``action`` rows of the episode.
+        ee_pose: (N, 18) ``observation.ee_pose`` rows (absolute TCP poses, body frame) of the same
+            episode: the start pose and the reference trajectory.
+        task: the episode's instruction (what a learned policy is asked to do from its start).
+    """
+
+    def __init__(self, actions: np.ndarray, ee_pose: np.ndarray, task: str = "") -> None:
+        self.actions = np.asarray(actions, dtype=np.float64)
+        self.ee_pose = np.asarray(ee_pose, dtype=np.float64)
+        self.task = task
+        # Converted once: the start pose and every tick's tracking error read these.
+        self._reference = [{a: pose9d_to_pose(row[9 * i:9 * i + 9]) for i, a in enumerate(ARM_ORDER)}
+                           for row in self.ee_pose]
+        self._t = 0
+
+    @classmethod
+    def from_dataset(cls, root: str | Path, episode: int = 0) -> ReplayPolicy:
+        """Load ``episode`` of the LeRobot dataset at ``root`` (tabular columns only, no video decode)."""
+        root = Path(root)
+        info_path = root / "meta" / "info.json"
+        if not info_path.is_file():
+            state = "has no meta/info.json" if root.is_dir() else "does not exist"
+            raise DeployError(f"replay dataset {root} {state}: expected a converted Marvin LeRobot dataset "
+                              f"(a folder with meta/info.json)")
+        n_episodes = int(read_json(info_path).get("total_episodes", 0))
+        if not 0 <= episode < n_episodes:
+            raise DeployError(f"episode {episode} not found in {root}: it has episodes 0..{n_episodes - 1}")
+        ds = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=[episode], video_backend="pyav")
+        if ACTION_KEY not in ds.features or EE_POSE_KEY not in ds.features:
+            raise DeployError(f"{root} lacks {ACTION_KEY!r} or {EE_POSE_KEY!r}; is it a Marvin dataset?")
+        hf = ds.hf_dataset.with_format("numpy")
+        ep = np.asarray(hf["episode_index"])
+        rows = np.nonzero(ep == episode)[0]
+        if len(rows) == 0:
+            raise DeployError(f"episode {episode} not found in {root}")
+        tasks = ds.meta.episodes[episode]["tasks"]
+        return cls(np.stack(hf[ACTION_KEY])[rows], np.stack(hf[EE_POSE_KEY])[rows], str(tasks[0]) if tasks else "")
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    def reset(self) -> None:
+        """Start again from the first action."""
+        self._t = 0
+
+    def select_action(self, observation: dict) -> dict[str, float]:
+        """The next recorded action (the last one repeats once the episode is over)."""
+        a = self.actions[min(self._t, len(self.actions) - 1)]
+        self._t += 1
+        return vector_to_dict(a)
+
+    def start_poses(self) -> dict[str, np.ndarray]:
+        """Absolute TCP poses of the episode's first frame."""
+        return self._reference[0]
+
+    def reference_poses(self) -> list[dict[str, np.ndarray]]:
+        """Per frame, arm -> 4x4 recorded TCP pose."""
+        return self._reference
+
+
+class LeRobotPolicy:
+    """A LeRobot policy folder behind the robot's dict interface: observation dict -> 20-D action dict.
+
+    Loads with LeRobot's own factory (``PreTrainedConfig`` -> the registered policy class ->
+    ``from_pretrained``) and the folder's saved pre/post-processors (normalisation, tokenizer), so
+    whatever LeRobot can load and ``select_action`` on runs here unchanged.
+
+    Args:
+        path: the policy folder.
+        task: the instruction given to the policy at every step.
+        device: torch device name.
+
+    Raises:
+        DeployError: not a policy folder, or its inputs/outputs do not fit the Marvin.
+    """
+
+    def __init__(self, path: str | Path, task: str, device: str = "cpu") -> None:
+        self.path = Path(path)
+        if not (self.path / "config.json").is_file():
+            raise DeployError(f"{self.path} is not a LeRobot policy folder (no config.json)")
+        self.task = task
+        self.device = torch.device(device)
+        cfg = PreTrainedConfig.from_pretrained(self.path)
+        cfg.device = self.device.type
+        if cfg.type == "smolvla":  # its VLM processor needs num2words (or the stand-in) to build
+            ensure_num2words()
+        self.type = cfg.type
+        self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg).to(self.device).eval()
+        self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=str(self.path))
+        self.image_keys = list(cfg.image_features)
+        roles = {f"observation.images.{r}" for r in CAMERA_ROLES}
+        unknown = [k for k in self.image_keys if k not in roles]
+        action = cfg.output_features.get(ACTION_KEY)
+        if unknown or action is None or tuple(action.shape) != (len(VECTOR_KEYS),):
+            raise DeployError(f"{self.path}: the policy reads cameras {unknown or self.image_keys} and outputs "
+                              f"{None if action is None else tuple(action.shape)}; the Marvin gives "
+                              f"{sorted(roles)} and takes a ({len(VECTOR_KEYS)},) relative action")
+        self.inference_s: list[float] = []
+
+    def identity(self) -> dict[str, str]:
+        """Which policy ran: folder, LeRobot type and the weights' content hash."""
+        digest = hashlib.sha256((self.path / "model.safetensors").read_bytes()).hexdigest()
+        return {"path": str(self.path), "type": self.type, "model_sha256": digest[:16]}
+
+    def reset(self) -> None:
+        """Clear the policy's action queue (a new episode)."""
+        self.policy.reset()
+
+    def select_action(self, observation: dict) -> dict[str, float]:
+        """One 20-D relative action for the robot's current observation (LeRobot's ``predict_action``)."""
+        frame: dict[str, Any] = {STATE_KEY: dict_to_vector(observation).astype(np.float32)}
+        for key in self.image_keys:
+            frame[key] = np.ascontiguousarray(observation[key.removeprefix("observation.images.")])
+        t0 = time.perf_counter()
+        action = predict_action(frame, self.policy, self.device, self.pre, self.post, use_amp=False,
+                                task=self.task, robot_type="marvin")
+        self.inference_s.append(time.perf_counter() - t0)
+        return vector_to_dict(action.reshape(-1).float().cpu().numpy())

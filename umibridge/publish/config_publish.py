@@ -1,0 +1,36 @@
+"""``umibridge publish`` configuration: which folder goes to which Hub dataset repo."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from umibridge.config import ConfigError
+
+
+@dataclass
+class PublishConfig:
+    """Options of ``umibridge publish``.
+
+    Attributes:
+        path: the dataset or feature-cache folder (also accepted as the first positional argument).
+        repo_id: the Hub dataset repo, ``org/name``.
+        dry_run: print the plan and stop.
+        private: create the repo private.
+        revision: branch to push to (None: the default branch).
+        num_workers: upload workers of ``upload_large_folder`` (None: the library's default).
+    """
+
+    path: Path = Path(".")
+    repo_id: str = ""
+    dry_run: bool = False
+    private: bool = False
+    revision: str | None = None
+    num_workers: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.repo_id.count("/") != 1 or not all(self.repo_id.split("/")):
+            raise ConfigError(f"--repo_id must look like org/name, got {self.repo_id!r}")
+        if self.num_workers is not None and self.num_workers < 1:
+            raise ConfigError(f"--num_workers must be >= 1, got {self.num_workers}")
+        self.path = Path(self.path)
