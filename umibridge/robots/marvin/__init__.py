@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import importlib
+
 _LAZY = {"MarvinRobotConfig": "config_marvin", "MarvinRobot": "marvin"}
 
 __all__ = list(_LAZY)
@@ -13,7 +15,5 @@ __all__ = list(_LAZY)
 
 def __getattr__(name: str):
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

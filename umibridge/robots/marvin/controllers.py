@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from pymarvin import DCSS, Marvin_Robot
 
 from umibridge.geometry import ARM_ORDER
 
@@ -102,8 +103,6 @@ class SdkMarvinController:
 
     def __init__(self, ip: str, facade=None, gripper_writer: Callable[[str, float], None] | None = None) -> None:
         if facade is None:
-            from pymarvin import Marvin_Robot
-
             facade = Marvin_Robot()
         self.ip = ip
         self.robot = facade
@@ -112,8 +111,6 @@ class SdkMarvinController:
         self._last_serial: tuple[int, int] | None = None
         self._last_change_s = 0.0
         self._gripper = dict.fromkeys(ARM_ORDER, 0.0)
-        from pymarvin import DCSS
-
         self._dcss = DCSS()
 
     def connect(self) -> None:

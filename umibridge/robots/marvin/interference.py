@@ -27,6 +27,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pymarvin
+from pymarvin import Marvin_Interference
+from pymarvin.fx_interference import FUNC_RET_SUCCESS, FUNC_RET_ISInterference
 
 DEFAULT_THRESHOLD_MM = 10.0  # the SDK showcase's per-pair threshold (showcase_drag_interference.cpp)
 _DEF_FILES = ("CordDef_CCSM6.Cord", "CalLinkDef.Links", "CalInputDef.Joints", "ConvexDef_CCSM6.Convex",
@@ -39,8 +42,6 @@ class InterferenceConfigError(RuntimeError):
 
 def sdk_config_dir() -> Path:
     """Folder of the interference definitions bundled with ``pymarvin``."""
-    import pymarvin
-
     return Path(pymarvin.__file__).resolve().parent / "interference_configs"
 
 
@@ -243,9 +244,6 @@ class SdkInterference:
     """Thin owner of one ``pymarvin.Marvin_Interference`` context on the bundled CCS-M6 model."""
 
     def __init__(self, config_dir: Path | None = None, thresholds_mm: np.ndarray | None = None) -> None:
-        from pymarvin import Marvin_Interference
-        from pymarvin.fx_interference import FUNC_RET_SUCCESS, FUNC_RET_ISInterference
-
         d = Path(config_dir) if config_dir is not None else sdk_config_dir()
         self._is_interf, self._success = FUNC_RET_ISInterference, FUNC_RET_SUCCESS
         self._files = [str(d / n) for n in _DEF_FILES]

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pymarvin import FX_InvKineSolvePara, Marvin_Kine
 
 from umibridge.geometry import ARM_ORDER, make_pose, pose_inv, rotvec_to_matrix
 
@@ -110,11 +111,6 @@ class MarvinKinematics:
     tool: np.ndarray = field(default_factory=default_tool)
 
     def __post_init__(self) -> None:
-        try:
-            from pymarvin import FX_InvKineSolvePara, Marvin_Kine
-        except ImportError as e:  # pragma: no cover - pymarvin is a hard dependency
-            raise KinematicsConfigError("pymarvin is required for Marvin kinematics: pip install pymarvin") from e
-        self._ik_params_cls = FX_InvKineSolvePara
         path = Path(self.config_path)
         if not path.is_file():
             raise KinematicsConfigError(f"kinematics config not found: {path}")
@@ -178,7 +174,7 @@ class MarvinKinematics:
         T_base_flange = pose_inv(self.mounts[arm]) @ np.asarray(T_body_tcp, dtype=np.float64) @ self._tool_inv
         T_mm = T_base_flange.copy()
         T_mm[:3, 3] *= 1000.0
-        sp = self._ik_params_cls()
+        sp = FX_InvKineSolvePara()
         sp.set_input_ik_target_tcp(T_mm.reshape(16).tolist())
         sp.set_input_ik_ref_joint(np.rad2deg(np.asarray(q_ref, dtype=np.float64)).tolist())
         with _SDK_LOCK:
