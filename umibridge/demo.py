@@ -11,7 +11,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from umibridge import deploy, synth
+from umibridge import synth
 from umibridge.config import ConfigError, parse_config
 from umibridge.executors import ExecutorConfig
 from umibridge.report import update_report
@@ -97,6 +97,8 @@ def run_demo(cfg: DemoConfig) -> dict:
     policy_cfg = demo_config(out / "policy", datasets, features, out / "filter", out / "lam", cfg.policy_steps,
                              batch_size=4, seed=cfg.seed)
     trained = stage("policy", train_policy_report, policy_cfg, report)
+
+    from umibridge import deploy  # imports LeRobot (seconds): `umibridge demo --help` does not pay for it
 
     # That policy, in closed loop on the simulated Marvin, from the held-out Marvin episode it never saw.
     update_report(report, "deploy", stage("deploy", deploy.run, deploy.DeployConfig(
