@@ -268,7 +268,7 @@ class MarvinRobot(Robot):
         Raises:
             MarvinCameraError: real cameras (their calibration is not known to the adapter yet).
         """
-        if self.sim_cameras is None:
+        if self.config.backend != "sim" or self.sim_cameras is None:
             raise MarvinCameraError("camera calibrations are known only for the simulated cameras; "
                                     "record real cameras with their calibration (not implemented yet)")
         tool = self.kinematics.tool if self.kinematics is not None else default_tool()
