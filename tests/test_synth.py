@@ -231,12 +231,12 @@ def _tree_digest(raw: Path) -> dict[str, str]:
     return out
 
 
-def test_bad_input_touches_nothing(raw, tmp_path):
+def test_bad_input_touches_nothing(tmp_path):
     from umibridge.synth.cli import main
 
     with pytest.raises(ConfigError, match="unknown preset"):
         SynthConfig(out=tmp_path / "x", scale="huge")
-    with pytest.raises(ConfigError, match="workers must be >= 1"):
+    with pytest.raises(ConfigError, match="workers and cpus_per_task must be >= 1"):
         SynthConfig(out=tmp_path / "x", executor=ExecutorConfig(workers=0))
     assert not (tmp_path / "x").exists()
     occupied = tmp_path / "occupied"
