@@ -57,13 +57,13 @@ pairs: $(STAMP)
 lam: $(STAMP)
 	$(BIN)/umibridge train-lam --config_path pipelines/lam_cpu_small.yaml --features $(OUT)/features \
 		--datasets $(OUT)/datasets --pairs $(OUT)/pairs --filter $(OUT)/filter --out $(OUT)/lam \
-		--seed $(SEED) --threads 1 --report $(OUT)/report.json
+		--seed $(SEED) --threads 1
 
 # Stage 2 (needs `make lam`): the tiny SmolVLA on hifi_umi + marvin for 300 updates with the Stage 1 teacher.
 policy: $(STAMP)
 	$(BIN)/umibridge train-policy --config_path pipelines/policy_demo.yaml --teacher $(OUT)/lam \
 		--data.datasets $(OUT)/datasets --data.features $(OUT)/features --data.filter $(OUT)/filter \
-		--out $(OUT)/policy --seed $(SEED) --report $(OUT)/report.json
+		--out $(OUT)/policy --seed $(SEED)
 
 publish: $(STAMP)
 	$(BIN)/umibridge publish $(OUT)/datasets/hifi_umi --repo-id local/umibridge-demo-hifi-umi --dry-run

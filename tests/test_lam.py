@@ -17,9 +17,10 @@ from lam_fixtures import SMALL_MODEL, config  # noqa: I001 - sibling test helper
 from umibridge.features.store import FeatureStore
 from umibridge.geometry import pose9d_to_pose, pose_to_pose9d, relative_forward
 from umibridge.io import read_json, read_jsonl
+from umibridge.lam import train
+from umibridge.lam.checkpoint import FeatureStoreMismatchError
 from umibridge.lam.config_lam import LamTrainConfig
 from umibridge.lam.sampling import SOURCES, MixtureSampler, PoseTable, SamplerConfig, feistel_permute
-from umibridge.lam.train import FeatureStoreMismatchError, train
 from umibridge.pairing.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.pairing.paired_dataset import PairedDatasetError, read_paired_dataset
 
@@ -131,28 +132,28 @@ def _model_bytes(out: Path) -> bytes:
 
 
 def test_resume_is_bit_for_bit_and_refuses_another_store(lam_world, tmp_path):
-    train(config(lam_world, tmp_path / "full"))
-    train(config(lam_world, tmp_path / "split", stop_at=2))
+    train.run(config(lam_world, tmp_path / "full"))
+    train.run(config(lam_world, tmp_path / "split", stop_at=2))
     assert read_json(tmp_path / "split/checkpoints/latest.json")["step"] == 2
-    summary = train(config(lam_world, tmp_path / "split", resume=True))
+    figures = train.run(config(lam_world, tmp_path / "split", resume=True))
     assert _model_bytes(tmp_path / "full") == _model_bytes(tmp_path / "split")
     assert [r["total"] for r in read_jsonl(tmp_path / "full/metrics.jsonl")] == \
         [r["total"] for r in read_jsonl(tmp_path / "split/metrics.jsonl")]
-    assert summary["steps"] == 4 and Path(summary["loss_png"]).is_file()
-    assert {"rmse_wrist", "rmse_baseline"} <= set(summary["held_out"])
+    assert figures["steps"] == 4 and Path(figures["loss_png"]).is_file()
+    assert {"held_out_wrist_rmse_left", "held_out_gripper_right", "held_out_mean_action_wrist_rmse"} <= set(figures)
     state_path = tmp_path / "split/checkpoints/step_0000004/state.json"
     state = read_json(state_path)
     state["feature_store_fingerprint"] = "0" * 64
     state_path.write_text(__import__("json").dumps(state))
     with pytest.raises(FeatureStoreMismatchError):
-        train(config(lam_world, tmp_path / "split", resume=True, steps=6))
+        train.run(config(lam_world, tmp_path / "split", resume=True, steps=6))
 
 
 def _ddp_worker(rank: int, world_size: int, port: int, cfg: LamTrainConfig) -> None:
     os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world_size), "MASTER_ADDR": "127.0.0.1",
                        "MASTER_PORT": str(port), "LOCAL_RANK": str(rank)})
     try:
-        train(cfg)
+        train.run(cfg)
     finally:
         torch.distributed.destroy_process_group()
 
@@ -163,7 +164,7 @@ def test_ddp_two_cpu_ranks_match_one_process_with_double_batch(lam_world, tmp_pa
         port = sock.getsockname()[1]
     ddp_cfg = config(lam_world, tmp_path / "ddp", steps=3, val_fraction=0.0)
     torch.multiprocessing.spawn(_ddp_worker, args=(2, port, ddp_cfg), nprocs=2, join=True)
-    train(dataclasses.replace(ddp_cfg, out=tmp_path / "single", batch_size=8))
+    train.run(dataclasses.replace(ddp_cfg, out=tmp_path / "single", batch_size=8))
     ddp, single = read_jsonl(tmp_path / "ddp/metrics.jsonl"), read_jsonl(tmp_path / "single/metrics.jsonl")
     assert len(ddp) == len(single) == 3
     for a, b in zip(ddp, single, strict=True):
@@ -189,9 +190,9 @@ def test_cli_pulls_features_from_a_hub_repo(lam_world, tmp_path, monkeypatch, ca
     args = ["train-lam", "--features", "org/feats", "--datasets", str(lam_world["datasets"]), "--pairs",
             str(lam_world["pairs"]), "--filter", str(lam_world["filter"]), "--out", str(tmp_path / "run"),
             "--steps", "2", "--batch_size", "2", "--variant", "no_eh", "--progress", "false",
-            "--report", str(tmp_path / "report.json"), *[f"--{k}={v}" for k, v in SMALL_MODEL.items()]]
+            *[f"--{k}={v}" for k, v in SMALL_MODEL.items()]]
     assert main(args) == 0
     assert "train-lam: 2 steps" in capsys.readouterr().out
-    assert read_json(tmp_path / "report.json")["lam"]["steps"] == 2
+    assert read_json(tmp_path / "run/summary.json")["steps"] == 2
     with pytest.raises(SystemExit):
         main(["train-lam", "--variant", "nope"])

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from lam_fixtures import config  # noqa: I001 - sibling test helpers
 
+from umibridge.lam import evaluate, train
 from umibridge.lam.cli_eval import main as eval_main
-from umibridge.lam.table2 import LamEvalConfig, SplitMismatchError, evaluate, table_markdown
-from umibridge.lam.train import train
+from umibridge.lam.config_eval import LamEvalConfig
+from umibridge.lam.evaluate import SplitMismatchError, table_markdown
 
 
 @pytest.fixture(scope="module")
@@ -18,13 +19,20 @@ def runs(lam_world, tmp_path_factory):
     root = tmp_path_factory.mktemp("lam_runs")
     out = {}
     for variant in ("full", "dynamics_only"):
-        train(config(lam_world, root / variant, variant=variant, steps=6, val_fraction=0.5))
+        figures = train.run(config(lam_world, root / variant, variant=variant, steps=6, val_fraction=0.5))
         out[variant] = root / variant
+        out[f"{variant}_figures"] = figures
     return out
 
 
+def result_of(cfg: LamEvalConfig) -> dict:
+    """Evaluate, and read the full result back from ``eval.json``."""
+    evaluate.run(cfg)
+    return evaluate.read_eval(cfg.out)
+
+
 def test_every_column_is_reported_and_within_range(runs):
-    result = evaluate(LamEvalConfig(run=runs["full"], max_samples=200, probe_samples=200))
+    result = result_of(LamEvalConfig(run=runs["full"], max_samples=200, probe_samples=200))
     assert result["samples"] > 0 and result["actions"]["left"]["source"] == "decoder"
     for arm in ("left", "right"):
         a = result["actions"][arm]
@@ -45,8 +53,8 @@ def test_every_column_is_reported_and_within_range(runs):
 
 
 def test_variants_without_l_u_are_read_by_a_linear_probe(runs):
-    full = evaluate(LamEvalConfig(run=runs["full"], max_samples=200, probe_samples=200))
-    dyn = evaluate(LamEvalConfig(run=runs["dynamics_only"], max_samples=200, probe_samples=200))
+    full = result_of(LamEvalConfig(run=runs["full"], max_samples=200, probe_samples=200))
+    dyn = result_of(LamEvalConfig(run=runs["dynamics_only"], max_samples=200, probe_samples=200))
     assert dyn["actions"]["left"]["source"] == "probe"
     assert dyn["actions"]["left"]["wrist"] == dyn["actions"]["left"]["wrist_probe"]
     table = table_markdown([full, dyn])
@@ -56,7 +64,7 @@ def test_variants_without_l_u_are_read_by_a_linear_probe(runs):
 
 def test_the_split_is_written_once_and_a_different_one_is_refused(runs, tmp_path):
     cfg = LamEvalConfig(run=runs["full"], out=tmp_path / "eval", max_samples=50, probe_samples=50)
-    evaluate(cfg)
+    evaluate.run(cfg)
     split_path = runs["full"] / "split.json"
     split = json.loads(split_path.read_text())
     assert split["held_out"] and not set(split["held_out"]) & set(split["train"])
@@ -64,7 +72,18 @@ def test_the_split_is_written_once_and_a_different_one_is_refused(runs, tmp_path
     split_path.write_text(json.dumps(tampered))
     try:
         with pytest.raises(SplitMismatchError):
-            evaluate(cfg)
+            evaluate.run(cfg)
         assert eval_main(["--run", str(runs["full"]), "--out", str(tmp_path / "cli")]) == 2
     finally:
         split_path.write_text(json.dumps(split))
+
+
+def test_the_trainers_held_out_errors_are_the_tables_columns(runs, tmp_path):
+    """One held-out evaluator: train-lam's end-of-run figures equal eval-lam's at the same sample counts."""
+    table = evaluate.run(LamEvalConfig(run=runs["full"], out=tmp_path / "eval"))
+    trained = runs["full_figures"]
+    columns = [k for k in table if k.startswith(("wrist_rmse_", "gripper_", "head_rmse_", "mean_action_wrist_rmse_"))]
+    assert len(columns) == 8
+    for k in columns:
+        assert trained[f"held_out_{k}"] == table[k] or (np.isnan(table[k]) and np.isnan(trained[f"held_out_{k}"]))
+    assert trained["held_out_samples"] == table["samples"]

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from umibridge.lam import metrics as m
+from umibridge.lam.sampling import split_episodes
 
 
 @pytest.mark.parametrize("k,n", [(453, 1012), (0, 10), (10, 10), (3, 7), (50, 100)])
@@ -131,14 +132,10 @@ def test_task_phase_baseline_recovers_a_scripted_signal():
     assert 1 - resid.var() / script[2000:].var() > 0.9
 
 
-def test_episode_split_is_by_episode_reproducible_and_reused(tmp_path):
-    eps = {"hifi_umi": list(range(20)), "egodex": list(range(9)), "one": [4]}
-    path = tmp_path / m.SPLIT_FILE
-    a = m.episode_split(eps, 0.25, seed=3, path=path)
-    assert path.is_file()
-    for name, all_eps in eps.items():
-        assert sorted(a["train"][name] + a["held_out"][name]) == all_eps
-        assert not set(a["train"][name]) & set(a["held_out"][name])
-    assert len(a["held_out"]["hifi_umi"]) == 5 and a["held_out"]["one"] == []
-    assert m.episode_split(eps, 0.5, seed=99, path=path) == a  # an existing split is reused as written
-    assert m.episode_split(eps, 0.25, seed=3) == a
+def test_the_held_out_split_is_by_episode_and_reproducible():
+    eps = list(range(20))
+    train, held = split_episodes(eps, 0.25, seed=3)
+    assert sorted(train + held) == eps and not set(train) & set(held) and len(held) == 5
+    assert split_episodes(list(reversed(eps)), 0.25, seed=3) == (train, held)  # the order given does not matter
+    assert split_episodes(eps, 0.25, seed=4) != (train, held)
+    assert split_episodes([4], 0.25, seed=3) == ([4], []) and split_episodes(eps, 0.0, seed=3) == (eps, [])

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
+from lam_fixtures import SMALL_MODEL  # noqa: I001 - sibling test helpers
 
 from umibridge.lam import study
 
@@ -38,19 +41,16 @@ def test_config_rejects_studies_without_full_or_with_unknown_variants():
 
 def test_study_runs_every_cell_then_resumes_without_training(lam_world, tmp_path, monkeypatch):
     monkeypatch.setattr(study, "prepare_world", lambda cfg: lam_world)
-    from lam_fixtures import SMALL_MODEL  # noqa: I001 - sibling test helpers
-
-    import umibridge.lam.cli as lam_cli
-
-    real_train = lam_cli.train_lam
+    real_config = study.train_config
     calls = []
 
-    def small_train(*args, **kw):
-        calls.append(kw["variant"])
-        return real_train(*args, **{**kw, **SMALL_MODEL, "batch_size": 4, "warmup_steps": 1, "align_start": 0,
-                                    "val_fraction": 0.5, "log_every": 1})
+    def small_config(*args, **kw):
+        cfg = real_config(*args, **kw)
+        calls.append(cfg.variant)
+        return dataclasses.replace(cfg, **SMALL_MODEL, batch_size=4, warmup_steps=1, align_start=0, val_fraction=0.5,
+                                   log_every=1)
 
-    monkeypatch.setattr(lam_cli, "train_lam", small_train)
+    monkeypatch.setattr(study, "train_config", small_config)
     cfg = study.StudyConfig(out=tmp_path / "study", variants=["full", "dynamics_only"], seeds=[0], steps=3,
                             workers=1, results_md=tmp_path / "stage1.md", eval_max_samples=100)
     summary = study.run_study(cfg, ["--steps", "3"])

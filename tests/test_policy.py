@@ -330,7 +330,7 @@ def test_policy_presets_parse_and_validate():
     """Every preset decodes into PolicyTrainConfig and passes its validation (draccus.load, as --config_path)."""
     import draccus
 
-    from umibridge.policy.train import PolicyTrainConfig
+    from umibridge.policy.config_policy import PolicyTrainConfig
 
     presets = sorted(PIPELINES.glob("policy_*.yaml"))
     assert len(presets) >= 10

@@ -15,6 +15,8 @@ from test_policy import TinyLam
 from umibridge.config import ConfigError
 from umibridge.features.store import FeatureStore
 from umibridge.pairing.activity_masks import ActivityMasks
+from umibridge.policy import train
+from umibridge.policy.config_policy import PolicyTrainConfig
 from umibridge.policy.data import (
     MixtureConfig,
     MixtureError,
@@ -24,7 +26,6 @@ from umibridge.policy.data import (
 )
 from umibridge.policy.regularizer import RegularizerConfig
 from umibridge.policy.teacher import LamTeacher
-from umibridge.policy.train import PolicyTrainConfig, train_policy
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +146,7 @@ def test_sampler_is_deterministic_resumable_rank_aware_and_weighted(world):
 
 
 def run_config(world, out: Path, regularizer: RegularizerConfig | None = None, **kw) -> PolicyTrainConfig:
-    """Two updates of batch 2; the teacher is passed to ``train_policy`` directly (the path is never read)."""
+    """Two updates of batch 2; the teacher is passed to ``train.run`` directly (the path is never read)."""
     kw.setdefault("teacher", out / "unused")
     regularizer = regularizer or RegularizerConfig(head_width=32, warmup_steps=1, ramp_steps=1)
     return PolicyTrainConfig(out=out, data=mixture(world), regularizer=regularizer, steps=2, batch_size=2,
@@ -160,11 +161,11 @@ def test_resume_after_one_step_equals_uninterrupted_two_steps(world, tmp_path):
         torch.manual_seed(123)
         return LamTeacher(TinyLam(feature_dim=FeatureStore(world["features"]).get("marvin", "left_wrist", 0).shape[-1]))
 
-    straight = train_policy(run_config(world, tmp_path / "a"), teacher=teacher())
-    first = train_policy(run_config(world, tmp_path / "b", stop_at=1), teacher=teacher())
+    straight = train.run(run_config(world, tmp_path / "a"), teacher=teacher())
+    first = train.run(run_config(world, tmp_path / "b", stop_at=1), teacher=teacher())
     assert first["steps"] == 1
-    second = train_policy(run_config(world, tmp_path / "b", resume=True), teacher=teacher())
-    assert second["resumed_from"] == 1 and second["steps"] == 2
+    second = train.run(run_config(world, tmp_path / "b", resume=True), teacher=teacher())
+    assert second["steps"] == 2 and train.read_summary(tmp_path / "b")["resumed_from"] == 1
     a = load_file(str(tmp_path / "a/checkpoints/step_000002/model.safetensors"))
     b = load_file(str(tmp_path / "b/checkpoints/step_000002/model.safetensors"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -191,8 +192,8 @@ def test_resume_after_one_step_equals_uninterrupted_two_steps(world, tmp_path):
 
 
 def test_naive_cotraining_needs_no_teacher(world, tmp_path):
-    summary = train_policy(run_config(world, tmp_path / "naive", RegularizerConfig(enabled=False), teacher=None))
-    assert summary["regularizer"] is False and set(summary["final"]) == {"loss", "loss_R"}
+    figures = train.run(run_config(world, tmp_path / "naive", RegularizerConfig(enabled=False), teacher=None))
+    assert figures["regularizer"] is False and set(figures["final"]) == {"loss", "loss_R"}
     with pytest.raises(ConfigError, match="teacher"):
         PolicyTrainConfig(out=tmp_path, data=mixture(world))
 

@@ -77,24 +77,23 @@ def run_demo(cfg: DemoConfig) -> dict:
     stage("pair", run_pairing, datasets, features, out / "pairs", ground_truth=gt, report=report)
     stage("filter", run_filter, datasets, out / "filter", ground_truth=gt, report=report)
 
-    from umibridge.lam.cli import train_lam
+    # Stages 1 and 2 import torch and LeRobot (seconds), which `umibridge demo --help` should not pay.
+    from umibridge.lam import evaluate as lam_evaluate
+    from umibridge.lam import train as lam_train
+    from umibridge.lam.config_eval import LamEvalConfig
+    from umibridge.lam.config_lam import LamTrainConfig
+    from umibridge.policy import train as policy_train
 
-    # Stage 1 (writes the report's ``lam`` key). One thread: the cpu-small matmuls are too small to split,
-    # and on a busy 2-core box two threads ran 7 s per update against 0.4 s for one (measured).
-    stage("train", train_lam, features, datasets, out / "pairs", out / "filter", out / "lam", report=report,
-          preset="cpu-small", variant="full", seed=cfg.seed, steps=cfg.lam_steps, threads=1, progress=False)
-
-    from umibridge.lam.cli_eval import eval_lam
-
-    # Table II of the trained LAM on its held-out UMI episodes (writes the report's ``evaluate`` key).
-    stage("evaluate", eval_lam, out / "lam", report=report)
-
-    from umibridge.policy.cli import demo_config, train_policy_report
-
-    # Stage 2 (report key ``policy``): the tiny SmolVLA post-trained with the Stage 1 teacher just trained.
-    policy_cfg = demo_config(out / "policy", datasets, features, out / "filter", out / "lam", cfg.policy_steps,
-                             batch_size=4, seed=cfg.seed)
-    trained = stage("policy", train_policy_report, policy_cfg, report)
+    # Stage 1. One thread: the cpu-small matmuls are too small to split, and on a busy 2-core box two threads
+    # ran 7 s per update against 0.4 s for one (measured).
+    update_report(report, "lam", stage("train", lam_train.run, LamTrainConfig(
+        features=str(features), datasets=datasets, pairs=out / "pairs", filter=out / "filter", out=out / "lam",
+        preset="cpu-small", variant="full", seed=cfg.seed, steps=cfg.lam_steps, threads=1, progress=False)))
+    # Table II of the trained LAM on its held-out UMI episodes.
+    update_report(report, "evaluate", stage("evaluate", lam_evaluate.run, LamEvalConfig(run=out / "lam")))
+    # Stage 2: the tiny SmolVLA post-trained with the Stage 1 teacher just trained.
+    trained = stage("policy", policy_train.run, _policy_config(cfg, out, datasets, features))
+    update_report(report, "policy", trained)
 
     from umibridge.deploy import run_deploy
 
@@ -106,6 +105,24 @@ def run_demo(cfg: DemoConfig) -> dict:
                                    "total_seconds": round(sum(timings.values()), 2)})
     print(f"== demo: wrote {report} and {report.with_suffix('.md')}")
     return read_json(report)
+
+
+def _policy_config(cfg: DemoConfig, out: Path, datasets: Path, features: Path):
+    """``pipelines/policy_demo.yaml`` for the demo's folders: Ours on hifi_umi + marvin, batch 4, the last Marvin
+    episode held out for deployment, the λ warm-up / ramp at 5 % / 3 % of the run (as 3k / 2k of 60k).
+    """
+    # torch-bound, like the stages above (not for `umibridge demo --help`).
+    from umibridge.policy.config_policy import PolicyTrainConfig
+    from umibridge.policy.data import MixtureConfig
+    from umibridge.policy.regularizer import RegularizerConfig
+
+    steps = cfg.policy_steps
+    data = MixtureConfig(datasets=datasets, features=features, filter=out / "filter", feature_kind="pooled",
+                         seed=cfg.seed, robot_held_out=1)
+    regularizer = RegularizerConfig(head_width=64, warmup_steps=max(1, steps * 5 // 100),
+                                    ramp_steps=max(1, steps * 3 // 100))
+    return PolicyTrainConfig(out=out / "policy", teacher=out / "lam", data=data, regularizer=regularizer,
+                             steps=steps, batch_size=4, save_every=steps, seed=cfg.seed)
 
 
 def main(argv: list[str]) -> int:

@@ -3,70 +3,39 @@
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 from typing import Any
 
 from umibridge.config import parse_config
 from umibridge.features.store import FeatureStoreError
 from umibridge.lam.config_lam import LamTrainConfig
 from umibridge.lam.sampling import SamplerError
-from umibridge.lam.train import CheckpointError, FeatureStoreMismatchError, train
 from umibridge.pairing.activity_masks import ActivityMaskError
 from umibridge.pairing.paired_dataset import PairedDatasetError
 
-STAGE = "lam"
-INPUT_ERRORS = (FeatureStoreError, SamplerError, ActivityMaskError, PairedDatasetError, CheckpointError,
-                FeatureStoreMismatchError)
+INPUT_ERRORS = (FeatureStoreError, SamplerError, ActivityMaskError, PairedDatasetError)
 
 
-def train_lam(features: str | Path, datasets: str | Path, pairs: str | Path | None, filter: str | Path,
-              out: str | Path, report: str | Path | None = None, **cfg: Any) -> dict[str, Any]:
-    """Python API of ``umibridge train-lam`` (the demo's ``train`` stage); returns the summary.
-
-    Args:
-        features: feature cache folder or hub repo id.
-        datasets: converted LeRobot datasets folder.
-        pairs: ``umibridge pair`` output, or None.
-        filter: ``umibridge filter`` output.
-        out: run folder.
-        report: demo ``report.json`` to update under ``lam``.
-        **cfg: any other :class:`LamTrainConfig` field (``preset``, ``variant``, ``steps``...).
-    """
-    from umibridge.report import update_report
-
-    config = LamTrainConfig(features=str(features), datasets=Path(datasets),
-                            pairs=None if pairs is None else Path(pairs), filter=Path(filter), out=Path(out),
-                            report=None if report is None else Path(report), **cfg)
-    summary = train(config)
-    if summary:
-        update_report(config.report, STAGE, _report_figures(summary))
-    return summary
-
-
-def _report_figures(summary: dict[str, Any]) -> dict[str, Any]:
-    figures = {k: v for k, v in summary.items() if k not in ("final_loss", "held_out")}
-    figures.update({f"final_{k}": v for k, v in summary["final_loss"].items()})
-    for k, v in summary.get("held_out", {}).items():
-        if not isinstance(v, list):
-            figures[f"held_out_{k}"] = v
-    return figures
+def summary_line(figures: dict[str, Any], out: object) -> str:
+    """One line of a run's figures: steps, speed, final loss and the held-out wrist error beside its baseline."""
+    extra = (f"; held-out wrist RMSE {figures['held_out_wrist_rmse']:.3f} vs mean-action "
+             f"{figures['held_out_mean_action_wrist_rmse']:.3f}" if "held_out_wrist_rmse" in figures else "")
+    return (f"train-lam: {figures['steps']} steps, {figures['steps_per_s']:.2f} steps/s, "
+            f"total {figures.get('final_total', float('nan')):.4f}{extra} -> {out}")
 
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry: ``umibridge train-lam --features DIR|org/repo --pairs DIR --filter DIR --out DIR``."""
-    from umibridge.report import update_report
-
     cfg = parse_config(LamTrainConfig, list(argv or []), prog="umibridge train-lam")
+    # The trainer needs torch, whose import took 4.6 s on the shared 2-core box (`--help` 0.6 s without it),
+    # so it loads only once the config has parsed.
+    from umibridge.lam import train
+    from umibridge.lam.checkpoint import CheckpointError, FeatureStoreMismatchError
+
     try:
-        summary = train(cfg)
-    except INPUT_ERRORS as e:
+        figures = train.run(cfg)
+    except (*INPUT_ERRORS, CheckpointError, FeatureStoreMismatchError) as e:
         print(f"umibridge train-lam: {type(e).__name__}: {e}", file=sys.stderr)
         return 2
-    if summary:
-        update_report(cfg.report, STAGE, _report_figures(summary))
-        held = summary.get("held_out", {})
-        extra = (f"; held-out wrist RMSE {held['rmse_wrist']:.3f} vs mean-action {held['rmse_baseline']:.3f}"
-                 if "rmse_wrist" in held else "")
-        print(f"train-lam: {summary['steps']} steps, {summary['steps_per_s']:.2f} steps/s, "
-              f"total {summary['final_loss'].get('total', float('nan')):.4f}{extra} -> {cfg.out}")
+    if figures:
+        print(summary_line(figures, cfg.out))
     return 0

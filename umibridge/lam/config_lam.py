@@ -6,11 +6,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from umibridge.config import ConfigError, unknown_choice
-from umibridge.lam.losses import VARIANTS
 
+VARIANTS = {
+    # variant: (L_dyn, L_U, L_HW, L_EH) switched on
+    "full": (True, True, True, True),
+    "dynamics_only": (True, False, False, False),
+    "no_action": (True, False, True, True),
+    "no_hw": (True, True, False, True),
+    "no_eh": (True, True, True, False),
+}
 PRESETS: dict[str, dict] = {
-    # Trains in a couple of minutes on 2 CPU cores on the demo world (docs/lam.md has the timings); lr 3e-3
-    # measured better than 1e-3 there (held-out wrist RMSE 0.762 after 300 updates vs 0.839 after 200 at 1e-3).
+    # Trains in a couple of minutes on 2 CPU cores on the demo world; lr 3e-3 measured better than 1e-3 there
+    # (docs/lam.md, "Measured").
     "cpu-small": {"token_grid": 4, "width": 64, "latent_dim": 64, "idm_layers": 2, "fdm_layers": 2, "heads": 4,
                   "steps": 400, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40},
     # The paper's scale: 512-d latents over the full 16x16 ViT-B/14 patch grid, 450k updates.
@@ -42,7 +49,8 @@ class LamTrainConfig:
         token_grid / width / latent_dim / idm_layers / fdm_layers / heads: model sizes.
         lambda_p / lambda_r / lambda_g / lambda_hw / lambda_eh: loss weights.
         seed: data order and initialisation.
-        val_fraction: UMI episodes held out of training (for the action-error check).
+        val_fraction: UMI episodes held out of training (the held-out action errors at the end of the run,
+            and ``eval-lam``'s split).
         log_every / checkpoint_every: metrics JSONL and checkpoint period, updates.
         resume: continue from ``out/checkpoints/latest``.
         stop_at: end this run (with a checkpoint) after this update, e.g. to fit a job's time limit;
@@ -50,7 +58,6 @@ class LamTrainConfig:
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
         threads: CPU threads (0 = torch default).
         wandb / tensorboard: optional loggers, off by default.
-        report: demo ``report.json`` to update under ``lam``.
         progress: show the tqdm bar.
     """
 
@@ -94,11 +101,10 @@ class LamTrainConfig:
     threads: int = 0
     wandb: bool = False
     tensorboard: bool = False
-    report: Path | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("datasets", "pairs", "filter", "out", "report"):
+        for name in ("datasets", "pairs", "filter", "out"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 setattr(self, name, Path(value))

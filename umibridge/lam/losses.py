@@ -21,16 +21,9 @@ from dataclasses import dataclass
 import torch
 
 from umibridge.geometry import ARM_ORDER
+from umibridge.lam.config_lam import VARIANTS
 from umibridge.losses import feature_residual_loss, geodesic_distance, huber, rot6d_to_matrix
 
-VARIANTS = {
-    # variant: (L_dyn, L_U, L_HW, L_EH) switched on
-    "full": (True, True, True, True),
-    "dynamics_only": (True, False, False, False),
-    "no_action": (True, False, True, True),
-    "no_hw": (True, True, False, True),
-    "no_eh": (True, True, True, False),
-}
 WRIST_VIEWS = ("left_wrist", "right_wrist")  # index = arm index in ARM_ORDER
 
 

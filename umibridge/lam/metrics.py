@@ -22,12 +22,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from math import comb
-from pathlib import Path
 
 import numpy as np
 from scipy.stats import norm
-
-from umibridge.io import atomic_write_json, read_json
 
 POSE_DIMS = 9  # Δp (3) + r6d (6) of one arm, one step
 ARM_DIMS = 10  # + the absolute gripper opening
@@ -230,41 +227,3 @@ def task_phase_features(task: np.ndarray, phase: np.ndarray, n_tasks: int, bins:
     out = np.zeros((len(b), n_tasks * bins), dtype=np.float32)
     out[np.arange(len(b)), np.asarray(task, np.int64) * bins + b] = 1.0
     return out
-
-
-SPLIT_FILE = "split.json"
-
-
-def episode_split(
-    episodes: dict[str, list[int]], held_out_fraction: float, seed: int, path: Path | None = None
-) -> dict[str, dict[str, list[int]]]:
-    """A reproducible train / held-out split by episode (never by frame), per dataset.
-
-    When ``path`` names an existing split file it is read and returned unchanged, so an evaluation reuses
-    the split its checkpoint was trained with; otherwise the split is drawn and written there.
-
-    Args:
-        episodes: dataset name -> its episode indices.
-        held_out_fraction: share of each dataset's episodes held out (at least one when it has two or more).
-        seed: split seed.
-        path: split file (``split.json`` beside a checkpoint).
-
-    Returns:
-        ``{"train": {dataset: [...]}, "held_out": {dataset: [...]}}``.
-    """
-    if path is not None and path.is_file():
-        return read_json(path)
-    if not 0.0 < held_out_fraction < 1.0:
-        raise ValueError(f"held_out_fraction must lie in (0, 1), got {held_out_fraction}")
-    rng = np.random.default_rng(seed)
-    split: dict[str, dict[str, list[int]]] = {"train": {}, "held_out": {}}
-    for name in sorted(episodes):
-        eps = np.array(sorted(episodes[name]), dtype=np.int64)
-        n_out = int(round(len(eps) * held_out_fraction)) if len(eps) > 1 else 0
-        n_out = min(max(n_out, 1 if len(eps) > 1 else 0), len(eps) - 1) if len(eps) else 0
-        out = set(rng.permutation(eps)[:n_out].tolist())
-        split["train"][name] = [int(e) for e in eps if int(e) not in out]
-        split["held_out"][name] = sorted(int(e) for e in out)
-    if path is not None:
-        atomic_write_json(path, split)
-    return split

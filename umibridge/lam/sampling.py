@@ -216,6 +216,13 @@ class Batch:
     index: np.ndarray
 
 
+def split_episodes(episodes: list[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """(train, held-out) UMI episodes: a seeded shuffle, ``round(val_fraction · E)`` held out (≥ 1 if any)."""
+    order = np.random.default_rng([seed, 0xE715]).permutation(sorted(episodes)).tolist()
+    n_val = 0 if val_fraction == 0 or len(order) < 2 else max(1, round(val_fraction * len(order)))
+    return sorted(order[n_val:]), sorted(order[:n_val])
+
+
 @dataclass
 class SamplerConfig:
     """What the sampler draws (a slice of the trainer config).

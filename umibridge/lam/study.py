@@ -22,9 +22,10 @@ from typing import Any
 import numpy as np
 
 from umibridge.config import ConfigError, parse_config
+from umibridge.geometry import ARM_ORDER as ARMS
 from umibridge.io import atomic_write_text, read_json
-from umibridge.lam.losses import VARIANTS
-from umibridge.lam.table2 import ARMS
+from umibridge.lam.config_eval import LamEvalConfig
+from umibridge.lam.config_lam import VARIANTS, LamTrainConfig
 
 STUDIES = ("stage1-ablation",)
 COLUMNS = {  # column -> (how to read it from an eval.json, lower is better)
@@ -116,10 +117,18 @@ def _trained_step(run: Path) -> int:
     return int(read_json(latest)["step"]) if latest.is_file() and (run / "summary.json").is_file() else -1
 
 
+def train_config(cfg: StudyConfig, world: dict[str, Path], run: Path, variant: str, seed: int,
+                 resume: bool) -> LamTrainConfig:
+    """The training config of one (variant, seed) cell: the study's data, preset, schedule and threads."""
+    return LamTrainConfig(features=str(world["features"]), datasets=world["datasets"], pairs=world["pairs"],
+                          filter=world["filter"], out=run, preset=cfg.preset, variant=variant, seed=seed,
+                          steps=cfg.steps, threads=cfg.threads, progress=False, resume=resume)
+
+
 def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]:
     """Run (or resume) every (variant, seed), evaluate each, write ``results_md``; returns the aggregate."""
-    from umibridge.lam.cli import train_lam
-    from umibridge.lam.cli_eval import eval_lam
+    # Trainer and evaluator need torch (4.6 s to import on the shared 2-core box): not for `study --help`.
+    from umibridge.lam import evaluate, train
 
     t0 = time.perf_counter()
     world = prepare_world(cfg)
@@ -128,16 +137,13 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
         for seed in cfg.seeds:
             run = cfg.out / "runs" / variant / f"seed{seed}"
             step = _trained_step(run)
-            extra = {} if cfg.steps is None else {"steps": cfg.steps}
             if step < 0 or (cfg.steps is not None and step < cfg.steps):  # absent, killed or shorter: (re)train
                 partial = (run / "checkpoints" / "latest.json").is_file()
-                train_lam(world["features"], world["datasets"], world["pairs"], world["filter"], run,
-                          preset=cfg.preset, variant=variant, seed=seed, threads=cfg.threads, progress=False,
-                          resume=partial, **extra)
-                (run / "eval" / "eval.json").unlink(missing_ok=True)
-            if not (run / "eval" / "eval.json").is_file():
-                eval_lam(run, max_samples=cfg.eval_max_samples)
-            results.setdefault(variant, []).append(read_json(run / "eval" / "eval.json"))
+                train.run(train_config(cfg, world, run, variant, seed, resume=partial))
+                (run / "eval" / evaluate.EVAL_FILE).unlink(missing_ok=True)
+            if not (run / "eval" / evaluate.EVAL_FILE).is_file():
+                evaluate.run(LamEvalConfig(run=run, max_samples=cfg.eval_max_samples))
+            results.setdefault(variant, []).append(evaluate.read_eval(run / "eval"))
     summary = aggregate(results)
     summary["verdicts"] = verdicts(summary["columns"])
     summary["seconds"] = round(time.perf_counter() - t0, 1)

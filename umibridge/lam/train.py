@@ -8,7 +8,9 @@ NCCL on CUDA): each rank draws its own disjoint slice of every global batch, gra
 by DDP, so N ranks with batch B follow the same loss curve as one process with batch N·B.
 Checkpoints (``out/checkpoints/step_XXXXXXX/``) hold the model as safetensors, the optimizer
 tensors and torch RNG as safetensors, and everything else (config, scheduler, sampler cursors,
-feature-store fingerprint) as JSON; ``--resume`` continues bit-for-bit on CPU.
+feature-store fingerprint) as JSON; ``--resume`` continues bit-for-bit on CPU. The run ends with
+the held-out action errors of :func:`umibridge.lam.evaluate.held_out_actions` (``eval-lam``'s wrist,
+gripper, head and mean-action columns) and a loss-curve PNG.
 """
 
 from __future__ import annotations
@@ -22,44 +24,34 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
 
 from umibridge.features.store import FeatureStore
 from umibridge.io import append_jsonl, atomic_path, atomic_write_json, read_json, read_jsonl
+from umibridge.lam.checkpoint import CHECKPOINTS, LATEST, check_fingerprint, latest_checkpoint
 from umibridge.lam.config_lam import LamTrainConfig
+from umibridge.lam.evaluate import SPLIT_FILE, held_out_actions, run_split
 from umibridge.lam.losses import LossWeights
 from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count
 from umibridge.lam.sampling import Batch, MixtureSampler, PoseTable, SamplerConfig
 from umibridge.pairing.activity_masks import ActivityMasks
 from umibridge.pairing.paired_dataset import read_paired_dataset
+from umibridge.pairing.plots import _figure, _save
 
-CHECKPOINTS = "checkpoints"
-LATEST = "latest.json"
-
-
-class FeatureStoreMismatchError(RuntimeError):
-    """The checkpoint was trained on another feature store (fingerprints differ); refusing to resume."""
-
-
-class CheckpointError(RuntimeError):
-    """``--resume`` found no checkpoint, or a checkpoint written by another config."""
+NOT_LOSSES = {"step", "lr", "grad_norm", "seconds"}  # metrics.jsonl fields that are not loss terms
 
 
 # ----------------------------------------------------------------------------- data
-def split_episodes(episodes: list[int], val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
-    """(train, held-out) UMI episodes: a seeded shuffle, ``round(val_fraction · E)`` held out (≥ 1 if any)."""
-    order = np.random.default_rng([seed, 0xE715]).permutation(sorted(episodes)).tolist()
-    n_val = 0 if val_fraction == 0 or len(order) < 2 else max(1, round(val_fraction * len(order)))
-    return sorted(order[n_val:]), sorted(order[:n_val])
-
-
 @dataclasses.dataclass
 class Data:
-    """Everything the loop reads: the store, the training and held-out samplers."""
+    """Everything the loop and the held-out check read: the inputs, the split and the training sampler."""
 
     store: FeatureStore
+    poses: PoseTable
+    masks: ActivityMasks
+    split: dict[str, Any]
     train: MixtureSampler
-    held_out: MixtureSampler | None
-    val_episodes: list[int]
 
 
 def build_data(cfg: LamTrainConfig, rank: int = 0, world_size: int = 1) -> Data:
@@ -79,16 +71,11 @@ def build_data(cfg: LamTrainConfig, rank: int = 0, world_size: int = 1) -> Data:
         weights[2] = 0
     scfg = SamplerConfig(delta_s=cfg.delta_s, horizon=cfg.horizon, batch_size=cfg.batch_size,
                          weights=tuple(weights), align_start=cfg.align_start, seed=cfg.seed)
-    train_eps, val_eps = split_episodes(store.episodes(cfg.umi_dataset, "head"), cfg.val_fraction, cfg.seed)
-    common = {"store": store, "umi_dataset": cfg.umi_dataset, "ego_dataset": cfg.ego_dataset, "poses": poses,
-              "masks": masks}
-    train = MixtureSampler(cfg=scfg, paired=paired, umi_episodes=train_eps, rank=rank, world_size=world_size,
-                           **common)
-    held_out = None
-    if val_eps:
-        held_cfg = dataclasses.replace(scfg, weights=(1, 0, 0), seed=cfg.seed + 1)
-        held_out = MixtureSampler(cfg=held_cfg, umi_episodes=val_eps, **common)
-    return Data(store, train, held_out, val_eps)
+    split = run_split(cfg, store)
+    train = MixtureSampler(store=store, cfg=scfg, umi_dataset=cfg.umi_dataset, ego_dataset=cfg.ego_dataset,
+                           poses=poses, masks=masks, paired=paired, umi_episodes=split["train"], rank=rank,
+                           world_size=world_size)
+    return Data(store, poses, masks, split, train)
 
 
 def to_torch(batch: Batch, device: torch.device) -> dict[str, Any]:
@@ -131,8 +118,6 @@ def lr_lambda(cfg: LamTrainConfig):
 def save_checkpoint(out: Path, step: int, model, optimizer, scheduler, sampler: MixtureSampler,
                     cfg: LamTrainConfig, fingerprint: str) -> Path:
     """Write ``out/checkpoints/step_XXXXXXX`` atomically, then point ``latest.json`` at it."""
-    from safetensors.torch import save_file
-
     root = out / CHECKPOINTS
     path = root / f"step_{step:07d}"
     opt = optimizer.state_dict()
@@ -153,24 +138,16 @@ def save_checkpoint(out: Path, step: int, model, optimizer, scheduler, sampler: 
     return path
 
 
-def load_checkpoint(out: Path, model, optimizer, scheduler, sampler: MixtureSampler, fingerprint: str) -> int:
+def load_checkpoint(out: Path, model, optimizer, scheduler, sampler: MixtureSampler, store: FeatureStore) -> int:
     """Restore everything :func:`save_checkpoint` wrote; returns the step to continue from.
 
     Raises:
         CheckpointError: no ``latest.json`` under ``out/checkpoints``.
         FeatureStoreMismatchError: the checkpoint's feature store is not the one being read.
     """
-    from safetensors.torch import load_file
-
-    latest = out / CHECKPOINTS / LATEST
-    if not latest.is_file():
-        raise CheckpointError(f"--resume: no {latest}")
-    path = latest.parent / read_json(latest)["path"]
+    path = latest_checkpoint(out)
     state = read_json(path / "state.json")
-    if state["feature_store_fingerprint"] != fingerprint:
-        raise FeatureStoreMismatchError(
-            f"{path} was trained on feature store {state['feature_store_fingerprint'][:12]}, "
-            f"this store is {fingerprint[:12]}; use the same cache or start a new --out")
+    check_fingerprint(path, state, store)
     model.load_state_dict(load_file(str(path / "model.safetensors")))
     tensors = load_file(str(path / "optimizer.safetensors"))
     opt_state: dict[int, dict[str, torch.Tensor]] = {}
@@ -214,10 +191,16 @@ def _reduce_mean(values: dict[str, float], world: int) -> dict[str, float]:
     return {k: float(v) / world for k, v in zip(keys, t.tolist(), strict=True)}
 
 
-def train(cfg: LamTrainConfig) -> dict[str, Any]:
-    """Train (or resume) Stage 1; returns the summary written to ``out/summary.json``."""
-    from tqdm import tqdm
+def run(cfg: LamTrainConfig) -> dict[str, Any]:
+    """``umibridge train-lam``: train (or resume) Stage 1.
 
+    Writes checkpoints, ``metrics.jsonl``, ``plots/loss_curves.png``, ``split.json`` and ``summary.json``
+    under ``cfg.out`` (read a run back with :mod:`umibridge.lam.checkpoint`).
+
+    Returns:
+        The report's figures (empty on ranks other than 0): the summary's scalars, ``final_<term>`` for
+        each loss term and ``held_out_<figure>`` for the held-out action errors.
+    """
     rank, world = _distributed()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -228,7 +211,7 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
     fit_action_norm(model, data.train)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
-    start = load_checkpoint(out, model, optimizer, scheduler, data.train, fingerprint) if cfg.resume else 0
+    start = load_checkpoint(out, model, optimizer, scheduler, data.train, data.store) if cfg.resume else 0
     net = model
     if world > 1:  # unused parameters: a batch runs only its source's terms (e.g. no D_U on ego batches)
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
@@ -238,6 +221,7 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
         out.mkdir(parents=True, exist_ok=True)
         _truncate_metrics(metrics_path, start)
         atomic_write_json(out / "config.json", _config_json(cfg))
+        atomic_write_json(out / SPLIT_FILE, data.split)  # the trainer's split, which eval-lam checks and reuses
     loggers = _optional_loggers(cfg, out) if rank == 0 else []
     window: dict[str, list[float]] = {}
     last: dict[str, float] = {}
@@ -275,12 +259,12 @@ def train(cfg: LamTrainConfig) -> dict[str, Any]:
         if rank == 0 and (done % cfg.checkpoint_every == 0 or done == end):
             save_checkpoint(out, done, model, optimizer, scheduler, data.train, cfg, fingerprint)
     seconds = time.perf_counter() - t0
-    summary: dict[str, Any] = {}
+    figures: dict[str, Any] = {}
     if rank == 0:
-        summary = _summarise(cfg, model, data, out, start, end, seconds, last, device)
+        figures = _report_figures(_summarise(cfg, model, data, out, start, end, seconds, last, device))
     if world > 1:
         torch.distributed.barrier()
-    return summary
+    return figures
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
@@ -293,6 +277,7 @@ def _truncate_metrics(path: Path, step: int) -> None:
 
 
 def _optional_loggers(cfg: LamTrainConfig, out: Path) -> list:
+    # Imported only when asked for: neither logger is a dependency of the package (both off by default).
     loggers = []
     if cfg.wandb:
         import wandb
@@ -309,21 +294,48 @@ def _optional_loggers(cfg: LamTrainConfig, out: Path) -> list:
 
 def _summarise(cfg, model, data: Data, out: Path, start: int, end: int, seconds: float, last: dict[str, float],
                device: torch.device) -> dict[str, Any]:
-    from umibridge.lam.evaluate import held_out_action_error, plot_loss_curves
-
     records = read_jsonl(out / "metrics.jsonl")
-    skip = {"step", "lr", "grad_norm", "seconds"}
-    final = {k: round(v, 5) for k, v in records[-1].items() if k not in skip} if records else last
+    final = {k: round(v, 5) for k, v in records[-1].items() if k not in NOT_LOSSES} if records else last
     summary: dict[str, Any] = {
         "variant": cfg.variant, "preset": cfg.preset, "steps": end, "steps_this_run": end - start,
         "seconds": round(seconds, 2), "steps_per_s": round((end - start) / max(seconds, 1e-9), 3),
         "batch_size": cfg.batch_size, "parameters": parameter_count(model)["total"],
         "final_loss": final,  # means over the last logging window (a single update sees one source only)
         "loss_png": plot_loss_curves(records, out / "plots/loss_curves.png"),
-        "checkpoint": str(out / CHECKPOINTS / read_json(out / CHECKPOINTS / LATEST)["path"]),
+        "checkpoint": str(latest_checkpoint(out)),
     }
-    if data.held_out is not None:
-        summary["held_out"] = held_out_action_error(model.eval(), data.held_out, device=device)
-        summary["held_out"]["episodes"] = data.val_episodes
+    if data.split["held_out"]:
+        summary["held_out"] = held_out_actions(model.eval(), cfg, data.store, data.poses, data.masks, data.split,
+                                               device)
     atomic_write_json(out / "summary.json", summary)
     return summary
+
+
+def _report_figures(summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary flattened for the report: ``final_<term>`` and ``held_out_<figure>`` (lists left out)."""
+    figures = {k: v for k, v in summary.items() if k not in ("final_loss", "held_out")}
+    figures.update({f"final_{k}": v for k, v in summary["final_loss"].items()})
+    figures.update({f"held_out_{k}": v for k, v in summary.get("held_out", {}).items() if not isinstance(v, list)})
+    return figures
+
+
+def plot_loss_curves(records: list[dict[str, Any]], path: str | Path) -> str | None:
+    """One panel per loss term over the updates (log scale); returns the PNG path (None if no records)."""
+    if not records:
+        return None
+    terms = sorted({k for r in records for k in r if k not in NOT_LOSSES and not k.startswith("total_")})
+    plt = _figure()
+    cols = min(4, len(terms))
+    rows = -(-len(terms) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+    for ax, term in zip(axes.ravel(), terms, strict=False):
+        pts = [(r["step"], r[term]) for r in records if term in r and r[term] > 0]
+        if pts:
+            ax.plot(*zip(*pts, strict=True), color="#4472c4")
+            ax.set_yscale("log")
+        ax.set_title(term, fontsize=9)
+        ax.set_xlabel("update", fontsize=8)
+    for ax in axes.ravel()[len(terms):]:
+        ax.axis("off")
+    fig.tight_layout()
+    return _save(fig, Path(path))

@@ -1,6 +1,6 @@
 """Stage 2 trainer: LAM-regularized post-training of a LeRobot VLA on the UMI + robot mixture.
 
-One file, in order: config, data, model, loop, checkpoint.
+One file, in order: data, model, checkpoint, loop (the config is :mod:`umibridge.policy.config_policy`).
 
     L_S2 = L_R + λ_A L_align + λ_D L_policy-dyn       (regularizer.py; λ schedule 3k warm-up, 2k ramp)
 
@@ -25,99 +25,38 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from safetensors.torch import load_file, save_file
 from torch import nn
+from tqdm import tqdm
 
 from umibridge.config import ConfigError
 from umibridge.io import PartialPath, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
+from umibridge.pairing.plots import _figure
 from umibridge.policy.adapters import adapt, make_policy
-from umibridge.policy.data import MixtureConfig, MixtureSampler, Stage2Dataset
+from umibridge.policy.config_policy import PolicyTrainConfig
+from umibridge.policy.data import MixtureSampler, Stage2Dataset
 from umibridge.policy.export import save_policy_folder
-from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, stage2_loss
+from umibridge.policy.regularizer import LatentRegularizer, stage2_loss
 from umibridge.policy.teacher import FrozenTeacher, load_teacher
+from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
 
 log = logging.getLogger(__name__)
 
 WRIST_KEYS = ("wrist.f_t", "wrist.f_next", "wrist.mask")
 CHECKPOINTS = "checkpoints"
 LAST_CHECKPOINT = "last.json"
-
-
-# ---- config -------------------------------------------------------------------------------------
-@dataclass
-class PolicyTrainConfig:
-    """``umibridge train-policy``.
-
-    Attributes:
-        out: run folder (checkpoints, metrics, plots, the exported ``policy``).
-        policy_type: "smolvla" or "pi05".
-        policy_path: a LeRobot policy folder to post-train (None = a fresh tiny offline SmolVLA,
-            whose VLM folder is written under ``out/tiny_vlm``).
-        teacher: Stage 1 checkpoint folder (required unless ``regularizer.enabled=false``).
-        data: the UMI + robot mixture.
-        regularizer: query head, loss weights and λ schedule.
-        steps: optimizer updates.
-        batch_size: samples per update per rank.
-        lr: learning rate (None = the policy preset's).
-        seed: torch seed (flow-matching noise, head init) and sampler seed.
-        num_workers: DataLoader workers.
-        save_every: checkpoint period in updates (the last update is always saved).
-        device: "auto" (CUDA if available), "cpu" or "cuda".
-        video_backend: LeRobot video decoder ("pyav", "torchcodec"; None = LeRobot's default).
-        resume: continue from ``out/checkpoints/last.json``.
-        stop_at: end this invocation after this many updates (checkpointed; continue with
-            ``resume``), for time-sliced jobs. None = run to ``steps``.
-        progress: show a tqdm progress bar.
-        report: demo report JSON to update under ``policy`` (None: none).
-    """
-
-    out: Path = Path("outputs/policy")
-    policy_type: str = "smolvla"
-    policy_path: Path | None = None
-    teacher: Path | None = None
-    data: MixtureConfig = field(default_factory=MixtureConfig)
-    regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
-    steps: int = 300
-    batch_size: int = 8
-    lr: float | None = None
-    seed: int = 0
-    num_workers: int = 0
-    save_every: int = 100
-    device: str = "auto"
-    video_backend: str | None = "pyav"
-    resume: bool = False
-    stop_at: int | None = None
-    progress: bool = True
-    report: Path | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("out", "policy_path", "teacher", "report"):
-            value = getattr(self, name)
-            if value is not None and not isinstance(value, Path):
-                setattr(self, name, Path(value))
-        if self.policy_type not in ("smolvla", "pi05"):
-            raise ConfigError(f"policy_type must be 'smolvla' or 'pi05', got {self.policy_type!r}")
-        if self.policy_path is None and self.policy_type != "smolvla":
-            raise ConfigError("only smolvla has a built-in tiny variant; give policy_path for pi05")
-        if self.regularizer.enabled and self.teacher is None:
-            raise ConfigError("the regularizer needs a Stage 1 teacher checkpoint (--teacher=DIR), "
-                              "or --regularizer.enabled=false for Naive Co-training")
-        if self.regularizer.enabled and self.data.features is None:
-            raise ConfigError("the regularizer needs cached wrist features (--data.features=DIR)")
-        if self.steps <= 0 or self.batch_size <= 0 or self.save_every <= 0 or self.num_workers < 0:
-            raise ConfigError("steps, batch_size and save_every must be > 0, num_workers >= 0")
-        if self.lr is not None and self.lr <= 0:
-            raise ConfigError(f"lr must be > 0, got {self.lr}")
-        if self.stop_at is not None and not 0 < self.stop_at <= self.steps:
-            raise ConfigError(f"stop_at must be in (0, steps={self.steps}], got {self.stop_at}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
+SUMMARY = "summary.json"
+REPORT_FIGURES = ("steps", "steps_per_s", "final", "policy", "policy_type", "regularizer", "held_out", "losses_png")
 
 
 @dataclass
@@ -139,8 +78,6 @@ def init_distributed(device: torch.device) -> Distributed:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world == 1:
         return Distributed()
-    import torch.distributed as dist
-
     dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     return Distributed(rank=dist.get_rank(), world_size=world, local_rank=int(os.environ.get("LOCAL_RANK", "0")))
 
@@ -188,8 +125,6 @@ class Stage2Model(nn.Module):
 
 def _metadata(cfg: PolicyTrainConfig) -> list[Any]:
     """LeRobot metadata of the used datasets (cheap: no frames are read)."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
     names = {"umi": cfg.data.umi_dataset, "robot": cfg.data.robot_dataset}
     return [LeRobotDatasetMetadata(names[d], root=cfg.data.datasets / names[d]) for d in cfg.data.weights()]
 
@@ -197,14 +132,9 @@ def _metadata(cfg: PolicyTrainConfig) -> list[Any]:
 def build_policy(cfg: PolicyTrainConfig, device: torch.device) -> nn.Module:
     """The policy to post-train: a pretrained folder, or a fresh tiny SmolVLA over the datasets' shared cameras."""
     if cfg.policy_path is not None:
-        from lerobot.configs.policies import PreTrainedConfig
-        from lerobot.policies.factory import get_policy_class
-
         pcfg = PreTrainedConfig.from_pretrained(cfg.policy_path)
         pcfg.device = device.type
         return get_policy_class(cfg.policy_type).from_pretrained(cfg.policy_path, config=pcfg).to(device)
-    from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
-
     metas = _metadata(cfg)
     image_keys = sorted(set.intersection(*[set(m.camera_keys) for m in metas]))
     tasks = [t for m in metas for t in m.tasks.index]
@@ -299,11 +229,7 @@ def load_checkpoint(out: Path, model: Stage2Model, optimizer, scheduler, sampler
 
 def plot_losses(path: Path, records: list[dict[str, Any]]) -> str:
     """PNG: L_R, L_align, L_policy-dyn (left) and the λ schedule (right) against the update."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _figure()
     steps = [r["step"] for r in records]
     fig, (ax_loss, ax_lam) = plt.subplots(1, 2, figsize=(10, 3.6))
     for key, label in (("loss_R", "L_R"), ("loss_align", "L_align"), ("loss_policy_dyn", "L_policy-dyn")):
@@ -327,15 +253,21 @@ def plot_losses(path: Path, records: list[dict[str, Any]]) -> str:
 
 
 # ---- loop ---------------------------------------------------------------------------------------
-def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[str, Any]:
-    """Run Stage 2; returns the summary (also written to ``out/summary.json``).
+def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[str, Any]:
+    """``umibridge train-policy``: Stage 2 post-training (or its resumption).
+
+    Writes checkpoints, ``metrics.jsonl``, ``plots/losses.png``, ``episodes.json``, ``summary.json``
+    (:func:`read_summary`) and the exported LeRobot policy folder ``policy`` under ``cfg.out``.
 
     Args:
         cfg: the run.
         teacher: an already-built frozen teacher (None = load ``cfg.teacher``).
-    """
-    from tqdm import tqdm
 
+    Returns:
+        The report's figures (empty on ranks other than 0): steps, steps/s, the final losses, the policy
+        folder and type, whether the regularizer ran, the held-out episodes, the loss PNG, seconds, batch size.
+    """
+    t0 = time.perf_counter()
     device = pick_device(cfg.device)
     dist_info = init_distributed(device)
     torch.manual_seed(cfg.seed + dist_info.rank)
@@ -348,8 +280,6 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
                             video_backend=cfg.video_backend)
     sampler = MixtureSampler(dataset, cfg.batch_size, seed=cfg.data.seed, rank=dist_info.rank,
                              world_size=dist_info.world_size)
-    from lerobot.policies.factory import make_pre_post_processors
-
     preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.stats())
 
     # model
@@ -387,7 +317,7 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
     weights_fn = regularizer.weights if regularizer is not None else (lambda step: (0.0, 0.0))
     autocast = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else contextlib.nullcontext()
     bar = tqdm(total=cfg.steps, initial=start, desc="train-policy", disable=not (cfg.progress and dist_info.main))
-    t0, step = time.perf_counter(), start
+    t_loop, step = time.perf_counter(), start
     end = cfg.steps if cfg.stop_at is None else max(start, cfg.stop_at)
     batches = iter(loader)
     while step < end:
@@ -412,7 +342,7 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
             save_checkpoint(out, step, model, optimizer, scheduler, sampler)
             atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
     bar.close()
-    elapsed = time.perf_counter() - t0
+    elapsed = time.perf_counter() - t_loop
     model.adapter.close()
     summary: dict[str, Any] = {}
     if dist_info.main:
@@ -432,8 +362,18 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
             "losses_png": plot_losses(out / "plots/losses.png", records),
             "config": _jsonable(dataclasses.asdict(cfg)),
         }
-        atomic_write_json(out / "summary.json", summary)
-    return summary
+        atomic_write_json(out / SUMMARY, summary)
+    if not summary:
+        return {}
+    figures = {k: summary[k] for k in REPORT_FIGURES}
+    figures["seconds"] = round(time.perf_counter() - t0, 2)
+    figures["batch_size"] = cfg.batch_size
+    return figures
+
+
+def read_summary(out: str | Path) -> dict[str, Any]:
+    """The ``summary.json`` a run wrote (steps, resumed_from, world size, final losses, config, ...)."""
+    return read_json(Path(out) / SUMMARY)
 
 
 def adapt_width(policy: nn.Module) -> int:

@@ -1,0 +1,78 @@
+"""Typed config of ``umibridge train-policy`` (draccus; presets in ``pipelines/policy_*.yaml``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from umibridge.config import ConfigError
+from umibridge.policy.data import MixtureConfig
+from umibridge.policy.regularizer import RegularizerConfig
+
+
+@dataclass
+class PolicyTrainConfig:
+    """``umibridge train-policy``.
+
+    Attributes:
+        out: run folder (checkpoints, metrics, plots, the exported ``policy``).
+        policy_type: "smolvla" or "pi05".
+        policy_path: a LeRobot policy folder to post-train (None = a fresh tiny offline SmolVLA,
+            whose VLM folder is written under ``out/tiny_vlm``).
+        teacher: Stage 1 checkpoint folder (required unless ``regularizer.enabled=false``).
+        data: the UMI + robot mixture.
+        regularizer: query head, loss weights and λ schedule.
+        steps: optimizer updates.
+        batch_size: samples per update per rank.
+        lr: learning rate (None = the policy preset's).
+        seed: torch seed (flow-matching noise, head init) and sampler seed.
+        num_workers: DataLoader workers.
+        save_every: checkpoint period in updates (the last update is always saved).
+        device: "auto" (CUDA if available), "cpu" or "cuda".
+        video_backend: LeRobot video decoder ("pyav", "torchcodec"; None = LeRobot's default).
+        resume: continue from ``out/checkpoints/last.json``.
+        stop_at: end this invocation after this many updates (checkpointed; continue with
+            ``resume``), for time-sliced jobs. None = run to ``steps``.
+        progress: show a tqdm progress bar.
+    """
+
+    out: Path = Path("outputs/policy")
+    policy_type: str = "smolvla"
+    policy_path: Path | None = None
+    teacher: Path | None = None
+    data: MixtureConfig = field(default_factory=MixtureConfig)
+    regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
+    steps: int = 300
+    batch_size: int = 8
+    lr: float | None = None
+    seed: int = 0
+    num_workers: int = 0
+    save_every: int = 100
+    device: str = "auto"
+    video_backend: str | None = "pyav"
+    resume: bool = False
+    stop_at: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("out", "policy_path", "teacher"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Path):
+                setattr(self, name, Path(value))
+        if self.policy_type not in ("smolvla", "pi05"):
+            raise ConfigError(f"policy_type must be 'smolvla' or 'pi05', got {self.policy_type!r}")
+        if self.policy_path is None and self.policy_type != "smolvla":
+            raise ConfigError("only smolvla has a built-in tiny variant; give policy_path for pi05")
+        if self.regularizer.enabled and self.teacher is None:
+            raise ConfigError("the regularizer needs a Stage 1 teacher checkpoint (--teacher=DIR), "
+                              "or --regularizer.enabled=false for Naive Co-training")
+        if self.regularizer.enabled and self.data.features is None:
+            raise ConfigError("the regularizer needs cached wrist features (--data.features=DIR)")
+        if self.steps <= 0 or self.batch_size <= 0 or self.save_every <= 0 or self.num_workers < 0:
+            raise ConfigError("steps, batch_size and save_every must be > 0, num_workers >= 0")
+        if self.lr is not None and self.lr <= 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.stop_at is not None and not 0 < self.stop_at <= self.steps:
+            raise ConfigError(f"stop_at must be in (0, steps={self.steps}], got {self.stop_at}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
