@@ -29,10 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from umibridge.features.store import FeatureStore
 from umibridge.geometry import ARM_DIM, ARM_ORDER, matrix_to_rot6d, rot6d_to_matrix
-from umibridge.io import atomic_path, atomic_write_json, read_json
+from umibridge.io import arrow_values, atomic_path, atomic_write_json, read_json
 from umibridge.pairing.activity_masks import ActivityMasks
 from umibridge.pairing.paired_dataset import PairedDataset
 from umibridge.schema import EE_POSE_KEY, STATE_KEY
@@ -132,8 +133,6 @@ class PoseTable:
     @classmethod
     def open(cls, dataset_dir: Path, cache_dir: Path) -> PoseTable:
         """Map the table of ``dataset_dir``, building it first if absent or stale."""
-        import pyarrow.parquet as pq
-
         files = sorted((dataset_dir / "data").glob("**/*.parquet"))
         if not files:
             raise SamplerError(f"{dataset_dir}/data has no parquet files (not a converted dataset)")
@@ -159,8 +158,6 @@ class PoseTable:
 
     @staticmethod
     def _fill(table, out: np.ndarray, row: int, start: dict[int, int], length: dict[int, int]) -> int:
-        from umibridge.io import arrow_values
-
         episode = table.column("episode_index").to_numpy()
         order = np.lexsort((table.column("frame_index").to_numpy(), episode))
         pose = arrow_values(table.column(EE_POSE_KEY)).reshape(table.num_rows, -1)[order]
