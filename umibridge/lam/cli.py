@@ -26,8 +26,8 @@ def summary_line(figures: dict[str, Any], out: object) -> str:
 def main(argv: list[str] | None = None) -> int:
     """CLI entry: ``umibridge train-lam --features DIR|org/repo --pairs DIR --filter DIR --out DIR``."""
     cfg = parse_config(LamTrainConfig, list(argv or []), prog="umibridge train-lam")
-    # The trainer needs torch, whose import took 4.6 s on the shared 2-core box (`--help` 0.6 s without it),
-    # so it loads only once the config has parsed.
+    # The trainer needs torch, which loads only once the config has parsed: `train-lam --help` took 2.9 s of
+    # CPU with it imported at the top, 1.1 s without (measured).
     from umibridge.lam import train
     from umibridge.lam.checkpoint import CheckpointError, FeatureStoreMismatchError
 

@@ -12,7 +12,8 @@ from umibridge.lam.config_eval import LamEvalConfig
 def main(argv: list[str] | None = None) -> int:
     """CLI entry: ``umibridge eval-lam --run DIR [--out DIR]``."""
     cfg = parse_config(LamEvalConfig, list(argv or []), prog="umibridge eval-lam")
-    # torch loads only once the config has parsed: its import took 4.6 s on the shared 2-core box.
+    # torch loads only once the config has parsed: `eval-lam --help` took 3.8 s of CPU with it at the top,
+    # 1.0 s without (measured).
     from umibridge.lam import evaluate
     from umibridge.lam.checkpoint import CheckpointError, FeatureStoreMismatchError
 

@@ -127,7 +127,7 @@ def train_config(cfg: StudyConfig, world: dict[str, Path], run: Path, variant: s
 
 def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]:
     """Run (or resume) every (variant, seed), evaluate each, write ``results_md``; returns the aggregate."""
-    # Trainer and evaluator need torch (4.6 s to import on the shared 2-core box): not for `study --help`.
+    # Trainer and evaluator need torch (2.4 s of CPU to import, measured): not for `study --help`.
     from umibridge.lam import evaluate, train
 
     t0 = time.perf_counter()
