@@ -25,6 +25,7 @@ import torch
 
 from umibridge.config import ConfigError
 from umibridge.features.store import FeatureStore
+from umibridge.geometry import ARM_ORDER
 from umibridge.io import atomic_write_json, atomic_write_text, read_json
 from umibridge.lam import metrics as m
 from umibridge.lam.checkpoint import load_model
@@ -39,7 +40,7 @@ from umibridge.pairing.paired_dataset import PairedDataset, read_paired_dataset
 from umibridge.pairing.pairing import read_episode_records
 from umibridge.pairing.plots import _figure, _save
 
-ARMS = ("left", "right")  # index = arm index (ARM_ORDER); the table prints right first, as the paper
+ARMS = ARM_ORDER  # ("left", "right"), index = arm index; the table prints right first, as the paper
 RECALL_KS = range(1, 21)
 SPLIT_FILE = "split.json"
 
