@@ -43,7 +43,7 @@ synth: $(STAMP)
 	$(BIN)/umibridge synth --scale $(SCALE) --seed $(SEED) --out $(OUT)/raw --overwrite --report $(OUT)/report.json
 
 datasets: $(STAMP)
-	$(BIN)/umibridge convert all --raw $(OUT)/raw --out $(OUT)/datasets --workers $(WORKERS) --report $(OUT)/report.json
+	$(BIN)/umibridge convert all --src $(OUT)/raw --out $(OUT)/datasets --executor.workers $(WORKERS)
 
 features: $(STAMP)
 	$(BIN)/umibridge features --datasets $(OUT)/datasets --model tiny --out $(OUT)/features --report $(OUT)/report.json

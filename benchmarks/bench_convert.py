@@ -157,7 +157,7 @@ def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, floa
     import av
 
     from umibridge.converters import make_config
-    from umibridge.converters.base import get_converter
+    from umibridge.converters.registry import get_converter
     from umibridge.converters.writer import EpisodeVideoEncoder
 
     av.logging.set_level(av.logging.WARNING)
@@ -209,7 +209,7 @@ def lerobot_peer(name: str, src: Path, out: Path, vcodec: str, streaming: bool) 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from umibridge.converters import make_config
-    from umibridge.converters.base import get_converter
+    from umibridge.converters.registry import get_converter
 
     conv = get_converter(name)
     cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, **source_options(name))
@@ -259,11 +259,12 @@ def peak_rss_kib() -> int:
 
 def rss_child(n_episodes: int) -> None:
     """Subprocess body: convert ``n_episodes`` small UMI episodes in-process, print peak RSS (KiB)."""
-    from umibridge.converters import convert_source
+    from umibridge import converters
+    from umibridge.converters import make_config
 
     with tempfile.TemporaryDirectory() as d:
         write_umi(Path(d) / "raw/wipe/s000", n_episodes, 40, 64)
-        convert_source("hifi_umi", Path(d) / "raw", Path(d) / "out", resolution="64x64", vcodec="h264")
+        converters.run(make_config("hifi_umi", Path(d) / "raw", Path(d) / "out", resolution="64x64", vcodec="h264"))
     print(json.dumps({"episodes": n_episodes, "peak_rss_kib": peak_rss_kib()}))
 
 
@@ -299,7 +300,8 @@ def source_figures(frames: int, convert_s: float, convert_cpu_s: float, alone: d
 def main() -> None:
     import torch
 
-    from umibridge.converters import convert_source
+    from umibridge import converters
+    from umibridge.converters import ConvertExecutorConfig, make_config
 
     torch.set_num_threads(1)
     # one-time import costs (~6 s for LeRobot, ~0.4 s for scipy.spatial on first slerp) are not per-frame work
@@ -317,8 +319,9 @@ def main() -> None:
         def convert(name: str, vcodec: str, workers: int, attempt: int) -> tuple[int, float, float]:
             out = d / f"out-{vcodec}-{workers}-{attempt}" / name
             t0, c0 = time.perf_counter(), cpu_s()
-            fig = convert_source(name, d / "raw" / name, out, resolution=RES, vcodec=vcodec,
-                                 workers=workers, **source_options(name))
+            fig = converters.run(make_config(name, d / "raw" / name, out, resolution=RES, vcodec=vcodec,
+                                             executor=ConvertExecutorConfig(workers=workers),
+                                             **source_options(name)))
             return fig["frames"], time.perf_counter() - t0, cpu_s() - c0
 
         for vcodec in VCODECS:

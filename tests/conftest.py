@@ -1,6 +1,6 @@
 """Shared session fixtures: the tiny synthetic world, built ONCE per test session.
 
-synth (tiny) -> convert_all -> head-camera features. Several test files check different
+synth (tiny) -> convert (every source) -> head-camera features. Several test files check different
 stages on the same world; building it once keeps the suite inside CI's budget (the world
 alone takes ~30-60 s on 2 cores). Tests must treat these folders as read-only.
 """
@@ -30,13 +30,16 @@ def tiny_raw(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_datasets(tiny_raw) -> dict:
-    """``convert_all`` of the tiny world: LeRobot datasets egodex / hifi_umi / marvin."""
-    from umibridge.converters import convert_all
+    """Every source of the tiny world converted: LeRobot datasets egodex / hifi_umi / marvin (and the report)."""
+    from umibridge import converters
+    from umibridge.converters import RAW_FOLDERS, ConvertConfig
+    from umibridge.report import update_report
 
     root = tiny_raw.parent
-    kwargs = {"kinematics_config": KIN_CFG} if KIN_CFG.is_file() else {}
-    figures = convert_all(tiny_raw, root / "datasets", workers=1, resolution=TINY_RESOLUTION,
-                          report=root / "report.json", keep_units=True, **kwargs)  # units: test_convert_merge
+    figures = converters.run(ConvertConfig(src=tiny_raw, out=root / "datasets", sources=list(RAW_FOLDERS),
+                                           resolution=TINY_RESOLUTION, vcodec="h264",
+                                           keep_units=True))  # units: test_convert_merge
+    update_report(root / "report.json", "convert", figures)  # as the demo does
     index = {r["episode_id"]: r for r in json.loads((tiny_raw / "ground_truth/index.json").read_text())}
     return {"raw": tiny_raw, "datasets": root / "datasets", "figures": figures, "index": index,
             "report": root / "report.json"}
@@ -57,18 +60,20 @@ def tiny_features(tiny_datasets) -> Path:
 
 @pytest.fixture(scope="session")
 def converted_world(tmp_path_factory) -> dict:
-    """The converter tests' hand-made raw world (``test_convert_world.build_world``) and its ``convert_all``.
+    """The converter tests' hand-made raw world (``test_convert_world.build_world``), every source converted.
 
     Shared by the converter test files, so it is built once per run. Returns ``{root, raw,
     datasets, truth, figures}``.
     """
     from test_convert_world import CONVERT_RES, build_world
 
-    from umibridge.converters import convert_all
+    from umibridge import converters
+    from umibridge.converters import RAW_FOLDERS, ConvertConfig
 
     root = tmp_path_factory.mktemp("convert_world")
     truth = build_world(root / "raw")
-    figures = convert_all(root / "raw", root / "datasets", workers=1, resolution=CONVERT_RES, kinematics_config=KIN_CFG)
+    figures = converters.run(ConvertConfig(src=root / "raw", out=root / "datasets", sources=list(RAW_FOLDERS),
+                                           resolution=CONVERT_RES, vcodec="h264"))
     return {"root": root, "raw": root / "raw", "datasets": root / "datasets", "truth": truth, "figures": figures}
 
 

@@ -11,7 +11,8 @@ import pytest
 from test_convert_world import CONVERT_RES as RES
 from test_convert_world import KIN_CFG  # noqa: I001 - sibling test helpers
 
-from umibridge.converters import convert_source
+from umibridge import converters
+from umibridge.converters import ConvertExecutorConfig, get_converter, make_config
 from umibridge.converters.validate import validate_dataset
 from umibridge.geometry import (
     geodesic_distance_np,
@@ -141,11 +142,11 @@ def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(convert
     shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
     shutil.copytree(converted_world["raw"] / "hifi_umi", raw / "hifi_umi")
     kw = {"resolution": RES, "vcodec": "h264", "keep_units": True}  # kept: a change re-converts its unit only
-    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
+    converters.run(make_config("egodex", raw / "egodex", out / "egodex", **kw))
     units = sorted((out / ".egodex.staging" / "units").iterdir())
     before = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     info_before = (out / "egodex/meta/info.json").read_bytes()
-    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
+    converters.run(make_config("egodex", raw / "egodex", out / "egodex", **kw))
     assert {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units} == before
     assert (out / "egodex/meta/info.json").read_bytes() == info_before
     # one changed input rebuilds exactly its unit
@@ -154,14 +155,14 @@ def test_rerun_is_a_no_op_and_config_change_invalidates_only_that_source(convert
 
     with h5py.File(clip, "a") as f:
         f.attrs["llm_description2"] = "lift the cup"
-    convert_source("egodex", raw / "egodex", out / "egodex", **kw)
+    converters.run(make_config("egodex", raw / "egodex", out / "egodex", **kw))
     after = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     changed = [k for k in before if after[k] != before[k]]
     assert len(changed) == 1 and "pick_place_1" in changed[0]
     recs = read_jsonl(out / "egodex/meta/umibridge/episodes.jsonl")
     assert recs[1]["task"] == "lift the cup"
     # a changed content config (fps) invalidates every unit of the source
-    convert_source("egodex", raw / "egodex", out / "egodex", **kw, fps=15)
+    converters.run(make_config("egodex", raw / "egodex", out / "egodex", **kw, fps=15))
     final = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units}
     assert all(final[k] != after[k] for k in after)
     assert json.loads((out / "egodex/meta/info.json").read_text())["fps"] == 15
@@ -173,7 +174,7 @@ def test_unchanged_inputs_are_not_hashed_again(converted_world, tmp_path, monkey
 
     raw, out = tmp_path / "raw", tmp_path / "ds"
     shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264"))
     pipeline._file_sha256.cache_clear()  # a fresh process: nothing cached in memory
 
     def no_rehash(*args):
@@ -181,7 +182,7 @@ def test_unchanged_inputs_are_not_hashed_again(converted_world, tmp_path, monkey
 
     monkeypatch.setattr(pipeline, "input_sha256", no_rehash)
     info_before = (out / "egodex/meta/info.json").read_bytes()
-    convert_source("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw / "egodex", out / "egodex", resolution=RES, vcodec="h264"))
     assert (out / "egodex/meta/info.json").read_bytes() == info_before
 
 
@@ -192,7 +193,7 @@ def test_video_frames_are_scaled_then_cropped_like_resize_frame(src_hw, out_hw):
     mean error <= 0.99 levels, largest 5, over these four shapes)."""
     import av
 
-    from umibridge.converters.base import resize_frame, video_frame_to_rgb
+    from umibridge.converters.frames import resize_frame, video_frame_to_rgb
 
     h, w = src_hw
     yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
@@ -206,16 +207,14 @@ def test_video_frames_are_scaled_then_cropped_like_resize_frame(src_hw, out_hw):
 
 @pytest.mark.parametrize(("overrides", "expected"), [
     ({}, None),  # one local worker: the codec's own default (every core)
-    ({"workers": 2}, "cores // 2"),
-    ({"workers": 64}, 1),  # never below one thread
-    ({"workers": 2, "encoder_threads": 3}, 3),  # an explicit setting wins
-    ({"executor": "slurm", "workers": 8, "slurm_cpus_per_task": 6}, 6),
+    ({"executor": ConvertExecutorConfig(workers=2)}, "cores // 2"),
+    ({"executor": ConvertExecutorConfig(workers=64)}, 1),  # never below one thread
+    ({"executor": ConvertExecutorConfig(workers=2), "encoder_threads": 3}, 3),  # an explicit setting wins
+    ({"executor": ConvertExecutorConfig(kind="slurm", workers=8, cpus_per_task=6)}, 6),
 ])
 def test_encoders_share_the_cores_between_workers(tmp_path, overrides, expected):
     import os
 
-    from umibridge.converters import make_config
-    from umibridge.converters.base import get_converter
     from umibridge.converters.pipeline import default_encoder_threads, source_config_hash
 
     cfg = make_config("egodex", tmp_path, tmp_path / "out", **overrides)
@@ -244,7 +243,7 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
 
     monkeypatch.setattr(validate, "container_frame_times", times)
     kw = {"resolution": RES, "vcodec": "h264", "keep_units": True}  # kept: a new episode converts only itself
-    convert_source("egodex", raw / "egodex", out, **kw)
+    converters.run(make_config("egodex", raw / "egodex", out, **kw))
     decoded = sorted(p for p, d in calls if d)
     units = out.with_name(".egodex.staging") / "units"
     n_units = len(list(units.iterdir()))
@@ -256,7 +255,7 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
     shutil.copy(src / "0.hdf5", src / "9.hdf5")
     shutil.copy(src / "0.mp4", src / "9.mp4")
     calls.clear()
-    convert_source("egodex", raw / "egodex", out, **kw)
+    converters.run(make_config("egodex", raw / "egodex", out, **kw))
     decoded = [p for p, d in calls if d]
     assert len(decoded) == 1 and "pick_place_9" in decoded[0]
     assert validate_dataset(out) == []  # the full decode, as `umibridge validate` runs it
@@ -276,8 +275,8 @@ def test_a_one_worker_run_never_waits_for_other_threads(converted_world, tmp_pat
     other = threading.Thread(target=stop.wait, name="notebook-kernel-thread", daemon=True)
     other.start()
     try:
-        fig = convert_source("egodex", converted_world["raw"] / "egodex", tmp_path / "egodex", resolution=RES,
-                             vcodec="h264", workers=1)
+        fig = converters.run(make_config("egodex", converted_world["raw"] / "egodex", tmp_path / "egodex",
+                                         resolution=RES, vcodec="h264", executor=ConvertExecutorConfig(workers=1)))
     finally:
         stop.set()
         other.join()
@@ -301,11 +300,11 @@ def test_a_unit_without_decoded_videos_is_never_committed_and_old_units_are_rebu
 
     monkeypatch.setattr(pipeline, "write_episode_dataset", write_then_truncate)
     with pytest.raises(UnitWriteError):
-        convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
+        converters.run(make_config("egodex", raw / "egodex", out, resolution=RES, vcodec="h264"))
     units = out.with_name(".egodex.staging") / "units"
     assert [p.name for p in units.iterdir() if not p.name.endswith(".partial")] == []
     monkeypatch.setattr(pipeline, "write_episode_dataset", real_write)
-    convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw / "egodex", out, resolution=RES, vcodec="h264"))
     assert validate_dataset(out) == []
     # a unit committed before its videos were decoded (an older umibridge) is built again
     unit = sorted(units.iterdir())[0]
@@ -313,7 +312,7 @@ def test_a_unit_without_decoded_videos_is_never_committed_and_old_units_are_rebu
     del manifest["video_check"]
     (unit / "manifest.json").write_text(json.dumps(manifest))
     before = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units.iterdir()}
-    convert_source("egodex", raw / "egodex", out, resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw / "egodex", out, resolution=RES, vcodec="h264"))
     after = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units.iterdir()}
     assert [k for k in before if before[k] != after[k]] == [unit.name]
     assert read_json(unit / "manifest.json")["video_check"] == "decoded"

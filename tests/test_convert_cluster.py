@@ -13,13 +13,14 @@ from fake_slurm import install_fake_slurm, submitted_jobs  # noqa: I001 - siblin
 from test_convert_faults import _content
 from test_convert_world import CONVERT_RES as RES
 
-from umibridge.converters import convert_all, convert_source
+from umibridge import converters
+from umibridge.converters import RAW_FOLDERS, ConvertConfig, ConvertExecutorConfig, make_config
 from umibridge.converters.validate import validate_dataset
 
 
 def same_content_but_encoder_threads(out: Path, reference: Path) -> bool:
     """The datasets are equal except for the config hash, which holds the encoder's thread count
-    (a Slurm or Ray rank gets ``slurm_cpus_per_task`` threads, the local one-worker run the codec's
+    (a Slurm or Ray rank gets ``executor.cpus_per_task`` threads, the local one-worker run the codec's
     default; the frames are equal on these tiny images)."""
     a, b = _content(out), _content(reference)
     for c in (a, b):
@@ -32,11 +33,12 @@ def test_slurm_jobs_convert_the_shards_then_assemble_what_a_local_run_does(conve
     bin_dir = install_fake_slurm(slurm)
     # the jobs find datatrove's launch_pickled_pipeline / merge_stats beside this interpreter, as in a venv
     monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}")
-    raw = tmp_path / "raw"  # convert_all over a raw tree holding only the HiFi-UMI source
+    raw = tmp_path / "raw"  # every source of a raw tree holding only the HiFi-UMI source
     shutil.copytree(converted_world["raw"] / "hifi_umi", raw / "hifi_umi")
-    slurm_run = dict(resolution=RES, vcodec="h264", executor="slurm", workers=2, tasks=2, slurm_cpus_per_task=2,
-                     slurm_partition="cpu")
-    got = convert_all(raw, tmp_path / "ds", **slurm_run)
+    slurm_run = ConvertConfig(src=raw, out=tmp_path / "ds", sources=list(RAW_FOLDERS), resolution=RES, vcodec="h264",
+                              tasks=2, executor=ConvertExecutorConfig(kind="slurm", workers=2, cpus_per_task=2,
+                                                                      partition="cpu"))
+    got = converters.run(slurm_run)
     out = tmp_path / "ds" / "hifi_umi"
     local = converted_world["figures"]["sources"]["hifi_umi"]
     assert got["submitted"] is True
@@ -51,7 +53,7 @@ def test_slurm_jobs_convert_the_shards_then_assemble_what_a_local_run_does(conve
     assert validate_dataset(out) == []
     assert same_content_but_encoder_threads(out, converted_world["datasets"] / "hifi_umi")
     # a re-launch finds every shard done: nothing to submit, the launcher assembles (no-op) itself
-    again = convert_all(raw, tmp_path / "ds", **slurm_run)
+    again = converters.run(slurm_run)
     assert again["sources"]["hifi_umi"]["episodes"] == local["episodes"]
     assert len(submitted_jobs(slurm)) == len(jobs)
 
@@ -61,8 +63,9 @@ def test_ray_runs_the_shards_and_the_assembly_on_a_local_ray_cluster(converted_w
     ray.init(num_cpus=2, include_dashboard=False, ignore_reinit_error=True)
     try:
         out = tmp_path / "ds" / "hifi_umi"
-        got = convert_source("hifi_umi", converted_world["raw"] / "hifi_umi", out, resolution=RES, vcodec="h264",
-                             executor="ray", workers=2, tasks=2, slurm_cpus_per_task=1)
+        got = converters.run(make_config("hifi_umi", converted_world["raw"] / "hifi_umi", out, resolution=RES,
+                                         vcodec="h264", tasks=2,
+                                         executor=ConvertExecutorConfig(kind="ray", workers=2, cpus_per_task=1)))
     finally:
         ray.shutdown()
     assert got["episodes"] == converted_world["figures"]["sources"]["hifi_umi"]["episodes"]

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from test_convert_world import KIN_CFG, VCODECS, write_egodex_clip, write_marvin_file, write_umi_session  # noqa: I001
 
-from umibridge.converters import convert_source
+from umibridge import converters
+from umibridge.converters import ConvertExecutorConfig, make_config
 from umibridge.converters.validate import validate_dataset
 from umibridge.io import read_jsonl
 
@@ -64,7 +65,7 @@ def test_egodex_corruptions_are_named_and_the_rest_convert(tmp_path):
     (d / "5.mp4").unlink()
     write_egodex_clip(d, 6, seed=6, session="not-a-session", old_description=True)
     out = tmp_path / "egodex"
-    fig = convert_source("egodex", tmp_path / "raw", out, resolution=RES, vcodec="h264")
+    fig = converters.run(make_config("egodex", tmp_path / "raw", out, resolution=RES, vcodec="h264"))
     assert rejections(out) == {
         "egodex:part1/pour/1": "truncated_hdf5", "egodex:part1/pour/2": "mp4_unreadable",
         "egodex:part1/pour/3": "nan_pose", "egodex:part1/pour/4": "stream_length_mismatch",
@@ -86,7 +87,7 @@ def test_umi_zarr_corruptions_are_named(tmp_path):
     ends = np.array([24, 60], dtype=np.int64).tobytes()  # the data holds 54 frames
     rewrite_zip(raw / "wipe/s003/dataset.zarr.zip", replace={"meta/episode_ends/0": ends})
     out = tmp_path / "umi"
-    convert_source("hifi_umi", raw, out, resolution=RES, vcodec="h264")
+    converters.run(make_config("hifi_umi", raw, out, resolution=RES, vcodec="h264"))
     assert rejections(out) == {
         "hifi_umi:wipe/s002#0": "missing_key", "hifi_umi:wipe/s002#1": "missing_key",
         "hifi_umi:wipe/s003#0": "episode_ends_mismatch", "hifi_umi:wipe/s003#1": "episode_ends_mismatch",
@@ -115,7 +116,8 @@ def test_marvin_corruptions_are_named(tmp_path):
     p = d / "episode_000004.hdf5"
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
     out = tmp_path / "marvin"
-    convert_source("marvin", tmp_path / "raw", out, resolution=RES, vcodec="h264", kinematics_config=KIN_CFG)
+    converters.run(make_config("marvin", tmp_path / "raw", out, resolution=RES, vcodec="h264",
+                               kinematics_config=KIN_CFG))
     assert rejections(out) == {
         "marvin:fold/s001/episode_000001": "non_monotonic_timestamps",
         "marvin:fold/s001/episode_000002": "nan_pose",
@@ -211,11 +213,12 @@ def test_sigkill_at_random_points_then_resume_gives_identical_content(tmp_path, 
     write_umi_session(raw / "wipe/s002", (24, 30))
     rewrite_zip(raw / "wipe/s002/dataset.zarr.zip", drop_prefix="data/camera0_rgb")
     clean = tmp_path / "clean"
-    convert_source("hifi_umi", raw, clean, resolution=RES, vcodec=vcodec, workers=2)
+    converters.run(make_config("hifi_umi", raw, clean, resolution=RES, vcodec=vcodec,
+                               executor=ConvertExecutorConfig(workers=2)))
 
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "umibridge.cli", "convert", "hifi-umi", "--src", str(raw), "--out", str(out),
-           "--resolution", RES, "--vcodec", vcodec, "--workers", "2"]
+           "--resolution", RES, "--vcodec", vcodec, "--executor.workers", "2"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     units = out.with_name(".killed.staging") / "units"
     rng = random.Random(0)

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 from test_convert_world import CONVERT_RES as RES  # noqa: I001 - sibling test helpers
 
-from umibridge.converters import convert_source
+from umibridge import converters
+from umibridge.converters import ConvertExecutorConfig, make_config
 from umibridge.converters.cli import main as convert_main
 from umibridge.converters.validate import validate_dataset
 from umibridge.io import read_json
@@ -23,7 +24,7 @@ def egodex_dataset(converted_world, tmp_path) -> dict:
     """A private copy of the world's EgoDex raw tree and its converted dataset."""
     raw, out = tmp_path / "raw", tmp_path / "ds" / "egodex"
     shutil.copytree(converted_world["raw"] / "egodex", raw)
-    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw, out, resolution=RES, vcodec="h264"))
     return {"raw": raw, "out": out, "bytes": _tree_bytes(out)}
 
 
@@ -43,7 +44,7 @@ def test_a_missing_or_empty_src_is_an_error_that_touches_nothing(egodex_dataset,
 def test_convert_all_of_a_missing_or_foreign_raw_folder_is_an_error(tmp_path, capsys):
     (tmp_path / "photos").mkdir()
     for raw in (tmp_path / "no_such_raw", tmp_path):
-        assert convert_main(["all", "--raw", str(raw), "--out", str(tmp_path / "datasets")]) == 1
+        assert convert_main(["all", "--src", str(raw), "--out", str(tmp_path / "datasets")]) == 1
         assert str(raw) in capsys.readouterr().err
     assert not (tmp_path / "datasets").exists()
 
@@ -78,11 +79,13 @@ def test_a_resume_with_fewer_units_left_encodes_them_as_the_first_run_did(conver
         return real_executor(cfg, steps, *args, **kwargs)
 
     monkeypatch.setattr(pipeline, "_executor", executor)
-    convert_source("egodex", raw, out, resolution=RES, vcodec="h264", workers=2)
+    converters.run(make_config("egodex", raw, out, resolution=RES, vcodec="h264",
+                               executor=ConvertExecutorConfig(workers=2)))
     units = sorted((tmp_path / ".egodex.staging" / "units").iterdir())
     hashes = {u.name: read_json(u / "manifest.json")["config_hash"] for u in units}
     shutil.rmtree(units[0])  # as a kill leaves it: every unit but one committed
-    convert_source("egodex", raw, out, resolution=RES, vcodec="h264", workers=2)
+    converters.run(make_config("egodex", raw, out, resolution=RES, vcodec="h264",
+                               executor=ConvertExecutorConfig(workers=2)))
     assert threads[0] == threads[1]
     assert {u.name: read_json(u / "manifest.json")["config_hash"] for u in units} == hashes
 
@@ -123,11 +126,11 @@ def test_a_touched_input_is_hashed_once_then_trusted_again(egodex_dataset, monke
     pipeline._file_sha256.cache_clear()
     real_hash, hashed = pipeline.input_sha256, []
     monkeypatch.setattr(pipeline, "input_sha256", lambda ref, src: hashed.append(ref) or real_hash(ref, src))
-    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw, out, resolution=RES, vcodec="h264"))
     assert len(hashed) == 2  # each unit's input hashed once (the parent's check trusts the refreshed stat)
     pipeline._file_sha256.cache_clear()
     hashed.clear()
-    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw, out, resolution=RES, vcodec="h264"))
     assert hashed == []
     assert _tree_bytes(out) == egodex_dataset["bytes"]
 
@@ -166,15 +169,15 @@ def test_units_are_pruned_after_a_validated_assembly_unless_kept(egodex_dataset,
     units = out.with_name(".egodex.staging") / "units"
     assert sorted(p.name for u in units.iterdir() for p in u.iterdir()) == ["manifest.json"] * 2
     manifests = {u.name: (u / "manifest.json").read_bytes() for u in units.iterdir()}
-    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw, out, resolution=RES, vcodec="h264"))
     assert {u.name: (u / "manifest.json").read_bytes() for u in units.iterdir()} == manifests
     assert _tree_bytes(out) == egodex_dataset["bytes"]
     src = raw / "part1/pick_place"
     shutil.copy(src / "0.hdf5", src / "9.hdf5")
     shutil.copy(src / "0.mp4", src / "9.mp4")
-    convert_source("egodex", raw, out, resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", raw, out, resolution=RES, vcodec="h264"))
     assert not list(units.glob("*/dataset"))
     kept = tmp_path / "kept" / "egodex"
-    convert_source("egodex", raw, kept, resolution=RES, vcodec="h264", keep_units=True)
+    converters.run(make_config("egodex", raw, kept, resolution=RES, vcodec="h264", keep_units=True))
     assert len(list(kept.with_name(".egodex.staging").glob("units/*/dataset"))) == 3
     assert validate_dataset(out) == [] and _content(out) == _content(kept)

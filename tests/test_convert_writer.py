@@ -14,9 +14,9 @@ from umibridge.converters.writer import (
     check_unit_videos,
     file_identity,
     image_stats_from_histogram,
-    skip_empty_image_embedding,
     start_video_checks,
 )
+from umibridge.lerobot_compat import skip_empty_image_embedding
 
 
 def _decoded(mp4) -> list[bytes]:
@@ -135,7 +135,8 @@ def test_embedding_shortcut_only_skips_tables_without_images():
 def test_zip_frame_reads_equal_zarr_and_a_missing_chunk_is_rejected(tmp_path):
     import zipfile
 
-    from umibridge.converters import convert_source
+    from umibridge import converters
+    from umibridge.converters import make_config
     from umibridge.converters.hifi_umi.hifi_umi import FrameChunks, open_replay_buffer
     from umibridge.io import read_jsonl
 
@@ -150,7 +151,7 @@ def test_zip_frame_reads_equal_zarr_and_a_missing_chunk_is_rejected(tmp_path):
 
     rewrite_zip(zp, drop_prefix="data/camera2_rgb/4.0.0.0")  # a frame of episode 0 the 30 fps grid keeps
     out = tmp_path / "umi"
-    convert_source("hifi_umi", tmp_path / "raw", out, resolution="32x32", vcodec="h264")
+    converters.run(make_config("hifi_umi", tmp_path / "raw", out, resolution="32x32", vcodec="h264"))
     assert [(r["episode_id"], r["reason"]) for r in read_jsonl(out / "exclusions.jsonl")] == [
         ("hifi_umi:wipe/s001#0", "image_unreadable")]
     assert [r["episode_id"] for r in read_jsonl(out / "meta/umibridge/episodes.jsonl")] == ["hifi_umi:wipe/s001#1"]
@@ -189,7 +190,8 @@ def test_encoder_refuses_non_rgb_frames(tmp_path, shape):
 def test_decode_ahead_keeps_frame_order_and_raises_at_the_failing_block():
     import threading
 
-    from umibridge.converters.base import RejectedEpisode, decode_cameras_ahead
+    from umibridge.converters.base import RejectedEpisode
+    from umibridge.converters.frames import decode_cameras_ahead
 
     calls: list[tuple[str, int, int]] = []
 
@@ -218,7 +220,7 @@ def test_decode_ahead_keeps_frame_order_and_raises_at_the_failing_block():
 
 
 def test_task_index_memo_remembers_only_found_tasks():
-    from umibridge.converters.writer import _known_task_index_memo
+    from umibridge.lerobot_compat import known_task_index_memo
 
     tasks: dict[str, int] = {}
     calls = []
@@ -227,7 +229,7 @@ def test_task_index_memo_remembers_only_found_tasks():
         calls.append(task)
         return tasks.get(task)
 
-    lookup = _known_task_index_memo(get_task_index)
+    lookup = known_task_index_memo(get_task_index)
     assert lookup("wipe") is None  # not added yet: asked again next time
     tasks["wipe"] = 3
     assert [lookup("wipe") for _ in range(5)] == [3] * 5 and calls == ["wipe", "wipe"]

@@ -90,7 +90,8 @@ def test_recorded_teleop_converts_to_lerobot(tmp_path):
     """Recording path end to end: simulated teleop -> our HDF5 -> the Marvin converter -> LeRobot."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from umibridge.converters import convert_source
+    from umibridge import converters
+    from umibridge.converters import make_config
     from umibridge.geometry import pose9d_to_pose
     from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
     from umibridge.robots.marvin.kinematics import MarvinKinematics
@@ -110,7 +111,8 @@ def test_recorded_teleop_converts_to_lerobot(tmp_path):
     robot.disconnect()
 
     out = tmp_path / "ds"
-    figures = convert_source("marvin", raw, out, resolution="64x64", vcodec="h264", kinematics_config=require_cfg())
+    figures = converters.run(make_config("marvin", raw, out, resolution="64x64", vcodec="h264",
+                                         kinematics_config=require_cfg()))
     assert figures["episodes"] == 1, figures
     ds = LeRobotDataset("local/marvin_teleop", root=out, video_backend="pyav")
     assert ds.num_episodes == 1 and 10 <= ds.num_frames <= 12

@@ -7,9 +7,9 @@ import json
 import pytest
 from test_convert_world import write_umi_session  # noqa: I001
 
-from umibridge import publish
+from umibridge import converters, publish
 from umibridge.cards import CardError, render_card
-from umibridge.converters import convert_source
+from umibridge.converters import make_config
 
 
 @pytest.fixture(scope="module")
@@ -17,7 +17,7 @@ def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("publish")
     write_umi_session(root / "raw/wipe/s001", (24,))
     out = root / "hifi_umi"
-    convert_source("hifi_umi", root / "raw", out, resolution="64x64", vcodec="h264", repo_id="me/umi-test")
+    converters.run(make_config("hifi_umi", root / "raw", out, resolution="64x64", vcodec="h264", repo_id="me/umi-test"))
     return out
 
 

@@ -15,9 +15,10 @@ from test_convert_faults import rejections, rewrite_zip
 from test_convert_world import write_umi_session
 from umi_official import write_official_umi_zip
 
+from umibridge import converters
 from umibridge.config import ConfigError
-from umibridge.converters import convert_source, make_config
-from umibridge.converters.base import get_converter
+from umibridge.converters import make_config
+from umibridge.converters.registry import get_converter
 from umibridge.converters.validate import validate_dataset
 from umibridge.formats.umi_zarr import UMI_FPS
 from umibridge.geometry import pose_to_pose9d
@@ -48,7 +49,7 @@ def headless_tree(tmp_path_factory):
     (raw / "wipe/s003/dataset_meta.json").write_text(json.dumps({**sidecar, "fps": 1000}))
     rewrite_zip(raw / "wipe/s004/dataset.zarr.zip", drop_prefix="data/robot1_gripper_width/1.0")
     out = raw.parent / "hifi_umi"
-    fig = convert_source("hifi_umi", raw, out, resolution=RES, vcodec="h264")
+    fig = converters.run(make_config("hifi_umi", raw, out, resolution=RES, vcodec="h264"))
     return {"raw": raw, "out": out, "fig": fig, "truth": truth}
 
 
@@ -108,7 +109,8 @@ def test_three_camera_zip_at_the_src_root_keeps_the_head_and_takes_task_from_the
                              "observation.images.right_wrist"]
     no_flag = conv.load(refs[0], make_config("hifi_umi", raw, tmp_path / "out", resolution=RES))
     assert no_flag.task == "fold cloth"  # not "dataset.zarr.zip"
-    fig = convert_source("hifi_umi", raw, tmp_path / "out", resolution=RES, vcodec="h264", task="fold the cloth")
+    fig = converters.run(make_config("hifi_umi", raw, tmp_path / "out", resolution=RES, vcodec="h264",
+                                     task="fold the cloth"))
     assert fig["episodes"] == 2 and fig["rejections"] == 0
     videos = [k for k, v in read_json(tmp_path / "out/meta/info.json")["features"].items() if v["dtype"] == "video"]
     assert sorted(videos) == ["observation.images.head", "observation.images.left_wrist",
@@ -183,7 +185,7 @@ def test_downstream_stages_cope_with_a_dataset_without_head_camera(headless_tree
     shutil.copytree(headless_tree["out"], datasets / "hifi_umi")
     for i in range(2):
         write_egodex_clip(tmp_path / "ego/part1/cup", i, seed=i)
-    convert_source("egodex", tmp_path / "ego", datasets / "egodex", resolution=RES, vcodec="h264")
+    converters.run(make_config("egodex", tmp_path / "ego", datasets / "egodex", resolution=RES, vcodec="h264"))
     extract_features(datasets, tmp_path / "features", keep_fps=10)
     store = FeatureStore(tmp_path / "features")
     assert store.cameras("hifi_umi") == ["left_wrist", "right_wrist"] and store.cameras("egodex") == ["head"]

@@ -8,7 +8,8 @@ import shutil
 import pytest
 from test_convert_world import write_umi_session  # noqa: I001
 
-from umibridge.converters import convert_source
+from umibridge import converters
+from umibridge.converters import make_config
 from umibridge.converters.validate import main, validate_dataset
 
 
@@ -17,7 +18,7 @@ def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("validate")
     write_umi_session(root / "raw/wipe/s001", (24, 30))
     out = root / "ds"
-    convert_source("hifi_umi", root / "raw", out, resolution="64x64", vcodec="h264")
+    converters.run(make_config("hifi_umi", root / "raw", out, resolution="64x64", vcodec="h264"))
     return out
 
 

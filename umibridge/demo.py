@@ -11,7 +11,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from umibridge import converters
 from umibridge.config import ConfigError, parse_config
+from umibridge.converters.config_convert import ALL_SOURCES_VCODEC, RAW_FOLDERS, ConvertConfig, ConvertExecutorConfig
 from umibridge.report import update_report
 
 SCALES = ("tiny", "small", "full")
@@ -62,9 +64,9 @@ def run_demo(cfg: DemoConfig) -> dict:
 
     stage("synth", generate, raw, scale=cfg.scale, seed=cfg.seed, overwrite=True, report=report, workers=cfg.workers)
 
-    from umibridge.converters import convert_all
-
-    stage("convert", convert_all, raw, datasets, workers=cfg.workers, report=report)
+    update_report(report, "convert", stage("convert", converters.run, ConvertConfig(
+        src=raw, out=datasets, sources=list(RAW_FOLDERS), vcodec=ALL_SOURCES_VCODEC,
+        executor=ConvertExecutorConfig(workers=cfg.workers))))
 
     from umibridge.features import extract_features
 

@@ -34,21 +34,31 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import logging
 import os
 import re
 import shutil
 import time
 import traceback
+from collections import Counter
 from collections.abc import Callable
 from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
 
-from umibridge.converters.base import ConvertConfig, Converter, EpisodeRef, RejectedEpisode, get_converter
+from datatrove.pipeline.base import PipelineStep
+from tqdm import tqdm
+
+from umibridge.cards import render_card
+from umibridge.config import ConfigError
+from umibridge.converters.base import Converter, EpisodeRef, RejectedEpisode
+from umibridge.converters.config_convert import RAW_FOLDERS, ConvertConfig
+from umibridge.converters.merge import merge_datasets
+from umibridge.converters.registry import get_converter
+from umibridge.converters.validate import DatasetInvalid, validate_dataset
 from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
 from umibridge.executors import (
-    ExecutorConfig,
     available_cores,
     children_die_with_this_process,
     cpu_start_method,
@@ -62,12 +72,16 @@ from umibridge.io import (
     atomic_write_text,
     config_hash,
     read_json,
+    read_jsonl,
     recover_replaced,
     remove_orphan_partials,
+    sha256_file,
 )
 from umibridge.schema import IDENTITY_PATH
 
 log = logging.getLogger(__name__)
+# LeRobot is imported inside the functions that write with it: ``lerobot.datasets`` takes 6-11 s to
+# import on 2 cores (measured), which ``umibridge convert --help`` would pay otherwise.
 
 UMIBRIDGE_META = str(Path(IDENTITY_PATH).parent)  # our sidecar folder inside each dataset
 MANIFEST_FORMAT = "umibridge.convert_unit"
@@ -136,8 +150,6 @@ def encoder_identity(cfg: ConvertConfig) -> str:
 @lru_cache(maxsize=256)
 def _file_sha256(path: str, size: int, mtime_ns: int) -> str:
     # Keyed by (size, mtime) so a multi-episode UMI zip is hashed once per process, not once per episode.
-    from umibridge.io import sha256_file
-
     return sha256_file(path)
 
 
@@ -284,13 +296,7 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
 
 
 # ----------------------------------------------------------------------------- datatrove step
-def _pipeline_step_base() -> type:
-    from datatrove.pipeline.base import PipelineStep
-
-    return PipelineStep
-
-
-class ConvertShard(_pipeline_step_base()):
+class ConvertShard(PipelineStep):
     """datatrove step: rank ``r`` of ``W`` converts ``refs[r::W]`` (each unit resumable on its own).
 
     Args:
@@ -308,9 +314,7 @@ class ConvertShard(_pipeline_step_base()):
         self.launcher_pid = os.getpid()
 
     def run(self, data=None, rank: int = 0, world_size: int = 1):  # noqa: D102 - datatrove's signature
-        from tqdm import tqdm
-
-        if self.cfg.executor == "local" and os.getpid() != self.launcher_pid:
+        if self.cfg.executor.kind == "local" and os.getpid() != self.launcher_pid:
             die_with_parent()  # a worker started by a forkserver: forked children are tied at the fork
         conv = get_converter(self.source)
         chash = source_config_hash(conv, self.cfg)
@@ -327,16 +331,13 @@ def _executor(cfg: ConvertConfig, pipeline: list, tasks: int, logging_dir: Path,
     # Only a local run of several workers starts processes (one worker runs in-process). Once zarr is
     # imported, the probe waits up to 1 s for library threads to stop, and a process with any other
     # thread alive (a notebook kernel's) waited all of it: 1.01 s of idle before each conversion.
-    forks = cfg.executor == "local" and min(cfg.workers, tasks) > 1
-    executor = ExecutorConfig(kind=cfg.executor, workers=cfg.workers, partition=cfg.slurm_partition,
-                              time=cfg.slurm_time, cpus_per_task=cfg.slurm_cpus_per_task,
-                              mem_per_cpu=cfg.slurm_mem_per_cpu)
-    return make_executor(executor, pipeline, tasks, logging_dir, depends=depends,
+    forks = cfg.executor.kind == "local" and min(cfg.executor.workers, tasks) > 1
+    return make_executor(cfg.executor, pipeline, tasks, logging_dir, depends=depends,
                          job_name=job_name or "umibridge-convert",
                          start_method=cpu_start_method() if forks else "forkserver")
 
 
-class AssembleStep(_pipeline_step_base()):
+class AssembleStep(PipelineStep):
     """datatrove step (one task) that aggregates the units once every shard is done (Slurm/Ray)."""
 
     name = "umibridge assemble"
@@ -383,8 +384,6 @@ def episode_records(manifests: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _jsonl(rows: list[dict[str, Any]]) -> str:
-    import json
-
     return "".join(json.dumps(r, sort_keys=True) + "\n" for r in rows)
 
 
@@ -427,10 +426,6 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
     after another). Unless ``cfg.keep_units``, the units' datasets are deleted once the output is
     in place (:func:`prune_units`).
     """
-    from umibridge.cards import render_card
-    from umibridge.converters.merge import merge_datasets
-    from umibridge.converters.validate import DatasetInvalid, validate_dataset
-
     manifests = _unit_manifests(conv, cfg, refs)
     ok = [m for m in manifests if m["status"] == "ok"]
     refuse_to_shrink(cfg, len(ok), f"{len(manifests) - len(ok)} of {len(manifests)} episodes were rejected")
@@ -510,7 +505,7 @@ def default_encoder_threads(cfg: ConvertConfig) -> int | None:
     pools for the whole machine (with 3 cameras per episode, 3N of them). On 2 cores with two
     workers (6 alternating runs each, libsvtav1): Marvin 88.7 against 100.4 s in all (-12%; h264
     -14% over 2 runs), HiFi-UMI and EgoDex within noise (+5% and 0%). Slurm and Ray ranks get the
-    CPUs they ask for (``slurm_cpus_per_task``).
+    CPUs they ask for (``executor.cpus_per_task``).
 
     The split counts the workers asked for, not those a run ends up starting (fewer when fewer
     episodes are left): the thread count changes the bitstream, so a resumed run must encode its
@@ -518,20 +513,75 @@ def default_encoder_threads(cfg: ConvertConfig) -> int | None:
     """
     if cfg.encoder_threads is not None:
         return cfg.encoder_threads
-    if cfg.executor != "local":
-        return cfg.slurm_cpus_per_task
-    if cfg.workers <= 1:
+    if cfg.executor.kind != "local":
+        return cfg.executor.cpus_per_task
+    if cfg.executor.workers <= 1:
         return None
-    return max(1, available_cores() // cfg.workers)
+    return max(1, available_cores() // cfg.executor.workers)
 
 
-def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dict[str, Any]:
-    """Convert one source end to end (resumable); returns its figures.
+def run(cfg: ConvertConfig) -> dict[str, Any]:
+    """Convert what ``cfg`` names end to end (resumable); returns its figures.
+
+    A source's config (``EgoDexConfig``, ...; see :func:`umibridge.converters.make_config`) converts
+    ``cfg.src`` into the dataset ``cfg.out``. A plain :class:`ConvertConfig` with ``sources`` converts
+    each listed source of the raw tree ``cfg.src`` (``SRC/<source>/``, skipped when absent) into
+    ``OUT/<source>``, with ConvertConfig's fields applied to each.
 
     Returns:
-        ``{"episodes", "frames", "rejections", "rejection_reasons", "seconds", "frames_per_s", "out"}``.
+        One source: ``{"episodes", "frames", "rejections", "rejection_reasons", "seconds", "frames_per_s",
+        "out", "vcodec", "fps", "resolution"}``. Sources: ``{"episodes", "frames", "rejections",
+        "seconds", "frames_per_s", "workers", "sources": {name: figures}}``. A cluster run that only
+        submitted its jobs (Slurm): ``{"submitted": True, ...}``.
+
+    Raises:
+        SourceNotFound: no source folder (or no episode) where ``cfg`` points; nothing was written.
+        DatasetWouldShrink: the run would replace a dataset with one of fewer episodes (see ``overwrite``).
+        ConfigError: a plain ConvertConfig without ``sources``, or a tree the converter refuses as a whole.
     """
-    conv = get_converter(name)
+    if cfg.source_name is not None:
+        return _convert_source(get_converter(cfg.source_name), cfg)
+    if cfg.sources is None:
+        raise ConfigError("a plain ConvertConfig converts a raw tree of several sources: set sources "
+                          f"(some of {list(RAW_FOLDERS)}), or use one source's config (make_config)")
+    return _convert_sources(cfg)
+
+
+def _convert_sources(cfg: ConvertConfig) -> dict[str, Any]:
+    """:func:`run` of a raw tree ``cfg.src/<source>/`` into ``cfg.out/<source>``."""
+    names = [name for name in RAW_FOLDERS if name in cfg.sources]
+    if not any((cfg.src / RAW_FOLDERS[name]).is_dir() for name in names):
+        state = "has none of" if cfg.src.is_dir() else "does not exist; expected"
+        raise SourceNotFound(f"raw folder {cfg.src} {state} "
+                             f"the source folders {sorted(RAW_FOLDERS[name] for name in names)}; nothing was written")
+    # staging beside the datasets folder, so OUT/ holds nothing but datasets
+    staging_root = Path(cfg.staging or cfg.out.with_name(cfg.out.name + ".staging"))
+    shared = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(ConvertConfig)
+              if f.name not in ("src", "out", "sources", "staging", "executor")}
+    t0 = time.perf_counter()
+    per_source = {}
+    for name in names:
+        if not (cfg.src / RAW_FOLDERS[name]).is_dir():
+            continue
+        conv = get_converter(name)
+        source_cfg = conv.config_class(src=cfg.src / RAW_FOLDERS[name], out=cfg.out / name,
+                                       staging=staging_root / name, executor=dataclasses.replace(cfg.executor),
+                                       **shared)
+        per_source[name] = _convert_source(conv, source_cfg)
+    seconds = time.perf_counter() - t0
+    if any(f.get("submitted") for f in per_source.values()):  # Slurm: jobs queued, nothing to count yet
+        return {"submitted": True, "sources": per_source}
+    frames = sum(f["frames"] for f in per_source.values())
+    return {
+        "episodes": sum(f["episodes"] for f in per_source.values()), "frames": frames,
+        "rejections": sum(f["rejections"] for f in per_source.values()), "seconds": round(seconds, 3),
+        "frames_per_s": round(frames / seconds, 2) if seconds > 0 else None, "workers": cfg.executor.workers,
+        "sources": per_source,
+    }
+
+
+def _convert_source(conv: Converter, cfg: ConvertConfig) -> dict[str, Any]:
+    """Convert one source with its converter ``conv`` (:func:`run` of a source's config)."""
     t0 = time.perf_counter()
     if not cfg.src.is_dir():
         raise SourceNotFound(f"{conv.name}: source folder {cfg.src} does not exist; nothing was written")
@@ -542,43 +592,42 @@ def run_source(name: str, cfg: ConvertConfig, command: str | None = None) -> dic
     # One run at a time per output, and no worker outliving its launcher (a SIGKILLed run's workers kept
     # converting into the staging a resumed run was writing). The lock is inherited by forked workers.
     with output_lock(cfg.staging_dir / RUN_LOCK), children_die_with_this_process():
-        return _run_source(conv, cfg, refs, command, t0)
+        return _run_source(conv, cfg, refs, t0)
 
 
-def _run_source(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], command: str | None,
-                t0: float) -> dict[str, Any]:
+def _run_source(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], t0: float) -> dict[str, Any]:
     recover_replaced(cfg.out)  # a kill while an older run swapped its output in
     refuse_to_shrink(cfg, len(refs), f"{len(refs)} episodes found in {cfg.src}")
-    command = command or canonical_command(conv, cfg)
+    command = canonical_command(conv, cfg)  # recorded in the card and build.json
     remove_orphan_partials(cfg.staging_dir / "units")
     cfg = dataclasses.replace(cfg, encoder_threads=default_encoder_threads(cfg))
     chash = source_config_hash(conv, cfg)
     # Only the episodes without a committed, current unit are scheduled (a deleted or stale unit too,
     # which datatrove's completion markers of an earlier run would skip), and they are what the shards split.
     todo = [ref for ref in refs if not unit_is_current(conv, cfg, ref, chash)]
-    tasks = max(1, min(len(todo), cfg.tasks or default_tasks(cfg.workers)))
+    tasks = max(1, min(len(todo), cfg.tasks or default_tasks(cfg.executor.workers)))
     fp = config_hash({"config": chash, "version": conv.version, "tasks": tasks, "inputs": _fingerprint(todo, cfg.src)})
     logging_dir = cfg.staging_dir / "datatrove" / f"convert-{fp}"
     if todo:
         step = ConvertShard(conv.name, cfg, todo)
-        if cfg.executor == "local":
+        if cfg.executor.kind == "local":
             _run_local(cfg, step, tasks, logging_dir)
         else:  # cluster: the assembly is a dependent one-task job (Slurm: the launcher returns after submitting)
             convert_job = _executor(cfg, [step], tasks, logging_dir, job_name=f"convert-{conv.name}")
             _executor(cfg, [AssembleStep(conv.name, cfg, refs, command)], 1,
                       cfg.staging_dir / "datatrove" / f"assemble-{fp}", depends=convert_job,
                       job_name=f"assemble-{conv.name}").run()
-            if cfg.executor == "ray":  # Ray's executor returns once the assembly has run
+            if cfg.executor.kind == "ray":  # Ray's executor returns once the assembly has run
                 return figures(cfg, time.perf_counter() - t0)
             return {"submitted": True, "episodes_planned": len(refs), "logging_dir": str(logging_dir)}
-    rebuild = partial(_rebuild_locally, conv, cfg, chash) if cfg.executor == "local" else None
+    rebuild = partial(_rebuild_locally, conv, cfg, chash) if cfg.executor.kind == "local" else None
     assemble(conv, cfg, refs, command, rebuild=rebuild)
     return figures(cfg, time.perf_counter() - t0)
 
 
 def _rebuild_locally(conv: Converter, cfg: ConvertConfig, chash: str, refs: list[EpisodeRef]) -> None:
     """Rebuild pruned units on the run's own workers (an assembly after new or changed episodes)."""
-    tasks = max(1, min(len(refs), cfg.tasks or default_tasks(cfg.workers)))
+    tasks = max(1, min(len(refs), cfg.tasks or default_tasks(cfg.executor.workers)))
     # a fresh logging dir: the completion markers of an earlier rebuild of the same units (pruned again
     # since) would skip them; a unit rebuilt before a kill is kept by convert_unit anyway
     logging_dir = cfg.staging_dir / "datatrove" / "rebuild"
@@ -597,10 +646,6 @@ def _run_local(cfg: ConvertConfig, step: ConvertShard, tasks: int, logging_dir: 
 
 def figures(cfg: ConvertConfig, seconds: float) -> dict[str, Any]:
     """Episodes, frames and rejections of a finished dataset (read back from its files)."""
-    from collections import Counter
-
-    from umibridge.io import read_jsonl
-
     info = read_json(cfg.out / "meta" / "info.json")
     rejected = read_jsonl(cfg.out / "exclusions.jsonl")
     frames = int(info["total_frames"])

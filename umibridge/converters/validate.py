@@ -10,7 +10,8 @@ Checks (docs/engineering.md, "Validation after packing"):
   ``[from_timestamp, to_timestamp)`` span equal the episode's length;
 * ``meta/umibridge/episodes.jsonl`` (when present) has one record per episode with its length.
 
-Exit status 0 when clean, 1 with one line per finding otherwise.
+:func:`run` takes a :class:`~umibridge.converters.config_validate.ValidateConfig` and returns the
+findings as figures; ``umibridge validate`` exits 0 when clean, 1 with one line per finding otherwise.
 """
 
 from __future__ import annotations
@@ -18,14 +19,20 @@ from __future__ import annotations
 import json
 import sys
 from collections import defaultdict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import av
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from umibridge.config import parse_config
-from umibridge.io import arrow_values
+from umibridge.converters.config_validate import ValidateConfig
+from umibridge.executors import available_cores
+from umibridge.io import arrow_values, read_jsonl
 from umibridge.schema import IDENTITY_PATH
 
 
@@ -49,8 +56,6 @@ class DatasetInvalid(RuntimeError):
 
 
 def _read_parquets(files: list[Path], skip_prefix: str | None = None):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
 
     tables = []
     for path in files:
@@ -109,10 +114,6 @@ def validate_dataset(root: str | Path, decode: bool = True) -> list[Finding]:
     # more files, so a large single-camera dataset (EgoDex) uses every core. With a file per core, each
     # decoder gets one thread: dav1d's own threads on top cost 18% more CPU for the same frames (2.5
     # against 2.1 s for 3 x 2,400 frames on 2 cores); fewer files than cores keep the codec's threads.
-    from concurrent.futures import ThreadPoolExecutor
-
-    from umibridge.executors import available_cores
-
     jobs = []
     for key in video_keys:
         files = _video_files(ep, key)
@@ -142,7 +143,6 @@ def _check_data(root: Path, info: dict, features: dict, lengths: np.ndarray) -> 
     n_fr = int(info["total_frames"])
     if not files:
         return [Finding("frame_count_mismatch", f"no data parquet for {n_fr} frames")] if n_fr else []
-    import pyarrow.parquet as pq
 
     float_cols = [k for k, v in features.items() if str(v.get("dtype", "")).startswith("float")
                   and k not in ("timestamp",)]
@@ -191,8 +191,6 @@ def video_frame_times(path: Path, decode: bool, threads: int) -> np.ndarray:
         decode: decode every frame (False: demux only, no decoding).
         threads: codec threads when decoding (0: the codec's default).
     """
-    import av
-
     with av.open(str(path)) as c:
         return container_frame_times(c, decode, threads)
 
@@ -242,8 +240,6 @@ def _check_video_file(root: Path, key: str, chunk_file: tuple[int, int], episode
 
 
 def _check_identity(root: Path, lengths: np.ndarray) -> list[Finding]:
-    from umibridge.io import read_jsonl
-
     path = root / IDENTITY_PATH
     if not path.is_file():
         return []
@@ -255,21 +251,6 @@ def _check_identity(root: Path, lengths: np.ndarray) -> list[Finding]:
     return [Finding("identity_mismatch", f"n_frames differ from lengths for episodes {bad[:5]}")] if bad else []
 
 
-@dataclass
-class ValidateConfig:
-    """Options of ``umibridge validate``.
-
-    Attributes:
-        dataset: the LeRobot dataset folder (also accepted as the first positional argument).
-        decode: decode every video frame (False: count packets only).
-        json: print the findings as a JSON list.
-    """
-
-    dataset: Path = Path(".")
-    decode: bool = True
-    json: bool = False
-
-
 def positional_first(argv: list[str], flag: str) -> list[str]:
     """Let ``cmd <value> --x ...`` mean ``cmd --<flag> <value> --x ...`` (draccus has no positionals)."""
     if argv and not argv[0].startswith("-"):
@@ -277,15 +258,27 @@ def positional_first(argv: list[str], flag: str) -> list[str]:
     return argv
 
 
+def run(cfg: ValidateConfig) -> dict[str, Any]:
+    """Validate ``cfg.dataset`` (:func:`validate_dataset`); returns its figures.
+
+    Returns:
+        ``{"dataset", "valid", "findings": [{"code", "detail"}, ...]}``.
+    """
+    findings = validate_dataset(cfg.dataset, decode=cfg.decode)
+    return {"dataset": str(cfg.dataset), "valid": not findings,
+            "findings": [{"code": x.code, "detail": x.detail} for x in findings]}
+
+
 def main(argv: list[str] | None = None) -> int:
     """``umibridge validate <dataset> [--decode false] [--json true]``."""
     argv = positional_first(list(sys.argv[1:] if argv is None else argv), "dataset")
     cfg = parse_config(ValidateConfig, argv, prog="umibridge validate")
-    findings = validate_dataset(cfg.dataset, decode=cfg.decode)
+    figures = run(cfg)
     if cfg.json:
-        print(json.dumps([{"code": x.code, "detail": x.detail} for x in findings], indent=2))
+        print(json.dumps(figures["findings"], indent=2))
     else:
-        for x in findings:
-            print(x)
-        print(f"{cfg.dataset}: {'OK' if not findings else f'{len(findings)} finding(s)'}")
-    return 1 if findings else 0
+        for x in figures["findings"]:
+            print(f"{x['code']}: {x['detail']}")
+        n = len(figures["findings"])
+        print(f"{cfg.dataset}: {'OK' if figures['valid'] else f'{n} finding(s)'}")
+    return 0 if figures["valid"] else 1

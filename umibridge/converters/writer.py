@@ -40,12 +40,18 @@ Alternating runs on 2 cores (4 each, libsvtav1, fastest): EgoDex 3.87 -> 3.37 s,
 One more per-episode cost is skipped: ``save_episode`` runs HF ``datasets``' ``embed_images``
 (a per-ROW ``Dataset.map`` of ``embed_table_storage``, ~80 ms for a 60-frame episode, measured)
 even when no column holds images, where it returns the table unchanged; see
-:func:`skip_empty_image_embedding`.
+:func:`umibridge.lerobot_compat.skip_empty_image_embedding`. Every reach into LeRobot's internals
+(the encoder swap, the task lookup memo, that patch, the codec options) is in
+:mod:`umibridge.lerobot_compat`, which refuses another LeRobot version.
+
+LeRobot's modules are imported inside the functions: ``lerobot.datasets`` takes 6-11 s to import
+on 2 cores (measured), which ``umibridge convert --help`` would pay otherwise.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import shutil
 import tempfile
@@ -56,9 +62,18 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+import av
+import cv2
 import numpy as np
 
 from umibridge.converters.base import Episode, RejectedEpisode
+from umibridge.converters.validate import container_frame_times
+from umibridge.lerobot_compat import (
+    codec_options,
+    remember_task_indices,
+    skip_empty_image_embedding,
+    use_streaming_encoder,
+)
 
 log = logging.getLogger(__name__)
 
@@ -72,50 +87,6 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot.datasets.compute_stats.DEF
 
 class UnitWriteError(RuntimeError):
     """The LeRobot dataset of a unit came out inconsistent (a bug or a dropped frame, never bad input)."""
-
-
-def skip_empty_image_embedding() -> None:
-    """Make LeRobot's ``save_episode`` skip ``embed_images`` on tables without image columns.
-
-    ``embed_table_storage`` only rewrites columns whose feature ``require_storage_embed`` (HF
-    ``Image``/``Audio``/``Video``); our unit datasets store videos as mp4 files and have none, so
-    the per-row map is a pure no-op. Tables that do hold images still go through LeRobot's
-    function. Installed once per process (idempotent).
-    """
-    import lerobot.datasets.lerobot_dataset as lerobot_dataset
-
-    original = lerobot_dataset.embed_images
-    if getattr(original, "skips_empty", False):
-        return
-
-    def embed_images(dataset):
-        from datasets.features.features import require_storage_embed
-
-        if any(require_storage_embed(f) for f in dataset.features.values()):
-            return original(dataset)
-        return dataset
-
-    embed_images.skips_empty = True
-    lerobot_dataset.embed_images = embed_images
-
-
-def _known_task_index_memo(get_task_index):
-    """``get_task_index`` remembering the tasks it has found (an unknown task is asked again).
-
-    ``save_episode`` looks the task up once per FRAME through a pandas ``.loc`` (25 ms for 270
-    frames, measured); an episode has one task, and a task's index never changes once assigned.
-    """
-    known: dict[str, int] = {}
-
-    def lookup(task: str) -> int | None:
-        if task not in known:
-            index = get_task_index(task)
-            if index is None:
-                return None
-            known[task] = index
-        return known[task]
-
-    return lookup
 
 
 def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, np.ndarray]:
@@ -174,10 +145,8 @@ class VideoCheck:
 
 def _count_decoded(container) -> int:
     """Frames of an open mp4 decoded to the end, then closed. One codec thread: the cameras decode in parallel."""
-    from umibridge.converters import validate
-
     with container:
-        return len(validate.container_frame_times(container, decode=True, threads=1))
+        return len(container_frame_times(container, decode=True, threads=1))
 
 
 def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
@@ -186,8 +155,6 @@ def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
     A file that cannot be opened gets no check: :func:`check_unit_videos` then decodes the committed
     file itself and reports it there, as a :class:`UnitWriteError`.
     """
-    import av
-
     checks: dict[str, VideoCheck] = {}
     pool = ThreadPoolExecutor(max_workers=max(1, len(paths)), thread_name_prefix="umibridge-unit-video")
     try:
@@ -223,8 +190,6 @@ class _CameraEncoder:
         self.container = self.stream = self.shape = None
 
     def encode(self, img: np.ndarray) -> None:
-        import av
-        import cv2
         from lerobot.datasets.compute_stats import auto_downsample_height_width
 
         if self.container is not None and img.shape != self.shape:  # PyAV would silently rescale it
@@ -304,15 +269,13 @@ class EpisodeVideoEncoder:
 
     def __init__(self, fps: int, vcodec: str, encoder_threads: int | None = None,
                  n_frames: int | None = None) -> None:
-        import os
-
-        from lerobot.datasets.video_utils import _get_codec_options, resolve_vcodec
+        from lerobot.datasets.video_utils import resolve_vcodec
 
         # SVT-AV1 logs its whole configuration (~25 lines) to stderr for every encoder, i.e. three times
         # per episode, bypassing FFmpeg's log level; its own variable keeps errors only unless set.
         os.environ.setdefault("SVT_LOG", "1")
         self.fps, self.vcodec = fps, resolve_vcodec(vcodec)
-        self.options = _get_codec_options(self.vcodec, g=2, crf=30, preset=None)  # LeRobot's streaming settings
+        self.options = codec_options(self.vcodec, g=2, crf=30, preset=None)  # LeRobot's streaming settings
         if encoder_threads is not None:
             key = "svtav1-params" if self.vcodec == "libsvtav1" else "threads"
             self.options[key] = f"lp={encoder_threads}" if key == "svtav1-params" else str(encoder_threads)
@@ -414,8 +377,9 @@ def write_episode_dataset(
         repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=True,
         vcodec=vcodec, streaming_encoding=True, encoder_threads=encoder_threads,
     )
-    encoder = ds._streaming_encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads, n_frames=n)  # module docstring
-    ds.meta.get_task_index = _known_task_index_memo(ds.meta.get_task_index)
+    encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads, n_frames=n)  # module docstring
+    use_streaming_encoder(ds, encoder)
+    remember_task_indices(ds)
     try:
         count = 0
         for i, images in enumerate(episode.images()):
@@ -452,8 +416,6 @@ def check_unit_videos(root: Path, n_frames: int, started: dict[str, VideoCheck] 
     Raises:
         UnitWriteError: a video is short, long or does not decode (the encoder's output, never the input's fault).
     """
-    import av
-
     started = started or {}
 
     def count(mp4: Path) -> tuple[Path, int | str]:

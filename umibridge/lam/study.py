@@ -94,7 +94,13 @@ class StudyConfig:
 
 def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
     """Synthesize, convert, encode, pair and filter the study's world (each step resumes or skips)."""
-    from umibridge.converters import convert_all
+    from umibridge import converters
+    from umibridge.converters.config_convert import (
+        ALL_SOURCES_VCODEC,
+        RAW_FOLDERS,
+        ConvertConfig,
+        ConvertExecutorConfig,
+    )
     from umibridge.features import extract_features
     from umibridge.pairing import run_pairing
     from umibridge.pairing.activity import run_filter
@@ -103,7 +109,8 @@ def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
     out = cfg.out
     raw, datasets = out / "raw", out / "datasets"
     generate(raw, scale=cfg.scale, seed=cfg.world_seed, overwrite=True, workers=cfg.workers)
-    convert_all(raw, datasets, workers=cfg.workers)
+    converters.run(ConvertConfig(src=raw, out=datasets, sources=list(RAW_FOLDERS), vcodec=ALL_SOURCES_VCODEC,
+                                 executor=ConvertExecutorConfig(workers=cfg.workers)))
     extract_features(datasets, out / "features", model="tiny", progress=False)
     gt = raw / "ground_truth"
     run_pairing(datasets, out / "features", out / "pairs", ground_truth=gt)

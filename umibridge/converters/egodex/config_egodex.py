@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 from umibridge.config import ConfigError
-from umibridge.converters.base import PLAUSIBLE_FPS, ConvertConfig
+from umibridge.converters.checks import PLAUSIBLE_FPS
+from umibridge.converters.config_convert import ConvertConfig
 
 
 @dataclass
@@ -17,6 +19,8 @@ class EgoDexConfig(ConvertConfig):
         fingertips: also write ``observation.fingertips`` (5 tips x xyz per hand, camera frame).
         source_fps: the clip rate when the mp4 does not declare one (EgoDex is 30 Hz).
     """
+
+    source_name: ClassVar[str | None] = "egodex"
 
     fingertips: bool = False
     source_fps: float = 30.0

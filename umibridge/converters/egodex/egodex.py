@@ -18,25 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
-from umibridge.converters.base import (
-    Converter,
-    Episode,
-    EpisodeRef,
-    RejectedEpisode,
-    attr_str,
-    check_finite,
-    check_intrinsics,
-    check_rigid,
-    check_shape,
-    natural_key,
-    nearest_indices,
-    parse_session_name,
-    register_converter,
-    rel,
-    resample_grid,
-    video_frame_to_rgb,
-)
+from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
+from umibridge.converters.checks import check_finite, check_intrinsics, check_rigid, check_shape
 from umibridge.converters.egodex.config_egodex import EgoDexConfig
+from umibridge.converters.frames import video_frame_to_rgb
+from umibridge.converters.names import attr_str, natural_key, parse_session_name, rel
+from umibridge.converters.registry import register_converter
+from umibridge.converters.resample import nearest_indices, resample_grid
 from umibridge.formats.egodex import FINGERTIPS
 from umibridge.geometry import interpolate_poses, pose_inv, pose_to_pose9d
 from umibridge.io import PARTIAL_SUFFIX

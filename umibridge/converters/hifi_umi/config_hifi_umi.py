@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from umibridge.config import ConfigError, unknown_choice
-from umibridge.converters.base import ConvertConfig
+from umibridge.converters.config_convert import ConvertConfig
 from umibridge.formats.umi_zarr import CAMERA_ROLES as DEFAULT_CAMERA_ROLES  # camera0 = right wrist, 2 = head
 from umibridge.formats.umi_zarr import ROBOT_ROLES as DEFAULT_ROBOT_ROLES
 from umibridge.formats.umi_zarr import UMI_FPS
@@ -29,6 +30,8 @@ class HiFiUmiConfig(ConvertConfig):
         task: the task text of sessions without a ``dataset_meta.json`` task (default: the folder or zip
             name, underscores as spaces).
     """
+
+    source_name: ClassVar[str | None] = "hifi_umi"
 
     camera_roles: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_CAMERA_ROLES))
     robot_roles: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_ROBOT_ROLES))

@@ -33,23 +33,14 @@ from typing import Any
 import numpy as np
 
 from umibridge.config import ConfigError
-from umibridge.converters.base import (
-    Converter,
-    Episode,
-    EpisodeRef,
-    RejectedEpisode,
-    check_finite,
-    check_increasing,
-    decode_cameras_ahead,
-    manipulation_columns,
-    natural_key,
-    nearest_indices,
-    register_converter,
-    rel,
-    resample_grid,
-    resize_frame,
-)
+from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
+from umibridge.converters.checks import check_finite, check_increasing
+from umibridge.converters.columns import manipulation_columns
+from umibridge.converters.frames import decode_cameras_ahead, resize_frame
 from umibridge.converters.hifi_umi.config_hifi_umi import HiFiUmiConfig, check_fps, check_roles
+from umibridge.converters.names import natural_key, rel
+from umibridge.converters.registry import register_converter
+from umibridge.converters.resample import nearest_indices, resample_grid
 from umibridge.geometry import interpolate_poses, pos_rotvec_to_pose
 from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
 

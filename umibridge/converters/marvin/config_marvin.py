@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 from umibridge.config import ConfigError
-from umibridge.converters.base import ConvertConfig
+from umibridge.converters.config_convert import ConvertConfig
 from umibridge.robots.marvin.kinematics import default_kinematics_config
 
 
@@ -21,6 +22,8 @@ class MarvinConfig(ConvertConfig):
         coverage_tolerance_s: how far a stream may fall short of the head camera's first/last
             timestamp before the episode is rejected as ``stream_length_mismatch``.
     """
+
+    source_name: ClassVar[str | None] = "marvin"
 
     kinematics_config: Path | None = None
     coverage_tolerance_s: float = 0.05

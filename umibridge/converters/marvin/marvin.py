@@ -20,25 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
-from umibridge.converters.base import (
-    Converter,
-    Episode,
-    EpisodeRef,
-    RejectedEpisode,
-    check_finite,
-    check_fps,
-    check_intrinsics,
-    check_rigid,
-    decode_cameras_ahead,
-    manipulation_columns,
-    natural_key,
-    nearest_indices,
-    register_converter,
-    rel,
-    resample_grid,
-    resize_frame,
-)
+from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
+from umibridge.converters.checks import check_finite, check_fps, check_intrinsics, check_rigid
+from umibridge.converters.columns import manipulation_columns
+from umibridge.converters.frames import decode_cameras_ahead, resize_frame
 from umibridge.converters.marvin.config_marvin import MarvinConfig
+from umibridge.converters.names import natural_key, rel
+from umibridge.converters.registry import register_converter
+from umibridge.converters.resample import nearest_indices, resample_grid
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import sha256_file
 from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features

@@ -1,0 +1,24 @@
+"""The config of the validate stage (``umibridge validate <dataset>``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class ValidateConfig:
+    """Options of ``umibridge validate``.
+
+    Attributes:
+        dataset: the LeRobot dataset folder (also accepted as the first positional argument).
+        decode: decode every video frame (False: count packets only).
+        json: print the findings as a JSON list.
+    """
+
+    dataset: Path = Path(".")
+    decode: bool = True
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        self.dataset = Path(self.dataset)
