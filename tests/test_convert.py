@@ -12,7 +12,7 @@ from test_convert_world import CONVERT_RES as RES
 from test_convert_world import KIN_CFG  # noqa: I001 - sibling test helpers
 
 from umibridge import converters
-from umibridge.converters import ConvertExecutorConfig, get_converter, make_config
+from umibridge.converters import ConvertExecutorConfig, get_converter, make_config, open_dataset
 from umibridge.converters.validate import validate_dataset
 from umibridge.geometry import (
     geodesic_distance_np,
@@ -26,12 +26,6 @@ from umibridge.io import read_json, read_jsonl
 
 ROT_TOL_DEG = 0.05  # float32 storage of rot6d: ~1e-7 rad per element, far below this
 POS_TOL_MM = 0.05
-
-
-def load(path: Path, name: str):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    return LeRobotDataset(f"umibridge/{name}", root=path, video_backend="pyav")
 
 
 def columns(path: Path) -> dict[str, np.ndarray]:
@@ -53,7 +47,7 @@ def test_output_loads_with_lerobot_and_validates(converted_world, name):
     if name == "marvin" and not KIN_CFG.is_file():
         pytest.skip("Marvin kinematics config absent")
     path = converted_world["datasets"] / name
-    ds = load(path, name)
+    ds = open_dataset(path)
     n_true = len(converted_world["truth"][name])
     assert ds.num_episodes == n_true
     item = ds[len(ds) - 1]

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from umibridge.converters import open_dataset
 from umibridge.converters.merge import MergeError, merge_datasets
 from umibridge.converters.validate import validate_dataset
 
@@ -68,17 +69,16 @@ def test_merge_equals_aggregate_datasets(tiny_datasets, tmp_path, video_mb):
 
 def test_merged_dataset_loads_and_remerges_with_lerobot(tiny_datasets, tmp_path):
     from lerobot.datasets.aggregate import aggregate_datasets
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ours = tiny_datasets["datasets"] / "marvin"  # written by merge_datasets through the pipeline
     if not ours.is_dir():
         pytest.skip("Marvin dataset absent (no kinematics config)")
-    ds = LeRobotDataset("umibridge/marvin", root=ours, video_backend="pyav")
+    ds = open_dataset(ours)
     item = ds[len(ds) - 1]
     assert item["observation.images.left_wrist"].shape[0] == 3
     copy = shutil.copytree(ours, tmp_path / "copy")
     aggregate_datasets(["umibridge/a", "umibridge/b"], "umibridge/ab", roots=[ours, copy], aggr_root=tmp_path / "ab")
-    both = LeRobotDataset("umibridge/ab", root=tmp_path / "ab", video_backend="pyav")
+    both = open_dataset(tmp_path / "ab")
     assert both.num_episodes == 2 * ds.num_episodes and len(both) == 2 * len(ds)
     assert validate_dataset(tmp_path / "ab") == []
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from test_convert_world import KIN_CFG  # noqa: I001
 
+from umibridge.converters import open_dataset
 from umibridge.geometry import geodesic_distance_np, interpolate_poses, pose9d_to_pose
 from umibridge.io import read_jsonl
 
@@ -43,10 +44,8 @@ def _errors(T_got: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
 
 @pytest.mark.parametrize("name", ["egodex", "hifi_umi", "marvin"])
 def test_synth_world_matches_ground_truth(synth_world, name):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     path = synth_world["datasets"] / name
-    ds = LeRobotDataset(f"umibridge/{name}", root=path, video_backend="pyav")
+    ds = open_dataset(path)
     truth = {k: v for k, v in synth_world["index"].items() if v["source"] == name}
     recs = read_jsonl(path / "meta/umibridge/episodes.jsonl")
     assert sorted(r["episode_id"] for r in recs) == sorted(truth)

@@ -17,7 +17,7 @@ from umi_official import write_official_umi_zip
 
 from umibridge import converters
 from umibridge.config import ConfigError
-from umibridge.converters import make_config
+from umibridge.converters import make_config, open_dataset
 from umibridge.converters.registry import get_converter
 from umibridge.converters.validate import validate_dataset
 from umibridge.formats.umi_zarr import UMI_FPS
@@ -26,12 +26,6 @@ from umibridge.io import read_json, read_jsonl
 
 RES = "64x64"
 LENGTHS = (30, 26, 28)  # chunks of 30 rows: episode 1 spans chunks 0-1, episode 2 chunks 1-2 (partial)
-
-
-def _load(path):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    return LeRobotDataset("local/umi", root=path, video_backend="pyav")
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +73,7 @@ def test_plain_umi_zip_gets_task_from_its_name_and_the_umi_rate(headless_tree):
     assert cup["task"] == "cup in the wild" and cup["task_name"] == "cup_in_the_wild"
     assert cup["source_fps"] == pytest.approx(UMI_FPS) and cup["source_frame_range"] == [30, 56]
     assert recs["hifi_umi:wipe/s001#0"]["task"] == "wipe the stain"
-    ds = _load(out)
+    ds = open_dataset(out)
     ep = next(i for i, r in enumerate(read_jsonl(out / "meta/umibridge/episodes.jsonl"))
               if r["episode_id"] == "hifi_umi:cup_in_the_wild#1")
     start = int(ds.meta.episodes[ep]["dataset_from_index"])

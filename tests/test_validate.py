@@ -10,7 +10,8 @@ from test_convert_world import write_umi_session  # noqa: I001
 
 from umibridge import converters
 from umibridge.converters import make_config
-from umibridge.converters.validate import main, validate_dataset
+from umibridge.converters.config_validate import ValidateConfig
+from umibridge.converters.validate import main, run, validate_dataset
 
 
 @pytest.fixture(scope="module")
@@ -31,13 +32,18 @@ def test_clean_dataset_passes(dataset, capsys):
     assert "OK" in capsys.readouterr().out
 
 
-def test_totals_mismatch(dataset, tmp_path):
+def test_totals_mismatch(dataset, tmp_path, capsys):
     d = shutil.copytree(dataset, tmp_path / "d")
     info = json.loads((d / "meta/info.json").read_text())
     info["total_episodes"] = 3
     (d / "meta/info.json").write_text(json.dumps(info))
     assert "episode_count_mismatch" in codes(d)
-    assert main([str(d)]) == 1
+    figures = run(ValidateConfig(dataset=d, decode=False))
+    assert figures["valid"] is False and figures["dataset"] == str(d)
+    assert "episode_count_mismatch" in {x["code"] for x in figures["findings"]}
+    capsys.readouterr()
+    assert main([str(d), "--json", "true"]) == 1
+    assert json.loads(capsys.readouterr().out) == run(ValidateConfig(dataset=d))["findings"]
 
 
 def test_missing_rows_and_truncated_video(dataset, tmp_path):

@@ -38,7 +38,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
+# LeRobot is imported inside the functions: ``lerobot.datasets`` takes 6-11 s to import on 2 cores
+# (measured), which ``umibridge convert --help`` would pay otherwise.
 STATS_BLOCK = 256  # source stats held at once while folding aggregate_stats
 EPISODES_ROW_GROUP = 1000  # meta/episodes rows per parquet row group: one per unit made readers allocate per
 # (row group x column) - ~0.8 MB per episode when validate read 100 one-row groups of ~250 stats columns (measured)
@@ -102,8 +107,6 @@ def _fold_stats(running: dict | None, block: list[dict]) -> dict | None:
 
 
 def _replace(table, name: str, values):
-    import pyarrow as pa
-
     i = table.schema.get_field_index(name)
     return table.set_column(i, table.schema.field(i), pa.array(values, type=table.schema.field(i).type))
 
@@ -123,9 +126,6 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
     Raises:
         MergeError: sources with different fps, robot type or features, or an empty ``roots``.
     """
-    import pandas as pd
-    import pyarrow as pa
-    import pyarrow.parquet as pq
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.datasets.utils import (
         DEFAULT_CHUNK_SIZE,

@@ -16,6 +16,8 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+import av
+import h5py
 import numpy as np
 
 from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
@@ -46,8 +48,6 @@ def task_text(attrs, task_folder: str) -> str:
 
 def probe_mp4(path: Path) -> tuple[int, float | None]:
     """``(frame count, fps)`` of an mp4 from its index; raises ``mp4_unreadable`` (e.g. no moov atom)."""
-    import av
-
     try:
         with av.open(str(path)) as c:
             s = c.streams.video[0]
@@ -69,8 +69,6 @@ FPS_MISMATCH_TOLERANCE = 0.005
 
 def decode_frames(path: Path, wanted: np.ndarray, hw: tuple[int, int], key: str) -> Iterator[dict[str, np.ndarray]]:
     """Yield ``{key: frame}`` for each source index in the non-decreasing ``wanted`` (streaming decode)."""
-    import av
-
     k, m = 0, len(wanted)
     try:
         with av.open(str(path)) as c:
@@ -124,8 +122,6 @@ class EgoDexConverter(Converter):
         return sorted(refs, key=lambda r: natural_key(r.episode_id))
 
     def load(self, ref: EpisodeRef, cfg: EgoDexConfig) -> Episode:  # noqa: D102
-        import h5py
-
         h5_path = Path(cfg.src) / ref.source_file
         if h5_path.suffix.lower() == ".mp4":
             raise RejectedEpisode("hdf5_missing", f"{h5_path.name} has no {h5_path.stem}.hdf5 beside it")

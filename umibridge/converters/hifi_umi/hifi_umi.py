@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zarr
 
 from umibridge.config import ConfigError
 from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
@@ -41,6 +42,7 @@ from umibridge.converters.hifi_umi.config_hifi_umi import HiFiUmiConfig, check_f
 from umibridge.converters.names import natural_key, rel
 from umibridge.converters.registry import register_converter
 from umibridge.converters.resample import nearest_indices, resample_grid
+from umibridge.formats.umi_zarr import register_jpegxl
 from umibridge.geometry import interpolate_poses, pos_rotvec_to_pose
 from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
 
@@ -164,10 +166,6 @@ def _open_group(path: str, size: int, mtime_ns: int, pid: int):
     # Opening parses the zip's central directory, one entry per frame chunk: 0.1 s for 3 x 2,400 frames
     # (measured), and it was done once per EPISODE, i.e. quadratic in the session's length. The
     # arguments after ``path`` only key the cache (:func:`_identity`).
-    import zarr
-
-    from umibridge.formats.umi_zarr import register_jpegxl
-
     register_jpegxl()
     name = Path(path).name
     try:

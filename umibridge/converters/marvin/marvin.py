@@ -28,8 +28,10 @@ from umibridge.converters.marvin.config_marvin import MarvinConfig
 from umibridge.converters.names import natural_key, rel
 from umibridge.converters.registry import register_converter
 from umibridge.converters.resample import nearest_indices, resample_grid
+from umibridge.formats.marvin_teleop import MarvinFormatError, read_marvin_episode
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import sha256_file
+from umibridge.robots.marvin.kinematics import MarvinKinematics
 from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
 
 
@@ -63,8 +65,6 @@ class MarvinConverter(Converter):
         return sorted(refs, key=lambda r: natural_key(r.episode_id))
 
     def load(self, ref: EpisodeRef, cfg: MarvinConfig) -> Episode:  # noqa: D102
-        from umibridge.formats.marvin_teleop import MarvinFormatError, read_marvin_episode
-
         path = Path(cfg.src) / ref.source_file
         try:
             ep = read_marvin_episode(path)
@@ -119,8 +119,6 @@ class MarvinConverter(Converter):
 
     @staticmethod
     def _kinematics(ep, cfg: MarvinConfig):
-        from umibridge.robots.marvin.kinematics import MarvinKinematics
-
         given = cfg.kinematics_path
         named = given.parent / Path(ep.kinematics_config).name
         path = named if named.is_file() else given
@@ -158,8 +156,6 @@ def check_joint_limits(qpos_deg: np.ndarray, kin) -> None:
 
 def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterator[dict[str, np.ndarray]]:
     """Decode the cameras' JPEGs on one thread per camera (:func:`decode_cameras_ahead`)."""
-    from umibridge.formats.marvin_teleop import MarvinFormatError
-
     cams = {image_key(cam): cam for cam in frame_idx}
 
     def decode(key: str, indices: list[int]) -> list[np.ndarray]:
