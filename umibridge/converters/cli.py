@@ -52,7 +52,6 @@ def main(argv: list[str] | None = None) -> int:
 def _parse(source: str, rest: list[str]) -> ConvertConfig | None:
     """The config of ``umibridge convert <source> <rest>`` (None: an unknown source, reported)."""
     if source == "all":
-        rest = ["--src" if a == "--raw" else a.replace("--raw=", "--src=") for a in rest]  # the old spelling
         return parse_config(ConvertConfig, ALL_DEFAULTS + rest, prog="umibridge convert all")
     try:
         conv = get_converter(source)

@@ -64,7 +64,8 @@ class ConvertConfig:
             episode).
         staging: folder of per-episode units and manifests (default: ``.<out name>.staging`` beside out;
             with ``sources``: ``<out>.staging/<source>``).
-        repo_id: the repo id recorded in the dataset (and used by ``publish``).
+        repo_id: the repo id recorded in the dataset (and used by ``publish``; default ``umibridge/<source>``;
+            not with ``sources``).
         encoder_threads: threads per video encoder (None: the cores one rank has, see
             ``pipeline.default_encoder_threads``; the codec's default for one local worker). The
             thread count changes the bitstream, so the resolved count is part of the units' config hash.
@@ -105,6 +106,9 @@ class ConvertConfig:
             for name in self.sources:
                 if name not in RAW_FOLDERS:
                     raise unknown_choice("source", name, list(RAW_FOLDERS))
+            if self.repo_id is not None:
+                raise ConfigError("repo_id names one dataset; with sources each dataset is umibridge/<source> "
+                                  "(convert a source alone to give it a repo id)")
 
     @property
     def hw(self) -> tuple[int, int]:

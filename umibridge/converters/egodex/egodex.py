@@ -1,7 +1,7 @@
 """EgoDex clips (``<part>/<task>/<i>.hdf5`` + ``<i>.mp4``) -> LeRobot, schema :func:`umibridge.schema.egodex_features`.
 
 * Video: decoded frame by frame (PyAV), area-scaled in YUV to cover the output, converted to RGB
-  and centre-cropped (:func:`~umibridge.converters.base.video_frame_to_rgb`; a 1920x1080 clip
+  and centre-cropped (:func:`~umibridge.converters.frames.video_frame_to_rgb`; a 1920x1080 clip
   keeps its central 1080x1080), so no whole mp4 is ever in memory.
 * Poses: wrists (and optionally fingertips) in the CAMERA frame ``inv(T_camera) @ T_joint``;
   the camera pose relative to the clip's first camera frame (the ARKit world origin differs
