@@ -7,42 +7,16 @@ committed units are later merged without re-encoding (:mod:`umibridge.converters
 
 Frames go through ``LeRobotDataset.add_frame`` in streaming mode (no PNG round-trip,
 docs/engineering.md), but the encoder behind it is :class:`EpisodeVideoEncoder`, not
-LeRobot's ``StreamingVideoEncoder``. Same PyAV encoder, same codec options
-(``_get_codec_options``: ``g=2``, ``crf=30``), same ``yuv420p``, same pts, so the mp4s are the
-ones LeRobot would write; two things differ, both measured on 224x224 frames:
-
-* LeRobot's encoder threads update a 5000-bin ``RunningQuantileStats`` per frame: ~10 ms per
-  frame, 7x the h264 encode itself (1.4 ms), and it squares uint8 pixels in uint8 (the std
-  overflows). Ours computes the stats LeRobot's non-streaming ``compute_episode_stats`` does:
-  over the frames ``compute_stats.sample_indices`` picks (100 of up to ~500 frames, 121 of 600,
-  evenly spaced), strided like ``auto_downsample_height_width`` when a side reaches 300 px, and
-  ``count`` = the frames sampled. From a 256-bin histogram per channel (``cv2.calcHist``) of
-  those pixels it derives their EXACT min/max/mean/std/quantiles. Histogramming every frame
-  instead cost 0.2 ms per 224x224 frame on the feeding thread, 4-5% of a conversion's CPU
-  (measured: 0.73 s over 3,600 Marvin frames).
-* LeRobot DROPS a frame when a queue stays full for 0.1 s; ours never drops. SVT-AV1 (the
-  default codec) encodes in the feeding thread: its send call only copies the frame to the
-  codec's own worker threads, and a Python thread per camera in front of it cost 38 k against
-  33 k context switches and 20% more wall time on 4 EgoDex clips (4.3-5.4 s against
-  3.5-4.6 s). x264 does its lookahead in the caller, so the other codecs get one thread per
-  camera behind a bounded queue of :data:`QUEUE_FRAMES` frames (it blocks when full): inline
-  h264 was 16-19% slower (4.19 against 3.52 s on EgoDex, 12.2 against 10.6 s on HiFi-UMI).
-  Either way memory stays at a few frames whatever the episode length, and the written video is
-  re-counted afterwards.
-
-The unit's check that every frame decodes (:func:`check_unit_videos`) starts at the flush, inside
-``save_episode``: the files are opened before LeRobot renames them, and each camera decodes on a
-thread while LeRobot writes the episode's parquet and metadata on one core. The count is used
-only if the committed file is the same file (same inode, size and mtime), else it decodes again.
-Alternating runs on 2 cores (4 each, libsvtav1, fastest): EgoDex 3.87 -> 3.37 s, HiFi-UMI
-11.61 -> 11.15 s, Marvin 15.52 -> 15.05 s.
-
-One more per-episode cost is skipped: ``save_episode`` runs HF ``datasets``' ``embed_images``
-(a per-ROW ``Dataset.map`` of ``embed_table_storage``, ~80 ms for a 60-frame episode, measured)
-even when no column holds images, where it returns the table unchanged; see
-:func:`umibridge.lerobot_compat.skip_empty_image_embedding`. Every reach into LeRobot's internals
-(the encoder swap, the task lookup memo, that patch, the codec options) is in
-:mod:`umibridge.lerobot_compat`, which refuses another LeRobot version.
+LeRobot's ``StreamingVideoEncoder``: same PyAV encoder, codec options, pixel format and pts, so
+the mp4s are the ones LeRobot would write, with the video stats LeRobot's non-streaming
+``compute_episode_stats`` computes (exact, from per-channel histograms of its frame sample) and no
+dropped frame (a full queue blocks). SVT-AV1 encodes in the feeding thread, the other codecs on
+one thread per camera behind a queue of :data:`QUEUE_FRAMES` frames. The decode check of every
+frame (:func:`check_unit_videos`) starts at the flush, inside ``save_episode``, and its count is
+used only for the same file. Every reach into LeRobot's internals (the encoder swap, the task
+lookup memo, the skipped no-op ``embed_images``, the codec options) is in
+:mod:`umibridge.lerobot_compat`, which refuses another LeRobot version. The measurements behind
+each choice: docs/convert.md, "How the writer differs from LeRobot's".
 
 LeRobot's modules are imported inside the functions: ``lerobot.datasets`` takes 6-11 s to import
 on 2 cores (measured), which ``umibridge convert --help`` would pay otherwise.
