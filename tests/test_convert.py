@@ -224,7 +224,7 @@ def test_encoders_share_the_cores_between_workers(tmp_path, overrides, expected)
 
 
 def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(converted_world, tmp_path, monkeypatch):
-    from umibridge.converters import validate
+    from umibridge.converters import validate, writer
 
     raw, out = tmp_path / "raw", tmp_path / "ds" / "egodex"
     shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
@@ -235,7 +235,8 @@ def test_each_unit_video_decodes_once_and_the_assembly_only_counts_packets(conve
         calls.append((container.name, decode))
         return real_times(container, decode, threads)
 
-    monkeypatch.setattr(validate, "container_frame_times", times)
+    monkeypatch.setattr(validate, "container_frame_times", times)  # the assembly's validation
+    monkeypatch.setattr(writer, "container_frame_times", times)  # the unit check
     kw = {"resolution": RES, "vcodec": "h264", "keep_units": True}  # kept: a new episode converts only itself
     converters.run(make_config("egodex", raw / "egodex", out, **kw))
     decoded = sorted(p for p, d in calls if d)
