@@ -14,6 +14,7 @@ Every source of a raw tree (what ``make datasets`` runs; video defaults to h264 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
@@ -23,8 +24,8 @@ from umibridge.converters.pipeline import ConversionError, run
 from umibridge.converters.registry import get_converter
 from umibridge.executors import OutputLocked
 
-# `convert all`'s own defaults, given before the user's flags (a later flag wins)
-ALL_DEFAULTS = ["--sources", f"[{','.join(RAW_FOLDERS)}]", "--vcodec", ALL_SOURCES_VCODEC, "--executor.workers", "2"]
+# `convert all`'s own defaults, given before the user's flags (a later flag wins); no --sources: every source
+ALL_DEFAULTS = ["--vcodec", ALL_SOURCES_VCODEC, "--executor.workers", "2"]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
 def _parse(source: str, rest: list[str]) -> ConvertConfig | None:
     """The config of ``umibridge convert <source> <rest>`` (None: an unknown source, reported)."""
     if source == "all":
-        return parse_config(ConvertConfig, ALL_DEFAULTS + rest, prog="umibridge convert all")
+        cfg = parse_config(ConvertConfig, ALL_DEFAULTS + rest, prog="umibridge convert all")
+        return cfg if cfg.sources is not None else dataclasses.replace(cfg, sources=list(RAW_FOLDERS))
     try:
         conv = get_converter(source)
     except ConfigError as e:
