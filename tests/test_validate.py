@@ -8,8 +8,10 @@ import shutil
 import pytest
 from test_convert_world import write_umi_session  # noqa: I001
 
-from umibridge.converters import convert_source
-from umibridge.converters.validate import main, validate_dataset
+from umibridge import converters
+from umibridge.converters import make_config
+from umibridge.converters.config_validate import ValidateConfig
+from umibridge.converters.validate import main, run, validate_dataset
 
 
 @pytest.fixture(scope="module")
@@ -17,7 +19,7 @@ def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("validate")
     write_umi_session(root / "raw/wipe/s001", (24, 30))
     out = root / "ds"
-    convert_source("hifi_umi", root / "raw", out, resolution="64x64", vcodec="h264")
+    converters.run(make_config("hifi_umi", root / "raw", out, resolution="64x64", vcodec="h264"))
     return out
 
 
@@ -30,13 +32,18 @@ def test_clean_dataset_passes(dataset, capsys):
     assert "OK" in capsys.readouterr().out
 
 
-def test_totals_mismatch(dataset, tmp_path):
+def test_totals_mismatch(dataset, tmp_path, capsys):
     d = shutil.copytree(dataset, tmp_path / "d")
     info = json.loads((d / "meta/info.json").read_text())
     info["total_episodes"] = 3
     (d / "meta/info.json").write_text(json.dumps(info))
     assert "episode_count_mismatch" in codes(d)
-    assert main([str(d)]) == 1
+    figures = run(ValidateConfig(dataset=d, decode=False))
+    assert figures["valid"] is False and figures["dataset"] == str(d)
+    assert "episode_count_mismatch" in {x["code"] for x in figures["findings"]}
+    capsys.readouterr()
+    assert main([str(d), "--json", "true"]) == 1
+    assert json.loads(capsys.readouterr().out) == run(ValidateConfig(dataset=d))["findings"]
 
 
 def test_missing_rows_and_truncated_video(dataset, tmp_path):

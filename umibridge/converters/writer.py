@@ -7,45 +7,25 @@ committed units are later merged without re-encoding (:mod:`umibridge.converters
 
 Frames go through ``LeRobotDataset.add_frame`` in streaming mode (no PNG round-trip,
 docs/engineering.md), but the encoder behind it is :class:`EpisodeVideoEncoder`, not
-LeRobot's ``StreamingVideoEncoder``. Same PyAV encoder, same codec options
-(``_get_codec_options``: ``g=2``, ``crf=30``), same ``yuv420p``, same pts, so the mp4s are the
-ones LeRobot would write; two things differ, both measured on 224x224 frames:
+LeRobot's ``StreamingVideoEncoder``: same PyAV encoder, codec options, pixel format and pts, so
+the mp4s are the ones LeRobot would write, with the video stats LeRobot's non-streaming
+``compute_episode_stats`` computes (exact, from per-channel histograms of its frame sample) and no
+dropped frame (a full queue blocks). SVT-AV1 encodes in the feeding thread, the other codecs on
+one thread per camera behind a queue of :data:`QUEUE_FRAMES` frames. The decode check of every
+frame (:func:`check_unit_videos`) starts at the flush, inside ``save_episode``, and its count is
+used only for the same file. Every reach into LeRobot's internals (the encoder swap, the task
+lookup memo, the skipped no-op ``embed_images``, the codec options) is in
+:mod:`umibridge.lerobot_compat`, which refuses another LeRobot version. The measurements behind
+each choice: docs/convert.md, "How the writer differs from LeRobot's".
 
-* LeRobot's encoder threads update a 5000-bin ``RunningQuantileStats`` per frame: ~10 ms per
-  frame, 7x the h264 encode itself (1.4 ms), and it squares uint8 pixels in uint8 (the std
-  overflows). Ours computes the stats LeRobot's non-streaming ``compute_episode_stats`` does:
-  over the frames ``compute_stats.sample_indices`` picks (100 of up to ~500 frames, 121 of 600,
-  evenly spaced), strided like ``auto_downsample_height_width`` when a side reaches 300 px, and
-  ``count`` = the frames sampled. From a 256-bin histogram per channel (``cv2.calcHist``) of
-  those pixels it derives their EXACT min/max/mean/std/quantiles. Histogramming every frame
-  instead cost 0.2 ms per 224x224 frame on the feeding thread, 4-5% of a conversion's CPU
-  (measured: 0.73 s over 3,600 Marvin frames).
-* LeRobot DROPS a frame when a queue stays full for 0.1 s; ours never drops. SVT-AV1 (the
-  default codec) encodes in the feeding thread: its send call only copies the frame to the
-  codec's own worker threads, and a Python thread per camera in front of it cost 38 k against
-  33 k context switches and 20% more wall time on 4 EgoDex clips (4.3-5.4 s against
-  3.5-4.6 s). x264 does its lookahead in the caller, so the other codecs get one thread per
-  camera behind a bounded queue of :data:`QUEUE_FRAMES` frames (it blocks when full): inline
-  h264 was 16-19% slower (4.19 against 3.52 s on EgoDex, 12.2 against 10.6 s on HiFi-UMI).
-  Either way memory stays at a few frames whatever the episode length, and the written video is
-  re-counted afterwards.
-
-The unit's check that every frame decodes (:func:`check_unit_videos`) starts at the flush, inside
-``save_episode``: the files are opened before LeRobot renames them, and each camera decodes on a
-thread while LeRobot writes the episode's parquet and metadata on one core. The count is used
-only if the committed file is the same file (same inode, size and mtime), else it decodes again.
-Alternating runs on 2 cores (4 each, libsvtav1, fastest): EgoDex 3.87 -> 3.37 s, HiFi-UMI
-11.61 -> 11.15 s, Marvin 15.52 -> 15.05 s.
-
-One more per-episode cost is skipped: ``save_episode`` runs HF ``datasets``' ``embed_images``
-(a per-ROW ``Dataset.map`` of ``embed_table_storage``, ~80 ms for a 60-frame episode, measured)
-even when no column holds images, where it returns the table unchanged; see
-:func:`skip_empty_image_embedding`.
+LeRobot's modules are imported inside the functions: ``lerobot.datasets`` takes 6-11 s to import
+on 2 cores (measured), which ``umibridge convert --help`` would pay otherwise.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import shutil
 import tempfile
@@ -56,9 +36,18 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
+import av
+import cv2
 import numpy as np
 
 from umibridge.converters.base import Episode, RejectedEpisode
+from umibridge.converters.validate import container_frame_times
+from umibridge.lerobot_compat import (
+    codec_options,
+    remember_task_indices,
+    skip_empty_image_embedding,
+    use_streaming_encoder,
+)
 
 log = logging.getLogger(__name__)
 
@@ -72,50 +61,6 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # lerobot.datasets.compute_stats.DEF
 
 class UnitWriteError(RuntimeError):
     """The LeRobot dataset of a unit came out inconsistent (a bug or a dropped frame, never bad input)."""
-
-
-def skip_empty_image_embedding() -> None:
-    """Make LeRobot's ``save_episode`` skip ``embed_images`` on tables without image columns.
-
-    ``embed_table_storage`` only rewrites columns whose feature ``require_storage_embed`` (HF
-    ``Image``/``Audio``/``Video``); our unit datasets store videos as mp4 files and have none, so
-    the per-row map is a pure no-op. Tables that do hold images still go through LeRobot's
-    function. Installed once per process (idempotent).
-    """
-    import lerobot.datasets.lerobot_dataset as lerobot_dataset
-
-    original = lerobot_dataset.embed_images
-    if getattr(original, "skips_empty", False):
-        return
-
-    def embed_images(dataset):
-        from datasets.features.features import require_storage_embed
-
-        if any(require_storage_embed(f) for f in dataset.features.values()):
-            return original(dataset)
-        return dataset
-
-    embed_images.skips_empty = True
-    lerobot_dataset.embed_images = embed_images
-
-
-def _known_task_index_memo(get_task_index):
-    """``get_task_index`` remembering the tasks it has found (an unknown task is asked again).
-
-    ``save_episode`` looks the task up once per FRAME through a pandas ``.loc`` (25 ms for 270
-    frames, measured); an episode has one task, and a task's index never changes once assigned.
-    """
-    known: dict[str, int] = {}
-
-    def lookup(task: str) -> int | None:
-        if task not in known:
-            index = get_task_index(task)
-            if index is None:
-                return None
-            known[task] = index
-        return known[task]
-
-    return lookup
 
 
 def image_stats_from_histogram(hist: np.ndarray, n_frames: int) -> dict[str, np.ndarray]:
@@ -174,10 +119,8 @@ class VideoCheck:
 
 def _count_decoded(container) -> int:
     """Frames of an open mp4 decoded to the end, then closed. One codec thread: the cameras decode in parallel."""
-    from umibridge.converters import validate
-
     with container:
-        return len(validate.container_frame_times(container, decode=True, threads=1))
+        return len(container_frame_times(container, decode=True, threads=1))
 
 
 def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
@@ -186,8 +129,6 @@ def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
     A file that cannot be opened gets no check: :func:`check_unit_videos` then decodes the committed
     file itself and reports it there, as a :class:`UnitWriteError`.
     """
-    import av
-
     checks: dict[str, VideoCheck] = {}
     pool = ThreadPoolExecutor(max_workers=max(1, len(paths)), thread_name_prefix="umibridge-unit-video")
     try:
@@ -223,8 +164,6 @@ class _CameraEncoder:
         self.container = self.stream = self.shape = None
 
     def encode(self, img: np.ndarray) -> None:
-        import av
-        import cv2
         from lerobot.datasets.compute_stats import auto_downsample_height_width
 
         if self.container is not None and img.shape != self.shape:  # PyAV would silently rescale it
@@ -304,15 +243,13 @@ class EpisodeVideoEncoder:
 
     def __init__(self, fps: int, vcodec: str, encoder_threads: int | None = None,
                  n_frames: int | None = None) -> None:
-        import os
-
-        from lerobot.datasets.video_utils import _get_codec_options, resolve_vcodec
+        from lerobot.datasets.video_utils import resolve_vcodec
 
         # SVT-AV1 logs its whole configuration (~25 lines) to stderr for every encoder, i.e. three times
         # per episode, bypassing FFmpeg's log level; its own variable keeps errors only unless set.
         os.environ.setdefault("SVT_LOG", "1")
         self.fps, self.vcodec = fps, resolve_vcodec(vcodec)
-        self.options = _get_codec_options(self.vcodec, g=2, crf=30, preset=None)  # LeRobot's streaming settings
+        self.options = codec_options(self.vcodec, g=2, crf=30, preset=None)  # LeRobot's streaming settings
         if encoder_threads is not None:
             key = "svtav1-params" if self.vcodec == "libsvtav1" else "threads"
             self.options[key] = f"lp={encoder_threads}" if key == "svtav1-params" else str(encoder_threads)
@@ -414,8 +351,9 @@ def write_episode_dataset(
         repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=True,
         vcodec=vcodec, streaming_encoding=True, encoder_threads=encoder_threads,
     )
-    encoder = ds._streaming_encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads, n_frames=n)  # module docstring
-    ds.meta.get_task_index = _known_task_index_memo(ds.meta.get_task_index)
+    encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads, n_frames=n)  # module docstring
+    use_streaming_encoder(ds, encoder)
+    remember_task_indices(ds)
     try:
         count = 0
         for i, images in enumerate(episode.images()):
@@ -452,8 +390,6 @@ def check_unit_videos(root: Path, n_frames: int, started: dict[str, VideoCheck] 
     Raises:
         UnitWriteError: a video is short, long or does not decode (the encoder's output, never the input's fault).
     """
-    import av
-
     started = started or {}
 
     def count(mp4: Path) -> tuple[Path, int | str]:

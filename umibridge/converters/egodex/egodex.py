@@ -1,7 +1,7 @@
 """EgoDex clips (``<part>/<task>/<i>.hdf5`` + ``<i>.mp4``) -> LeRobot, schema :func:`umibridge.schema.egodex_features`.
 
 * Video: decoded frame by frame (PyAV), area-scaled in YUV to cover the output, converted to RGB
-  and centre-cropped (:func:`~umibridge.converters.base.video_frame_to_rgb`; a 1920x1080 clip
+  and centre-cropped (:func:`~umibridge.converters.frames.video_frame_to_rgb`; a 1920x1080 clip
   keeps its central 1080x1080), so no whole mp4 is ever in memory.
 * Poses: wrists (and optionally fingertips) in the CAMERA frame ``inv(T_camera) @ T_joint``;
   the camera pose relative to the clip's first camera frame (the ARKit world origin differs
@@ -16,27 +16,17 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+import av
+import h5py
 import numpy as np
 
-from umibridge.converters.base import (
-    Converter,
-    Episode,
-    EpisodeRef,
-    RejectedEpisode,
-    attr_str,
-    check_finite,
-    check_intrinsics,
-    check_rigid,
-    check_shape,
-    natural_key,
-    nearest_indices,
-    parse_session_name,
-    register_converter,
-    rel,
-    resample_grid,
-    video_frame_to_rgb,
-)
+from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
+from umibridge.converters.checks import check_finite, check_intrinsics, check_rigid, check_shape
 from umibridge.converters.egodex.config_egodex import EgoDexConfig
+from umibridge.converters.frames import video_frame_to_rgb
+from umibridge.converters.names import attr_str, natural_key, parse_session_name, rel
+from umibridge.converters.registry import register_converter
+from umibridge.converters.resample import nearest_indices, resample_grid
 from umibridge.formats.egodex import FINGERTIPS
 from umibridge.geometry import interpolate_poses, pose_inv, pose_to_pose9d
 from umibridge.io import PARTIAL_SUFFIX
@@ -58,8 +48,6 @@ def task_text(attrs, task_folder: str) -> str:
 
 def probe_mp4(path: Path) -> tuple[int, float | None]:
     """``(frame count, fps)`` of an mp4 from its index; raises ``mp4_unreadable`` (e.g. no moov atom)."""
-    import av
-
     try:
         with av.open(str(path)) as c:
             s = c.streams.video[0]
@@ -81,8 +69,6 @@ FPS_MISMATCH_TOLERANCE = 0.005
 
 def decode_frames(path: Path, wanted: np.ndarray, hw: tuple[int, int], key: str) -> Iterator[dict[str, np.ndarray]]:
     """Yield ``{key: frame}`` for each source index in the non-decreasing ``wanted`` (streaming decode)."""
-    import av
-
     k, m = 0, len(wanted)
     try:
         with av.open(str(path)) as c:
@@ -136,8 +122,6 @@ class EgoDexConverter(Converter):
         return sorted(refs, key=lambda r: natural_key(r.episode_id))
 
     def load(self, ref: EpisodeRef, cfg: EgoDexConfig) -> Episode:  # noqa: D102
-        import h5py
-
         h5_path = Path(cfg.src) / ref.source_file
         if h5_path.suffix.lower() == ".mp4":
             raise RejectedEpisode("hdf5_missing", f"{h5_path.name} has no {h5_path.stem}.hdf5 beside it")

@@ -31,25 +31,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zarr
 
 from umibridge.config import ConfigError
-from umibridge.converters.base import (
-    Converter,
-    Episode,
-    EpisodeRef,
-    RejectedEpisode,
-    check_finite,
-    check_increasing,
-    decode_cameras_ahead,
-    manipulation_columns,
-    natural_key,
-    nearest_indices,
-    register_converter,
-    rel,
-    resample_grid,
-    resize_frame,
-)
+from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
+from umibridge.converters.checks import check_finite, check_increasing
+from umibridge.converters.columns import manipulation_columns
+from umibridge.converters.frames import decode_cameras_ahead, resize_frame
 from umibridge.converters.hifi_umi.config_hifi_umi import HiFiUmiConfig, check_fps, check_roles
+from umibridge.converters.names import natural_key, rel
+from umibridge.converters.registry import register_converter
+from umibridge.converters.resample import nearest_indices, resample_grid
+from umibridge.formats.umi_zarr import register_jpegxl
 from umibridge.geometry import interpolate_poses, pos_rotvec_to_pose
 from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
 
@@ -173,10 +166,6 @@ def _open_group(path: str, size: int, mtime_ns: int, pid: int):
     # Opening parses the zip's central directory, one entry per frame chunk: 0.1 s for 3 x 2,400 frames
     # (measured), and it was done once per EPISODE, i.e. quadratic in the session's length. The
     # arguments after ``path`` only key the cache (:func:`_identity`).
-    import zarr
-
-    from umibridge.formats.umi_zarr import register_jpegxl
-
     register_jpegxl()
     name = Path(path).name
     try:
