@@ -53,6 +53,16 @@ def test_idle_arms_are_excluded_from_action_errors():
     active = np.arange(10) < 5
     assert m.arm_errors(pred, true, active)["pose_rmse"] == 0.0
     assert m.arm_errors(pred, true, active)["n"] == 5
+
+
+def test_pose_error_splits_into_translation_and_rotation_parts():
+    true = np.zeros((4, 2, m.ARM_DIMS))
+    pred = true.copy()
+    pred[..., 0:3] = 2.0  # every Δp entry off by 2, every r6d entry exact
+    pred[..., 3:9] = 0.0
+    errors = m.arm_errors(pred, true)
+    assert errors["translation_rmse"] == pytest.approx(2.0) and errors["rotation_rmse"] == 0.0
+    assert errors["pose_rmse"] == pytest.approx(np.sqrt(3 * 4 / 9))  # 3 of the 9 pose entries off by 2
     assert np.isnan(m.arm_errors(pred, true, np.zeros(10, bool))["pose_rmse"])
 
 

@@ -290,7 +290,10 @@ def _str_keys(curve: dict[int, float]) -> dict[str, float]:
 EVAL_FILE = "eval.json"
 ACTION_FIGURES = (  # report figure -> (column of the result's per-arm actions, error)
     ("wrist_rmse", "wrist", "pose_rmse"), ("gripper", "wrist", "gripper_rmse"), ("head_rmse", "head", "pose_rmse"),
-    ("mean_action_wrist_rmse", "mean_action", "pose_rmse"), ("task_phase_wrist_rmse", "task_phase", "pose_rmse"))
+    ("mean_action_wrist_rmse", "mean_action", "pose_rmse"), ("task_phase_wrist_rmse", "task_phase", "pose_rmse"),
+    ("wrist_translation_rmse", "wrist", "translation_rmse"), ("wrist_rotation_rmse", "wrist", "rotation_rmse"),
+    ("mean_action_wrist_translation_rmse", "mean_action", "translation_rmse"),
+    ("task_phase_wrist_translation_rmse", "task_phase", "translation_rmse"))
 
 
 def _device(name: str) -> torch.device:
@@ -324,7 +327,7 @@ def held_out_actions(model: LatentActionModel, tc: LamTrainConfig, store: Featur
     train = umi_targets(train_s, _spaced(train_s.sizes["umi"], PROBE_SAMPLES), BATCH_SIZE)
     out: dict[str, Any] = {"episodes": split["held_out"], "samples": int(len(held["episode"])),
                            **action_figures(decoder_errors(train, held))}
-    for name in ("wrist_rmse", "mean_action_wrist_rmse"):
+    for name in ("wrist_rmse", "mean_action_wrist_rmse", "wrist_translation_rmse", "mean_action_wrist_translation_rmse"):
         out[name] = round(float(np.nanmean([out[f"{name}_{arm}"] for arm in ARMS])), 4)
     return out
 

@@ -107,7 +107,11 @@ class ErrorNormalizer:
 
 
 def arm_errors(pred: np.ndarray, true: np.ndarray, active: np.ndarray | None = None) -> dict[str, float]:
-    """Pose RMSE and gripper RMSE of one arm's normalized action chunks.
+    """Pose RMSE (and its translation and rotation parts) and gripper RMSE of one arm's normalized chunks.
+
+    The parts are reported because the pose RMSE pools 3 Δp with 6 r6d entries: where a world's grippers
+    barely rotate, the r6d entries are near noise (every model and baseline scores ≈ 1 on them) and hide
+    what the translation part shows.
 
     Args:
         pred: ``(N, H, 10)`` normalized predicted chunks of one arm.
@@ -115,16 +119,21 @@ def arm_errors(pred: np.ndarray, true: np.ndarray, active: np.ndarray | None = N
         active: ``(N,)`` bool, the samples where the arm is active (idle arms are excluded).
 
     Returns:
-        ``{"pose_rmse", "gripper_rmse", "n"}`` (NaN errors when no sample is active).
+        ``{"pose_rmse", "translation_rmse", "rotation_rmse", "gripper_rmse", "n"}`` (NaN errors when no
+        sample is active).
     """
     if pred.shape != true.shape or pred.shape[-1] != ARM_DIMS:
         raise ValueError(f"expected matching (N, H, {ARM_DIMS}) arrays, got {pred.shape} and {true.shape}")
     keep = np.ones(len(pred), bool) if active is None else np.asarray(active, bool)
     if not keep.any():
-        return {"pose_rmse": float("nan"), "gripper_rmse": float("nan"), "n": 0}
+        nan = float("nan")
+        return {"pose_rmse": nan, "translation_rmse": nan, "rotation_rmse": nan, "gripper_rmse": nan, "n": 0}
     err = (pred[keep] - true[keep]).astype(np.float64)
+    dp, r6d, _ = ARM_GROUPS
     return {
         "pose_rmse": float(np.sqrt(np.mean(err[..., :POSE_DIMS] ** 2))),
+        "translation_rmse": float(np.sqrt(np.mean(err[..., dp] ** 2))),
+        "rotation_rmse": float(np.sqrt(np.mean(err[..., r6d] ** 2))),
         "gripper_rmse": float(np.sqrt(np.mean(err[..., POSE_DIMS] ** 2))),
         "n": int(keep.sum()),
     }
