@@ -12,14 +12,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pairing_sim import make_sim_world  # benchmarks/pairing_sim.py: the simulated pairing world
 from threadpoolctl import threadpool_limits
 from timing import check, compare  # benchmarks/timing.py: the bench contract
 from tslearn.metrics import dtw as tslearn_dtw
 from tslearn.metrics import dtw_path as tslearn_dtw_path
 
-from umibridge.pairing import run_pairing
+from umibridge.pairing import pairing
+from umibridge.pairing.config_pairing import PairConfig
 from umibridge.pairing.dtw import dtw
-from umibridge.pairing.sim import make_sim_world
 
 OUT = Path("outputs/bench")
 # Both arms fill the same T x T table; ours builds the cost matrix with one GEMM (BLAS on one thread,
@@ -61,7 +62,7 @@ def bench_dtw(rng):
 
 
 def bench_pairing_scaling():
-    """Wall time of run_pairing as groups grow (all-pairs DTW inside a group is quadratic in its size)."""
+    """Wall time of the pair stage as groups grow (all-pairs DTW inside a group is quadratic in its size)."""
     rows = []
     for takes in (1, 2, 4, 8, 16, 32):  # the first run (1x1) warms imports and plotting up; not reported
         with tempfile.TemporaryDirectory() as tmp:
@@ -69,7 +70,7 @@ def bench_pairing_scaling():
                 tmp, n_groups=2, takes_per_group=takes, extra_ego_per_group=0, ego_only_groups=0, dim=384, seed=takes
             )
             t0 = time.perf_counter()
-            summary = run_pairing(world.datasets_dir, None, Path(tmp) / "out", store=world.store)
+            summary = pairing.run(PairConfig(datasets=world.datasets_dir, out=Path(tmp) / "out"), store=world.store)
             wall = time.perf_counter() - t0
         if takes == 1:
             continue
@@ -94,7 +95,7 @@ def plot_scaling(rows, path):
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
     k = [r["group_size_per_side"] for r in rows]
-    ax.plot(k, [r["wall_s"] for r in rows], "o-", label="run_pairing wall time")
+    ax.plot(k, [r["wall_s"] for r in rows], "o-", label="pair stage wall time")
     scale = rows[-1]["wall_s"] / rows[-1]["dtw_alignments"]
     ax.plot(k, [scale * r["dtw_alignments"] for r in rows], "--", color="grey", label="quadratic in k (k*k DTWs)")
     ax.set_xscale("log", base=2)

@@ -95,10 +95,10 @@ def end_to_end(encoder: DinoEncoder, videos: DatasetVideos, out: Path) -> tuple[
 
 def write_store(videos: DatasetVideos, out: Path) -> Path:
     """A real cache of the bench dataset through the stage (same preset and seed, so the same weights)."""
+    from umibridge.features import extract
     from umibridge.features.config_features import FeatureConfig
-    from umibridge.features.extract import run_features
 
-    run_features(
+    extract.run(
         FeatureConfig(
             dataset=videos.root,
             out=out,

@@ -27,10 +27,10 @@ sys.path.insert(0, str(REPO))
 
 from umibridge.features.encoder import DinoEncoder  # noqa: E402
 from umibridge.features.store import FeatureStore  # noqa: E402
+from umibridge.filtering.activity_masks import ActivityMasks  # noqa: E402
 from umibridge.lam.config_lam import PRESETS  # noqa: E402
 from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count  # noqa: E402
 from umibridge.lam.sampling import UMI_CAMERAS, MixtureSampler, PoseTable, SamplerConfig  # noqa: E402
-from umibridge.pairing.activity_masks import ActivityMasks  # noqa: E402
 from umibridge.schema import image_key, manipulation_features  # noqa: E402
 
 OUT = REPO / "outputs" / "bench"
@@ -66,10 +66,10 @@ def make_dataset(root: Path) -> Path:
 
 def build_cache(dataset: Path, out: Path, model: str) -> FeatureStore:
     """The real feature stage on the bench dataset (same preset and seed as the online encoder)."""
+    from umibridge.features import extract
     from umibridge.features.config_features import FeatureConfig
-    from umibridge.features.extract import run_features
 
-    run_features(FeatureConfig(dataset=dataset, out=out, model=model, pool="full", dtype="fp16", progress=False))
+    extract.run(FeatureConfig(dataset=dataset, out=out, model=model, pool="full", dtype="fp16", progress=False))
     return FeatureStore.open(out)
 
 
@@ -159,7 +159,8 @@ def write_result(arms: list[dict]) -> dict:
 
 
 def main() -> int:
-    from umibridge.pairing.activity import run_filter
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
 
     OUT.mkdir(parents=True, exist_ok=True)
     # One thread, as the trainer runs cpu-small on CPU: two threads on a busy 2-core box made a cpu-small
@@ -168,7 +169,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         dataset = make_dataset(tmp / "datasets" / "bench_lam")
-        run_filter(tmp / "datasets", tmp / "filter", threshold_m=0.0)
+        activity.run(FilterConfig(datasets=tmp / "datasets", out=tmp / "filter", threshold_m=0.0))
         masks = ActivityMasks(tmp / "filter")
         arms: list[dict] = []
         for arm in ARMS:

@@ -47,11 +47,12 @@ def tiny_features(tiny_datasets) -> Path:
     """Head-camera features of the tiny world (tiny random-weight Dinov2, 10 fps kept)."""
     import torch
 
-    from umibridge.features import extract_features
+    from umibridge.features import extract
+    from umibridge.features.config_features import FeatureConfig
 
     torch.set_num_threads(1)
     out = tiny_datasets["datasets"].parent / "features"
-    extract_features(tiny_datasets["datasets"], out, cameras=["head"], keep_fps=10)
+    extract.run(FeatureConfig(datasets=tiny_datasets["datasets"], out=out, model="tiny", cameras=["head"], keep_fps=10))
     return out
 
 
@@ -77,9 +78,12 @@ def lam_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
     """Every camera of the tiny world's UMI and ego datasets (10 fps kept), its pairs and masks (Stage 1 tests)."""
     import torch
 
-    from umibridge.features import extract_features
-    from umibridge.pairing import run_pairing
-    from umibridge.pairing.activity import run_filter
+    from umibridge.features import extract
+    from umibridge.features.config_features import FeatureConfig
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
+    from umibridge.pairing import pairing
+    from umibridge.pairing.config_pairing import PairConfig
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("lam_world")
@@ -89,8 +93,8 @@ def lam_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
     for name in ("egodex", "hifi_umi"):
         (chosen / name).parent.mkdir(parents=True, exist_ok=True)
         (chosen / name).symlink_to(datasets / name, target_is_directory=True)
-    extract_features(chosen, root / "features", keep_fps=10)
-    run_pairing(datasets, root / "features", root / "pairs", ground_truth=gt)
-    run_filter(datasets, root / "filter", ground_truth=gt)
+    extract.run(FeatureConfig(datasets=chosen, out=root / "features", model="tiny", keep_fps=10))
+    pairing.run(PairConfig(datasets=datasets, features=root / "features", out=root / "pairs", ground_truth=gt))
+    activity.run(FilterConfig(datasets=datasets, out=root / "filter", ground_truth=gt))
     return {"datasets": datasets, "features": root / "features", "pairs": root / "pairs", "filter": root / "filter",
             "root": root}

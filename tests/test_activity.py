@@ -1,17 +1,27 @@
 """Activity filter: idle arms excluded, active kept, on real LeRobot datasets written by LeRobot itself."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from umibridge.config import ConfigError
+from umibridge.filtering import activity
+from umibridge.filtering.activity import ActivityInputError, mean_displacement
+from umibridge.filtering.activity_masks import ActivityMasks
+from umibridge.filtering.cli import main
+from umibridge.filtering.config_filter import FilterConfig
 from umibridge.geometry import IDENTITY_ROT6D
-from umibridge.pairing.activity import ActivityInputError, FilterConfig, main, mean_displacement, run_filter
 
 FPS = 10
 N_FRAMES = 40
+
+
+def run_filter(datasets: Path, out: Path, **fields) -> dict:
+    """The filter stage over the datasets folder ``datasets`` into ``out``; ``fields``: other config fields."""
+    return activity.run(FilterConfig(datasets=datasets, out=out, **fields))
 
 
 def _track(rng, active: bool) -> np.ndarray:
@@ -72,7 +82,7 @@ def world(tmp_path_factory):
 def test_idle_arms_excluded_active_kept(world):
     root = world
     out = root / "out"
-    summary = run_filter(root / "datasets", out, ground_truth=root / "ground_truth", report=root / "report.json")
+    summary = run_filter(root / "datasets", out, ground_truth=root / "ground_truth")
     assert summary["eval_idle_excluded_fraction"] == 1.0
     assert summary["eval_active_kept_fraction"] == 1.0
     assert summary["n_arm_trajectories"] == 12 and summary["n_excluded"] == 3
@@ -84,7 +94,8 @@ def test_idle_arms_excluded_active_kept(world):
     table = pd.read_parquet(out / "masks.parquet")
     assert set(table.columns) >= {"dataset", "episode_index", "arm", "active", "mean_displacement_m"}
     assert (out / "plots/activity_hist.png").stat().st_size > 0
-    assert json.loads((root / "report.json").read_text())["filter"]["n_excluded"] == 3
+    masks = ActivityMasks(out)  # the reader the trainers use
+    assert masks("hifi_umi", 1).tolist() == [False, True] and masks("egodex", 0).tolist() == [True, False]
 
 
 def test_threshold_is_configurable_and_resume_skips(world, tmp_path):

@@ -8,6 +8,7 @@ pixel; the encoder is the stock ``transformers.Dinov2Model`` with seeded random 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import signal
@@ -21,10 +22,12 @@ import pytest
 import torch
 
 from umibridge.config import ConfigError
+from umibridge.executors import ExecutorConfig
+from umibridge.features import extract
 from umibridge.features.cache import STORE_INDEX, memmap_shard
 from umibridge.features.config_features import FeatureConfig
 from umibridge.features.encoder import DinoEncoder, EncoderError, Preprocessing
-from umibridge.features.extract import extract_features, get_encoder, plan_shards
+from umibridge.features.extract import get_encoder, plan_shards
 from umibridge.features.source import DatasetVideos, FeatureSourceError, decode_episode
 from umibridge.features.store import FeatureStore, FeatureStoreError
 from umibridge.io import read_json
@@ -35,6 +38,11 @@ FPS = 10
 LENGTHS = (12, 9, 15)
 CAMERAS = ("head", "left_wrist")
 TINY = {"model": "tiny", "image_size": 112, "progress": False, "batch_size": 8, "decode_workers": 2}
+
+
+def run_stage(datasets: Path, out: Path, **fields) -> dict:
+    """The features stage over the datasets folder ``datasets`` into ``out``; ``fields``: other config fields."""
+    return extract.run(FeatureConfig(datasets=datasets, out=out, **fields))
 
 
 def frame_colour(ep: int, i: int, cam: int, bump: int = 0) -> np.ndarray:
@@ -85,9 +93,7 @@ def datasets_dir(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def fp32_store(datasets_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("store_fp32")
-    extract_features(
-        datasets_dir, out, dtype="fp32", episodes_per_shard=2, **{k: v for k, v in TINY.items() if k != "model"}
-    )
+    run_stage(datasets_dir, out, dtype="fp32", episodes_per_shard=2, **TINY)
     return out
 
 
@@ -149,7 +155,7 @@ def test_shards_are_plain_safetensors(fp32_store):
     [("4x4", 5.0, "fp16", 4), ("2x2", 10.0, "bf16", 2), ("cls", 2.0, "fp16", None)],
 )
 def test_pooling_and_stride_shapes(datasets_dir, fp32_store, tmp_path, pool, keep_fps, dtype, side):
-    extract_features(datasets_dir, tmp_path, cameras=["head"], pool=pool, keep_fps=keep_fps, dtype=dtype, **TINY)
+    run_stage(datasets_dir, tmp_path, cameras=["head"], pool=pool, keep_fps=keep_fps, dtype=dtype, **TINY)
     store = FeatureStore.open(tmp_path)
     ref = FeatureStore.open(fp32_store)
     stride = int(FPS / keep_fps)
@@ -182,7 +188,7 @@ def test_cache_keys_change_exactly_when_an_input_changes(datasets_dir, tmp_path)
 
     base = keys()
     assert len(base) == len(LENGTHS) * len(CAMERAS)
-    assert keys(batch_size=3, decode_workers=1, queue_batches=1, workers=2) == base  # speed knobs only
+    assert keys(batch_size=3, decode_workers=1, queue_batches=1, executor=ExecutorConfig(workers=2)) == base  # speed
     for change in (
         {"seed": 1},
         {"pool": "4x4"},
@@ -202,7 +208,7 @@ def test_cache_keys_change_exactly_when_an_input_changes(datasets_dir, tmp_path)
 
 
 def test_checksum_failure_triggers_rebuild(datasets_dir, tmp_path):
-    first = extract_features(datasets_dir, tmp_path, episodes_per_shard=1, **TINY)
+    first = run_stage(datasets_dir, tmp_path, episodes_per_shard=1, **TINY)
     assert first["shards_computed"] == 6
     index = read_json(tmp_path / STORE_INDEX)
     corrupt, truncate = (tmp_path / s["path"] for s in index["shards"][:2])
@@ -212,7 +218,7 @@ def test_checksum_failure_triggers_rebuild(datasets_dir, tmp_path):
     with open(truncate, "r+b") as f:
         f.truncate(truncate.stat().st_size - 100)
     assert FeatureStore.open(tmp_path).verify() == [s["path"] for s in index["shards"][:2]]
-    again = extract_features(datasets_dir, tmp_path, episodes_per_shard=1, **TINY)
+    again = run_stage(datasets_dir, tmp_path, episodes_per_shard=1, **TINY)
     assert (again["shards_computed"], again["shards_skipped"]) == (2, 4)
     assert FeatureStore.open(tmp_path).verify() == []
     assert read_json(tmp_path / STORE_INDEX)["shards"] == index["shards"]  # bit-identical rebuild
@@ -223,7 +229,9 @@ def test_resume_after_sigkill(datasets_dir, tmp_path):
     script = textwrap.dedent(f"""
         import os, signal, torch
         torch.set_num_threads(1)
+        from pathlib import Path
         from umibridge.features import cache, extract
+        from umibridge.features.config_features import FeatureConfig
         calls = {{"n": 0}}
         real = cache.ShardWriter.write_rows
         def write_rows(self, name, row_start, array):
@@ -232,7 +240,8 @@ def test_resume_after_sigkill(datasets_dir, tmp_path):
                 os.kill(os.getpid(), signal.SIGKILL)
             real(self, name, row_start, array)
         cache.ShardWriter.write_rows = write_rows
-        extract.extract_features({str(datasets_dir)!r}, {str(tmp_path)!r}, episodes_per_shard=1, **{TINY!r})
+        extract.run(FeatureConfig(datasets=Path({str(datasets_dir)!r}), out=Path({str(tmp_path)!r}),
+                                  episodes_per_shard=1, **{TINY!r}))
     """)
     log = tmp_path.parent / f"{tmp_path.name}.log"  # a file, not a pipe: helper processes may outlive the kill
     with open(log, "w") as f:
@@ -253,12 +262,12 @@ def test_resume_after_sigkill(datasets_dir, tmp_path):
     assert returncode == -signal.SIGKILL, log.read_text()[-3000:]
     assert not (tmp_path / STORE_INDEX).exists()
     assert list(tmp_path.rglob("*.partial"))  # the killed shard's half-written file
-    done = extract_features(datasets_dir, tmp_path, episodes_per_shard=1, **TINY)
+    done = run_stage(datasets_dir, tmp_path, episodes_per_shard=1, **TINY)
     assert (done["shards_skipped"], done["shards_computed"]) == (2, 4)
     assert not list(tmp_path.rglob("*.partial"))
     store = FeatureStore.open(tmp_path)
     assert store.verify() == [] and store.episodes("hifi_umi", "left_wrist") == [0, 1, 2]
-    assert extract_features(datasets_dir, tmp_path, episodes_per_shard=1, **TINY)["shards_computed"] == 0
+    assert run_stage(datasets_dir, tmp_path, episodes_per_shard=1, **TINY)["shards_computed"] == 0
 
 
 def test_pairs_and_sampler_map_to_lerobot_rows(fp32_store):
@@ -283,7 +292,7 @@ def test_pairs_and_sampler_map_to_lerobot_rows(fp32_store):
         np.testing.assert_array_equal(batch.second[i], cls_tok[t + 5])
 
 
-def test_cli_and_report(datasets_dir, tmp_path):
+def test_cli_prints_the_figures(datasets_dir, tmp_path, capsys):
     from umibridge.cli import main
 
     argv = [
@@ -304,11 +313,9 @@ def test_cli_and_report(datasets_dir, tmp_path):
         "true",
         "--progress",
         "false",
-        "--report",
-        str(tmp_path / "report.json"),
     ]
     assert main(argv) == 0
-    figures = read_json(tmp_path / "report.json")["features"]
+    figures = json.loads(capsys.readouterr().out)
     assert figures["frames"] == sum(LENGTHS) and figures["shards"] == 1
     assert figures["stages"]["model_frames_per_s"] > 0
     index = read_json(tmp_path / "f" / STORE_INDEX)
@@ -325,9 +332,9 @@ def test_bad_settings_are_named_errors(datasets_dir, tmp_path):
     with pytest.raises(ConfigError, match="--datasets"):
         FeatureConfig()
     with pytest.raises(EncoderError, match="does not divide"):
-        extract_features(datasets_dir, tmp_path, pool="3x3", **TINY)
+        run_stage(datasets_dir, tmp_path, pool="3x3", **TINY)
     with pytest.raises(FeatureSourceError, match="divide the dataset fps"):
-        extract_features(datasets_dir, tmp_path, keep_fps=3.0, **TINY)
+        run_stage(datasets_dir, tmp_path, keep_fps=3.0, **TINY)
     with pytest.raises(FeatureSourceError, match="not a LeRobot dataset"):
         DatasetVideos.open(tmp_path)
     bad = tmp_path / "copy"
@@ -335,4 +342,4 @@ def test_bad_settings_are_named_errors(datasets_dir, tmp_path):
     video = next((bad / "hifi_umi" / "videos").rglob("*.mp4"))
     video.unlink()
     with pytest.raises(FeatureSourceError, match="missing video"):
-        extract_features(bad, tmp_path / "o", **TINY)
+        run_stage(bad, tmp_path / "o", **TINY)

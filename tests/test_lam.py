@@ -15,12 +15,12 @@ import torch
 from lam_fixtures import SMALL_MODEL, config  # noqa: I001 - sibling test helpers
 
 from umibridge.features.store import FeatureStore
+from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import pose9d_to_pose, pose_to_pose9d, relative_forward
 from umibridge.io import read_json, read_jsonl
 from umibridge.lam.config_lam import LamTrainConfig
 from umibridge.lam.sampling import SOURCES, MixtureSampler, PoseTable, SamplerConfig, feistel_permute
 from umibridge.lam.train import FeatureStoreMismatchError, train
-from umibridge.pairing.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.pairing.paired_dataset import PairedDatasetError, read_paired_dataset
 
 

@@ -1,13 +1,16 @@
 """Pairing: one-to-one matching, confidence threshold and reasons, named errors, the sim world, the real world."""
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from umibridge.config import ConfigError
-from umibridge.pairing import run_pairing
+from umibridge.pairing import pairing
+from umibridge.pairing.config_pairing import PairConfig
 from umibridge.pairing.descriptors import (
     FeatureShapeError,
     RateMismatchError,
@@ -19,7 +22,15 @@ from umibridge.pairing.descriptors import (
 )
 from umibridge.pairing.matching import NullModel, match_group
 from umibridge.pairing.pairing import MissingEpisodeMetadataError
-from umibridge.pairing.sim import make_sim_world
+
+# The simulated pairing world is the DTW benchmark's fixture too: one copy, in benchmarks/.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from pairing_sim import SimWorld, make_sim_world  # noqa: E402
+
+
+def pair_sim(world: SimWorld, out: Path, **fields) -> dict:
+    """The pair stage on a simulated world's datasets and in-memory store; ``fields``: other config fields."""
+    return pairing.run(PairConfig(datasets=world.datasets_dir, out=out, **fields), store=world.store)
 
 
 @pytest.fixture(scope="module")
@@ -30,10 +41,7 @@ def sim(tmp_path_factory):
 @pytest.fixture(scope="module")
 def paired(sim, tmp_path_factory):
     out = tmp_path_factory.mktemp("out")
-    summary = run_pairing(
-        sim.datasets_dir, None, out, ground_truth=sim.ground_truth_dir, report=out / "report.json", store=sim.store
-    )
-    return summary, out
+    return pair_sim(sim, out, ground_truth=sim.ground_truth_dir), out
 
 
 def _candidates(out):
@@ -131,8 +139,6 @@ def test_descriptor_errors_are_named():
 
 
 def test_config_validation():
-    from umibridge.pairing.config_pairing import PairConfig
-
     with pytest.raises(ConfigError):
         PairConfig(group_keys=[])
     with pytest.raises(ConfigError):
@@ -166,8 +172,7 @@ def test_sim_world_precision_and_outputs(paired, sim):
     info = json.loads((out / "ego_umi_pairs/meta/info.json").read_text())
     assert info["n_samples"] == len(samples) and info["n_pairs"] == len(pairs)
     assert str(len(pairs)) in (out / "ego_umi_pairs/README.md").read_text()
-    report = json.loads((out / "report.json").read_text())
-    assert report["pair"]["n_pairs"] == summary["n_pairs"]
+    assert json.loads((out / "manifest.json").read_text())["summary"] == summary
     for key in ("confidence_histogram_png", "alignment_png"):
         assert (out / "plots" / summary[key].rsplit("/", 1)[-1]).stat().st_size > 0
     assert not list(out.rglob("*.partial"))
@@ -187,7 +192,7 @@ def test_sim_world_reasons(paired):
 def test_stage_honours_the_threshold_with_reasons(sim, tmp_path):
     for threshold in (0.0, 1.0):
         out = tmp_path / str(threshold)
-        summary = run_pairing(sim.datasets_dir, None, out, store=sim.store, threshold=threshold)
+        summary = pair_sim(sim, out, threshold=threshold)
         matches = [r for r in _candidates(out) if r["kind"] == "match"]
         assert len(matches) == 12 == summary["n_pairs"] + summary["rejected"].get("below_confidence", 0)
         for r in matches:
@@ -198,11 +203,11 @@ def test_stage_honours_the_threshold_with_reasons(sim, tmp_path):
 
 
 def test_resume_skips_when_manifest_matches(sim, tmp_path):
-    first = run_pairing(sim.datasets_dir, None, tmp_path, store=sim.store)
+    first = pair_sim(sim, tmp_path)
     stamp = (tmp_path / "pairs.parquet").stat().st_mtime_ns
-    again = run_pairing(sim.datasets_dir, None, tmp_path, store=sim.store)
+    again = pair_sim(sim, tmp_path)
     assert again == first and (tmp_path / "pairs.parquet").stat().st_mtime_ns == stamp
-    changed = run_pairing(sim.datasets_dir, None, tmp_path, store=sim.store, threshold=0.5)
+    changed = pair_sim(sim, tmp_path, threshold=0.5)
     assert changed["threshold"] == 0.5
 
 
@@ -211,7 +216,7 @@ def test_missing_and_nan_features_become_records(tmp_path):
     del world.store.features[("hifi_umi", "head", 0)]
     world.store.features[("egodex", "head", 1)] = world.store.features[("egodex", "head", 1)].copy()
     world.store.features[("egodex", "head", 1)][3, 0] = np.nan
-    summary = run_pairing(world.datasets_dir, None, tmp_path / "out", store=world.store)
+    summary = pair_sim(world, tmp_path / "out")
     by_key = {
         (r.get("side"), r.get("episode_index")): r for r in _candidates(tmp_path / "out") if r["kind"] == "episode"
     }
@@ -223,7 +228,7 @@ def test_missing_and_nan_features_become_records(tmp_path):
 def test_group_losing_a_side_to_bad_features(tmp_path):
     world = make_sim_world(tmp_path / "w", n_groups=1, takes_per_group=1, extra_ego_per_group=0, ego_only_groups=0)
     del world.store.features[("hifi_umi", "head", 0)]
-    summary = run_pairing(world.datasets_dir, None, tmp_path / "out", store=world.store)
+    summary = pair_sim(world, tmp_path / "out")
     reasons = {(r["side"], r["reason"]) for r in _candidates(tmp_path / "out")}
     assert reasons == {("umi", "missing_features"), ("ego", "group_one_side_empty")}
     assert summary["n_pairs"] == 0
@@ -231,7 +236,7 @@ def test_group_losing_a_side_to_bad_features(tmp_path):
 
 def test_mismatched_rates_without_resampling_is_a_named_error(sim, tmp_path):
     with pytest.raises(RateMismatchError):
-        run_pairing(sim.datasets_dir, None, tmp_path, store=_RateStore(sim.store), resample_hz=0)
+        pairing.run(PairConfig(datasets=sim.datasets_dir, out=tmp_path, resample_hz=0), store=_RateStore(sim.store))
 
 
 class _RateStore:
@@ -261,16 +266,16 @@ def test_cli_reports_a_missing_feature_cache(tmp_path, capsys):
 
 def test_missing_metadata_is_a_named_error(tmp_path, sim):
     with pytest.raises(MissingEpisodeMetadataError):
-        run_pairing(tmp_path, None, tmp_path / "out", store=sim.store)
+        pairing.run(PairConfig(datasets=tmp_path, out=tmp_path / "out"), store=sim.store)
 
 
 def test_torch_backend_pca_and_pooled_agree(sim, tmp_path):
-    base = run_pairing(sim.datasets_dir, None, tmp_path / "a", store=sim.store)
-    torch_run = run_pairing(sim.datasets_dir, None, tmp_path / "b", store=sim.store, backend="torch")
+    base = pair_sim(sim, tmp_path / "a")
+    torch_run = pair_sim(sim, tmp_path / "b", backend="torch")
     a, b = pd.read_parquet(tmp_path / "a/pairs.parquet"), pd.read_parquet(tmp_path / "b/pairs.parquet")
     assert base["n_pairs"] == torch_run["n_pairs"]
     np.testing.assert_allclose(a["cost"], b["cost"], rtol=1e-9)
-    pca = run_pairing(sim.datasets_dir, None, tmp_path / "c", store=sim.store, pca_components=8, feature_kind="pooled")
+    pca = pair_sim(sim, tmp_path / "c", pca_components=8, feature_kind="pooled")
     assert pca["n_pairs"] >= 0.9 * base["n_pairs"]
 
 
@@ -284,9 +289,8 @@ def tiny_world(tiny_features):
 @pytest.mark.slow
 def test_synthetic_world_pairing(tiny_world):
     out = tiny_world / "pairs"
-    summary = run_pairing(
-        tiny_world / "datasets", tiny_world / "features", out, ground_truth=tiny_world / "raw/ground_truth"
-    )
+    summary = pairing.run(PairConfig(datasets=tiny_world / "datasets", features=tiny_world / "features", out=out,
+                                     ground_truth=tiny_world / "raw/ground_truth"))
     assert summary["n_pairs"] > 0 and summary["n_samples"] > 0
     # Defaults (grid 4x4, null-calibrated confidence >= 0.7) measured precision 1.0, recall 1.0 (4/4),
     # frame error 1.8 vs 3.2 for the linear stretch; one lost pair of 4 is the margin.
@@ -309,9 +313,11 @@ def test_synthetic_world_pairing(tiny_world):
 
 @pytest.mark.slow
 def test_synthetic_world_activity_filter(tiny_world):
-    from umibridge.pairing.activity import run_filter
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
 
-    summary = run_filter(tiny_world / "datasets", tiny_world / "filter", ground_truth=tiny_world / "raw/ground_truth")
+    summary = activity.run(FilterConfig(datasets=tiny_world / "datasets", out=tiny_world / "filter",
+                                        ground_truth=tiny_world / "raw/ground_truth"))
     assert summary["eval_idle_arms_true"] >= 1
     assert summary["eval_idle_excluded_fraction"] == 1.0
     assert summary["eval_active_kept_fraction"] == 1.0

@@ -14,7 +14,7 @@ from test_policy import TinyLam
 
 from umibridge.config import ConfigError
 from umibridge.features.store import FeatureStore
-from umibridge.pairing.activity_masks import ActivityMasks
+from umibridge.filtering.activity_masks import ActivityMasks
 from umibridge.policy.data import (
     MixtureConfig,
     MixtureError,
@@ -30,14 +30,16 @@ from umibridge.policy.train import PolicyTrainConfig, train_policy
 @pytest.fixture(scope="module")
 def world(tiny_datasets, tmp_path_factory):
     """The tiny world's datasets + wrist-camera features (10 fps kept) + activity masks."""
-    from umibridge.features import extract_features
-    from umibridge.pairing.activity import run_filter
+    from umibridge.features import extract
+    from umibridge.features.config_features import FeatureConfig
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("policy_world")
-    extract_features(tiny_datasets["datasets"], root / "features", cameras=["left_wrist", "right_wrist"],
-                     keep_fps=10)
-    run_filter(tiny_datasets["datasets"], root / "filter")
+    extract.run(FeatureConfig(datasets=tiny_datasets["datasets"], out=root / "features", model="tiny",
+                              cameras=["left_wrist", "right_wrist"], keep_fps=10))
+    activity.run(FilterConfig(datasets=tiny_datasets["datasets"], out=root / "filter"))
     return {"datasets": tiny_datasets["datasets"], "features": root / "features", "filter": root / "filter"}
 
 

@@ -41,15 +41,18 @@ def test_a_corrupted_shard_is_a_named_error_when_read(world):
 
 def test_pair_never_skips_onto_a_shard_changed_since_it_ran(world):
     from umibridge.features.store import CorruptShardError
-    from umibridge.pairing.pairing import run_pairing
+    from umibridge.pairing import pairing
+    from umibridge.pairing.config_pairing import PairConfig
 
     out = world["features"].parent / "pairs"
-    good = run_pairing(world["datasets"], world["features"], out, ground_truth=world["raw"] / "ground_truth")
+    cfg = PairConfig(datasets=world["datasets"], features=world["features"], out=out,
+                     ground_truth=world["raw"] / "ground_truth")
+    good = pairing.run(cfg)
     index = read_json(world["features"] / STORE_INDEX)
     shard = next(world["features"] / s["path"] for s in index["shards"] if s["dataset"] == "hifi_umi")
     original = _flip_last_byte(shard)
     with pytest.raises(CorruptShardError):  # the index did not change, but the shard did: no skip
-        run_pairing(world["datasets"], world["features"], out, ground_truth=world["raw"] / "ground_truth")
+        pairing.run(cfg)
     shard.write_bytes(original)  # what `features` does to a shard that fails its check
-    again = run_pairing(world["datasets"], world["features"], out, ground_truth=world["raw"] / "ground_truth")
+    again = pairing.run(cfg)
     assert again["n_pairs"] == good["n_pairs"] > 0

@@ -172,11 +172,14 @@ def test_downstream_stages_cope_with_a_dataset_without_head_camera(headless_tree
     import torch
     from test_convert_world import write_egodex_clip
 
-    from umibridge.features import extract_features
+    from umibridge.features import extract
+    from umibridge.features.config_features import FeatureConfig
     from umibridge.features.store import FeatureStore
-    from umibridge.pairing.activity import run_filter
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
+    from umibridge.pairing import pairing
+    from umibridge.pairing.config_pairing import PairConfig
     from umibridge.pairing.descriptors import MissingFeaturesError
-    from umibridge.pairing.pairing import run_pairing
 
     torch.set_num_threads(1)
     datasets = tmp_path / "datasets"
@@ -184,10 +187,10 @@ def test_downstream_stages_cope_with_a_dataset_without_head_camera(headless_tree
     for i in range(2):
         write_egodex_clip(tmp_path / "ego/part1/cup", i, seed=i)
     convert_source("egodex", tmp_path / "ego", datasets / "egodex", resolution=RES, vcodec="h264")
-    extract_features(datasets, tmp_path / "features", keep_fps=10)
+    extract.run(FeatureConfig(datasets=datasets, out=tmp_path / "features", model="tiny", keep_fps=10))
     store = FeatureStore(tmp_path / "features")
     assert store.cameras("hifi_umi") == ["left_wrist", "right_wrist"] and store.cameras("egodex") == ["head"]
-    fig = run_filter(datasets, tmp_path / "filter")
+    fig = activity.run(FilterConfig(datasets=datasets, out=tmp_path / "filter"))
     assert fig["n_arm_trajectories"] == 2 * 7 + 2 * 2
     with pytest.raises(MissingFeaturesError, match="hifi_umi has no camera 'head'"):
-        run_pairing(datasets, tmp_path / "features", tmp_path / "pairs")
+        pairing.run(PairConfig(datasets=datasets, features=tmp_path / "features", out=tmp_path / "pairs"))

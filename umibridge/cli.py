@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "validate": ("umibridge.converters.validate", "check a LeRobot dataset's integrity"),
     "features": ("umibridge.features.cli", "extract and cache frozen DINOv2 features"),
     "pair": ("umibridge.pairing.cli", "pair ego and UMI episodes by DTW in feature space"),
-    "filter": ("umibridge.pairing.activity", "per-arm activity filter (idle arm masks)"),
+    "filter": ("umibridge.filtering.cli", "per-arm activity filter (idle arm masks)"),
     "train-lam": ("umibridge.lam.cli", "Stage 1: train the action-anchored LAM"),
     "eval-lam": ("umibridge.lam.cli_eval", "Stage 1: evaluate a LAM (Table II metrics)"),
     "study": ("umibridge.lam.study", "run a named study end to end (stage1-ablation)"),

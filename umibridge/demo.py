@@ -66,16 +66,23 @@ def run_demo(cfg: DemoConfig) -> dict:
 
     stage("convert", convert_all, raw, datasets, workers=cfg.workers, report=report)
 
-    from umibridge.features import extract_features
+    from umibridge.features import extract
+    from umibridge.features.config_features import FeatureConfig
 
-    stage("features", extract_features, datasets, features, model="tiny", report=report)
+    update_report(report, "features", stage("features", extract.run,
+                                            FeatureConfig(datasets=datasets, out=features, model="tiny")))
 
-    from umibridge.pairing import run_pairing
-    from umibridge.pairing.activity import run_filter
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
+    from umibridge.pairing import pairing
+    from umibridge.pairing.config_pairing import PairConfig
 
     gt = raw / "ground_truth"
-    stage("pair", run_pairing, datasets, features, out / "pairs", ground_truth=gt, report=report)
-    stage("filter", run_filter, datasets, out / "filter", ground_truth=gt, report=report)
+    update_report(report, "pair", stage("pair", pairing.run,
+                                        PairConfig(datasets=datasets, features=features, out=out / "pairs",
+                                                   ground_truth=gt)))
+    update_report(report, "filter", stage("filter", activity.run,
+                                          FilterConfig(datasets=datasets, out=out / "filter", ground_truth=gt)))
 
     from umibridge.lam.cli import train_lam
 

@@ -1,21 +1,19 @@
 """Frozen DINOv2 features of the converted datasets, computed once into a content-addressed shard cache.
 
-``extract_features`` (the stage), ``FeatureStore`` (the reader) and ``DinoEncoder`` are imported
-lazily so that reading a cache never pays for datatrove or draccus.
+:mod:`~umibridge.features.config_features` holds the stage's config, :mod:`~umibridge.features.extract`
+the stage (``run(cfg) -> figures``), :class:`~umibridge.features.store.FeatureStore` the reader.
+``FeatureStore`` and ``DinoEncoder`` are exported lazily: reading a cache (``umibridge.features.store``:
+numpy and safetensors only) must not pay for torch and transformers.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["DinoEncoder", "FeatureStore", "extract_features"]
+__all__ = ["DinoEncoder", "FeatureStore"]
 
 
 def __getattr__(name: str) -> Any:
-    if name == "extract_features":
-        from umibridge.features.extract import extract_features
-
-        return extract_features
     if name == "FeatureStore":
         from umibridge.features.store import FeatureStore
 

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import torch
+
 from umibridge.config import ConfigError, require_dir
-from umibridge.executors import EXECUTORS
+from umibridge.executors import ExecutorConfig
 from umibridge.features.cache import STORAGE_DTYPES
 from umibridge.features.encoder import DEFAULT_MODEL, PRECISIONS, EncoderError, Preprocessing
 from umibridge.schema import CAMERA_ROLES
@@ -39,14 +41,10 @@ class FeatureConfig:
         batch_size: frames per model call.
         decode_workers: PyAV decoding threads per task.
         queue_batches: bound of the decode and write queues, in batches.
-        executor: ``local`` (datatrove LocalPipelineExecutor), ``slurm`` or ``ray``.
-        workers: parallel tasks (local: processes; 1 runs shards in-process one after another).
-        slurm_partition: Slurm partition (executor=slurm).
-        slurm_time: Slurm time limit per task.
-        gpus_per_task: GPUs per Slurm/Ray task.
-        cpus_per_task: CPUs per Slurm/Ray task (decode threads need them).
+        executor: where the shards run (``--executor.kind local|slurm|ray``, ``--executor.workers``
+            parallel tasks, ``--executor.partition`` ...); a Slurm or Ray task gets 8 CPUs (the decode
+            threads need them), 1 GPU and 4 hours by default.
         progress: tqdm progress bars.
-        report: demo ``report.json`` to update with a ``features`` entry.
         hf_cache_dir: Hugging Face cache folder for the model weights (default: the HF default).
     """
 
@@ -68,14 +66,10 @@ class FeatureConfig:
     batch_size: int = 64
     decode_workers: int = 2
     queue_batches: int = 4
-    executor: str = "local"
-    workers: int = 1
-    slurm_partition: str | None = None
-    slurm_time: str = "04:00:00"
-    gpus_per_task: int = 1
-    cpus_per_task: int = 8
+    executor: ExecutorConfig = field(
+        default_factory=lambda: ExecutorConfig(time="04:00:00", cpus_per_task=8, gpus_per_task=1)
+    )
     progress: bool = True
-    report: Path | None = None
     hf_cache_dir: str | None = None
 
     def __post_init__(self) -> None:
@@ -100,13 +94,11 @@ class FeatureConfig:
             raise ConfigError(f"dtype must be one of {sorted(STORAGE_DTYPES)}, got {self.dtype!r}")
         if self.precision != "auto" and self.precision not in PRECISIONS:
             raise ConfigError(f"precision must be 'auto' or one of {sorted(PRECISIONS)}, got {self.precision!r}")
-        if self.executor not in EXECUTORS:
-            raise ConfigError(f"executor must be one of {EXECUTORS}, got {self.executor!r}")
-        if self.executor == "slurm" and not self.slurm_partition:
-            raise ConfigError("executor=slurm needs --slurm_partition")
+        if self.executor.kind == "slurm" and not self.executor.partition:
+            raise ConfigError("--executor.kind slurm needs --executor.partition")
         if self.keep_fps is not None and self.keep_fps <= 0:
             raise ConfigError(f"keep_fps must be positive, got {self.keep_fps}")
-        for name in ("episodes_per_shard", "batch_size", "decode_workers", "queue_batches", "workers"):
+        for name in ("episodes_per_shard", "batch_size", "decode_workers", "queue_batches"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.pool not in ("full", "cls") and not _POOL_SYNTAX.fullmatch(self.pool):
@@ -124,10 +116,8 @@ class FeatureConfig:
         """``auto`` -> ``cuda`` if available (or if Slurm/Ray tasks get GPUs) else ``cpu``."""
         if self.device != "auto":
             return self.device
-        if self.executor != "local" and self.gpus_per_task > 0:
+        if self.executor.kind != "local" and (self.executor.gpus_per_task or 0) > 0:
             return "cuda"
-        import torch
-
         return "cuda" if torch.cuda.is_available() else "cpu"
 
     def resolved_precision(self) -> str:

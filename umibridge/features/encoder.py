@@ -144,6 +144,8 @@ def random_preset_name(model: str) -> str | None:
 
 def build_random_dinov2(preset: str, image_size: int, seed: int):
     """A stock ``Dinov2Model`` with seeded random weights (real model code, no download)."""
+    # transformers on first use: at the top it added 7 s (on top of torch's 4 s) to every
+    # `umibridge features --help` on the busy 2-core box
     from transformers import Dinov2Config, Dinov2Model
 
     if preset not in RANDOM_PRESETS:
@@ -158,7 +160,7 @@ def build_random_dinov2(preset: str, image_size: int, seed: int):
 
 def load_dinov2(name_or_path: str, offline: bool = False, cache_dir: str | None = None):
     """``Dinov2Model.from_pretrained`` with SDPA attention; ``offline`` never touches the network."""
-    from transformers import Dinov2Model
+    from transformers import Dinov2Model  # on first use, as in build_random_dinov2
 
     offline = offline or os.environ.get("HF_HUB_OFFLINE", "0") not in ("", "0", "false", "False")
     try:

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from umibridge.features.cache import STORAGE_DTYPES, ShardKey, ShardWriter, shard_tensor_specs, write_manifest
 from umibridge.features.encoder import PRECISIONS, DinoEncoder, parse_pool
@@ -191,8 +192,6 @@ def extract_shard(
     Returns:
         ``(manifest, times)``.
     """
-    from tqdm.auto import tqdm
-
     if dtype not in STORAGE_DTYPES:
         raise ValueError(f"dtype must be one of {sorted(STORAGE_DTYPES)}, got {dtype!r}")
     side = parse_pool(pool, encoder.grid)

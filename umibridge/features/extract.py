@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from umibridge.cards import load_template, render_template
-from umibridge.executors import ExecutorConfig, make_executor
+from umibridge.executors import make_executor
 from umibridge.features.cache import (
     CODE_VERSION,
     SHARD_FORMAT_VERSION,
@@ -34,7 +34,6 @@ from umibridge.features.encoder import DinoEncoder, parse_pool
 from umibridge.features.engine import StageTimes, extract_shard
 from umibridge.features.source import DatasetVideos, EpisodeVideo
 from umibridge.io import atomic_write_json, atomic_write_text, config_hash, read_json, remove_orphan_partials
-from umibridge.report import update_report
 
 _ENCODERS: dict[tuple, DinoEncoder] = {}  # one model per process, shared by the shards it runs
 
@@ -166,27 +165,33 @@ class FeatureShardStep:
         return data
 
 
-def _executor(cfg: FeatureConfig, step: FeatureShardStep, tasks: int, logging_dir: Path):
-    executor = ExecutorConfig(kind=cfg.executor, workers=cfg.workers, partition=cfg.slurm_partition,
-                              time=cfg.slurm_time, cpus_per_task=cfg.cpus_per_task, gpus_per_task=cfg.gpus_per_task)
-    return make_executor(executor, [step], tasks, logging_dir, job_name="umibridge-features")
+def run(cfg: FeatureConfig) -> dict[str, Any]:
+    """Plan, compute the missing or invalid shards, write the store index and the card (the stage).
 
+    Returns:
+        The figures: encoder, pooling, shards computed and skipped, frames, bytes, seconds and the
+        per-stage throughput of the shards computed. With ``--executor.kind slurm`` the shards are
+        only submitted: the figures count them, and a re-run when the jobs finish writes the index.
 
-def run_features(cfg: FeatureConfig) -> dict[str, Any]:
-    """Plan, compute the missing or invalid shards, write the store index and the card; returns figures."""
+    Raises:
+        FeatureSourceError: a dataset whose videos cannot be read as asked.
+        EncoderError: a model or pooling that cannot be built.
+    """
     t0 = time.perf_counter()
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     remove_orphan_partials(out)  # shards a killed run left half-written
-    remote = cfg.executor != "local"
+    remote = cfg.executor.kind != "local"
     # Remote tasks run on GPUs: the driver only needs the identity (weights checksum), so keep it on CPU.
     encoder = get_encoder(cfg, device="cpu" if remote else None)
     plans = plan_shards(cfg, encoder)
     todo = [p for p in plans if valid_manifest(out / p.rel_path, p.key) is None]
     if todo:
         tag = hashlib.sha256("".join(p.key.digest() for p in todo).encode()).hexdigest()[:12]
-        _executor(cfg, FeatureShardStep(cfg, todo), len(todo), out / "logs" / f"datatrove-{tag}").run()
-    if cfg.executor == "slurm":
+        logging_dir = out / "logs" / f"datatrove-{tag}"
+        make_executor(cfg.executor, [FeatureShardStep(cfg, todo)], len(todo), logging_dir,
+                      job_name="umibridge-features").run()
+    if cfg.executor.kind == "slurm":
         figures = {"submitted_shards": len(todo), "shards": len(plans), "note": "re-run when the jobs finish"}
         return figures
     index = write_store_index(cfg, encoder, plans)
@@ -208,7 +213,6 @@ def run_features(cfg: FeatureConfig) -> dict[str, Any]:
         "stages": computed.figures(),
         "store": str(out / STORE_INDEX),
     }
-    update_report(cfg.report, "features", figures)
     return figures
 
 
@@ -283,31 +287,3 @@ def render_card(index: dict[str, Any]) -> str:
     }
     return render_template(load_template("feature_shards"), values)
 
-
-def extract_features(
-    datasets_dir: str | Path | None,
-    out: str | Path,
-    model: str = "tiny",
-    cameras: list[str] | None = None,
-    report: str | Path | None = None,
-    **cfg: Any,
-) -> dict[str, Any]:
-    """Python API of the stage (the demo orchestrator's entry point); returns the report figures.
-
-    Args:
-        datasets_dir: folder of LeRobot datasets (or None with ``dataset=PATH`` in ``cfg``).
-        out: cache folder.
-        model: encoder spec (default the random-weight ``tiny`` preset).
-        cameras: camera roles (default all).
-        report: demo ``report.json`` to update (``features`` entry).
-        **cfg: any other :class:`FeatureConfig` field (``pool="8x8"``, ``keep_fps=10``...).
-    """
-    config = FeatureConfig(
-        datasets=None if datasets_dir is None else Path(datasets_dir),
-        out=Path(out),
-        model=model,
-        cameras=cameras,
-        report=None if report is None else Path(report),
-        **cfg,
-    )
-    return run_features(config)

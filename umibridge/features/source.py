@@ -21,6 +21,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+import pyarrow.parquet as pq
 
 from umibridge.io import atomic_write_json, read_json, read_jsonl
 from umibridge.schema import IDENTITY_PATH
@@ -75,8 +76,6 @@ class DatasetVideos:
     @classmethod
     def open(cls, root: str | Path) -> DatasetVideos:
         """Read a dataset's metadata (no frames are decoded)."""
-        import pyarrow.parquet as pq
-
         root = Path(root)
         info_path = root / "meta" / "info.json"
         if not info_path.is_file():

@@ -19,9 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from huggingface_hub import snapshot_download
 
 from umibridge.features.cache import STORE_FORMAT, STORE_INDEX, bf16_bits_to_float32, memmap_shard, shard_intact
-from umibridge.io import read_json
+from umibridge.io import read_json, sha256_file
 
 KINDS = ("cls", "pooled")
 
@@ -133,8 +134,6 @@ class FeatureStore:
         path = Path(path_or_repo_id)
         if path.is_dir():
             return cls(path)
-        from huggingface_hub import snapshot_download
-
         patterns = None
         if allow_patterns is not None:
             patterns = [
@@ -259,8 +258,6 @@ class FeatureStore:
         The index lists every shard's sha256, the encoder identity and the pooling, so two stores
         with the same fingerprint serve the same features; a local folder and its hub pull agree.
         """
-        from umibridge.io import sha256_file
-
         return sha256_file(self.root / STORE_INDEX)
 
     def rows_at(

@@ -8,10 +8,10 @@ from typing import Any
 
 from umibridge.config import parse_config
 from umibridge.features.store import FeatureStoreError
+from umibridge.filtering.activity_masks import ActivityMaskError
 from umibridge.lam.sampling import SamplerError
 from umibridge.lam.table2 import LamEvalConfig, SplitMismatchError, evaluate, table_markdown
 from umibridge.lam.train import FeatureStoreMismatchError
-from umibridge.pairing.activity_masks import ActivityMaskError
 from umibridge.pairing.paired_dataset import PairedDatasetError
 
 STAGE = "evaluate"

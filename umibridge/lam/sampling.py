@@ -31,9 +31,9 @@ from typing import Any
 import numpy as np
 
 from umibridge.features.store import FeatureStore
+from umibridge.filtering.activity_masks import ActivityMasks
 from umibridge.geometry import ARM_DIM, ARM_ORDER, matrix_to_rot6d, rot6d_to_matrix
 from umibridge.io import atomic_path, atomic_write_json, read_json
-from umibridge.pairing.activity_masks import ActivityMasks
 from umibridge.pairing.paired_dataset import PairedDataset
 from umibridge.schema import EE_POSE_KEY, STATE_KEY
 

@@ -95,19 +95,22 @@ class StudyConfig:
 def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
     """Synthesize, convert, encode, pair and filter the study's world (each step resumes or skips)."""
     from umibridge.converters import convert_all
-    from umibridge.features import extract_features
-    from umibridge.pairing import run_pairing
-    from umibridge.pairing.activity import run_filter
+    from umibridge.features import extract
+    from umibridge.features.config_features import FeatureConfig
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
+    from umibridge.pairing import pairing
+    from umibridge.pairing.config_pairing import PairConfig
     from umibridge.synth import generate
 
     out = cfg.out
     raw, datasets = out / "raw", out / "datasets"
     generate(raw, scale=cfg.scale, seed=cfg.world_seed, overwrite=True, workers=cfg.workers)
     convert_all(raw, datasets, workers=cfg.workers)
-    extract_features(datasets, out / "features", model="tiny", progress=False)
+    extract.run(FeatureConfig(datasets=datasets, out=out / "features", model="tiny", progress=False))
     gt = raw / "ground_truth"
-    run_pairing(datasets, out / "features", out / "pairs", ground_truth=gt)
-    run_filter(datasets, out / "filter", ground_truth=gt)
+    pairing.run(PairConfig(datasets=datasets, features=out / "features", out=out / "pairs", ground_truth=gt))
+    activity.run(FilterConfig(datasets=datasets, out=out / "filter", ground_truth=gt))
     return {"datasets": datasets, "features": out / "features", "pairs": out / "pairs", "filter": out / "filter"}
 
 

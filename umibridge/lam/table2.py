@@ -25,6 +25,7 @@ import torch
 
 from umibridge.config import ConfigError
 from umibridge.features.store import FeatureStore
+from umibridge.filtering.activity_masks import ActivityMasks
 from umibridge.io import atomic_write_json, atomic_write_text, read_json
 from umibridge.lam import metrics as m
 from umibridge.lam.config_lam import LamTrainConfig
@@ -33,7 +34,6 @@ from umibridge.lam.model import LamModelConfig, LatentActionModel
 from umibridge.lam.sampling import MixtureSampler, PoseTable, SamplerConfig
 from umibridge.lam.train import CHECKPOINTS, LATEST, FeatureStoreMismatchError, split_episodes
 from umibridge.losses import rot6d_to_matrix
-from umibridge.pairing.activity_masks import ActivityMasks
 from umibridge.pairing.paired_dataset import read_paired_dataset
 from umibridge.pairing.pairing import read_episode_records
 

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 
 from umibridge.features.store import FeatureStore
+from umibridge.filtering.activity_masks import ActivityMasks
 from umibridge.io import append_jsonl, atomic_path, atomic_write_json, read_json, read_jsonl
 from umibridge.lam.config_lam import LamTrainConfig
 from umibridge.lam.losses import LossWeights
 from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count
 from umibridge.lam.sampling import Batch, MixtureSampler, PoseTable, SamplerConfig
-from umibridge.pairing.activity_masks import ActivityMasks
 from umibridge.pairing.paired_dataset import read_paired_dataset
 
 CHECKPOINTS = "checkpoints"

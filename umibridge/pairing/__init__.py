@@ -1,7 +1,6 @@
-"""Ego-UMI pairing by DTW in feature space (``umibridge pair``) and the per-arm activity filter
-(``umibridge filter``, :mod:`umibridge.pairing.activity`).
+"""Ego-UMI pairing by DTW in feature space (``umibridge pair``).
+
+:mod:`~umibridge.pairing.config_pairing` holds its config, :mod:`~umibridge.pairing.pairing` the stage
+(``run(cfg) -> figures``), :mod:`~umibridge.pairing.paired_dataset` the paired dataset D_EH^P it
+writes and its reader. The per-arm activity filter is :mod:`umibridge.filtering`.
 """
-
-from umibridge.pairing.pairing import run_pairing
-
-__all__ = ["run_pairing"]

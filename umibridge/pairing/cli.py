@@ -6,9 +6,10 @@ import re
 import sys
 
 from umibridge.config import parse_config, require_dir
+from umibridge.pairing import pairing
 from umibridge.pairing.config_pairing import PairConfig
 from umibridge.pairing.descriptors import PairingInputError
-from umibridge.pairing.pairing import FeatureStoreUnavailableError, PairingStage
+from umibridge.pairing.pairing import FeatureStoreUnavailableError
 
 _HUB_REPO_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[\w.-]+")
 
@@ -33,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(PairConfig, list(argv or []), prog="umibridge pair")
     try:
         check_input_folders(cfg)
-        summary = PairingStage(cfg).run()
+        summary = pairing.run(cfg)
     except PairingInputError as e:
         print(f"umibridge pair: {type(e).__name__}: {e}", file=sys.stderr)
         return 2

@@ -21,7 +21,6 @@ class PairConfig:
         features: the feature cache folder (read through ``umibridge.features.FeatureStore``).
         out: output folder (pair table, paired dataset, plots, manifest).
         ground_truth: optional ``RAW/ground_truth`` for evaluation (never used for pairing itself).
-        report: optional demo ``report.json`` to update (stage key ``pair``).
         ego_dataset: dataset name of the bare-hand clips.
         umi_dataset: dataset name of the UMI clips.
         camera: camera role compared (the head-mounted view in both).
@@ -29,7 +28,7 @@ class PairConfig:
         feature_kind: ``cls`` tokens, ``pooled`` patches (mean over the patch grid) or ``grid``: the patch
             grid average-pooled to ``grid_side x grid_side`` cells and flattened, which keeps WHERE
             things are. On the small synthetic world ``grid`` 4x4 assigned 27 of 27 true pairs right,
-            CLS 20 (descriptors.py has the table).
+            CLS 20 (docs/pairing.md, "Descriptors").
         grid_side: cells per side of the ``grid`` descriptor (capped at the cached patch grid).
         center: remove the mean descriptor of each group's side (``group``), of each episode
             (``episode``) or nothing (``none``). Bare hands and the UMI gripper look different
@@ -64,7 +63,6 @@ class PairConfig:
     features: Path = Path("outputs/demo/features")
     out: Path = Path("outputs/demo/pairs")
     ground_truth: Path | None = None
-    report: Path | None = None
     ego_dataset: str = "egodex"
     umi_dataset: str = "hifi_umi"
     camera: str = "head"
@@ -88,7 +86,7 @@ class PairConfig:
     overwrite: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("datasets", "features", "out", "ground_truth", "report"):
+        for name in ("datasets", "features", "out", "ground_truth"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 setattr(self, name, Path(value))

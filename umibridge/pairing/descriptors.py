@@ -10,20 +10,8 @@ look of bare hands vs the gripper and of the scene does not swamp what differs b
 and, for the warping path only, appends the time derivative (:func:`with_motion`).
 
 Why a coarse grid: a random-weight ViT keeps WHERE things are in its patch tokens far better than
-in CLS (the tiny encoder's CLS tokens have cosine >= 0.998 to their episode mean). Measured at
-the defaults otherwise (group centring, 10 Hz, tiny random-weight encoder), see docs/pairing.md:
-
-=====================  ==================  ===================================================
-descriptor              small: assigned     small: frame error of the 27 true paths
-                        right (of 27)       (linear-stretch baseline 6.09 frames)
-=====================  ==================  ===================================================
-cls                     20                  12.1 (on the 20)
-pooled (grid 1x1)       23                  16.2 (on the 23)
-grid 2x2                27                  8.8
-grid 4x4                27                  5.7
-grid 8x8                21                  5.0 (on the 21)
-grid 4x4 + motion 0.3s  26                  3.4 (motion in matching costs one)
-=====================  ==================  ===================================================
+in CLS (the tiny encoder's CLS tokens have cosine >= 0.998 to their episode mean); docs/pairing.md,
+"Descriptors", has the measurements behind the default.
 """
 
 from __future__ import annotations

@@ -217,7 +217,7 @@ def dtw_normalized_costs_torch(
     Returns:
         (Q, R) float64 array of normalised costs.
     """
-    import torch
+    import torch  # only for this backend: at the top it added 4 s to `umibridge pair --help` (numba is the default)
 
     for s in (*queries, *refs):
         _check_pair(s, s)

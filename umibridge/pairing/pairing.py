@@ -10,11 +10,14 @@ Outputs under ``out/`` (every file written atomically):
   (t, t + delta) frame pairs along each path, ``meta/info.json``, ``README.md`` card).
 * ``groups.json``, ``plots/*.png``, ``evaluation.json`` (with ``--ground-truth``), and
   ``manifest.json`` last: the completion record (input hashes, config hash, code version).
+
+:func:`run` is the stage; :mod:`umibridge.pairing.paired_dataset` writes and reads D_EH^P.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -22,12 +25,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
+from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
 from umibridge import __version__
+from umibridge.features import store as feature_cache
 from umibridge.features.cache import STORE_INDEX
 from umibridge.features.store import FeatureStoreError
 from umibridge.io import (
+    _json_default,
     atomic_path,
     atomic_write_json,
     atomic_write_text,
@@ -51,7 +58,10 @@ from umibridge.pairing.descriptors import (
     with_motion,
 )
 from umibridge.pairing.dtw import dtw, dtw_normalized_costs_torch, sqeuclidean_cost
+from umibridge.pairing.evaluation import evaluate_pairs
 from umibridge.pairing.matching import REASON_BELOW_CONFIDENCE, REASON_NOT_ASSIGNED, NullModel, match_group
+from umibridge.pairing.paired_dataset import PAIRED_DATASET_DIR, write_paired_dataset
+from umibridge.pairing.plots import plot_alignment, plot_confidence_histogram
 from umibridge.schema import IDENTITY_PATH
 
 log = logging.getLogger(__name__)
@@ -72,7 +82,7 @@ class MissingEpisodeMetadataError(PairingInputError):
 
 
 class FeatureStoreUnavailableError(PairingInputError):
-    """No feature store was given and ``umibridge.features`` cannot open the cache."""
+    """No feature store was given and :class:`umibridge.features.store.FeatureStore` cannot open the cache."""
 
 
 # ----------------------------------------------------------------------------- inputs
@@ -90,14 +100,9 @@ def read_episode_records(datasets_dir: Path, dataset: str) -> list[dict[str, Any
 
 
 def open_feature_store(features_dir: Path) -> FeatureStore:
-    """Open the real feature cache through ``umibridge.features.FeatureStore``."""
+    """Open the feature cache (a folder or a hub repo id) with :class:`umibridge.features.store.FeatureStore`."""
     try:
-        from umibridge.features import FeatureStore as RealStore  # the features stage
-    except ImportError as e:
-        raise FeatureStoreUnavailableError(f"cannot import umibridge.features.FeatureStore ({e}); pass store=") from e
-    opener = getattr(RealStore, "open", RealStore)
-    try:
-        return opener(features_dir)
+        return feature_cache.FeatureStore.open(features_dir)
     except (LookupError, OSError, ValueError) as e:  # a bad local path falls through to a hub repo id
         raise FeatureStoreUnavailableError(f"cannot open the feature cache {features_dir}: {e}") from e
 
@@ -217,41 +222,27 @@ def _band_steps(cfg: PairConfig, store_fps: dict[str, float]) -> int | None:
     return int(round(cfg.band_s * rate))
 
 
-def run_pairing(
-    datasets_dir: str | Path,
-    features_dir: str | Path | None,
-    out: str | Path,
-    ground_truth: str | Path | None = None,
-    report: str | Path | None = None,
-    store: FeatureStore | None = None,
-    **cfg: Any,
-) -> dict[str, Any]:
-    """Pair ego and UMI episodes and write the pair table and D_EH^P (Python API of ``umibridge pair``).
+def run(cfg: PairConfig, store: FeatureStore | None = None) -> dict[str, Any]:
+    """Pair ego and UMI episodes and write the pair table and D_EH^P (the ``umibridge pair`` stage).
+
+    Skipped, returning the recorded figures, when ``manifest.json`` records the same inputs and config.
 
     Args:
-        datasets_dir: folder with the converted ``egodex`` and ``hifi_umi`` datasets.
-        features_dir: the feature cache (ignored when ``store`` is given).
-        out: output folder.
-        ground_truth: optional ``RAW/ground_truth`` for precision/recall and frame error.
-        report: optional demo report to update under ``pair``.
-        store: an already-open :class:`FeatureStore` (tests, notebooks).
-        **cfg: any other :class:`PairConfig` field.
+        cfg: the stage's config.
+        store: an already-open feature store (e.g. an in-memory one in tests and benchmarks);
+            None opens ``cfg.features``.
 
     Returns:
-        The summary figures (also written to the report and ``manifest.json``).
+        The figures (also recorded in ``manifest.json``): counts, null calibration, rejections by
+        reason, plots and, with ``cfg.ground_truth``, the ``eval_*`` scores.
+
+    Raises:
+        PairingInputError: a missing dataset, feature cache or metadata the stage needs.
     """
-    config = PairConfig(
-        datasets=Path(datasets_dir),
-        features=Path(features_dir or "."),
-        out=Path(out),
-        ground_truth=None if ground_truth is None else Path(ground_truth),
-        report=None if report is None else Path(report),
-        **cfg,
-    )
-    return PairingStage(config, store).run()
+    return _PairingRun(cfg, store).run()
 
 
-class PairingStage:
+class _PairingRun:
     """One run of the pairing stage (see the module docstring for the outputs)."""
 
     def __init__(self, cfg: PairConfig, store: FeatureStore | None = None):
@@ -265,7 +256,7 @@ class PairingStage:
         cfg = self.cfg
         inputs = {d: sha256_file(episodes_path(cfg.datasets, d)) for d in (cfg.ego_dataset, cfg.umi_dataset)}
         inputs["features"] = self._store_fingerprint()
-        algo = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "report", "overwrite", "workers")}
+        algo = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "overwrite", "workers")}
         return {"stage": STAGE, "code_version": __version__, "config_hash": config_hash(algo), "inputs": inputs}
 
     def _store_fingerprint(self) -> str | None:
@@ -299,17 +290,10 @@ class PairingStage:
             old = read_json(manifest_path)
             if {k: old.get(k) for k in identity} == identity:
                 log.info("pair: outputs up to date (%s), skipping", manifest_path)
-                self._update_report(old["summary"])
                 return old["summary"]
         summary = self._compute()
         atomic_write_json(manifest_path, {**identity, "summary": summary})
-        self._update_report(summary)
         return summary
-
-    def _update_report(self, summary: dict[str, Any]) -> None:
-        from umibridge.report import update_report
-
-        update_report(self.cfg.report, STAGE, summary)
 
     # -- the work
     def _compute(self) -> dict[str, Any]:
@@ -457,8 +441,6 @@ class PairingStage:
             null = NullModel.fit(null_costs)
             return null, f"null_groups ({len(null_costs)} groups, {null.n_assignments} assignments)"
         # One group only: the off-assignment costs inside the groups give (m0, s0); no score calibration.
-        from scipy.optimize import linear_sum_assignment
-
         off = []
         for *_, c in solved:
             rows, cols = linear_sum_assignment(c)
@@ -491,13 +473,11 @@ class PairingStage:
     def _write(
         self, episodes, records, group_rows, pair_rows, samples, confidences, null, null_source, first_alignment
     ) -> dict[str, Any]:
-        import pandas as pd
-
         cfg, out = self.cfg, self.out
         write_parquet(out / "pairs.parquet", pd.DataFrame(pair_rows, columns=PAIR_COLUMNS))
         atomic_write_text(out / "candidates.jsonl", "".join(_jsonl(r) for r in records))
         atomic_write_json(out / "groups.json", group_rows)
-        n_samples = write_paired_dataset(out / "ego_umi_pairs", samples, cfg, len(pair_rows))
+        n_samples = write_paired_dataset(out / PAIRED_DATASET_DIR, samples, cfg, len(pair_rows))
         reasons: dict[str, int] = {}
         for r in records:
             if r["decision"] == "rejected":
@@ -521,18 +501,14 @@ class PairingStage:
             "rejected": reasons,
             "rejected_fraction": {k: v / max(1, n_candidates) for k, v in reasons.items()},
             "pairs_table": str(out / "pairs.parquet"),
-            "paired_dataset": str(out / "ego_umi_pairs"),
+            "paired_dataset": str(out / PAIRED_DATASET_DIR),
         }
-        from umibridge.pairing.plots import plot_alignment, plot_confidence_histogram
-
         summary["confidence_histogram_png"] = plot_confidence_histogram(
             out / "plots/confidence_hist.png", confidences, cfg.threshold
         )
         if first_alignment is not None:
             summary["alignment_png"] = plot_alignment(out / "plots/alignment.png", *first_alignment)
         if cfg.ground_truth is not None:
-            from umibridge.pairing.evaluation import evaluate_pairs
-
             evaluation = evaluate_pairs(cfg, pair_rows, episodes)
             atomic_write_json(out / "evaluation.json", evaluation)
             summary.update({f"eval_{k}": v for k, v in evaluation.items() if not isinstance(v, (dict, list))})
@@ -560,27 +536,9 @@ PAIR_COLUMNS = [
     "path_ego_frame",
     "path_umi_frame",
 ]
-SAMPLE_COLUMNS = [
-    "sample_index",
-    "pair_id",
-    "ego_episode_index",
-    "ego_frame_t",
-    "ego_frame_t_delta",
-    "umi_episode_index",
-    "umi_frame_t",
-    "umi_frame_t_delta",
-    "ego_time_s",
-    "umi_time_s",
-    "umi_delta_s",
-    "confidence",
-]
 
 
 def _jsonl(record: dict[str, Any]) -> str:
-    import json
-
-    from umibridge.io import _json_default
-
     return json.dumps(record, sort_keys=True, default=_json_default) + "\n"
 
 
@@ -644,39 +602,3 @@ def aligned_samples(
             }
         )
     return rows
-
-
-def write_paired_dataset(root: Path, samples: list[dict[str, Any]], cfg: PairConfig, n_pairs: int) -> int:
-    """Write D_EH^P: ``data/samples.parquet``, ``meta/info.json`` and the card ``README.md``."""
-    import pandas as pd
-
-    frame = pd.DataFrame(samples, columns=SAMPLE_COLUMNS[1:])
-    frame.insert(0, "sample_index", np.arange(len(frame), dtype=np.int64))
-    with atomic_path(root) as tmp:
-        (tmp / "data").mkdir(parents=True)
-        (tmp / "meta").mkdir()
-        frame.to_parquet(tmp / "data/samples.parquet", index=False)
-        info = {
-            "format": "umibridge.ego_umi_pairs",
-            "schema_version": 1,
-            "n_pairs": n_pairs,
-            "n_samples": len(frame),
-            "ego_dataset": cfg.ego_dataset,
-            "umi_dataset": cfg.umi_dataset,
-            "camera": cfg.camera,
-            "delta_s": cfg.delta_s,
-            "sample_stride_s": cfg.sample_stride_s,
-            "threshold": cfg.threshold,
-            "columns": SAMPLE_COLUMNS,
-            "code_version": __version__,
-        }
-        (tmp / "meta/info.json").write_text(_jsonl(info))
-        (tmp / "README.md").write_text(render_card(info))
-    return len(frame)
-
-
-def render_card(info: dict[str, Any]) -> str:
-    """The dataset card of D_EH^P from the ``ego_umi_pairs`` card template (``{{ key }}`` placeholders)."""
-    from umibridge.cards import load_template, render_template
-
-    return render_template(load_template("ego_umi_pairs"), {"license": "other", **info})

@@ -27,9 +27,9 @@ import numpy as np
 import torch
 
 from umibridge.config import ConfigError
+from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import atomic_write_json
-from umibridge.pairing.activity_masks import ActivityMaskError, ActivityMasks
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""The per-arm activity filter (``umibridge filter``): idle arms out of Stage 1 and UMI validation.
+"""The activity filter stage: per-arm activity masks of every converted dataset.
 
 For every arm (UMI and robot datasets: ``observation.ee_pose``) and every hand (EgoDex:
 ``observation.hand_pose`` wrists) the score is the mean relative translational displacement over
@@ -15,21 +15,24 @@ docs/method.md, Eq. 9 and 10). The data are read straight from
 Outputs under ``out/``: ``masks.parquet`` and ``masks.json`` (dataset -> episode -> arm -> 0/1),
 ``exclusions.jsonl`` (one record per excluded arm or unreadable episode, with its reason),
 ``plots/activity_hist.png``, ``manifest.json`` (the completion record, written last).
+:class:`~umibridge.filtering.activity_masks.ActivityMasks` reads the masks back.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import logging
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
 
 from umibridge import __version__
-from umibridge.config import ConfigError, parse_config
+from umibridge.filtering.activity_masks import MASKS_FILE
+from umibridge.filtering.config_filter import FilterConfig
+from umibridge.filtering.plots import plot_activity_histogram
 from umibridge.geometry import ARM_ORDER, rot6d_to_matrix
 from umibridge.io import (
     arrow_values,
@@ -38,11 +41,10 @@ from umibridge.io import (
     atomic_write_text,
     config_hash,
     read_json,
+    read_jsonl,
     sha256_file,
 )
 from umibridge.schema import IDENTITY_PATH
-
-log = logging.getLogger(__name__)
 
 STAGE = "filter"
 EE_POSE_KEY = "observation.ee_pose"
@@ -58,45 +60,6 @@ REASON_NO_POSE = "no_pose_column"
 
 class ActivityInputError(ValueError):
     """A dataset cannot be read by the activity filter (no info.json, no parquet files)."""
-
-
-@dataclass
-class FilterConfig:
-    """Per-arm activity filter.
-
-    Attributes:
-        datasets: folder of converted LeRobot datasets; every sub-folder with ``meta/info.json`` is filtered.
-        out: output folder.
-        ground_truth: optional ``RAW/ground_truth`` (``index.json`` ``idle_arms``) for evaluation.
-        report: optional demo report to update under ``filter``.
-        include: dataset names to filter (empty = all found).
-        delta_s: the LAM interval in seconds.
-        threshold_m: minimum mean displacement over delta_s, metres; below it the arm is idle.
-            Default 1 cm per 1 s: a resting hand or gripper drifts by millimetres, a working one
-            by several centimetres per second.
-        egodex_world_frame: express EgoDex wrists in the first camera frame (removes head motion).
-        overwrite: recompute even when the completion manifest matches.
-    """
-
-    datasets: Path = Path("outputs/demo/datasets")
-    out: Path = Path("outputs/demo/filter")
-    ground_truth: Path | None = None
-    report: Path | None = None
-    include: list[str] = field(default_factory=list)
-    delta_s: float = 1.0
-    threshold_m: float = 0.01
-    egodex_world_frame: bool = True
-    overwrite: bool = False
-
-    def __post_init__(self) -> None:
-        for name in ("datasets", "out", "ground_truth", "report"):
-            value = getattr(self, name)
-            if value is not None and not isinstance(value, Path):
-                setattr(self, name, Path(value))
-        if self.delta_s <= 0:
-            raise ConfigError(f"delta_s must be > 0, got {self.delta_s}")
-        if self.threshold_m < 0:
-            raise ConfigError(f"threshold_m must be >= 0, got {self.threshold_m}")
 
 
 def mean_displacement(positions: np.ndarray, lag: int) -> float:
@@ -135,8 +98,6 @@ def _dataset_dirs(cfg: FilterConfig) -> list[Path]:
 
 def _read_episodes(dataset_dir: Path, columns: list[str]):
     """Yield (episode_index, {column: (T, d) array}) per episode, reading one parquet file at a time."""
-    import pyarrow.parquet as pq
-
     files = sorted((dataset_dir / "data").glob("**/*.parquet"))
     if not files:
         raise ActivityInputError(f"{dataset_dir}/data has no parquet files")
@@ -158,8 +119,6 @@ def filter_dataset(dataset_dir: Path, cfg: FilterConfig) -> tuple[list[dict[str,
         (mask rows, exclusion records). A mask row: ``dataset, episode_index, arm, kind
         (arm|hand), mean_displacement_m, active``.
     """
-    import pyarrow.parquet as pq
-
     info = read_json(dataset_dir / "meta/info.json")
     fps = float(info["fps"])
     lag = max(1, int(round(cfg.delta_s * fps)))
@@ -221,8 +180,6 @@ def filter_dataset(dataset_dir: Path, cfg: FilterConfig) -> tuple[list[dict[str,
 
 def _evaluate(cfg: FilterConfig, masks: list[dict[str, Any]]) -> dict[str, Any]:
     """Idle arms excluded / active arms kept, against ``index.json``'s ``idle_arms``."""
-    from umibridge.io import read_jsonl
-
     index = read_json(Path(cfg.ground_truth) / "index.json")
     idle = {rec["episode_id"]: set(rec.get("idle_arms") or []) for rec in index}
     ids = {}
@@ -253,45 +210,20 @@ def _identity(cfg: FilterConfig, dirs: list[Path]) -> dict[str, Any]:
     for d in dirs:
         files = sorted((d / "data").glob("**/*.parquet"))
         inputs[d.name] = {str(f.relative_to(d)): sha256_file(f) for f in files}
-    algo = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "report", "overwrite")}
+    algo = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("out", "overwrite")}
     return {"stage": STAGE, "code_version": __version__, "config_hash": config_hash(algo), "inputs": inputs}
 
 
-def run_filter(
-    datasets_dir: str | Path,
-    out: str | Path,
-    ground_truth: str | Path | None = None,
-    report: str | Path | None = None,
-    **cfg: Any,
-) -> dict[str, Any]:
-    """Run the activity filter over every dataset (Python API of ``umibridge filter``).
-
-    Args:
-        datasets_dir: folder of converted LeRobot datasets.
-        out: output folder.
-        ground_truth: optional ``RAW/ground_truth`` to score against the true idle arms.
-        report: optional demo report to update under ``filter``.
-        **cfg: any other :class:`FilterConfig` field.
+def run(cfg: FilterConfig) -> dict[str, Any]:
+    """Score every arm of every dataset, write the masks (skipped when the completion manifest matches).
 
     Returns:
-        The summary figures.
+        The figures: arm trajectories scored and excluded (by reason and dataset), the histogram,
+        and with ``cfg.ground_truth`` the ``eval_*`` scores against the true idle arms.
+
+    Raises:
+        ActivityInputError: a dataset the filter cannot read (or none found).
     """
-    config = FilterConfig(
-        datasets=Path(datasets_dir),
-        out=Path(out),
-        ground_truth=None if ground_truth is None else Path(ground_truth),
-        report=None if report is None else Path(report),
-        **cfg,
-    )
-    return _run(config)
-
-
-def _run(cfg: FilterConfig) -> dict[str, Any]:
-    import pandas as pd
-
-    from umibridge.pairing.plots import plot_activity_histogram
-    from umibridge.report import update_report
-
     out = Path(cfg.out)
     dirs = _dataset_dirs(cfg)
     identity = _identity(cfg, dirs)
@@ -299,7 +231,6 @@ def _run(cfg: FilterConfig) -> dict[str, Any]:
     if not cfg.overwrite and manifest_path.exists():
         old = read_json(manifest_path)
         if {k: old.get(k) for k in identity} == identity:
-            update_report(cfg.report, STAGE, old["summary"])
             return old["summary"]
     masks, exclusions = [], []
     for d in dirs:
@@ -307,7 +238,7 @@ def _run(cfg: FilterConfig) -> dict[str, Any]:
         masks += m
         exclusions += e
     frame = pd.DataFrame(masks, columns=["dataset", "episode_index", "arm", "kind", "mean_displacement_m", "active"])
-    with atomic_path(out / "masks.parquet") as tmp:
+    with atomic_path(out / MASKS_FILE) as tmp:
         frame.to_parquet(tmp, index=False)
     nested: dict[str, dict[str, dict[str, int]]] = {}
     for m in masks:
@@ -328,7 +259,7 @@ def _run(cfg: FilterConfig) -> dict[str, Any]:
         },
         "threshold_m": cfg.threshold_m,
         "delta_s": cfg.delta_s,
-        "masks": str(out / "masks.parquet"),
+        "masks": str(out / MASKS_FILE),
         "activity_histogram_png": plot_activity_histogram(
             out / "plots/activity_hist.png", scores, cfg.threshold_m, cfg.delta_s
         ),
@@ -336,22 +267,5 @@ def _run(cfg: FilterConfig) -> dict[str, Any]:
     if cfg.ground_truth is not None:
         summary.update({f"eval_{k}": v for k, v in _evaluate(cfg, masks).items()})
     atomic_write_json(manifest_path, {**identity, "summary": summary})
-    update_report(cfg.report, STAGE, summary)
     return summary
 
-
-def main(argv: list[str] | None = None) -> int:
-    """``umibridge filter``: per-arm activity masks for every converted dataset."""
-    import sys
-
-    cfg = parse_config(FilterConfig, list(argv or []), prog="umibridge filter")
-    try:
-        summary = _run(cfg)
-    except ActivityInputError as e:
-        print(f"umibridge filter: {type(e).__name__}: {e}", file=sys.stderr)
-        return 2
-    print(
-        f"filter: {summary['n_excluded']}/{summary['n_arm_trajectories']} arm trajectories excluded "
-        f"(threshold {cfg.threshold_m:g} m over {cfg.delta_s:g} s) -> {cfg.out}"
-    )
-    return 0

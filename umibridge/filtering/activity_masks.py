@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 
 from umibridge.geometry import ARM_ORDER
 
@@ -27,8 +28,6 @@ class ActivityMasks:
     """
 
     def __init__(self, path: str | Path) -> None:
-        import pyarrow.parquet as pq
-
         path = Path(path)
         file = path / MASKS_FILE if path.is_dir() else path
         if not file.is_file():

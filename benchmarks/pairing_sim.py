@@ -1,6 +1,7 @@
 """A simulated pairing world: an in-memory feature store of time-warped copies of group templates.
 
-For tests and the benchmark before (or without) the real converted datasets and feature cache.
+The fixture of ``benchmarks/bench_dtw.py`` and ``tests/test_pairing.py``: the pair stage without
+converted datasets or a feature cache (``umibridge.pairing.pairing.run(cfg, store=world.store)``).
 Each group (operator, scene, task) has a smooth template trajectory in feature space; each take
 of the group deviates from it smoothly; the bare-hand and the UMI recording of a take are the
 take's trajectory under two different monotone time warps (different speeds and durations), plus
@@ -11,6 +12,8 @@ and ego-only groups exercise the rejection reasons. The ground truth is written 
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,8 +46,6 @@ class SimFeatureStore:
 
     def fingerprint(self) -> str:
         """Content identity, for the completion manifest."""
-        import hashlib
-
         h = hashlib.sha256()
         for k in sorted(self.features):
             h.update(repr(k).encode())
@@ -167,6 +168,4 @@ def make_sim_world(
 
 
 def _line(record: dict) -> str:
-    import json
-
     return json.dumps(record, sort_keys=True) + "\n"
