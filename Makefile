@@ -46,13 +46,13 @@ datasets: $(STAMP)
 	$(BIN)/umibridge convert all --raw $(OUT)/raw --out $(OUT)/datasets --workers $(WORKERS) --report $(OUT)/report.json
 
 features: $(STAMP)
-	$(BIN)/umibridge features --datasets $(OUT)/datasets --model tiny --out $(OUT)/features --report $(OUT)/report.json
+	$(BIN)/umibridge features --datasets $(OUT)/datasets --model tiny --out $(OUT)/features
 
 pairs: $(STAMP)
 	$(BIN)/umibridge pair --datasets $(OUT)/datasets --features $(OUT)/features --out $(OUT)/pairs \
-		--ground_truth $(OUT)/raw/ground_truth --report $(OUT)/report.json
+		--ground_truth $(OUT)/raw/ground_truth
 	$(BIN)/umibridge filter --datasets $(OUT)/datasets --out $(OUT)/filter \
-		--ground_truth $(OUT)/raw/ground_truth --report $(OUT)/report.json
+		--ground_truth $(OUT)/raw/ground_truth
 
 lam: $(STAMP)
 	$(BIN)/umibridge train-lam --config_path pipelines/lam_cpu_small.yaml --features $(OUT)/features \

@@ -19,7 +19,7 @@ FPS = 10
 N_FRAMES = 40
 
 
-def run_filter(datasets: Path, out: Path, **fields) -> dict:
+def run_stage(datasets: Path, out: Path, **fields) -> dict:
     """The filter stage over the datasets folder ``datasets`` into ``out``; ``fields``: other config fields."""
     return activity.run(FilterConfig(datasets=datasets, out=out, **fields))
 
@@ -82,7 +82,7 @@ def world(tmp_path_factory):
 def test_idle_arms_excluded_active_kept(world):
     root = world
     out = root / "out"
-    summary = run_filter(root / "datasets", out, ground_truth=root / "ground_truth")
+    summary = run_stage(root / "datasets", out, ground_truth=root / "ground_truth")
     assert summary["eval_idle_excluded_fraction"] == 1.0
     assert summary["eval_active_kept_fraction"] == 1.0
     assert summary["n_arm_trajectories"] == 12 and summary["n_excluded"] == 3
@@ -100,10 +100,10 @@ def test_idle_arms_excluded_active_kept(world):
 
 def test_threshold_is_configurable_and_resume_skips(world, tmp_path):
     root = world
-    everything = run_filter(root / "datasets", tmp_path, threshold_m=10.0)
+    everything = run_stage(root / "datasets", tmp_path, threshold_m=10.0)
     assert everything["n_excluded"] == everything["n_arm_trajectories"]
     stamp = (tmp_path / "masks.parquet").stat().st_mtime_ns
-    assert run_filter(root / "datasets", tmp_path, threshold_m=10.0) == everything
+    assert run_stage(root / "datasets", tmp_path, threshold_m=10.0) == everything
     assert (tmp_path / "masks.parquet").stat().st_mtime_ns == stamp
 
 
@@ -112,7 +112,7 @@ def test_cli_and_include(world, tmp_path, capsys):
     assert main(["--datasets", str(root / "datasets"), "--out", str(tmp_path), "--include", "[hifi_umi]"]) == 0
     assert "2/8 arm trajectories excluded" in capsys.readouterr().out
     with pytest.raises(ActivityInputError):
-        run_filter(root / "datasets", tmp_path / "x", include=["marvin"])
+        run_stage(root / "datasets", tmp_path / "x", include=["marvin"])
 
 
 def test_camera_frame_motion_is_removed_with_camera_pose(tmp_path):
@@ -140,8 +140,8 @@ def test_camera_frame_motion_is_removed_with_camera_pose(tmp_path):
         ds.add_frame({"observation.hand_pose": pose[t], "observation.camera_pose": cam[t], "task": "demo"})
     ds.save_episode()
     ds.finalize()
-    world_frame = run_filter(tmp_path / "d", tmp_path / "w")
-    camera_frame = run_filter(tmp_path / "d", tmp_path / "c", egodex_world_frame=False)
+    world_frame = run_stage(tmp_path / "d", tmp_path / "w")
+    camera_frame = run_stage(tmp_path / "d", tmp_path / "c", egodex_world_frame=False)
     assert world_frame["n_excluded"] == 2 and camera_frame["n_excluded"] == 0
 
 
@@ -158,7 +158,7 @@ def test_non_finite_pose_is_an_exclusion_record(tmp_path):
         ds.add_frame({"observation.ee_pose": pose[t], "task": "demo"})
     ds.save_episode()
     ds.finalize()
-    summary = run_filter(tmp_path / "d", tmp_path / "out")
+    summary = run_stage(tmp_path / "d", tmp_path / "out")
     assert summary["excluded_by_reason"] == {"non_finite_pose": 1}
 
 

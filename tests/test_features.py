@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from umibridge.config import ConfigError
+from umibridge.config import ConfigError, parse_config
 from umibridge.executors import ExecutorConfig
 from umibridge.features import extract
 from umibridge.features.cache import STORE_INDEX, memmap_shard
@@ -331,6 +331,10 @@ def test_bad_settings_are_named_errors(datasets_dir, tmp_path):
         FeatureConfig(datasets=datasets_dir, dtype="int8")
     with pytest.raises(ConfigError, match="--datasets"):
         FeatureConfig()
+    with pytest.raises(ConfigError, match="--executor.partition"):
+        parse_config(FeatureConfig, ["--datasets", str(datasets_dir), "--executor.kind", "slurm"])
+    nested = parse_config(FeatureConfig, ["--datasets", str(datasets_dir), "--executor.workers", "3"]).executor
+    assert (nested.workers, nested.cpus_per_task, nested.gpus_per_task, nested.time) == (3, 8, 1, "04:00:00")
     with pytest.raises(EncoderError, match="does not divide"):
         run_stage(datasets_dir, tmp_path, pool="3x3", **TINY)
     with pytest.raises(FeatureSourceError, match="divide the dataset fps"):

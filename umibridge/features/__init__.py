@@ -1,25 +1,10 @@
 """Frozen DINOv2 features of the converted datasets, computed once into a content-addressed shard cache.
 
 :mod:`~umibridge.features.config_features` holds the stage's config, :mod:`~umibridge.features.extract`
-the stage (``run(cfg) -> figures``), :class:`~umibridge.features.store.FeatureStore` the reader.
-``FeatureStore`` and ``DinoEncoder`` are exported lazily: reading a cache (``umibridge.features.store``:
-numpy and safetensors only) must not pay for torch and transformers.
+the stage (``run(cfg) -> figures``), :class:`~umibridge.features.store.FeatureStore` the reader
+(numpy and safetensors-format memory maps: reading a cache never imports torch).
 """
 
-from __future__ import annotations
+from umibridge.features.store import FeatureStore
 
-from typing import Any
-
-__all__ = ["DinoEncoder", "FeatureStore"]
-
-
-def __getattr__(name: str) -> Any:
-    if name == "FeatureStore":
-        from umibridge.features.store import FeatureStore
-
-        return FeatureStore
-    if name == "DinoEncoder":
-        from umibridge.features.encoder import DinoEncoder
-
-        return DinoEncoder
-    raise AttributeError(name)
+__all__ = ["FeatureStore"]

@@ -19,12 +19,8 @@ The writer knows every shape before the first frame is decoded (episode lengths,
 so it writes the header first and streams each batch to its final offset: memory stays bounded by a
 batch, never a whole episode.
 
-**Size formula** (per frame and camera): ``bytes = (n*n + 1) * D * b`` with ``b`` = 2 for fp16/bf16,
-4 for fp32, plus 16 bytes of indices. ViT-B/14 at 224 (D = 768, 16x16 grid) in fp16: full patches
-257 * 768 * 2 = 394,752 B (the 384 KiB of docs/engineering.md plus 1.5 KiB of CLS); 8x8 pooled
-97.5 KiB; 4x4 25.5 KiB; CLS only 1.5 KiB. Kept frames = ceil(length / stride) per episode with
-``stride = dataset_fps / keep_fps``. Whole EgoDex (89.5 M frames at 30 Hz, one view): 35.2 TB full
-at 30 Hz, 11.7 TB at 10 Hz, 2.9 TB 8x8 at 10 Hz, 46 GB CLS-only at 10 Hz (source videos ~2 TB).
+Size per frame and camera: ``(n*n + 1) * D * b`` bytes (``b`` = 2 for fp16/bf16, 4 for fp32) plus
+16 bytes of indices; docs/features.md works it out for DINOv2 and the whole of EgoDex.
 """
 
 from __future__ import annotations

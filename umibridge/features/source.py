@@ -21,7 +21,6 @@ from pathlib import Path
 
 import av
 import numpy as np
-import pyarrow.parquet as pq
 
 from umibridge.io import atomic_write_json, read_json, read_jsonl
 from umibridge.schema import IDENTITY_PATH
@@ -76,6 +75,10 @@ class DatasetVideos:
     @classmethod
     def open(cls, root: str | Path) -> DatasetVideos:
         """Read a dataset's metadata (no frames are decoded)."""
+        # pyarrow here, not at the top: the shard engine imports this module for decode_episode, and
+        # benchmarks/device_features.sh runs the engine on a bare GPU box that may not have pyarrow
+        import pyarrow.parquet as pq
+
         root = Path(root)
         info_path = root / "meta" / "info.json"
         if not info_path.is_file():

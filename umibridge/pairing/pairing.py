@@ -30,8 +30,8 @@ from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
 from umibridge import __version__
-from umibridge.features import store as feature_cache
 from umibridge.features.cache import STORE_INDEX
+from umibridge.features.store import FeatureStore as FeatureCache
 from umibridge.features.store import FeatureStoreError
 from umibridge.io import (
     _json_default,
@@ -102,7 +102,7 @@ def read_episode_records(datasets_dir: Path, dataset: str) -> list[dict[str, Any
 def open_feature_store(features_dir: Path) -> FeatureStore:
     """Open the feature cache (a folder or a hub repo id) with :class:`umibridge.features.store.FeatureStore`."""
     try:
-        return feature_cache.FeatureStore.open(features_dir)
+        return FeatureCache.open(features_dir)
     except (LookupError, OSError, ValueError) as e:  # a bad local path falls through to a hub repo id
         raise FeatureStoreUnavailableError(f"cannot open the feature cache {features_dir}: {e}") from e
 
