@@ -25,7 +25,7 @@ from umibridge.config import ConfigError, parse_config
 from umibridge.executors import ExecutorConfig
 from umibridge.features import extract
 from umibridge.features.cache import STORE_INDEX, memmap_shard
-from umibridge.features.config_features import FeatureConfig
+from umibridge.features.config_features import FeatureConfig, FeatureExecutorConfig
 from umibridge.features.encoder import DinoEncoder, EncoderError, Preprocessing
 from umibridge.features.extract import get_encoder, plan_shards
 from umibridge.features.source import DatasetVideos, FeatureSourceError, decode_episode
@@ -231,7 +231,7 @@ def test_resume_after_sigkill(datasets_dir, tmp_path):
         torch.set_num_threads(1)
         from pathlib import Path
         from umibridge.features import cache, extract
-        from umibridge.features.config_features import FeatureConfig
+        from umibridge.features.config_features import FeatureConfig, FeatureExecutorConfig
         calls = {{"n": 0}}
         real = cache.ShardWriter.write_rows
         def write_rows(self, name, row_start, array):
@@ -332,8 +332,10 @@ def test_bad_settings_are_named_errors(datasets_dir, tmp_path):
     with pytest.raises(ConfigError, match="--datasets"):
         FeatureConfig()
     with pytest.raises(ConfigError, match="--executor.partition"):
-        parse_config(FeatureConfig, ["--datasets", str(datasets_dir), "--executor.kind", "slurm"])
-    nested = parse_config(FeatureConfig, ["--datasets", str(datasets_dir), "--executor.workers", "3"]).executor
+        FeatureConfig(datasets=datasets_dir, executor=FeatureExecutorConfig(kind="slurm"))
+    # one nested flag keeps the stage's other executor defaults
+    argv = ["--datasets", str(datasets_dir), "--executor.workers", "3"]
+    nested = parse_config(FeatureConfig, argv, prog="umibridge features").executor
     assert (nested.workers, nested.cpus_per_task, nested.gpus_per_task, nested.time) == (3, 8, 1, "04:00:00")
     with pytest.raises(EncoderError, match="does not divide"):
         run_stage(datasets_dir, tmp_path, pool="3x3", **TINY)

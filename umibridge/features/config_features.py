@@ -18,6 +18,20 @@ _POOL_SYNTAX = re.compile(r"(\d+)x\1")
 
 
 @dataclass
+class FeatureExecutorConfig(ExecutorConfig):
+    """:class:`~umibridge.executors.ExecutorConfig` with this stage's defaults for a Slurm or Ray task.
+
+    8 CPUs (the decode threads need them), 1 GPU, 4 hours. A subclass rather than a
+    ``default_factory``: draccus builds a nested config from its class defaults as soon as one of
+    its fields is given on the command line, so ``--executor.workers 4`` would have reset the rest.
+    """
+
+    time: str = "04:00:00"
+    cpus_per_task: int = 8
+    gpus_per_task: int | None = 1
+
+
+@dataclass
 class FeatureConfig:
     """Feature extraction settings.
 
@@ -42,8 +56,7 @@ class FeatureConfig:
         decode_workers: PyAV decoding threads per task.
         queue_batches: bound of the decode and write queues, in batches.
         executor: where the shards run (``--executor.kind local|slurm|ray``, ``--executor.workers``
-            parallel tasks, ``--executor.partition`` ...); a Slurm or Ray task gets 8 CPUs (the decode
-            threads need them), 1 GPU and 4 hours by default.
+            parallel tasks, ``--executor.partition`` ...); see :class:`FeatureExecutorConfig`.
         progress: tqdm progress bars.
         hf_cache_dir: Hugging Face cache folder for the model weights (default: the HF default).
     """
@@ -66,9 +79,7 @@ class FeatureConfig:
     batch_size: int = 64
     decode_workers: int = 2
     queue_batches: int = 4
-    executor: ExecutorConfig = field(
-        default_factory=lambda: ExecutorConfig(time="04:00:00", cpus_per_task=8, gpus_per_task=1)
-    )
+    executor: FeatureExecutorConfig = field(default_factory=FeatureExecutorConfig)
     progress: bool = True
     hf_cache_dir: str | None = None
 
