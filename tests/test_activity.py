@@ -1,17 +1,27 @@
 """Activity filter: idle arms excluded, active kept, on real LeRobot datasets written by LeRobot itself."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
 from umibridge.config import ConfigError
+from umibridge.filtering import activity
+from umibridge.filtering.activity import ActivityInputError, mean_displacement
+from umibridge.filtering.activity_masks import ActivityMasks
+from umibridge.filtering.cli import main
+from umibridge.filtering.config_filter import FilterConfig
 from umibridge.geometry import IDENTITY_ROT6D
-from umibridge.pairing.activity import ActivityInputError, FilterConfig, main, mean_displacement, run_filter
 
 FPS = 10
 N_FRAMES = 40
+
+
+def run_stage(datasets: Path, out: Path, **fields) -> dict:
+    """The filter stage over the datasets folder ``datasets`` into ``out``; ``fields``: other config fields."""
+    return activity.run(FilterConfig(datasets=datasets, out=out, **fields))
 
 
 def _track(rng, active: bool) -> np.ndarray:
@@ -72,7 +82,7 @@ def world(tmp_path_factory):
 def test_idle_arms_excluded_active_kept(world):
     root = world
     out = root / "out"
-    summary = run_filter(root / "datasets", out, ground_truth=root / "ground_truth", report=root / "report.json")
+    summary = run_stage(root / "datasets", out, ground_truth=root / "ground_truth")
     assert summary["eval_idle_excluded_fraction"] == 1.0
     assert summary["eval_active_kept_fraction"] == 1.0
     assert summary["n_arm_trajectories"] == 12 and summary["n_excluded"] == 3
@@ -84,15 +94,16 @@ def test_idle_arms_excluded_active_kept(world):
     table = pd.read_parquet(out / "masks.parquet")
     assert set(table.columns) >= {"dataset", "episode_index", "arm", "active", "mean_displacement_m"}
     assert (out / "plots/activity_hist.png").stat().st_size > 0
-    assert json.loads((root / "report.json").read_text())["filter"]["n_excluded"] == 3
+    masks = ActivityMasks(out)  # the reader the trainers use
+    assert masks("hifi_umi", 1).tolist() == [False, True] and masks("egodex", 0).tolist() == [True, False]
 
 
 def test_threshold_is_configurable_and_resume_skips(world, tmp_path):
     root = world
-    everything = run_filter(root / "datasets", tmp_path, threshold_m=10.0)
+    everything = run_stage(root / "datasets", tmp_path, threshold_m=10.0)
     assert everything["n_excluded"] == everything["n_arm_trajectories"]
     stamp = (tmp_path / "masks.parquet").stat().st_mtime_ns
-    assert run_filter(root / "datasets", tmp_path, threshold_m=10.0) == everything
+    assert run_stage(root / "datasets", tmp_path, threshold_m=10.0) == everything
     assert (tmp_path / "masks.parquet").stat().st_mtime_ns == stamp
 
 
@@ -101,7 +112,7 @@ def test_cli_and_include(world, tmp_path, capsys):
     assert main(["--datasets", str(root / "datasets"), "--out", str(tmp_path), "--include", "[hifi_umi]"]) == 0
     assert "2/8 arm trajectories excluded" in capsys.readouterr().out
     with pytest.raises(ActivityInputError):
-        run_filter(root / "datasets", tmp_path / "x", include=["marvin"])
+        run_stage(root / "datasets", tmp_path / "x", include=["marvin"])
 
 
 def test_camera_frame_motion_is_removed_with_camera_pose(tmp_path):
@@ -129,8 +140,8 @@ def test_camera_frame_motion_is_removed_with_camera_pose(tmp_path):
         ds.add_frame({"observation.hand_pose": pose[t], "observation.camera_pose": cam[t], "task": "demo"})
     ds.save_episode()
     ds.finalize()
-    world_frame = run_filter(tmp_path / "d", tmp_path / "w")
-    camera_frame = run_filter(tmp_path / "d", tmp_path / "c", egodex_world_frame=False)
+    world_frame = run_stage(tmp_path / "d", tmp_path / "w")
+    camera_frame = run_stage(tmp_path / "d", tmp_path / "c", egodex_world_frame=False)
     assert world_frame["n_excluded"] == 2 and camera_frame["n_excluded"] == 0
 
 
@@ -147,7 +158,7 @@ def test_non_finite_pose_is_an_exclusion_record(tmp_path):
         ds.add_frame({"observation.ee_pose": pose[t], "task": "demo"})
     ds.save_episode()
     ds.finalize()
-    summary = run_filter(tmp_path / "d", tmp_path / "out")
+    summary = run_stage(tmp_path / "d", tmp_path / "out")
     assert summary["excluded_by_reason"] == {"non_finite_pose": 1}
 
 

@@ -75,6 +75,8 @@ class DatasetVideos:
     @classmethod
     def open(cls, root: str | Path) -> DatasetVideos:
         """Read a dataset's metadata (no frames are decoded)."""
+        # pyarrow here, not at the top: the shard engine imports this module for decode_episode, and
+        # benchmarks/device_features.sh runs the engine on a bare GPU box that may not have pyarrow
         import pyarrow.parquet as pq
 
         root = Path(root)

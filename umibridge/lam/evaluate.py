@@ -25,6 +25,7 @@ import torch
 
 from umibridge.config import ConfigError
 from umibridge.features.store import FeatureStore
+from umibridge.filtering.activity_masks import ActivityMasks
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import atomic_write_json, atomic_write_text, read_json
 from umibridge.lam import metrics as m
@@ -35,7 +36,6 @@ from umibridge.lam.losses import WRIST_VIEWS, arm_slot, swap_arm_latent
 from umibridge.lam.model import LatentActionModel
 from umibridge.lam.sampling import MixtureSampler, PoseTable, SamplerConfig, split_episodes
 from umibridge.losses import rot6d_to_matrix
-from umibridge.pairing.activity_masks import ActivityMasks
 from umibridge.pairing.paired_dataset import PairedDataset, read_paired_dataset
 from umibridge.pairing.pairing import read_episode_records
 from umibridge.pairing.plots import _figure, _save
@@ -327,7 +327,8 @@ def held_out_actions(model: LatentActionModel, tc: LamTrainConfig, store: Featur
     train = umi_targets(train_s, _spaced(train_s.sizes["umi"], PROBE_SAMPLES), BATCH_SIZE)
     out: dict[str, Any] = {"episodes": split["held_out"], "samples": int(len(held["episode"])),
                            **action_figures(decoder_errors(train, held))}
-    for name in ("wrist_rmse", "mean_action_wrist_rmse", "wrist_translation_rmse", "mean_action_wrist_translation_rmse"):
+    for name in ("wrist_rmse", "mean_action_wrist_rmse", "wrist_translation_rmse",
+                 "mean_action_wrist_translation_rmse"):
         out[name] = round(float(np.nanmean([out[f"{name}_{arm}"] for arm in ARMS])), 4)
     return out
 

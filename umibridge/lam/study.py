@@ -104,9 +104,12 @@ def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
         ConvertConfig,
         ConvertExecutorConfig,
     )
-    from umibridge.features import extract_features
-    from umibridge.pairing import run_pairing
-    from umibridge.pairing.activity import run_filter
+    from umibridge.features import extract
+    from umibridge.features.config_features import FeatureConfig
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
+    from umibridge.pairing import pairing
+    from umibridge.pairing.config_pairing import PairConfig
 
     out = cfg.out
     raw, datasets = out / "raw", out / "datasets"
@@ -114,10 +117,10 @@ def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
                                 executor=ExecutorConfig(workers=cfg.workers)))
     converters.run(ConvertConfig(src=raw, out=datasets, sources=list(RAW_FOLDERS), vcodec=ALL_SOURCES_VCODEC,
                                  executor=ConvertExecutorConfig(workers=cfg.workers)))
-    extract_features(datasets, out / "features", model="tiny", progress=False)
+    extract.run(FeatureConfig(datasets=datasets, out=out / "features", model="tiny", progress=False))
     gt = raw / "ground_truth"
-    run_pairing(datasets, out / "features", out / "pairs", ground_truth=gt)
-    run_filter(datasets, out / "filter", ground_truth=gt)
+    pairing.run(PairConfig(datasets=datasets, features=out / "features", out=out / "pairs", ground_truth=gt))
+    activity.run(FilterConfig(datasets=datasets, out=out / "filter", ground_truth=gt))
     return {"datasets": datasets, "features": out / "features", "pairs": out / "pairs", "filter": out / "filter"}
 
 

@@ -28,6 +28,7 @@ from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
 from umibridge.features.store import FeatureStore
+from umibridge.filtering.activity_masks import ActivityMasks
 from umibridge.io import append_jsonl, atomic_path, atomic_write_json, read_json, read_jsonl
 from umibridge.lam.checkpoint import CHECKPOINTS, LATEST, check_fingerprint, latest_checkpoint
 from umibridge.lam.config_lam import LamTrainConfig
@@ -35,7 +36,6 @@ from umibridge.lam.evaluate import SPLIT_FILE, held_out_actions, run_split
 from umibridge.lam.losses import LossWeights
 from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count
 from umibridge.lam.sampling import Batch, MixtureSampler, PoseTable, SamplerConfig
-from umibridge.pairing.activity_masks import ActivityMasks
 from umibridge.pairing.paired_dataset import read_paired_dataset
 from umibridge.pairing.plots import _figure, _save
 
