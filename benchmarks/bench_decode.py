@@ -2,18 +2,18 @@
 
 Writes ``outputs/bench/decode.json``: frames/s of each arm decoding every frame of every episode of a
 224x224 h264 LeRobot dataset to RGB uint8, one thread each (the stage runs one decode thread per
-episode, beside the model). The arms alternate, ``REPEATS`` times, each with >= 2 s of work; the
-record holds min/median/max per arm, the median ratio torchcodec/PyAV, and whether the two decoded
-the same pixels. torchcodec needs FFmpeg's shared libraries: without them the record says so.
+episode, beside the model). The bench contract (benchmarks/timing.py): >= 2 s of work per arm, 5
+interleaved rounds, min / median / max frames/s per arm and the median round ratio torchcodec / PyAV;
+the record also says whether the two decoded the same pixels. Both arms run FFmpeg's own h264
+decoder on one thread and only the wrapper around it differs, so a ratio outside
+``PLAUSIBLE_RATIO`` means one arm skipped or repeated work and fails the bench. torchcodec needs
+FFmpeg's shared libraries: without them the record says so and holds PyAV's frames/s alone.
 """
 
 from __future__ import annotations
 
-import json
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +21,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from timing import check, compare, measure  # noqa: E402  (benchmarks/timing.py: the bench contract)
+
 from umibridge.features.source import DatasetVideos, decode_episode  # noqa: E402
 from umibridge.io import atomic_write_json  # noqa: E402
 
 OUT = REPO / "outputs" / "bench"
-FPS, EPISODES, FRAMES, REPEATS = 30, 4, 150, 5
+FPS, EPISODES, FRAMES = 30, 4, 150
+PLAUSIBLE_RATIO = (0.25, 4.0)  # same decoder, same thread count: the wrappers differ by far less than 4x
 
 
 def make_dataset(root: Path) -> Path:
@@ -70,15 +73,6 @@ def torchcodec_arm(videos: DatasetVideos) -> list[np.ndarray]:
     return out
 
 
-def timed(arm, videos: DatasetVideos) -> tuple[float, list[np.ndarray]]:
-    """frames/s of one pass (repeated until it has run >= 2 s)."""
-    t0, n, frames = time.perf_counter(), 0, []
-    while time.perf_counter() - t0 < 2.0:
-        frames = arm(videos)
-        n += sum(len(f) for f in frames)
-    return n / (time.perf_counter() - t0), frames
-
-
 def main() -> int:  # noqa: D103
     import torch
 
@@ -86,31 +80,37 @@ def main() -> int:  # noqa: D103
     record: dict = {"frames_per_pass": EPISODES * FRAMES, "resolution": "224x224", "codec": "h264"}
     with tempfile.TemporaryDirectory() as tmp:
         videos = DatasetVideos.open(make_dataset(Path(tmp) / "ds"))
+        decoded = {"pyav": pyav_arm(videos)}
         try:
-            torchcodec_arm(videos)
+            decoded["torchcodec"] = torchcodec_arm(videos)
         except Exception as e:  # noqa: BLE001 - no FFmpeg shared libraries: record why, keep the PyAV figure
             record["torchcodec_unavailable"] = f"{type(e).__name__}: {str(e).splitlines()[0][:200]}"
-        rates: dict[str, list[float]] = {"pyav": [], "torchcodec": []}
-        arms = {"pyav": pyav_arm} | ({} if "torchcodec_unavailable" in record else {"torchcodec": torchcodec_arm})
-        decoded = {}
-        for _ in range(REPEATS):
-            for name, arm in arms.items():
-                rate, decoded[name] = timed(arm, videos)
-                rates[name].append(rate)
-    for name, r in rates.items():
-        if r:
-            record[name] = {"frames_per_s_min": round(min(r), 1), "frames_per_s_median": round(statistics.median(r), 1),
-                            "frames_per_s_max": round(max(r), 1)}
+
+        def frames_of(arm):
+            return lambda: sum(len(f) for f in arm(videos))
+
+        if "torchcodec" in decoded:
+            timed = compare(ours=frames_of(torchcodec_arm), baseline=frames_of(pyav_arm))
+            record |= {**timed, "ratio": check(timed["ratio"], *PLAUSIBLE_RATIO, why="same decoder, one thread each"),
+                       "ratio_means": "median over 5 interleaved rounds of torchcodec frames/s over PyAV frames/s",
+                       "pyav_frames_per_s": timed["baseline_throughput"],
+                       "torchcodec_frames_per_s": timed["ours_throughput"]}
+        else:
+            record["pyav_frames_per_s"] = measure(frames_of(pyav_arm))["throughput"]
     if "torchcodec" in decoded:
         a, b = np.concatenate(decoded["pyav"]), np.concatenate(decoded["torchcodec"])
-        diff = np.abs(a.astype(np.int16) - b.astype(np.int16))
-        record["same_pixels"] = bool(a.shape == b.shape and diff.max() == 0)
-        record["max_abs_pixel_diff"] = int(diff.max()) if a.shape == b.shape else None
-        record["ratio_torchcodec_over_pyav"] = round(statistics.median(rates["torchcodec"])
-                                                     / statistics.median(rates["pyav"]), 3)
+        diff = np.abs(a.astype(np.int16) - b.astype(np.int16)) if a.shape == b.shape else None
+        record["same_pixels"] = bool(diff is not None and diff.max() == 0)
+        record["max_abs_pixel_diff"] = None if diff is None else int(diff.max())
     OUT.mkdir(parents=True, exist_ok=True)
     atomic_write_json(OUT / "decode.json", record)
-    print(json.dumps(record, indent=1))
+    if "ratio" in record:
+        print(f"  PyAV {record['pyav_frames_per_s']['median']:.1f} frames/s, torchcodec "
+              f"{record['torchcodec_frames_per_s']['median']:.1f} frames/s, same pixels {record['same_pixels']}")
+        print(f"decode: ratio={record['ratio']:.3f} (torchcodec frames/s over PyAV frames/s, 224x224 h264, one thread)")
+    else:
+        print(f"decode: ratio=n/a (torchcodec unavailable: {record['torchcodec_unavailable']}; PyAV "
+              f"{record['pyav_frames_per_s']['median']:.1f} frames/s)")
     return 0
 
 

@@ -6,9 +6,11 @@ optimizer step fed the way UniVLA-style LAMs train: ``LeRobotDataset`` items at 
 three UMI cameras (pyav decode), then the frozen DINOv2 encoder online. Target >= 10 with the
 tiny encoder; the ViT-B/14-sized encoder with the ``paper`` LAM is reported beside it.
 
-Both arms run in this process on the same dataset, model, batch and samples. Each arm runs for at
-least ``MIN_SECONDS`` per repeat; ``REPEATS`` interleaved repeats give min / median / max steps/s
-and the ratio of the medians. A non-finite or non-positive ratio fails the run.
+Both arms run in this process on the same dataset, model, batch and samples, under the bench
+contract (benchmarks/timing.py: >= 2 s of steps per arm, 5 interleaved rounds, min / median / max
+steps/s, the median round ratio). Both arms take the same training step; the cache arm reads
+memory-mapped features where the other decodes and encodes, so a ratio below 1 is impossible and
+fails the run.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ from __future__ import annotations
 import json
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,8 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from timing import check, compare  # noqa: E402  (benchmarks/timing.py: the bench contract)
 
 from umibridge.features.encoder import DinoEncoder  # noqa: E402
 from umibridge.features.store import FeatureStore  # noqa: E402
@@ -35,7 +38,6 @@ from umibridge.schema import image_key, manipulation_features  # noqa: E402
 
 OUT = REPO / "outputs" / "bench"
 FPS, EPISODES, FRAMES, DELTA_S = 10, 2, 20, 1.0
-MIN_SECONDS, REPEATS = 2.0, 5
 ARMS = [  # (encoder, LAM preset, batch): the demo's tiny encoder, and the paper-size pair
     ("tiny", "cpu-small", 16),
     ("random-vit-b14", "paper", 2),
@@ -87,37 +89,31 @@ def train_step(model, optimizer, features: dict, actions: np.ndarray, mask: np.n
 
 
 def from_cache(model, optimizer, sampler: MixtureSampler) -> float:
-    """Steps/s with batches from the cache."""
-    steps, t0 = 0, time.perf_counter()
-    while steps < 2 or time.perf_counter() - t0 < MIN_SECONDS:
-        b = next(sampler)
-        feats = {v: (torch.from_numpy(x), torch.from_numpy(y)) for v, (x, y) in b.features.items()}
-        train_step(model, optimizer, feats, b.actions, b.arm_mask)
-        steps += 1
-    return steps / (time.perf_counter() - t0)
+    """One training step with a batch from the cache; returns the work done (1 step)."""
+    b = next(sampler)
+    feats = {v: (torch.from_numpy(x), torch.from_numpy(y)) for v, (x, y) in b.features.items()}
+    train_step(model, optimizer, feats, b.actions, b.arm_mask)
+    return 1.0
 
 
 def from_video(model, optimizer, sampler: MixtureSampler, ds, encoder: DinoEncoder) -> float:
-    """Steps/s with the same samples decoded from the LeRobot videos and encoded online."""
+    """One training step with the same samples decoded from the LeRobot videos and encoded online."""
     step_frames = int(DELTA_S * FPS)
-    steps, t0 = 0, time.perf_counter()
-    while steps < 2 or time.perf_counter() - t0 < MIN_SECONDS:
-        b = next(sampler)
-        _, eps, t = sampler.locate(sampler.umi, b.index)
-        starts = [ds.meta.episodes[int(e)]["dataset_from_index"] + int(f) for e, f in zip(eps, t, strict=True)]
-        items = [(ds[s], ds[s + step_frames]) for s in starts]
-        feats = {}
-        with torch.no_grad():
-            for cam in UMI_CAMERAS:
-                pair = []
-                for which in range(2):
-                    frames = torch.stack([it[which][image_key(cam)] for it in items])
-                    pix = encoder.preprocess((frames.permute(0, 2, 3, 1) * 255).round().to(torch.uint8))
-                    pair.append(encoder.encode(pix, "full")[1].float())
-                feats[cam] = tuple(pair)
-        train_step(model, optimizer, feats, b.actions, b.arm_mask)
-        steps += 1
-    return steps / (time.perf_counter() - t0)
+    b = next(sampler)
+    _, eps, t = sampler.locate(sampler.umi, b.index)
+    starts = [ds.meta.episodes[int(e)]["dataset_from_index"] + int(f) for e, f in zip(eps, t, strict=True)]
+    items = [(ds[s], ds[s + step_frames]) for s in starts]
+    feats = {}
+    with torch.no_grad():
+        for cam in UMI_CAMERAS:
+            pair = []
+            for which in range(2):
+                frames = torch.stack([it[which][image_key(cam)] for it in items])
+                pix = encoder.preprocess((frames.permute(0, 2, 3, 1) * 255).round().to(torch.uint8))
+                pair.append(encoder.encode(pix, "full")[1].float())
+            feats[cam] = tuple(pair)
+    train_step(model, optimizer, feats, b.actions, b.arm_mask)
+    return 1.0
 
 
 def bench_arm(dataset: Path, masks: ActivityMasks, tmp: Path, encoder_name: str, preset: str, batch: int) -> dict:
@@ -135,25 +131,18 @@ def bench_arm(dataset: Path, masks: ActivityMasks, tmp: Path, encoder_name: str,
     ds = LeRobotDataset("local/bench_lam", root=dataset, video_backend="pyav")
     cache_sampler = build_sampler(store, dataset, masks, tmp, batch)
     video_sampler = build_sampler(store, dataset, masks, tmp, batch)
-    from_cache(model, optimizer, cache_sampler)  # warm-up (allocator, page cache)
-    cache, video = [], []
-    for _ in range(REPEATS):  # interleaved, so drift in machine load hits both arms alike
-        cache.append(from_cache(model, optimizer, cache_sampler))
-        video.append(from_video(model, optimizer, video_sampler, ds, encoder))
-    ratio = float(np.median(cache) / np.median(video))
-    if not np.isfinite(ratio) or ratio <= 0:
-        raise SystemExit(f"lam_input: impossible ratio {ratio} for {encoder_name}")
-    summary = lambda xs: {"min": min(xs), "median": float(np.median(xs)), "max": max(xs)}  # noqa: E731
-    return {"encoder": encoder.identity.encoder_id, "preset": preset, "batch": batch,
-            "lam_parameters": parameter_count(model)["total"], "cache_steps_per_s": summary(cache),
-            "video_steps_per_s": summary(video), "ratio": ratio, "ratio_per_repeat": [c / v for c, v in
-                                                                                      zip(cache, video, strict=True)]}
+    timed = compare(ours=lambda: from_cache(model, optimizer, cache_sampler),
+                    baseline=lambda: from_video(model, optimizer, video_sampler, ds, encoder))
+    ratio = check(timed["ratio"], low=1.0, why="both arms take the same step; only the cache arm skips decode + encode")
+    return {**timed, "encoder": encoder.identity.encoder_id, "preset": preset, "batch": batch,
+            "lam_parameters": parameter_count(model)["total"], "cache_steps_per_s": timed["ours_throughput"],
+            "video_steps_per_s": timed["baseline_throughput"], "ratio": ratio}
 
 
 def write_result(arms: list[dict]) -> dict:
-    result = {"ratio": arms[0]["ratio"], "ratio_means": "median cache steps/s over median video+encoder steps/s",
-              "threads": torch.get_num_threads(), "device": "cpu", "min_seconds_per_repeat": MIN_SECONDS,
-              "repeats": REPEATS, "arms": arms}
+    result = {"ratio": arms[0]["ratio"], "ratio_means": "median over 5 interleaved rounds of cache steps/s over "
+              "video+encoder steps/s (benchmarks/timing.py)", "threads": torch.get_num_threads(), "device": "cpu",
+              "arms": arms}
     (OUT / "lam_input.json").write_text(json.dumps(result, indent=2) + "\n")
     return result
 

@@ -20,7 +20,7 @@ class ImpossibleRatio(SystemExit):
     """A measured ratio outside its physically possible range: the measurement is broken, not fast."""
 
 
-def _run(fn: Callable[[], float], calls: int) -> tuple[float, float]:
+def run_calls(fn: Callable[[], float], calls: int) -> tuple[float, float]:
     """(seconds, work) of ``calls`` calls; each call returns the work it did (frames, pairs, 1...)."""
     t0 = time.perf_counter()
     work = 0.0
@@ -31,17 +31,25 @@ def _run(fn: Callable[[], float], calls: int) -> tuple[float, float]:
 
 def calibrate(fn: Callable[[], float], min_seconds: float = MIN_SECONDS) -> int:
     """Calls of ``fn`` that take at least ``min_seconds`` (after one warm-up call)."""
-    seconds, _ = _run(fn, 1)  # warm-up: imports, allocators, JIT, page cache
+    seconds, _ = run_calls(fn, 1)  # warm-up: imports, allocators, JIT, page cache
     calls = 1
     while True:
-        seconds, _ = _run(fn, calls)
+        seconds, _ = run_calls(fn, calls)
         if seconds >= min_seconds:
             return calls
         calls = max(calls + 1, int(calls * min_seconds / max(seconds, 1e-9) * 1.1) + 1)
 
 
-def _spread(values: list[float]) -> dict[str, float]:
+def spread(values: list[float]) -> dict[str, float]:
     return {"min": min(values), "median": median(values), "max": max(values)}
+
+
+def measure(fn: Callable[[], float], repeats: int = REPEATS, min_seconds: float = MIN_SECONDS) -> dict:
+    """One arm alone (where there is nothing to compare it with): seconds and throughput per round."""
+    calls = calibrate(fn, min_seconds)
+    rounds = [run_calls(fn, calls) for _ in range(repeats)]
+    return {"calls_per_round": calls, "seconds": spread([s for s, _ in rounds]),
+            "throughput": spread([w / s for s, w in rounds])}
 
 
 def compare(ours: Callable[[], float], baseline: Callable[[], float], repeats: int = REPEATS,
@@ -62,14 +70,14 @@ def compare(ours: Callable[[], float], baseline: Callable[[], float], repeats: i
     rounds: dict[str, list[tuple[float, float]]] = {"ours": [], "baseline": []}
     for _ in range(repeats):
         for name, fn in (("baseline", baseline), ("ours", ours)):
-            rounds[name].append(_run(fn, calls[name]))
+            rounds[name].append(run_calls(fn, calls[name]))
     throughput = {k: [w / s for s, w in v] for k, v in rounds.items()}
     ratios = [o / b for o, b in zip(throughput["ours"], throughput["baseline"], strict=True)]
     return {
         "ratio": median(ratios), "ratios": ratios, "repeats": repeats, "min_seconds": min_seconds,
         **{f"{k}_calls_per_round": calls[k] for k in calls},
-        **{f"{k}_seconds": _spread([s for s, _ in rounds[k]]) for k in rounds},
-        **{f"{k}_throughput": _spread(throughput[k]) for k in throughput},
+        **{f"{k}_seconds": spread([s for s, _ in rounds[k]]) for k in rounds},
+        **{f"{k}_throughput": spread(throughput[k]) for k in throughput},
     }
 
 

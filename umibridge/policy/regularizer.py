@@ -157,8 +157,8 @@ class LatentRegularizer(nn.Module):
                               config.head_heads)
         self.__dict__["teacher"] = teacher  # bypasses nn.Module registration: not a submodule, not in state_dict
 
-    def forward(self, prefix: Tensor, prefix_mask: Tensor, f_t: Tensor, f_next: Tensor, arm_mask: Tensor
-                ) -> RegularizerTerms:
+    def forward(self, prefix: Tensor, prefix_mask: Tensor, f_t: Tensor, f_next: Tensor, arm_mask: Tensor,
+                sample_keys: Tensor | None = None) -> RegularizerTerms:
         """L_align and L_policy-dyn of a batch.
 
         Args:
@@ -167,30 +167,40 @@ class LatentRegularizer(nn.Module):
             f_t: wrist features at t per arm, ``(B, K, *F)``.
             f_next: wrist features at t + Δ, same shape.
             arm_mask: ``(B, K)`` activity mask m_{t,k} (0/1 or bool).
+            sample_keys: ``(B, C)`` integers naming which cached rows each sample read (the same
+                key must mean the same features); with them the frozen teacher's targets are
+                computed once per (sample, arm) and then read from its cache.
         """
         z_hat = self.head(prefix, prefix_mask)
-        batch = z_hat.shape[0]
-        active = arm_mask.bool()
-        rows = active.nonzero(as_tuple=True)
+        batch, arms = z_hat.shape[:2]
+        # Rows of the flattened (sample, arm) axis, in the order (b, k) of the active arms: a gather
+        # by one index is ~10x cheaper than boolean or tuple indexing of the 5-D feature tensors on CPU.
+        flat = arm_mask.bool().reshape(-1).nonzero().squeeze(1)
         # Zero-valued but graph-connected: every head parameter gets a (zero) gradient even in a
         # batch with no active arm, which DDP's gradient reducer requires.
         zero = z_hat.sum() * 0.0
         align = dynamics = zero
-        if rows[0].numel():
-            z_sel, arm = z_hat[rows], rows[1]
-            f_t_sel, f_next_sel = f_t[rows].float(), f_next[rows].float()
+        if flat.numel():
+            everything = flat.numel() == batch * arms
+            pick = (lambda x: x.flatten(0, 1)) if everything else (lambda x: x.flatten(0, 1).index_select(0, flat))
+            z_sel, arm = pick(z_hat), flat % arms
+            f_t_sel, f_next_sel = pick(f_t).float(), pick(f_next).float()
+            keys = None
+            if sample_keys is not None:
+                owners = sample_keys.reshape(batch, -1)[flat // arms].tolist()
+                keys = [(*owner, k) for owner, k in zip(owners, arm.tolist(), strict=True)]
             if self.config.use_align:
-                z_star = self.teacher.wrist_latent(f_t_sel, f_next_sel, arm)
+                z_star = self.teacher.wrist_latent(f_t_sel, f_next_sel, arm, keys)
                 per_arm = 1.0 - F.cosine_similarity(z_sel, z_star, dim=-1)
                 if self.config.gamma:
                     per_arm = per_arm + self.config.gamma * (z_sel - z_star).pow(2).sum(-1)
                 align = per_arm.sum() / batch + zero
             if self.config.use_dynamics:
                 delta_hat = self.teacher.wrist_residual(f_t_sel, z_sel, arm)
-                target = self.teacher.residual_target(f_t_sel, f_next_sel)
+                target = self.teacher.residual_target(f_t_sel, f_next_sel, keys)
                 per_arm = feature_residual_loss(delta_hat, target, beta=self.config.beta, reduction="none")
                 dynamics = per_arm.reshape(per_arm.shape[0], -1).mean(-1).sum() / batch + zero
-        return RegularizerTerms(align=align, dynamics=dynamics, z_hat=z_hat, active_arms=int(rows[0].numel()))
+        return RegularizerTerms(align=align, dynamics=dynamics, z_hat=z_hat, active_arms=int(flat.numel()))
 
     def weights(self, step: int) -> tuple[float, float]:
         """(λ_A, λ_D) at update ``step``; a disabled term has weight 0."""

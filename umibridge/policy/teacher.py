@@ -9,10 +9,15 @@ Per arm k, from the same demonstration's cached wrist features:
 Both domains use the UMI wrist view embedding e_UW: the robot wrist camera plays the role of the
 UMI wrist camera (same gripper, same mount). The teacher is kept OUT of the policy's module tree,
 so it is never saved with the policy, never switched to train mode and never seen by the optimizer.
+
+The targets z* and Δf^W depend only on the frozen teacher and the cached features, so given a key
+per sample (which cached pair of rows it read) they are computed once per (sample, arm) and then
+read back from a :class:`TargetCache` (docs/policy.md has the measured saving).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Hashable, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -27,6 +32,9 @@ UMI_WRIST_VIEW = "wrist"
 LATEST = "latest.json"
 STATE = "state.json"
 WEIGHTS = "model.safetensors"
+TARGET_CACHE_BYTES = 2 << 30
+"""Default budget of the teacher-target cache: z* (d floats) and Δf^W (g² x D floats) per (sample, arm);
+2 GiB holds ~1 M demo-size rows or ~40 k rows of a ViT-B/14 cache (48 KiB of Δf each)."""
 
 
 class TeacherLoadError(RuntimeError):
@@ -62,17 +70,58 @@ class FrozenTeacher(Protocol):
 
     latent_dim: int
 
-    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor) -> Tensor:
-        """``z*_k = sg[Q_phi(f^W_t, f^W_{t+Δ})]_k`` of arm ``arm`` per row, ``(N, d)``, no graph."""
+    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor, keys: Sequence[Hashable] | None = None
+                     ) -> Tensor:
+        """``z*_k = sg[Q_phi(f^W_t, f^W_{t+Δ})]_k`` of arm ``arm`` per row, ``(N, d)``, no graph.
+
+        ``keys``: one hashable per row naming its (sample, arm) pair of cached rows; a teacher may
+        return a row computed earlier for the same key.
+        """
         ...
 
     def wrist_residual(self, f_t: Tensor, z: Tensor, arm: Tensor) -> Tensor:
         """``F_omega(f^W_t, z, e_UW)`` with ``z (N, d)`` in slot ``arm``; gradients reach ``z`` only."""
         ...
 
-    def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
-        """``Δf^W`` in the space :meth:`wrist_residual` predicts."""
+    def residual_target(self, f_t: Tensor, f_next: Tensor, keys: Sequence[Hashable] | None = None) -> Tensor:
+        """``Δf^W`` in the space :meth:`wrist_residual` predicts (``keys`` as in :meth:`wrist_latent`)."""
         ...
+
+
+class TargetCache:
+    """Rows of a frozen function of the cached features, memoized by key within a byte budget.
+
+    Once the budget is full, new keys are computed every time and not stored (nothing is evicted:
+    random sampling gives an LRU no better hit rate than keeping the first rows).
+
+    Args:
+        max_bytes: most bytes of stored rows.
+    """
+
+    def __init__(self, max_bytes: int = TARGET_CACHE_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self.hits = self.misses = 0
+        self._rows: dict[Hashable, Tensor] = {}
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def lookup(self, keys: Sequence[Hashable], compute: Callable[[Tensor], Tensor]) -> Tensor:
+        """The row of every key; ``compute(index)`` gives the rows at ``index`` (a LongTensor) for the misses."""
+        missing = [i for i, key in enumerate(keys) if key not in self._rows]
+        self.hits += len(keys) - len(missing)
+        self.misses += len(missing)
+        fresh: dict[int, Tensor] = {}
+        if missing:
+            rows = compute(torch.tensor(missing, dtype=torch.long))
+            for i, row in zip(missing, rows, strict=True):
+                fresh[i] = row
+                size = row.numel() * row.element_size()
+                if keys[i] not in self._rows and self.bytes + size <= self.max_bytes:
+                    self._rows[keys[i]] = row.clone()  # its own storage: the batch's tensor is freed
+                    self.bytes += size
+        return torch.stack([fresh[i] if i in fresh else self._rows[key] for i, key in enumerate(keys)])
 
 
 class LamTeacher:
@@ -85,9 +134,11 @@ class LamTeacher:
         model: a :class:`Stage1Model`.
         wrist_view: the view embedding used for BOTH domains' wrist features (e_UW).
         delta_s: the Stage 1 interval Δ, if known (the trainer checks the data against it).
+        cache_bytes: budget of each target cache (z*, Δf^W), used where rows come with keys.
     """
 
-    def __init__(self, model: nn.Module, wrist_view: str = UMI_WRIST_VIEW, delta_s: float | None = None) -> None:
+    def __init__(self, model: nn.Module, wrist_view: str = UMI_WRIST_VIEW, delta_s: float | None = None,
+                 cache_bytes: int = TARGET_CACHE_BYTES) -> None:
         if not isinstance(model, Stage1Model):
             raise TeacherLoadError(f"{type(model).__name__} lacks encode / predict_residual / residual_target")
         self.model = model.eval().requires_grad_(False)
@@ -95,10 +146,15 @@ class LamTeacher:
         self.delta_s = delta_s
         cfg = getattr(model, "cfg", None)
         self.latent_dim = int(getattr(model, "latent_dim", None) or cfg.latent_dim)
+        self.latent_cache, self.residual_cache = TargetCache(cache_bytes), TargetCache(cache_bytes)
 
     def to(self, device: torch.device | str) -> LamTeacher:
-        """Move the frozen model (dtype unchanged: the teacher runs in float32)."""
+        """Move the frozen model (dtype unchanged: the teacher runs in float32); a move empties the caches."""
+        before = next(self.model.parameters(), torch.empty(0)).device
         self.model.to(device)
+        if next(self.model.parameters(), torch.empty(0)).device != before:
+            self.latent_cache = TargetCache(self.latent_cache.max_bytes)
+            self.residual_cache = TargetCache(self.residual_cache.max_bytes)
         return self
 
     def _frozen(self) -> nn.Module:
@@ -106,8 +162,14 @@ class LamTeacher:
             self.model.eval()
         return self.model
 
-    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor) -> Tensor:
-        """z* under ``no_grad``: the target carries no graph into the teacher or the features."""
+    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor, keys: Sequence[Hashable] | None = None
+                     ) -> Tensor:
+        """z* under ``inference_mode``: the target carries no graph into the teacher or the features.
+
+        With ``keys`` (one per row), rows seen before come from :attr:`latent_cache`.
+        """
+        if keys is not None:
+            return self.latent_cache.lookup(keys, lambda i: self.wrist_latent(f_t[i], f_next[i], arm[i]))
         self._frozen()
         with torch.inference_mode():  # a target: no graph, no version counters
             z = self.model.encode(f_t, f_next)
@@ -126,8 +188,10 @@ class LamTeacher:
         in_slots = z.unsqueeze(1) * slots.unsqueeze(-1).to(z.dtype)  # the absent slot is dropped by the FDM
         return self.model.predict_residual(f_t, in_slots, self.wrist_view, slots)
 
-    def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
-        """Δf^W on the FDM's grid (no graph)."""
+    def residual_target(self, f_t: Tensor, f_next: Tensor, keys: Sequence[Hashable] | None = None) -> Tensor:
+        """Δf^W on the FDM's grid (no graph); with ``keys``, rows seen before come from :attr:`residual_cache`."""
+        if keys is not None:
+            return self.residual_cache.lookup(keys, lambda i: self.residual_target(f_t[i], f_next[i]))
         self._frozen()
         with torch.inference_mode():
             target = self.model.residual_target(f_t, f_next).float()
