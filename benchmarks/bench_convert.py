@@ -2,15 +2,12 @@
 
 Inputs are written by the real format writers (umibridge.formats) at realistic episode lengths:
 EgoDex 9 s (its mean clip: 829 h over 338 k episodes, docs/formats/public_sources.md), HiFi-UMI 10 s, Marvin
-teleop 20 s; 4 episodes per source, 224x224 output, three cameras where the source has them.
+teleop 20 s; :data:`EPISODES` episodes per source, 224x224 output, three cameras where the source has them.
 
-* For each codec (``libsvtav1``, the converter's and LeRobot's default; ``h264``, the demo's) and
-  each worker count (1; 2 = this machine's cores, as ``make datasets``): conversion time and
-  frames/s per source, from a fresh staging folder.
-* ``encode_only_s``: the SAME output frames encoded alone with the converter's own encoder options
-  (``EpisodeVideoEncoder(...).options`` = LeRobot's streaming settings), the cameras encoding in
-  parallel (one thread each), one episode at a time; ``ratio = encode_only_s / convert_s`` (target
-  >= 0.77).
+* ``encode_only_s``: the SAME output frames (loaded and decoded once, before any timing) encoded
+  alone with the converter's own encoder options (``EpisodeVideoEncoder(...).options`` = LeRobot's
+  streaming settings), the cameras encoding in parallel (one thread each), one episode at a time;
+  ``ratio = encode_only_s / convert_s`` (target >= 0.77).
 * ``decode_only_s``: loading and decoding the source frames alone (the converter's own reader).
   ``ceiling`` is the ratio a pipeline with ZERO overhead would reach on this machine: encode and
   source decode perfectly spread over its cores, ``encode_only_s / max(encode_only_s, (encode CPU
@@ -18,23 +15,28 @@ teleop 20 s; 4 episodes per source, 224x224 output, three cameras where the sour
   target is out of reach of any converter on 2 cores; ``of_ceiling = ratio / ceiling`` is what the
   pipeline itself loses, split into ``extra_cpu_s`` (CPU beyond the encode and decode alone: the
   unit's video decode check, LeRobot's bookkeeping, the assembly) and ``cores_busy`` (CPU / wall).
-* The headline ``ratio`` is the converter's defaults (libsvtav1, 1 worker), summed over the three sources.
-  This 2-core machine is noisy: the same encode-alone ran 10.5 to 14.5 s within an hour, so the
-  headline's encode-alone and conversion alternate :data:`HEADLINE_REPEATS` times per source and
-  each keeps its fastest run (``timeit``'s rule: slower runs measure other load, not the code). The
-  other configurations run once.
+* The headline ``ratio`` is the converter's defaults (libsvtav1, 1 worker) over the three sources
+  together, under the bench contract (benchmarks/timing.py): a round of each arm converts (or
+  encodes) every source, >= 2 s, 5 interleaved rounds, the median round ratio; per-source figures
+  are medians over the rounds. The conversion encodes the same frames with the same options and
+  does more, so a ratio above 1.05 (or an ``of_ceiling`` above 1.05) is impossible and fails.
+* The other configurations (each codec: ``libsvtav1``, the converter's and LeRobot's default, and
+  ``h264``, the demo's; 1 worker and 2 = this machine's cores) run once, as diagnostics.
 * The peers a user would pick instead, on the same episodes and codec (libsvtav1): LeRobot 0.4.4's own
   ``add_frame`` / ``save_episode`` / ``finalize`` path fed by the converter's own loader, once with its
   defaults (frames written as PNG by the image writer, encoded at ``save_episode``) and once with
-  ``streaming_encoding=True``. ``peer_ratio`` = the faster LeRobot path's time / ours (above 1: ours is
-  faster); the peers do none of the unit checks, manifests or resumability, so they are a lower bound on
-  the work. Alternated with our conversion :data:`HEADLINE_REPEATS` times, fastest of each kept.
+  ``streaming_encoding=True``, each run once; the faster of the two is then timed against our
+  conversion under the contract, and ``peer_ratio`` = its time / ours (above 1: ours is faster). The
+  peers do none of the unit checks, manifests or resumability, so they are a lower bound on the work.
 * Peak RSS of a conversion of 10 vs 50 HiFi-UMI episodes, each in its own subprocess (target
   growth < 10%).
+
+Sized for about 10 minutes on 2 quiet cores (the contract's rounds are most of it).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import subprocess
@@ -43,10 +45,15 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from statistics import median
 
 import numpy as np
 
-from umibridge.robots.marvin.kinematics import packaged_kinematics_config
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from timing import check, compare  # noqa: E402  (benchmarks/timing.py: the bench contract)
+
+from umibridge.robots.marvin.kinematics import packaged_kinematics_config  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 KIN_CFG = packaged_kinematics_config()
@@ -54,8 +61,10 @@ RES = "224x224"
 VCODECS = ("libsvtav1", "h264")  # the converter's default first: it gives the headline ratio
 WORKERS = (1, 2)
 HEADLINE = ("libsvtav1", 1)  # the converter's defaults: LeRobot's codec, one worker
-HEADLINE_REPEATS = 3
-EPISODES = 4
+# 2 episodes per source: a round of the conversion arm is ~13 s and of LeRobot's streaming path ~40 s,
+# which keeps the contract's 5 interleaved rounds of both comparisons near 10 minutes on 2 cores.
+EPISODES = 2
+MAX_RATIO = 1.05  # the conversion encodes the same frames with the same options, and does more
 SECONDS = {"egodex": 9.0, "hifi_umi": 10.0, "marvin": 20.0}  # episode lengths (see the module docstring)
 
 
@@ -147,27 +156,21 @@ def cpu_s() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
-def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, float]:
-    """Encode the converter's own output frames with its own encoder options, one episode at a time.
+def load_frames(name: str, src: Path, vcodec: str) -> tuple[list[dict[str, list[np.ndarray]]], dict[str, float]]:
+    """The converter's output frames per episode and camera, through its own loader and decoder.
 
     Returns:
-        ``{encode_s, encode_cpu_s, decode_s, decode_cpu_s, frames}``: wall and CPU seconds (all
-        threads) of the encode alone and of the load + decode alone.
+        The frames, and ``{decode_s, decode_cpu_s, frames}``: wall and CPU seconds (all threads) of
+        the load + decode alone.
     """
-    import av
-
     from umibridge.converters import make_config
     from umibridge.converters.base import get_converter
-    from umibridge.converters.writer import EpisodeVideoEncoder
 
-    av.logging.set_level(av.logging.WARNING)
     conv = get_converter(name)
-    cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, **source_options(name))
-    options = EpisodeVideoEncoder(cfg.fps, vcodec, cfg.encoder_threads).options
-    fig = dict.fromkeys(("encode_s", "encode_cpu_s", "decode_s", "decode_cpu_s", "frames"), 0.0)
-    out.mkdir(parents=True, exist_ok=True)
-    errors: list[BaseException] = []
-    for i, ref in enumerate(conv.discover(cfg)):
+    cfg = make_config(name, src, src.parent / "unused", resolution=RES, vcodec=vcodec, **source_options(name))
+    episodes: list[dict[str, list[np.ndarray]]] = []
+    fig = dict.fromkeys(("decode_s", "decode_cpu_s", "frames"), 0.0)
+    for ref in conv.discover(cfg):
         t0, c0 = time.perf_counter(), cpu_s()
         ep = conv.load(ref, cfg)
         per_cam: dict[str, list[np.ndarray]] = {}
@@ -177,6 +180,29 @@ def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, floa
         fig["decode_s"] += time.perf_counter() - t0
         fig["decode_cpu_s"] += cpu_s() - c0
         fig["frames"] += ep.n_frames
+        episodes.append(per_cam)
+    return episodes, fig
+
+
+def encode_frames(name: str, src: Path, episodes: list[dict[str, list[np.ndarray]]], out: Path, vcodec: str
+                  ) -> dict[str, float]:
+    """Encode decoded frames with the converter's own encoder options, one episode at a time.
+
+    Returns:
+        ``{encode_s, encode_cpu_s, frames}``: wall and CPU seconds (all threads) of the encode.
+    """
+    import av
+
+    from umibridge.converters import make_config
+    from umibridge.converters.writer import EpisodeVideoEncoder
+
+    av.logging.set_level(av.logging.WARNING)
+    cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, **source_options(name))
+    options = EpisodeVideoEncoder(cfg.fps, vcodec, cfg.encoder_threads).options
+    fig = dict.fromkeys(("encode_s", "encode_cpu_s", "frames"), 0.0)
+    out.mkdir(parents=True, exist_ok=True)
+    errors: list[BaseException] = []
+    for i, per_cam in enumerate(episodes):
 
         def encode(key: str, imgs: list[np.ndarray], i: int = i) -> None:
             try:
@@ -201,6 +227,7 @@ def encode_alone(name: str, src: Path, out: Path, vcodec: str) -> dict[str, floa
             raise RuntimeError(f"encode alone failed: {errors[0]!r}") from errors[0]
         fig["encode_s"] += time.perf_counter() - t0
         fig["encode_cpu_s"] += cpu_s() - c0
+        fig["frames"] += len(next(iter(per_cam.values())))
     return fig
 
 
@@ -228,19 +255,23 @@ def lerobot_peer(name: str, src: Path, out: Path, vcodec: str, streaming: bool) 
     return frames, time.perf_counter() - t0
 
 
-def peer_figures(name: str, d: Path, convert) -> dict[str, float]:
-    """Our conversion against both LeRobot peer paths, alternating, fastest of each kept."""
-    best: dict[str, float] = {}
-    for attempt in range(HEADLINE_REPEATS):
-        for arm in ("ours", "lerobot_default", "lerobot_streaming"):
-            if arm == "ours":
-                _, seconds, _ = convert(name, "libsvtav1", 1, 100 + attempt)
-            else:
-                _, seconds = lerobot_peer(name, d / "raw" / name, d / f"peer-{arm}-{attempt}" / name, "libsvtav1",
-                                          streaming=arm == "lerobot_streaming")
-            best[arm] = min(best.get(arm, seconds), seconds)
-    faster = min(best["lerobot_default"], best["lerobot_streaming"])
-    return {**{f"{k}_s": round(v, 3) for k, v in best.items()}, "peer_ratio": round(faster / best["ours"], 3)}
+def peer_figures(sources: list[str], d: Path, convert_round) -> dict:
+    """Both LeRobot peer paths once, then the faster one against our conversion under the contract."""
+    attempts = itertools.count()
+
+    def peer_round(streaming: bool) -> tuple[dict[str, float], int]:
+        seconds, frames = {}, 0
+        for name in sources:
+            got, seconds[name] = lerobot_peer(name, d / "raw" / name, d / f"peer-{next(attempts)}" / name,
+                                              "libsvtav1", streaming=streaming)
+            frames += got
+        return seconds, frames
+
+    once = {arm: peer_round(arm == "lerobot_streaming")[0] for arm in ("lerobot_default", "lerobot_streaming")}
+    faster = min(once, key=lambda arm: sum(once[arm].values()))
+    timed = compare(ours=convert_round, baseline=lambda: peer_round(faster == "lerobot_streaming")[1], calls=1)
+    return {"once_s": {arm: {n: round(v, 3) for n, v in once[arm].items()} for arm in once}, "faster": faster,
+            "peer_ratio": check(timed["ratio"], why="a positive time ratio"), "contract": timed}
 
 
 def peak_rss_kib() -> int:
@@ -296,6 +327,46 @@ def source_figures(frames: int, convert_s: float, convert_cpu_s: float, alone: d
             "ratio": round(ratio, 3), "ceiling": round(ceiling, 3), "of_ceiling": round(ratio / ceiling, 3)}
 
 
+def headline_figures(sources: list[str], d: Path, convert, cores: int) -> tuple[dict, dict, object]:
+    """The headline run under the contract; returns (run figures, encode-alone figures, its convert round)."""
+    frames, decode = {}, {}
+    for name in sources:
+        frames[name], decode[name] = load_frames(name, d / "raw" / name, HEADLINE[0])
+    attempts = itertools.count()
+    rounds: dict[str, list[dict]] = {"convert": [], "alone": []}
+
+    def convert_round() -> int:
+        got = {name: convert(name, *HEADLINE) for name in sources}
+        rounds["convert"].append(got)
+        return sum(f for f, _, _ in got.values())
+
+    def alone_round() -> int:
+        got = {name: encode_frames(name, d / "raw" / name, frames[name], d / f"alone-{next(attempts)}" / name,
+                                   HEADLINE[0])
+               for name in sources}
+        rounds["alone"].append(got)
+        return int(sum(f["frames"] for f in got.values()))
+
+    convert_round()  # warm-up of both arms (allocators, page cache, first-use imports): not timed
+    alone_round()
+    for kept in rounds.values():
+        kept.clear()
+    timed = compare(ours=convert_round, baseline=alone_round, calls=1)
+    ratio = check(timed["ratio"], high=MAX_RATIO, why="the conversion encodes the same frames and does more")
+    run: dict = {"sources": {}, "repeats": timed["repeats"], "contract": timed}
+    alone = {}
+    for name in sources:
+        alone[name] = {**decode[name], **{k: median(r[name][k] for r in rounds["alone"])
+                                          for k in ("encode_s", "encode_cpu_s")}}
+        frames_n = rounds["convert"][0][name][0]
+        assert frames_n == alone[name]["frames"], (frames_n, alone[name]["frames"])
+        convert_s = median(r[name][1] for r in rounds["convert"])
+        convert_cpu = median(r[name][2] for r in rounds["convert"])
+        run["sources"][name] = source_figures(frames_n, convert_s, convert_cpu, alone[name], cores)
+    run["ratio"] = round(ratio, 3)
+    return run, alone, convert_round
+
+
 def main() -> None:
     import torch
 
@@ -313,47 +384,41 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
         sources = write_inputs(d / "raw")
+        attempts = itertools.count()
 
-        def convert(name: str, vcodec: str, workers: int, attempt: int) -> tuple[int, float, float]:
-            out = d / f"out-{vcodec}-{workers}-{attempt}" / name
+        def convert(name: str, vcodec: str, workers: int) -> tuple[int, float, float]:
+            out = d / f"out-{next(attempts)}" / name  # a fresh staging folder every time
             t0, c0 = time.perf_counter(), cpu_s()
             fig = convert_source(name, d / "raw" / name, out, resolution=RES, vcodec=vcodec,
                                  workers=workers, **source_options(name))
             return fig["frames"], time.perf_counter() - t0, cpu_s() - c0
 
-        for vcodec in VCODECS:
-            headline = vcodec == HEADLINE[0]
-            alone: dict[str, dict[str, float]] = {}
-            fastest: dict[tuple[str, int], tuple[int, float, float]] = {}  # (source, workers) -> (frames, s, CPU-s)
-            for name in sources:
-                for attempt in range(HEADLINE_REPEATS if headline else 1):
-                    fig = encode_alone(name, d / "raw" / name, d / f"alone-{attempt}" / name, vcodec)
-                    if name not in alone or fig["encode_s"] < alone[name]["encode_s"]:
-                        alone[name] = fig
-                    if headline:  # each conversion right after its encode-alone run
-                        got = convert(name, vcodec, HEADLINE[1], attempt)
-                        fastest[name, HEADLINE[1]] = min(fastest.get((name, HEADLINE[1]), got), got,
-                                                         key=lambda r: r[1])
+        head, alone_head, convert_round = headline_figures(sources, d, convert, cores)
+        result["runs"][f"{HEADLINE[0]}/workers={HEADLINE[1]}"] = head
+        for vcodec in VCODECS:  # the diagnostics: every other (codec, workers), once
+            alone = alone_head if vcodec == HEADLINE[0] else {}
+            for name in sources if vcodec != HEADLINE[0] else ():
+                frames, decode = load_frames(name, d / "raw" / name, vcodec)
+                alone[name] = {**decode, **encode_frames(name, d / "raw" / name, frames, d / f"alone-{vcodec}" / name,
+                                                         vcodec)}
             for workers in WORKERS:
-                run: dict = {"sources": {}, "repeats": HEADLINE_REPEATS if (vcodec, workers) == HEADLINE else 1}
+                if (vcodec, workers) == HEADLINE:
+                    continue
+                run: dict = {"sources": {}, "repeats": 1}
                 for name in sources:
-                    if (name, workers) not in fastest:
-                        fastest[name, workers] = convert(name, vcodec, workers, 0)
-                    frames, seconds, cpu = fastest[name, workers]
+                    frames, seconds, cpu = convert(name, vcodec, workers)
                     assert frames == alone[name]["frames"], (frames, alone[name]["frames"])
                     run["sources"][name] = source_figures(frames, seconds, cpu, alone[name], cores)
                 total = {k: sum(v[k] for v in run["sources"].values()) for k in ("convert_s", "encode_only_s")}
                 run["ratio"] = round(total["encode_only_s"] / total["convert_s"], 3)
                 result["runs"][f"{vcodec}/workers={workers}"] = run
-        result["peers"] = {name: peer_figures(name, d, convert) for name in sources}
-    head = result["runs"][f"{HEADLINE[0]}/workers={HEADLINE[1]}"]
+        result["peers"] = peer_figures(sources, d, convert_round)
     result["ratio"] = head["ratio"]
-    peers = result["peers"]
-    result["peer_ratio"] = round(sum(min(p["lerobot_default_s"], p["lerobot_streaming_s"]) for p in peers.values())
-                                 / sum(p["ours_s"] for p in peers.values()), 3)
-    result["of_ceiling"] = round(head["ratio"] / (sum(v["encode_only_s"] for v in head["sources"].values())
-                                                  / sum(v["encode_only_s"] / v["ceiling"]
-                                                        for v in head["sources"].values())), 3)
+    result["peer_ratio"] = round(result["peers"]["peer_ratio"], 3)
+    zero_overhead = (sum(v["encode_only_s"] for v in head["sources"].values())
+                     / sum(v["encode_only_s"] / v["ceiling"] for v in head["sources"].values()))
+    result["of_ceiling"] = round(check(head["ratio"] / zero_overhead, high=MAX_RATIO,
+                                       why="no pipeline beats its zero-overhead ceiling"), 3)
     result["of_ceiling_target"] = 0.9
     rss = {}
     for n in (10, 50):
@@ -365,14 +430,14 @@ def main() -> None:
     path = ROOT / "outputs" / "bench" / "convert.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result, indent=2))
     for key, run in result["runs"].items():
         per = ", ".join(f"{n} {v['ratio']} (ceiling {v['ceiling']}, {v['extra_cpu_s']:+} CPU-s, "
                         f"{v['cores_busy']} cores busy)" for n, v in run["sources"].items())
         print(f"  {key}: ratio {run['ratio']}: {per}")
     growth = 100 * result["rss_growth_10_to_50"]
-    print(f"  peers (LeRobot add_frame path time / ours): {result['peer_ratio']}: "
-          + ", ".join(f"{n} {p['peer_ratio']}" for n, p in result["peers"].items()))
+    contract = head["contract"]
+    print(f"  headline rounds {min(contract['ratios']):.3f}-{max(contract['ratios']):.3f}; peers once (s): "
+          f"{json.dumps(result['peers']['once_s'])}; {result['peers']['faster']} time / ours {result['peer_ratio']}")
     print(f"convert: ratio={result['ratio']} (video encoding alone / whole conversion, same frames, "
           f"{HEADLINE[0]}, {HEADLINE[1]} workers; of ceiling {result['of_ceiling']}; LeRobot peer time / ours "
           f"{result['peer_ratio']}; RSS growth 10->50 episodes {growth:.1f}%)")

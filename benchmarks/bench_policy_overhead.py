@@ -84,8 +84,10 @@ def main() -> int:
         return update
 
     naive = update_fn(False)
-    cached = compare(ours=update_fn(True, sample_keys), baseline=naive)
-    uncached = compare(ours=update_fn(True), baseline=naive)
+    # One thread per arm: the CPU clock measures what an update costs, where the wall clock on the shared
+    # box measured its load as well (wall-clock rounds of the same code spread 0.30 to 1.18; timing.py).
+    cached = compare(ours=update_fn(True, sample_keys), baseline=naive, clock="cpu")
+    uncached = compare(ours=update_fn(True), baseline=naive, clock="cpu")
     why = "Ours does Naive's update plus the regularizer"
     ratio = check(cached["ratio"], high=MAX_PLAUSIBLE_RATIO, why=why)
     check(uncached["ratio"], high=MAX_PLAUSIBLE_RATIO, why=why)
@@ -93,11 +95,11 @@ def main() -> int:
     result = {
         **cached,
         "ratio": ratio,
-        "ratio_means": "median over 5 interleaved rounds of Ours updates/s over Naive Co-training updates/s "
-                       "(teacher targets from the target cache)",
+        "ratio_means": "median over 5 interleaved rounds of Ours updates per CPU second over Naive Co-training's "
+                       "(one thread; teacher targets from the target cache); wall_ratio: the same per wall second",
         "target": 0.8,
-        "ours_updates_per_s": cached["ours_throughput"]["median"],
-        "naive_updates_per_s": cached["baseline_throughput"]["median"],
+        "ours_updates_per_cpu_s": cached["ours_calls_per_round"] / cached["ours_cpu_seconds"]["median"],
+        "naive_updates_per_cpu_s": cached["baseline_calls_per_round"] / cached["baseline_cpu_seconds"]["median"],
         "uncached": uncached,
         "uncached_ratio": uncached["ratio"],
         "target_cache": {"entries": len(cache), "hits": cache.hits, "misses": cache.misses, "bytes": cache.bytes
@@ -109,11 +111,11 @@ def main() -> int:
     }
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"  Ours {result['ours_updates_per_s']:.2f} vs Naive {result['naive_updates_per_s']:.2f} updates/s "
-          f"(rounds {min(cached['ratios']):.2f}-{max(cached['ratios']):.2f}); targets recomputed every update: "
-          f"ratio {uncached['ratio']:.2f}; batch {BATCH}")
-    print(f"policy_overhead: ratio={ratio:.2f} (Stage 2 updates/s of Ours over Naive Co-training, same batch "
-          f"and tiny SmolVLA, target 0.8)")
+    print(f"  Ours {result['ours_updates_per_cpu_s']:.2f} vs Naive {result['naive_updates_per_cpu_s']:.2f} updates "
+          f"per CPU second (rounds {min(cached['ratios']):.2f}-{max(cached['ratios']):.2f}; wall clock "
+          f"{cached['wall_ratio']:.2f}); targets recomputed every update: {uncached['ratio']:.2f}; batch {BATCH}")
+    print(f"policy_overhead: ratio={ratio:.2f} (Stage 2 updates per CPU second of Ours over Naive Co-training, one "
+          f"thread, same batch and tiny SmolVLA, target 0.8)")
     return 0
 
 

@@ -4,6 +4,12 @@ Each arm is calibrated to at least ``min_seconds`` of work per repeat (a call is
 has), the two arms alternate for ``repeats`` rounds so that load bursts on a shared machine hit both
 alike, and the ratio is the median of the per-round throughput ratios; min / median / max of every
 arm are reported beside it. A ratio outside what physics allows fails the bench (:func:`check`).
+
+Each round also records the process's CPU seconds. For arms that run on one thread, the ratio of
+throughputs per CPU second (``clock="cpu"``) is what the code costs even where other jobs share the
+cores: at load 16 on 2 cores, the wall-clock rounds of one comparison (bench_policy_overhead) spread
+from 0.39 to 1.18, an impossible ratio among them. On one thread with a core to itself, the wall
+time is the CPU time. Both ratios are always reported.
 """
 
 from __future__ import annotations
@@ -20,6 +26,10 @@ class ImpossibleRatio(SystemExit):
     """A measured ratio outside its physically possible range: the measurement is broken, not fast."""
 
 
+class TooLittleWork(SystemExit):
+    """A round of an arm ran shorter than the contract's ``min_seconds``: its timing is mostly noise."""
+
+
 def run_calls(fn: Callable[[], float], calls: int) -> tuple[float, float]:
     """(seconds, work) of ``calls`` calls; each call returns the work it did (frames, pairs, 1...)."""
     t0 = time.perf_counter()
@@ -29,12 +39,15 @@ def run_calls(fn: Callable[[], float], calls: int) -> tuple[float, float]:
     return time.perf_counter() - t0, work
 
 
-def calibrate(fn: Callable[[], float], min_seconds: float = MIN_SECONDS) -> int:
-    """Calls of ``fn`` that take at least ``min_seconds`` (after one warm-up call)."""
-    seconds, _ = run_calls(fn, 1)  # warm-up: imports, allocators, JIT, page cache
+def calibrate(fn: Callable[[], float], min_seconds: float = MIN_SECONDS, clock: str = "wall") -> int:
+    """Calls of ``fn`` that take at least ``min_seconds`` of ``clock`` (after one warm-up call)."""
+    timer = time.process_time if clock == "cpu" else time.perf_counter
+    run_calls(fn, 1)  # warm-up: imports, allocators, JIT, page cache
     calls = 1
     while True:
-        seconds, _ = run_calls(fn, calls)
+        t0 = timer()
+        run_calls(fn, calls)
+        seconds = timer() - t0
         if seconds >= min_seconds:
             return calls
         calls = max(calls + 1, int(calls * min_seconds / max(seconds, 1e-9) * 1.1) + 1)
@@ -53,30 +66,51 @@ def measure(fn: Callable[[], float], repeats: int = REPEATS, min_seconds: float 
 
 
 def compare(ours: Callable[[], float], baseline: Callable[[], float], repeats: int = REPEATS,
-            min_seconds: float = MIN_SECONDS) -> dict:
+            min_seconds: float = MIN_SECONDS, calls: int | None = None, clock: str = "wall") -> dict:
     """Interleaved throughput of two arms; ``ratio`` = median over rounds of ours ÷ baseline throughput.
 
     Args:
         ours: one call of the measured arm; returns the work done (e.g. frames).
         baseline: one call of the reference arm; returns the work done in the same unit.
         repeats: alternating rounds (at least 5 by the contract).
-        min_seconds: least wall time of each arm per round.
+        min_seconds: least time of each arm per round (of ``clock``: wall, or CPU where "cpu").
+        calls: calls per round of both arms, for calls of many seconds each: no warm-up and no
+            calibration (the caller warms up); a round shorter than ``min_seconds`` then fails
+            the bench (:class:`TooLittleWork`). None: calibrated per arm after a warm-up call.
+        clock: "wall" (throughput per second) or "cpu" (per CPU second of this process, for arms
+            on one thread; see the module docstring) for ``ratio``.
 
     Returns:
-        ``ratio``, ``ratios`` (per round), and per arm the calls per round, seconds and throughput
+        ``ratio`` (by ``clock``), ``ratios`` (per round), ``wall_ratio`` / ``cpu_ratio`` and their
+        rounds, and per arm the calls per round, seconds, CPU seconds and throughput per wall second
         (min / median / max over rounds).
     """
-    calls = {"ours": calibrate(ours, min_seconds), "baseline": calibrate(baseline, min_seconds)}
+    if clock not in ("wall", "cpu"):
+        raise ValueError(f"clock must be 'wall' or 'cpu', not {clock!r}")
+    fns = {"baseline": baseline, "ours": ours}
+    per_round = {k: calls if calls is not None else calibrate(fn, min_seconds, clock) for k, fn in fns.items()}
     rounds: dict[str, list[tuple[float, float]]] = {"ours": [], "baseline": []}
+    cpu: dict[str, list[float]] = {"ours": [], "baseline": []}
     for _ in range(repeats):
-        for name, fn in (("baseline", baseline), ("ours", ours)):
-            rounds[name].append(run_calls(fn, calls[name]))
+        for name, fn in fns.items():
+            c0 = time.process_time()
+            rounds[name].append(run_calls(fn, per_round[name]))
+            cpu[name].append(time.process_time() - c0)
+    shortest = min(s for r in rounds.values() for s, _ in r)
+    if calls is not None and shortest < min_seconds:  # calibrated arms aim at 1.1x min_seconds already
+        raise TooLittleWork(f"a round ran {shortest:.2f} s < {min_seconds} s: give each call more work")
     throughput = {k: [w / s for s, w in v] for k, v in rounds.items()}
-    ratios = [o / b for o, b in zip(throughput["ours"], throughput["baseline"], strict=True)]
+    per_cpu = {k: [w / max(c, 1e-9) for (_, w), c in zip(v, cpu[k], strict=True)] for k, v in rounds.items()}
+    ratios = {name: [o / b for o, b in zip(x["ours"], x["baseline"], strict=True)]
+              for name, x in (("wall", throughput), ("cpu", per_cpu))}
     return {
-        "ratio": median(ratios), "ratios": ratios, "repeats": repeats, "min_seconds": min_seconds,
-        **{f"{k}_calls_per_round": calls[k] for k in calls},
+        "ratio": median(ratios[clock]), "ratios": ratios[clock], "clock": clock,
+        "wall_ratio": median(ratios["wall"]), "wall_ratios": ratios["wall"],
+        "cpu_ratio": median(ratios["cpu"]), "cpu_ratios": ratios["cpu"],
+        "repeats": repeats, "min_seconds": min_seconds,
+        **{f"{k}_calls_per_round": per_round[k] for k in ("ours", "baseline")},
         **{f"{k}_seconds": spread([s for s, _ in rounds[k]]) for k in rounds},
+        **{f"{k}_cpu_seconds": spread(cpu[k]) for k in cpu},
         **{f"{k}_throughput": spread(throughput[k]) for k in throughput},
     }
 
