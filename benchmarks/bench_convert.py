@@ -48,12 +48,9 @@ from pathlib import Path
 from statistics import median
 
 import numpy as np
+from timing import check, compare  # benchmarks/timing.py: the bench contract
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from timing import check, compare  # noqa: E402  (benchmarks/timing.py: the bench contract)
-
-from umibridge.robots.marvin.kinematics import packaged_kinematics_config  # noqa: E402
+from umibridge.robots.marvin.kinematics import packaged_kinematics_config
 
 ROOT = Path(__file__).resolve().parents[1]
 KIN_CFG = packaged_kinematics_config()

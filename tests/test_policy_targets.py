@@ -87,3 +87,23 @@ def test_query_head_attention_equals_torch_multihead_attention():
         q = q + attn(block.norm_q(q), kv, kv, key_padding_mask=~mask, need_weights=False)[0]
         q = q + block.mlp(block.norm_mlp(q))
     assert torch.allclose(ours, head.proj_out(head.norm_out(q)), atol=1e-6)
+
+
+def test_precompute_caches_every_active_arm_identically_and_freezes():
+    f_t, f_next = features(5, 3)
+    mask = torch.tensor([[1, 1], [0, 1], [0, 0], [1, 0], [1, 1]], dtype=torch.float32)
+    samples = [{"wrist.f_t": f_t[i], "wrist.f_next": f_next[i], "wrist.mask": mask[i],
+                "wrist.key": torch.tensor([7, 0, i, i + 10])} for i in range(5)]
+    caches = []
+    for batch_size in (2, 2):  # two runs over the same samples
+        teacher = make_teacher()
+        assert teacher.precompute(iter(samples), batch_size=batch_size) == 6
+        caches.append(teacher)
+    a, b = caches
+    for key in a.latent_cache._rows:
+        assert torch.equal(a.latent_cache._rows[key], b.latent_cache._rows[key])
+        assert torch.equal(a.residual_cache._rows[key], b.residual_cache._rows[key])
+    plain = a.wrist_latent(f_t[:, 1], f_next[:, 1], torch.ones(5, dtype=torch.long))
+    assert torch.allclose(a.latent_cache._rows[(7, 0, 4, 14, 1)], plain[4], atol=1e-6)
+    a.wrist_latent(f_t[:1, 0], f_next[:1, 0], torch.zeros(1, dtype=torch.long), [(7, 0, 9, 19, 0)])
+    assert len(a.latent_cache) == 6  # frozen: an unseen key is computed, not stored

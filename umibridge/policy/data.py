@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
+import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -268,6 +269,13 @@ class Stage2Dataset(torch.utils.data.Dataset):
         item.update(self._wrist(dom, j))
         return item
 
+    def wrist_samples(self) -> Iterator[dict[str, torch.Tensor]]:
+        """Every sample's wrist features, mask and key, in dataset order (the teacher's target cache reads them)."""
+        if self.store is not None:
+            for dom in self.domains:
+                for j in range(len(dom)):
+                    yield self._wrist(dom, j)
+
     def _wrist(self, dom: DomainIndex, j: int) -> dict[str, torch.Tensor]:
         if self.store is None:
             return {"wrist.mask": torch.zeros(len(ARM_ORDER))}
@@ -319,6 +327,8 @@ def wrist_sample(store: Any, dataset: str, episode: int, row: int, next_row: int
         "wrist.f_t": torch.from_numpy(np.stack(first)),
         "wrist.f_next": torch.from_numpy(np.stack(second)),
         "wrist.mask": torch.from_numpy(mask.astype(np.float32)),
+        # which cached rows these are: the frozen teacher's targets are computed once per key and arm
+        "wrist.key": torch.tensor([zlib.crc32(dataset.encode()), episode, row, next_row], dtype=torch.int64),
     }
 
 

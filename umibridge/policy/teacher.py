@@ -17,7 +17,7 @@ read back from a :class:`TargetCache` (docs/policy.md has the measured saving).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -92,7 +92,10 @@ class TargetCache:
     """Rows of a frozen function of the cached features, memoized by key within a byte budget.
 
     Once the budget is full, new keys are computed every time and not stored (nothing is evicted:
-    random sampling gives an LRU no better hit rate than keeping the first rows).
+    random sampling gives an LRU no better hit rate than keeping the first rows). A
+    :meth:`freeze` cache stores nothing more: what a key returns then no longer depends on which
+    batch first met it (a batched matmul's rounding can depend on its row count), so a resumed run
+    computes exactly what an uninterrupted one did.
 
     Args:
         max_bytes: most bytes of stored rows.
@@ -102,7 +105,19 @@ class TargetCache:
         self.max_bytes = max_bytes
         self.bytes = 0
         self.hits = self.misses = 0
+        self.frozen = False
         self._rows: dict[Hashable, Tensor] = {}
+
+    def freeze(self) -> None:
+        """Store no more rows (see the class docstring)."""
+        self.frozen = True
+
+    def full(self) -> bool:
+        """Whether the budget is spent (within one row of a typical size)."""
+        if not self._rows:
+            return self.max_bytes <= 0
+        row = next(iter(self._rows.values()))
+        return self.bytes + row.numel() * row.element_size() > self.max_bytes
 
     def __len__(self) -> int:
         return len(self._rows)
@@ -118,7 +133,7 @@ class TargetCache:
             for i, row in zip(missing, rows, strict=True):
                 fresh[i] = row
                 size = row.numel() * row.element_size()
-                if keys[i] not in self._rows and self.bytes + size <= self.max_bytes:
+                if not self.frozen and keys[i] not in self._rows and self.bytes + size <= self.max_bytes:
                     self._rows[keys[i]] = row.clone()  # its own storage: the batch's tensor is freed
                     self.bytes += size
         return torch.stack([fresh[i] if i in fresh else self._rows[key] for i, key in enumerate(keys)])
@@ -161,6 +176,46 @@ class LamTeacher:
         if self.model.training:  # someone called .train() on it: dropout would make the targets noisy
             self.model.eval()
         return self.model
+
+    def precompute(self, samples: Iterable[dict[str, Tensor]], batch_size: int = 256) -> int:
+        """Fill both target caches from every sample's wrist features, then freeze them.
+
+        The rows go through the teacher in a fixed order and fixed chunks, so two runs over the same
+        samples cache bit-identical targets (see :class:`TargetCache`); a run stops early when the
+        budget is spent, and the rest is computed in each batch.
+
+        Args:
+            samples: dicts with ``wrist.f_t`` / ``wrist.f_next`` ``(K, *F)``, ``wrist.mask`` ``(K,)`` and
+                ``wrist.key`` (the data's per-sample rows; see ``umibridge.policy.data.wrist_sample``).
+            batch_size: rows per teacher call.
+
+        Returns:
+            The (sample, arm) rows cached.
+        """
+        device = next(self.model.parameters()).device
+        chunk: list[tuple[tuple[int, ...], Tensor, Tensor, int]] = []
+
+        def flush() -> None:
+            keys = [c[0] for c in chunk]
+            f_t = torch.stack([c[1] for c in chunk]).to(device).float()
+            f_next = torch.stack([c[2] for c in chunk]).to(device).float()
+            self.wrist_latent(f_t, f_next, torch.tensor([c[3] for c in chunk], device=device), keys)
+            self.residual_target(f_t, f_next, keys)
+            chunk.clear()
+
+        for sample in samples:
+            if self.latent_cache.full() or self.residual_cache.full():
+                break
+            owner = tuple(sample["wrist.key"].tolist())
+            for arm in sample["wrist.mask"].bool().nonzero().flatten().tolist():
+                chunk.append(((*owner, arm), sample["wrist.f_t"][arm], sample["wrist.f_next"][arm], arm))
+            if len(chunk) >= batch_size:
+                flush()
+        if chunk:
+            flush()
+        self.latent_cache.freeze()
+        self.residual_cache.freeze()
+        return len(self.latent_cache)
 
     def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor, keys: Sequence[Hashable] | None = None
                      ) -> Tensor:

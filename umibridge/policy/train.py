@@ -44,7 +44,7 @@ from umibridge.policy.teacher import FrozenTeacher, load_teacher
 
 log = logging.getLogger(__name__)
 
-WRIST_KEYS = ("wrist.f_t", "wrist.f_next", "wrist.mask")
+WRIST_KEYS = ("wrist.f_t", "wrist.f_next", "wrist.mask", "wrist.key")
 CHECKPOINTS = "checkpoints"
 LAST_CHECKPOINT = "last.json"
 
@@ -182,7 +182,7 @@ class Stage2Model(nn.Module):
         terms = None
         if self.regularizer is not None:
             terms = self.regularizer(out.prefix, out.prefix_mask, wrist["wrist.f_t"], wrist["wrist.f_next"],
-                                     wrist["wrist.mask"])
+                                     wrist["wrist.mask"], wrist.get("wrist.key"))
         return stage2_loss(out.loss, terms, weights)
 
 
@@ -362,6 +362,8 @@ def train_policy(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -
                               f"{cfg.data.delta_s}: set --data.delta_s={teacher_delta}")
         prefix_width = adapt_width(policy)
         regularizer = LatentRegularizer(prefix_width, teacher, cfg.regularizer).to(device)
+        if hasattr(teacher, "precompute"):  # z*, Δf^W once per sample: docs/policy.md, regularizer overhead
+            teacher.precompute(dataset.wrist_samples())
     model = Stage2Model(policy, regularizer)
     optimizer, scheduler, grad_clip = build_optimizer(cfg, model)
     start = 0
