@@ -44,10 +44,11 @@ def test_keyed_targets_equal_recomputed_ones_and_are_computed_once():
 
 def test_target_cache_stays_within_its_budget():
     cache = TargetCache(max_bytes=2 * 4 * 4)  # two rows of four float32
-    rows = cache.lookup(list(range(3)), lambda i: i.float()[:, None].expand(-1, 4))
+    cpu = torch.device("cpu")
+    rows = cache.lookup(list(range(3)), lambda i: i.float()[:, None].expand(-1, 4), cpu)
     assert rows[:, 0].tolist() == [0.0, 1.0, 2.0]
     assert len(cache) == 2 and cache.bytes == 32
-    again = cache.lookup([2, 0], lambda i: i.float()[:, None].expand(-1, 4) + 10)  # 2 was never stored
+    again = cache.lookup([2, 0], lambda i: i.float()[:, None].expand(-1, 4) + 10, cpu)  # 2 was never stored
     assert again[:, 0].tolist() == [10.0, 0.0]
 
 

@@ -122,21 +122,24 @@ class TargetCache:
     def __len__(self) -> int:
         return len(self._rows)
 
-    def lookup(self, keys: Sequence[Hashable], compute: Callable[[Tensor], Tensor]) -> Tensor:
-        """The row of every key; ``compute(index)`` gives the rows at ``index`` (a LongTensor) for the misses."""
+    def lookup(self, keys: Sequence[Hashable], compute: Callable[[Tensor], Tensor], device: torch.device) -> Tensor:
+        """The row of every key on ``device``; ``compute(index)`` gives the rows at ``index`` for the misses.
+
+        Stored rows live in host memory, so the budget never competes with the policy for GPU memory.
+        """
         missing = [i for i, key in enumerate(keys) if key not in self._rows]
         self.hits += len(keys) - len(missing)
         self.misses += len(missing)
         fresh: dict[int, Tensor] = {}
         if missing:
-            rows = compute(torch.tensor(missing, dtype=torch.long))
+            rows = compute(torch.tensor(missing, dtype=torch.long, device=device))
             for i, row in zip(missing, rows, strict=True):
                 fresh[i] = row
                 size = row.numel() * row.element_size()
                 if not self.frozen and keys[i] not in self._rows and self.bytes + size <= self.max_bytes:
-                    self._rows[keys[i]] = row.clone()  # its own storage: the batch's tensor is freed
+                    self._rows[keys[i]] = row.to("cpu", copy=True)  # its own storage: the batch is freed
                     self.bytes += size
-        return torch.stack([fresh[i] if i in fresh else self._rows[key] for i, key in enumerate(keys)])
+        return torch.stack([fresh[i] if i in fresh else self._rows[key].to(device) for i, key in enumerate(keys)])
 
 
 class LamTeacher:
@@ -164,12 +167,8 @@ class LamTeacher:
         self.latent_cache, self.residual_cache = TargetCache(cache_bytes), TargetCache(cache_bytes)
 
     def to(self, device: torch.device | str) -> LamTeacher:
-        """Move the frozen model (dtype unchanged: the teacher runs in float32); a move empties the caches."""
-        before = next(self.model.parameters(), torch.empty(0)).device
+        """Move the frozen model (dtype unchanged: the teacher runs in float32); the caches stay in host memory."""
         self.model.to(device)
-        if next(self.model.parameters(), torch.empty(0)).device != before:
-            self.latent_cache = TargetCache(self.latent_cache.max_bytes)
-            self.residual_cache = TargetCache(self.residual_cache.max_bytes)
         return self
 
     def _frozen(self) -> nn.Module:
@@ -224,7 +223,7 @@ class LamTeacher:
         With ``keys`` (one per row), rows seen before come from :attr:`latent_cache`.
         """
         if keys is not None:
-            return self.latent_cache.lookup(keys, lambda i: self.wrist_latent(f_t[i], f_next[i], arm[i]))
+            return self.latent_cache.lookup(keys, lambda i: self.wrist_latent(f_t[i], f_next[i], arm[i]), f_t.device)
         self._frozen()
         with torch.inference_mode():  # a target: no graph, no version counters
             z = self.model.encode(f_t, f_next)
@@ -246,7 +245,7 @@ class LamTeacher:
     def residual_target(self, f_t: Tensor, f_next: Tensor, keys: Sequence[Hashable] | None = None) -> Tensor:
         """Δf^W on the FDM's grid (no graph); with ``keys``, rows seen before come from :attr:`residual_cache`."""
         if keys is not None:
-            return self.residual_cache.lookup(keys, lambda i: self.residual_target(f_t[i], f_next[i]))
+            return self.residual_cache.lookup(keys, lambda i: self.residual_target(f_t[i], f_next[i]), f_t.device)
         self._frozen()
         with torch.inference_mode():
             target = self.model.residual_target(f_t, f_next).float()
