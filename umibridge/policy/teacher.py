@@ -9,10 +9,15 @@ Per arm k, from the same demonstration's cached wrist features:
 Both domains use the UMI wrist view embedding e_UW: the robot wrist camera plays the role of the
 UMI wrist camera (same gripper, same mount). The teacher is kept OUT of the policy's module tree,
 so it is never saved with the policy, never switched to train mode and never seen by the optimizer.
+
+The targets z* and Δf^W depend only on the frozen teacher and the cached features, so given a key
+per sample (which cached pair of rows it read) they are computed once per (sample, arm) and then
+read back from a :class:`TargetCache` (docs/policy.md has the measured saving).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Hashable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -27,6 +32,9 @@ UMI_WRIST_VIEW = "wrist"
 LATEST = "latest.json"
 STATE = "state.json"
 WEIGHTS = "model.safetensors"
+TARGET_CACHE_BYTES = 2 << 30
+"""Default budget of the teacher-target cache: z* (d floats) and Δf^W (g² x D floats) per (sample, arm);
+2 GiB holds ~1 M demo-size rows or ~40 k rows of a ViT-B/14 cache (48 KiB of Δf each)."""
 
 
 class TeacherLoadError(RuntimeError):
@@ -62,17 +70,76 @@ class FrozenTeacher(Protocol):
 
     latent_dim: int
 
-    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor) -> Tensor:
-        """``z*_k = sg[Q_phi(f^W_t, f^W_{t+Δ})]_k`` of arm ``arm`` per row, ``(N, d)``, no graph."""
+    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor, keys: Sequence[Hashable] | None = None
+                     ) -> Tensor:
+        """``z*_k = sg[Q_phi(f^W_t, f^W_{t+Δ})]_k`` of arm ``arm`` per row, ``(N, d)``, no graph.
+
+        ``keys``: one hashable per row naming its (sample, arm) pair of cached rows; a teacher may
+        return a row computed earlier for the same key.
+        """
         ...
 
     def wrist_residual(self, f_t: Tensor, z: Tensor, arm: Tensor) -> Tensor:
         """``F_omega(f^W_t, z, e_UW)`` with ``z (N, d)`` in slot ``arm``; gradients reach ``z`` only."""
         ...
 
-    def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
-        """``Δf^W`` in the space :meth:`wrist_residual` predicts."""
+    def residual_target(self, f_t: Tensor, f_next: Tensor, keys: Sequence[Hashable] | None = None) -> Tensor:
+        """``Δf^W`` in the space :meth:`wrist_residual` predicts (``keys`` as in :meth:`wrist_latent`)."""
         ...
+
+
+class TargetCache:
+    """Rows of a frozen function of the cached features, memoized by key within a byte budget.
+
+    Once the budget is full, new keys are computed every time and not stored (nothing is evicted:
+    random sampling gives an LRU no better hit rate than keeping the first rows). A
+    :meth:`freeze` cache stores nothing more: what a key returns then no longer depends on which
+    batch first met it (a batched matmul's rounding can depend on its row count), so a resumed run
+    computes exactly what an uninterrupted one did.
+
+    Args:
+        max_bytes: most bytes of stored rows.
+    """
+
+    def __init__(self, max_bytes: int = TARGET_CACHE_BYTES) -> None:
+        self.max_bytes = max_bytes
+        self.bytes = 0
+        self.hits = self.misses = 0
+        self.frozen = False
+        self._rows: dict[Hashable, Tensor] = {}
+
+    def freeze(self) -> None:
+        """Store no more rows (see the class docstring)."""
+        self.frozen = True
+
+    def full(self) -> bool:
+        """Whether the budget is spent (within one row of a typical size)."""
+        if not self._rows:
+            return self.max_bytes <= 0
+        row = next(iter(self._rows.values()))
+        return self.bytes + row.numel() * row.element_size() > self.max_bytes
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def lookup(self, keys: Sequence[Hashable], compute: Callable[[Tensor], Tensor], device: torch.device) -> Tensor:
+        """The row of every key on ``device``; ``compute(index)`` gives the rows at ``index`` for the misses.
+
+        Stored rows live in host memory, so the budget never competes with the policy for GPU memory.
+        """
+        missing = [i for i, key in enumerate(keys) if key not in self._rows]
+        self.hits += len(keys) - len(missing)
+        self.misses += len(missing)
+        fresh: dict[int, Tensor] = {}
+        if missing:
+            rows = compute(torch.tensor(missing, dtype=torch.long, device=device))
+            for i, row in zip(missing, rows, strict=True):
+                fresh[i] = row
+                size = row.numel() * row.element_size()
+                if not self.frozen and keys[i] not in self._rows and self.bytes + size <= self.max_bytes:
+                    self._rows[keys[i]] = row.to("cpu", copy=True)  # its own storage: the batch is freed
+                    self.bytes += size
+        return torch.stack([fresh[i] if i in fresh else self._rows[key].to(device) for i, key in enumerate(keys)])
 
 
 class LamTeacher:
@@ -85,9 +152,11 @@ class LamTeacher:
         model: a :class:`Stage1Model`.
         wrist_view: the view embedding used for BOTH domains' wrist features (e_UW).
         delta_s: the Stage 1 interval Δ, if known (the trainer checks the data against it).
+        cache_bytes: budget of each target cache (z*, Δf^W), used where rows come with keys.
     """
 
-    def __init__(self, model: nn.Module, wrist_view: str = UMI_WRIST_VIEW, delta_s: float | None = None) -> None:
+    def __init__(self, model: nn.Module, wrist_view: str = UMI_WRIST_VIEW, delta_s: float | None = None,
+                 cache_bytes: int = TARGET_CACHE_BYTES) -> None:
         if not isinstance(model, Stage1Model):
             raise TeacherLoadError(f"{type(model).__name__} lacks encode / predict_residual / residual_target")
         self.model = model.eval().requires_grad_(False)
@@ -95,9 +164,10 @@ class LamTeacher:
         self.delta_s = delta_s
         cfg = getattr(model, "cfg", None)
         self.latent_dim = int(getattr(model, "latent_dim", None) or cfg.latent_dim)
+        self.latent_cache, self.residual_cache = TargetCache(cache_bytes), TargetCache(cache_bytes)
 
     def to(self, device: torch.device | str) -> LamTeacher:
-        """Move the frozen model (dtype unchanged: the teacher runs in float32)."""
+        """Move the frozen model (dtype unchanged: the teacher runs in float32); the caches stay in host memory."""
         self.model.to(device)
         return self
 
@@ -106,8 +176,54 @@ class LamTeacher:
             self.model.eval()
         return self.model
 
-    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor) -> Tensor:
-        """z* under ``no_grad``: the target carries no graph into the teacher or the features."""
+    def precompute(self, samples: Iterable[dict[str, Tensor]], batch_size: int = 256) -> int:
+        """Fill both target caches from every sample's wrist features, then freeze them.
+
+        The rows go through the teacher in a fixed order and fixed chunks, so two runs over the same
+        samples cache bit-identical targets (see :class:`TargetCache`); a run stops early when the
+        budget is spent, and the rest is computed in each batch.
+
+        Args:
+            samples: dicts with ``wrist.f_t`` / ``wrist.f_next`` ``(K, *F)``, ``wrist.mask`` ``(K,)`` and
+                ``wrist.key`` (the data's per-sample rows; see ``umibridge.policy.data.wrist_sample``).
+            batch_size: rows per teacher call.
+
+        Returns:
+            The (sample, arm) rows cached.
+        """
+        device = next(self.model.parameters()).device
+        chunk: list[tuple[tuple[int, ...], Tensor, Tensor, int]] = []
+
+        def flush() -> None:
+            keys = [c[0] for c in chunk]
+            f_t = torch.stack([c[1] for c in chunk]).to(device).float()
+            f_next = torch.stack([c[2] for c in chunk]).to(device).float()
+            self.wrist_latent(f_t, f_next, torch.tensor([c[3] for c in chunk], device=device), keys)
+            self.residual_target(f_t, f_next, keys)
+            chunk.clear()
+
+        for sample in samples:
+            if self.latent_cache.full() or self.residual_cache.full():
+                break
+            owner = tuple(sample["wrist.key"].tolist())
+            for arm in sample["wrist.mask"].bool().nonzero().flatten().tolist():
+                chunk.append(((*owner, arm), sample["wrist.f_t"][arm], sample["wrist.f_next"][arm], arm))
+            if len(chunk) >= batch_size:
+                flush()
+        if chunk:
+            flush()
+        self.latent_cache.freeze()
+        self.residual_cache.freeze()
+        return len(self.latent_cache)
+
+    def wrist_latent(self, f_t: Tensor, f_next: Tensor, arm: Tensor, keys: Sequence[Hashable] | None = None
+                     ) -> Tensor:
+        """z* under ``inference_mode``: the target carries no graph into the teacher or the features.
+
+        With ``keys`` (one per row), rows seen before come from :attr:`latent_cache`.
+        """
+        if keys is not None:
+            return self.latent_cache.lookup(keys, lambda i: self.wrist_latent(f_t[i], f_next[i], arm[i]), f_t.device)
         self._frozen()
         with torch.inference_mode():  # a target: no graph, no version counters
             z = self.model.encode(f_t, f_next)
@@ -126,8 +242,10 @@ class LamTeacher:
         in_slots = z.unsqueeze(1) * slots.unsqueeze(-1).to(z.dtype)  # the absent slot is dropped by the FDM
         return self.model.predict_residual(f_t, in_slots, self.wrist_view, slots)
 
-    def residual_target(self, f_t: Tensor, f_next: Tensor) -> Tensor:
-        """Δf^W on the FDM's grid (no graph)."""
+    def residual_target(self, f_t: Tensor, f_next: Tensor, keys: Sequence[Hashable] | None = None) -> Tensor:
+        """Δf^W on the FDM's grid (no graph); with ``keys``, rows seen before come from :attr:`residual_cache`."""
+        if keys is not None:
+            return self.residual_cache.lookup(keys, lambda i: self.residual_target(f_t[i], f_next[i]), f_t.device)
         self._frozen()
         with torch.inference_mode():
             target = self.model.residual_target(f_t, f_next).float()
