@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "filter": ("umibridge.pairing.activity", "per-arm activity filter (idle arm masks)"),
     "train-lam": ("umibridge.lam.cli", "Stage 1: train the action-anchored LAM"),
     "eval-lam": ("umibridge.lam.cli_eval", "Stage 1: evaluate a LAM (Table II metrics)"),
-    "study": ("umibridge.lam.study", "run a named study end to end (stage1-ablation)"),
+    "study": ("umibridge.lam.study", "run a named study end to end (stage1-ablation, stage2)"),
     "train-policy": ("umibridge.policy.cli", "Stage 2: LAM-regularised VLA post-training"),
     "deploy": ("umibridge.deploy", "run a policy in closed loop on the Marvin (or its simulator)"),
     "publish": ("umibridge.publish", "publish a finalized dataset or feature cache to a hub"),

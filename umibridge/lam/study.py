@@ -25,8 +25,9 @@ from umibridge.config import ConfigError, parse_config
 from umibridge.io import atomic_write_text, read_json
 from umibridge.lam.losses import VARIANTS
 from umibridge.lam.table2 import ARMS
+from umibridge.policy import study as stage2_study
 
-STUDIES = ("stage1-ablation",)
+STUDIES = ("stage1-ablation", "stage2")
 COLUMNS = {  # column -> (how to read it from an eval.json, lower is better)
     "wrist_rmse": (lambda r: np.mean([r["actions"][a]["wrist"]["pose_rmse"] for a in ARMS]), True),
     "gripper": (lambda r: np.mean([r["actions"][a]["wrist"]["gripper_rmse"] for a in ARMS]), True),
@@ -230,6 +231,8 @@ def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[st
 def main(argv: list[str] | None = None) -> int:
     """CLI entry: ``umibridge study stage1-ablation [--out DIR] [--seeds [0,1,2]] ...``."""
     argv = list(argv or [])
+    if argv and argv[0] == "stage2":
+        return stage2_study.main(argv[1:])
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in STUDIES:
         print(f"usage: umibridge study {{{','.join(STUDIES)}}} [options]   (`umibridge study stage1-ablation "
               f"--help` lists them)", file=sys.stderr if argv and argv[0] not in ("-h", "--help") else sys.stdout)

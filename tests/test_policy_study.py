@@ -1,0 +1,124 @@
+"""``umibridge study stage2`` on the tiny world: the table, resume, and the held-out action error metric."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from umibridge.config import ConfigError
+from umibridge.geometry import IDENTITY_ROT6D, arm_slices, matrix_to_rot6d, rotvec_to_matrix
+from umibridge.policy import study
+from umibridge.policy.config_study import Stage2StudyConfig
+
+LEFT, RIGHT = arm_slices("left"), arm_slices("right")
+
+
+@pytest.fixture(scope="module")
+def world(tiny_datasets, tmp_path_factory):
+    """The tiny world's datasets + wrist-camera features (10 fps kept) + activity masks."""
+    from umibridge.features import extract_features
+    from umibridge.pairing.activity import run_filter
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("stage2_study_world")
+    extract_features(tiny_datasets["datasets"], root / "features", cameras=["left_wrist", "right_wrist"],
+                     keep_fps=10)
+    run_filter(tiny_datasets["datasets"], root / "filter")
+    return {"datasets": tiny_datasets["datasets"], "features": root / "features", "filter": root / "filter",
+            "root": root}
+
+
+def still_chunks(n: int, horizon: int, rng: np.random.Generator) -> np.ndarray:
+    """``(n, horizon, 20)`` recorded-like chunks: small random translations, no rotation, random grippers."""
+    chunks = np.zeros((n, horizon, 20))
+    for s in (LEFT, RIGHT):
+        chunks[..., s.pos] = rng.normal(0, 0.004, (n, horizon, 3))
+        chunks[..., s.rot6d] = IDENTITY_ROT6D
+        chunks[..., s.gripper] = rng.uniform(0.0, 0.08, (n, horizon, 1))
+    return chunks
+
+
+def test_metric_is_zero_for_the_recorded_actions_and_matches_a_hand_computation():
+    rng = np.random.default_rng(0)
+    true = still_chunks(4, 3, rng)
+    normalizer = study.fit_normalizer(still_chunks(50, 1, rng)[:, 0])
+    exact = study.action_errors(true.copy(), true, normalizer)  # a policy that outputs the recorded actions
+    for arm in ("left", "right"):
+        assert all(exact[arm][k] == pytest.approx(0.0, abs=1e-9) for k in study.PHYSICAL | study.NORMALISED)
+        assert exact[arm]["n"] == 4
+
+    pred = true.copy()
+    pred[:, 0, LEFT.pos.start] += 0.01  # 1 cm off on the first step: the integrated path stays 1 cm off
+    pred[:, 0, RIGHT.rot6d] = matrix_to_rot6d(rotvec_to_matrix(np.array([0.0, 0.0, np.radians(10.0)])))
+    pred[:, 0, RIGHT.pos] = 0.0  # the turn must not move the right arm's later positions: no translation
+    true[:, :, RIGHT.pos] = 0.0
+    pred[:, :, RIGHT.pos] = 0.0
+    pred[..., RIGHT.gripper] += 0.002
+    errors = study.action_errors(pred, true, normalizer)
+    assert errors["left"]["pos_m"] == pytest.approx(0.01)
+    assert errors["left"]["rot_deg"] == pytest.approx(0.0, abs=1e-6)
+    assert errors["left"]["gripper_m"] == pytest.approx(0.0, abs=1e-12)
+    assert errors["right"]["pos_m"] == pytest.approx(0.0, abs=1e-12)
+    assert errors["right"]["rot_deg"] == pytest.approx(10.0)  # held for every step of the chunk
+    assert errors["right"]["gripper_m"] == pytest.approx(0.002)
+    # normalised: one of the 3 steps x 9 pose dimensions is off by 1 cm / the pooled Δp spread
+    dp_std = normalizer["left"].std[0]
+    assert errors["left"]["pose_rmse"] == pytest.approx(0.01 / dp_std / np.sqrt(27))
+    assert errors["right"]["gripper_rmse"] == pytest.approx(0.002 / normalizer["right"].std[9])
+
+
+def test_config_validation_and_preset_overrides(tmp_path):
+    with pytest.raises(ConfigError, match="arms"):
+        Stage2StudyConfig(arms=["robot_only", "nope"])
+    with pytest.raises(ConfigError, match="held_out_episodes"):
+        Stage2StudyConfig(held_out_episodes=0)
+    with pytest.raises(ConfigError, match="presets not found"):
+        Stage2StudyConfig(presets=tmp_path)
+    cfg = Stage2StudyConfig(world=tmp_path / "w", out=tmp_path / "s", steps=100)
+    assert cfg.teacher == tmp_path / "w/lam" and cfg.dynamics_only_teacher == tmp_path / "s/lam_dynamics_only"
+    ours = study.train_args(cfg, "ours", 1, resume=False)
+    flag = {k: v for k, v in zip(ours[::2], ours[1::2], strict=True)}
+    # the preset's 3k / 2k of 60k, applied to 100 updates
+    assert flag["--regularizer.warmup_steps"] == "5" and flag["--regularizer.ramp_steps"] == "3"
+    assert flag["--teacher"] == str(tmp_path / "w/lam") and flag["--seed"] == flag["--data.seed"] == "1"
+    dyn = study.train_args(cfg, "dynamics_only_teacher", 0, resume=False)
+    assert dyn[dyn.index("--teacher") + 1] == str(tmp_path / "s/lam_dynamics_only")
+    assert "--teacher" not in study.train_args(cfg, "robot_only", 0, resume=False)
+
+
+def test_study_writes_the_table_and_resume_skips_finished_runs(world, tmp_path, monkeypatch):
+    cfg = Stage2StudyConfig(world=world["root"], datasets=world["datasets"], features=world["features"],
+                            filter=world["filter"], out=tmp_path / "study", arms=["robot_only", "naive_cotraining"],
+                            seeds=[0], steps=2, batch_size=2, held_out_episodes=1, eval_frames=4,
+                            results_md=tmp_path / "results/stage2.md")
+    summary = study.run(cfg, ["--steps", "2"])
+    page = cfg.results_md.read_text()
+    for row in ("| robot_only |", "| naive_cotraining |", "| *mean action* |", "| *hold still* |"):
+        assert row in page
+    assert "umibridge study stage2 --steps 2" in page
+    assert cfg.results_md.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert summary["held_out"] == [1] and summary["frames"] == 4
+    for arm in ("left", "right"):
+        cell = summary["table"]["robot_only"][arm]["pos_m"]
+        assert np.isfinite(cell["mean"]) and cell["n"] == 1
+    evaluated = study.run_dir(cfg, "robot_only", 0) / study.EVAL_FILE
+    stamp = evaluated.stat().st_mtime_ns
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished run was trained again")
+
+    monkeypatch.setattr(study.policy_train, "train_policy", no_training)
+    monkeypatch.setattr(study, "predict_chunks", no_training)
+    again = study.run(cfg)
+    assert evaluated.stat().st_mtime_ns == stamp
+    assert again["table"] == summary["table"]
+
+
+def test_a_longer_run_in_the_folder_is_refused(tmp_path):
+    cfg = Stage2StudyConfig(out=tmp_path, arms=["robot_only"], seeds=[0], steps=2)
+    last = study.run_dir(cfg, "robot_only", 0) / "checkpoints/last.json"
+    last.parent.mkdir(parents=True)
+    last.write_text('{"step": 5, "path": "step_000005"}')
+    with pytest.raises(study.StudyError, match="5 updates"):
+        study.train_run(cfg, "robot_only", 0)

@@ -1,0 +1,108 @@
+"""``umibridge study stage2``'s configuration: the arms, seeds and world (see :mod:`umibridge.policy.study`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from umibridge.config import ConfigError
+
+# arm -> preset file under ``presets`` (pipelines/policy_<arm>.yaml).
+ARM_PRESETS: dict[str, str] = {
+    "robot_only": "policy_robot_only.yaml",
+    "umi_only": "policy_umi_only.yaml",
+    "naive_cotraining": "policy_naive_cotraining.yaml",
+    "dynamics_only_teacher": "policy_dynamics_only_teacher.yaml",
+    "ours": "policy_ours.yaml",
+    "robot_only_budget50": "policy_robot_only_budget50.yaml",
+    "naive_budget50": "policy_naive_budget50.yaml",
+    "ours_budget50": "policy_ours_budget50.yaml",
+    "robot_only_budget25": "policy_robot_only_budget25.yaml",
+    "naive_budget25": "policy_naive_budget25.yaml",
+    "ours_budget25": "policy_ours_budget25.yaml",
+    "naive_transfer": "policy_naive_transfer.yaml",
+    "ours_transfer": "policy_ours_transfer.yaml",
+}
+DEFAULT_ARMS = ("robot_only", "umi_only", "naive_cotraining", "dynamics_only_teacher", "ours")
+DYNAMICS_ONLY_ARM = "dynamics_only_teacher"
+
+
+@dataclass
+class Stage2StudyConfig:
+    """The Stage 2 study (``umibridge study stage2 --help``).
+
+    Attributes:
+        out: study folder (``runs/<arm>/seed<k>/``, ``lam_dynamics_only/``, ``study.json``, ``plots/``).
+        world: a demo output folder; ``datasets``, ``features``, ``filter``, ``pairs`` and ``teacher``
+            default to its sub-folders of those names (``teacher``: ``lam``).
+        datasets: converted LeRobot datasets (the UMI and robot ones the presets name).
+        features: feature cache with both datasets' wrist cameras.
+        filter: ``umibridge filter`` output.
+        pairs: ``umibridge pair`` output (only to train the Dynamics-Only-LAM teacher).
+        teacher: the Stage 1 run of the regularized arms.
+        dynamics_only_teacher: a Stage 1 ``dynamics_only`` run for that arm (None:
+            ``out/lam_dynamics_only``, trained with the teacher's own settings if absent).
+        teacher_steps: updates of that Dynamics-Only-LAM run (None: the teacher's own).
+        arms: the arms to train, rows of the table (keys of ``ARM_PRESETS``).
+        presets: the folder of the ``policy_*.yaml`` presets.
+        steps: policy updates per run.
+        batch_size: samples per update.
+        head_width: query head width (None: the preset's 256; 64 fits the 64-wide tiny VLM, as the demo).
+        seeds: training seeds (each sets the policy init, the noise, the sampler and the budget draw).
+        held_out_episodes: the last N robot episodes, never trained on by any arm: the evaluation set.
+        eval_frames: held-out frames evaluated (evenly thinned over the held-out episodes).
+        threads: CPU threads for training and evaluation (1: two threads on a shared 2-core box ran
+            small updates several times slower, from oversubscription).
+        device: "cpu", "cuda" or "auto".
+        results_md: where the table goes (the PNG and JSON go beside it).
+    """
+
+    out: Path = Path("outputs/study_stage2")
+    world: Path = Path("outputs/demo")
+    datasets: Path | None = None
+    features: Path | None = None
+    filter: Path | None = None
+    pairs: Path | None = None
+    teacher: Path | None = None
+    dynamics_only_teacher: Path | None = None
+    teacher_steps: int | None = None
+    arms: list[str] = field(default_factory=lambda: list(DEFAULT_ARMS))
+    presets: Path = Path("pipelines")
+    steps: int = 100
+    batch_size: int = 8
+    head_width: int | None = 64
+    seeds: list[int] = field(default_factory=lambda: [0, 1])
+    held_out_episodes: int = 3
+    eval_frames: int = 96
+    threads: int = 1
+    device: str = "cpu"
+    results_md: Path = Path("docs/results/stage2_synthetic.md")
+
+    def __post_init__(self) -> None:
+        self.out, self.world, self.presets, self.results_md = (Path(self.out), Path(self.world), Path(self.presets),
+                                                              Path(self.results_md))
+        for name, sub in (("datasets", "datasets"), ("features", "features"), ("filter", "filter"),
+                          ("pairs", "pairs"), ("teacher", "lam")):
+            value = getattr(self, name)
+            setattr(self, name, self.world / sub if value is None else Path(value))
+        if self.dynamics_only_teacher is None:
+            self.dynamics_only_teacher = self.out / "lam_dynamics_only"
+        self.dynamics_only_teacher = Path(self.dynamics_only_teacher)
+        unknown = sorted(set(self.arms) - set(ARM_PRESETS))
+        if not self.arms or unknown or len(set(self.arms)) != len(self.arms):
+            raise ConfigError(f"arms must be distinct names from {list(ARM_PRESETS)}; got {self.arms}")
+        if len(self.seeds) < 1 or len(set(self.seeds)) != len(self.seeds):
+            raise ConfigError(f"seeds must be distinct and non-empty, got {self.seeds}")
+        if self.steps < 1 or self.batch_size < 1 or self.eval_frames < 1 or self.threads < 0:
+            raise ConfigError("steps, batch_size and eval_frames must be >= 1 and threads >= 0")
+        if self.held_out_episodes < 1:
+            raise ConfigError("held_out_episodes must be >= 1: the metric is computed on held-out robot episodes")
+        if self.head_width is not None and self.head_width < 1:
+            raise ConfigError(f"head_width must be >= 1, got {self.head_width}")
+        if self.teacher_steps is not None and self.teacher_steps < 1:
+            raise ConfigError(f"teacher_steps must be >= 1, got {self.teacher_steps}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        missing = [self.presets / ARM_PRESETS[a] for a in self.arms if not (self.presets / ARM_PRESETS[a]).is_file()]
+        if missing:
+            raise ConfigError(f"presets not found: {[str(p) for p in missing]} (--presets names their folder)")

@@ -1,0 +1,482 @@
+"""``umibridge study stage2``: a named set of Stage 2 arms × seeds, scored offline on held-out robot episodes.
+
+The paper's Stage 2 results are real-robot success rates; those need the robot. What a study can
+measure offline is the **held-out action error**: the last ``held_out_episodes`` robot episodes are
+kept out of every arm's training (``data.robot_held_out``), and each trained policy, loaded from its
+exported stock LeRobot folder, predicts the action chunk at evenly spaced frames of those episodes
+from the recorded observations (images, state, instruction). The prediction is compared with the
+recorded actions, per arm (left, right); the metric is defined in ``docs/policy.md`` ("Stage 2 study").
+
+Resumable: a run whose checkpoint reached the study's steps and whose ``eval/stage2_eval.json``
+exists is neither trained nor evaluated again; a killed run resumes from its last checkpoint. Every
+arm is its ``pipelines/policy_<arm>.yaml`` preset with the study's world, steps, seed and held-out
+episodes; the λ warm-up and ramp are the preset's fractions of its own steps, applied to the study's.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import yaml
+
+from umibridge.config import InputError, parse_config
+from umibridge.deploy import LeRobotPolicy
+from umibridge.geometry import ARM_ORDER, arm_slices, geodesic_distance_np, pose9d_to_pose
+from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, read_json
+from umibridge.lam.config_lam import LamTrainConfig
+from umibridge.lam.metrics import ErrorNormalizer, arm_errors
+from umibridge.lam.train import train as train_lam
+from umibridge.policy import train as policy_train
+from umibridge.policy.config_study import ARM_PRESETS, DYNAMICS_ONLY_ARM, Stage2StudyConfig
+
+log = logging.getLogger(__name__)
+
+EVAL_FILE = "eval/stage2_eval.json"
+ACTION = "action"
+# column -> (label, unit multiplier) of the physical table; each is per arm.
+PHYSICAL = {"pos_m": ("position (mm)", 1e3), "rot_deg": ("rotation (°)", 1.0), "gripper_m": ("gripper (mm)", 1e3)}
+NORMALISED = {"pose_rmse": "pose RMSE (norm.)", "gripper_rmse": "gripper RMSE (norm.)"}
+HEADLINE = "pose_rmse"  # the column the comparisons and the chart use
+REFERENCE_ARM = "ours"
+
+
+class StudyError(InputError):
+    """The study cannot go on (a run folder from another configuration, held-out sets that disagree)."""
+
+
+# ---- the metric ---------------------------------------------------------------------------------
+def chunk_poses(actions: np.ndarray) -> np.ndarray:
+    """Poses at t+1..t+H relative to t: the running product of one arm's per-step relative actions.
+
+    Args:
+        actions: ``(N, H, 10)`` per-step actions ``[Δp, r6d, g]`` (``inv(T[t+k]) @ T[t+k+1]``).
+
+    Returns:
+        ``(N, H, 4, 4)``.
+    """
+    steps = pose9d_to_pose(actions[..., :9])
+    out = np.empty_like(steps)
+    out[:, 0] = steps[:, 0]
+    for k in range(1, steps.shape[1]):
+        out[:, k] = out[:, k - 1] @ steps[:, k]
+    return out
+
+
+def action_errors(pred: np.ndarray, true: np.ndarray, normalizer: dict[str, ErrorNormalizer]) -> dict[str, Any]:
+    """Per-arm held-out action errors of predicted chunks against the recorded ones.
+
+    Physical errors are on the chunk's integrated trajectory (what the robot would execute open loop):
+    ``pos_m`` the mean Euclidean distance between predicted and recorded positions at t+1..t+H relative
+    to t, ``rot_deg`` the mean geodesic angle between the two rotations there, ``gripper_m`` the mean
+    absolute error of the (absolute) gripper opening. ``pose_rmse`` / ``gripper_rmse`` are Stage 1's
+    normalised errors of the per-step actions (:class:`ErrorNormalizer`; predicting the training mean
+    scores about 1.0).
+
+    Args:
+        pred: ``(N, H, 20)`` predicted chunks.
+        true: ``(N, H, 20)`` recorded chunks.
+        normalizer: arm -> the statistics of the training robot episodes' per-step ``(·, 10)`` actions.
+
+    Returns:
+        ``{arm: {pos_m, rot_deg, gripper_m, pose_rmse, gripper_rmse, n}}``.
+    """
+    if pred.shape != true.shape or pred.ndim != 3 or pred.shape[-1] != 20:
+        raise ValueError(f"expected matching (N, H, 20) chunks, got {pred.shape} and {true.shape}")
+    out: dict[str, Any] = {}
+    for arm in ARM_ORDER:
+        block = arm_slices(arm).all
+        p, t = pred[..., block].astype(np.float64), true[..., block].astype(np.float64)
+        tp, tt = chunk_poses(p), chunk_poses(t)
+        norm = normalizer[arm]
+        flat = (-1, p.shape[-1])
+        errors = arm_errors(norm(p.reshape(flat)).reshape(p.shape), norm(t.reshape(flat)).reshape(t.shape))
+        out[arm] = {
+            "pos_m": float(np.linalg.norm(tp[..., :3, 3] - tt[..., :3, 3], axis=-1).mean()),
+            "rot_deg": float(np.degrees(geodesic_distance_np(tp[..., :3, :3], tt[..., :3, :3])).mean()),
+            "gripper_m": float(np.abs(p[..., 9] - t[..., 9]).mean()),
+            "pose_rmse": errors["pose_rmse"], "gripper_rmse": errors["gripper_rmse"], "n": errors["n"],
+        }
+    return out
+
+
+def fit_normalizer(train_actions: np.ndarray) -> dict[str, ErrorNormalizer]:
+    """Per arm, Stage 1's error statistics of ``(N, 20)`` per-step training actions."""
+    return {arm: ErrorNormalizer.fit(train_actions[:, arm_slices(arm).all]) for arm in ARM_ORDER}
+
+
+# ---- the held-out frames ------------------------------------------------------------------------
+@dataclass
+class HeldOutFrames:
+    """Recorded observations and action chunks at the evaluated frames of the held-out robot episodes.
+
+    Attributes:
+        observations: the dataset items' ``observation.*`` tensors and ``task``, one dict per frame.
+        actions: ``(N, H, 20)`` recorded chunks (whole chunks inside their episode only).
+        episodes: the held-out episodes.
+        frames: ``(N, 2)`` (episode, frame_index) of each evaluated frame.
+        normalizer: the error statistics, fit on the robot episodes that are not held out.
+        hold_still: ``(N, H, 20)`` the "hold still" baseline (identity motion, the current gripper opening).
+        mean_action: ``(N, H, 20)`` the "mean action" baseline (the training episodes' mean per-step action).
+    """
+
+    observations: list[dict[str, Any]]
+    actions: np.ndarray
+    episodes: list[int]
+    frames: np.ndarray
+    normalizer: dict[str, ErrorNormalizer]
+    hold_still: np.ndarray
+    mean_action: np.ndarray
+
+
+def load_held_out(datasets: Path, robot: str, held_out: int, chunk: int, max_frames: int) -> HeldOutFrames:
+    """Decode the evaluation frames of the last ``held_out`` episodes of the robot dataset (once per study).
+
+    Args:
+        datasets: the datasets folder.
+        robot: the robot dataset's sub-folder name.
+        held_out: how many of its last episodes are held out (the trainer's ``robot_held_out`` rule).
+        chunk: the policies' action chunk length H.
+        max_frames: evaluated frames, evenly spaced over every held-out frame with a whole chunk.
+    """
+    # lerobot's dataset module costs seconds to import; `umibridge study --help` should not pay them
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+
+    root = datasets / robot
+    meta = LeRobotDatasetMetadata(robot, root=root)
+    every = sorted(int(e) for e in meta.episodes["episode_index"])
+    if held_out >= len(every):
+        raise StudyError(f"{root} has {len(every)} episodes; holding out {held_out} leaves none to train on")
+    episodes = every[-held_out:]
+    ds = LeRobotDataset(robot, root=root, delta_timestamps={ACTION: [k / meta.fps for k in range(chunk)]},
+                        video_backend="pyav")
+    table = ds.hf_dataset.with_format("numpy")
+    episode_of = np.asarray(table["episode_index"])
+    train_actions = np.asarray(table[ACTION])[~np.isin(episode_of, episodes)]
+    candidates = []
+    for ep in episodes:
+        start, stop = int(meta.episodes[ep]["dataset_from_index"]), int(meta.episodes[ep]["dataset_to_index"])
+        candidates.extend(range(start, stop - chunk + 1))  # whole chunks only: no padded steps to score
+    if not candidates:
+        raise StudyError(f"the held-out episodes {episodes} are shorter than one action chunk ({chunk} frames)")
+    picks = sorted({candidates[int(i)] for i in np.linspace(0, len(candidates) - 1, min(max_frames, len(candidates)))})
+    observations, actions, where = [], [], []
+    with torch.inference_mode():
+        for index in picks:
+            item = ds[index]
+            observations.append({**{k: v for k, v in item.items() if k.startswith("observation.")},
+                                 "task": item["task"]})
+            actions.append(item[ACTION].numpy())
+            where.append((int(item["episode_index"]), int(item["frame_index"])))
+    actions_arr = np.stack(actions).astype(np.float64)
+    hold = np.zeros_like(actions_arr)
+    for arm in ARM_ORDER:
+        s = arm_slices(arm)
+        hold[..., s.rot6d] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+        state = np.stack([o["observation.state"].numpy() for o in observations])
+        hold[..., s.gripper] = state[:, None, s.gripper]
+    mean = np.broadcast_to(train_actions.mean(0), actions_arr.shape).copy()
+    return HeldOutFrames(observations, actions_arr, episodes, np.asarray(where), fit_normalizer(train_actions),
+                         hold, mean)
+
+
+def predict_chunks(policy_dir: Path, frames: HeldOutFrames, seed: int = 0, batch: int = 16,
+                   device: str = "cpu") -> np.ndarray:
+    """The policy's action chunk at every evaluated frame: ``(N, H, 20)``, unnormalised.
+
+    Loads the exported folder with LeRobot's own factory and processors (:class:`umibridge.deploy.LeRobotPolicy`)
+    and calls ``predict_action_chunk`` on the recorded observations. The flow-matching noise is seeded, so every
+    policy sees the same noise.
+    """
+    loaded = LeRobotPolicy(policy_dir, task="", device=device)
+    torch.manual_seed(seed)
+    chunks = []
+    with torch.inference_mode():
+        for i in range(0, len(frames.observations), batch):
+            group = frames.observations[i:i + batch]
+            obs = {k: torch.stack([o[k] for o in group]) for k in group[0] if k != "task"}
+            obs["task"] = [o["task"] for o in group]
+            chunk = loaded.policy.predict_action_chunk(loaded.pre(obs))
+            chunks.append(loaded.post(chunk).float().cpu().numpy())
+    pred = np.concatenate(chunks).astype(np.float64)
+    horizon = frames.actions.shape[1]
+    if pred.shape[1] < horizon:
+        raise StudyError(f"{policy_dir}: the policy predicts {pred.shape[1]} steps, the evaluation needs {horizon}")
+    return pred[:, :horizon]
+
+
+# ---- runs ---------------------------------------------------------------------------------------
+def run_dir(cfg: Stage2StudyConfig, arm: str, seed: int) -> Path:
+    """``out/runs/<arm>/seed<k>``."""
+    return cfg.out / "runs" / arm / f"seed{seed}"
+
+
+def trained_steps(run: Path) -> int:
+    """Updates of a run's last checkpoint (-1: none)."""
+    last = run / "checkpoints" / "last.json"
+    return int(read_json(last)["step"]) if last.is_file() else -1
+
+
+def is_finished(run: Path, steps: int) -> bool:
+    """A run is finished when its checkpoint reached ``steps``, its policy is exported and it is evaluated."""
+    return (trained_steps(run) == steps and (run / "summary.json").is_file() and (run / "policy/config.json").is_file()
+            and (run / EVAL_FILE).is_file())
+
+
+def train_args(cfg: Stage2StudyConfig, arm: str, seed: int, resume: bool) -> list[str]:
+    """``umibridge train-policy`` flags of one (arm, seed): the preset with the study's overrides."""
+    preset = cfg.presets / ARM_PRESETS[arm]
+    spec = yaml.safe_load(preset.read_text()) or {}
+    args = ["--config_path", str(preset), "--out", str(run_dir(cfg, arm, seed)), "--steps", str(cfg.steps),
+            "--seed", str(seed), "--batch_size", str(cfg.batch_size), "--save_every", str(cfg.steps),
+            "--device", cfg.device, "--progress", "false", "--resume", str(resume).lower(),
+            "--data.datasets", str(cfg.datasets), "--data.features", str(cfg.features),
+            "--data.filter", str(cfg.filter), "--data.seed", str(seed),
+            "--data.robot_held_out", str(cfg.held_out_episodes)]
+    reg = spec.get("regularizer", {})
+    if reg.get("enabled", True):
+        teacher = cfg.dynamics_only_teacher if arm == DYNAMICS_ONLY_ARM else cfg.teacher
+        args += ["--teacher", str(teacher)]
+        preset_steps = int(spec.get("steps", cfg.steps))
+        for key in ("warmup_steps", "ramp_steps"):  # the preset's fraction of its run (3k, 2k of 60k)
+            if key in reg:
+                args += [f"--regularizer.{key}", str(max(1, round(cfg.steps * int(reg[key]) / preset_steps)))]
+        if cfg.head_width is not None:
+            args += ["--regularizer.head_width", str(cfg.head_width)]
+    return args
+
+
+def train_run(cfg: Stage2StudyConfig, arm: str, seed: int) -> None:
+    """Train (or resume) one (arm, seed) to ``cfg.steps``; a longer run from another study is refused."""
+    run = run_dir(cfg, arm, seed)
+    done = trained_steps(run)
+    if done > cfg.steps:
+        raise StudyError(f"{run} has {done} updates, the study asks {cfg.steps}: give another --out")
+    if done == cfg.steps and (run / "summary.json").is_file() and (run / "policy/config.json").is_file():
+        return
+    train_cfg = parse_config(policy_train.PolicyTrainConfig, train_args(cfg, arm, seed, resume=done > 0),
+                             prog=f"study stage2 ({arm}, seed {seed})")
+    (run / EVAL_FILE).unlink(missing_ok=True)
+    policy_train.train_policy(train_cfg)
+
+
+def ensure_dynamics_only_teacher(cfg: Stage2StudyConfig) -> None:
+    """Train the Dynamics-Only-LAM Stage 1 run with the teacher's own settings, unless it is there."""
+    target = cfg.dynamics_only_teacher
+    if (target / "checkpoints/latest.json").is_file() and (target / "summary.json").is_file():
+        return
+    if not (cfg.teacher / "config.json").is_file():
+        raise StudyError(f"{cfg.teacher}: no config.json; the Dynamics-Only-LAM teacher copies the teacher's settings")
+    known = {f.name for f in fields(LamTrainConfig)}
+    base = {k: v for k, v in read_json(cfg.teacher / "config.json").items() if k in known}
+    base.update(features=str(cfg.features), datasets=cfg.datasets, pairs=cfg.pairs, filter=cfg.filter, out=target,
+                variant="dynamics_only", resume=(target / "checkpoints/latest.json").is_file(), progress=False,
+                threads=cfg.threads, stop_at=None, device=cfg.device, wandb=False, tensorboard=False)
+    base.pop("report", None)
+    if cfg.teacher_steps is not None:
+        base["steps"] = cfg.teacher_steps
+    log.info("training the Dynamics-Only-LAM teacher in %s", target)
+    train_lam(LamTrainConfig(**base))
+
+
+def evaluate_run(cfg: Stage2StudyConfig, arm: str, seed: int, frames: HeldOutFrames) -> dict[str, Any]:
+    """Score one trained run on the held-out frames; written to ``<run>/eval/stage2_eval.json``."""
+    run = run_dir(cfg, arm, seed)
+    path = run / EVAL_FILE
+    if path.is_file():
+        return read_json(path)
+    recorded = (read_json(run / "summary.json").get("held_out") or {}).get("robot", {}).get("episodes") or []
+    if recorded and sorted(recorded) != sorted(frames.episodes):  # empty for arms without robot data
+        raise StudyError(f"{run} held out robot episodes {recorded}, the evaluation uses {frames.episodes}")
+    result = {"arm": arm, "seed": seed, "steps": trained_steps(run), "held_out": frames.episodes,
+              "frames": len(frames.actions),
+              "arms": action_errors(predict_chunks(run / "policy", frames, device=cfg.device), frames.actions,
+                                    frames.normalizer)}
+    atomic_write_json(path, result)
+    return result
+
+
+# ---- aggregate, table, chart --------------------------------------------------------------------
+def aggregate(results: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
+    """``{row: {arm: {column: {mean, std, n}}}}`` over seeds (std with ddof 1; 0 for one seed)."""
+    table: dict[str, Any] = {}
+    for row, evals in results.items():
+        table[row] = {}
+        for arm in ARM_ORDER:
+            table[row][arm] = {}
+            for col in (*PHYSICAL, *NORMALISED):
+                values = np.array([e["arms"][arm][col] for e in evals], dtype=np.float64)
+                table[row][arm][col] = {"mean": float(values.mean()),
+                                        "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
+                                        "n": len(values)}
+    return table
+
+
+def headline(cell: dict[str, dict[str, dict[str, float]]]) -> tuple[float, float]:
+    """Mean over both arms of the headline column, and the larger of the two arms' spreads."""
+    return (float(np.mean([cell[a][HEADLINE]["mean"] for a in ARM_ORDER])),
+            float(max(cell[a][HEADLINE]["std"] for a in ARM_ORDER)))
+
+
+def comparisons(table: dict[str, Any], arms: list[str]) -> list[dict[str, Any]]:
+    """Each arm against ``ours`` on the headline error: lower / higher, or "within noise".
+
+    A difference no larger than the larger of the two rows' spreads over seeds is reported as "within noise".
+    """
+    if REFERENCE_ARM not in table:
+        return []
+    ref, ref_std = headline(table[REFERENCE_ARM])
+    out = []
+    for arm in arms:
+        if arm == REFERENCE_ARM:
+            continue
+        value, std = headline(table[arm])
+        noise = max(std, ref_std)
+        diff = ref - value
+        verdict = "within noise" if abs(diff) <= noise else ("ours lower" if diff < 0 else "ours higher")
+        out.append({"arm": arm, "ours": ref, "other": value, "difference": diff, "noise": noise, "verdict": verdict})
+    return out
+
+
+def plot_study(path: Path, table: dict[str, Any], baselines: dict[str, Any]) -> Path:
+    """PNG: the headline error per row (left / right bars, ± std over seeds), baselines as reference lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(table)
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(1.4 * len(rows) + 2.5, 3.8))
+    for i, arm in enumerate(ARM_ORDER):
+        ax.bar(x + (i - 0.5) * 0.38, [table[r][arm][HEADLINE]["mean"] for r in rows], 0.38,
+               yerr=[table[r][arm][HEADLINE]["std"] for r in rows], capsize=3, label=f"{arm} arm")
+    for (name, base), style in zip(baselines.items(), ("--", ":"), strict=False):
+        ax.axhline(np.mean([base[a][HEADLINE] for a in ARM_ORDER]), color="grey", ls=style, label=f"{name} (baseline)")
+    ax.set_xticks(x, [r.replace("_", "\n") for r in rows], fontsize=8)
+    ax.set(ylabel="held-out pose RMSE (normalised)", title="Stage 2 study: held-out robot action error")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    return path
+
+
+def _cell(c: dict[str, float], scale: float = 1.0) -> str:
+    return f"{c['mean'] * scale:.3g} ± {c['std'] * scale:.2g}"
+
+
+def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list[str] | None) -> str:
+    """The study's page: how it ran, the physical and normalised tables, the comparisons with Ours."""
+    table, base = summary["table"], summary["baselines"]
+    arms_hdr = " | ".join(f"{label} {a[0].upper()}" for label, _ in PHYSICAL.values() for a in ARM_ORDER)
+    norm_hdr = " | ".join(f"{label} {a[0].upper()}" for label in NORMALISED.values() for a in ARM_ORDER)
+    lines = [
+        "# Stage 2 study on the synthetic world (offline: held-out robot action error)", "",
+        f"- command: `umibridge study stage2 {' '.join(argv or [])}`".rstrip(),
+        f"- world: `{cfg.world}`; teacher `{cfg.teacher}`; Dynamics-Only-LAM teacher `{cfg.dynamics_only_teacher}`",
+        "- presets: " + ", ".join(f"`{cfg.presets / ARM_PRESETS[a]}`" for a in cfg.arms),
+        f"- per run: {cfg.steps} updates of batch {cfg.batch_size}, the tiny SmolVLA; seeds {cfg.seeds}; "
+        f"query head width {cfg.head_width or 'preset'}",
+        f"- evaluation: {summary['frames']} frames of the held-out robot episodes {summary['held_out']} "
+        f"(never trained on by any arm), chunk of {summary['chunk']} steps",
+        f"- wall time: {summary['seconds']:.0f} s on {platform.machine()} with {os.cpu_count()} cores "
+        f"({platform.processor() or platform.platform()}), {cfg.threads} thread(s); Python {sys.version.split()[0]}",
+        "",
+        "Mean ± standard deviation over seeds. L / R = left / right arm. Physical errors are on the "
+        "chunk's integrated trajectory (the poses at t+1..t+H relative to t, averaged over the chunk); "
+        "normalised RMSEs are of the per-step actions, z-scored with Stage 1's rule by the training robot "
+        "episodes (predicting their mean scores about 1.0). Lower is better everywhere.", "",
+        f"| arm | {arms_hdr} |", "|---|" + "---|" * (len(PHYSICAL) * 2),
+    ]
+    for row, cell in table.items():
+        lines.append(f"| {row} | " + " | ".join(_cell(cell[a][c], scale) for c, (_, scale) in PHYSICAL.items()
+                                                 for a in ARM_ORDER) + " |")
+    for name, b in base.items():
+        lines.append(f"| *{name}* | " + " | ".join(f"{b[a][c] * scale:.3g}" for c, (_, scale) in PHYSICAL.items()
+                                                   for a in ARM_ORDER) + " |")
+    lines += ["", f"| arm | {norm_hdr} |", "|---|" + "---|" * (len(NORMALISED) * 2)]
+    for row, cell in table.items():
+        lines.append(f"| {row} | " + " | ".join(_cell(cell[a][c]) for c in NORMALISED for a in ARM_ORDER) + " |")
+    for name, b in base.items():
+        lines.append(f"| *{name}* | " + " | ".join(f"{b[a][c]:.3g}" for c in NORMALISED for a in ARM_ORDER) + " |")
+    if summary["comparisons"]:
+        lines += ["", "## Each arm against Ours (normalised pose RMSE, mean of both arms)", "",
+                  "| arm | Ours | arm's | Ours − arm | noise (larger std) | verdict |", "|---|---|---|---|---|---|"]
+        for c in summary["comparisons"]:
+            lines.append(f"| {c['arm']} | {c['ours']:.3f} | {c['other']:.3f} | {c['difference']:+.3f} | "
+                         f"{c['noise']:.3f} | {c['verdict']} |")
+    lines += ["", f"![held-out pose RMSE per arm]({Path(summary['png']).name})", ""]
+    return "\n".join(lines)
+
+
+# ---- the study ----------------------------------------------------------------------------------
+def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]:
+    """Train (or resume) every (arm, seed), evaluate each, write the JSON, the table and the chart.
+
+    Returns:
+        ``{table, baselines, comparisons, held_out, frames, chunk, seconds, json, png, results_md}``.
+    """
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    t0 = time.perf_counter()
+    if DYNAMICS_ONLY_ARM in cfg.arms:
+        ensure_dynamics_only_teacher(cfg)
+    for arm in cfg.arms:
+        for seed in cfg.seeds:
+            if not is_finished(run_dir(cfg, arm, seed), cfg.steps):
+                train_run(cfg, arm, seed)
+    frames: HeldOutFrames | None = None
+    results: dict[str, list[dict[str, Any]]] = {}
+    for arm in cfg.arms:
+        for seed in cfg.seeds:
+            run_folder = run_dir(cfg, arm, seed)
+            if not (run_folder / EVAL_FILE).is_file() and frames is None:
+                chunk = int(read_json(run_folder / "policy/config.json")["chunk_size"])
+                robot = read_json(run_folder / "summary.json")["config"]["data"]["robot_dataset"]
+                frames = load_held_out(cfg.datasets, robot, cfg.held_out_episodes, chunk, cfg.eval_frames)
+            results.setdefault(arm, []).append(evaluate_run(cfg, arm, seed, frames))
+    if frames is None:  # every run was evaluated before: the baselines still need the frames
+        first = run_dir(cfg, cfg.arms[0], cfg.seeds[0])
+        frames = load_held_out(cfg.datasets, read_json(first / "summary.json")["config"]["data"]["robot_dataset"],
+                               cfg.held_out_episodes, int(read_json(first / "policy/config.json")["chunk_size"]),
+                               cfg.eval_frames)
+    table = aggregate(results)
+    baselines = {name: action_errors(pred, frames.actions, frames.normalizer)
+                 for name, pred in (("mean action", frames.mean_action), ("hold still", frames.hold_still))}
+    png = plot_study(cfg.results_md.with_suffix(".png"), table, baselines)
+    summary = {"table": table, "baselines": baselines, "comparisons": comparisons(table, cfg.arms),
+               "held_out": frames.episodes, "frames": len(frames.actions), "chunk": int(frames.actions.shape[1]),
+               "arms": cfg.arms, "seeds": cfg.seeds, "steps": cfg.steps, "batch_size": cfg.batch_size,
+               "seconds": round(time.perf_counter() - t0, 1), "png": str(png)}
+    summary["json"] = str(cfg.results_md.with_suffix(".json"))
+    summary["results_md"] = str(cfg.results_md)
+    atomic_write_json(cfg.out / "study.json", summary)
+    atomic_write_json(cfg.results_md.with_suffix(".json"), summary)
+    atomic_write_text(cfg.results_md, results_markdown(cfg, summary, argv))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry: ``umibridge study stage2 [--world DIR] [--arms [...]] [--seeds [0,1]] [--steps N] ...``."""
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cfg = parse_config(Stage2StudyConfig, argv, prog="umibridge study stage2")
+    summary = run(cfg, argv)
+    for row in summary["table"]:
+        value, std = headline(summary["table"][row])
+        print(f"{row:>24}: pose RMSE {value:.3f} ± {std:.3f}")
+    for c in summary["comparisons"]:
+        print(f"{c['verdict']:>15}: ours vs {c['arm']}")
+    print(f"study stage2: wrote {cfg.results_md} in {summary['seconds']:.0f} s")
+    return 0
