@@ -94,3 +94,19 @@ def lam_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
     run_filter(datasets, root / "filter", ground_truth=gt)
     return {"datasets": datasets, "features": root / "features", "pairs": root / "pairs", "filter": root / "filter",
             "root": root}
+
+
+@pytest.fixture(scope="session")
+def policy_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
+    """The tiny world's datasets + wrist-camera features (10 fps kept) + activity masks (Stage 2 tests)."""
+    import torch
+
+    from umibridge.features import extract_features
+    from umibridge.pairing.activity import run_filter
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("policy_world")
+    extract_features(tiny_datasets["datasets"], root / "features", cameras=["left_wrist", "right_wrist"],
+                     keep_fps=10)
+    run_filter(tiny_datasets["datasets"], root / "filter")
+    return {"datasets": tiny_datasets["datasets"], "features": root / "features", "filter": root / "filter"}

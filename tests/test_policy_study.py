@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from umibridge.config import ConfigError
 from umibridge.geometry import IDENTITY_ROT6D, arm_slices, matrix_to_rot6d, rotvec_to_matrix
@@ -12,21 +11,6 @@ from umibridge.policy import study
 from umibridge.policy.config_study import Stage2StudyConfig
 
 LEFT, RIGHT = arm_slices("left"), arm_slices("right")
-
-
-@pytest.fixture(scope="module")
-def world(tiny_datasets, tmp_path_factory):
-    """The tiny world's datasets + wrist-camera features (10 fps kept) + activity masks."""
-    from umibridge.features import extract_features
-    from umibridge.pairing.activity import run_filter
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("stage2_study_world")
-    extract_features(tiny_datasets["datasets"], root / "features", cameras=["left_wrist", "right_wrist"],
-                     keep_fps=10)
-    run_filter(tiny_datasets["datasets"], root / "filter")
-    return {"datasets": tiny_datasets["datasets"], "features": root / "features", "filter": root / "filter",
-            "root": root}
 
 
 def still_chunks(n: int, horizon: int, rng: np.random.Generator) -> np.ndarray:
@@ -87,8 +71,9 @@ def test_config_validation_and_preset_overrides(tmp_path):
     assert "--teacher" not in study.train_args(cfg, "robot_only", 0, resume=False)
 
 
-def test_study_writes_the_table_and_resume_skips_finished_runs(world, tmp_path, monkeypatch):
-    cfg = Stage2StudyConfig(world=world["root"], datasets=world["datasets"], features=world["features"],
+def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp_path, monkeypatch):
+    world = policy_world
+    cfg = Stage2StudyConfig(world=tmp_path, datasets=world["datasets"], features=world["features"],
                             filter=world["filter"], out=tmp_path / "study", arms=["robot_only", "naive_cotraining"],
                             seeds=[0], steps=2, batch_size=2, held_out_episodes=1, eval_frames=4,
                             results_md=tmp_path / "results/stage2.md")

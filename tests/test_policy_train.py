@@ -28,17 +28,9 @@ from umibridge.policy.train import PolicyTrainConfig, train_policy
 
 
 @pytest.fixture(scope="module")
-def world(tiny_datasets, tmp_path_factory):
-    """The tiny world's datasets + wrist-camera features (10 fps kept) + activity masks."""
-    from umibridge.features import extract_features
-    from umibridge.pairing.activity import run_filter
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("policy_world")
-    extract_features(tiny_datasets["datasets"], root / "features", cameras=["left_wrist", "right_wrist"],
-                     keep_fps=10)
-    run_filter(tiny_datasets["datasets"], root / "filter")
-    return {"datasets": tiny_datasets["datasets"], "features": root / "features", "filter": root / "filter"}
+def world(policy_world):
+    """The tiny world's datasets + wrist-camera features + activity masks (shared with the study tests)."""
+    return policy_world
 
 
 def mixture(world, **kw) -> MixtureConfig:
