@@ -30,7 +30,7 @@ import yaml
 
 from umibridge.config import InputError, parse_config
 from umibridge.deploy import LeRobotPolicy
-from umibridge.geometry import ARM_ORDER, arm_slices, geodesic_distance_np, pose9d_to_pose
+from umibridge.geometry import ARM_ORDER, IDENTITY_ROT6D, arm_slices, geodesic_distance_np, pose9d_to_pose
 from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, read_json
 from umibridge.lam.config_lam import LamTrainConfig
 from umibridge.lam.metrics import ErrorNormalizer, arm_errors
@@ -177,11 +177,11 @@ def load_held_out(datasets: Path, robot: str, held_out: int, chunk: int, max_fra
             actions.append(item[ACTION].numpy())
             where.append((int(item["episode_index"]), int(item["frame_index"])))
     actions_arr = np.stack(actions).astype(np.float64)
+    state = np.stack([o["observation.state"].numpy() for o in observations])
     hold = np.zeros_like(actions_arr)
     for arm in ARM_ORDER:
         s = arm_slices(arm)
-        hold[..., s.rot6d] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
-        state = np.stack([o["observation.state"].numpy() for o in observations])
+        hold[..., s.rot6d] = IDENTITY_ROT6D
         hold[..., s.gripper] = state[:, None, s.gripper]
     mean = np.broadcast_to(train_actions.mean(0), actions_arr.shape).copy()
     return HeldOutFrames(observations, actions_arr, episodes, np.asarray(where), fit_normalizer(train_actions),
@@ -390,24 +390,29 @@ def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list
         f"query head width {cfg.head_width or 'preset'}",
         f"- evaluation: {summary['frames']} frames of the held-out robot episodes {summary['held_out']} "
         f"(never trained on by any arm), chunk of {summary['chunk']} steps",
+        f"- runs evaluated: {summary['runs_done']} of {summary['runs']}",
         f"- wall time: {summary['seconds']:.0f} s on {platform.machine()} with {os.cpu_count()} cores "
         f"({platform.processor() or platform.platform()}), {cfg.threads} thread(s); Python {sys.version.split()[0]}",
         "",
+        "An offline proxy: the paper's Stage 2 figures are real-robot success rates, which need the robot. "
+        "Open-loop chunk error on a few held-out episodes says nothing of closed-loop recovery.", "",
         "Mean ± standard deviation over seeds. L / R = left / right arm. Physical errors are on the "
         "chunk's integrated trajectory (the poses at t+1..t+H relative to t, averaged over the chunk); "
         "normalised RMSEs are of the per-step actions, z-scored with Stage 1's rule by the training robot "
         "episodes (predicting their mean scores about 1.0). Lower is better everywhere.", "",
         f"| arm | {arms_hdr} |", "|---|" + "---|" * (len(PHYSICAL) * 2),
     ]
+    label = {row: row if cell["left"][HEADLINE]["n"] == len(cfg.seeds) else f"{row} (n={cell['left'][HEADLINE]['n']})"
+             for row, cell in table.items()}
     for row, cell in table.items():
-        lines.append(f"| {row} | " + " | ".join(_cell(cell[a][c], scale) for c, (_, scale) in PHYSICAL.items()
+        lines.append(f"| {label[row]} | " + " | ".join(_cell(cell[a][c], scale) for c, (_, scale) in PHYSICAL.items()
                                                  for a in ARM_ORDER) + " |")
     for name, b in base.items():
         lines.append(f"| *{name}* | " + " | ".join(f"{b[a][c] * scale:.3g}" for c, (_, scale) in PHYSICAL.items()
                                                    for a in ARM_ORDER) + " |")
     lines += ["", f"| arm | {norm_hdr} |", "|---|" + "---|" * (len(NORMALISED) * 2)]
     for row, cell in table.items():
-        lines.append(f"| {row} | " + " | ".join(_cell(cell[a][c]) for c in NORMALISED for a in ARM_ORDER) + " |")
+        lines.append(f"| {label[row]} | " + " | ".join(_cell(cell[a][c]) for c in NORMALISED for a in ARM_ORDER) + " |")
     for name, b in base.items():
         lines.append(f"| *{name}* | " + " | ".join(f"{b[a][c]:.3g}" for c in NORMALISED for a in ARM_ORDER) + " |")
     if summary["comparisons"]:
@@ -422,45 +427,49 @@ def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list
 
 # ---- the study ----------------------------------------------------------------------------------
 def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]:
-    """Train (or resume) every (arm, seed), evaluate each, write the JSON, the table and the chart.
+    """Train (or resume) and evaluate every (arm, seed), seed by seed; rewrite the outputs after each run.
+
+    Seeds are the outer loop and the page is rewritten after every evaluated run, so an interrupted
+    study already shows one seed of every arm, and its ``runs`` line says how many are done.
 
     Returns:
-        ``{table, baselines, comparisons, held_out, frames, chunk, seconds, json, png, results_md}``.
+        ``{table, baselines, comparisons, held_out, frames, chunk, runs_done, runs, seconds, json, png, results_md}``.
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
-    if DYNAMICS_ONLY_ARM in cfg.arms:
-        ensure_dynamics_only_teacher(cfg)
-    for arm in cfg.arms:
-        for seed in cfg.seeds:
-            if not is_finished(run_dir(cfg, arm, seed), cfg.steps):
-                train_run(cfg, arm, seed)
     frames: HeldOutFrames | None = None
     results: dict[str, list[dict[str, Any]]] = {}
-    for arm in cfg.arms:
-        for seed in cfg.seeds:
-            run_folder = run_dir(cfg, arm, seed)
-            if not (run_folder / EVAL_FILE).is_file() and frames is None:
-                chunk = int(read_json(run_folder / "policy/config.json")["chunk_size"])
-                robot = read_json(run_folder / "summary.json")["config"]["data"]["robot_dataset"]
+    summary: dict[str, Any] = {}
+    for seed in cfg.seeds:
+        for arm in cfg.arms:
+            folder = run_dir(cfg, arm, seed)
+            if not is_finished(folder, cfg.steps):
+                if arm == DYNAMICS_ONLY_ARM:
+                    ensure_dynamics_only_teacher(cfg)
+                train_run(cfg, arm, seed)
+            if frames is None:  # decoded once: every arm's tiny SmolVLA reads the same robot dataset and chunk
+                robot = read_json(folder / "summary.json")["config"]["data"]["robot_dataset"]
+                chunk = int(read_json(folder / "policy/config.json")["chunk_size"])
                 frames = load_held_out(cfg.datasets, robot, cfg.held_out_episodes, chunk, cfg.eval_frames)
             results.setdefault(arm, []).append(evaluate_run(cfg, arm, seed, frames))
-    if frames is None:  # every run was evaluated before: the baselines still need the frames
-        first = run_dir(cfg, cfg.arms[0], cfg.seeds[0])
-        frames = load_held_out(cfg.datasets, read_json(first / "summary.json")["config"]["data"]["robot_dataset"],
-                               cfg.held_out_episodes, int(read_json(first / "policy/config.json")["chunk_size"]),
-                               cfg.eval_frames)
+            summary = write_outputs(cfg, results, frames, time.perf_counter() - t0, argv)
+    return summary
+
+
+def write_outputs(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]]], frames: HeldOutFrames,
+                  seconds: float, argv: list[str] | None) -> dict[str, Any]:
+    """The aggregate of the evaluated runs: ``<out>/study.json``, and the page, its JSON and chart."""
     table = aggregate(results)
     baselines = {name: action_errors(pred, frames.actions, frames.normalizer)
                  for name, pred in (("mean action", frames.mean_action), ("hold still", frames.hold_still))}
     png = plot_study(cfg.results_md.with_suffix(".png"), table, baselines)
-    summary = {"table": table, "baselines": baselines, "comparisons": comparisons(table, cfg.arms),
+    summary = {"table": table, "baselines": baselines, "comparisons": comparisons(table, list(table)),
                "held_out": frames.episodes, "frames": len(frames.actions), "chunk": int(frames.actions.shape[1]),
                "arms": cfg.arms, "seeds": cfg.seeds, "steps": cfg.steps, "batch_size": cfg.batch_size,
-               "seconds": round(time.perf_counter() - t0, 1), "png": str(png)}
-    summary["json"] = str(cfg.results_md.with_suffix(".json"))
-    summary["results_md"] = str(cfg.results_md)
+               "runs_done": sum(map(len, results.values())), "runs": len(cfg.arms) * len(cfg.seeds),
+               "seconds": round(seconds, 1), "png": str(png), "json": str(cfg.results_md.with_suffix(".json")),
+               "results_md": str(cfg.results_md)}
     atomic_write_json(cfg.out / "study.json", summary)
     atomic_write_json(cfg.results_md.with_suffix(".json"), summary)
     atomic_write_text(cfg.results_md, results_markdown(cfg, summary, argv))
