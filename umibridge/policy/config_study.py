@@ -32,7 +32,7 @@ class Stage2StudyConfig:
     """The Stage 2 study (``umibridge study stage2 --help``).
 
     Attributes:
-        out: study folder (``runs/<arm>/seed<k>/``, ``lam_dynamics_only/``, ``study.json``, ``plots/``).
+        out: study folder (``runs/<arm>/seed<k>/``, ``lam_dynamics_only/``, ``study.json``).
         world: a demo output folder; ``datasets``, ``features``, ``filter``, ``pairs`` and ``teacher``
             default to its sub-folders of those names (``teacher``: ``lam``).
         datasets: converted LeRobot datasets (the UMI and robot ones the presets name).
