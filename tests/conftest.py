@@ -102,3 +102,21 @@ def lam_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
     activity.run(FilterConfig(datasets=datasets, out=root / "filter", ground_truth=gt))
     return {"datasets": datasets, "features": root / "features", "pairs": root / "pairs", "filter": root / "filter",
             "root": root}
+
+
+@pytest.fixture(scope="session")
+def policy_world(tiny_datasets, tmp_path_factory) -> dict[str, Path]:
+    """The tiny world's datasets + wrist-camera features (10 fps kept) + activity masks (Stage 2 tests)."""
+    import torch
+
+    from umibridge.features import extract
+    from umibridge.features.config_features import FeatureConfig
+    from umibridge.filtering import activity
+    from umibridge.filtering.config_filter import FilterConfig
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("policy_world")
+    extract.run(FeatureConfig(datasets=tiny_datasets["datasets"], out=root / "features", model="tiny",
+                              cameras=["left_wrist", "right_wrist"], keep_fps=10))
+    activity.run(FilterConfig(datasets=tiny_datasets["datasets"], out=root / "filter"))
+    return {"datasets": tiny_datasets["datasets"], "features": root / "features", "filter": root / "filter"}

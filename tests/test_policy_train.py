@@ -29,19 +29,9 @@ from umibridge.policy.teacher import LamTeacher
 
 
 @pytest.fixture(scope="module")
-def world(tiny_datasets, tmp_path_factory):
-    """The tiny world's datasets + wrist-camera features (10 fps kept) + activity masks."""
-    from umibridge.features import extract
-    from umibridge.features.config_features import FeatureConfig
-    from umibridge.filtering import activity
-    from umibridge.filtering.config_filter import FilterConfig
-
-    torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("policy_world")
-    extract.run(FeatureConfig(datasets=tiny_datasets["datasets"], out=root / "features", model="tiny",
-                              cameras=["left_wrist", "right_wrist"], keep_fps=10))
-    activity.run(FilterConfig(datasets=tiny_datasets["datasets"], out=root / "filter"))
-    return {"datasets": tiny_datasets["datasets"], "features": root / "features", "filter": root / "filter"}
+def world(policy_world):
+    """The tiny world's datasets + wrist-camera features + activity masks (shared with the study tests)."""
+    return policy_world
 
 
 def mixture(world, **kw) -> MixtureConfig:

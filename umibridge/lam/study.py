@@ -29,7 +29,6 @@ from umibridge.io import atomic_write_text, read_json
 from umibridge.lam.config_eval import LamEvalConfig
 from umibridge.lam.config_lam import VARIANTS, LamTrainConfig
 
-STUDIES = ("stage1-ablation",)
 COLUMNS = {  # column -> (how to read it from an eval.json, lower is better)
     "wrist_rmse": (lambda r: np.mean([r["actions"][a]["wrist"]["pose_rmse"] for a in ARMS]), True),
     "gripper": (lambda r: np.mean([r["actions"][a]["wrist"]["gripper_rmse"] for a in ARMS]), True),
@@ -246,14 +245,10 @@ def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[st
 
 
 def main(argv: list[str] | None = None) -> int:
-    """CLI entry: ``umibridge study stage1-ablation [--out DIR] [--seeds [0,1,2]] ...``."""
+    """CLI entry: ``umibridge study stage1-ablation [--out DIR] [--seeds [0,1,2]] ...`` (the options only)."""
     argv = list(argv or [])
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in STUDIES:
-        print(f"usage: umibridge study {{{','.join(STUDIES)}}} [options]   (`umibridge study stage1-ablation "
-              f"--help` lists them)", file=sys.stderr if argv and argv[0] not in ("-h", "--help") else sys.stdout)
-        return 0 if argv and argv[0] in ("-h", "--help") else 2
-    cfg = parse_config(StudyConfig, argv[1:], prog=f"umibridge study {argv[0]}")
-    summary = run_study(cfg, argv)
+    cfg = parse_config(StudyConfig, argv, prog="umibridge study stage1-ablation")
+    summary = run_study(cfg, ["stage1-ablation", *argv])
     for v in summary["verdicts"]:
         print(f"{v['verdict']:>15}: {v['claim']}")
     print(f"study: wrote {cfg.results_md} in {summary['seconds']:.0f} s")
