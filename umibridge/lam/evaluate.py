@@ -38,7 +38,7 @@ from umibridge.lam.sampling import MixtureSampler, PoseTable, SamplerConfig, spl
 from umibridge.losses import rot6d_to_matrix
 from umibridge.pairing.paired_dataset import PairedDataset, read_paired_dataset
 from umibridge.pairing.pairing import read_episode_records
-from umibridge.pairing.plots import _figure, _save
+from umibridge.plotting import pyplot, save_png
 
 ARMS = ARM_ORDER  # ("left", "right"), index = arm index; the table prints right first, as the paper
 RECALL_KS = range(1, 21)
@@ -450,7 +450,7 @@ def table_markdown(results: list[dict[str, Any]]) -> str:
 
 def plot_recall(result: dict[str, Any], path: Path) -> str:
     """R@k for k = 1..20: head→wrist per arm and ego→UMI-head, with the chance levels at k = 5."""
-    plt = _figure()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.2, 3.4))
     curves = [(f"HW {arm}", result["hw"].get(arm, {})) for arm in ARMS] + [("EH", result["eh"])]
     for label, data in curves:
@@ -465,4 +465,4 @@ def plot_recall(result: dict[str, Any], path: Path) -> str:
     ax.set_title(f"{result['variant']}: retrieval (x: chance at k=5)", fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_png(fig, path)

@@ -37,7 +37,7 @@ from umibridge.lam.losses import LossWeights
 from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count
 from umibridge.lam.sampling import Batch, MixtureSampler, PoseTable, SamplerConfig
 from umibridge.pairing.paired_dataset import read_paired_dataset
-from umibridge.pairing.plots import _figure, _save
+from umibridge.plotting import pyplot, save_png
 
 NOT_LOSSES = {"step", "lr", "grad_norm", "seconds"}  # metrics.jsonl fields that are not loss terms
 
@@ -324,7 +324,7 @@ def plot_loss_curves(records: list[dict[str, Any]], path: str | Path) -> str | N
     if not records:
         return None
     terms = sorted({k for r in records for k in r if k not in NOT_LOSSES and not k.startswith("total_")})
-    plt = _figure()
+    plt = pyplot()
     cols = min(4, len(terms))
     rows = -(-len(terms) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
@@ -338,4 +338,4 @@ def plot_loss_curves(records: list[dict[str, Any]], path: str | Path) -> str | N
     for ax in axes.ravel()[len(terms):]:
         ax.axis("off")
     fig.tight_layout()
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path))

@@ -41,7 +41,7 @@ from tqdm import tqdm
 
 from umibridge.config import ConfigError
 from umibridge.io import PartialPath, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
-from umibridge.pairing.plots import _figure
+from umibridge.plotting import pyplot
 from umibridge.policy.adapters import adapt, make_policy
 from umibridge.policy.config_policy import PolicyTrainConfig
 from umibridge.policy.data import MixtureSampler, Stage2Dataset
@@ -229,7 +229,7 @@ def load_checkpoint(out: Path, model: Stage2Model, optimizer, scheduler, sampler
 
 def plot_losses(path: Path, records: list[dict[str, Any]]) -> str:
     """PNG: L_R, L_align, L_policy-dyn (left) and the λ schedule (right) against the update."""
-    plt = _figure()
+    plt = pyplot()
     steps = [r["step"] for r in records]
     fig, (ax_loss, ax_lam) = plt.subplots(1, 2, figsize=(10, 3.6))
     for key, label in (("loss_R", "L_R"), ("loss_align", "L_align"), ("loss_policy_dyn", "L_policy-dyn")):
