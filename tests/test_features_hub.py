@@ -26,7 +26,7 @@ def test_hub_pull_fetches_only_requested_shards(tiny_features, tmp_path, monkeyp
                 shutil.copy2(f, dest / rel)
         return str(dest)
 
-    monkeypatch.setattr("huggingface_hub.snapshot_download", fake_snapshot_download)
+    monkeypatch.setattr("umibridge.features.store.snapshot_download", fake_snapshot_download)
     store = FeatureStore.open("org/umibridge-features", allow_patterns="hifi_umi/head/*", offline=True)
     assert calls[0]["repo_type"] == "dataset"
     assert set(calls[0]["allow_patterns"]) == {"feature_store.json", "README.md", "hifi_umi/head/*"}

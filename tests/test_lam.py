@@ -186,7 +186,7 @@ def test_cli_pulls_features_from_a_hub_repo(lam_world, tmp_path, monkeypatch, ca
                 shutil.copy2(f, dest / rel)
         return str(dest)
 
-    monkeypatch.setattr("huggingface_hub.snapshot_download", fake_snapshot_download)
+    monkeypatch.setattr("umibridge.features.store.snapshot_download", fake_snapshot_download)
     args = ["train-lam", "--features", "org/feats", "--datasets", str(lam_world["datasets"]), "--pairs",
             str(lam_world["pairs"]), "--filter", str(lam_world["filter"]), "--out", str(tmp_path / "run"),
             "--steps", "2", "--batch_size", "2", "--variant", "no_eh", "--progress", "false",

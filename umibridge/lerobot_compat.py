@@ -5,7 +5,8 @@ replace a dataset's streaming encoder, memoize its task lookup, skip a no-op ``e
 reuse LeRobot's private codec settings. Those are not API and may change in any release, so this
 module checks the installed version when it is imported and refuses any other one with
 :class:`LeRobotVersionError`, naming the version found and the one expected; updating LeRobot
-means re-checking each function here against the new source.
+means re-checking each function here against the new source. :func:`ensure_num2words` is the
+stand-in that lets the SmolVLM processor of LeRobot's SmolVLA build without ``num2words``.
 
 LeRobot's own modules are imported inside the functions: ``lerobot.datasets.lerobot_dataset``
 takes 6-11 s to import on 2 cores (measured), which ``umibridge convert --help`` would pay otherwise.
@@ -14,11 +15,13 @@ takes 6-11 s to import on 2 cores (measured), which ``umibridge convert --help``
 from __future__ import annotations
 
 import importlib.metadata
+import logging
 from collections.abc import Callable
 from functools import lru_cache
 from typing import Any
 
 EXPECTED_LEROBOT_VERSION = "0.4.4"
+log = logging.getLogger(__name__)
 
 
 class LeRobotVersionError(ImportError):
@@ -129,3 +132,22 @@ def default_video_backend() -> str:
     except Exception:  # noqa: BLE001 - any load failure (missing libraries, ABI) means: use PyAV
         return "pyav"
     return "torchcodec"
+
+
+def ensure_num2words() -> None:
+    """Make ``SmolVLMProcessor`` constructible where the ``num2words`` package is absent.
+
+    The processor refuses to build without ``num2words`` (the ``smolvla`` extra), yet uses it
+    only to spell out frame numbers in VIDEO prompts, which SmolVLA never builds. Where the package
+    is missing, the processor module's reference is replaced by ``str`` of the number and a
+    warning names the real fix (``pip install 'umibridge[smolvla]'``).
+    """
+    try:
+        import num2words  # noqa: F401
+    except ImportError:
+        from transformers.models.smolvlm import processing_smolvlm
+
+        if getattr(processing_smolvlm, "num2words", None) is None:
+            log.warning("num2words is not installed; SmolVLM video prompts will spell numbers as digits "
+                        "(pip install 'umibridge[smolvla]' for the real package)")
+            processing_smolvlm.num2words = lambda n, **_: str(n)

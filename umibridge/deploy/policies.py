@@ -17,7 +17,7 @@ from lerobot.utils.control_utils import predict_action
 from umibridge.config import InputError
 from umibridge.geometry import ARM_ORDER, pose9d_to_pose
 from umibridge.io import read_json
-from umibridge.policy.tiny_smolvla import ensure_num2words
+from umibridge.lerobot_compat import ensure_num2words
 from umibridge.robots.marvin.marvin import VECTOR_KEYS, dict_to_vector, vector_to_dict
 from umibridge.schema import ACTION_KEY, CAMERA_ROLES, EE_POSE_KEY, STATE_KEY
 

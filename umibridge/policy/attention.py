@@ -122,7 +122,7 @@ def load_policy(path: str | Path, device: str = "cpu"):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    from umibridge.policy.tiny_smolvla import ensure_num2words
+    from umibridge.lerobot_compat import ensure_num2words
 
     ensure_num2words()  # SmolVLM's processor refuses to build without num2words (or the stand-in)
     cfg = PreTrainedConfig.from_pretrained(path)

@@ -11,11 +11,10 @@ layers, 64x64 images, patch 16, pixel-shuffle scale 2 -> (64/16)^2 / 2^2 = 4 tok
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-log = logging.getLogger(__name__)
+from umibridge.lerobot_compat import ensure_num2words
 
 TINY_IMAGE_SIZE = 64
 TINY_TEXT_HIDDEN = 64
@@ -36,25 +35,6 @@ DEFAULT_CORPUS = (
     "fold the shirt",
     "sort the produce into the bins",
 )
-
-
-def ensure_num2words() -> None:
-    """Make ``SmolVLMProcessor`` constructible where the ``num2words`` package is absent.
-
-    The processor refuses to build without ``num2words`` (the ``smolvla`` extra), yet uses it
-    only to spell out frame numbers in VIDEO prompts, which SmolVLA never builds. Where the package
-    is missing, the processor module's reference is replaced by ``str`` of the number and a
-    warning names the real fix (``pip install 'umibridge[smolvla]'``).
-    """
-    try:
-        import num2words  # noqa: F401
-    except ImportError:
-        from transformers.models.smolvlm import processing_smolvlm
-
-        if getattr(processing_smolvlm, "num2words", None) is None:
-            log.warning("num2words is not installed; SmolVLM video prompts will spell numbers as digits "
-                        "(pip install 'umibridge[smolvla]' for the real package)")
-            processing_smolvlm.num2words = lambda n, **_: str(n)
 
 
 def build_tiny_vlm(folder: str | Path, corpus: Iterable[str] = DEFAULT_CORPUS, vocab_size: int = 512) -> Path:

@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
+from umibridge.lerobot_compat import ensure_num2words
 from umibridge.losses import FEATURE_LOSS_BETA
-from umibridge.policy.tiny_smolvla import ensure_num2words
 
 ensure_num2words()
 
