@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 from lam_fixtures import SMALL_MODEL  # noqa: I001 - sibling test helpers
 
@@ -30,6 +31,22 @@ def test_verdicts_follow_the_noise_rule():
     assert got[("no_hw", "hw_r5")] == "reproduced"
     assert got[("no_hw", "eh_r5")] == "not reproduced"  # better, not worse
     assert ("no_action", "wrist_rmse") not in got  # a variant that was not run gets no verdict
+
+
+def test_paired_verdict_sees_a_consistent_difference_the_spread_over_splits_hides():
+    def run(wrist):  # an eval.json with what the columns read; only the wrist error differs
+        errors = {"pose_rmse": wrist, "gripper_rmse": 0.3}
+        return {"actions": {arm: {"wrist": errors, "head": errors} for arm in ("left", "right")},
+                "fdm": {"score": 0.5}, "hw": {"r_at_5": 0.1}, "eh": {"r_at_5": 0.3}}
+
+    full, worse = [0.66, 0.72, 0.87], [0.70, 0.75, 0.90]  # +0.03 to +0.04 on every split
+    results = {"full": [run(w) for w in full], "dynamics_only": [run(w) for w in worse]}
+    cols = _columns(full={"wrist_rmse": (np.mean(full), np.std(full, ddof=1))},
+                    dynamics_only={"wrist_rmse": (np.mean(worse), np.std(worse, ddof=1))})
+    row = next(v for v in study.verdicts(cols, results) if v["column"] == "wrist_rmse")
+    assert row["verdict"] == "within noise"  # 0.033 against a split-to-split spread of ~0.1
+    assert row["paired_mean"] == pytest.approx(0.0333, abs=1e-3)
+    assert row["paired_verdict"] == "reproduced"
 
 
 def test_config_rejects_studies_without_full_or_with_unknown_variants():

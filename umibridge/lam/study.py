@@ -29,6 +29,7 @@ from umibridge.io import atomic_write_text, read_json
 from umibridge.lam.config_eval import LamEvalConfig
 from umibridge.lam.config_lam import VARIANTS, LamTrainConfig
 
+READING_HEADING = "## Reading"  # the results page's hand-written part starts here and survives a re-run
 COLUMNS = {  # column -> (how to read it from an eval.json, lower is better)
     "wrist_rmse": (lambda r: np.mean([r["actions"][a]["wrist"]["pose_rmse"] for a in ARMS]), True),
     "gripper": (lambda r: np.mean([r["actions"][a]["wrist"]["gripper_rmse"] for a in ARMS]), True),
@@ -156,7 +157,7 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
                 evaluate.run(LamEvalConfig(run=run, max_samples=cfg.eval_max_samples))
             results.setdefault(variant, []).append(evaluate.read_eval(run / "eval"))
     summary = aggregate(results)
-    summary["verdicts"] = verdicts(summary["columns"])
+    summary["verdicts"] = verdicts(summary["columns"], results)
     summary["seconds"] = round(time.perf_counter() - t0, 1)
     cfg.results_md.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(cfg.results_md, results_markdown(cfg, summary, results, argv))
@@ -177,31 +178,46 @@ def aggregate(results: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     return {"columns": columns}
 
 
-def verdicts(columns: dict[str, dict[str, dict[str, float]]]) -> list[dict[str, Any]]:
-    """Each of the paper's orderings: ``reproduced``, ``not reproduced`` or ``within noise``."""
+def _verdict(relation: str, diff: float, lower_better: bool, noise: float) -> str:
+    """One ordering's verdict for a difference ``variant - full`` against its noise."""
+    better = -diff if lower_better else diff  # > 0: the variant is better than full
+    if not np.isfinite(diff):
+        return "not measurable"
+    if abs(diff) <= noise:
+        return "reproduced" if relation in ("same", "same_or_better") else "within noise"
+    if relation == "worse":
+        return "reproduced" if better < 0 else "not reproduced"
+    if relation in ("better", "same_or_better"):
+        return "reproduced" if better > 0 else "not reproduced"
+    return "not reproduced"  # "same", but the difference is larger than the noise
+
+
+def verdicts(columns: dict[str, dict[str, dict[str, float]]],
+             results: dict[str, list[dict[str, Any]]] | None = None) -> list[dict[str, Any]]:
+    """Each of the paper's orderings: ``reproduced``, ``not reproduced`` or ``within noise``.
+
+    ``verdict`` compares the two variants' means against the larger of their spreads over seeds. With
+    ``results`` (runs in seed order, the same seeds for every variant), ``paired_verdict`` compares the
+    mean of the per-seed differences against their own spread: seed k gives both variants the same
+    held-out split and data order, so the split-to-split spread, which dominates the first rule on a
+    world of this size, cancels out.
+    """
     out = []
     for claim, variant, col, relation in ORDERINGS:
         if variant not in columns or "full" not in columns:
             continue
         a, f = columns[variant][col], columns["full"][col]
-        lower_better = COLUMNS[col][1]
-        diff = a["mean"] - f["mean"]
-        better = -diff if lower_better else diff  # > 0: the variant is better than full
+        read, lower_better = COLUMNS[col]
         noise = max(a["std"], f["std"])
-        if not np.isfinite(diff):
-            verdict = "not measurable"
-        elif abs(diff) <= noise:
-            verdict = "reproduced" if relation in ("same", "same_or_better") else "within noise"
-        elif relation == "worse":
-            verdict = "reproduced" if better < 0 else "not reproduced"
-        elif relation == "better":
-            verdict = "reproduced" if better > 0 else "not reproduced"
-        elif relation == "same_or_better":
-            verdict = "reproduced" if better > 0 else "not reproduced"
-        else:  # "same", but the difference is larger than the noise
-            verdict = "not reproduced"
-        out.append({"claim": claim, "variant": variant, "column": col, "variant_mean": a["mean"],
-                    "full_mean": f["mean"], "noise": noise, "verdict": verdict})
+        row = {"claim": claim, "variant": variant, "column": col, "variant_mean": a["mean"],
+               "full_mean": f["mean"], "noise": noise,
+               "verdict": _verdict(relation, a["mean"] - f["mean"], lower_better, noise)}
+        if results is not None and len(results[variant]) == len(results["full"]) > 1:
+            pairs = zip(results[variant], results["full"], strict=True)
+            d = np.array([float(read(r)) - float(read(q)) for r, q in pairs])
+            row.update(paired_mean=float(d.mean()), paired_std=float(d.std(ddof=1)),
+                       paired_verdict=_verdict(relation, float(d.mean()), lower_better, float(d.std(ddof=1))))
+        out.append(row)
     return out
 
 
@@ -237,18 +253,30 @@ def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[st
             for k in ("mean_action", "task_phase")}
     lines += [f"| mean action (baseline) | {base['mean_action']:.3f} | | | | | |",
               f"| task + phase (baseline) | {base['task_phase']:.3f} | | | | | |", "",
-              "## The paper's orderings", "", "| claim | variant | full | verdict |", "|---|---|---|---|"]
+              "## The paper's orderings", "",
+              "Verdict: the difference of the means against the larger spread over seeds. Paired: the mean ± std "
+              "of the per-seed differences (variant − full; seed k gives both the same split and data order).", "",
+              "| claim | variant | full | verdict | paired difference | paired verdict |", "|---|---|---|---|---|---|"]
     for v in summary["verdicts"]:
+        paired = (f"{v['paired_mean']:+.3f} ± {v['paired_std']:.3f} | {v['paired_verdict']}"
+                  if "paired_mean" in v else "– | –")
         lines.append(f"| {v['claim']} | {v['variant_mean']:.3f} | {v['full_mean']:.3f} | {v['verdict']} "
-                     f"(noise {v['noise']:.3f}) |")
-    return "\n".join(lines) + "\n"
+                     f"(noise {v['noise']:.3f}) | {paired} |")
+    return "\n".join(lines) + "\n" + _hand_written(cfg.results_md)
+
+
+def _hand_written(page: Path) -> str:
+    """The page's hand-written reading (from its ``## Reading`` heading on), kept when the study rewrites it."""
+    text = page.read_text() if page.is_file() else ""
+    at = text.find(READING_HEADING)
+    return "\n" + text[at:] if at >= 0 else ""
 
 
 def main(argv: list[str] | None = None) -> int:
     """CLI entry: ``umibridge study stage1-ablation [--out DIR] [--seeds [0,1,2]] ...`` (the options only)."""
     argv = list(argv or [])
     cfg = parse_config(StudyConfig, argv, prog="umibridge study stage1-ablation")
-    summary = run_study(cfg, ["stage1-ablation", *argv])
+    summary = run_study(cfg, argv)
     for v in summary["verdicts"]:
         print(f"{v['verdict']:>15}: {v['claim']}")
     print(f"study: wrote {cfg.results_md} in {summary['seconds']:.0f} s")
