@@ -139,6 +139,16 @@ def arm_errors(pred: np.ndarray, true: np.ndarray, active: np.ndarray | None = N
     }
 
 
+def spread_over_seeds(values) -> dict[str, float]:
+    """``{"mean", "std", "n"}`` of one figure over a study's seeds (non-finite values left out; std with
+    ddof 1, 0 for a single seed): the cell of the Stage 1 and Stage 2 study tables.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return {"mean": float(v.mean()) if len(v) else float("nan"), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+            "n": int(len(v))}
+
+
 def mean_action_rmse(true: np.ndarray, active: np.ndarray | None = None) -> dict[str, float]:
     """The mean-action baseline: :func:`arm_errors` of predicting the training mean (0 once normalized)."""
     return arm_errors(np.zeros_like(true), true, active)

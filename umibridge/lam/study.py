@@ -28,6 +28,7 @@ from umibridge.geometry import ARM_ORDER as ARMS
 from umibridge.io import atomic_write_text, read_json
 from umibridge.lam.config_eval import LamEvalConfig
 from umibridge.lam.config_lam import VARIANTS, LamTrainConfig
+from umibridge.lam.metrics import spread_over_seeds
 
 READING_HEADING = "## Reading"  # the results page's hand-written part starts here and survives a re-run
 COLUMNS = {  # column -> (how to read it from an eval.json, lower is better)
@@ -170,11 +171,7 @@ def aggregate(results: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     for variant, runs in results.items():
         columns[variant] = {}
         for col, (read, _) in COLUMNS.items():
-            values = np.array([float(read(r)) for r in runs], dtype=np.float64)
-            values = values[np.isfinite(values)]
-            columns[variant][col] = {"mean": float(values.mean()) if len(values) else float("nan"),
-                                     "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
-                                     "n": int(len(values))}
+            columns[variant][col] = spread_over_seeds([float(read(r)) for r in runs])
     return {"columns": columns}
 
 

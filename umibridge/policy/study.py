@@ -30,11 +30,18 @@ import yaml
 
 from umibridge.config import InputError, parse_config
 from umibridge.deploy import LeRobotPolicy
-from umibridge.geometry import ARM_ORDER, IDENTITY_ROT6D, arm_slices, geodesic_distance_np, pose9d_to_pose
+from umibridge.geometry import (
+    ARM_ORDER,
+    IDENTITY_ROT6D,
+    arm_slices,
+    geodesic_distance_np,
+    integrate_relative,
+    pose9d_to_pose,
+)
 from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, read_json
 from umibridge.lam import train as lam_train
 from umibridge.lam.config_lam import LamTrainConfig
-from umibridge.lam.metrics import ErrorNormalizer, arm_errors
+from umibridge.lam.metrics import ErrorNormalizer, arm_errors, spread_over_seeds
 from umibridge.policy import train as policy_train
 from umibridge.policy.config_policy import PolicyTrainConfig
 from umibridge.policy.config_study import ARM_PRESETS, DYNAMICS_ONLY_ARM, Stage2StudyConfig
@@ -64,12 +71,8 @@ def chunk_poses(actions: np.ndarray) -> np.ndarray:
     Returns:
         ``(N, H, 4, 4)``.
     """
-    steps = pose9d_to_pose(actions[..., :9])
-    out = np.empty_like(steps)
-    out[:, 0] = steps[:, 0]
-    for k in range(1, steps.shape[1]):
-        out[:, k] = out[:, k - 1] @ steps[:, k]
-    return out
+    steps = np.moveaxis(pose9d_to_pose(actions[..., :9]), 1, 0)  # (H, N, 4, 4): integrate along the chunk
+    return np.moveaxis(integrate_relative(steps[0], steps), 0, 1)
 
 
 def action_errors(pred: np.ndarray, true: np.ndarray, normalizer: dict[str, ErrorNormalizer]) -> dict[str, Any]:
@@ -314,10 +317,7 @@ def aggregate(results: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, d
         for arm in ARM_ORDER:
             table[row][arm] = {}
             for col in (*PHYSICAL, *NORMALISED):
-                values = np.array([e["arms"][arm][col] for e in evals], dtype=np.float64)
-                table[row][arm][col] = {"mean": float(values.mean()),
-                                        "std": float(values.std(ddof=1)) if len(values) > 1 else 0.0,
-                                        "n": len(values)}
+                table[row][arm][col] = spread_over_seeds([e["arms"][arm][col] for e in evals])
     return table
 
 
