@@ -165,3 +165,18 @@ def test_masked_arms_contribute_exactly_zero():
     none = stage1_losses(model, "umi", feats2, actions2, torch.zeros(B, 2))
     for k in ("act_head", "act_wrist", "hw_head_to_wrist", "hw_wrist_to_head", "dyn_wrist"):
         assert float(none[k]) == 0.0, k
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_encoder_forward_equals_the_module_bit_for_bit(train):
+    from umibridge.lam.model import encoder_forward
+
+    torch.manual_seed(0)
+    model = LatentActionModel(LamModelConfig()).train(train)
+    x = torch.randn(6, 17, 64, requires_grad=True)
+    for encoder in (model.idm, model.fdm):
+        ours, theirs = encoder_forward(encoder, x), encoder(x)
+        assert torch.equal(ours, theirs)
+        g_ours, = torch.autograd.grad(ours.square().sum(), x)
+        g_theirs, = torch.autograd.grad(theirs.square().sum(), x)
+        torch.testing.assert_close(g_ours, g_theirs, rtol=1e-5, atol=1e-6)

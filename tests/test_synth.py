@@ -285,3 +285,35 @@ def test_fisheye_matches_opencv():
     ref, _ = cv2.fisheye.projectPoints(P[:, None], np.zeros(3), np.zeros(3), cam.K, cam.D)
     assert valid.all()
     np.testing.assert_allclose(ours, ref[:, 0], atol=1e-6)
+
+
+@pytest.mark.parametrize("task", ["cup_placement", "snack_placement", "stain_wiping", "produce_sorting",
+                                  "shirt_folding"])
+def test_scripted_wrists_rotate_observably(task):
+    """Every task turns an active wrist by >= 0.2 rad within the Stage 1 interval (1 s), never back and forth."""
+    from umibridge.synth.tasks import OperatorStyle, plan_task, sample_layout
+
+    rng = np.random.default_rng(7)
+    plan = plan_task(task, sample_layout(task, rng), OperatorStyle(), rng)
+    u = np.arange(0.0, plan.duration - 1.0, 0.05)
+    turns = []
+    for arm in plan.arms.values():
+        R0, R1 = arm.sample(u)[0][:, :3, :3], arm.sample(u + 1.0)[0][:, :3, :3]
+        cos = (np.einsum("nji,nji->n", R0, R1) - 1.0) / 2.0
+        turns.append(np.arccos(np.clip(cos, -1.0, 1.0)).max())
+        yaw = np.array([k.yaw for k in arm.keys])
+        step = np.diff(yaw)
+        # consecutive keyframes 0.35 s apart never reverse the turn (the wipe turns steadily)
+        dt = np.diff([k.t for k in arm.keys])
+        short = (dt[1:] < 0.5) & (dt[:-1] < 0.5)
+        assert not np.any(short & (step[1:] * step[:-1] < -1e-9)), yaw
+    assert max(turns) >= 0.2, turns
+
+
+def test_grasp_yaw_follows_an_oriented_object():
+    from umibridge.synth.tasks import MAX_GRASP_YAW, SceneObject, _flat, grasp_yaw
+
+    rng = np.random.default_rng(0)
+    for yaw, want in [(0.3, 0.3), (-0.5, -0.5), (np.pi - 0.2, -0.2), (1.2, MAX_GRASP_YAW)]:
+        box = SceneObject("snack", "snack", (0.05, 0.035, 0.03), (1, 1, 1), _flat(0.0, 0.0, yaw))
+        assert grasp_yaw(box, rng) == pytest.approx(want)

@@ -16,10 +16,11 @@ VARIANTS = {
     "no_eh": (True, True, True, False),
 }
 PRESETS: dict[str, dict] = {
-    # Trains in a couple of minutes on 2 CPU cores on the demo world; lr 3e-3 measured better than 1e-3 there
-    # (docs/lam.md, "Measured").
+    # Trains in about 8 minutes on one CPU thread on the demo world (3.2 updates/s); 1,500 updates take the
+    # held-out wrist translation error 37 % below the mean action's, 300 only 18 %; lr 3e-3 measured better
+    # than 1e-3 there (docs/lam.md, "Measured").
     "cpu-small": {"token_grid": 4, "width": 64, "latent_dim": 64, "idm_layers": 2, "fdm_layers": 2, "heads": 4,
-                  "steps": 400, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40},
+                  "steps": 1_500, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40},
     # The paper's scale: 512-d latents over the full 16x16 ViT-B/14 patch grid, 450k updates.
     "paper": {"token_grid": 16, "width": 512, "latent_dim": 512, "idm_layers": 6, "fdm_layers": 6, "heads": 8,
               "steps": 450_000, "batch_size": 256, "lr": 1e-4, "warmup_steps": 2_000, "align_start": 45_000},

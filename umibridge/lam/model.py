@@ -74,6 +74,31 @@ def _transformer(cfg: LamModelConfig, layers: int) -> nn.TransformerEncoder:
     return nn.TransformerEncoder(layer, layers, norm=nn.LayerNorm(cfg.width), enable_nested_tensor=False)
 
 
+def encoder_forward(encoder: nn.TransformerEncoder, x: torch.Tensor) -> torch.Tensor:
+    """``encoder(x)`` for the pre-norm, GELU, dropout-free layers of :func:`_transformer`, in plain ops.
+
+    Bit-identical to calling the module (tested), and faster: ``nn.MultiheadAttention``'s argument
+    checks and mask handling are per-call overhead at the LAM's sizes. Measured on one CPU thread,
+    2 FDM layers over 16 rows x 17 tokens of width 64: forward + backward 23.6 -> 18.4 ms, which
+    Stage 2 pays at every update (the backward through the frozen FDM) and Stage 1 twice per view.
+
+    Args:
+        encoder: a stack built by :func:`_transformer` (no attention mask, no dropout).
+        x: ``(B, N, W)`` tokens.
+    """
+    for layer in encoder.layers:
+        attn, width = layer.self_attn, x.shape[-1]
+        heads = attn.num_heads
+        y = F.layer_norm(x, (width,), layer.norm1.weight, layer.norm1.bias, layer.norm1.eps)
+        qkv = F.linear(y, attn.in_proj_weight, attn.in_proj_bias).unflatten(-1, (3, heads, width // heads))
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)  # 3 x (B, heads, N, W / heads)
+        out = F.scaled_dot_product_attention(q, k, v)
+        x = x + F.linear(out.transpose(1, 2).flatten(2), attn.out_proj.weight, attn.out_proj.bias)
+        y = F.layer_norm(x, (width,), layer.norm2.weight, layer.norm2.bias, layer.norm2.eps)
+        x = x + layer.linear2(F.gelu(layer.linear1(y)))
+    return encoder.norm(x)
+
+
 class ActionNormalizer(nn.Module):
     """Per-(arm, step) mean and std of dp (3) and g (1), fitted on training chunks; saved with the model.
 
@@ -173,7 +198,7 @@ class LatentActionModel(nn.Module):
         now = self.tokens(f_t)
         x = self.idm_in(torch.cat([now, self.tokens(f_next) - now], -1)) + self.idm_pos
         q = self.arm_queries.expand(x.shape[0], -1, -1)
-        out = self.idm(torch.cat([q, x], 1))
+        out = encoder_forward(self.idm, torch.cat([q, x], 1))
         return self.to_latent(out[:, : len(ARM_ORDER)])
 
     def predict_residual(
@@ -202,7 +227,7 @@ class LatentActionModel(nn.Module):
                     raise ModelConfigError("per-row slots must have the same number of present arms in every row")
                 lat = lat[slots].reshape(lat.shape[0], int(present[0]), lat.shape[-1])
         seq = torch.cat([lat, x], 1) + self.view_embedding.weight[VIEWS.index(view)]
-        return self.fdm_out(self.fdm(seq)[:, lat.shape[1]:])
+        return self.fdm_out(encoder_forward(self.fdm, seq)[:, lat.shape[1]:])
 
     def forward(self, source: str, features: dict, actions: torch.Tensor | None, arm_mask: torch.Tensor,
                 variant: str = "full", weights=None) -> dict[str, torch.Tensor]:

@@ -37,13 +37,16 @@ DEFAULT_CORPUS = (
 )
 
 
-def build_tiny_vlm(folder: str | Path, corpus: Iterable[str] = DEFAULT_CORPUS, vocab_size: int = 512) -> Path:
+def build_tiny_vlm(folder: str | Path, corpus: Iterable[str] = DEFAULT_CORPUS, vocab_size: int = 512,
+                   text_hidden: int = TINY_TEXT_HIDDEN, text_layers: int = TINY_TEXT_LAYERS) -> Path:
     """Write a tiny random SmolVLM config + byte-level BPE tokenizer + processor into ``folder``.
 
     Args:
         folder: where to write (``config.json``, tokenizer and processor files).
         corpus: text the tokenizer is trained on (the task instructions).
         vocab_size: BPE vocabulary size.
+        text_hidden: width of the Llama text model (4 query heads of width text_hidden / 4).
+        text_layers: its depth (pass the same to :func:`tiny_smolvla_config`).
 
     Returns:
         ``folder``, usable as ``SmolVLAConfig.vlm_model_name``.
@@ -83,12 +86,12 @@ def build_tiny_vlm(folder: str | Path, corpus: Iterable[str] = DEFAULT_CORPUS, v
     )
     text = LlamaConfig(
         vocab_size=len(tok),
-        hidden_size=TINY_TEXT_HIDDEN,
-        intermediate_size=2 * TINY_TEXT_HIDDEN,
-        num_hidden_layers=TINY_TEXT_LAYERS,
+        hidden_size=text_hidden,
+        intermediate_size=2 * text_hidden,
+        num_hidden_layers=text_layers,
         num_attention_heads=4,
         num_key_value_heads=2,
-        head_dim=16,
+        head_dim=text_hidden // 4,
         pad_token_id=tok.pad_token_id,
     )
     vision = SmolVLMVisionConfig(
@@ -120,6 +123,7 @@ def tiny_smolvla_config(
     chunk_size: int = 10,
     num_steps: int = 4,
     device: str = "cpu",
+    text_layers: int = TINY_TEXT_LAYERS,
 ):
     """A ``SmolVLAConfig`` for the tiny VLM in ``vlm_dir`` with the given cameras and 20-D state/action.
 
@@ -131,6 +135,7 @@ def tiny_smolvla_config(
         chunk_size: action chunk length (also ``n_action_steps``).
         num_steps: flow-matching denoising steps at inference.
         device: torch device string.
+        text_layers: the VLM's text depth, as given to :func:`build_tiny_vlm`.
     """
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
@@ -142,7 +147,7 @@ def tiny_smolvla_config(
     return SmolVLAConfig(
         vlm_model_name=str(vlm_dir),
         load_vlm_weights=False,
-        num_vlm_layers=TINY_TEXT_LAYERS,  # it truncates text layers[:n]; the default 16 keeps all 4 silently
+        num_vlm_layers=text_layers,  # it truncates text layers[:n]; the default 16 keeps all 4 silently
         num_expert_layers=-1,
         self_attn_every_n_layers=2,
         expert_width_multiplier=0.75,

@@ -24,6 +24,16 @@ HOME = {"left": np.array([-0.05, 0.17, 0.15]), "right": np.array([-0.05, -0.17, 
 OPEN_WIDTH = 0.08  # m, the UMI soft-finger gripper fully open (HiFi-UMI ~0.085)
 REST_WIDTH = 0.05
 MIN_TCP_Z = 0.02  # keeps the fingers above the table top
+# Wrist yaw (rad): grasps align the fingers with an oriented object, places and the wipe turn the
+# wrist. With the earlier +-0.15 rad the scripted grippers barely rotated (0.005-0.013 rad of mean
+# rotation per action chunk), which no camera shows, so no model could learn rotation from video.
+# Turns are slow against the Stage 1 interval (1 s): a wrist that twisted back and forth with each
+# 0.35 s wipe stroke left the same view at t and t + 1 s, so its rotation was unobservable (measured:
+# held-out right-wrist rotation error 1.08, the mean action's level, after 1,500 updates).
+MAX_GRASP_YAW = 0.6
+PLACE_YAW = 0.35
+WIPE_YAW = 0.3
+ORIENTED = frozenset({"snack", "cloth"})  # box-like objects, grasped across their short side
 
 
 def tcp_pose(pos: np.ndarray, yaw: float) -> np.ndarray:
@@ -167,6 +177,18 @@ class OperatorStyle:
                              float(rng.uniform(-0.12, 0.12)))
 
 
+def grasp_yaw(obj: SceneObject, rng: np.random.Generator) -> float:
+    """Wrist yaw that grasps ``obj``: across an oriented object's short side, else a free choice.
+
+    A box is the same under a half turn, so its yaw is wrapped to the nearest of the two grasps.
+    """
+    if obj.kind in ORIENTED:
+        yaw = np.arctan2(obj.T[1, 0], obj.T[0, 0])
+        yaw = (yaw + np.pi / 2) % np.pi - np.pi / 2
+        return float(np.clip(yaw, -MAX_GRASP_YAW, MAX_GRASP_YAW))
+    return float(rng.uniform(-PLACE_YAW, PLACE_YAW))
+
+
 class _ArmScript:
     """Builds one arm's keyframes segment by segment (durations scaled by the operator tempo)."""
 
@@ -193,8 +215,7 @@ class _ArmScript:
 
     def pick(self, obj: SceneObject) -> None:
         above = obj.T[:3, 3] + [0, 0, obj.grasp_height + self.style.approach]
-        yaw = self.style.yaw_bias + float(self.rng.uniform(-0.15, 0.15))
-        self.go(above, 0.8, OPEN_WIDTH, yaw)
+        self.go(above, 0.8, OPEN_WIDTH, self.style.yaw_bias + grasp_yaw(obj, self.rng))
         self.go(obj.T[:3, 3] + [0, 0, obj.grasp_height], 0.45)
         self.hold(0.3, obj.grip_width)
         self.events.append((self.t, "grasp", obj.name))
@@ -202,7 +223,10 @@ class _ArmScript:
 
     def place(self, obj: SceneObject, target_xy, z_base: float = 0.0) -> None:
         tgt = np.array([target_xy[0], target_xy[1], z_base + obj.grasp_height])
-        self.go(tgt + [0, 0, self.style.approach + 0.02], 0.75)
+        # the wrist turns the object to its place orientation on the way (a placed snack squares up
+        # with the tray): the carry is where a human demo rotates the most
+        self.go(tgt + [0, 0, self.style.approach + 0.02], 0.75,
+                yaw=self.style.yaw_bias + float(self.rng.uniform(-PLACE_YAW, PLACE_YAW)))
         self.go(tgt, 0.45)
         self.hold(0.3, OPEN_WIDTH)
         self.events.append((self.t, "release", obj.name))
@@ -295,11 +319,12 @@ def plan_task(task: str, objects: list[SceneObject], style: OperatorStyle, rng: 
         s = by["stain"].T[:3, 3]
         R.hold(0.3)
         R.pick(by["cloth"])
-        R.go(s + [0, 0, 0.05], 0.7)
+        R.go(s + [0, 0, 0.05], 0.7, yaw=style.yaw_bias + WIPE_YAW)  # the wipe's starting turn, on the way
         R.go(s + [-0.02, 0.03, 0.012], 0.35)
         R.events.append((R.t, "wipe_start", "stain"))
-        for k in range(4):  # four zig-zag strokes over the stain
-            R.go(s + [0.01 * k - 0.02, -0.03 if k % 2 == 0 else 0.03, 0.012], 0.35)
+        for k in range(4):  # four zig-zag strokes over the stain, the wrist turning steadily across them
+            R.go(s + [0.01 * k - 0.02, -0.03 if k % 2 == 0 else 0.03, 0.012], 0.35,
+                 yaw=style.yaw_bias + WIPE_YAW * (1.0 - 2.0 * k / 3.0))
         R.events.append((R.t, "wipe_end", "stain"))
         R.place(by["cloth"], s[:2] + [-0.03, -0.09])
         R.home()
@@ -325,12 +350,13 @@ def plan_task(task: str, objects: list[SceneObject], style: OperatorStyle, rng: 
         for script, sign in ((L, 1.0), (R, -1.0)):
             corner = c + [-sx / 2 + 0.02, sign * (sy / 2 - 0.03), 0.0]
             script.hold(0.3)
-            script.go(corner + [0, 0, 0.08], 0.8, OPEN_WIDTH, style.yaw_bias)
+            # the fingers turn outwards to pinch the corner, then back while folding
+            script.go(corner + [0, 0, 0.08], 0.8, OPEN_WIDTH, style.yaw_bias + sign * PLACE_YAW)
             script.go(corner + [0, 0, 0.015], 0.45)
             script.hold(0.3, sh.grip_width)
             script.events.append((script.t, "grasp", f"shirt_{'left' if sign > 0 else 'right'}"))
             script.go(c + [0.0, sign * (sy / 2 - 0.03), 0.09], 0.7)
-            script.go(c + [sx / 2 - 0.02, sign * (sy / 2 - 0.03), 0.02], 0.7)
+            script.go(c + [sx / 2 - 0.02, sign * (sy / 2 - 0.03), 0.02], 0.7, yaw=style.yaw_bias)
             script.hold(0.3, OPEN_WIDTH)
             script.events.append((script.t, "release", f"shirt_{'left' if sign > 0 else 'right'}"))
             script.home()
