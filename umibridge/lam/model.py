@@ -78,9 +78,10 @@ def encoder_forward(encoder: nn.TransformerEncoder, x: torch.Tensor) -> torch.Te
     """``encoder(x)`` for the pre-norm, GELU, dropout-free layers of :func:`_transformer`, in plain ops.
 
     Bit-identical to calling the module (tested), and faster: ``nn.MultiheadAttention``'s argument
-    checks and mask handling are per-call overhead at the LAM's sizes. Measured on one CPU thread,
-    2 FDM layers over 16 rows x 17 tokens of width 64: forward + backward 23.6 -> 18.4 ms, which
-    Stage 2 pays at every update (the backward through the frozen FDM) and Stage 1 twice per view.
+    checks and mask handling are per-call overhead at the LAM's sizes. Measured on one CPU thread
+    beside a running ``make demo``, 2 FDM layers over 16 rows x 17 tokens of width 64: forward +
+    backward 23.6 -> 18.4 ms, which Stage 2 pays at every update (the backward through the frozen
+    FDM) and Stage 1 twice per view.
 
     Args:
         encoder: a stack built by :func:`_transformer` (no attention mask, no dropout).
