@@ -40,7 +40,12 @@ from umibridge.lam.model import LamModelConfig, LatentActionModel  # noqa: E402
 from umibridge.policy.adapters import adapt, make_policy  # noqa: E402
 from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, stage2_loss  # noqa: E402
 from umibridge.policy.teacher import LamTeacher  # noqa: E402
-from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config  # noqa: E402
+from umibridge.policy.tiny_smolvla import (  # noqa: E402
+    TINY_TEXT_HIDDEN,
+    TINY_TEXT_LAYERS,
+    build_tiny_vlm,
+    tiny_smolvla_config,
+)
 
 OUT = ROOT / "outputs/bench/policy_overhead.json"
 BATCH = 8
@@ -48,16 +53,16 @@ MAX_PLAUSIBLE_RATIO = 1.05  # Ours = Naive's update + the regularizer: it cannot
 GRID, FEATURE_DIM = 16, 32  # the demo cache's pooled wrist grids (tiny encoder)
 HEAD_WIDTH = 64  # pipelines/policy_demo.yaml: the head scaled to the 64-wide tiny VLM (256 for real VLMs)
 CAMERAS = ("observation.images.head", "observation.images.left_wrist", "observation.images.right_wrist")
-LARGER_TEXT = (256, 8)  # (width, layers) of the larger policy's text model; the tiny one is (64, 4)
+TINY_TEXT = (TINY_TEXT_HIDDEN, TINY_TEXT_LAYERS)  # (width, layers) of the demo's tiny SmolVLA text model
+LARGER_TEXT = (256, 8)  # the larger policy's
 
 
-def policy_and_batch(folder: Path, text: tuple[int, int] | None = None):
-    """A SmolVLA config on a locally built VLM (``text`` = (width, layers), default the tiny one) and its batch."""
+def policy_and_batch(folder: Path, text: tuple[int, int] = TINY_TEXT):
+    """A SmolVLA config on a locally built VLM whose text model is ``text`` = (width, layers), and its batch."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    sizes = {} if text is None else {"text_hidden": text[0], "text_layers": text[1]}
-    vlm = build_tiny_vlm(folder, **sizes)
-    cfg = tiny_smolvla_config(vlm, CAMERAS, **({} if text is None else {"text_layers": text[1]}))
+    vlm = build_tiny_vlm(folder, text_hidden=text[0], text_layers=text[1])
+    cfg = tiny_smolvla_config(vlm, CAMERAS, text_layers=text[1])
     pre, _ = make_pre_post_processors(cfg, dataset_stats=None)
     raw = {k: torch.rand(BATCH, 3, 96, 96) for k in CAMERAS}
     raw.update({"observation.state": torch.randn(BATCH, 20), "action": torch.randn(BATCH, 10, 20),
