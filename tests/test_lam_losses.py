@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
 import torch
 
 from umibridge.lam.losses import VARIANTS, LossWeights, action_loss, residual_loss, stage1_losses
-from umibridge.lam.model import LamModelConfig, LatentActionModel
+from umibridge.lam.model import MIN_ANGLE_SCALE, ActionNormalizer, LamModelConfig, LatentActionModel
 from umibridge.losses import feature_residual_loss, geodesic_distance, rot6d_to_matrix
 
 D, N, H, B = 8, 4, 3, 5
@@ -62,8 +63,14 @@ def test_geodesic_from_rot6d_rows_including_near_pi(theta):
     assert abs(float(got) - theta) < 2e-6
 
 
-def test_action_loss_is_weighted_huber_geodesic_huber():
+@pytest.mark.parametrize(("rotation_loss", "angle_scale", "rotation_term"), [
+    ("geodesic", 0.2, 0.4),  # the angle in radians, whatever the scale
+    ("scaled", 0.2, 2.0 - 0.5),  # 0.4 / 0.2 = 2 units: Huber's linear part
+    ("scaled", 0.8, 0.5 * 0.5**2),  # 0.5 units: its quadratic part
+])
+def test_action_loss_is_weighted_huber_geodesic_huber(rotation_loss, angle_scale, rotation_term):
     model = tiny_model()
+    model.action_norm.angle.fill_(angle_scale)
     with torch.no_grad():  # D_U outputs a fixed chunk: weight 0, bias = the prediction
         model.action_decoder.weight.zero_()
         pred = torch.zeros(H, 10)
@@ -74,12 +81,25 @@ def test_action_loss_is_weighted_huber_geodesic_huber():
     target = torch.zeros(1, H, 10)
     target[..., 3:9] = torch.tensor([1.0, 0, 0, 0, 1, 0])
     target[..., 9] = 1.0
-    w = LossWeights(position=2.0, rotation=3.0, gripper=5.0)
+    w = LossWeights(position=2.0, rotation=3.0, gripper=5.0, rotation_loss=rotation_loss)
     huber_dp = (0.5 * 0.5**2 + (2.0 - 0.5) + 0.0) / 3
     huber_g = 2.0 - 0.5
-    expected = 2.0 * huber_dp + 3.0 * 0.4 + 5.0 * huber_g
+    expected = 2.0 * huber_dp + 3.0 * rotation_term + 5.0 * huber_g
     got = action_loss(model, torch.zeros(1, 8), target, 0, w)
     assert abs(float(got.detach()) - expected) < 1e-5
+
+
+def test_action_normalizer_fits_the_rms_rotation_angle_per_step():
+    norm = ActionNormalizer(horizon=2)
+    chunks = torch.zeros(3, 2, 2, 10)
+    angles = torch.tensor([[0.1, 0.3], [0.2, 0.0], [0.2, 0.0]])  # (sample, step); arm 1 never turns
+    for n, k in itertools.product(range(3), range(2)):
+        chunks[n, 0, k, 3:9] = rot_z(float(angles[n, k]))[:2].reshape(6).float()
+        chunks[n, 1, k, 3:9] = torch.tensor([1.0, 0, 0, 0, 1, 0])
+    norm.fit(chunks)
+    expected = angles.pow(2).mean(0).sqrt()
+    assert torch.allclose(norm.angle[0], expected, atol=1e-6)
+    assert torch.equal(norm.angle[1], torch.full((2,), MIN_ANGLE_SCALE))  # the floor keeps the term finite
 
 
 def test_exchange_terms_route_latents_and_view_embeddings():

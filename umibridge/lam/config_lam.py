@@ -15,6 +15,7 @@ VARIANTS = {
     "no_hw": (True, True, False, True),
     "no_eh": (True, True, True, False),
 }
+ROTATION_LOSSES = ("scaled", "geodesic")  # L_U's rotation term (umibridge.lam.losses.LossWeights.rotation_loss)
 PRESETS: dict[str, dict] = {
     # Trains in about 8 minutes on one CPU thread on the demo world (3.2 updates/s); 1,500 updates take the
     # held-out wrist translation error 37 % below the mean action's, 300 only 18 %; lr 3e-3 measured better
@@ -49,6 +50,8 @@ class LamTrainConfig:
         weight_decay / grad_clip: AdamW decay, global gradient-norm clip.
         token_grid / width / latent_dim / idm_layers / fdm_layers / heads: model sizes.
         lambda_p / lambda_r / lambda_g / lambda_hw / lambda_eh: loss weights.
+        rotation_loss: L_U's rotation term, ``scaled`` (Huber of the geodesic angle in units of the
+            training chunks' RMS angle) or ``geodesic`` (the angle in radians); see ``LossWeights``.
         seed: data order and initialisation.
         val_fraction: UMI episodes held out of training (the held-out action errors at the end of the run,
             and ``eval-lam``'s split).
@@ -92,6 +95,7 @@ class LamTrainConfig:
     lambda_g: float = 1.0
     lambda_hw: float = 1.0
     lambda_eh: float = 1.0
+    rotation_loss: str = "scaled"
     seed: int = 0
     val_fraction: float = 0.2
     log_every: int = 10
@@ -114,6 +118,8 @@ class LamTrainConfig:
             raise unknown_choice("preset", self.preset, PRESETS)
         if self.variant not in VARIANTS:
             raise unknown_choice("variant", self.variant, VARIANTS)
+        if self.rotation_loss not in ROTATION_LOSSES:
+            raise unknown_choice("rotation_loss", self.rotation_loss, ROTATION_LOSSES)
         for k, v in PRESETS[self.preset].items():
             if getattr(self, k) is None:
                 setattr(self, k, v)

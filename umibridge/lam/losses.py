@@ -34,7 +34,10 @@ class LossWeights:
     Attributes:
         position / rotation / gripper: λ_p, λ_r, λ_g of L_U.
         hw / eh: λ_HW, λ_EH.
-        huber_delta: δ of both Huber terms (on normalised dp and g).
+        huber_delta: δ of the Huber terms (on normalised dp and g, and on the scaled rotation angle).
+        rotation_loss: ``scaled`` (default): Huber of the geodesic angle d_SO(3)(R̂, R) divided by the
+            training chunks' RMS angle at that step (``ActionNormalizer.angle``), the unit dp and g are
+            scored in; ``geodesic``: the angle itself, in radians.
     """
 
     position: float = 1.0
@@ -43,6 +46,7 @@ class LossWeights:
     hw: float = 1.0
     eh: float = 1.0
     huber_delta: float = 1.0
+    rotation_loss: str = "scaled"
 
 
 def residual_loss(model, f_t: torch.Tensor, f_next: torch.Tensor, z: torch.Tensor, view: str,
@@ -66,6 +70,13 @@ def action_loss(model, z: torch.Tensor, target: torch.Tensor, arm: int, w: LossW
     goal = model.action_norm.normalize(target, arm)
     dp = huber(pred[..., :3], goal[..., :3], delta=w.huber_delta, reduction="none").mean(-1)
     rot = geodesic_distance(rot6d_to_matrix(pred[..., 3:9]), rot6d_to_matrix(goal[..., 3:9]))
+    if w.rotation_loss == "scaled":
+        # Why not radians: wrist turns within Δ are ~0.03-0.2 rad (demo world), so the raw angle is an L1
+        # loss far below its Huber neighbours, whose minimiser is the conditional MEDIAN rotation, the
+        # identity wherever turns are sparse: held-out rotation error stayed at the mean-action level
+        # (docs/lam.md, "Rotation scale"). In units of its RMS the angle is regressed like dp and g.
+        scaled = rot / model.action_norm.angle[arm]
+        rot = huber(scaled, torch.zeros_like(scaled), delta=w.huber_delta, reduction="none")
     grip = huber(pred[..., 9], goal[..., 9], delta=w.huber_delta, reduction="none")
     return (w.position * dp + w.rotation * rot + w.gripper * grip).mean(-1)
 

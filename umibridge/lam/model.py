@@ -25,7 +25,9 @@ from torch import nn
 
 from umibridge.geometry import ARM_DIM, ARM_ORDER
 from umibridge.lam.losses import stage1_losses
+from umibridge.losses import geodesic_distance, rot6d_to_matrix
 
+MIN_ANGLE_SCALE = 0.01  # rad (~0.6 degrees): an arm that never turns keeps its rotation term finite and small
 VIEWS = ("ego", "head", "wrist")
 """View embeddings e_v: EgoDex head camera (E), UMI head (UH), UMI wrist (UW)."""
 
@@ -101,16 +103,20 @@ def encoder_forward(encoder: nn.TransformerEncoder, x: torch.Tensor) -> torch.Te
 
 
 class ActionNormalizer(nn.Module):
-    """Per-(arm, step) mean and std of dp (3) and g (1), fitted on training chunks; saved with the model.
+    """Per-(arm, step) mean and std of dp (3) and g (1), and the RMS rotation angle, fitted on training chunks.
 
     Huber on metres would be almost quadratic and vanishing (dp is centimetres per step);
     normalising puts every dimension at unit scale, which is also the scale errors are reported in.
+    ``angle`` is the same unit for the rotation: the root-mean-square geodesic angle of the chunk's
+    rotation at each step (L_U's rotation term divides its geodesic error by it; r6d itself stays
+    raw, since Gram–Schmidt reads it). All are buffers, saved with the model.
     """
 
     def __init__(self, horizon: int) -> None:
         super().__init__()
         self.register_buffer("mean", torch.zeros(len(ARM_ORDER), horizon, 4))
         self.register_buffer("std", torch.ones(len(ARM_ORDER), horizon, 4))
+        self.register_buffer("angle", torch.ones(len(ARM_ORDER), horizon))
 
     @staticmethod
     def linear_part(u: torch.Tensor) -> torch.Tensor:
@@ -122,6 +128,9 @@ class ActionNormalizer(nn.Module):
         lin = self.linear_part(chunks.double())
         self.mean.copy_(lin.mean(0).float())
         self.std.copy_(lin.std(0).clamp_min(1e-4).float())
+        rot = rot6d_to_matrix(chunks[..., 3:9].double())
+        angle = geodesic_distance(torch.eye(3, dtype=rot.dtype).expand_as(rot), rot)
+        self.angle.copy_(angle.pow(2).mean(0).sqrt().clamp_min(MIN_ANGLE_SCALE).float())
 
     def normalize(self, u: torch.Tensor, arm: int | slice = slice(None)) -> torch.Tensor:
         """``(…, H, 10)`` chunks with dp, g normalised (r6d untouched); ``arm`` picks the stats."""

@@ -216,7 +216,8 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
     net = model
     if world > 1:  # unused parameters: a batch runs only its source's terms (e.g. no D_U on ego batches)
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
-    weights = LossWeights(cfg.lambda_p, cfg.lambda_r, cfg.lambda_g, cfg.lambda_hw, cfg.lambda_eh)
+    weights = LossWeights(cfg.lambda_p, cfg.lambda_r, cfg.lambda_g, cfg.lambda_hw, cfg.lambda_eh,
+                          rotation_loss=cfg.rotation_loss)
     metrics_path = out / "metrics.jsonl"
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
