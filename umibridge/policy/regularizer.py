@@ -189,30 +189,32 @@ class LatentRegularizer(nn.Module):
         # Rows of the flattened (sample, arm) axis, in the order (b, k) of the active arms: a gather
         # by one index is ~10x cheaper than boolean or tuple indexing of the 5-D feature tensors on CPU.
         flat = arm_mask.bool().reshape(-1).nonzero().squeeze(1)
-        # Zero-valued but graph-connected: every head parameter gets a (zero) gradient even in a
-        # batch with no active arm, which DDP's gradient reducer requires.
-        zero = z_hat.sum() * 0.0
-        align = dynamics = zero
-        if flat.numel():
-            everything = flat.numel() == batch * arms
-            pick = (lambda x: x.flatten(0, 1)) if everything else (lambda x: x.flatten(0, 1).index_select(0, flat))
-            z_sel, arm = pick(z_hat), flat % arms
-            f_t_sel, f_next_sel = pick(f_t).float(), pick(f_next).float()
-            keys = None
-            if sample_keys is not None:
-                owners = sample_keys.reshape(batch, -1)[flat // arms].tolist()
-                keys = [(*owner, k) for owner, k in zip(owners, arm.tolist(), strict=True)]
-            if self.config.use_align:
-                z_star = self.teacher.wrist_latent(f_t_sel, f_next_sel, arm, keys)
-                per_arm = 1.0 - F.cosine_similarity(z_sel, z_star, dim=-1)
-                if self.config.gamma:
-                    per_arm = per_arm + self.config.gamma * (z_sel - z_star).pow(2).sum(-1)
-                align = per_arm.sum() / batch + zero
-            if self.config.use_dynamics:
-                delta_hat = self.teacher.wrist_residual(f_t_sel, z_sel, arm)
-                target = self.teacher.residual_target(f_t_sel, f_next_sel, keys)
-                per_arm = feature_residual_loss(delta_hat, target, beta=self.config.beta, reduction="none")
-                dynamics = per_arm.reshape(per_arm.shape[0], -1).mean(-1).sum() / batch + zero
+        if not flat.numel():
+            # Zero-valued but graph-connected: every head parameter gets a (zero) gradient even in a
+            # batch with no active arm, which DDP's gradient reducer requires. With an active arm the
+            # enabled term(s) already reach every head parameter, so the trick is only built here.
+            zero = z_hat.sum() * 0.0
+            return RegularizerTerms(align=zero, dynamics=zero, z_hat=z_hat, active_arms=0)
+        align = dynamics = z_hat.new_zeros(())  # a disabled term (ablation); the enabled one carries the graph
+        everything = flat.numel() == batch * arms
+        pick = (lambda x: x.flatten(0, 1)) if everything else (lambda x: x.flatten(0, 1).index_select(0, flat))
+        z_sel, arm = pick(z_hat), flat % arms
+        f_t_sel, f_next_sel = pick(f_t).float(), pick(f_next).float()
+        keys = None
+        if sample_keys is not None:
+            owners = sample_keys.reshape(batch, -1)[flat // arms].tolist()
+            keys = [(*owner, k) for owner, k in zip(owners, arm.tolist(), strict=True)]
+        if self.config.use_align:
+            z_star = self.teacher.wrist_latent(f_t_sel, f_next_sel, arm, keys)
+            per_arm = 1.0 - F.cosine_similarity(z_sel, z_star, dim=-1)
+            if self.config.gamma:
+                per_arm = per_arm + self.config.gamma * (z_sel - z_star).pow(2).sum(-1)
+            align = per_arm.sum() / batch
+        if self.config.use_dynamics:
+            delta_hat = self.teacher.wrist_residual(f_t_sel, z_sel, arm)
+            target = self.teacher.residual_target(f_t_sel, f_next_sel, keys)
+            per_arm = feature_residual_loss(delta_hat, target, beta=self.config.beta, reduction="none")
+            dynamics = per_arm.reshape(per_arm.shape[0], -1).mean(-1).sum() / batch
         return RegularizerTerms(align=align, dynamics=dynamics, z_hat=z_hat, active_arms=int(flat.numel()))
 
     def weights(self, step: int) -> tuple[float, float]:

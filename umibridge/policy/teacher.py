@@ -127,7 +127,11 @@ class TargetCache:
 
         Stored rows live in host memory, so the budget never competes with the policy for GPU memory.
         """
-        missing = [i for i, key in enumerate(keys) if key not in self._rows]
+        stored = [self._rows.get(key) for key in keys]
+        if all(row is not None for row in stored):  # the steady state: one stack and one copy to device
+            self.hits += len(keys)
+            return torch.stack(stored).to(device)
+        missing = [i for i, row in enumerate(stored) if row is None]
         self.hits += len(keys) - len(missing)
         self.misses += len(missing)
         fresh: dict[int, Tensor] = {}
