@@ -123,25 +123,29 @@ def _count_decoded(container) -> int:
         return len(container_frame_times(container, decode=True, threads=1))
 
 
-def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
-    """Start decoding each camera's mp4, a thread each (:func:`_count_decoded`).
+def start_video_check(path: Path, pool: ThreadPoolExecutor) -> VideoCheck | None:
+    """Open a finished mp4 and start decoding it on ``pool`` (:func:`_count_decoded`).
 
-    A file that cannot be opened gets no check: :func:`check_unit_videos` then decodes the committed
+    Opened here, before returning: LeRobot moves each file and deletes its folder right after. A file
+    that cannot be opened gets no check (None): :func:`check_unit_videos` then decodes the committed
     file itself and reports it there, as a :class:`UnitWriteError`.
     """
-    checks: dict[str, VideoCheck] = {}
+    try:
+        identity, container = file_identity(path), av.open(str(path))
+    except Exception as e:  # noqa: BLE001 - see the docstring
+        log.debug("no early decode of %s: %r", path, e)
+        return None
+    return VideoCheck(identity, pool.submit(_count_decoded, container))
+
+
+def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
+    """:func:`start_video_check` of each camera's mp4, a thread each (the cameras decode in parallel)."""
     pool = ThreadPoolExecutor(max_workers=max(1, len(paths)), thread_name_prefix="umibridge-unit-video")
     try:
-        for key, path in paths.items():
-            try:  # opened here, before returning: LeRobot moves each file and deletes its folder right after
-                identity, container = file_identity(path), av.open(str(path))
-            except Exception as e:  # noqa: BLE001 - see the docstring
-                log.debug("no early decode of %s: %r", path, e)
-                continue
-            checks[key] = VideoCheck(identity, pool.submit(_count_decoded, container))
+        checks = {key: start_video_check(path, pool) for key, path in paths.items()}
     finally:
         pool.shutdown(wait=False)
-    return checks
+    return {key: check for key, check in checks.items() if check is not None}
 
 
 @dataclass(frozen=True)
@@ -286,23 +290,40 @@ class EpisodeVideoEncoder:
             raise UnitWriteError(f"encoder of {video_key} failed: {e!r}") from e
 
     def finish_episode(self) -> dict[str, tuple[Path, dict[str, np.ndarray] | None]]:
-        """Flush every camera; returns ``{key: (mp4 path, stats)}`` as LeRobot's encoder does."""
+        """Flush every camera; returns ``{key: (mp4 path, stats)}`` as LeRobot's encoder does.
+
+        The cameras flush in parallel, a thread each, and each camera's decode check
+        (:attr:`video_checks`) starts as soon as its own file is closed: a flush drains the codec's
+        pipeline, mostly waiting on its own threads, and one camera after another left a core idle.
+        """
+        checks = ThreadPoolExecutor(max_workers=max(1, len(self._cams)), thread_name_prefix="umibridge-unit-video")
         try:
-            for key, cam in self._cams.items():
-                try:
-                    if (thread := self._threads.pop(key, None)) is not None:
-                        thread.stop()
-                    cam.close(flush=True)
-                except Exception as e:
-                    raise UnitWriteError(f"encoder of {key} failed at the flush: {e!r}") from e
+            with ThreadPoolExecutor(max_workers=max(1, len(self._cams)), thread_name_prefix="umibridge-flush") as pool:
+                flushes = {key: pool.submit(self._flush_camera, key, checks) for key in self._cams}
+            for future in flushes.values():
+                if (error := future.exception()) is not None:
+                    raise error
         except BaseException:
             self.cancel_episode()
             raise
+        finally:
+            checks.shutdown(wait=False)
         out = {k: (c.path, image_stats_from_histogram(c.hist, c.stats_count) if c.stats_count >= 2 else None)
                for k, c in self._cams.items()}
         self._cams = {}
-        self.video_checks = start_video_checks({k: path for k, (path, _) in out.items()})
+        self.video_checks = {k: check for k, f in flushes.items() if (check := f.result()) is not None}
         return out
+
+    def _flush_camera(self, key: str, checks: ThreadPoolExecutor) -> VideoCheck | None:
+        """Flush and close one camera's file, then start its decode check on ``checks``."""
+        cam = self._cams[key]
+        try:
+            if (thread := self._threads.pop(key, None)) is not None:
+                thread.stop()
+            cam.close(flush=True)
+        except Exception as e:
+            raise UnitWriteError(f"encoder of {key} failed at the flush: {e!r}") from e
+        return start_video_check(cam.path, checks)
 
     def cancel_episode(self) -> None:
         """Close the current episode's encoders without flushing and delete their partial files."""
