@@ -57,7 +57,7 @@ from umibridge.converters.config_convert import RAW_FOLDERS, ConvertConfig
 from umibridge.converters.merge import merge_datasets
 from umibridge.converters.registry import get_converter
 from umibridge.converters.validate import DatasetInvalid, validate_dataset
-from umibridge.converters.writer import UnitWriteError, check_unit_videos, write_episode_dataset
+from umibridge.converters.writer import UnitWriteError, WrittenEpisode, check_unit_videos, write_episode_dataset
 from umibridge.executors import (
     available_cores,
     children_die_with_this_process,
@@ -67,6 +67,7 @@ from umibridge.executors import (
     output_lock,
 )
 from umibridge.io import (
+    PartialPath,
     atomic_path,
     atomic_write_json,
     atomic_write_text,
@@ -258,10 +259,61 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
     An ok unit is committed only after every frame of its videos has decoded. ``need_dataset``
     rebuilds a pruned unit's dataset (a current, pruned unit is reused otherwise).
     """
+    return start_unit(conv, cfg, ref, chash, need_dataset).finish()
+
+
+@dataclasses.dataclass
+class UnitInProgress:
+    """A unit written under its ``.partial`` folder whose videos may still be decoding (:func:`start_unit`).
+
+    :meth:`finish` waits for the decode, then commits the unit; until then a kill leaves only the
+    orphan ``.partial`` that the next run deletes, as for any unit being written.
+    """
+
+    manifest: dict[str, Any]
+    partial: PartialPath | None = None  # None: the committed unit was current, nothing to do
+    written: WrittenEpisode | None = None  # None: rejected
+    ok_fields: dict[str, Any] = dataclasses.field(default_factory=dict)  # the manifest's, once decoded
+
+    def finish(self) -> dict[str, Any]:
+        """Check that every camera's mp4 decodes to the unit's frame count, commit the unit; returns its manifest.
+
+        Raises:
+            UnitWriteError: a video is short, long or does not decode (the unit is deleted).
+        """
+        if self.partial is None:
+            return self.manifest
+        tmp = self.partial.tmp
+        try:
+            if self.written is not None:
+                check_unit_videos(tmp / "dataset", self.written.n_frames, self.written.video_checks)
+                self.manifest.update(self.ok_fields)
+            else:
+                shutil.rmtree(tmp / "dataset", ignore_errors=True)
+            atomic_write_json(tmp / "manifest.json", self.manifest)
+            self.partial.commit()
+        except BaseException:
+            self.partial.discard()
+            raise
+        return self.manifest
+
+    def discard(self) -> None:
+        """Delete the uncommitted unit (a later unit failed first)."""
+        if self.partial is not None:
+            self.partial.discard()
+
+
+def start_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str | None = None,
+               need_dataset: bool = False) -> UnitInProgress:
+    """Write the unit of ``ref`` under its ``.partial`` folder, its videos' decode started (see :func:`convert_unit`).
+
+    :meth:`UnitInProgress.finish` commits it. Between the two a caller can start the next unit,
+    whose encode then overlaps this one's decode check (:class:`ConvertShard`).
+    """
     chash = chash or source_config_hash(conv, cfg)
     committed, in_sha, stat = unit_state(conv, cfg, ref, chash, need_dataset=need_dataset)
     if committed is not None:
-        return committed
+        return UnitInProgress(committed)
     # no timing in here: two runs write the same bytes (datatrove's logs keep the timings)
     manifest: dict[str, Any] = {
         "format": MANIFEST_FORMAT, "episode_id": ref.episode_id, "source_file": ref.source_file,
@@ -269,19 +321,19 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
         "input_stat": stat,
         "converter": conv.name, "converter_version": conv.version, "config_hash": chash,
     }
-    with atomic_path(unit_dir(cfg, ref.episode_id)) as tmp:
+    unit = UnitInProgress(manifest, PartialPath(unit_dir(cfg, ref.episode_id)))
+    tmp = unit.partial.tmp
+    try:
         tmp.mkdir(parents=True)
         try:
             episode = conv.load(ref, cfg)
-            written = write_episode_dataset(
+            unit.written = write_episode_dataset(
                 episode, tmp / "dataset", repo_id=f"umibridge/{unit_key(ref.episode_id)}", fps=cfg.fps,
                 features=conv.features(cfg), robot_type=conv.robot_type, vcodec=cfg.vcodec,
                 encoder_threads=cfg.encoder_threads,
             )
-            n = written.n_frames
-            check_unit_videos(tmp / "dataset", n, written.video_checks)
-            manifest.update(status="ok", n_frames=n, fps=cfg.fps, task=episode.task, **episode.identity,
-                            video_check=VIDEO_CHECK)
+            unit.ok_fields = dict(status="ok", n_frames=unit.written.n_frames, fps=cfg.fps, task=episode.task,
+                                  **episode.identity, video_check=VIDEO_CHECK)
         except RejectedEpisode as e:
             manifest.update(status="rejected", reason=e.reason, detail=e.detail)
         except UnitWriteError:
@@ -289,10 +341,10 @@ def convert_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: st
         except Exception as e:  # noqa: BLE001 - any other read failure is the input's fault: reject, never crash mid-run
             log.warning("unexpected failure on %s:\n%s", ref.episode_id, traceback.format_exc())
             manifest.update(status="rejected", reason="unreadable_input", detail=f"{type(e).__name__}: {e}")
-        if manifest["status"] != "ok":
-            shutil.rmtree(tmp / "dataset", ignore_errors=True)
-        atomic_write_json(tmp / "manifest.json", manifest)
-    return manifest
+    except BaseException:
+        unit.discard()
+        raise
+    return unit
 
 
 # ----------------------------------------------------------------------------- datatrove step
@@ -319,12 +371,34 @@ class ConvertShard(PipelineStep):
         conv = get_converter(self.source)
         chash = source_config_hash(conv, self.cfg)
         mine = self.refs[rank::world_size]
-        for ref in tqdm(mine, desc=f"{self.source} rank {rank}", unit="ep", disable=len(mine) < 2):
-            m = convert_unit(conv, self.cfg, ref, chash, need_dataset=self.need_dataset)
-            self.stat_update(m["status"])
-            if m["status"] == "ok":
-                self.stat_update("frames", value=m["n_frames"])
+        # Unit i is committed after unit i+1 is written: its videos decode while the next episode loads and
+        # encodes, instead of the rank waiting for the decode between the two.
+        pending: UnitInProgress | None = None
+        try:
+            for ref in tqdm(mine, desc=f"{self.source} rank {rank}", unit="ep", disable=len(mine) < 2):
+                try:
+                    unit = start_unit(conv, self.cfg, ref, chash, need_dataset=self.need_dataset)
+                except Exception:  # the units written before a failure stay committed, as one at a time
+                    if pending is not None:
+                        done, pending = pending, None
+                        self._count(done.finish())
+                    raise
+                done, pending = pending, unit
+                if done is not None:
+                    self._count(done.finish())
+            if pending is not None:
+                done, pending = pending, None
+                self._count(done.finish())
+        except BaseException:
+            if pending is not None:
+                pending.discard()
+            raise
         return None
+
+    def _count(self, manifest: dict[str, Any]) -> None:
+        self.stat_update(manifest["status"])
+        if manifest["status"] == "ok":
+            self.stat_update("frames", value=manifest["n_frames"])
 
 
 def _executor(cfg: ConvertConfig, pipeline: list, tasks: int, logging_dir: Path, depends=None, job_name: str = ""):
