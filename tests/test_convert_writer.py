@@ -14,7 +14,7 @@ from umibridge.converters.writer import (
     check_unit_videos,
     file_identity,
     image_stats_from_histogram,
-    start_video_checks,
+    start_video_check,
 )
 from umibridge.lerobot_compat import skip_empty_image_embedding
 
@@ -236,7 +236,7 @@ def test_task_index_memo_remembers_only_found_tasks():
 
 
 def test_a_started_video_check_counts_only_for_the_same_file(tmp_path):
-    from concurrent.futures import Future
+    from concurrent.futures import Future, ThreadPoolExecutor
 
     key = "observation.images.head"
     enc = EpisodeVideoEncoder(30, "h264")
@@ -257,4 +257,5 @@ def test_a_started_video_check_counts_only_for_the_same_file(tmp_path):
     final.write_bytes(final.read_bytes()[:-1000])  # rewritten after the check started: decoded again
     with pytest.raises(UnitWriteError):
         check_unit_videos(tmp_path, 12, started)
-    assert start_video_checks({key: tmp_path / "absent.mp4"}) == {}  # no file, no early check
+    with ThreadPoolExecutor(1) as pool:
+        assert start_video_check(tmp_path / "absent.mp4", pool) is None  # no file, no early check

@@ -138,16 +138,6 @@ def start_video_check(path: Path, pool: ThreadPoolExecutor) -> VideoCheck | None
     return VideoCheck(identity, pool.submit(_count_decoded, container))
 
 
-def start_video_checks(paths: dict[str, Path]) -> dict[str, VideoCheck]:
-    """:func:`start_video_check` of each camera's mp4, a thread each (the cameras decode in parallel)."""
-    pool = ThreadPoolExecutor(max_workers=max(1, len(paths)), thread_name_prefix="umibridge-unit-video")
-    try:
-        checks = {key: start_video_check(path, pool) for key, path in paths.items()}
-    finally:
-        pool.shutdown(wait=False)
-    return {key: check for key, check in checks.items() if check is not None}
-
-
 @dataclass(frozen=True)
 class WrittenEpisode:
     """What :func:`write_episode_dataset` wrote: the frame count and the decode checks it started."""
@@ -406,7 +396,7 @@ def check_unit_videos(root: Path, n_frames: int, started: dict[str, VideoCheck] 
     Args:
         root: the unit's dataset.
         n_frames: its rows.
-        started: decodes already running (:func:`start_video_checks`), used where the file is the same.
+        started: decodes already running (:func:`start_video_check`), used where the file is the same.
 
     Raises:
         UnitWriteError: a video is short, long or does not decode (the encoder's output, never the input's fault).
