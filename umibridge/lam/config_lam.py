@@ -18,8 +18,9 @@ VARIANTS = {
 ROTATION_LOSSES = ("scaled", "geodesic")  # L_U's rotation term (umibridge.lam.losses.LossWeights.rotation_loss)
 PRESETS: dict[str, dict] = {
     # Trains in about 8 minutes on one CPU thread on the demo world (3.2 updates/s); 1,500 updates take the
-    # held-out wrist translation error 37 % below the mean action's, 300 only 18 %; lr 3e-3 measured better
-    # than 1e-3 there (docs/lam.md, "Measured").
+    # held-out wrist translation error 35 % below the mean action's (37 % with the rotation in radians), 300
+    # only 18 %, and the rotation is learned only after ~600; lr 3e-3 measured better than 1e-3 there
+    # (docs/lam.md, "Measured" and "Rotation scale").
     "cpu-small": {"token_grid": 4, "width": 64, "latent_dim": 64, "idm_layers": 2, "fdm_layers": 2, "heads": 4,
                   "steps": 1_500, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40},
     # The paper's scale: 512-d latents over the full 16x16 ViT-B/14 patch grid, 450k updates.
