@@ -379,23 +379,24 @@ class ConvertShard(PipelineStep):
                 try:
                     unit = start_unit(conv, self.cfg, ref, chash, need_dataset=self.need_dataset)
                 except Exception:  # the units written before a failure stay committed, as one at a time
-                    if pending is not None:
-                        done, pending = pending, None
-                        self._count(done.finish())
+                    done, pending = pending, None
+                    self._commit(done)
                     raise
                 done, pending = pending, unit
-                if done is not None:
-                    self._count(done.finish())
-            if pending is not None:
-                done, pending = pending, None
-                self._count(done.finish())
+                self._commit(done)
+            done, pending = pending, None
+            self._commit(done)
         except BaseException:
             if pending is not None:
                 pending.discard()
             raise
         return None
 
-    def _count(self, manifest: dict[str, Any]) -> None:
+    def _commit(self, unit: UnitInProgress | None) -> None:
+        """Finish a started unit (its decode check, then the commit) and count it; None: no unit yet."""
+        if unit is None:
+            return
+        manifest = unit.finish()
         self.stat_update(manifest["status"])
         if manifest["status"] == "ok":
             self.stat_update("frames", value=manifest["n_frames"])
