@@ -36,8 +36,10 @@ def test_every_column_is_reported_and_within_range(runs):
     assert result["samples"] > 0 and result["actions"]["left"]["source"] == "decoder"
     for arm in ("left", "right"):
         a = result["actions"][arm]
-        for key in ("wrist", "head", "wrist_probe", "head_probe", "mean_action", "task_phase"):
+        for key in ("wrist", "head", "wrist_probe", "head_probe", "mean_action", "task_phase",
+                    "wrist_feature_probe"):
             assert np.isfinite(a[key]["pose_rmse"]) or a[key]["n"] == 0
+        assert a["wrist_feature_probe"]["ridge"] in evaluate.FEATURE_PROBE_RIDGES
         hw = result["hw"][arm]
         if hw["pool"]:
             assert 0.0 <= hw["recall"]["5"] <= 1.0 and hw["recall"]["20"] >= hw["recall"]["1"]
@@ -50,6 +52,20 @@ def test_every_column_is_reported_and_within_range(runs):
     assert (out / "recall.png").stat().st_size > 0
     table = (out / "table.md").read_text()
     assert table.splitlines()[0].startswith("| Variant | Wrist RMSE") and "task + phase (baseline)" in table
+    assert "input-feature probe (reference)" in table
+    # the fixture's tiny encoder (32-d features) under a model with token grid 2: [f_t, Δf] on 2x2 tokens
+    assert result["feature_probe"] == {"grid": 2, "inputs": 2 * 2 * 2 * 32}
+
+
+@pytest.mark.parametrize("grid, dim, token_grid, expected", [
+    (16, 32, 4, 4),  # cpu-small on the tiny encoder: the IDM's own 4x4 tokens, 1,024 inputs
+    (16, 768, 16, 2),  # paper: ViT-B's 768-d grid, 4x4 would be 24,576 inputs; 2x2 gives 6,144
+    (16, 32, 2, 2),  # never finer than the model reads
+    (6, 4096, 6, 1),  # too wide for any grid: the mean feature
+])
+def test_the_feature_probe_grid_is_bounded(grid, dim, token_grid, expected):
+    g = evaluate.feature_probe_grid(grid, dim, token_grid)
+    assert g == expected and grid % g == 0
 
 
 def test_variants_without_l_u_are_read_by_a_linear_probe(runs):

@@ -131,6 +131,38 @@ def test_linear_probe_is_fit_on_train_rows_only():
     np.testing.assert_allclose(m.apply_linear_probe(probe, x[~train]), y[~train], atol=1e-6)
 
 
+@pytest.mark.parametrize("rows, inputs", [(200, 30), (40, 120)])  # primal and dual (wider than tall) forms
+def test_linear_probe_is_the_ridge_solution_in_either_form(rows, inputs):
+    rng = np.random.default_rng(7)
+    x, y = rng.normal(size=(rows, inputs)), rng.normal(size=(rows, 4))
+    xc, yc = x - x.mean(0), y - y.mean(0)
+    lam = 0.1 * np.trace(xc.T @ xc) / inputs
+    w = np.linalg.solve(xc.T @ xc + lam * np.eye(inputs), xc.T @ yc)  # the textbook primal ridge
+    got_w, got_b = m.fit_linear_probe(x, y, ridge=0.1)
+    np.testing.assert_allclose(got_w, w, atol=1e-9)
+    np.testing.assert_allclose(got_b, y.mean(0) - x.mean(0) @ w, atol=1e-9)
+
+
+@pytest.mark.parametrize("rows, inputs", [(300, 40), (60, 200)])
+def test_select_ridge_is_grouped_cross_validation(rows, inputs):
+    rng = np.random.default_rng(8)
+    x = rng.normal(size=(rows, inputs))
+    y = x[:, :3] @ rng.normal(size=(3, 5)) + rng.normal(size=(rows, 5))
+    groups = np.repeat(np.arange(10), rows // 10)
+    ridges = (1e-3, 1e-2, 1e-1, 1.0, 10.0)
+
+    def cv_error(ridge):  # by hand: fold k holds groups g with g % 4 == k, fit on the others
+        err = 0.0
+        for k in range(4):
+            test = groups % 4 == k
+            fit = m.fit_linear_probe(x[~test], y[~test], ridge)
+            err += float(((m.apply_linear_probe(fit, x[test]) - y[test]) ** 2).sum())
+        return err
+
+    assert m.select_ridge(x, y, groups, ridges) == ridges[int(np.argmin([cv_error(r) for r in ridges]))]
+    assert m.select_ridge(x, y, np.zeros(rows), ridges) == ridges[0]  # one group: nothing to cross-validate
+
+
 def test_task_phase_baseline_recovers_a_scripted_signal():
     rng = np.random.default_rng(7)
     task = rng.integers(0, 3, 3000)

@@ -7,7 +7,10 @@ Wilson 95 % interval. Every action error is z-scored by the training split's sta
 excluded. Beside each action metric: the mean-action and the task + phase baselines (a variant that
 does not beat task + phase has learned the script, not the motion). A variant trained without L_U has
 no trained D_U; its action columns come from a linear probe fit on its frozen latents over the
-training split (the paper's † rows), and every variant gets the probe figures too.
+training split (the paper's † rows), and every variant gets the probe figures too. A reference row
+reads the same actions with a linear probe on the wrist INPUT features (``[f_t, f_{t+Δ} − f_t]`` pooled to
+at most 4x4, its ridge chosen by episode-grouped cross-validation on the training split): how much of
+what the cache shows linearly the latent carries.
 
 The held-out split is the trainer's own (same seed and fraction), written to ``split.json`` in the
 run folder and checked on every later evaluation. ``train-lam`` ends with :func:`held_out_actions`:
@@ -43,6 +46,9 @@ from umibridge.plotting import pyplot, save_png
 ARMS = ARM_ORDER  # ("left", "right"), index = arm index; the table prints right first, as the paper
 RECALL_KS = range(1, 21)
 SPLIT_FILE = "split.json"
+FEATURE_PROBE_GRID = 4  # the reference probe's largest token grid (cpu-small's own: the IDM's input)
+FEATURE_PROBE_MAX_DIMS = 8192  # coarser pooling above this (ViT-B's 768-d grids: 2x2 -> 6,144 inputs)
+FEATURE_PROBE_RIDGES = (1e-3, 1e-2, 1e-1, 1.0, 10.0)  # candidates, chosen by grouped CV on the training split
 
 
 class SplitMismatchError(RuntimeError):
@@ -102,10 +108,33 @@ def _spaced(n: int, k: int) -> np.ndarray:
     return np.arange(n) if n <= k else np.unique(np.linspace(0, n - 1, k).round().astype(np.int64))
 
 
+def feature_probe_grid(grid: int, feature_dim: int, token_grid: int) -> int:
+    """Side of the pooled grid the reference feature probe reads.
+
+    The finest divisor of ``grid`` up to ``min(token_grid, FEATURE_PROBE_GRID)`` whose ``2 g² D`` inputs
+    fit :data:`FEATURE_PROBE_MAX_DIMS` (1 when none does).
+    """
+    sides = [g for g in range(min(token_grid, FEATURE_PROBE_GRID), 0, -1) if grid % g == 0]
+    return next((g for g in sides if 2 * g * g * feature_dim <= FEATURE_PROBE_MAX_DIMS), 1)
+
+
+def probe_inputs(f_t: torch.Tensor, f_next: torch.Tensor, grid: int) -> torch.Tensor:
+    """``[f_t, f_{t+Δ} − f_t]`` average-pooled to ``grid x grid`` and flattened: ``(B, 2 g² D)``."""
+    def pool(f: torch.Tensor) -> torch.Tensor:
+        x = f.float().permute(0, 3, 1, 2)
+        return torch.nn.functional.avg_pool2d(x, x.shape[-1] // grid).flatten(1)
+
+    now = pool(f_t)
+    return torch.cat([now, pool(f_next) - now], 1)
+
+
 @torch.no_grad()
 def encode_umi(model: LatentActionModel, sampler: MixtureSampler, index: np.ndarray, batch_size: int,
-               device: torch.device) -> dict[str, np.ndarray]:
-    """Latents, decoded chunks (metres / raw r6d), FDM cosines and bookkeeping of UMI samples ``index``."""
+               device: torch.device, feature_grid: int | None = None) -> dict[str, np.ndarray]:
+    """Latents, decoded chunks (metres / raw r6d), FDM cosines and bookkeeping of UMI samples ``index``.
+
+    With ``feature_grid``, also each wrist view's :func:`probe_inputs` (``x_<view>``), for the reference probe.
+    """
     out: dict[str, list[np.ndarray]] = {}
 
     def put(name: str, value) -> None:
@@ -126,6 +155,8 @@ def encode_umi(model: LatentActionModel, sampler: MixtureSampler, index: np.ndar
             pred = model.predict_residual(w_t, swap_arm_latent(z_head, arm, z_wrist), "wrist", arm_slot(arm))
             put(f"fdm_{view}", _cosine(pred, model.residual_target(w_t, w_n)))
             put(f"z_{view}", z_wrist)
+            if feature_grid is not None:
+                put(f"x_{view}", probe_inputs(w_t, w_n, feature_grid))
             put(f"pred_wrist_{arm}", decoded_chunk(model, z_wrist, arm))
             put(f"pred_head_{arm}", decoded_chunk(model, z_head[:, arm], arm))
         _, eps, t = sampler.locate(sampler.umi, idx)
@@ -229,7 +260,7 @@ def action_columns(train: dict[str, np.ndarray], held: dict[str, np.ndarray], tr
             return m.apply_linear_probe(m.fit_linear_probe(x_train[t_active], target_train, ridge),
                                         x_held).reshape(shape)
 
-        arm_out = {
+        arm_out: dict[str, Any] = {
             "wrist_decoder": decoded[name]["wrist"],
             "head_decoder": decoded[name]["head"],
             "wrist_probe": m.arm_errors(probe(train[f"z_{view}"], held[f"z_{view}"]), true, active),
@@ -237,6 +268,11 @@ def action_columns(train: dict[str, np.ndarray], held: dict[str, np.ndarray], tr
             "mean_action": decoded[name]["mean_action"],
             "task_phase": m.arm_errors(probe(*baseline_x), true, active),
         }
+        if f"x_{view}" in train:  # the reference: a linear probe on the wrist's input features
+            x_train = train[f"x_{view}"][t_active]
+            chosen = m.select_ridge(x_train, target_train, train["episode"][t_active], FEATURE_PROBE_RIDGES)
+            pred = m.apply_linear_probe(m.fit_linear_probe(x_train, target_train, chosen), held[f"x_{view}"])
+            arm_out["wrist_feature_probe"] = {**m.arm_errors(pred.reshape(shape), true, active), "ridge": chosen}
         source = "decoder" if trained_decoder else "probe"
         arm_out["wrist"], arm_out["head"] = arm_out[f"wrist_{source}"], arm_out[f"head_{source}"]
         arm_out["source"] = source
@@ -293,7 +329,9 @@ ACTION_FIGURES = (  # report figure -> (column of the result's per-arm actions, 
     ("mean_action_wrist_rmse", "mean_action", "pose_rmse"), ("task_phase_wrist_rmse", "task_phase", "pose_rmse"),
     ("wrist_translation_rmse", "wrist", "translation_rmse"), ("wrist_rotation_rmse", "wrist", "rotation_rmse"),
     ("mean_action_wrist_translation_rmse", "mean_action", "translation_rmse"),
-    ("task_phase_wrist_translation_rmse", "task_phase", "translation_rmse"))
+    ("task_phase_wrist_translation_rmse", "task_phase", "translation_rmse"),
+    ("feature_probe_wrist_rmse", "wrist_feature_probe", "pose_rmse"),
+    ("feature_probe_wrist_rotation_rmse", "wrist_feature_probe", "rotation_rmse"))
 
 
 def _device(name: str) -> torch.device:
@@ -351,8 +389,10 @@ def _evaluate(cfg: LamEvalConfig) -> dict[str, Any]:
     paired = read_paired_dataset(tc.pairs) if tc.pairs is not None and Path(tc.pairs).exists() else None
     held_s = umi_sampler(tc, store, poses, masks, split["held_out"], cfg.batch_size, paired)
     train_s = umi_sampler(tc, store, poses, masks, split["train"], cfg.batch_size)
-    held = encode_umi(model, held_s, _spaced(held_s.sizes["umi"], cfg.max_samples), cfg.batch_size, device)
-    train = encode_umi(model, train_s, _spaced(train_s.sizes["umi"], cfg.probe_samples), cfg.batch_size, device)
+    grid = feature_probe_grid(model.cfg.grid, model.cfg.feature_dim, model.cfg.token_grid)
+    held = encode_umi(model, held_s, _spaced(held_s.sizes["umi"], cfg.max_samples), cfg.batch_size, device, grid)
+    train = encode_umi(model, train_s, _spaced(train_s.sizes["umi"], cfg.probe_samples), cfg.batch_size, device,
+                       grid)
     records = {int(r["episode_index"]): r for r in read_episode_records(Path(tc.datasets), tc.umi_dataset)}
     tasks = sorted({r["task"] for r in records.values()})
     baseline_x = (_task_phase(records, tasks, train["episode"], train["frame"], cfg.phase_bins),
@@ -364,6 +404,7 @@ def _evaluate(cfg: LamEvalConfig) -> dict[str, Any]:
         "variant": tc.variant, "run": str(cfg.run), "step": state["step"], "seed": tc.seed,
         "held_out_episodes": split["held_out"], "samples": int(len(held["episode"])),
         "probe_samples": int(len(train["episode"])), "tolerance_s": cfg.tolerance_s, "tolerance_frames": tolerance,
+        "feature_probe": {"grid": grid, "inputs": int(train[f"x_{WRIST_VIEWS[0]}"].shape[1])},
         "actions": action_columns(train, held, VARIANTS[tc.variant][1], baseline_x, cfg.ridge),
         "fdm": {v: float(held[f"fdm_{v}"].mean()) for v in ("head", *WRIST_VIEWS)},
         "hw": hw_retrieval(held, tolerance),
@@ -429,7 +470,10 @@ def table_markdown(results: list[dict[str, Any]]) -> str:
     rows = [table_row(r) for r in results]
     if results:
         a = results[0]["actions"]
-        for name, key in (("mean action (baseline)", "mean_action"), ("task + phase (baseline)", "task_phase")):
+        references = [("mean action (baseline)", "mean_action"), ("task + phase (baseline)", "task_phase")]
+        if "wrist_feature_probe" in a["right"]:
+            references.append(("input-feature probe (reference)", "wrist_feature_probe"))
+        for name, key in references:
             rows.append({"Variant": name,
                          "Wrist RMSE ↓ (R/L)": " / ".join(f"{a[s][key]['pose_rmse']:.3f}" for s in ("right", "left")),
                          "Gripper ↓ (R/L)": " / ".join(f"{a[s][key]['gripper_rmse']:.3f}" for s in ("right", "left")),
@@ -443,8 +487,9 @@ def table_markdown(results: list[dict[str, Any]]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(row[h] for h in head) + " |" for row in rows]
     notes = ("\nAction errors are z-scored by the training split (1.0 = predicting the mean); † = linear probe on "
-             "the frozen latents (no trained D_U). HW pool: held-out instants of the active arm; EH pool: held-out "
-             "pair samples (n); hits within the stated time tolerance.\n")
+             "the frozen latents (no trained D_U); input-feature probe: a linear probe on the wrist's own "
+             "pooled [f_t, f_{t+Δ} − f_t] (how much the cache shows linearly). HW pool: held-out instants of "
+             "the active arm; EH pool: held-out pair samples (n); hits within the stated time tolerance.\n")
     return "\n".join(lines) + "\n" + notes
 
 

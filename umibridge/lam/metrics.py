@@ -224,10 +224,56 @@ def fit_linear_probe(x_train: np.ndarray, y_train: np.ndarray, ridge: float = 1e
     y = y_train.reshape(len(y_train), -1).astype(np.float64)
     mx, my = x.mean(0), y.mean(0)
     xc = x - mx
+    if x.shape[1] > len(x):
+        # Wider than tall (e.g. raw feature grids): the dual form (X Xᵀ + λI)⁻¹ is the same ridge solution
+        # with an N x N system instead of D_in x D_in; trace(X Xᵀ) = trace(Xᵀ X), so λ is unchanged.
+        kernel = xc @ xc.T
+        lam = ridge * max(float(np.trace(kernel)) / x.shape[1], 1e-12)
+        w = xc.T @ np.linalg.solve(kernel + lam * np.eye(len(x)), y - my)
+        return w, my - mx @ w
     gram = xc.T @ xc
     lam = ridge * max(float(np.trace(gram)) / max(x.shape[1], 1), 1e-12)
     w = np.linalg.solve(gram + lam * np.eye(x.shape[1]), xc.T @ (y - my))
     return w, my - mx @ w
+
+
+def select_ridge(x_train: np.ndarray, y_train: np.ndarray, groups: np.ndarray, ridges: tuple[float, ...],
+                 folds: int = 4) -> float:
+    """The ridge of ``ridges`` with the lowest grouped cross-validated squared error on the training rows.
+
+    Rows of one group (an episode) are never split between a fold's fit and its test, so the choice is
+    made on unseen episodes, as the held-out split will score it, without looking at the held-out split.
+    Each fold builds its Gram matrix once and solves it for every ridge: the same solutions as
+    :func:`fit_linear_probe` (a solve per ridge costs 0.26 s at 1,024 inputs, an eigendecomposition 8.8 s).
+
+    Args:
+        x_train: ``(N, ...)`` probe inputs.
+        y_train: ``(N, ...)`` targets.
+        groups: ``(N,)`` group of each row; fewer than 2 groups returns ``ridges[0]``.
+        ridges: candidate penalties (relative, as :func:`fit_linear_probe`).
+        folds: number of folds (at most the number of groups).
+    """
+    unique = np.unique(groups)
+    if len(unique) < 2:
+        return ridges[0]
+    fold_of = {g: i % min(folds, len(unique)) for i, g in enumerate(unique)}
+    fold = np.array([fold_of[g] for g in groups])
+    x = x_train.reshape(len(x_train), -1).astype(np.float64)
+    y = y_train.reshape(len(y_train), -1).astype(np.float64)
+    errors = np.zeros(len(ridges))
+    for k in np.unique(fold):
+        fit, test = fold != k, fold == k
+        mx, my = x[fit].mean(0), y[fit].mean(0)
+        xc, yc, xt = x[fit] - mx, y[fit] - my, x[test] - mx
+        dual = xc.shape[1] > len(xc)  # as fit_linear_probe: the N x N system when wider than tall
+        gram = xc @ xc.T if dual else xc.T @ xc
+        rhs = yc if dual else xc.T @ yc
+        scale = max(float(np.trace(gram)) / xc.shape[1], 1e-12)  # trace / D_in, as fit_linear_probe
+        for i, ridge in enumerate(ridges):
+            coef = np.linalg.solve(gram + ridge * scale * np.eye(len(gram)), rhs)
+            w = xc.T @ coef if dual else coef
+            errors[i] += float(((xt @ w + my - y[test]) ** 2).sum())
+    return ridges[int(np.argmin(errors))]
 
 
 def apply_linear_probe(probe: tuple[np.ndarray, np.ndarray], x: np.ndarray) -> np.ndarray:
