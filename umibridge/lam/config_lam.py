@@ -17,12 +17,12 @@ VARIANTS = {
 }
 ROTATION_LOSSES = ("scaled", "geodesic")  # L_U's rotation term (umibridge.lam.losses.LossWeights.rotation_loss)
 PRESETS: dict[str, dict] = {
-    # Trains in about 8 minutes on one CPU thread on the demo world (3.2 updates/s); 1,500 updates take the
-    # held-out wrist translation error 35 % below the mean action's (37 % with the rotation in radians), 300
-    # only 18 %, and the rotation is learned only after ~600; lr 3e-3 measured better than 1e-3 there
-    # (docs/lam.md, "Measured" and "Rotation scale").
+    # Trains in about 20 minutes on one CPU thread on the demo world (~5 updates/s quiet); the held-out wrist
+    # pose error falls with the updates: 300 -> 0.764, 1,500 -> 0.667, 3,000 -> 0.609, 6,000 -> 0.580 against
+    # 0.815 for the mean action (3,000 updates of batch 64, the same wall time, gave 0.605); the rotation is
+    # learned only after ~600; lr 3e-3 measured better than 1e-3 (docs/lam.md, "Measured").
     "cpu-small": {"token_grid": 4, "width": 64, "latent_dim": 64, "idm_layers": 2, "fdm_layers": 2, "heads": 4,
-                  "steps": 1_500, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40},
+                  "steps": 6_000, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40},
     # The paper's scale: 512-d latents over the full 16x16 ViT-B/14 patch grid, 450k updates.
     "paper": {"token_grid": 16, "width": 512, "latent_dim": 512, "idm_layers": 6, "fdm_layers": 6, "heads": 8,
               "steps": 450_000, "batch_size": 256, "lr": 1e-4, "warmup_steps": 2_000, "align_start": 45_000},
