@@ -224,17 +224,27 @@ def fit_linear_probe(x_train: np.ndarray, y_train: np.ndarray, ridge: float = 1e
     y = y_train.reshape(len(y_train), -1).astype(np.float64)
     mx, my = x.mean(0), y.mean(0)
     xc = x - mx
-    if x.shape[1] > len(x):
-        # Wider than tall (e.g. raw feature grids): the dual form (X Xᵀ + λI)⁻¹ is the same ridge solution
-        # with an N x N system instead of D_in x D_in; trace(X Xᵀ) = trace(Xᵀ X), so λ is unchanged.
-        kernel = xc @ xc.T
-        lam = ridge * max(float(np.trace(kernel)) / x.shape[1], 1e-12)
-        w = xc.T @ np.linalg.solve(kernel + lam * np.eye(len(x)), y - my)
-        return w, my - mx @ w
-    gram = xc.T @ xc
-    lam = ridge * max(float(np.trace(gram)) / max(x.shape[1], 1), 1e-12)
-    w = np.linalg.solve(gram + lam * np.eye(x.shape[1]), xc.T @ (y - my))
+    w = _ridge_weights(xc, _ridge_system(xc, y - my), ridge)
     return w, my - mx @ w
+
+
+def _ridge_system(xc: np.ndarray, yc: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, bool]:
+    """``(Gram, right-hand side, penalty scale, dual)`` of a centred ridge problem, solved by :func:`_ridge_weights`.
+
+    Wider than tall (raw feature grids), the dual form ``Xᵀ (X Xᵀ + λI)⁻¹ Y`` is the same solution with an
+    N x N system instead of D_in x D_in; trace(X Xᵀ) = trace(Xᵀ X), so the penalty scale (the mean input
+    variance) is the same in either form.
+    """
+    dual = xc.shape[1] > len(xc)
+    gram = xc @ xc.T if dual else xc.T @ xc
+    scale = max(float(np.trace(gram)) / max(xc.shape[1], 1), 1e-12)
+    return gram, (yc if dual else xc.T @ yc), scale, dual
+
+
+def _ridge_weights(xc: np.ndarray, system: tuple[np.ndarray, np.ndarray, float, bool], ridge: float) -> np.ndarray:
+    gram, rhs, scale, dual = system
+    coef = np.linalg.solve(gram + ridge * scale * np.eye(len(gram)), rhs)
+    return xc.T @ coef if dual else coef
 
 
 def select_ridge(x_train: np.ndarray, y_train: np.ndarray, groups: np.ndarray, ridges: tuple[float, ...],
@@ -244,7 +254,7 @@ def select_ridge(x_train: np.ndarray, y_train: np.ndarray, groups: np.ndarray, r
     Rows of one group (an episode) are never split between a fold's fit and its test, so the choice is
     made on unseen episodes, as the held-out split will score it, without looking at the held-out split.
     Each fold builds its Gram matrix once and solves it for every ridge: the same solutions as
-    :func:`fit_linear_probe` (a solve per ridge costs 0.26 s at 1,024 inputs, an eigendecomposition 8.8 s).
+    :func:`fit_linear_probe` (a solve per ridge took 0.26 s at 1,024 inputs, an eigendecomposition 8.8 s).
 
     Args:
         x_train: ``(N, ...)`` probe inputs.
@@ -264,15 +274,11 @@ def select_ridge(x_train: np.ndarray, y_train: np.ndarray, groups: np.ndarray, r
     for k in np.unique(fold):
         fit, test = fold != k, fold == k
         mx, my = x[fit].mean(0), y[fit].mean(0)
-        xc, yc, xt = x[fit] - mx, y[fit] - my, x[test] - mx
-        dual = xc.shape[1] > len(xc)  # as fit_linear_probe: the N x N system when wider than tall
-        gram = xc @ xc.T if dual else xc.T @ xc
-        rhs = yc if dual else xc.T @ yc
-        scale = max(float(np.trace(gram)) / xc.shape[1], 1e-12)  # trace / D_in, as fit_linear_probe
+        xc = x[fit] - mx
+        system = _ridge_system(xc, y[fit] - my)
         for i, ridge in enumerate(ridges):
-            coef = np.linalg.solve(gram + ridge * scale * np.eye(len(gram)), rhs)
-            w = xc.T @ coef if dual else coef
-            errors[i] += float(((xt @ w + my - y[test]) ** 2).sum())
+            pred = (x[test] - mx) @ _ridge_weights(xc, system, ridge) + my
+            errors[i] += float(((pred - y[test]) ** 2).sum())
     return ridges[int(np.argmin(errors))]
 
 
