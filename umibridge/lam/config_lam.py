@@ -17,10 +17,11 @@ VARIANTS = {
 }
 ROTATION_LOSSES = ("scaled", "geodesic")  # L_U's rotation term (umibridge.lam.losses.LossWeights.rotation_loss)
 PRESETS: dict[str, dict] = {
-    # Trains in about 20 minutes on one CPU thread on the demo world (~5 updates/s quiet); the held-out wrist
-    # pose error falls with the updates: 300 -> 0.764, 1,500 -> 0.667, 3,000 -> 0.609, 6,000 -> 0.580 against
-    # 0.815 for the mean action (3,000 updates of batch 64, the same wall time, gave 0.605); the rotation is
-    # learned only after ~600; lr 3e-3 measured better than 1e-3 (docs/lam.md, "Measured").
+    # Trains in about 15 minutes on one CPU thread on the demo world (7-8 updates/s); the held-out wrist pose
+    # error falls with the updates: 300 -> 0.764, 1,500 -> 0.667, 3,000 -> 0.609, 6,000 -> 0.580 against 0.815
+    # for the mean action (seed 0; seeds 1 and 2 score 18 % and 24 % below it on their own splits); 3,000
+    # updates of batch 64, the same wall time, gave 0.605; the rotation is learned only after ~600; lr 3e-3
+    # measured better than 1e-3 (docs/lam.md, "Updates").
     "cpu-small": {"token_grid": 4, "width": 64, "latent_dim": 64, "idm_layers": 2, "fdm_layers": 2, "heads": 4,
                   "steps": 6_000, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40},
     # The paper's scale: 512-d latents over the full 16x16 ViT-B/14 patch grid, 450k updates.
