@@ -255,9 +255,9 @@ def action_columns(train: dict[str, np.ndarray], held: dict[str, np.ndarray], tr
         shape = true.shape
         target_train = norm(train["actions"][t_active, arm]).reshape(int(t_active.sum()), -1)
 
-        def probe(x_train: np.ndarray, x_held: np.ndarray, t_active=t_active, target_train=target_train,
-                  shape=shape) -> np.ndarray:
-            return m.apply_linear_probe(m.fit_linear_probe(x_train[t_active], target_train, ridge),
+        def probe(x_train: np.ndarray, x_held: np.ndarray, penalty: float = ridge, t_active=t_active,
+                  target_train=target_train, shape=shape) -> np.ndarray:
+            return m.apply_linear_probe(m.fit_linear_probe(x_train[t_active], target_train, penalty),
                                         x_held).reshape(shape)
 
         arm_out: dict[str, Any] = {
@@ -269,10 +269,10 @@ def action_columns(train: dict[str, np.ndarray], held: dict[str, np.ndarray], tr
             "task_phase": m.arm_errors(probe(*baseline_x), true, active),
         }
         if f"x_{view}" in train:  # the reference: a linear probe on the wrist's input features
-            x_train = train[f"x_{view}"][t_active]
-            chosen = m.select_ridge(x_train, target_train, train["episode"][t_active], FEATURE_PROBE_RIDGES)
-            pred = m.apply_linear_probe(m.fit_linear_probe(x_train, target_train, chosen), held[f"x_{view}"])
-            arm_out["wrist_feature_probe"] = {**m.arm_errors(pred.reshape(shape), true, active), "ridge": chosen}
+            x_train, x_held = train[f"x_{view}"], held[f"x_{view}"]
+            chosen = m.select_ridge(x_train[t_active], target_train, train["episode"][t_active], FEATURE_PROBE_RIDGES)
+            pred = probe(x_train, x_held, chosen)
+            arm_out["wrist_feature_probe"] = {**m.arm_errors(pred, true, active), "ridge": chosen}
         source = "decoder" if trained_decoder else "probe"
         arm_out["wrist"], arm_out["head"] = arm_out[f"wrist_{source}"], arm_out[f"head_{source}"]
         arm_out["source"] = source
