@@ -87,7 +87,7 @@ def main() -> int:
         reg = LatentRegularizer(adapter.hidden_size, teacher, RegularizerConfig(head_width=HEAD_WIDTH)) \
             if regularized else None
         params = [p for p in policy.parameters() if p.requires_grad] + ([] if reg is None else list(reg.parameters()))
-        opt = torch.optim.AdamW(params, lr=1e-4, foreach=True)  # as umibridge.policy.train.build_optimizer
+        opt = torch.optim.AdamW(params, lr=1e-4, fused=True)  # as umibridge.policy.train.build_optimizer
 
         def update() -> float:
             out = adapter.forward(dict(batch))

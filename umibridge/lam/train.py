@@ -209,7 +209,8 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
     fingerprint = data.store.fingerprint()
     model = build_model(cfg, data.store).to(device)
     fit_action_norm(model, data.train)
-    # foreach: torch's multi-tensor AdamW, which it picks on CUDA but not on CPU (Stage 2's trainer measures it)
+    # foreach: torch's multi-tensor AdamW, which it picks on CUDA but not on CPU. Not fused (Stage 2's choice,
+    # docs/policy.md): fused rounds differently, and docs/lam.md's figures reproduce bit for bit with foreach.
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
     start = load_checkpoint(out, model, optimizer, scheduler, data.train, data.store) if cfg.resume else 0

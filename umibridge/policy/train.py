@@ -150,11 +150,11 @@ def build_optimizer(cfg: PolicyTrainConfig, model: Stage2Model):
     if cfg.lr is not None:
         preset.lr = cfg.lr
     params = [p for p in model.parameters() if p.requires_grad]
-    # foreach: one multi-tensor kernel per AdamW op instead of a Python loop over parameters, which torch
-    # picks on CUDA but not on CPU (measured on one CPU thread, tiny SmolVLA, batch 8: Naive 114 -> 105
-    # ms per update, Ours 160 -> 133 ms: the query head's 35 small tensors were 6.5 ms of its step)
+    # fused: one kernel per parameter tensor for the whole AdamW update (torch >= 2.4 on CPU and CUDA)
+    # instead of ~10 per-tensor ops and two .item() calls on CPU's foreach path (measured on one CPU
+    # thread, tiny SmolVLA, batch 8, the trainer's whole step: Naive 37.5 -> 35.1 ms, Ours 49.6 -> 46.4 ms)
     optimizer = torch.optim.AdamW(params, lr=preset.lr, betas=tuple(preset.betas), eps=preset.eps,
-                                  weight_decay=preset.weight_decay, foreach=True)
+                                  weight_decay=preset.weight_decay, fused=True)
     scheduler = None
     sched_preset = model.policy.config.get_scheduler_preset()
     if sched_preset is not None:
