@@ -190,6 +190,16 @@ def test_naive_cotraining_needs_no_teacher(world, tmp_path):
         PolicyTrainConfig(out=tmp_path, data=mixture(world))
 
 
+def test_video_backend_is_checked_and_defaults_to_what_loads_here(world, tmp_path):
+    from umibridge.lerobot_compat import default_video_backend
+
+    with pytest.raises(ConfigError, match="video_backend"):
+        PolicyTrainConfig(out=tmp_path, data=mixture(world), regularizer=RegularizerConfig(enabled=False),
+                          video_backend="opencv")
+    ds = Stage2Dataset(mixture(world, umi_weight=0.0))
+    assert {d.video_backend for d in ds.datasets.values()} == {default_video_backend()}
+
+
 def test_wrist_lookup_from_index_matches_the_mixture(world):
     """lerobot-train batches carry index + episode_index only; the lookup finds the same features and masks."""
     from umibridge.policy.data import WristFeatureLookup

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from umibridge.config import ConfigError
+from umibridge.lerobot_compat import default_video_backend
 
 HEAD_CAMERA = "observation.images.head"
 
@@ -217,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     from umibridge.config import parse_config
 
     cfg = parse_config(AttentionConfig, list(sys.argv[1:] if argv is None else argv), prog="umibridge.policy.attention")
-    ds = LeRobotDataset(cfg.dataset.name, root=cfg.dataset, video_backend="pyav")
+    ds = LeRobotDataset(cfg.dataset.name, root=cfg.dataset, video_backend=default_video_backend())
     start = int(ds.meta.episodes[cfg.episode]["dataset_from_index"])
     print(attention_figure(list(cfg.policies), ds[start + cfg.frame], cfg.out, cfg.layer, cfg.head))
     return 0

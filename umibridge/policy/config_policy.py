@@ -29,7 +29,11 @@ class PolicyTrainConfig:
         num_workers: DataLoader workers.
         save_every: checkpoint period in updates (the last update is always saved).
         device: "auto" (CUDA if available), "cpu" or "cuda".
-        video_backend: LeRobot video decoder ("pyav", "torchcodec"; None = LeRobot's default).
+        video_backend: LeRobot video decoder, "pyav" or "torchcodec"; None = torchcodec where it loads
+            FFmpeg's libraries, else pyav (:func:`umibridge.lerobot_compat.default_video_backend`).
+            Both decode the demo's AV1 frames bit for bit alike; torchcodec keeps each file's decoder
+            open, where LeRobot's pyav path reopens the file per frame (3 ms per open, measured), and
+            took the demo's post-training from 4.5 to 9.1 updates/s on 2 CPU cores.
         resume: continue from ``out/checkpoints/last.json``.
         stop_at: end this invocation after this many updates (checkpointed; continue with
             ``resume``), for time-sliced jobs. None = run to ``steps``.
@@ -49,7 +53,7 @@ class PolicyTrainConfig:
     num_workers: int = 0
     save_every: int = 100
     device: str = "auto"
-    video_backend: str | None = "pyav"
+    video_backend: str | None = None
     resume: bool = False
     stop_at: int | None = None
     progress: bool = True
@@ -76,3 +80,5 @@ class PolicyTrainConfig:
             raise ConfigError(f"stop_at must be in (0, steps={self.steps}], got {self.stop_at}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
+        if self.video_backend not in (None, "pyav", "torchcodec"):
+            raise ConfigError(f"video_backend must be pyav or torchcodec (or unset), got {self.video_backend!r}")

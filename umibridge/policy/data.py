@@ -31,6 +31,7 @@ from umibridge.config import ConfigError
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import atomic_write_json
+from umibridge.lerobot_compat import default_video_backend
 
 log = logging.getLogger(__name__)
 
@@ -152,7 +153,7 @@ class Stage2Dataset(torch.utils.data.Dataset):
         config: the mixture.
         action_delta_indices: the policy's action chunk offsets in frames (``config.action_delta_indices``);
             turned into each dataset's ``delta_timestamps`` at its own fps.
-        video_backend: LeRobot video backend (None = its default).
+        video_backend: LeRobot video backend (None: :func:`~umibridge.lerobot_compat.default_video_backend`).
     """
 
     def __init__(self, config: MixtureConfig, action_delta_indices: Sequence[int] | None = None,
@@ -177,7 +178,8 @@ class Stage2Dataset(torch.utils.data.Dataset):
                 raise MixtureError(f"{root}: not a LeRobot dataset (no meta/info.json)")
             fps = LeRobotDatasetMetadata(names[domain], root=root).fps
             delta = None if action_delta_indices is None else {"action": [i / fps for i in action_delta_indices]}
-            ds = LeRobotDataset(names[domain], root=root, delta_timestamps=delta, video_backend=video_backend)
+            ds = LeRobotDataset(names[domain], root=root, delta_timestamps=delta,
+                                video_backend=video_backend or default_video_backend())
             self.datasets[domain] = ds
             episodes = self._episodes(domain, ds)
             self.domains.append(self._index(domain, names[domain], episodes, ds))
