@@ -33,7 +33,7 @@ class PolicyTrainConfig:
             FFmpeg's libraries, else pyav (:func:`umibridge.lerobot_compat.default_video_backend`).
             Both decode the demo's AV1 frames bit for bit alike; torchcodec keeps each file's decoder
             open, where LeRobot's pyav path reopens the file per frame (3 ms per open, measured), and
-            took the demo's post-training from 4.5 to 9.1 updates/s on 2 CPU cores.
+            took the demo's post-training from 4.5 to 8.8-9.1 updates/s on 2 CPU cores.
         resume: continue from ``out/checkpoints/last.json``.
         stop_at: end this invocation after this many updates (checkpointed; continue with
             ``resume``), for time-sliced jobs. None = run to ``steps``.
