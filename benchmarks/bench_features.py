@@ -7,7 +7,8 @@ Writes two files:
   uint8 tensors, same batch size). Target >= 0.9: decoding and writing hide behind the model.
 * ``outputs/bench/feature_reads.json``: ratio = random (t, t+Δ) pair samples/s from the cache
   (``FeatureStore.sample_pairs``, full patch grids, fp16) / the same pairs from the LeRobot dataset
-  (``LeRobotDataset`` pyav decode of both frames + the encoder). Target >= 10. Also GB/s read.
+  (``LeRobotDataset`` decode of both frames, torchcodec where FFmpeg's libraries load, else pyav,
+  + the encoder). Target >= 10. Also GB/s read.
 
 Both arms of each ratio run in this process on the same model, data and batch size: >= 2 s of work
 per arm, 5 interleaved rounds, the median round ratio (benchmarks/timing.py). End to end runs the model
@@ -34,8 +35,12 @@ from umibridge.features.encoder import DinoEncoder  # noqa: E402
 from umibridge.features.engine import extract_shard  # noqa: E402
 from umibridge.features.source import DatasetVideos, decode_episode  # noqa: E402
 from umibridge.features.store import FeatureStore  # noqa: E402
+from umibridge.lerobot_compat import default_video_backend  # noqa: E402
 
 OUT = REPO / "outputs" / "bench"
+# The reader a LeRobot user gets: torchcodec where FFmpeg's libraries load (LeRobot's own default),
+# else PyAV, whose LeRobot path reopens the video for every frame (docs/policy.md: 3 ms per open).
+BASELINE_VIDEO_BACKEND = default_video_backend()
 FPS, EPISODES, FRAMES, BATCH, DELTA_S = 10, 2, 24, 8, 1.0
 BASELINE_PAIRS, CACHE_BATCH = 4, 64
 MAX_END_TO_END_RATIO = 1.05  # end to end does the model-only work and more; 5 % for timer noise
@@ -161,7 +166,7 @@ def main() -> int:
         probe = store.sample_pairs(BASELINE_PAIRS, DELTA_S, kind="pooled", rng=np.random.default_rng(1))
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        ds = LeRobotDataset("local/bench", root=videos.root, video_backend="pyav")
+        ds = LeRobotDataset("local/bench", root=videos.root, video_backend=BASELINE_VIDEO_BACKEND)
         read_timed = compare(ours=cache_batch,
                              baseline=lambda: lerobot_pairs(ds, encoder, probe.episode_index, probe.frame_index))
         best_cache = read_timed["ours_throughput"]["median"]
@@ -178,6 +183,7 @@ def main() -> int:
             "cache_batch": CACHE_BATCH,
             "baseline_pairs": BASELINE_PAIRS,
             "note": "cache read from the warm page cache (a freshly written shard)",
+            "baseline_video_backend": BASELINE_VIDEO_BACKEND,
         }
     (OUT / "feature_reads.json").write_text(json.dumps(reads, indent=2) + "\n")
     (OUT / "features.json").write_text(json.dumps(features, indent=2) + "\n")
@@ -190,7 +196,7 @@ def main() -> int:
 
 
 def lerobot_pairs(ds, encoder: DinoEncoder, episodes: np.ndarray, frames: np.ndarray) -> int:
-    """The usual way: LeRobotDataset items at t and t+Δ (pyav decode), then the encoder; returns the pairs."""
+    """The usual way: LeRobotDataset items at t and t+Δ (its video decode), then the encoder; returns the pairs."""
     step = int(DELTA_S * FPS)
     for ep, t in zip(episodes, frames, strict=True):
         start = ds.meta.episodes[int(ep)]["dataset_from_index"]

@@ -3,7 +3,8 @@
 Writes ``outputs/bench/lam_input.json``: ratio = LAM training steps/s fed by the mixture sampler
 from the feature cache (memory-mapped fp16 patch grids) / steps/s of the same model, batch and
 optimizer step fed the way UniVLA-style LAMs train: ``LeRobotDataset`` items at t and t+Δ for the
-three UMI cameras (pyav decode), then the frozen DINOv2 encoder online. Target >= 10 with the
+three UMI cameras (LeRobot's decode: torchcodec where FFmpeg's libraries load, else pyav; the
+JSON names it), then the frozen DINOv2 encoder online. Target >= 10 with the
 tiny encoder; the ViT-B/14-sized encoder with the ``paper`` LAM is reported beside it.
 
 Both arms run in this process on the same dataset, model, batch and samples, under the bench
@@ -34,9 +35,13 @@ from umibridge.filtering.activity_masks import ActivityMasks  # noqa: E402
 from umibridge.lam.config_lam import PRESETS  # noqa: E402
 from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count  # noqa: E402
 from umibridge.lam.sampling import UMI_CAMERAS, MixtureSampler, PoseTable, SamplerConfig  # noqa: E402
+from umibridge.lerobot_compat import default_video_backend  # noqa: E402
 from umibridge.schema import image_key, manipulation_features  # noqa: E402
 
 OUT = REPO / "outputs" / "bench"
+# The reader a LeRobot user gets: torchcodec where FFmpeg's libraries load (LeRobot's own default),
+# else PyAV, whose LeRobot path reopens the video for every frame (docs/policy.md: 3 ms per open).
+BASELINE_VIDEO_BACKEND = default_video_backend()
 FPS, EPISODES, FRAMES, DELTA_S = 10, 2, 20, 1.0
 ARMS = [  # (encoder, LAM preset, batch): the demo's tiny encoder, and the paper-size pair
     ("tiny", "cpu-small", 16),
@@ -128,13 +133,14 @@ def bench_arm(dataset: Path, masks: ActivityMasks, tmp: Path, encoder_name: str,
                                              latent_dim=p["latent_dim"], idm_layers=p["idm_layers"],
                                              fdm_layers=p["fdm_layers"], heads=p["heads"]))
     optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
-    ds = LeRobotDataset("local/bench_lam", root=dataset, video_backend="pyav")
+    ds = LeRobotDataset("local/bench_lam", root=dataset, video_backend=BASELINE_VIDEO_BACKEND)
     cache_sampler = build_sampler(store, dataset, masks, tmp, batch)
     video_sampler = build_sampler(store, dataset, masks, tmp, batch)
     timed = compare(ours=lambda: from_cache(model, optimizer, cache_sampler),
                     baseline=lambda: from_video(model, optimizer, video_sampler, ds, encoder))
     ratio = check(timed["ratio"], low=1.0, why="both arms take the same step; only the cache arm skips decode + encode")
     return {**timed, "encoder": encoder.identity.encoder_id, "preset": preset, "batch": batch,
+            "baseline_video_backend": BASELINE_VIDEO_BACKEND,
             "lam_parameters": parameter_count(model)["total"], "cache_steps_per_s": timed["ours_throughput"],
             "video_steps_per_s": timed["baseline_throughput"], "ratio": ratio}
 
