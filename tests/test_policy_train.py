@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -198,6 +199,19 @@ def test_video_backend_is_checked_and_defaults_to_what_loads_here(world, tmp_pat
                           video_backend="opencv")
     ds = Stage2Dataset(mixture(world, umi_weight=0.0))
     assert {d.video_backend for d in ds.datasets.values()} == {default_video_backend()}
+
+
+def test_loader_workers_default_by_device(monkeypatch):
+    cpu, cuda = torch.device("cpu"), torch.device("cuda", 0)  # no GPU needed: only the device type is read
+    assert train.loader_workers(3, cpu) == 3 and train.loader_workers(0, cuda) == 0
+    assert train.loader_workers(None, cpu) == 0
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(16)), raising=False)
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "1")
+    assert train.loader_workers(None, cuda) == 4
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "8")  # 2 cores per rank
+    assert train.loader_workers(None, cuda) == 1
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    assert train.loader_workers(None, cuda) == 0
 
 
 def test_wrist_lookup_from_index_matches_the_mixture(world):

@@ -26,7 +26,12 @@ class PolicyTrainConfig:
         batch_size: samples per update per rank.
         lr: learning rate (None = the policy preset's).
         seed: torch seed (flow-matching noise, head init) and sampler seed.
-        num_workers: DataLoader workers.
+        num_workers: DataLoader worker processes per rank. None = 0 on CPU, where the workers would
+            share the cores with the update (on 2 cores, 2 workers took the demo's post-training from
+            8.8 to 7.7 updates/s), and on CUDA ``min(4, CPU cores per local rank - 1)``: LeRobot's item
+            (three camera frames, the action chunk) costs ~15 ms of CPU per sample on one core,
+            which the main process would otherwise spend while the GPU waits (``lerobot-train``
+            defaults to 4).
         save_every: checkpoint period in updates (the last update is always saved).
         device: "auto" (CUDA if available), "cpu" or "cuda".
         video_backend: LeRobot video decoder, "pyav" or "torchcodec"; None = torchcodec where it loads
@@ -50,7 +55,7 @@ class PolicyTrainConfig:
     batch_size: int = 8
     lr: float | None = None
     seed: int = 0
-    num_workers: int = 0
+    num_workers: int | None = None
     save_every: int = 100
     device: str = "auto"
     video_backend: str | None = None
@@ -72,7 +77,8 @@ class PolicyTrainConfig:
                               "or --regularizer.enabled=false for Naive Co-training")
         if self.regularizer.enabled and self.data.features is None:
             raise ConfigError("the regularizer needs cached wrist features (--data.features=DIR)")
-        if self.steps <= 0 or self.batch_size <= 0 or self.save_every <= 0 or self.num_workers < 0:
+        if (self.steps <= 0 or self.batch_size <= 0 or self.save_every <= 0
+                or (self.num_workers is not None and self.num_workers < 0)):
             raise ConfigError("steps, batch_size and save_every must be > 0, num_workers >= 0")
         if self.lr is not None and self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")

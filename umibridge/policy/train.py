@@ -92,6 +92,16 @@ def pick_device(name: str) -> torch.device:
 
 
 # ---- data ---------------------------------------------------------------------------------------
+def loader_workers(num_workers: int | None, device: torch.device) -> int:
+    """DataLoader workers per rank: ``num_workers``, or None = the device's default (see ``PolicyTrainConfig``)."""
+    if num_workers is not None:
+        return num_workers
+    if device.type != "cuda":
+        return 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(0, min(4, cores // int(os.environ.get("LOCAL_WORLD_SIZE", "1")) - 1))
+
+
 def split_batch(batch: dict[str, Any], device: torch.device) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
     """Separate the wrist features / masks (LeRobot's preprocessor would drop them) from the policy batch."""
     wrist = {k: batch.pop(k).to(device) for k in WRIST_KEYS if k in batch}
@@ -308,9 +318,11 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
             model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
     if dist_info.main:
         dataset.save_selection(out / "episodes.json")
+    workers = loader_workers(cfg.num_workers, device)
     # A private generator: creating the loader's iterator must not draw from the global torch RNG,
     # or a resumed run's flow-matching noise would be shifted by one draw.
-    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=cfg.num_workers,
+    loader = torch.utils.data.DataLoader(dataset, batch_sampler=sampler, num_workers=workers,
+                                         pin_memory=device.type == "cuda",
                                          generator=torch.Generator().manual_seed(cfg.seed))
     metrics_path = out / "metrics.jsonl"
     records = [r for r in read_jsonl(metrics_path) if r["step"] < start] if start and metrics_path.is_file() else []
@@ -358,6 +370,7 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
             "resumed_from": start,
             "steps_per_s": (step - start) / elapsed if elapsed > 0 else math.nan,
             "world_size": dist_info.world_size,
+            "loader_workers": workers,
             "final": {k: last[k] for k in ("loss", "loss_R", "loss_align", "loss_policy_dyn") if k in last},
             "policy": str(policy_dir),
             "held_out": dataset.selection()["held_out"],
