@@ -29,7 +29,7 @@ class PolicyTrainConfig:
         num_workers: DataLoader worker processes per rank. None = 0 on CPU, where the workers would
             share the cores with the update (on 2 cores, 2 workers took the demo's post-training from
             8.8 to 7.7 updates/s), and on CUDA ``min(4, CPU cores per local rank - 1)``: LeRobot's item
-            (three camera frames, the action chunk) costs ~15 ms of CPU per sample on one core,
+            (three camera frames, the action chunk) costs 8-15 ms of CPU per sample on one core,
             which the main process would otherwise spend while the GPU waits (``lerobot-train``
             defaults to 4).
         save_every: checkpoint period in updates (the last update is always saved).
