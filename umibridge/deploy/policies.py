@@ -10,14 +10,14 @@ from typing import Any
 import numpy as np
 import torch
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.control_utils import predict_action
 
 from umibridge.config import InputError
+from umibridge.converters.reader import open_dataset
 from umibridge.geometry import ARM_ORDER, pose9d_to_pose
 from umibridge.io import read_json
-from umibridge.lerobot_compat import default_video_backend, ensure_num2words
+from umibridge.lerobot_compat import ensure_num2words
 from umibridge.robots.marvin.marvin import VECTOR_KEYS, dict_to_vector, vector_to_dict
 from umibridge.schema import ACTION_KEY, CAMERA_ROLES, EE_POSE_KEY, STATE_KEY
 
@@ -57,8 +57,7 @@ class ReplayPolicy:
         n_episodes = int(read_json(info_path).get("total_episodes", 0))
         if not 0 <= episode < n_episodes:
             raise DeployError(f"episode {episode} not found in {root}: it has episodes 0..{n_episodes - 1}")
-        ds = LeRobotDataset(repo_id=f"local/{root.name}", root=root, episodes=[episode],
-                            video_backend=default_video_backend())
+        ds = open_dataset(root, episodes=[episode])
         if ACTION_KEY not in ds.features or EE_POSE_KEY not in ds.features:
             raise DeployError(f"{root} lacks {ACTION_KEY!r} or {EE_POSE_KEY!r}; is it a Marvin dataset?")
         hf = ds.hf_dataset.with_format("numpy")

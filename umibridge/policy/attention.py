@@ -24,7 +24,6 @@ import numpy as np
 import torch
 
 from umibridge.config import ConfigError
-from umibridge.lerobot_compat import default_video_backend
 
 HEAD_CAMERA = "observation.images.head"
 
@@ -213,12 +212,11 @@ def main(argv: list[str] | None = None) -> int:
     """Draw the figure for an :class:`AttentionConfig`."""
     import sys
 
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
     from umibridge.config import parse_config
+    from umibridge.converters.reader import open_dataset
 
     cfg = parse_config(AttentionConfig, list(sys.argv[1:] if argv is None else argv), prog="umibridge.policy.attention")
-    ds = LeRobotDataset(cfg.dataset.name, root=cfg.dataset, video_backend=default_video_backend())
+    ds = open_dataset(cfg.dataset)
     start = int(ds.meta.episodes[cfg.episode]["dataset_from_index"])
     print(attention_figure(list(cfg.policies), ds[start + cfg.frame], cfg.out, cfg.layer, cfg.head))
     return 0

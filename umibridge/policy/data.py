@@ -31,7 +31,6 @@ from umibridge.config import ConfigError
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import atomic_write_json
-from umibridge.lerobot_compat import default_video_backend
 
 log = logging.getLogger(__name__)
 
@@ -158,8 +157,9 @@ class Stage2Dataset(torch.utils.data.Dataset):
 
     def __init__(self, config: MixtureConfig, action_delta_indices: Sequence[int] | None = None,
                  video_backend: str | None = None) -> None:
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
+        from umibridge.converters.reader import open_dataset
         from umibridge.features.store import FeatureStore
 
         self.config = config
@@ -178,8 +178,7 @@ class Stage2Dataset(torch.utils.data.Dataset):
                 raise MixtureError(f"{root}: not a LeRobot dataset (no meta/info.json)")
             fps = LeRobotDatasetMetadata(names[domain], root=root).fps
             delta = None if action_delta_indices is None else {"action": [i / fps for i in action_delta_indices]}
-            ds = LeRobotDataset(names[domain], root=root, delta_timestamps=delta,
-                                video_backend=video_backend or default_video_backend())
+            ds = open_dataset(root, delta_timestamps=delta, video_backend=video_backend)
             self.datasets[domain] = ds
             episodes = self._episodes(domain, ds)
             self.domains.append(self._index(domain, names[domain], episodes, ds))

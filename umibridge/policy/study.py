@@ -42,7 +42,6 @@ from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, read
 from umibridge.lam import train as lam_train
 from umibridge.lam.config_lam import LamTrainConfig
 from umibridge.lam.metrics import ErrorNormalizer, arm_errors, spread_over_seeds
-from umibridge.lerobot_compat import default_video_backend
 from umibridge.policy import train as policy_train
 from umibridge.policy.config_policy import PolicyTrainConfig
 from umibridge.policy.config_study import ARM_PRESETS, DYNAMICS_ONLY_ARM, Stage2StudyConfig
@@ -153,7 +152,9 @@ def load_held_out(datasets: Path, robot: str, held_out: int, chunk: int, max_fra
         max_frames: evaluated frames, evenly spaced over every held-out frame with a whole chunk.
     """
     # lerobot's dataset module costs seconds to import; `umibridge study --help` should not pay them
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    from umibridge.converters.reader import open_dataset
 
     root = datasets / robot
     meta = LeRobotDatasetMetadata(robot, root=root)
@@ -161,8 +162,7 @@ def load_held_out(datasets: Path, robot: str, held_out: int, chunk: int, max_fra
     if held_out >= len(every):
         raise StudyError(f"{root} has {len(every)} episodes; holding out {held_out} leaves none to train on")
     episodes = every[-held_out:]
-    ds = LeRobotDataset(robot, root=root, delta_timestamps={ACTION: [k / meta.fps for k in range(chunk)]},
-                        video_backend=default_video_backend())
+    ds = open_dataset(root, delta_timestamps={ACTION: [k / meta.fps for k in range(chunk)]})
     table = ds.hf_dataset.with_format("numpy")
     episode_of = np.asarray(table["episode_index"])
     train_actions = np.asarray(table[ACTION])[~np.isin(episode_of, episodes)]
