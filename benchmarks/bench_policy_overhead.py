@@ -1,24 +1,35 @@
 """Cost of the Stage 2 regularizer -> outputs/bench/policy_overhead.json.
 
 ``ratio`` = updates/s of Ours (L_R + λ_A L_align + λ_D L_policy-dyn, λ = 1) ÷ updates/s of Naive
-Co-training (L_R alone), for the SAME preprocessed batch and the same tiny SmolVLA. Each update is
-forward + backward + AdamW step. The teacher is the real Stage 1 ``LatentActionModel`` (random
-weights, the demo's cpu-small sizes) on cached-feature-shaped pooled grids, so the figure isolates
-the head, the frozen teacher and the backward through its FDM; data loading is excluded because
-both arms read the same frames. Target: ratio >= 0.8.
+Co-training (L_R alone), for the SAME preprocessed batch and the same SmolVLA. Each update is
+forward + backward + AdamW step (fused, as the trainer's ``build_optimizer``). The teacher is the
+real Stage 1 ``LatentActionModel`` (random weights) on cached-feature-shaped pooled grids, so the
+figure isolates the head, the frozen teacher and the backward through its FDM; data loading is
+excluded because both arms read the same frames. Target: ratio >= 0.8.
 
-Ours runs as the trainer does: every sample carries the key of the cached rows it read, so the
-frozen teacher's targets (z*, Δf^W) come from its target cache once a sample has been seen (the
-headline; every sample of the fixed batch is seen in the warm-up). ``uncached`` is the same update
-with the targets recomputed at every update (a sample's first visit).
+Three policy/teacher pairs, each its own comparison:
 
-``larger_policy`` repeats the cached comparison on a SmolVLA whose text model is 4x wider and 2x
-deeper (256 wide, 8 layers; the vision tower and the regularizer unchanged): how the ratio moves as
-the policy grows towards a real VLA, which is the regime the target is about.
+* **headline** (``ratio``): the configuration the paper post-trains. SmolVLA with the stock
+  ``smolvla_base`` sizes (its SmolVLM2-500M VLM cut to 16 text layers, the 0.75-wide expert, chunk
+  50, 10 denoising steps, three 512x512 cameras; ``umibridge.policy.tiny_smolvla.SMOLVLM2_500M``,
+  random weights, built locally) with the paper-size teacher (the ``paper`` LAM preset over a
+  16 x 16 x 768 ViT-B/14 cache) and the paper-size query head (width 256). Batch 1: one update
+  takes ~14 s on one CPU thread, and every part of both arms grows linearly with the batch.
+* **tiny_policy**: the demo's tiny SmolVLA (0.44 M parameters, smaller than the regularizer itself)
+  with the demo's ``cpu-small`` teacher and a head scaled to its 64-wide VLM, batch 8: the worst
+  case, where the regularizer costs about as much as the policy. ``uncached`` is the same with the
+  frozen teacher's targets recomputed at every update (a sample's first visit); elsewhere every
+  sample carries the key of the cached rows it read, so its targets (z*, Δf^W) come from the
+  teacher's target cache, as in the trainer.
+* **larger_policy**: the tiny comparison on a SmolVLA whose text model is 4x wider and 2x deeper
+  (256 wide, 8 layers; 8.6 M parameters; vision tower, teacher and head unchanged): how the ratio
+  moves between the two.
 
-Both comparisons follow the bench contract (benchmarks/timing.py: >= 2 s per arm, 5 interleaved
-rounds, median round ratio). Ours does strictly more work than Naive on the same batch, so a ratio
-above ``MAX_PLAUSIBLE_RATIO`` is impossible and fails the run. Measurements: docs/policy.md.
+Every comparison follows the bench contract (benchmarks/timing.py: >= 2 s per arm, 5 interleaved
+rounds, median round ratio) on one thread, by the CPU clock. Ours does strictly more work than
+Naive on the same batch, so a ratio above ``MAX_PLAUSIBLE_RATIO`` is impossible and fails the run.
+Measurements: docs/policy.md. About 10 minutes on one core (the real-size arms are 7 updates each
+of ~14 s), under 10 GB of memory (two 450 M-parameter policies with their AdamW state).
 """
 
 from __future__ import annotations
@@ -27,6 +38,7 @@ import json
 import sys
 import tempfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -36,55 +48,88 @@ sys.path.insert(0, str(ROOT))
 
 from timing import check, compare  # noqa: E402  (benchmarks/timing.py: the bench contract)
 
+from umibridge.lam.config_lam import PRESETS  # noqa: E402
 from umibridge.lam.model import LamModelConfig, LatentActionModel  # noqa: E402
 from umibridge.policy.adapters import adapt, make_policy  # noqa: E402
 from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, stage2_loss  # noqa: E402
 from umibridge.policy.teacher import LamTeacher  # noqa: E402
 from umibridge.policy.tiny_smolvla import (  # noqa: E402
-    TINY_TEXT_HIDDEN,
-    TINY_TEXT_LAYERS,
+    SMOLVLA_VLM_LAYERS,
+    SMOLVLM2_500M,
+    TINY_VLM,
+    VlmSizes,
     build_tiny_vlm,
     tiny_smolvla_config,
 )
 
 OUT = ROOT / "outputs/bench/policy_overhead.json"
-BATCH = 8
 MAX_PLAUSIBLE_RATIO = 1.05  # Ours = Naive's update + the regularizer: it cannot be faster beyond noise
-GRID, FEATURE_DIM = 16, 32  # the demo cache's pooled wrist grids (tiny encoder)
-HEAD_WIDTH = 64  # pipelines/policy_demo.yaml: the head scaled to the 64-wide tiny VLM (256 for real VLMs)
 CAMERAS = ("observation.images.head", "observation.images.left_wrist", "observation.images.right_wrist")
-TINY_TEXT = (TINY_TEXT_HIDDEN, TINY_TEXT_LAYERS)  # (width, layers) of the demo's tiny SmolVLA text model
-LARGER_TEXT = (256, 8)  # the larger policy's
 
 
-def policy_and_batch(folder: Path, text: tuple[int, int] = TINY_TEXT):
-    """A SmolVLA config on a locally built VLM whose text model is ``text`` = (width, layers), and its batch."""
+@dataclass(frozen=True)
+class Setting:
+    """One policy + teacher + head configuration of a comparison."""
+
+    vlm: VlmSizes
+    vlm_layers: int  # SmolVLAConfig.num_vlm_layers
+    chunk_size: int
+    denoising_steps: int
+    camera_hw: tuple[int, int]  # raw frames before SmolVLA's resize-with-padding
+    batch: int
+    lam_preset: str
+    grid: int  # the cache's pooled grid side
+    feature_dim: int  # the cache's feature width
+    head_width: int
+
+
+# The demo: pipelines/policy_demo.yaml's head (scaled to the 64-wide tiny VLM) and cpu-small teacher.
+TINY = Setting(TINY_VLM, TINY_VLM.text_layers, 10, 4, (96, 96), 8, "cpu-small", 16, 32, 64)
+LARGER = Setting(TINY_VLM.with_text(256, 8), 8, 10, 4, (96, 96), 8, "cpu-small", 16, 32, 64)
+# The paper: stock SmolVLA sizes (SmolVLAConfig's defaults: 16 VLM layers, chunk 50, 10 steps, 512 px),
+# the paper LAM over DINOv2 ViT-B/14's 16 x 16 x 768 grid, the default head width 256.
+PAPER = Setting(SMOLVLM2_500M, SMOLVLA_VLM_LAYERS, 50, 10, (480, 640), 1, "paper", 16, 768, 256)
+
+
+def policy_and_batch(setting: Setting, folder: Path):
+    """The SmolVLA config of ``setting`` on a locally built VLM, and one preprocessed batch for it."""
     from lerobot.policies.factory import make_pre_post_processors
 
-    vlm = build_tiny_vlm(folder, text_hidden=text[0], text_layers=text[1])
-    cfg = tiny_smolvla_config(vlm, CAMERAS, text_layers=text[1])
+    vlm = build_tiny_vlm(folder, sizes=setting.vlm)
+    cfg = tiny_smolvla_config(vlm, CAMERAS, chunk_size=setting.chunk_size, num_steps=setting.denoising_steps,
+                              text_layers=setting.vlm_layers, image_size=setting.vlm.image_size)
     pre, _ = make_pre_post_processors(cfg, dataset_stats=None)
-    raw = {k: torch.rand(BATCH, 3, 96, 96) for k in CAMERAS}
-    raw.update({"observation.state": torch.randn(BATCH, 20), "action": torch.randn(BATCH, 10, 20),
-                "task": ["place the cup on the coaster"] * BATCH})
+    b = setting.batch
+    raw = {k: torch.rand(b, 3, *setting.camera_hw) for k in CAMERAS}
+    raw.update({"observation.state": torch.randn(b, 20), "action": torch.randn(b, setting.chunk_size, 20),
+                "task": ["place the cup on the coaster"] * b})
     return cfg, pre(raw)
 
 
-def main() -> int:
-    torch.manual_seed(0)
-    torch.set_num_threads(1)
-    cfg, batch = policy_and_batch(Path(tempfile.mkdtemp()) / "vlm")
-    f_t, f_next = torch.randn(BATCH, 2, GRID, GRID, FEATURE_DIM), torch.randn(BATCH, 2, GRID, GRID, FEATURE_DIM)
-    mask = torch.ones(BATCH, 2)
-    sample_keys = torch.arange(BATCH)[:, None]  # distinct samples, as the data's (dataset, episode, rows) keys
-    teacher = LamTeacher(LatentActionModel(LamModelConfig(feature_dim=FEATURE_DIM, grid=GRID)))
+def teacher_for(setting: Setting) -> LamTeacher:
+    """A random-weight Stage 1 model of ``setting``'s preset, frozen as Stage 2 uses it."""
+    p = PRESETS[setting.lam_preset]
+    return LamTeacher(LatentActionModel(LamModelConfig(
+        feature_dim=setting.feature_dim, grid=setting.grid, token_grid=p["token_grid"], width=p["width"],
+        latent_dim=p["latent_dim"], idm_layers=p["idm_layers"], fdm_layers=p["fdm_layers"], heads=p["heads"])))
 
-    def update_fn(regularized: bool, keys: torch.Tensor | None = None, cfg=cfg, batch=batch) -> Callable[[], float]:
+
+def comparison(setting: Setting, with_uncached: bool = False) -> dict:
+    """Ours against Naive on ``setting`` (and, if asked, Ours without the target cache against Naive)."""
+    torch.manual_seed(0)
+    cfg, batch = policy_and_batch(setting, Path(tempfile.mkdtemp()) / "vlm")
+    shape = (setting.batch, 2, setting.grid, setting.grid, setting.feature_dim)
+    f_t, f_next = torch.randn(shape), torch.randn(shape)
+    mask = torch.ones(setting.batch, 2)
+    sample_keys = torch.arange(setting.batch)[:, None]  # distinct samples, as the data's (dataset, episode, rows)
+    teacher = teacher_for(setting)
+
+    def update_fn(regularized: bool, keys: torch.Tensor | None = None) -> Callable[[], float]:
         """One update (forward, backward, AdamW step) of a fresh policy; returns the work done (1 update)."""
         torch.manual_seed(0)
         policy = make_policy("smolvla", cfg)
         adapter = adapt(policy)
-        reg = LatentRegularizer(adapter.hidden_size, teacher, RegularizerConfig(head_width=HEAD_WIDTH)) \
+        reg = LatentRegularizer(adapter.hidden_size, teacher, RegularizerConfig(head_width=setting.head_width)) \
             if regularized else None
         params = [p for p in policy.parameters() if p.requires_grad] + ([] if reg is None else list(reg.parameters()))
         opt = torch.optim.AdamW(params, lr=1e-4, fused=True)  # as umibridge.policy.train.build_optimizer
@@ -103,44 +148,58 @@ def main() -> int:
     # One thread per arm: the CPU clock measures what an update costs, where the wall clock on the shared
     # box measured its load as well (wall-clock rounds of the same code spread 0.30 to 1.18; timing.py).
     cached = compare(ours=update_fn(True, sample_keys), baseline=naive, clock="cpu")
-    uncached = compare(ours=update_fn(True), baseline=naive, clock="cpu")
-    big_cfg, big_batch = policy_and_batch(Path(tempfile.mkdtemp()) / "vlm", LARGER_TEXT)
-    larger = compare(ours=update_fn(True, sample_keys, big_cfg, big_batch),
-                     baseline=update_fn(False, None, big_cfg, big_batch), clock="cpu")
     why = "Ours does Naive's update plus the regularizer"
-    ratio = check(cached["ratio"], high=MAX_PLAUSIBLE_RATIO, why=why)
-    check(uncached["ratio"], high=MAX_PLAUSIBLE_RATIO, why=why)
-    check(larger["ratio"], high=MAX_PLAUSIBLE_RATIO, why=why)
-    cache = teacher.latent_cache
     result = {
         **cached,
-        "ratio": ratio,
-        "ratio_means": "median over 5 interleaved rounds of Ours updates per CPU second over Naive Co-training's "
-                       "(one thread; teacher targets from the target cache); wall_ratio: the same per wall second",
-        "target": 0.8,
+        "ratio": check(cached["ratio"], high=MAX_PLAUSIBLE_RATIO, why=why),
         "ours_updates_per_cpu_s": cached["ours_calls_per_round"] / cached["ours_cpu_seconds"]["median"],
         "naive_updates_per_cpu_s": cached["baseline_calls_per_round"] / cached["baseline_cpu_seconds"]["median"],
-        "uncached": uncached,
-        "uncached_ratio": uncached["ratio"],
-        "larger_policy": {**larger, "text_width_layers": list(LARGER_TEXT),
-                          "policy_parameters": sum(p.numel() for p in make_policy("smolvla", big_cfg).parameters())},
+        "policy_parameters": sum(p.numel() for p in make_policy("smolvla", cfg).parameters()),
+        "vlm": {k: getattr(setting.vlm, k) for k in setting.vlm.__dataclass_fields__},
+        "vlm_layers_kept": setting.vlm_layers,
+        "chunk_size": setting.chunk_size,
+        "image_prefix_tokens": len(CAMERAS) * setting.vlm.image_tokens,
+        "batch_size": setting.batch,
+        "head_width": setting.head_width,
+        "teacher": f"LatentActionModel({setting.lam_preset} preset, feature_dim={setting.feature_dim}, "
+                   f"grid={setting.grid}), random weights",
+    }
+    if with_uncached:
+        uncached = compare(ours=update_fn(True), baseline=naive, clock="cpu")
+        result["uncached"] = {**uncached, "ratio": check(uncached["ratio"], high=MAX_PLAUSIBLE_RATIO, why=why)}
+    return result
+
+
+def main() -> int:
+    torch.set_num_threads(1)
+    tiny = comparison(TINY, with_uncached=True)
+    larger = comparison(LARGER)
+    paper = comparison(PAPER)
+    result = {
+        **paper,
+        "ratio_means": "median over 5 interleaved rounds of Ours updates per CPU second over Naive Co-training's "
+                       "(one thread; teacher targets from the target cache), on SmolVLA at the stock smolvla_base "
+                       "sizes with the paper-size teacher and head; wall_ratio: the same per wall second",
+        "target": 0.8,
+        "policy": "SmolVLA at smolvla_base's sizes (SmolVLM2-500M, 16 text layers), random weights, 3 cameras, "
+                  "CPU, 1 thread",
+        "tiny_policy": tiny,
+        "tiny_policy_ratio": tiny["ratio"],
+        "tiny_policy_uncached_ratio": tiny["uncached"]["ratio"],
+        "larger_policy": larger,
         "larger_policy_ratio": larger["ratio"],
-        "target_cache": {"entries": len(cache), "hits": cache.hits, "misses": cache.misses, "bytes": cache.bytes
-                         + teacher.residual_cache.bytes},
-        "batch_size": BATCH,
-        "head_width": HEAD_WIDTH,
-        "teacher": f"LatentActionModel(feature_dim={FEATURE_DIM}, grid={GRID}), random weights",
-        "policy": "tiny SmolVLA (umibridge.policy.tiny_smolvla), 3 cameras, CPU, 1 thread",
     }
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"  Ours {result['ours_updates_per_cpu_s']:.2f} vs Naive {result['naive_updates_per_cpu_s']:.2f} updates "
-          f"per CPU second (rounds {min(cached['ratios']):.2f}-{max(cached['ratios']):.2f}; wall clock "
-          f"{cached['wall_ratio']:.2f}); targets recomputed every update: {uncached['ratio']:.2f}; batch {BATCH}")
-    print(f"  larger policy (text {LARGER_TEXT[0]} wide, {LARGER_TEXT[1]} layers, "
-          f"{result['larger_policy']['policy_parameters'] / 1e6:.2f} M parameters): ratio {larger['ratio']:.2f}")
-    print(f"policy_overhead: ratio={ratio:.2f} (Stage 2 updates per CPU second of Ours over Naive Co-training, one "
-          f"thread, same batch and tiny SmolVLA, target 0.8)")
+    for name, r in (("tiny policy", tiny), ("larger policy", larger), ("smolvla_base size", paper)):
+        print(f"  {name} ({r['policy_parameters'] / 1e6:.2f} M parameters, batch {r['batch_size']}): Ours "
+              f"{r['ours_updates_per_cpu_s']:.3g} vs Naive {r['naive_updates_per_cpu_s']:.3g} updates per CPU "
+              f"second, ratio {r['ratio']:.2f} (rounds {min(r['ratios']):.2f}-{max(r['ratios']):.2f}; wall "
+              f"{r['wall_ratio']:.2f})")
+    print(f"  tiny policy with the teacher's targets recomputed every update: {tiny['uncached']['ratio']:.2f}")
+    print(f"policy_overhead: ratio={paper['ratio']:.2f} (Stage 2 updates per CPU second of Ours over Naive "
+          f"Co-training, one thread, same batch, SmolVLA at smolvla_base size with the paper teacher, target 0.8; "
+          f"the demo's tiny policy: {tiny['ratio']:.2f})")
     return 0
 
 

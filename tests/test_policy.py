@@ -14,7 +14,7 @@ from umibridge.policy.adapters import PolicyAdapterError, adapt, make_policy, pi
 from umibridge.policy.export import ExportError, save_policy_folder
 from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, ramp_weight, stage2_loss
 from umibridge.policy.teacher import LamTeacher, TeacherLoadError, load_teacher
-from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+from umibridge.policy.tiny_smolvla import SMOLVLM2_500M, TINY_VLM, build_tiny_vlm, tiny_smolvla_config
 
 WRIST_KEYS = ("observation.images.left_wrist", "observation.images.right_wrist")
 FEATURE_DIM = 24
@@ -86,6 +86,29 @@ def policy_setup(tiny_vlm):
     adapter = adapt(policy)
     yield {"cfg": cfg, "policy": policy, "pre": pre, "post": post, "teacher": teacher, "reg": reg, "adapter": adapter}
     adapter.close()
+
+
+@pytest.mark.parametrize(("sizes", "image_tokens"), [(TINY_VLM, 4), (SMOLVLM2_500M, 64)])
+def test_vlm_folder_has_the_requested_sizes(tmp_path, sizes, image_tokens):
+    """The folder SmolVLA reads describes exactly the requested VLM (the bench's real-size policy uses it)."""
+    import json
+
+    from transformers import AutoConfig
+
+    folder = build_tiny_vlm(tmp_path / "vlm", sizes=sizes)
+    cfg = AutoConfig.from_pretrained(folder)
+    text, vision = cfg.text_config, cfg.vision_config
+    assert (text.hidden_size, text.intermediate_size, text.num_hidden_layers) == (
+        sizes.text_hidden, sizes.text_intermediate, sizes.text_layers)
+    assert (text.num_attention_heads, text.num_key_value_heads, text.head_dim) == (
+        sizes.text_heads, sizes.text_kv_heads, sizes.text_hidden // sizes.text_heads)
+    assert text.vocab_size == (sizes.text_vocab or text.vocab_size)
+    assert (vision.hidden_size, vision.num_hidden_layers, vision.image_size, cfg.scale_factor) == (
+        sizes.vision_hidden, sizes.vision_layers, sizes.image_size, sizes.scale_factor)
+    assert sizes.image_tokens == image_tokens
+    assert json.loads((folder / "processor_config.json").read_text())["image_seq_len"] == image_tokens
+    smolvla = tiny_smolvla_config(folder, WRIST_KEYS, image_size=sizes.image_size)
+    assert smolvla.resize_imgs_with_padding == (sizes.image_size, sizes.image_size)
 
 
 def test_lambda_schedule_paper_defaults():
