@@ -20,7 +20,8 @@ Three policy/teacher pairs, each its own comparison:
   case, where the regularizer costs about as much as the policy. ``uncached`` is the same with the
   frozen teacher's targets recomputed at every update (a sample's first visit); elsewhere every
   sample carries the key of the cached rows it read, so its targets (z*, Δf^W) come from the
-  teacher's target cache, as in the trainer.
+  teacher's target cache, as in the trainer. The headline pair reports ``uncached_ratio`` too: the
+  ``lerobot-train`` plugin path passes no keys, so it recomputes the targets at every update.
 * **larger_policy**: the tiny comparison on a SmolVLA whose text model is 4x wider and 2x deeper
   (256 wide, 8 layers; 8.6 M parameters; vision tower, teacher and head unchanged): how the ratio
   moves between the two.
@@ -28,8 +29,9 @@ Three policy/teacher pairs, each its own comparison:
 Every comparison follows the bench contract (benchmarks/timing.py: >= 2 s per arm, 5 interleaved
 rounds, median round ratio) on one thread, by the CPU clock. Ours does strictly more work than
 Naive on the same batch, so a ratio above ``MAX_PLAUSIBLE_RATIO`` is impossible and fails the run.
-Measurements: docs/policy.md. About 10 minutes on one core (the real-size arms are 7 updates each
-of ~14 s), under 10 GB of memory (two 450 M-parameter policies with their AdamW state).
+Measurements: docs/policy.md. About 10 minutes on one core (each real-size comparison runs 7
+updates per arm of ~14 s each); up to ~10 GB of memory (three 450 M-parameter policies with their AdamW
+state: Naive, Ours, Ours uncached).
 """
 
 from __future__ import annotations
@@ -174,13 +176,14 @@ def main() -> int:
     torch.set_num_threads(1)
     tiny = comparison(TINY, with_uncached=True)
     larger = comparison(LARGER)
-    paper = comparison(PAPER)
+    paper = comparison(PAPER, with_uncached=True)
     result = {
         **paper,
         "ratio_means": "median over 5 interleaved rounds of Ours updates per CPU second over Naive Co-training's "
                        "(one thread; teacher targets from the target cache), on SmolVLA at the stock smolvla_base "
                        "sizes with the paper-size teacher and head; wall_ratio: the same per wall second",
         "target": 0.8,
+        "uncached_ratio": paper["uncached"]["ratio"],
         "policy": "SmolVLA at smolvla_base's sizes (SmolVLM2-500M, 16 text layers), random weights, 3 cameras, "
                   "CPU, 1 thread",
         "tiny_policy": tiny,
@@ -196,7 +199,8 @@ def main() -> int:
               f"{r['ours_updates_per_cpu_s']:.3g} vs Naive {r['naive_updates_per_cpu_s']:.3g} updates per CPU "
               f"second, ratio {r['ratio']:.2f} (rounds {min(r['ratios']):.2f}-{max(r['ratios']):.2f}; wall "
               f"{r['wall_ratio']:.2f})")
-    print(f"  tiny policy with the teacher's targets recomputed every update: {tiny['uncached']['ratio']:.2f}")
+    print(f"  the teacher's targets recomputed every update (as under lerobot-train): smolvla_base size "
+          f"{paper['uncached']['ratio']:.2f}, tiny policy {tiny['uncached']['ratio']:.2f}")
     print(f"policy_overhead: ratio={paper['ratio']:.2f} (Stage 2 updates per CPU second of Ours over Naive "
           f"Co-training, one thread, same batch, SmolVLA at smolvla_base size with the paper teacher, target 0.8; "
           f"the demo's tiny policy: {tiny['ratio']:.2f})")
