@@ -14,7 +14,13 @@ from umibridge.policy.adapters import PolicyAdapterError, adapt, make_policy, pi
 from umibridge.policy.export import ExportError, save_policy_folder
 from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, ramp_weight, stage2_loss
 from umibridge.policy.teacher import LamTeacher, TeacherLoadError, load_teacher
-from umibridge.policy.tiny_smolvla import SMOLVLM2_500M, TINY_VLM, build_tiny_vlm, tiny_smolvla_config
+from umibridge.policy.tiny_smolvla import (
+    SMOLVLA_VLM_LAYERS,
+    SMOLVLM2_500M,
+    TINY_VLM,
+    build_tiny_vlm,
+    tiny_smolvla_config,
+)
 
 WRIST_KEYS = ("observation.images.left_wrist", "observation.images.right_wrist")
 FEATURE_DIM = 24
@@ -109,6 +115,17 @@ def test_vlm_folder_has_the_requested_sizes(tmp_path, sizes, image_tokens):
     assert json.loads((folder / "processor_config.json").read_text())["image_seq_len"] == image_tokens
     smolvla = tiny_smolvla_config(folder, WRIST_KEYS, image_size=sizes.image_size)
     assert smolvla.resize_imgs_with_padding == (sizes.image_size, sizes.image_size)
+
+
+def test_smolvla_base_sized_policy_builds(tmp_path):
+    """The bench's headline policy is a stock SmolVLA of smolvla_base's size (~450 M parameters, ~100 M trained)."""
+    cfg = tiny_smolvla_config(build_tiny_vlm(tmp_path / "vlm", sizes=SMOLVLM2_500M), WRIST_KEYS, chunk_size=50,
+                              num_steps=10, text_layers=SMOLVLA_VLM_LAYERS, image_size=SMOLVLM2_500M.image_size)
+    policy = make_policy("smolvla", cfg)
+    total = sum(p.numel() for p in policy.parameters())
+    trained = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    assert 440e6 < total < 460e6 and 90e6 < trained < 110e6, (total, trained)
+    assert len(policy.model.vlm_with_expert.get_vlm_model().text_model.layers) == SMOLVLA_VLM_LAYERS
 
 
 def test_lambda_schedule_paper_defaults():
