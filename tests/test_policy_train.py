@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -182,6 +183,64 @@ def test_resume_after_one_step_equals_uninterrupted_two_steps(world, tmp_path):
     obs["task"] = frame["task"]
     action = post(policy.select_action(pre(obs)))
     assert action.shape == (1, 20) and torch.isfinite(action).all()
+
+
+def _ddp_policy_worker(rank: int, world_size: int, port: int, world: dict[str, Path], out: Path,
+                       feature_dim: int) -> None:
+    """One rank of a 2-process gloo run; rank 0 writes whether every rank ended with the same weights."""
+    import torch.distributed as dist
+
+    os.environ.update({"RANK": str(rank), "WORLD_SIZE": str(world_size), "MASTER_ADDR": "127.0.0.1",
+                       "MASTER_PORT": str(port), "LOCAL_RANK": str(rank)})
+    built = {}
+    build_optimizer = train.build_optimizer
+
+    def capture(cfg, model):  # the trainer's own model, before DDP wraps it
+        built["model"], built["start"] = model, [p.detach().clone() for p in model.parameters()]
+        return build_optimizer(cfg, model)
+
+    train.build_optimizer = capture
+    try:
+        torch.manual_seed(123)  # the same teacher on every rank, as a checkpoint would give
+        regularizer = RegularizerConfig(head_width=32, warmup_steps=0, ramp_steps=0)  # λ = 1 from the first update
+        train.run(run_config(world, out, regularizer), teacher=LamTeacher(TinyLam(feature_dim=feature_dim)))
+        params = list(built["model"].parameters())
+        flat = torch.cat([p.detach().flatten() for p in params])
+        gathered = [torch.empty_like(flat) for _ in range(world_size)]
+        dist.all_gather(gathered, flat)
+        moved = {name: not torch.equal(p.detach(), p0) for (name, p), p0 in
+                 zip(built["model"].named_parameters(), built["start"], strict=True)}
+        if rank == 0:
+            (out / "ddp_check.json").write_text(json.dumps({
+                "ranks_equal": all(torch.equal(gathered[0], g) for g in gathered[1:]),
+                "head_moved": any(v for k, v in moved.items() if k.startswith("regularizer.")),
+                "policy_moved": any(v for k, v in moved.items() if k.startswith("policy.")),
+            }))
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_two_cpu_ranks_train_the_regularized_policy_in_sync(world, tmp_path):
+    """``torchrun``'s path on CPU (gloo): both ranks end with identical policy and head weights; rank 0 writes."""
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    from umibridge.lerobot_compat import ensure_num2words
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    feature_dim = FeatureStore(world["features"]).get("marvin", "left_wrist", 0).shape[-1]
+    out = tmp_path / "ddp"
+    torch.multiprocessing.spawn(_ddp_policy_worker, args=(2, port, world, out, feature_dim), nprocs=2, join=True)
+    check = json.loads((out / "ddp_check.json").read_text())
+    assert check == {"ranks_equal": True, "head_moved": True, "policy_moved": True}
+    summary = train.read_summary(out)
+    assert summary["world_size"] == 2 and summary["steps"] == 2
+    metrics = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in metrics] == [0, 1] and all(m["lambda_align"] == 1.0 for m in metrics)
+    assert all(np.isfinite(m[k]) for m in metrics for k in ("loss_R", "loss_align", "loss_policy_dyn"))
+    ensure_num2words()  # SmolVLM's processor needs it; the ranks set it up in their own processes
+    SmolVLAPolicy.from_pretrained(summary["policy"], strict=True)
 
 
 def test_naive_cotraining_needs_no_teacher(world, tmp_path):
