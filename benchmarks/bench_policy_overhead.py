@@ -14,7 +14,8 @@ Three policy/teacher pairs, each its own comparison:
   50, 10 denoising steps, three 512x512 cameras; ``umibridge.policy.tiny_smolvla.SMOLVLM2_500M``,
   random weights, built locally) with the paper-size teacher (the ``paper`` LAM preset over a
   16 x 16 x 768 ViT-B/14 cache) and the paper-size query head (width 256). Batch 1: one update
-  takes ~14 s on one CPU thread, and every part of both arms grows linearly with the batch.
+  takes ~14 s on one CPU thread; both arms' work grows about linearly with the batch (the FDM runs
+  one row per sample and arm), so the ratio is expected, not measured, to hold at batch 32.
 * **tiny_policy**: the demo's tiny SmolVLA (0.44 M parameters, smaller than the regularizer itself)
   with the demo's ``cpu-small`` teacher and a head scaled to its 64-wide VLM, batch 8: the worst
   case, where the regularizer costs about as much as the policy. ``uncached`` is the same with the
