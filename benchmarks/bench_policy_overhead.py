@@ -30,7 +30,8 @@ Three policy/teacher pairs, each its own comparison:
 Every comparison follows the bench contract (benchmarks/timing.py: >= 2 s per arm, 5 interleaved
 rounds, median round ratio) on one thread, by the CPU clock. Ours does strictly more work than
 Naive on the same batch, so a ratio above ``MAX_PLAUSIBLE_RATIO`` is impossible and fails the run.
-Measurements: docs/policy.md. About 10 minutes on one core (each real-size comparison runs 7
+Writes outputs/bench/policy_overhead.png (each ratio against the policy size). Measurements:
+docs/policy.md. About 10 minutes on one core (each real-size comparison runs 7
 updates per arm of ~14 s each); up to ~10 GB of memory (three 450 M-parameter policies with their AdamW
 state: Naive, Ours, Ours uncached).
 """
@@ -53,6 +54,7 @@ from timing import check, compare  # noqa: E402  (benchmarks/timing.py: the benc
 
 from umibridge.lam.config_lam import PRESETS  # noqa: E402
 from umibridge.lam.model import LamModelConfig, LatentActionModel  # noqa: E402
+from umibridge.plotting import pyplot, save_png  # noqa: E402
 from umibridge.policy.adapters import adapt, make_policy  # noqa: E402
 from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, stage2_loss  # noqa: E402
 from umibridge.policy.teacher import LamTeacher  # noqa: E402
@@ -66,6 +68,7 @@ from umibridge.policy.tiny_smolvla import (  # noqa: E402
 )
 
 OUT = ROOT / "outputs/bench/policy_overhead.json"
+PLOT = ROOT / "outputs/bench/policy_overhead.png"
 MAX_PLAUSIBLE_RATIO = 1.05  # Ours = Naive's update + the regularizer: it cannot be faster beyond noise
 CAMERAS = ("observation.images.head", "observation.images.left_wrist", "observation.images.right_wrist")
 
@@ -173,6 +176,24 @@ def comparison(setting: Setting, with_uncached: bool = False) -> dict:
     return result
 
 
+def plot_ratios(result: dict, path: Path) -> str:
+    """PNG: each pair's ratio (median, with its rounds' min-max) against the policy's parameter count."""
+    plt = pyplot()
+    pairs = [("tiny policy", result["tiny_policy"]), ("larger policy", result["larger_policy"]),
+             ("smolvla_base size", result)]
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    for label, r in pairs:
+        n, ratio = r["policy_parameters"], r["ratio"]
+        ax.errorbar([n], [ratio], yerr=[[ratio - min(r["ratios"])], [max(r["ratios"]) - ratio]], fmt="o", capsize=3)
+        ax.annotate(f"{label}\n{ratio:.2f}", (n, ratio), textcoords="offset points", xytext=(6, -14), fontsize=8)
+    ax.axhline(result["target"], color="grey", linestyle="--", label=f"target {result['target']}")
+    ax.set_xscale("log")
+    ax.set(xlabel="policy parameters", ylabel="Ours / Naive updates per CPU second", ylim=(0.5, 1.05),
+           title="Stage 2 regularizer cost (one CPU thread)")
+    ax.legend(loc="lower right")
+    return save_png(fig, path)
+
+
 def main() -> int:
     torch.set_num_threads(1)
     tiny = comparison(TINY, with_uncached=True)
@@ -194,6 +215,7 @@ def main() -> int:
         "larger_policy_ratio": larger["ratio"],
     }
     OUT.parent.mkdir(parents=True, exist_ok=True)
+    result["plot"] = plot_ratios(result, PLOT)
     OUT.write_text(json.dumps(result, indent=2) + "\n")
     for name, r in (("tiny policy", tiny), ("larger policy", larger), ("smolvla_base size", paper)):
         print(f"  {name} ({r['policy_parameters'] / 1e6:.2f} M parameters, batch {r['batch_size']}): Ours "
