@@ -130,10 +130,13 @@ def comparison(setting: Setting, with_uncached: bool = False) -> dict:
     sample_keys = torch.arange(setting.batch)[:, None]  # distinct samples, as the data's (dataset, episode, rows)
     teacher = teacher_for(setting)
 
+    parameters: dict[str, int] = {}
+
     def update_fn(regularized: bool, keys: torch.Tensor | None = None) -> Callable[[], float]:
         """One update (forward, backward, AdamW step) of a fresh policy; returns the work done (1 update)."""
         torch.manual_seed(0)
         policy = make_policy("smolvla", cfg)
+        parameters["policy"] = sum(p.numel() for p in policy.parameters())  # the same in every arm
         adapter = adapt(policy)
         reg = LatentRegularizer(adapter.hidden_size, teacher, RegularizerConfig(head_width=setting.head_width)) \
             if regularized else None
@@ -160,7 +163,7 @@ def comparison(setting: Setting, with_uncached: bool = False) -> dict:
         "ratio": check(cached["ratio"], high=MAX_PLAUSIBLE_RATIO, why=why),
         "ours_updates_per_cpu_s": cached["ours_calls_per_round"] / cached["ours_cpu_seconds"]["median"],
         "naive_updates_per_cpu_s": cached["baseline_calls_per_round"] / cached["baseline_cpu_seconds"]["median"],
-        "policy_parameters": sum(p.numel() for p in make_policy("smolvla", cfg).parameters()),
+        "policy_parameters": parameters["policy"],
         "vlm": {k: getattr(setting.vlm, k) for k in setting.vlm.__dataclass_fields__},
         "vlm_layers_kept": setting.vlm_layers,
         "chunk_size": setting.chunk_size,
