@@ -40,6 +40,7 @@ from torch import nn
 from tqdm import tqdm
 
 from umibridge.config import ConfigError
+from umibridge.executors import available_cores
 from umibridge.io import PartialPath, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
 from umibridge.plotting import pyplot
 from umibridge.policy.adapters import adapt, make_policy
@@ -98,8 +99,7 @@ def loader_workers(num_workers: int | None, device: torch.device) -> int:
         return num_workers
     if device.type != "cuda":
         return 0
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(0, min(4, cores // int(os.environ.get("LOCAL_WORLD_SIZE", "1")) - 1))
+    return max(0, min(4, available_cores() // int(os.environ.get("LOCAL_WORLD_SIZE", "1")) - 1))
 
 
 def split_batch(batch: dict[str, Any], device: torch.device) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
