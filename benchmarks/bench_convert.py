@@ -114,7 +114,9 @@ def write_egodex(folder: Path, n_clips: int, n_frames: int) -> None:
         write_egodex_mp4(folder / f"{c}.mp4", (_image(360, 640, i, c) for i in range(n_frames)))
 
 
-def write_marvin(folder: Path, n_episodes: int, n_frames: int) -> None:
+def write_marvin(folder: Path, n_episodes: int, n_frames: int, hw: tuple[int, int] = (224, 224), image=_image,
+                 jpeg_quality: int = 95) -> None:
+    """Marvin teleop episodes of three ``hw`` JPEG cameras; ``image(h, w, i, camera)`` draws frame ``i``."""
     import cv2
 
     from umibridge.formats.marvin_teleop import CameraCalibration, ImageStream, MarvinEpisode, write_marvin_episode
@@ -129,8 +131,9 @@ def write_marvin(folder: Path, n_episodes: int, n_frames: int) -> None:
         width = np.stack([40 + 10 * np.sin(arm / 1e9)] * 2, 1)
 
         def stream(s, head=head):
-            return ImageStream(head, [cv2.imencode(".jpg", _image(224, 224, i, s))[1].reshape(-1)
-                                      for i in range(n_frames)], 224, 224)
+            quality = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+            return ImageStream(head, [cv2.imencode(".jpg", image(*hw, i, s), quality)[1].reshape(-1)
+                                      for i in range(n_frames)], hw[1], hw[0])
 
         cams = {c: CameraCalibration(np.eye(3), np.zeros(4), "pinhole" if c == "head" else "fisheye_kb4", np.eye(4))
                 for c in ("head", "left_wrist", "right_wrist")}

@@ -199,6 +199,30 @@ def test_video_frames_are_scaled_then_cropped_like_resize_frame(src_hw, out_hw):
     assert np.abs(diff.reshape(-1, 3).mean(0)).max() < 1.0 and np.abs(diff).mean() < 1.2 and np.abs(diff).max() <= 6
 
 
+@pytest.mark.parametrize("src_hw, scale", [((720, 1280), 2), ((200, 300), 1)])
+def test_marvin_cameras_decode_at_the_coarsest_jpeg_scale_that_covers_the_output(src_hw, scale):
+    """A 1280x720 camera for a 224x224 output decodes at 640x360, and the frames keep resize_frame's policy."""
+    from types import SimpleNamespace
+
+    from umibridge.converters.frames import resize_frame
+    from umibridge.converters.marvin.marvin import _frames
+    from umibridge.formats.marvin_teleop import ImageStream, encode_jpeg
+
+    h, w = src_hw
+    yy, xx = np.mgrid[0:h, 0:w] / max(h, w)
+    rgb = (np.stack([np.sin(9 * xx), np.cos(7 * yy), np.sin(5 * (xx + yy))], -1) * 100 + 128).astype(np.uint8)
+    stream = ImageStream(np.arange(3), [encode_jpeg(np.roll(rgb, 5 * i, axis=1)) for i in range(3)], w, h)
+    assert stream.decode(0, min_hw=(224, 224)).shape == (h // scale, w // scale, 3)
+    frames = list(_frames(SimpleNamespace(images={"head": stream}), {"head": np.array([0, 1, 2, 2])}, (224, 224)))
+    assert len(frames) == 4
+    for i, frame in zip([0, 1, 2, 2], frames, strict=True):
+        (img,) = frame.values()
+        assert img.shape == (224, 224, 3)
+        np.testing.assert_array_equal(img, resize_frame(stream.decode(i, min_hw=(224, 224)), (224, 224)))
+        full = resize_frame(stream.decode(i), (224, 224)).astype(float)
+        assert 10 * np.log10(255**2 / max(np.mean((img - full) ** 2), 1e-12)) > 40  # PSNR against full size
+
+
 @pytest.mark.parametrize(("overrides", "expected"), [
     ({}, None),  # one local worker: the codec's own default (every core)
     ({"executor": ConvertExecutorConfig(workers=2)}, "cores // 2"),

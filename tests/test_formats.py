@@ -125,3 +125,68 @@ def test_egodex_writers(tmp_path):
     with av.open(str(tmp_path / "0.mp4")) as c:
         assert sum(1 for _ in c.decode(video=0)) == n
     assert sorted(p.name for p in tmp_path.iterdir()) == ["0.hdf5", "0.mp4"]
+
+
+def _textured_rgb(h: int, w: int) -> np.ndarray:
+    """Smooth colour gradients plus mild noise: a JPEG of it decodes to real detail at every scale."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    img = np.stack([128 + 100 * np.sin(xx / 37), 128 + 100 * np.cos(yy / 23), (xx + yy) % 256], -1)
+    return np.clip(img + np.random.default_rng(0).normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("h, w", [(720, 1280), (481, 639), (8, 8), (2, 65500)])
+def test_jpeg_frame_size_reads_the_header(h, w):
+    buf = mt.encode_jpeg(np.zeros((h, w, 3), np.uint8))
+    assert mt.jpeg_frame_size(buf) == (h, w)
+    # an APP1 (EXIF-like) segment before the frame header is skipped by its length
+    app1 = np.frombuffer(b"\xff\xe1\x00\x10" + b"Exif\x00\x00" + bytes(8), np.uint8)
+    assert mt.jpeg_frame_size(np.concatenate([buf[:2], app1, buf[2:]])) == (h, w)
+
+
+@pytest.mark.parametrize("buf", [b"", b"\xff\xd8", b"not a jpeg at all", b"\xff\xd8\xff\xe0\x00\x10JFIF"])
+def test_jpeg_frame_size_of_garbage_is_none(buf):
+    assert mt.jpeg_frame_size(np.frombuffer(buf, np.uint8)) is None
+
+
+@pytest.mark.parametrize("size_hw, min_hw, scale", [
+    ((720, 1280), (224, 224), 2),    # 360x640 still covers 224x224; 180x320 would not
+    ((1080, 1920), (224, 224), 4),   # 270x480
+    ((1792, 1792), (224, 224), 8),   # exactly 224x224 at 1/8
+    ((447, 1280), (224, 224), 1),    # 223 rows at 1/2: one short
+    ((224, 224), (224, 224), 1),
+    ((720, 1280), (96, 128), 4),     # 180x320
+    (None, (224, 224), 1),           # unknown size: full decode
+])
+def test_jpeg_reduction_keeps_the_output_covered(size_hw, min_hw, scale):
+    assert mt.jpeg_reduction(size_hw, min_hw) == scale
+
+
+def test_reduced_decode_matches_the_full_size_path():
+    """A 1280x720 frame for a 224x224 output decodes at 1/2 and lands within 40 dB of the full-size path."""
+    from umibridge.converters.frames import resize_frame
+
+    rgb = _textured_rgb(720, 1280)
+    stream = mt.ImageStream(np.array([0]), [mt.encode_jpeg(rgb)], 1280, 720)
+    reduced = stream.decode(0, min_hw=(224, 224))
+    assert reduced.shape == (360, 640, 3)
+    full = stream.decode(0)
+    assert full.shape == (720, 1280, 3)
+    a = resize_frame(full, (224, 224)).astype(np.float64)
+    b = resize_frame(reduced, (224, 224)).astype(np.float64)
+    psnr = 10 * np.log10(255**2 / np.mean((a - b) ** 2))
+    assert psnr > 40, psnr
+    # RGB, not BGR: each channel's mean matches the full decode's
+    np.testing.assert_allclose(b.mean(axis=(0, 1)), a.mean(axis=(0, 1)), atol=1.0)
+
+
+def test_decode_without_room_to_reduce_is_the_full_decode():
+    rgb = _textured_rgb(300, 400)
+    stream = mt.ImageStream(np.array([0]), [mt.encode_jpeg(rgb)], 400, 300)
+    np.testing.assert_array_equal(stream.decode(0, min_hw=(224, 224)), stream.decode(0))
+
+
+def test_undecodable_frame_is_named_with_or_without_a_target_size():
+    stream = mt.ImageStream(np.array([0]), [np.frombuffer(b"\xff\xd8garbage", np.uint8)], 8, 8)
+    for min_hw in (None, (4, 4)):
+        with pytest.raises(mt.MarvinFormatError, match="not a decodable JPEG"):
+            stream.decode(0, min_hw=min_hw)

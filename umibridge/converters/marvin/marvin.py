@@ -155,12 +155,16 @@ def check_joint_limits(qpos_deg: np.ndarray, kin) -> None:
 
 
 def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterator[dict[str, np.ndarray]]:
-    """Decode the cameras' JPEGs on one thread per camera (:func:`decode_cameras_ahead`)."""
+    """Decode the cameras' JPEGs on one thread per camera (:func:`decode_cameras_ahead`).
+
+    Each frame decodes at the coarsest JPEG scale that still covers ``hw`` (``ImageStream.decode``'s
+    ``min_hw``): half the decode time for a 1280x720 camera at a 224x224 output.
+    """
     cams = {image_key(cam): cam for cam in frame_idx}
 
     def decode(key: str, indices: list[int]) -> list[np.ndarray]:
         try:
-            return [resize_frame(ep.images[cams[key]].decode(i), hw) for i in indices]
+            return [resize_frame(ep.images[cams[key]].decode(i, min_hw=hw), hw) for i in indices]
         except MarvinFormatError as e:
             raise RejectedEpisode(e.reason, f"images/{cams[key]}: {e}") from None
 
