@@ -45,7 +45,7 @@ class MarvinConverter(Converter):
     """Tianji Marvin bimanual teleop logs."""
 
     name = "marvin"
-    version = "4"  # 4: joint limits, calibration and fps checked; 3: video stats over LeRobot's frame sample
+    version = "5"  # 5: JPEGs decoded at the output's DCT scale; 4: joint limits, calibration, fps checked
     config_class = MarvinConfig
     robot_type = "tianji_marvin_ccs_m6"
     card_kind = "marvin_teleop"
