@@ -168,10 +168,10 @@ def jpeg_reduction(size_hw: tuple[int, int] | None, min_hw: tuple[int, int]) -> 
     """The largest DCT scale-down (8, 4 or 2) after which ``size_hw`` still covers ``min_hw`` on both sides, else 1.
 
     Covering the output on both sides keeps the converter's crop-and-resize a downscale
-    (``converters.frames.resize_frame``), and libjpeg's DCT scaling is itself a low-pass: a 1280x720
-    Q50 frame cropped and area-resized to 224x224 from its 1/2-scale decode is within 47.5 dB PSNR of
-    the full-size path, and 38.2 against 38.4 dB from the image before JPEG, at half the time
-    (2.63 against 5.21 ms per frame, measured). Unknown size: 1.
+    (``converters.frames.resize_frame``), and libjpeg's DCT scaling is itself a low-pass: 1280x720
+    frames cropped and area-resized to 224x224 from their 1/2-scale decode are 49.4 dB (quality 90)
+    and 52.5 dB (quality 50) PSNR from the full-size path's, in 5.2 against 8.2 ms and 3.0 against
+    5.7 ms per frame (benchmarks/bench_jpeg_scale.py). Unknown size: 1.
     """
     if size_hw is None:
         return 1
