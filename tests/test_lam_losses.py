@@ -181,10 +181,10 @@ def test_masked_arms_contribute_exactly_zero():
     actions2[:, 1, :, :3] += 10.0
     terms2 = stage1_losses(model, "umi", feats2, actions2, mask)
     for k in terms:
-        assert float(terms[k]) == float(terms2[k]), k
+        assert terms[k].detach().item() == terms2[k].detach().item(), k
     none = stage1_losses(model, "umi", feats2, actions2, torch.zeros(B, 2))
     for k in ("act_head", "act_wrist", "hw_head_to_wrist", "hw_wrist_to_head", "dyn_wrist"):
-        assert float(none[k]) == 0.0, k
+        assert none[k].detach().item() == 0.0, k
 
 
 @pytest.mark.parametrize("train", [False, True])
