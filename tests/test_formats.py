@@ -136,8 +136,12 @@ def _textured_rgb(h: int, w: int) -> np.ndarray:
 
 @pytest.mark.parametrize("h, w", [(720, 1280), (481, 639), (8, 8), (2, 65500)])
 def test_jpeg_frame_size_reads_the_header(h, w):
+    import cv2
+
     buf = mt.encode_jpeg(np.zeros((h, w, 3), np.uint8))
     assert mt.jpeg_frame_size(buf) == (h, w)
+    progressive = cv2.imencode(".jpg", np.zeros((h, w, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1]
+    assert mt.jpeg_frame_size(progressive.reshape(-1)) == (h, w)  # SOF2
     # an APP1 (EXIF-like) segment before the frame header is skipped by its length
     app1 = np.frombuffer(b"\xff\xe1\x00\x10" + b"Exif\x00\x00" + bytes(8), np.uint8)
     assert mt.jpeg_frame_size(np.concatenate([buf[:2], app1, buf[2:]])) == (h, w)
