@@ -31,7 +31,9 @@ teleop 20 s; :data:`EPISODES` episodes per source, 224x224 output, three cameras
 * Peak RSS of a conversion of 10 vs 50 HiFi-UMI episodes, each in its own subprocess (target
   growth < 10%).
 
-Sized for about 10 minutes on 2 quiet cores (the contract's rounds are most of it).
+Sized for about 10 minutes on 2 quiet cores (the contract's rounds are most of it). Marvin at its real
+camera size (1280x720, decoded at reduced JPEG scale) is ``bench_jpeg_scale.py``; where the conversion's
+CPU beyond the encode and decode goes, and the ``of_ceiling`` it allows, is ``convert_overheads.py``.
 """
 
 from __future__ import annotations
