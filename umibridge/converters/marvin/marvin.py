@@ -158,7 +158,8 @@ def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterat
     """Decode the cameras' JPEGs on one thread per camera (:func:`decode_cameras_ahead`).
 
     Each frame decodes at the coarsest JPEG scale that still covers ``hw`` (``ImageStream.decode``'s
-    ``min_hw``): half the decode time for a 1280x720 camera at a 224x224 output.
+    ``min_hw``): a 1280x720 camera at a 224x224 output decodes at 640x360, in 37-47 % less time per frame
+    (benchmarks/bench_jpeg_scale.py).
     """
     cams = {image_key(cam): cam for cam in frame_idx}
 
