@@ -311,6 +311,12 @@ def write_inputs(raw: Path) -> list[str]:
     return ["hifi_umi", "egodex", "marvin"]
 
 
+def zero_overhead_s(alone: dict[str, float], cores: int) -> float:
+    """Wall time of a converter with zero overhead: the encode alone, or the encode and source decode CPU
+    spread perfectly over ``cores``, whichever is longer (``alone``: encode_s, encode_cpu_s, decode_cpu_s)."""
+    return max(alone["encode_s"], (alone["encode_cpu_s"] + alone["decode_cpu_s"]) / cores)
+
+
 def source_figures(frames: int, convert_s: float, convert_cpu_s: float, alone: dict[str, float], cores: int
                    ) -> dict[str, float]:
     """Throughput, ratio and the zero-overhead ceiling of one (source, codec, workers) run.
@@ -319,8 +325,7 @@ def source_figures(frames: int, convert_s: float, convert_cpu_s: float, alone: d
     ``cores_busy`` (its CPU over its wall time) split what the pipeline loses against the ceiling
     into work added and cores left idle.
     """
-    spread = (alone["encode_cpu_s"] + alone["decode_cpu_s"]) / cores
-    ceiling = alone["encode_s"] / max(alone["encode_s"], spread)
+    ceiling = alone["encode_s"] / zero_overhead_s(alone, cores)
     ratio = alone["encode_s"] / convert_s
     return {"frames": frames, "convert_s": round(convert_s, 3), "frames_per_s": round(frames / convert_s, 1),
             "convert_cpu_s": round(convert_cpu_s, 3), "cores_busy": round(convert_cpu_s / convert_s, 2),

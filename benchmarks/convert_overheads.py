@@ -110,7 +110,7 @@ def main() -> None:
     per_source = {name: {k: round(median(r[k] for r in rs), 3) for k in rs[0]} for name, rs in rows.items()}
     total = {k: sum(v[k] for v in per_source.values()) for k in next(iter(per_source.values()))}
     work = total["encode_cpu_s"] + total["decode_cpu_s"]  # E + D
-    zero_s = sum(max(v["encode_s"], (v["encode_cpu_s"] + v["decode_cpu_s"]) / cores) for v in per_source.values())
+    zero_s = sum(bench.zero_overhead_s(v, cores) for v in per_source.values())
     named = total["check"] + total["writer"] + total["assemble"]
     encoder_busy = total["encode_cpu_s"] / total["encode_s"]
 
