@@ -195,6 +195,29 @@ def config_hash(obj: Any) -> str:
     return hashlib.sha256(blob).hexdigest()[:16]
 
 
+def dataset_folders(root: str | Path) -> list[Path]:
+    """Every LeRobot dataset folder (``meta/info.json``) directly under ``root``, sorted by name.
+
+    A ``<name>.partial`` (a writer's temporary) or ``<name>.replaced`` (an old dataset moved aside by
+    :meth:`PartialPath.commit`, left by a kill during the swap) is never a dataset of its own: it is
+    skipped with a warning. Only the writer, holding its lock, recovers or deletes it
+    (:func:`recover_replaced`; the next ``umibridge convert`` of that output).
+    """
+    import logging
+
+    found = []
+    for p in sorted(Path(root).iterdir()):
+        if not (p / "meta" / "info.json").is_file():
+            continue
+        if p.name.endswith((PARTIAL_SUFFIX, REPLACED_SUFFIX)):
+            logging.getLogger(__name__).warning(
+                "skipping %s: left by an interrupted write, not a dataset (the next convert of %s cleans it)",
+                p, p.name.rsplit(".", 1)[0])
+            continue
+        found.append(p)
+    return found
+
+
 def remove_orphan_partials(root: str | Path) -> int:
     """Delete leftover ``*.partial`` files/folders under ``root`` (crashed writers); returns count."""
     root = Path(root)

@@ -51,7 +51,7 @@ from datatrove.pipeline.base import PipelineStep
 from tqdm import tqdm
 
 from umibridge.cards import render_card
-from umibridge.config import ConfigError
+from umibridge.config import ConfigError, one_line
 from umibridge.converters.base import Converter, EpisodeRef, RejectedEpisode
 from umibridge.converters.config_convert import RAW_FOLDERS, ConvertConfig
 from umibridge.converters.merge import merge_datasets
@@ -103,10 +103,66 @@ class DatasetWouldShrink(ConversionError):
     """The run would replace an existing dataset with one of fewer episodes (allowed with ``overwrite``)."""
 
 
+class OutputNotOurs(ConversionError):
+    """``out`` exists and is neither empty nor a dataset umibridge wrote: it is never replaced, whatever the flags."""
+
+
+class OutputCorrupt(ConversionError):
+    """The dataset already at ``out`` has unreadable metadata (replaced only with ``overwrite``)."""
+
+
+BUILD_RECORD = f"{UMIBRIDGE_META}/build.json"  # written last into every dataset an assembly produced
+LOCK_SUFFIX = ".lock"
+
+
+def output_lock_path(out: Path) -> Path:
+    """The lock file of the output ``out`` itself (``.<name>.lock`` beside it).
+
+    Every run that writes ``out`` takes it, whatever staging folder it uses: ``convert egodex --out
+    D/egodex`` (staging ``D/.egodex.staging``) and ``convert all --out D`` (staging ``D.staging/egodex``)
+    locked only their own staging folders, so both wrote ``D/egodex.partial`` at once and left
+    ``D/egodex`` with only its build record (3 of 4 races).
+    """
+    return out.with_name(f".{out.name}{LOCK_SUFFIX}")
+
+
+def refuse_foreign_output(out: Path) -> None:
+    """Raise :class:`OutputNotOurs` unless ``out`` is missing, an empty folder or a dataset we wrote.
+
+    The assembly swaps the new dataset in place of ``out`` and deletes what was there, so a user's
+    folder given as ``--out`` (``--out ~/work`` instead of ``--out ~/work/marvin``) would be deleted.
+    A dataset we wrote is recognised by its build record (:data:`BUILD_RECORD`), which no other
+    tool writes; a LeRobot dataset from another tool is refused too, as is a file. ``overwrite``
+    does not change this: it allows a smaller dataset, not deleting someone else's files.
+    """
+    if not (out.exists() or out.is_symlink()):
+        return
+    if out.is_symlink() or not out.is_dir():
+        raise OutputNotOurs(f"--out {out} exists and is not a folder; nothing was changed. "
+                            "Give a new folder (or one holding a dataset umibridge wrote)")
+    if (out / BUILD_RECORD).is_file() or not any(out.iterdir()):
+        return
+    shown = sorted(p.name for p in out.iterdir())[:3]
+    raise OutputNotOurs(
+        f"--out {out} is not empty and not a dataset umibridge wrote (it holds {shown}"
+        f"{', ...' if len(shown) == 3 else ''}; no {BUILD_RECORD}); it would be replaced whole, so nothing was "
+        "changed. Give a new or empty folder (convert all: the folder that holds the datasets)")
+
+
 def existing_episodes(out: Path) -> int | None:
-    """Episode count of the dataset already at ``out`` (None: no dataset there)."""
+    """Episode count of the dataset already at ``out`` (None: no dataset there).
+
+    Raises:
+        OutputCorrupt: its ``meta/info.json`` is not JSON or has no integer ``total_episodes``.
+    """
     info = out / "meta" / "info.json"
-    return int(read_json(info)["total_episodes"]) if info.is_file() else None
+    if not info.is_file():
+        return None
+    try:
+        return int(read_json(info)["total_episodes"])
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
+        raise OutputCorrupt(f"{info} is unreadable ({type(e).__name__}: {one_line(e)}); nothing was changed. "
+                            "Pass --overwrite to replace this dataset with the one this run builds") from None
 
 
 def refuse_to_shrink(cfg: ConvertConfig, n_episodes: int, what: str) -> None:
@@ -115,7 +171,12 @@ def refuse_to_shrink(cfg: ConvertConfig, n_episodes: int, what: str) -> None:
     A mistyped ``src`` or a partial copy of the raw tree would otherwise silently replace a finished
     dataset with a smaller one.
     """
-    old = existing_episodes(cfg.out)
+    try:
+        old = existing_episodes(cfg.out)
+    except OutputCorrupt:
+        if cfg.overwrite:
+            return
+        raise
     if old is not None and n_episodes < old and not cfg.overwrite:
         raise DatasetWouldShrink(
             f"{cfg.out} holds {old} episodes and this run would shrink it from {old} to {n_episodes} ({what}); "
@@ -511,8 +572,7 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
         "units": [[m["episode_id"], m["source_sha256"], m["status"]] for m in manifests],
     }
     build["build_hash"] = config_hash(build)
-    build_path = cfg.out / UMIBRIDGE_META / "build.json"
-    if build_path.is_file() and read_json(build_path).get("build_hash") == build["build_hash"]:
+    if _recorded_build_hash(cfg.out) == build["build_hash"]:
         if not cfg.keep_units:
             prune_units(cfg, manifests)
         return build
@@ -524,6 +584,7 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
         ok = [m for m in manifests if m["status"] == "ok"]
         if any(is_pruned(m) for m in ok):
             raise ConversionError(f"pruned units of {cfg.out} could not be rebuilt")
+    refuse_foreign_output(cfg.out)  # checked again here: a cluster's assembly job runs long after the launch
     with atomic_path(cfg.out) as tmp:
         if ok:
             roots = [unit_dir(cfg, m["episode_id"]) / "dataset" for m in ok]
@@ -547,6 +608,19 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
     if not cfg.keep_units:
         prune_units(cfg, manifests)
     return build
+
+
+def _recorded_build_hash(out: Path) -> str | None:
+    """The build hash of the dataset at ``out`` if its build record and ``meta/info.json`` read (else None).
+
+    None makes the assembly run again: an output whose metadata was damaged since (a torn or edited
+    ``info.json``, replaced with ``--overwrite``) is rebuilt from its units, not kept as up to date.
+    """
+    try:
+        existing_episodes(out)
+        return read_json(out / BUILD_RECORD).get("build_hash")
+    except (OutputCorrupt, OSError, ValueError, AttributeError):
+        return None
 
 
 # ----------------------------------------------------------------------------- one source
@@ -664,14 +738,17 @@ def _convert_source(conv: Converter, cfg: ConvertConfig) -> dict[str, Any]:
     if not refs:
         raise SourceNotFound(f"{conv.name}: source folder {cfg.src} holds no {conv.name} episode "
                              f"(see docs/formats/raw_layouts.md); nothing was written")
-    # One run at a time per output, and no worker outliving its launcher (a SIGKILLed run's workers kept
-    # converting into the staging a resumed run was writing). The lock is inherited by forked workers.
-    with output_lock(cfg.staging_dir / RUN_LOCK), children_die_with_this_process():
+    # One run at a time per output and per staging folder, and no worker outliving its launcher (a
+    # SIGKILLed run's workers kept converting into the staging a resumed run was writing). Both locks
+    # are inherited by forked workers; both are non-blocking, so their order cannot deadlock.
+    with (output_lock(output_lock_path(cfg.out)), output_lock(cfg.staging_dir / RUN_LOCK),
+          children_die_with_this_process()):
         return _run_source(conv, cfg, refs, t0)
 
 
 def _run_source(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], t0: float) -> dict[str, Any]:
     recover_replaced(cfg.out)  # a kill while an older run swapped its output in
+    refuse_foreign_output(cfg.out)  # before any work: hours of conversion, then a refusal, helps nobody
     refuse_to_shrink(cfg, len(refs), f"{len(refs)} episodes found in {cfg.src}")
     command = canonical_command(conv, cfg)  # recorded in the card and build.json
     remove_orphan_partials(cfg.staging_dir / "units")

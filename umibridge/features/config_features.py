@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -12,6 +13,7 @@ from umibridge.config import ConfigError, require_dir
 from umibridge.executors import ExecutorConfig
 from umibridge.features.cache import STORAGE_DTYPES
 from umibridge.features.encoder import DEFAULT_MODEL, PRECISIONS, EncoderError, Preprocessing
+from umibridge.io import dataset_folders
 from umibridge.schema import CAMERA_ROLES
 
 _POOL_SYNTAX = re.compile(r"(\d+)x\1")
@@ -89,7 +91,7 @@ class FeatureConfig:
         if self.datasets is not None:
             self.datasets = Path(self.datasets)
             require_dir("--datasets", self.datasets, "a folder of LeRobot datasets")
-            if not any((p / "meta" / "info.json").is_file() for p in self.datasets.iterdir()):
+            if not dataset_folders(self.datasets):
                 raise ConfigError(f"--datasets {self.datasets} holds no LeRobot dataset: expected sub-folders "
                                   f"with meta/info.json (the output folder of `umibridge convert`)")
         if self.dataset is not None:
@@ -107,8 +109,8 @@ class FeatureConfig:
             raise ConfigError(f"precision must be 'auto' or one of {sorted(PRECISIONS)}, got {self.precision!r}")
         if self.executor.kind == "slurm" and not self.executor.partition:
             raise ConfigError("--executor.kind slurm needs --executor.partition")
-        if self.keep_fps is not None and self.keep_fps <= 0:
-            raise ConfigError(f"keep_fps must be positive, got {self.keep_fps}")
+        if self.keep_fps is not None and not (math.isfinite(self.keep_fps) and self.keep_fps > 0):
+            raise ConfigError(f"keep_fps must be a positive number of frames per second, got {self.keep_fps}")
         for name in ("episodes_per_shard", "batch_size", "decode_workers", "queue_batches"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")

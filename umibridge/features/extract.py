@@ -33,7 +33,14 @@ from umibridge.features.config_features import FeatureConfig
 from umibridge.features.encoder import DinoEncoder, parse_pool
 from umibridge.features.engine import StageTimes, extract_shard
 from umibridge.features.source import DatasetVideos, EpisodeVideo
-from umibridge.io import atomic_write_json, atomic_write_text, config_hash, read_json, remove_orphan_partials
+from umibridge.io import (
+    atomic_write_json,
+    atomic_write_text,
+    config_hash,
+    dataset_folders,
+    read_json,
+    remove_orphan_partials,
+)
 
 _ENCODERS: dict[tuple, DinoEncoder] = {}  # one model per process, shared by the shards it runs
 
@@ -73,7 +80,7 @@ def dataset_roots(cfg: FeatureConfig) -> list[Path]:
     """``--dataset`` plus every LeRobot dataset folder directly under ``--datasets``, sorted by name."""
     roots = [Path(cfg.dataset)] if cfg.dataset is not None else []
     if cfg.datasets is not None:
-        roots += sorted(p for p in Path(cfg.datasets).iterdir() if (p / "meta" / "info.json").is_file())
+        roots += dataset_folders(cfg.datasets)
     return roots
 
 

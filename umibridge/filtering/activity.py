@@ -40,6 +40,7 @@ from umibridge.io import (
     atomic_write_json,
     atomic_write_text,
     config_hash,
+    dataset_folders,
     read_json,
     read_jsonl,
     sha256_file,
@@ -85,7 +86,7 @@ def arm_positions(pose: np.ndarray, camera_pose: np.ndarray | None = None) -> di
 
 def _dataset_dirs(cfg: FilterConfig) -> list[Path]:
     root = Path(cfg.datasets)
-    found = sorted(p.parent.parent for p in root.glob("*/meta/info.json"))
+    found = dataset_folders(root) if root.is_dir() else []
     if cfg.include:
         found = [p for p in found if p.name in cfg.include]
         missing = set(cfg.include) - {p.name for p in found}
