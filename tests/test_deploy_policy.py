@@ -84,3 +84,29 @@ def test_a_policy_that_does_not_fit_the_marvin_is_named(deploy_world, tmp_path):
     (bad / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(DeployError, match="cameras"):
         LeRobotPolicy(bad, task="test")
+
+
+def test_a_real_folder_missing_any_of_its_files_is_one_line_naming_it(deploy_world, tmp_path, capsys):
+    """Every file save_pretrained wrote is needed: without it deploy says which, before LeRobot loads anything
+    (was: FileNotFoundError tracebacks, or HFValidationError / LocalEntryNotFoundError from a Hub lookup)."""
+    import shutil
+
+    from umibridge import cli
+    from umibridge.deploy.policies import check_policy_folder
+
+    assert check_policy_folder(deploy_world["policy"]) == deploy_world["policy"]
+    names = sorted(p.name for p in deploy_world["policy"].iterdir())
+    assert len(names) == 6 and any("normalizer" in n for n in names), names
+    for name in names:
+        bad = tmp_path / name
+        shutil.copytree(deploy_world["policy"], bad)
+        (bad / name).unlink()
+        argv = ["deploy", f"--policy={bad}", f"--dataset={deploy_world['dataset']}", "--robot.type=marvin",
+                "--dry-run", "--steps=2", f"--robot.calibration_dir={tmp_path / 'calib'}"]
+        try:
+            rc = cli.main(argv)
+        except SystemExit as e:  # config.json: parse_config's own one line
+            rc = e.code
+        err = capsys.readouterr().err
+        lines = err.strip().splitlines()
+        assert rc == 2 and "Traceback" not in err and len(lines) == 1 and name in lines[0], err

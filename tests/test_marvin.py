@@ -261,3 +261,92 @@ def test_sdk_controller_refuses_non_finite_values(tmp_path):
     with pytest.raises(ValueError, match="joint"):
         c.command({"left": np.full(7, np.nan), "right": np.zeros(7)}, {"left": 0.05, "right": 0.05})
     assert not written and not [call for call in fake.calls if call[0] == "set_joint_cmd_pose"]
+
+
+def count_commands(robot) -> list:
+    """Wrap the controller's ``command`` so a test sees every (q, gripper) that reached it."""
+    sent = []
+    real = robot.controller.command
+
+    def command(q, g):
+        sent.append((q, g))
+        return real(q, g)
+
+    robot.controller.command = command
+    return sent
+
+
+@pytest.mark.parametrize("arm", ["left", "right"])
+def test_move_joints_to_a_non_finite_target_is_a_safety_event_and_sends_nothing(tmp_path, cfg_path, arm):
+    robot = make_robot(tmp_path, cfg_path)
+    sent = count_commands(robot)
+    q = robot.commanded_joints
+    q[arm][3] = np.nan
+    assert robot.move_joints(q) == 0  # was: ValueError "cannot convert float NaN to integer"
+    (event,) = robot.safety_log.events
+    assert event.reason == "non_finite" and event.arm == arm
+    assert event.detail == {"field": "move_joints.q_target", "joints": [3]}
+    assert robot.move_joints(robot.commanded_joints, speed_fraction=float("nan")) == 0
+    assert robot.safety_log.events[-1].detail["field"] == "move_joints.speed_fraction"
+    assert not sent and robot.step == 0
+    with pytest.raises(ValueError, match="speed_fraction"):
+        robot.move_joints(robot.commanded_joints, speed_fraction=0.0)
+
+
+def chunk_of(robot, n: int = 6) -> np.ndarray:
+    from umibridge.geometry import relative_forward
+
+    robot.get_observation()
+    base = robot.measured_tcp()
+    rows = []
+    for k in range(n):
+        rows.append(np.concatenate([pack_arm(relative_forward(base[a] @ make_pose(np.eye(3), [0.001 * k, 0, 0]),
+                                                              base[a]), 0.08) for a in ARM_ORDER]))
+    return np.stack(rows)
+
+
+@pytest.mark.parametrize(("kwargs", "reason", "field"), [
+    ({"dt": float("nan")}, "non_finite", "send_action_chunk.dt"),
+    ({"dt": float("inf")}, "non_finite", "send_action_chunk.dt"),
+    ({"obs_timestamp": float("nan")}, "non_finite", "send_action_chunk.obs_timestamp"),
+    ({"dt": 0.0}, "chunk_timing", None),
+    ({"dt": -0.1}, "chunk_timing", None),
+])
+def test_chunk_with_bad_timing_is_a_safety_event_and_keeps_the_schedule(tmp_path, cfg_path, kwargs, reason, field):
+    robot = make_robot(tmp_path, cfg_path)
+    sent = count_commands(robot)
+    chunk = chunk_of(robot)
+    assert robot.send_action_chunk(chunk) == 5
+    schedule = robot.schedule
+    assert robot.send_action_chunk(chunk, **kwargs) == 0  # dt=nan: ValueError at the next control_step
+    (event,) = robot.safety_log.events
+    assert event.reason == reason and (field is None or event.detail["field"] == field), event
+    assert robot.schedule is schedule and not sent  # the refused chunk replaced nothing and sent nothing
+    assert robot.control_step()  # the accepted chunk runs on
+    assert len(sent) == 1 and np.isfinite(np.concatenate(list(sent[0][0].values()))).all()
+
+
+@pytest.mark.parametrize(("value", "reason"), [(np.nan, "non_finite"), (np.inf, "non_finite"),
+                                               (0.0, "degenerate_rotation")])
+def test_chunk_rows_that_are_no_pose_are_a_safety_event(tmp_path, cfg_path, value, reason):
+    robot = make_robot(tmp_path, cfg_path)
+    sent = count_commands(robot)
+    chunk = chunk_of(robot)
+    if value == 0.0:
+        chunk[4, 13:19] = 0.0  # the right arm's 6-D rotation: no rotation at all (was: slerp ValueError)
+    else:
+        chunk[4, 11] = value  # right.dy (was: LinAlgError "SVD did not converge" at control_step)
+    assert robot.send_action_chunk(chunk) == 0
+    (event,) = robot.safety_log.events
+    assert event.reason == reason and event.arm == "right" and event.detail["rows"] == [4], event
+    assert robot.schedule is None and not robot.control_step() and all(
+        np.array_equal(q["right"], robot.commanded_joints["right"]) for q, _ in sent)  # held, never the bad row
+
+
+def test_action_with_no_rotation_is_held_with_an_event(tmp_path, cfg_path):
+    robot = make_robot(tmp_path, cfg_path)
+    action = rel_action()
+    for k in ("r00", "r01", "r02", "r10", "r11", "r12"):
+        action[f"left.{k}"] = 0.0
+    assert robot.send_action(action) == robot.hold_action()
+    assert [(e.reason, e.arm) for e in robot.safety_log.events] == [("degenerate_rotation", "left")]

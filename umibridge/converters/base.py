@@ -52,6 +52,7 @@ REJECTION_REASONS: frozenset[str] = frozenset(
         "bad_fps",  # a frame rate that is not finite or outside PLAUSIBLE_FPS
         "fps_mismatch",  # two files of one episode disagree on the frame rate
         "hdf5_missing",  # an EgoDex mp4 without its paired hdf5
+        "gripper_out_of_range",  # a gripper width outside the gripper's opening range (unit mix-up, corrupt log)
     }
 )
 

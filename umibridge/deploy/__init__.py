@@ -24,7 +24,7 @@ Examples::
 
 from umibridge.deploy.closed_loop import make_robot, run, run_closed_loop, sim_scene_task
 from umibridge.deploy.config_deploy import DeployConfig, parse_policy
-from umibridge.deploy.policies import DeployError, LeRobotPolicy, ReplayPolicy
+from umibridge.deploy.policies import DeployError, LeRobotPolicy, ReplayPolicy, check_policy_folder
 
-__all__ = ["DeployConfig", "DeployError", "LeRobotPolicy", "ReplayPolicy", "make_robot", "parse_policy", "run",
-           "run_closed_loop", "sim_scene_task"]
+__all__ = ["DeployConfig", "DeployError", "LeRobotPolicy", "ReplayPolicy", "check_policy_folder", "make_robot",
+           "parse_policy", "run", "run_closed_loop", "sim_scene_task"]

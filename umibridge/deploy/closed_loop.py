@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from umibridge.deploy.config_deploy import DeployConfig
-from umibridge.deploy.policies import DeployError, LeRobotPolicy, ReplayPolicy
+from umibridge.deploy.policies import DeployError, LeRobotPolicy, ReplayPolicy, check_policy_folder
 from umibridge.geometry import ARM_ORDER, geodesic_distance_np
 from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
 from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
@@ -112,12 +112,14 @@ def run(cfg: DeployConfig) -> dict[str, Any]:
 
     Raises:
         DeployError: the demonstration is missing or its start pose is unreachable, or the policy
-            folder does not fit the Marvin.
+            folder lacks a file (:func:`~umibridge.deploy.policies.check_policy_folder`) or does not fit the Marvin.
     """
     robot_cfg = dataclasses.replace(cfg.robot, backend="sim") if cfg.dry_run else cfg.robot
+    policy_path = cfg.policy_path
+    if policy_path is not None:
+        check_policy_folder(policy_path)  # a missing file is named before the demonstration is read
     dataset_root, episode = cfg.demonstration
     demo = ReplayPolicy.from_dataset(dataset_root, episode)
-    policy_path = cfg.policy_path
     policy = demo if policy_path is None else LeRobotPolicy(policy_path, demo.task, cfg.device)
     scene_task = sim_scene_task(demo.task)
     if policy_path is not None and robot_cfg.backend == "sim" and scene_task and scene_task != robot_cfg.sim.task:

@@ -22,7 +22,10 @@ def parse_policy(spec: str) -> tuple[Path, int] | Path:
     if not spec.startswith(REPLAY_PREFIX):
         if (Path(spec) / "config.json").is_file():
             return Path(spec)
-        raise ConfigError(f"--policy {spec!r}: give a LeRobot policy folder (with config.json) or "
+        # Never a Hub repo id: a folder that is not there is named as such, not looked up online.
+        state = ("has no config.json" if Path(spec).is_dir() else "is not a folder" if Path(spec).exists()
+                 else "does not exist")
+        raise ConfigError(f"--policy {spec!r} {state}: give a LeRobot policy folder (with config.json) or "
                           f"'{REPLAY_PREFIX}<DATASET_ROOT>#<EPISODE>'")
     root, _, ep = spec[len(REPLAY_PREFIX):].partition("#")
     try:

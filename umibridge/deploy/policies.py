@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -11,6 +12,7 @@ import numpy as np
 import torch
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 from lerobot.utils.control_utils import predict_action
 
 from umibridge.config import InputError
@@ -90,6 +92,84 @@ class ReplayPolicy:
         return self._reference
 
 
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+PROCESSOR_FILES = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPROCESSOR_DEFAULT_NAME}.json")
+"""What LeRobot loads from a policy folder: ``PreTrainedConfig`` reads the config, ``from_pretrained`` the
+weights, ``make_pre_post_processors(pretrained_path=...)`` the two processor pipelines and each step's
+``state_file`` (the normalizer's statistics)."""
+LOCAL_REFERENCES = {CONFIG_FILE: ("vlm_model_name",), "processor": ("tokenizer_name",)}
+"""Fields LeRobot loads another model folder from (SmolVLA's VLM config and processor, the tokenizer step):
+a local one that does not exist is named here, or LeRobot would look it up on the Hub and fail with
+``OSError``/``HFValidationError``/``LocalEntryNotFoundError``. Hub ids (``org/name``) are left to LeRobot."""
+
+
+def _read_json_object(path: Path, what: str) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise DeployError(f"{path}: the policy folder's {what} is not readable JSON "
+                          f"({type(e).__name__}: {e})") from None
+    if not isinstance(data, dict):
+        raise DeployError(f"{path}: the policy folder's {what} must be a JSON object, got {type(data).__name__}")
+    return data
+
+
+def _looks_local(name: str) -> bool:
+    """Whether ``name`` is a filesystem path rather than a Hub repo id (``org/name``)."""
+    return name.startswith(("/", "./", "../", "~")) or "\\" in name or name.count("/") > 1
+
+
+def _check_local_reference(folder: Path, source: Path, field: str, value: Any) -> None:
+    if isinstance(value, str) and value and _looks_local(value) and not Path(value).expanduser().exists():
+        raise DeployError(f"{source}: {field} names {value}, which does not exist (the policy folder {folder} "
+                          f"needs it; a local path is never looked up on the Hub)")
+
+
+def check_policy_folder(path: str | Path) -> Path:
+    """Check that ``path`` holds everything LeRobot will load, before it loads anything.
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        DeployError: one line naming the first missing or unreadable file: the folder itself,
+            ``config.json``, ``model.safetensors``, a processor JSON, a processor step's ``state_file``
+            (the normalizer's statistics), or a local VLM / tokenizer folder the config names. Without this,
+            LeRobot raises ``FileNotFoundError`` from deep in its loaders, or turns the local path into a Hub
+            repo id and fails with ``LocalEntryNotFoundError ... check your connection``.
+    """
+    folder = Path(path)
+    if not folder.is_dir():
+        state = "is not a folder" if folder.exists() else "does not exist"
+        raise DeployError(f"policy folder {folder} {state}: expected a LeRobot policy folder "
+                          f"({CONFIG_FILE}, {WEIGHTS_FILE}, {', '.join(PROCESSOR_FILES)})")
+    missing = [name for name in (CONFIG_FILE, WEIGHTS_FILE, *PROCESSOR_FILES) if not (folder / name).is_file()]
+    if missing:
+        raise DeployError(f"policy folder {folder} has no {', '.join(missing)}: a LeRobot policy folder needs "
+                          f"{CONFIG_FILE}, {WEIGHTS_FILE} and {', '.join(PROCESSOR_FILES)} (as save_pretrained "
+                          "writes them)")
+    config = _read_json_object(folder / CONFIG_FILE, CONFIG_FILE)
+    for field in LOCAL_REFERENCES[CONFIG_FILE]:
+        _check_local_reference(folder, folder / CONFIG_FILE, field, config.get(field))
+    for name in PROCESSOR_FILES:
+        steps = _read_json_object(folder / name, name).get("steps")
+        if not isinstance(steps, list):
+            raise DeployError(f"{folder / name}: expected a processor pipeline with a 'steps' list")
+        for i, step in enumerate(steps):
+            if not isinstance(step, dict):
+                continue  # LeRobot's own validation names it
+            state = step.get("state_file")
+            if isinstance(state, str) and not (folder / state).is_file():
+                raise DeployError(f"policy folder {folder} has no {state}: {name} step {i} "
+                                  f"({step.get('registry_name') or step.get('class')}) loads its state from it "
+                                  "(e.g. the normalizer's statistics)")
+            step_config = step.get("config") if isinstance(step.get("config"), dict) else {}
+            for field in LOCAL_REFERENCES["processor"]:
+                _check_local_reference(folder, folder / name, f"step {i} {field}", step_config.get(field))
+    return folder
+
+
 class LeRobotPolicy:
     """A LeRobot policy folder behind the robot's dict interface: observation dict -> 20-D action dict.
 
@@ -103,13 +183,12 @@ class LeRobotPolicy:
         device: torch device name.
 
     Raises:
-        DeployError: not a policy folder, or its inputs/outputs do not fit the Marvin.
+        DeployError: not a policy folder or a file of it is missing (:func:`check_policy_folder`), or its
+            inputs/outputs do not fit the Marvin.
     """
 
     def __init__(self, path: str | Path, task: str, device: str = "cpu") -> None:
-        self.path = Path(path)
-        if not (self.path / "config.json").is_file():
-            raise DeployError(f"{self.path} is not a LeRobot policy folder (no config.json)")
+        self.path = check_policy_folder(path)
         self.task = task
         self.device = torch.device(device)
         cfg = PreTrainedConfig.from_pretrained(self.path)
@@ -131,7 +210,7 @@ class LeRobotPolicy:
 
     def identity(self) -> dict[str, str]:
         """Which policy ran: folder, LeRobot type and the weights' content hash."""
-        digest = hashlib.sha256((self.path / "model.safetensors").read_bytes()).hexdigest()
+        digest = hashlib.sha256((self.path / WEIGHTS_FILE).read_bytes()).hexdigest()
         return {"path": str(self.path), "type": self.type, "model_sha256": digest[:16]}
 
     def reset(self) -> None:

@@ -25,6 +25,14 @@ CAMERAS = ("head", "left_wrist", "right_wrist")
 CAMERA_MODELS = ("pinhole", "fisheye_kb4")
 ROBOT_CONFIG = "tianji_marvin_ccs_m6"
 JPEG_QUALITY = 90  # the frames' JPEG quality (synthetic world and teleop recorder alike)
+CAMERA_FPS_RANGE = (1.0, 240.0)
+"""Plausible ``@fps`` of the camera rig, Hz: UVC and RealSense colour modes run 6-90 fps; 240 leaves a x2.5 margin."""
+FPS_TOLERANCE = 0.15
+"""Largest relative gap between ``@fps`` and the head camera's measured rate (:func:`measured_rate_hz`).
+
+The synthetic world's trigger jitter (4 % of a period per timestamp, ``umibridge.synth.sources``) puts the
+measured rate within 13 % of 30 Hz for 4 frames (worst of 2,000 draws), 3.5 % for 30 and 0.8 % for 400;
+a camera declared 30 Hz that delivers 25 is 20 % off, one declared 1000 Hz is 97 % off."""
 
 
 class MarvinFormatError(ValueError):
@@ -260,6 +268,17 @@ def _check_stream(name: str, t: np.ndarray, x: np.ndarray, dim: int) -> None:
         raise MarvinFormatError("bad_shape", f"{name}: expected float64 ({len(t)}, {dim}), got {x.dtype} {x.shape}")
     if not np.isfinite(x).all():
         raise MarvinFormatError("nan_pose", f"{name}: non-finite values")
+
+
+def measured_rate_hz(timestamp_ns: np.ndarray) -> float:
+    """A stream's rate from its timestamps: 1 / the median interval (robust to dropped frames and jitter).
+
+    NaN for fewer than two timestamps.
+    """
+    t = np.asarray(timestamp_ns, dtype=np.int64)
+    if len(t) < 2:
+        return float("nan")
+    return 1e9 / float(np.median(np.diff(t)))
 
 
 def write_marvin_episode(path: str | Path, ep: MarvinEpisode) -> None:

@@ -20,6 +20,16 @@ from umibridge.io import PartialPath, atomic_write_json
 UMI_FPS = 60000.0 / 1001.0  # GoPro 59.94 fps
 CAMERA_ROLES = {"camera0_rgb": "right_wrist", "camera1_rgb": "left_wrist", "camera2_rgb": "head"}
 ROBOT_ROLES = {"robot0": "right", "robot1": "left"}
+GRIPPER_MAX_WIDTH_M = 0.09
+"""Widest opening of the UMI gripper (the handheld HiFi-UMI gripper and the Marvin's end tools alike), metres."""
+GRIPPER_RANGE_SLACK_M = 0.01
+"""How far outside ``0..GRIPPER_MAX_WIDTH_M`` a width may read before it is not a gripper's (calibration noise)."""
+
+
+def gripper_width_range_m(max_width_m: float = GRIPPER_MAX_WIDTH_M,
+                          slack_m: float = GRIPPER_RANGE_SLACK_M) -> tuple[float, float]:
+    """The widths a UMI gripper can report, metres: ``[-slack, max_width + slack]``."""
+    return -slack_m, max_width_m + slack_m
 LOWDIM_KEYS = {
     "eef_pos": (3, np.float32),
     "eef_rot_axis_angle": (3, np.float32),

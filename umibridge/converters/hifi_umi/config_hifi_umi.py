@@ -11,6 +11,9 @@ from umibridge.converters.config_convert import ConvertConfig
 from umibridge.formats.umi_zarr import CAMERA_ROLES as DEFAULT_CAMERA_ROLES  # camera0 = right wrist, 2 = head
 from umibridge.formats.umi_zarr import ROBOT_ROLES as DEFAULT_ROBOT_ROLES
 from umibridge.formats.umi_zarr import UMI_FPS
+from umibridge.schema import CAMERA_ROLES
+
+ARMS = ("left", "right")
 
 VIEWS = ("auto", "all", "wrists")
 SOURCE_FPS_RANGE = (5.0, 480.0)
@@ -50,7 +53,16 @@ class HiFiUmiConfig(ConvertConfig):
 
 
 def check_roles(camera_roles: dict[str, str], robot_roles: dict[str, str]) -> None:
-    """Each wrist role exactly once, the head at most once, and both arms exactly once."""
+    """Only known roles; each wrist role exactly once, the head at most once, and both arms exactly once.
+
+    Raises:
+        ConfigError: naming the unknown role (and the valid ones) or the role set that is wrong.
+    """
+    for name, roles_of, valid in (("camera_roles", camera_roles, CAMERA_ROLES), ("robot_roles", robot_roles, ARMS)):
+        for key, role in roles_of.items():
+            if role not in valid:
+                raise ConfigError(f"{name} maps {key!r} to {role!r}, which is not a role; valid roles: "
+                                  f"{', '.join(valid)}")
     roles = sorted(camera_roles.values())
     if [r for r in roles if r != "head"] != ["left_wrist", "right_wrist"] or roles.count("head") > 1:
         raise ConfigError("camera_roles must map one array to each of left_wrist/right_wrist and at most one to "

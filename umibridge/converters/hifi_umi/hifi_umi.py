@@ -42,7 +42,7 @@ from umibridge.converters.hifi_umi.config_hifi_umi import HiFiUmiConfig, check_f
 from umibridge.converters.names import natural_key, rel
 from umibridge.converters.registry import register_converter
 from umibridge.converters.resample import nearest_indices, resample_grid
-from umibridge.formats.umi_zarr import register_jpegxl
+from umibridge.formats.umi_zarr import gripper_width_range_m, register_jpegxl
 from umibridge.geometry import interpolate_poses, pos_rotvec_to_pose
 from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
 
@@ -95,12 +95,15 @@ def session_name(zip_path: Path, src: Path) -> str:
     return "/".join(parts) or Path(src).resolve().name
 
 
-def _camera_roles(zip_path: Path, cfg: HiFiUmiConfig) -> dict[str, str]:
+def _camera_roles(zip_path: Path, cfg: HiFiUmiConfig) -> dict[str, str] | None:
+    """The session's camera roles; None when its sidecar or roles are invalid (its episodes are rejected in load)."""
     try:
         meta = read_session_meta(zip_path)
-    except RejectedEpisode:
-        meta = {}
-    return meta.get("camera_roles") or cfg.camera_roles
+        roles = meta.get("camera_roles") or cfg.camera_roles
+        check_roles(roles, meta.get("robot_roles") or cfg.robot_roles)
+    except (RejectedEpisode, ConfigError):
+        return None
+    return roles
 
 
 @functools.lru_cache(maxsize=4096)
@@ -114,8 +117,16 @@ def _zip_has(path: str, size: int, mtime_ns: int, member: str) -> bool | None:
 
 
 def session_has_head(zip_path: Path, cfg: HiFiUmiConfig) -> bool | None:
-    """Whether the session holds its head camera's array (None: the zip is unreadable, its units are rejected)."""
-    head = [key for key, role in _camera_roles(zip_path, cfg).items() if role == "head"]
+    """Whether the session holds its head camera's array.
+
+    None: the zip is unreadable, or its ``dataset_meta.json`` is malformed or maps an array to a role
+    that does not exist (``"camera2_rgb": "tail"``); that session's units are rejected in ``load`` and do
+    not take part in the tree's head-camera decision (:func:`camera_views`).
+    """
+    roles = _camera_roles(zip_path, cfg)
+    if roles is None:
+        return None
+    head = [key for key, role in roles.items() if role == "head"]
     if not head:
         return False
     st = zip_path.stat()
@@ -126,7 +137,9 @@ def camera_views(cfg: HiFiUmiConfig) -> tuple[str, ...]:
     """The camera roles the dataset holds: all three, or the wrists only (standard UMI rig).
 
     ``auto`` takes the sessions' own: a tree where some sessions have a head camera and others do not is a
-    :class:`ConfigError` (one dataset has one schema), naming ``--views all`` / ``--views wrists``.
+    :class:`ConfigError` (one dataset has one schema), naming ``--views all`` / ``--views wrists``. Sessions
+    whose roles are invalid or whose zip is unreadable are left out of that decision (their episodes are
+    rejected one by one).
     """
     if cfg.views != "auto":
         return CAMERA_ROLES if cfg.views == "all" else WRIST_ROLES
@@ -231,9 +244,11 @@ class HiFiUmiConverter(Converter):
     """HiFi-UMI bimanual gripper demos with a head camera."""
 
     name = "hifi_umi"
-    # 4: plain UMI replay buffers (no sidecar, wrist views only, chunked lowdim); 3: video stats over
-    # LeRobot's frame sample (writer.EpisodeVideoEncoder); 2: exact stats
-    version = "4"
+    # 5: gripper widths range-checked, a session with an unknown camera role rejected alone (valid sessions
+    # convert as in 4; the bump re-checks units committed under 4); 4: plain UMI replay buffers (no sidecar,
+    # wrist views only, chunked lowdim); 3: video stats over LeRobot's frame sample (writer.EpisodeVideoEncoder);
+    # 2: exact stats
+    version = "5"
     config_class = HiFiUmiConfig
     robot_type = "hifi_umi"
     card_kind = "hifi_umi"
@@ -319,6 +334,7 @@ class HiFiUmiConverter(Converter):
                 raise RejectedEpisode("bad_shape", f"{arm}: eef_pos {pos.shape}, rotvec {rv.shape}, gripper {g.shape}")
             for name, a in (("eef_pos", pos), ("eef_rot_axis_angle", rv), ("gripper_width", g)):
                 check_finite(f"{arm} {name}", a)
+            check_gripper_range(f"{arm} {d['gripper_width'].path}", g.reshape(-1), start)
             T[arm], grip[arm] = pos_rotvec_to_pose(pos, rv), g.reshape(-1)
         n = end - start
         if "data/timestamp" in root:
@@ -346,6 +362,21 @@ class HiFiUmiConverter(Converter):
         task = meta.get("task") or cfg.task or labels["task_name"].replace("_", " ")
         return Episode(ref=ref, task=task, identity=identity, columns=manipulation_columns(T_out, g_out),
                        images=lambda: _frames(chunks, zip_path, idx, cfg.hw))
+
+
+def check_gripper_range(name: str, width_m: np.ndarray, start: int) -> None:
+    """Raise ``gripper_out_of_range`` naming the worst width outside the UMI gripper's opening range.
+
+    The range is :func:`~umibridge.formats.umi_zarr.gripper_width_range_m` (0..0.09 m and 0.01 m of
+    slack): a width in millimetres (a unit mix-up) or a diverged marker track would be written as is.
+    """
+    lo, hi = gripper_width_range_m()
+    excess = np.maximum(lo - width_m, width_m - hi)
+    if np.any(excess > 0):
+        i = int(np.argmax(excess))
+        raise RejectedEpisode("gripper_out_of_range",
+                              f"{name}[{start + i}] = {width_m[i]:g} m (frame {i} of the episode), the gripper "
+                              f"opens [{lo:g}, {hi:g}] m ({int((excess > 0).sum())} frames out of range)")
 
 
 class FrameChunks:

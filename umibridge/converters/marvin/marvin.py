@@ -10,6 +10,8 @@
   nearest timestamp.
 * End effector = ``T_body_base[arm] @ FK(qpos) @ T_flange_tcp`` in the robot body frame;
   degrees -> radians and millimetres -> metres.
+* ``@fps`` must agree with the head camera's timestamps and gripper widths stay inside the gripper's
+  opening range (:func:`check_camera_rate`, :func:`check_gripper_range`), as joints inside their limits.
 """
 
 from __future__ import annotations
@@ -28,7 +30,14 @@ from umibridge.converters.marvin.config_marvin import MarvinConfig
 from umibridge.converters.names import natural_key, rel
 from umibridge.converters.registry import register_converter
 from umibridge.converters.resample import nearest_indices, resample_grid
-from umibridge.formats.marvin_teleop import MarvinFormatError, read_marvin_episode
+from umibridge.formats.marvin_teleop import (
+    CAMERA_FPS_RANGE,
+    FPS_TOLERANCE,
+    MarvinFormatError,
+    measured_rate_hz,
+    read_marvin_episode,
+)
+from umibridge.formats.umi_zarr import gripper_width_range_m
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import sha256_file
 from umibridge.robots.marvin.kinematics import MarvinKinematics
@@ -45,7 +54,10 @@ class MarvinConverter(Converter):
     """Tianji Marvin bimanual teleop logs."""
 
     name = "marvin"
-    version = "5"  # 5: JPEGs decoded at the output's DCT scale; 4: joint limits, calibration, fps checked
+    # 6: @fps checked against the head camera's timestamps, gripper widths against the gripper's range (valid
+    # episodes convert as in 5; the bump re-checks units committed under 5); 5: JPEGs decoded at the output's DCT
+    # scale; 4: joint limits, calibration, fps checked
+    version = "6"
     config_class = MarvinConfig
     robot_type = "tianji_marvin_ccs_m6"
     card_kind = "marvin_teleop"
@@ -79,10 +91,12 @@ class MarvinConverter(Converter):
             check_rigid(f"cameras/{cam}/{'T_flange_cam' if c.mount == 'flange' else 'T_body_cam'}", c.T_mount_cam)
         kin = self._kinematics(ep, cfg)
         check_joint_limits(ep.qpos, kin)
+        check_gripper_range(ep.width)
 
         head_ns = np.asarray(ep.images["head"].timestamp_ns, dtype=np.int64)
         if len(head_ns) < 2:
             raise RejectedEpisode("too_short", f"{len(head_ns)} head frames")
+        check_camera_rate(ep.fps, head_ns)
         t0 = head_ns[0]
         head_t = (head_ns - t0) / 1e9
         if abs(ep.fps - cfg.fps) < 1e-3:
@@ -152,6 +166,43 @@ def check_joint_limits(qpos_deg: np.ndarray, kin) -> None:
                 "joint_out_of_limits",
                 f"observations/arms/qpos: {arm} J{j + 1} = {q[i, j]:g} deg at sample {i}, limit "
                 f"[{lo[j]:g}, {hi[j]:g}] deg ({int((excess > 0).sum())} samples out of range)")
+
+
+def check_camera_rate(fps: float, head_ns: np.ndarray) -> None:
+    """Raise ``fps_mismatch`` for an ``@fps`` the head camera does not run at, ``bad_fps`` for one no camera rig does.
+
+    Why: ``@fps`` decides the output clock (equal to ``--fps``: head frame k is output frame k), so a
+    corrupt value converted silently: ``@fps = 1000`` on a 30 Hz camera resampled its 403 frames onto 402.
+    The head camera's own timestamps say what it ran at (:func:`measured_rate_hz`).
+    """
+    measured = measured_rate_hz(head_ns)
+    if abs(fps - measured) > FPS_TOLERANCE * measured:
+        raise RejectedEpisode("fps_mismatch", f"@fps = {fps:g} Hz, but the head camera's timestamps run at "
+                                              f"{measured:.4g} Hz (median interval of {len(head_ns)} frames; "
+                                              f"tolerance {FPS_TOLERANCE:.0%})")
+    lo, hi = CAMERA_FPS_RANGE
+    if not lo <= fps <= hi:  # the timestamps agree, but no camera rig of this kind runs at that rate
+        raise RejectedEpisode("bad_fps", f"@fps = {fps:g} Hz (the head camera's timestamps agree), expected a "
+                                         f"camera rate in [{lo:g}, {hi:g}] Hz")
+
+
+def check_gripper_range(width_mm: np.ndarray) -> None:
+    """Raise ``gripper_out_of_range`` naming the worst measured width outside the UMI gripper's opening range.
+
+    The range is the robot's gripper config (``MarvinSafetyConfig.gripper_max_width_m`` and its slack,
+    whose defaults are :data:`~umibridge.formats.umi_zarr.GRIPPER_MAX_WIDTH_M` and
+    :data:`~umibridge.formats.umi_zarr.GRIPPER_RANGE_SLACK_M`): a width of 1e6 mm or -500 mm is a
+    corrupt log or a unit mix-up, and would be written as a 1000 m or -0.5 m opening.
+    """
+    lo, hi = (1000.0 * v for v in gripper_width_range_m())
+    w = np.asarray(width_mm, dtype=np.float64)
+    excess = np.maximum(lo - w, w - hi)
+    if np.any(excess > 0):
+        i, a = np.unravel_index(int(np.argmax(excess)), excess.shape)
+        raise RejectedEpisode(
+            "gripper_out_of_range",
+            f"observations/grippers/width: {ARM_ORDER[a]} = {w[i, a]:g} mm at sample {i}, the gripper opens "
+            f"[{lo:g}, {hi:g}] mm ({int((excess > 0).sum())} samples out of range)")
 
 
 def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterator[dict[str, np.ndarray]]:

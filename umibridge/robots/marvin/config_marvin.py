@@ -9,6 +9,7 @@ from lerobot.cameras import CameraConfig
 from lerobot.robots.config import RobotConfig
 
 from umibridge.config import ConfigError
+from umibridge.formats.umi_zarr import GRIPPER_MAX_WIDTH_M, GRIPPER_RANGE_SLACK_M
 from umibridge.robots.marvin.kinematics import default_kinematics_config
 from umibridge.schema import CAMERA_ROLES, DEFAULT_RESOLUTION
 
@@ -34,9 +35,10 @@ class MarvinSafetyConfig:
     max_observation_age_s: float = 0.1  # feedback older than this (3 control steps at 30 Hz) is stale
     command_timeout_s: float = 0.5  # no new action for this long -> hold position
     max_base_divergence_m: float = 0.02  # commanded vs measured TCP gap that re-anchors relative actions
-    gripper_max_width_m: float = 0.09  # UMI gripper opening range 0..~0.09 m
-    # A width this far outside 0..gripper_max_width_m is clipped (policy noise); farther is refused.
-    gripper_range_slack_m: float = 0.01
+    gripper_max_width_m: float = GRIPPER_MAX_WIDTH_M  # UMI gripper opening range 0..~0.09 m
+    # A width this far outside 0..gripper_max_width_m is clipped (policy noise); farther is refused. The
+    # Marvin converter rejects a recorded width outside the same default range (gripper_out_of_range).
+    gripper_range_slack_m: float = GRIPPER_RANGE_SLACK_M
     interference_threshold_mm: float = 10.0  # the SDK showcase's per-pair threshold
     check_interference: bool = True
 

@@ -34,7 +34,7 @@ from .config_marvin import MarvinRobotConfig
 from .controllers import MarvinConnectionError, MarvinController, SdkMarvinController, SimMarvinController
 from .interference import InterferenceChecker, shoulder_offset_for
 from .kinematics import IKFailure, MarvinKinematics, default_tool
-from .safety import Rejection, SafetyEvent, SafetyGate, SafetyLog
+from .safety import Rejection, SafetyEvent, SafetyGate, SafetyLog, degenerate_rotation
 
 log = logging.getLogger(__name__)
 
@@ -328,8 +328,26 @@ class MarvinRobot(Robot):
         return self._commit_or_hold(rej, {a: np.asarray(q[a], np.float64) for a in ARM_ORDER}, grip, None)
 
     def move_joints(self, q_target: dict[str, np.ndarray], speed_fraction: float = 0.5) -> int:
-        """Ramp to ``q_target`` in joint space at ``speed_fraction`` of the joint speed cap; returns ticks."""
+        """Ramp to ``q_target`` in joint space at ``speed_fraction`` of the joint speed cap; returns ticks.
+
+        A target or speed that is not finite is refused whole: a ``non_finite`` safety event per arm (or for
+        the speed), nothing is sent, and 0 ticks are returned. Each tick goes through
+        :meth:`send_joint_positions` (the gate); the ramp stops at the first tick the gate refuses.
+
+        Raises:
+            ValueError: ``speed_fraction`` is finite but outside ``(0, 1]``.
+        """
         self._require_connected()
+        bad = {a: _non_finite(q_target[a]) for a in ARM_ORDER}
+        if any(bad.values()) or not np.isfinite(speed_fraction):
+            for a in ARM_ORDER:
+                if bad[a]:
+                    self._event("non_finite", a, field="move_joints.q_target", joints=bad[a])
+            if not np.isfinite(speed_fraction):
+                self._event("non_finite", None, field="move_joints.speed_fraction", value=str(speed_fraction))
+            return 0
+        if not 0 < speed_fraction <= 1:
+            raise ValueError(f"speed_fraction must be in (0, 1], got {speed_fraction}")
         cap = min(self.config.safety.max_joint_speed_rad_s, *(float(self.kinematics.limits[a].max_velocity.min())
                                                               for a in ARM_ORDER))
         step = cap * speed_fraction * self.config.control_period_s
@@ -352,7 +370,13 @@ class MarvinRobot(Robot):
             dt: spacing of the rows (default: the control period).
 
         Returns:
-            The number of waypoints scheduled (after dropping the ones already due).
+            The number of waypoints scheduled (after dropping the ones already due); 0 when the chunk is
+            refused: a non-finite value in it, ``obs_timestamp`` or ``dt`` (a ``non_finite`` safety event),
+            ``dt <= 0`` (``chunk_timing``) or a row that is no rotation (``degenerate_rotation``). A refused
+            chunk leaves the current schedule as it was.
+
+        Raises:
+            ValueError: ``chunk`` is not ``(H, 20)`` (a caller's bug, not a command).
         """
         self._require_connected()
         chunk = np.asarray(chunk, dtype=np.float64)
@@ -360,6 +384,8 @@ class MarvinRobot(Robot):
             raise ValueError(f"chunk must be (H, {len(VECTOR_KEYS)}), got {chunk.shape}")
         t_obs = self._obs_t if obs_timestamp is None else float(obs_timestamp)
         dt = self.config.control_period_s if dt is None else float(dt)
+        if self._refuse_chunk(chunk, t_obs, dt):
+            return 0
         now = self.controller.now()
         times = t_obs + np.arange(len(chunk)) * dt
         keep = times > now + UMI_EXEC_MARGIN_S
@@ -374,6 +400,15 @@ class MarvinRobot(Robot):
                 T_rel, _ = unpack_arm(row[_slice(a)])
                 poses[a].append(relative_backward(T_rel, base[a]))
             grip.append([row[_slice(a)][9] for a in ARM_ORDER])
+        # Finite numbers can still make no pose (zero or parallel 6-D rotation columns), and the schedule's
+        # slerp raises on it at the next control_step.
+        rows = np.flatnonzero(keep).tolist()  # the chunk's own row numbers, for the event
+        bad = {a: [rows[i] for i, T in enumerate(poses[a]) if degenerate_rotation(T)] for a in ARM_ORDER}
+        if any(bad.values()):
+            for a in ARM_ORDER:
+                if bad[a]:
+                    self._event("degenerate_rotation", a, field="send_action_chunk.chunk", rows=bad[a])
+            return 0
         new_t = times[keep] - self.config.action_latency_s
         # Start from the current command so the first tick interpolates from where we are.
         t0 = min(now, new_t[0] - 1e-6)
@@ -384,6 +419,23 @@ class MarvinRobot(Robot):
         self._last_action_t = now
         self._timeout_reported = False
         return int(keep.sum())
+
+    def _refuse_chunk(self, chunk: np.ndarray, t_obs: float, dt: float) -> bool:
+        """Record why a chunk cannot be scheduled (non-finite rows or times, ``dt <= 0``); True if refused."""
+        refused = False
+        for name, value in (("obs_timestamp", t_obs), ("dt", dt)):
+            if not np.isfinite(value):
+                self._event("non_finite", None, field=f"send_action_chunk.{name}", value=str(value))
+                refused = True
+        for a in ARM_ORDER:
+            rows = _non_finite_rows(chunk[:, _slice(a)])
+            if rows:
+                self._event("non_finite", a, field="send_action_chunk.chunk", rows=rows)
+                refused = True
+        if np.isfinite(dt) and dt <= 0:
+            self._event("chunk_timing", None, dt=dt)
+            refused = True
+        return refused
 
     def control_step(self) -> bool:
         """One control tick of the scheduled chunk; holds (and reports once) when it has run out."""
@@ -466,6 +518,21 @@ class MarvinRobot(Robot):
     def _event(self, reason: str, arm: str | None, **detail) -> None:
         t = self.controller.now() if self.controller is not None else 0.0
         self.safety_log.record(SafetyEvent(t=float(t), step=self.step, reason=reason, arm=arm, detail=detail))
+
+
+def _non_finite(x) -> list[int]:
+    """Indices of the non-finite entries of a flat vector (all of them when it is not numeric)."""
+    try:
+        v = np.asarray(x, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        return [-1]
+    return np.flatnonzero(~np.isfinite(v)).tolist()
+
+
+def _non_finite_rows(x: np.ndarray) -> list[int]:
+    """Rows of ``x`` (first axis) holding a non-finite value."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.flatnonzero(~np.isfinite(x.reshape(len(x), -1)).all(axis=1)).tolist()
 
 
 def _slice(arm: str) -> slice:

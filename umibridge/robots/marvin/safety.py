@@ -1,6 +1,6 @@
 """The safety gate between a policy's targets and the Marvin controller.
 
-Every candidate command passes :meth:`SafetyGate.check_cartesian` (finite values, workspace,
+Every candidate command passes :meth:`SafetyGate.check_cartesian` (finite values, a rotation, workspace,
 TCP linear and angular speed), :meth:`SafetyGate.check_joints` (joint limits with a margin,
 per-step joint speed, the SDK's interference model) and :meth:`SafetyGate.check_gripper`
 (finite, inside the gripper's opening range). A failing command is never sent: the adapter
@@ -28,9 +28,23 @@ log = logging.getLogger(__name__)
 REASONS = (
     "non_finite", "workspace", "tcp_speed", "tcp_angular_speed", "ik_failure", "joint_limit", "joint_speed",
     "gripper_range", "collision", "stale_observation", "command_timeout", "controller_error", "soft_stop",
-    "base_reanchored",
+    "base_reanchored", "chunk_timing", "degenerate_rotation",
 )
-"""Every reason a safety event can carry (``soft_stop`` and ``base_reanchored`` are notices)."""
+"""Every reason a safety event can carry (``soft_stop`` and ``base_reanchored`` are notices).
+
+``non_finite`` also covers a NaN/Inf given to ``move_joints`` or ``send_action_chunk`` (targets, ``dt``,
+``obs_timestamp``); ``chunk_timing`` is a chunk whose row spacing ``dt`` is not positive. Such a command is
+refused before anything is scheduled or sent. ``degenerate_rotation``: a target whose 6-D rotation has
+zero or parallel columns, which Gram-Schmidt turns into no rotation at all (det 0)."""
+
+MIN_ROTATION_DET = 0.5
+"""A target rotation block with a smaller determinant is no rotation: Gram-Schmidt of a 6-D rotation gives
+det 1 (to ~1e-15) unless a column is zero or the two are parallel, which gives det 0."""
+
+
+def degenerate_rotation(T: np.ndarray) -> bool:
+    """Whether the rotation block of the finite 4x4 ``T`` is not a rotation (det below :data:`MIN_ROTATION_DET`)."""
+    return bool(np.linalg.det(np.asarray(T, dtype=np.float64)[:3, :3]) < MIN_ROTATION_DET)
 
 
 @dataclass
@@ -103,11 +117,14 @@ class SafetyGate:
         self._ws_hi = np.asarray(config.workspace_max_m, dtype=np.float64)
 
     def check_cartesian(self, targets: dict[str, np.ndarray], previous: dict[str, np.ndarray], out: Rejection) -> None:
-        """Finite, inside the workspace box, and below the TCP speed caps (relative to ``previous``)."""
+        """Finite, a rotation, inside the workspace box, and below the TCP speed caps (relative to ``previous``)."""
         for arm in ARM_ORDER:
             T = np.asarray(targets[arm])
             if not np.isfinite(T).all():
                 out.add("non_finite", arm)
+                continue
+            if degenerate_rotation(T):
+                out.add("degenerate_rotation", arm, det=round(float(np.linalg.det(T[:3, :3])), 6))
                 continue
             p = T[:3, 3]
             if np.any(p < self._ws_lo) or np.any(p > self._ws_hi):
