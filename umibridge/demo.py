@@ -98,7 +98,8 @@ def run_demo(cfg: DemoConfig) -> dict:
     # ran 7 s per update against 0.4 s for one (measured).
     update_report(report, "lam", stage("train", lam_train.run, LamTrainConfig(
         features=str(features), datasets=datasets, pairs=out / "pairs", filter=out / "filter", out=out / "lam",
-        preset="cpu-small", variant="full", seed=cfg.seed, steps=cfg.lam_steps, threads=1, progress=False)))
+        preset="cpu-small", variant="full", seed=cfg.seed, steps=cfg.lam_steps, threads=1, progress=False,
+        overwrite=True)))  # the world above was regenerated: a previous demo's runs are stale
     # Table II of the trained LAM on its held-out UMI episodes.
     update_report(report, "evaluate", stage("evaluate", lam_evaluate.run, LamEvalConfig(run=out / "lam")))
     # Stage 2: the tiny SmolVLA post-trained with the Stage 1 teacher just trained.
@@ -133,7 +134,7 @@ def _policy_config(cfg: DemoConfig, out: Path, datasets: Path, features: Path):
     regularizer = RegularizerConfig(head_width=64, warmup_steps=max(1, steps * 5 // 100),
                                     ramp_steps=max(1, steps * 3 // 100))
     return PolicyTrainConfig(out=out / "policy", teacher=out / "lam", data=data, regularizer=regularizer,
-                             steps=steps, batch_size=4, save_every=steps, seed=cfg.seed)
+                             steps=steps, batch_size=4, save_every=steps, seed=cfg.seed, overwrite=True)
 
 
 def main(argv: list[str]) -> int:

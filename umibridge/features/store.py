@@ -14,21 +14,31 @@ Example::
 
 from __future__ import annotations
 
+import hashlib
+import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from huggingface_hub import snapshot_download
+from huggingface_hub.errors import HFValidationError
+from huggingface_hub.utils import validate_repo_id
 
+from umibridge.config import InputError
 from umibridge.features.cache import STORE_FORMAT, STORE_INDEX, bf16_bits_to_float32, memmap_shard, shard_intact
 from umibridge.io import read_json, sha256_file
 
 KINDS = ("cls", "pooled")
 
 
-class FeatureStoreError(LookupError):
-    """A request the store cannot serve (unknown dataset/camera/episode/kind, Δ off the frame grid...)."""
+class FeatureStoreError(InputError, LookupError):
+    """A request the store cannot serve (no cache there, unknown dataset/camera/episode/kind, Δ off the grid...)."""
+
+
+class DatasetMismatchError(FeatureStoreError):
+    """The store's features were extracted from other data than the dataset folder a stage reads beside them."""
 
 
 class MissingShardError(FeatureStoreError):
@@ -130,10 +140,19 @@ class FeatureStore:
                 card are always pulled. None pulls everything.
             offline: never touch the network (serve from the local HF cache only).
             revision: hub revision (branch, tag or commit).
+
+        Raises:
+            FeatureStoreError: no such folder and no repo id (a missing local path is never looked up on
+                the hub), the hub pull failed, or the folder is not a feature cache.
         """
         path = Path(path_or_repo_id)
         if path.is_dir():
             return cls(path)
+        if path.exists() or str(path_or_repo_id).startswith((".", "/", "~")) or not _is_repo_id(str(path_or_repo_id)):
+            # a path that is not there is the user's typo: naming it beats a hub lookup's HFValidationError
+            state = "is not a folder" if path.exists() else "does not exist"
+            raise FeatureStoreError(f"--features {path_or_repo_id} {state}: expected a feature cache folder (with "
+                                    f"{STORE_INDEX}, from `umibridge features`) or a hub dataset repo id org/name")
         patterns = None
         if allow_patterns is not None:
             patterns = [
@@ -141,14 +160,18 @@ class FeatureStore:
                 "README.md",
                 *([allow_patterns] if isinstance(allow_patterns, str) else allow_patterns),
             ]
-        local = snapshot_download(
-            str(path_or_repo_id),
-            repo_type="dataset",
-            allow_patterns=patterns,
-            cache_dir=cache_dir,
-            local_files_only=offline,
-            revision=revision,
-        )
+        try:
+            local = snapshot_download(
+                str(path_or_repo_id),
+                repo_type="dataset",
+                allow_patterns=patterns,
+                cache_dir=cache_dir,
+                local_files_only=offline,
+                revision=revision,
+            )
+        except OSError as e:  # the hub's HTTP, network and local-cache errors are all OSErrors
+            raise FeatureStoreError(f"--features {path_or_repo_id}: no such local folder, and the hub gives no "
+                                    f"dataset repo of that name ({type(e).__name__}: {e})") from e
         return cls(local)
 
     # ---- metadata --------------------------------------------------------------------------
@@ -250,6 +273,63 @@ class FeatureStore:
             frame_index=frame_idx,
             offset=k * st.stride[which],
         )
+
+    def check_dataset(self, dataset: str, root: str | Path, cameras: Sequence[str],
+                      memo_dir: str | Path | None = None) -> None:
+        """Refuse a dataset folder that is not the data this store's ``dataset`` features were extracted from.
+
+        Every shard's key records the content hash of its episodes (video packets, episode rows and
+        source identity; :class:`umibridge.features.cache.ShardKey`); it is computed again from ``root``
+        (packets demuxed, never decoded) and compared. Shards without a key are not checked.
+
+        Args:
+            dataset: the dataset's name in the store.
+            root: the LeRobot dataset folder the stage reads beside the features.
+            cameras: the cameras to check.
+            memo_dir: where the per-video hashes are memoised by (size, mtime) (None: not kept).
+                Seeded from the cache's own memo when that is here.
+
+        Raises:
+            DatasetMismatchError: an episode of the store is missing from ``root`` or has other content.
+        """
+        from umibridge.features.source import DatasetVideos, FeatureSourceError
+
+        root = Path(root)
+        try:
+            videos = DatasetVideos.open(root)
+        except (FeatureSourceError, OSError) as e:
+            raise DatasetMismatchError(f"{root}: cannot read it to check it against the feature cache {self.root} "
+                                       f"({e})") from e
+        for camera in cameras:
+            shards = [s for s in self.shards if s["dataset"] == dataset and s["camera"] == camera
+                      and "dataset_hash" in s.get("key", {})]
+            if not shards:
+                continue
+            if camera not in videos.cameras:
+                raise DatasetMismatchError(f"{root} has no {camera} videos, the feature cache {self.root} has "
+                                           f"{dataset}/{camera} features: another dataset?")
+            memo = None
+            if memo_dir is not None:
+                memo = Path(memo_dir) / f"{dataset}.{camera}.hashes.json"
+                seed = self.root / ".hashes" / f"{dataset}.{camera}.json"  # the extraction's memo, same format
+                if not memo.is_file() and seed.is_file():
+                    memo.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(seed, memo)
+            hashes = videos.episode_hashes(camera, memo_path=memo)
+            for shard in shards:
+                eps = [int(e["episode_index"]) for e in shard["episodes"]]
+                missing = [e for e in eps if e not in hashes]
+                if missing:
+                    raise DatasetMismatchError(
+                        f"the feature cache {self.root} has {dataset}/{camera} episodes {missing[:5]} that {root} "
+                        "lacks: it was extracted from another dataset; point --features and --datasets at "
+                        "matching folders or re-run `umibridge features`")
+                digest = hashlib.sha256("".join(hashes[e] for e in eps).encode()).hexdigest()
+                if digest != shard["key"]["dataset_hash"]:
+                    raise DatasetMismatchError(
+                        f"the feature cache {self.root} was extracted from another {dataset} than {root}: "
+                        f"{camera} episodes {eps[0]}-{eps[-1]} ({shard['path']}) differ; point --features and "
+                        "--datasets at matching folders or re-run `umibridge features`")
 
     # ---- row-level API (samplers) -----------------------------------------------------------
     def fingerprint(self) -> str:
@@ -382,3 +462,12 @@ class FeatureStore:
                 stride=np.array([self.stride(d, c) for d, c, _ in eps], dtype=np.int64),
             )
         return self._valid_starts[key]
+
+
+def _is_repo_id(text: str) -> bool:
+    """Whether ``text`` can name a hub repo (``org/name``)."""
+    try:
+        validate_repo_id(text)
+    except HFValidationError:
+        return False
+    return "/" in text

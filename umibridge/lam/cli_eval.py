@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import sys
-
 from umibridge.config import parse_config
-from umibridge.lam.cli import INPUT_ERRORS
+from umibridge.lam.cli import INPUT_ERRORS, report_input_error
 from umibridge.lam.config_eval import LamEvalConfig
 
 
@@ -15,14 +13,11 @@ def main(argv: list[str] | None = None) -> int:
     # torch loads only once the config has parsed: `eval-lam --help` took 3.8 s of CPU with it at the top,
     # 1.0 s without (measured).
     from umibridge.lam import evaluate
-    from umibridge.lam.checkpoint import CheckpointError, FeatureStoreMismatchError
 
     try:
         figures = evaluate.run(cfg)
-    except (*INPUT_ERRORS, CheckpointError, FeatureStoreMismatchError, evaluate.SplitMismatchError,
-            FileNotFoundError) as e:
-        print(f"umibridge eval-lam: {type(e).__name__}: {e}", file=sys.stderr)
-        return 2
+    except (*INPUT_ERRORS, evaluate.SplitMismatchError, FileNotFoundError) as e:
+        return report_input_error("eval-lam", e)
     print(figures["table_md"])
     print(f"eval-lam: {figures['samples']} held-out samples -> {cfg.out}/eval.json, table.md, recall.png")
     return 0

@@ -29,6 +29,9 @@ PRESETS: dict[str, dict] = {
               "steps": 450_000, "batch_size": 256, "lr": 1e-4, "warmup_steps": 2_000, "align_start": 45_000},
 }
 PRESET_FIELDS = sorted({k for p in PRESETS.values() for k in p})
+RESUMABLE = frozenset({"out", "features", "steps", "stop_at", "resume", "overwrite", "log_every", "checkpoint_every",
+                       "device", "threads", "wandb", "tensorboard", "progress"})
+"""Fields a ``--resume`` may change (see ``LamTrainConfig.resume``); any other change is refused."""
 
 
 @dataclass
@@ -58,7 +61,16 @@ class LamTrainConfig:
         val_fraction: UMI episodes held out of training (the held-out action errors at the end of the run,
             and ``eval-lam``'s split).
         log_every / checkpoint_every: metrics JSONL and checkpoint period, updates.
-        resume: continue from ``out/checkpoints/latest``.
+        resume: continue from the newest checkpoint under ``out/checkpoints`` that loads (a damaged one,
+            e.g. truncated by a kill, is skipped with a warning; none that loads is an error, never a fresh
+            start). The run must keep the checkpoint's settings: a changed field is refused, except
+            :data:`RESUMABLE` ones, which only say where the inputs are (``features``: the checkpoint's
+            feature-store fingerprint is still checked) or how long and how visibly to run (``steps``
+            extends the run, its cosine schedule then spans the new ``steps``; ``stop_at``, the logging
+            and checkpoint periods, device, threads, loggers). Those changes are recorded in
+            ``summary.json`` (``resumed.changed``) and ``config.json`` holds the settings now in force.
+        overwrite: start a new run in an ``out`` that holds one (metrics, checkpoints or summary), deleting
+            that run's files first; without it (or ``resume``) such an ``out`` is refused.
         stop_at: end this run (with a checkpoint) after this update, e.g. to fit a job's time limit;
             the schedule still spans ``steps`` and ``--resume`` continues.
         device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
@@ -103,6 +115,7 @@ class LamTrainConfig:
     log_every: int = 10
     checkpoint_every: int = 200
     resume: bool = False
+    overwrite: bool = False
     stop_at: int | None = None
     device: str = "auto"
     threads: int = 0
@@ -134,6 +147,9 @@ class LamTrainConfig:
             raise ConfigError("steps, batch_size and lr must be positive and warmup_steps >= 0")
         if not 0 <= self.val_fraction < 1:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.resume and self.overwrite:
+            raise ConfigError("resume and overwrite are exclusive: --resume continues the run in --out, "
+                              "--overwrite replaces it")
         if self.log_every < 1 or self.checkpoint_every < 1:
             raise ConfigError("log_every and checkpoint_every must be >= 1")
         if self.device not in ("auto", "cpu", "cuda"):

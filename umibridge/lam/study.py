@@ -135,7 +135,8 @@ def train_config(cfg: StudyConfig, world: dict[str, Path], run: Path, variant: s
     """The training config of one (variant, seed) cell: the study's data, preset, schedule and threads."""
     return LamTrainConfig(features=str(world["features"]), datasets=world["datasets"], pairs=world["pairs"],
                           filter=world["filter"], out=run, preset=cfg.preset, variant=variant, seed=seed,
-                          steps=cfg.steps, threads=cfg.threads, progress=False, resume=resume)
+                          steps=cfg.steps, threads=cfg.threads, progress=False, resume=resume,
+                          overwrite=not resume)  # a cell killed before its first checkpoint starts again
 
 
 def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]:

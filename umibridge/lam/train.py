@@ -8,14 +8,21 @@ NCCL on CUDA): each rank draws its own disjoint slice of every global batch, gra
 by DDP, so N ranks with batch B follow the same loss curve as one process with batch N·B.
 Checkpoints (``out/checkpoints/step_XXXXXXX/``) hold the model as safetensors, the optimizer
 tensors and torch RNG as safetensors, and everything else (config, scheduler, sampler cursors,
-feature-store fingerprint) as JSON; ``--resume`` continues bit-for-bit on CPU. The run ends with
-the held-out action errors of :func:`umibridge.lam.evaluate.held_out_actions` (``eval-lam``'s wrist,
-gripper, head and mean-action columns) and a loss-curve PNG.
+feature-store fingerprint, the open logging window) as JSON; ``--resume`` continues bit-for-bit on
+CPU, weights and logged metrics alike. The run ends with the held-out action errors of
+:func:`umibridge.lam.evaluate.held_out_actions` (``eval-lam``'s wrist, gripper, head and mean-action
+columns) and a loss-curve PNG.
+
+Guards (:mod:`umibridge.lam.checkpoint`): an ``out`` holding a run is refused without ``--resume`` or
+``--overwrite``; ``--resume`` reads the newest checkpoint that loads and refuses changed settings; the
+feature store must be the one extracted from ``--datasets``; NaN or Inf in the features, a checkpoint
+or any update's loss or gradient stops the run with an error naming where.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import time
@@ -24,22 +31,40 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from tqdm import tqdm
 
 from umibridge.features.store import FeatureStore
 from umibridge.filtering.activity_masks import ActivityMasks
-from umibridge.io import append_jsonl, atomic_path, atomic_write_json, read_json, read_jsonl
-from umibridge.lam.checkpoint import CHECKPOINTS, LATEST, check_fingerprint, latest_checkpoint
-from umibridge.lam.config_lam import LamTrainConfig
+from umibridge.io import append_jsonl, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
+from umibridge.lam.checkpoint import (
+    CHECKPOINTS,
+    LAM_FILES,
+    LATEST,
+    ConfigChangedError,
+    NonFiniteError,
+    check_fingerprint,
+    check_finite_features,
+    check_run_folder,
+    clear_run,
+    config_changes,
+    latest_checkpoint,
+    load_weights,
+    refuse_changes,
+    resume_checkpoint,
+)
+from umibridge.lam.config_lam import RESUMABLE, LamTrainConfig
 from umibridge.lam.evaluate import SPLIT_FILE, held_out_actions, run_split
 from umibridge.lam.losses import LossWeights
 from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count
-from umibridge.lam.sampling import Batch, MixtureSampler, PoseTable, SamplerConfig
+from umibridge.lam.sampling import UMI_CAMERAS, Batch, MixtureSampler, PoseTable, SamplerConfig
 from umibridge.pairing.paired_dataset import read_paired_dataset
 from umibridge.plotting import pyplot, save_png
 
 NOT_LOSSES = {"step", "lr", "grad_norm", "seconds"}  # metrics.jsonl fields that are not loss terms
+RUN_ARTIFACTS = ("summary.json", "metrics.jsonl", CHECKPOINTS, "config.json", SPLIT_FILE, "plots", "eval",
+                 "tensorboard", "wandb")
+"""What ``--overwrite`` deletes of an old run (``cache/``, derived from the datasets and checked, stays)."""
 
 
 # ----------------------------------------------------------------------------- data
@@ -55,11 +80,21 @@ class Data:
 
 
 def build_data(cfg: LamTrainConfig, rank: int = 0, world_size: int = 1) -> Data:
-    """Open the inputs and build the samplers of this rank (docs/lam.md, "Sampler")."""
+    """Open and check the inputs and build the samplers of this rank (docs/lam.md, "Sampler").
+
+    Raises:
+        DatasetMismatchError: the store's UMI features were extracted from another dataset than ``datasets``'.
+        NonFiniteError: a feature row the run reads holds NaN or Inf.
+    """
     # A hub pull fetches only the shards of the two datasets Stage 1 reads.
     store = FeatureStore.open(cfg.features, allow_patterns=[f"{cfg.umi_dataset}/*", f"{cfg.ego_dataset}/*"])
     pose_args = (Path(cfg.datasets) / cfg.umi_dataset, Path(cfg.out) / "cache")
-    if rank == 0:  # one rank builds the pose table; the others map it once it is there
+    if rank == 0:  # one rank checks the inputs and builds the pose table; the others map it once it is there
+        # The actions come from the dataset's poses, the features from the store: both must be the same
+        # episodes (features of another world trained to rc 0 on wrong actions).
+        store.check_dataset(cfg.umi_dataset, pose_args[0], UMI_CAMERAS, memo_dir=pose_args[1])
+        for dataset, cameras in ((cfg.umi_dataset, UMI_CAMERAS), (cfg.ego_dataset, ("head",))):
+            check_finite_features(store, dataset, cameras, "pooled")
         PoseTable.open(*pose_args)
     if world_size > 1:
         torch.distributed.barrier()
@@ -116,8 +151,13 @@ def lr_lambda(cfg: LamTrainConfig):
 
 # ----------------------------------------------------------------------------- checkpoints
 def save_checkpoint(out: Path, step: int, model, optimizer, scheduler, sampler: MixtureSampler,
-                    cfg: LamTrainConfig, fingerprint: str) -> Path:
-    """Write ``out/checkpoints/step_XXXXXXX`` atomically, then point ``latest.json`` at it."""
+                    cfg: LamTrainConfig, fingerprint: str, window: dict[str, list[float]] | None = None,
+                    seconds: float = 0.0) -> Path:
+    """Write ``out/checkpoints/step_XXXXXXX`` atomically, then point ``latest.json`` at it.
+
+    ``window`` (the per-update values of the logging window still open) and ``seconds`` (training time
+    so far) let a resumed run log exactly the records of an uninterrupted one.
+    """
     root = out / CHECKPOINTS
     path = root / f"step_{step:07d}"
     opt = optimizer.state_dict()
@@ -127,7 +167,7 @@ def save_checkpoint(out: Path, step: int, model, optimizer, scheduler, sampler: 
     sched = {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
     state = {"step": step, "config": _config_json(cfg), "model_config": model.config_dict(),
              "feature_store_fingerprint": fingerprint, "sampler": sampler.state_dict(), "scheduler": sched,
-             "optimizer_param_groups": opt["param_groups"]}
+             "optimizer_param_groups": opt["param_groups"], "log_window": window or {}, "seconds": seconds}
     with atomic_path(path) as tmp:
         tmp.mkdir(parents=True)
         save_file({k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
@@ -138,18 +178,57 @@ def save_checkpoint(out: Path, step: int, model, optimizer, scheduler, sampler: 
     return path
 
 
-def load_checkpoint(out: Path, model, optimizer, scheduler, sampler: MixtureSampler, store: FeatureStore) -> int:
+@dataclasses.dataclass
+class Resume:
+    """The checkpoint a ``--resume`` continues from (chosen and checked before any input is read)."""
+
+    folder: Path
+    state: dict[str, Any]
+    changed: dict[str, list[Any]]  # the RESUMABLE fields this run changes: field -> [saved, now]
+    skipped: list[str]  # newer checkpoints that do not load, and why
+
+
+def prepare_out(cfg: LamTrainConfig, out: Path, rank: int = 0, world: int = 1) -> Resume | None:
+    """Refuse an ``out`` that holds a run (or clear it with ``overwrite``), or pick the checkpoint to resume.
+
+    Runs before anything is written: a refusal leaves ``out`` untouched.
+
+    Raises:
+        RunExists: ``out`` holds a run and neither ``resume`` nor ``overwrite`` is set.
+        CheckpointError: ``resume`` and no checkpoint loads.
+        ConfigChangedError: ``resume`` with settings other than the checkpoint's (except ``RESUMABLE``).
+    """
+    held = check_run_folder(out, cfg.resume, cfg.overwrite)
+    resume = None
+    if cfg.resume:
+        folder, skipped = resume_checkpoint(out / CHECKPOINTS, LAM_FILES, "train-lam")
+        state = read_json(folder / "state.json")
+        refused, changed = config_changes(state.get("config", {}), json.loads(json.dumps(_config_json(cfg))),
+                                          RESUMABLE)
+        refuse_changes(refused, folder)
+        if cfg.steps < int(state["step"]):
+            raise ConfigChangedError(f"--steps {cfg.steps} is below the step {state['step']} of {folder}: "
+                                     "a resume can only keep or extend the run")
+        resume = Resume(folder, state, changed, skipped)
+    elif held and rank == 0:
+        clear_run(out, RUN_ARTIFACTS)
+    if world > 1:
+        torch.distributed.barrier()
+    return resume
+
+
+def load_checkpoint(resume: Resume, model, optimizer, scheduler, sampler: MixtureSampler, store: FeatureStore) -> int:
     """Restore everything :func:`save_checkpoint` wrote; returns the step to continue from.
 
     Raises:
-        CheckpointError: no ``latest.json`` under ``out/checkpoints``.
         FeatureStoreMismatchError: the checkpoint's feature store is not the one being read.
+        CheckpointError: a file does not load.
+        NonFiniteError: its weights or optimizer moments hold NaN or Inf.
     """
-    path = latest_checkpoint(out)
-    state = read_json(path / "state.json")
+    path, state = resume.folder, resume.state
     check_fingerprint(path, state, store)
-    model.load_state_dict(load_file(str(path / "model.safetensors")))
-    tensors = load_file(str(path / "optimizer.safetensors"))
+    model.load_state_dict(load_weights(path / "model.safetensors"))
+    tensors = load_weights(path / "optimizer.safetensors")
     opt_state: dict[int, dict[str, torch.Tensor]] = {}
     for key, v in tensors.items():
         if key.startswith("state."):
@@ -205,6 +284,7 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out, device = Path(cfg.out), _device(cfg)
+    resume = prepare_out(cfg, out, rank, world)
     data = build_data(cfg, rank, world)
     fingerprint = data.store.fingerprint()
     model = build_model(cfg, data.store).to(device)
@@ -213,7 +293,7 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
     # docs/policy.md): fused rounds differently, and docs/lam.md's figures reproduce bit for bit with foreach.
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, foreach=True)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
-    start = load_checkpoint(out, model, optimizer, scheduler, data.train, data.store) if cfg.resume else 0
+    start = 0 if resume is None else load_checkpoint(resume, model, optimizer, scheduler, data.train, data.store)
     net = model
     if world > 1:  # unused parameters: a batch runs only its source's terms (e.g. no D_U on ego batches)
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
@@ -226,8 +306,12 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
         atomic_write_json(out / "config.json", _config_json(cfg))
         atomic_write_json(out / SPLIT_FILE, data.split)  # the trainer's split, which eval-lam checks and reuses
     loggers = _optional_loggers(cfg, out) if rank == 0 else []
-    window: dict[str, list[float]] = {}
+    # The logging window still open at the checkpoint: without it a resumed run's next record averaged only
+    # the updates since the resume (step 50 `total` 4.561 uninterrupted, 5.738 resumed).
+    window: dict[str, list[float]] = {} if resume is None else {k: list(v) for k, v in
+                                                                 resume.state.get("log_window", {}).items()}
     last: dict[str, float] = {}
+    before = 0.0 if resume is None else float(resume.state.get("seconds", 0.0))  # training seconds so far
     t0 = time.perf_counter()
     end = cfg.steps if cfg.stop_at is None else min(cfg.steps, cfg.stop_at)
     bar = tqdm(range(start, end), initial=start, total=cfg.steps, desc="train-lam",
@@ -241,18 +325,20 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
             raise RuntimeError(f"variant {cfg.variant!r} has no term for a {batch['source']!r} batch")
         terms["total"].backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        values = _reduce_mean({k: float(v.detach()) for k, v in terms.items()}, world)  # the same on every rank
+        done = step + 1
+        _check_update(done, batch["source"], values, float(grad_norm), out)  # before the step: no NaN is saved
         optimizer.step()
         scheduler.step()
-        values = _reduce_mean({k: float(v.detach()) for k, v in terms.items()}, world)
         for k, v in values.items():
             window.setdefault(k, []).append(v)
         window.setdefault(f"total_{batch['source']}", []).append(values["total"])
         last.update(values)
         bar.set_postfix({k: f"{v:.3f}" for k, v in values.items()}, refresh=False)
-        done = step + 1
-        if done % cfg.log_every == 0 or done == end:
+        # Records fall on the schedule's grid only (not at a --stop_at): a sliced run logs what one piece does.
+        if done % cfg.log_every == 0 or done == cfg.steps:
             record = {"step": done, "lr": scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
-                      "seconds": round(time.perf_counter() - t0, 3),
+                      "seconds": round(before + time.perf_counter() - t0, 3),
                       **{k: float(np.mean(v)) for k, v in window.items()}}
             window = {}
             if rank == 0:
@@ -260,23 +346,39 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
                 for log in loggers:
                     log(record)
         if rank == 0 and (done % cfg.checkpoint_every == 0 or done == end):
-            save_checkpoint(out, done, model, optimizer, scheduler, data.train, cfg, fingerprint)
+            save_checkpoint(out, done, model, optimizer, scheduler, data.train, cfg, fingerprint, window,
+                            before + time.perf_counter() - t0)
     seconds = time.perf_counter() - t0
     figures: dict[str, Any] = {}
     if rank == 0:
-        figures = _report_figures(_summarise(cfg, model, data, out, start, end, seconds, last, device))
+        summary = _summarise(cfg, model, data, out, start, end, seconds, last, device, resume)
+        figures = _report_figures(summary)
     if world > 1:
         torch.distributed.barrier()
     return figures
 
 
+def _check_update(done: int, source: str, values: dict[str, float], grad_norm: float, out: Path) -> None:
+    """Stop at the first update whose loss terms or gradient norm are not finite.
+
+    Raises:
+        NonFiniteError: naming the update, the batch source and the terms.
+    """
+    bad = {k: v for k, v in values.items() if not math.isfinite(v)}
+    if not math.isfinite(grad_norm):
+        bad["grad_norm"] = grad_norm
+    if bad:
+        listed = ", ".join(f"{k}={v}" for k, v in bad.items())
+        raise NonFiniteError(f"train-lam update {done} ({source} batch): {listed}; nothing of it was saved, "
+                             f"the checkpoints under {out / CHECKPOINTS} predate it "
+                             "(check the inputs or lower --lr)")
+
+
 def _truncate_metrics(path: Path, step: int) -> None:
-    """On resume, drop records past the checkpoint (they will be written again)."""
+    """On resume, drop records past the checkpoint (they will be written again); atomic, so a kill keeps them."""
     if path.exists():
         keep = [r for r in read_jsonl(path) if r["step"] <= step]
-        path.unlink()
-        for r in keep:
-            append_jsonl(path, r)
+        atomic_write_text(path, "".join(json.dumps(r, sort_keys=True) + "\n" for r in keep))
 
 
 def _optional_loggers(cfg: LamTrainConfig, out: Path) -> list:
@@ -296,7 +398,7 @@ def _optional_loggers(cfg: LamTrainConfig, out: Path) -> list:
 
 
 def _summarise(cfg, model, data: Data, out: Path, start: int, end: int, seconds: float, last: dict[str, float],
-               device: torch.device) -> dict[str, Any]:
+               device: torch.device, resume: Resume | None) -> dict[str, Any]:
     records = read_jsonl(out / "metrics.jsonl")
     final = {k: round(v, 5) for k, v in records[-1].items() if k not in NOT_LOSSES} if records else last
     summary: dict[str, Any] = {
@@ -307,6 +409,9 @@ def _summarise(cfg, model, data: Data, out: Path, start: int, end: int, seconds:
         "loss_png": plot_loss_curves(records, out / "plots/loss_curves.png"),
         "checkpoint": str(latest_checkpoint(out)),
     }
+    if resume is not None:  # what this run continued from and the settings it changed (RESUMABLE ones)
+        summary["resumed"] = {"from_step": start, "checkpoint": str(resume.folder), "changed": resume.changed,
+                              "skipped": resume.skipped}
     if data.split["held_out"]:
         summary["held_out"] = held_out_actions(model.eval(), cfg, data.store, data.poses, data.masks, data.split,
                                                device)

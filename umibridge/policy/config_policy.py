@@ -9,6 +9,10 @@ from umibridge.config import ConfigError
 from umibridge.policy.data import MixtureConfig
 from umibridge.policy.regularizer import RegularizerConfig
 
+RESUMABLE = frozenset({"out", "steps", "stop_at", "resume", "overwrite", "save_every", "device", "num_workers",
+                       "video_backend", "progress"})
+"""Fields a ``--resume`` may change (see ``PolicyTrainConfig.resume``); any other change is refused."""
+
 
 @dataclass
 class PolicyTrainConfig:
@@ -39,7 +43,17 @@ class PolicyTrainConfig:
             Both decode the demo's AV1 frames bit for bit alike; torchcodec keeps each file's decoder
             open, where LeRobot's pyav path reopens the file per frame (3 ms per open, measured), and
             took the demo's post-training from 4.5 to 8.8-9.1 updates/s on 2 CPU cores.
-        resume: continue from ``out/checkpoints/last.json``.
+        resume: continue from the newest checkpoint under ``out/checkpoints`` that loads (a damaged one,
+            e.g. truncated by a kill, or a missing ``last.json`` is skipped with a warning; none that loads
+            is an error, never a fresh start). The run must keep the checkpoint's settings: a changed field
+            is refused, except :data:`RESUMABLE` ones, which say how long and where to run (``steps``
+            extends the run, the LR schedule then spans the new ``steps``; ``stop_at``, ``save_every``, the
+            device, loader workers, video decoder (both decode bit for bit alike) and progress bar). Those
+            changes are recorded in ``summary.json`` (``resumed.changed``; ``config`` holds the settings
+            now in force).
+        overwrite: start a new run in an ``out`` that holds one (metrics, checkpoints, summary or an
+            exported policy), deleting that run's files first; without it (or ``resume``) such an ``out``
+            is refused.
         stop_at: end this invocation after this many updates (checkpointed; continue with
             ``resume``), for time-sliced jobs. None = run to ``steps``.
         progress: show a tqdm progress bar.
@@ -60,6 +74,7 @@ class PolicyTrainConfig:
     device: str = "auto"
     video_backend: str | None = None
     resume: bool = False
+    overwrite: bool = False
     stop_at: int | None = None
     progress: bool = True
 
@@ -82,6 +97,9 @@ class PolicyTrainConfig:
             raise ConfigError("steps, batch_size and save_every must be > 0, num_workers >= 0")
         if self.lr is not None and self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.resume and self.overwrite:
+            raise ConfigError("resume and overwrite are exclusive: --resume continues the run in --out, "
+                              "--overwrite replaces it")
         if self.stop_at is not None and not 0 < self.stop_at <= self.steps:
             raise ConfigError(f"stop_at must be in (0, steps={self.steps}], got {self.stop_at}")
         if self.device not in ("auto", "cpu", "cuda"):

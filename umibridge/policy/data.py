@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from umibridge.config import ConfigError
+from umibridge.config import ConfigError, InputError
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import atomic_write_json
@@ -39,7 +39,7 @@ WRIST_CAMERAS = tuple(f"{arm}_wrist" for arm in ARM_ORDER)
 ROBOT_BUDGETS = (0.25, 0.5, 1.0)
 
 
-class MixtureError(ValueError):
+class MixtureError(InputError, ValueError):
     """The mixture cannot be built (missing dataset, empty selection, features or masks not covering it)."""
 
 

@@ -243,6 +243,7 @@ def train_args(cfg: Stage2StudyConfig, arm: str, seed: int, resume: bool) -> lis
     args = ["--config_path", str(preset), "--out", str(run_dir(cfg, arm, seed)), "--steps", str(cfg.steps),
             "--seed", str(seed), "--batch_size", str(cfg.batch_size), "--save_every", str(cfg.steps),
             "--device", cfg.device, "--progress", "false", "--resume", str(resume).lower(),
+            "--overwrite", str(not resume).lower(),  # a run killed before its checkpoint starts again
             "--data.datasets", str(cfg.datasets), "--data.features", str(cfg.features),
             "--data.filter", str(cfg.filter), "--data.seed", str(seed),
             "--data.robot_held_out", str(cfg.held_out_episodes)]
@@ -284,6 +285,7 @@ def ensure_dynamics_only_teacher(cfg: Stage2StudyConfig) -> None:
     base = {k: v for k, v in read_json(cfg.teacher / "config.json").items() if k in known}
     base.update(features=str(cfg.features), datasets=cfg.datasets, pairs=cfg.pairs, filter=cfg.filter, out=target,
                 variant="dynamics_only", resume=(target / "checkpoints/latest.json").is_file(), progress=False,
+                overwrite=not (target / "checkpoints/latest.json").is_file(),
                 threads=cfg.threads, stop_at=None, device=cfg.device, wandb=False, tensorboard=False)
     base.pop("report", None)
     if cfg.teacher_steps is not None:

@@ -17,15 +17,20 @@ read back from a :class:`TargetCache` (docs/policy.md has the measured saving).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Hashable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file
 from torch import Tensor, nn
 
+from umibridge.config import InputError
 from umibridge.io import read_json
+
+log = logging.getLogger(__name__)
 
 UMI_WRIST_VIEW = "wrist"
 """Name of the UMI wrist view embedding e_UW in the Stage 1 model's view table."""
@@ -37,8 +42,16 @@ TARGET_CACHE_BYTES = 2 << 30
 2 GiB holds ~1 M demo-size rows or ~40 k rows of a ViT-B/14 cache (48 KiB of Δf each)."""
 
 
-class TeacherLoadError(RuntimeError):
+class TeacherLoadError(InputError, RuntimeError):
     """A Stage 1 checkpoint cannot be turned into a teacher (missing, unreadable, or no LAM code)."""
+
+
+class TeacherMismatchError(TeacherLoadError):
+    """The teacher reads other features than the Stage 2 data gives (feature kind or shape)."""
+
+
+class NonFiniteTeacherError(TeacherLoadError):
+    """The teacher's weights hold NaN or Inf: every target it gives would be NaN."""
 
 
 @runtime_checkable
@@ -157,18 +170,34 @@ class LamTeacher:
         wrist_view: the view embedding used for BOTH domains' wrist features (e_UW).
         delta_s: the Stage 1 interval Δ, if known (the trainer checks the data against it).
         cache_bytes: budget of each target cache (z*, Δf^W), used where rows come with keys.
+
+    Raises:
+        TeacherLoadError: ``model`` lacks the Stage 1 interface.
+        NonFiniteTeacherError: its weights hold NaN or Inf.
     """
 
     def __init__(self, model: nn.Module, wrist_view: str = UMI_WRIST_VIEW, delta_s: float | None = None,
                  cache_bytes: int = TARGET_CACHE_BYTES) -> None:
         if not isinstance(model, Stage1Model):
             raise TeacherLoadError(f"{type(model).__name__} lacks encode / predict_residual / residual_target")
+        bad = [k for k, v in model.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+        if bad:  # a NaN teacher trained a policy with 47 of its 124 tensors NaN, and exported it
+            raise NonFiniteTeacherError(f"the teacher's weights hold NaN or Inf in {len(bad)} tensors "
+                                        f"({', '.join(bad[:5])}): train the Stage 1 model again")
         self.model = model.eval().requires_grad_(False)
         self.wrist_view = wrist_view
         self.delta_s = delta_s
         cfg = getattr(model, "cfg", None)
         self.latent_dim = int(getattr(model, "latent_dim", None) or cfg.latent_dim)
         self.latent_cache, self.residual_cache = TargetCache(cache_bytes), TargetCache(cache_bytes)
+
+    @property
+    def feature_shape(self) -> tuple[int, ...] | None:
+        """The per-row feature shape the model reads, ``(n, n, D)`` for a Stage 1 LAM; None when it does not say."""
+        cfg = getattr(self.model, "cfg", None)
+        if cfg is None or not hasattr(cfg, "grid") or not hasattr(cfg, "feature_dim"):
+            return None
+        return (int(cfg.grid), int(cfg.grid), int(cfg.feature_dim))
 
     def to(self, device: torch.device | str) -> LamTeacher:
         """Move the frozen model (dtype unchanged: the teacher runs in float32); the caches stay in host memory."""
@@ -259,17 +288,28 @@ class LamTeacher:
 def checkpoint_folder(path: str | Path) -> Path:
     """The Stage 1 checkpoint step folder for a run folder, its ``checkpoints/`` or a step folder.
 
+    In a run folder, the newest step folder that loads (``latest.json`` emptied, or naming a deleted or
+    truncated folder, falls back to the previous checkpoint with a warning).
+
     Raises:
-        TeacherLoadError: nothing there looks like a Stage 1 checkpoint.
+        TeacherLoadError: nothing there looks like a Stage 1 checkpoint, or none of them loads.
     """
     path = Path(path)
     if (path / WEIGHTS).is_file() and (path / STATE).is_file():
         return path
-    for latest in (path / "checkpoints" / LATEST, path / LATEST):
-        if latest.is_file():
-            return latest.parent / read_json(latest)["path"]
-    raise TeacherLoadError(f"{path}: no Stage 1 checkpoint there ({WEIGHTS} + {STATE}, or checkpoints/{LATEST}); "
-                           "train one with `umibridge train-lam`")
+    for root in (path / "checkpoints", path):
+        if (root / LATEST).is_file() or any(root.glob("step_*")):
+            from umibridge.lam.checkpoint import newest_intact
+
+            folder, skipped = newest_intact(root, (WEIGHTS, STATE))
+            if folder is None:
+                raise TeacherLoadError(f"--teacher {path}: no Stage 1 checkpoint under {root} loads "
+                                       f"({'; '.join(skipped)}); train one with `umibridge train-lam`")
+            for reason in skipped:
+                log.warning("teacher: skipping damaged Stage 1 checkpoint %s", reason)
+            return folder
+    raise TeacherLoadError(f"--teacher {path}: no Stage 1 checkpoint there ({WEIGHTS} + {STATE}, or "
+                           f"checkpoints/{LATEST}); train one with `umibridge train-lam`")
 
 
 def load_teacher(checkpoint: str | Path, device: torch.device | str = "cpu") -> LamTeacher:
@@ -277,17 +317,18 @@ def load_teacher(checkpoint: str | Path, device: torch.device | str = "cpu") -> 
 
     Raises:
         TeacherLoadError: no checkpoint, the Stage 1 model code is absent, or the weights do not fit.
+        NonFiniteTeacherError: the weights hold NaN or Inf.
     """
     folder = checkpoint_folder(checkpoint)
     try:
         from umibridge.lam.model import LamModelConfig, LatentActionModel
     except ImportError as e:
         raise TeacherLoadError(f"the Stage 1 model code (umibridge.lam.model) is not available: {e}") from e
-    state: dict[str, Any] = read_json(folder / STATE)
     try:
+        state: dict[str, Any] = read_json(folder / STATE)
         model = LatentActionModel(LamModelConfig(**state["model_config"]))
         model.load_state_dict(load_file(str(folder / WEIGHTS)), strict=True)
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+    except (OSError, KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as e:
         raise TeacherLoadError(f"{folder}: cannot load the Stage 1 model: {e}") from e
     delta_s = state.get("config", {}).get("delta_s")
     return LamTeacher(model, delta_s=None if delta_s is None else float(delta_s)).to(device)

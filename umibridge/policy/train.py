@@ -10,10 +10,16 @@ One file, in order: data, model, checkpoint, loop (the config is :mod:`umibridge
   train-policy ...`` runs DDP (each rank draws its own batches; rank 0 writes).
 * Checkpoints (``<out>/checkpoints/step_XXXXXX/``): ``model.safetensors`` (policy + head),
   ``optimizer.safetensors`` + ``training_state.json`` (optimizer scalars, scheduler, sampler,
-  step) and ``rng.safetensors`` (torch CPU/CUDA generators). ``--resume`` continues from the last
-  one and reproduces an uninterrupted run exactly (same batches, same noise).
-* Metrics: ``metrics.jsonl`` one record per update; ``plots/losses.png``.
+  step, config) and ``rng.safetensors`` (torch CPU/CUDA generators). ``--resume`` continues from
+  the newest one that loads and reproduces an uninterrupted run exactly (same batches, same noise).
+* Metrics: ``metrics.jsonl`` one record per update, written before each checkpoint (a kill between
+  the two leaves records past the checkpoint, which a resume drops and writes again); ``plots/losses.png``.
 * Artifact: ``<out>/policy``, a plain LeRobot policy folder (no query head, no teacher).
+* Guards (shared with Stage 1, :mod:`umibridge.lam.checkpoint`): an ``out`` holding a run is refused
+  without ``--resume`` or ``--overwrite``; ``--resume`` refuses changed settings; the feature cache
+  must be the one extracted from the datasets read, its rows and the teacher's weights finite, the
+  teacher's input shape that of ``--data.feature_kind``; a non-finite loss or gradient stops the
+  run with an error naming the update (nothing of it is saved or exported).
 """
 
 from __future__ import annotations
@@ -35,20 +41,34 @@ import torch.distributed as dist
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
 from umibridge.config import ConfigError
 from umibridge.executors import available_cores
+from umibridge.features.store import FeatureStore
 from umibridge.io import PartialPath, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
+from umibridge.lam.checkpoint import (
+    RUN_MARKERS,
+    CheckpointError,
+    ConfigChangedError,
+    NonFiniteError,
+    check_finite_features,
+    check_run_folder,
+    clear_run,
+    config_changes,
+    load_weights,
+    refuse_changes,
+    resume_checkpoint,
+)
 from umibridge.plotting import pyplot
 from umibridge.policy.adapters import adapt, make_policy
-from umibridge.policy.config_policy import PolicyTrainConfig
-from umibridge.policy.data import MixtureSampler, Stage2Dataset
+from umibridge.policy.config_policy import RESUMABLE, PolicyTrainConfig
+from umibridge.policy.data import WRIST_CAMERAS, MixtureSampler, Stage2Dataset
 from umibridge.policy.export import save_policy_folder
 from umibridge.policy.regularizer import LatentRegularizer, stage2_loss
-from umibridge.policy.teacher import FrozenTeacher, load_teacher
+from umibridge.policy.teacher import FrozenTeacher, TeacherMismatchError, load_teacher
 from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
 
 log = logging.getLogger(__name__)
@@ -57,6 +77,10 @@ WRIST_KEYS = ("wrist.f_t", "wrist.f_next", "wrist.mask", "wrist.key")
 CHECKPOINTS = "checkpoints"
 LAST_CHECKPOINT = "last.json"
 SUMMARY = "summary.json"
+CHECKPOINT_FILES = ("model.safetensors", "optimizer.safetensors", "rng.safetensors", "training_state.json")
+POLICY_DIR = "policy"
+RUN_ARTIFACTS = (SUMMARY, "metrics.jsonl", CHECKPOINTS, POLICY_DIR, "plots", "episodes.json", "tiny_vlm", "eval")
+"""What ``--overwrite`` deletes of an old run (``cache/``, derived from the datasets and checked, stays)."""
 REPORT_FIGURES = ("steps", "steps_per_s", "final", "policy", "policy_type", "regularizer", "held_out", "losses_png")
 
 
@@ -196,8 +220,12 @@ def _load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.T
     optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
 
 
-def save_checkpoint(out: Path, step: int, model: Stage2Model, optimizer, scheduler, sampler: MixtureSampler) -> Path:
-    """Write checkpoint ``step`` (updates done) atomically, then point ``last.json`` at it."""
+def save_checkpoint(out: Path, step: int, model: Stage2Model, optimizer, scheduler, sampler: MixtureSampler,
+                    config: dict[str, Any] | None = None) -> Path:
+    """Write checkpoint ``step`` (updates done) atomically, then point ``last.json`` at it.
+
+    ``config``: the run's settings (JSON), which a resume compares with its own.
+    """
     folder = out / CHECKPOINTS / f"step_{step:06d}"
     partial = PartialPath(folder)
     partial.tmp.mkdir(parents=True)
@@ -212,7 +240,7 @@ def save_checkpoint(out: Path, step: int, model: Stage2Model, optimizer, schedul
         save_file(rng, str(partial.tmp / "rng.safetensors"))
         sampler.start_step = step
         state = {"step": step, "optimizer": opt_meta, "sampler": sampler.state_dict(),
-                 "scheduler": None if scheduler is None else scheduler.state_dict()}
+                 "scheduler": None if scheduler is None else scheduler.state_dict(), "config": config}
         (partial.tmp / "training_state.json").write_text(json.dumps(state, indent=2))
         partial.commit()
     except BaseException:
@@ -222,22 +250,125 @@ def save_checkpoint(out: Path, step: int, model: Stage2Model, optimizer, schedul
     return folder
 
 
-def load_checkpoint(out: Path, model: Stage2Model, optimizer, scheduler, sampler: MixtureSampler) -> int:
-    """Restore the last checkpoint into the live objects; returns the number of updates done."""
-    last = read_json(out / CHECKPOINTS / LAST_CHECKPOINT)
-    folder = out / CHECKPOINTS / last["path"]
-    model.load_state_dict(load_file(str(folder / "model.safetensors")), strict=True)
-    state = read_json(folder / "training_state.json")
-    _load_optimizer(optimizer, load_file(str(folder / "optimizer.safetensors")), state["optimizer"])
+@dataclass
+class Resume:
+    """The checkpoint a ``--resume`` continues from (chosen and checked before any input is read)."""
+
+    folder: Path
+    state: dict[str, Any]
+    changed: dict[str, list[Any]]  # the RESUMABLE fields this run changes: field -> [saved, now]
+    skipped: list[str]  # newer checkpoints that do not load, and why
+
+
+def prepare_out(cfg: PolicyTrainConfig, out: Path, dist_info: Distributed) -> Resume | None:
+    """Refuse an ``out`` that holds a run (or clear it with ``overwrite``), or pick the checkpoint to resume.
+
+    Runs before anything is written: a refusal leaves ``out`` untouched.
+
+    Raises:
+        RunExists: ``out`` holds a run and neither ``resume`` nor ``overwrite`` is set.
+        CheckpointError: ``resume`` and no checkpoint loads (``last.json`` is not needed).
+        ConfigChangedError: ``resume`` with settings other than the checkpoint's (except ``RESUMABLE``).
+    """
+    held = check_run_folder(out, cfg.resume, cfg.overwrite, (*RUN_MARKERS, POLICY_DIR))
+    resume = None
+    if cfg.resume:
+        folder, skipped = resume_checkpoint(out / CHECKPOINTS, CHECKPOINT_FILES, "train-policy")
+        state = read_json(folder / "training_state.json")
+        changed: dict[str, list[Any]] = {}
+        if state.get("config") is None:  # written before checkpoints recorded their settings
+            log.warning("%s records no settings: the resume cannot check them against this run's", folder)
+        else:
+            refused, changed = config_changes(state["config"], _jsonable(dataclasses.asdict(cfg)), RESUMABLE)
+            refuse_changes(refused, folder)
+        if cfg.steps < int(state["step"]):
+            raise ConfigChangedError(f"--steps {cfg.steps} is below the step {state['step']} of {folder}: "
+                                     "a resume can only keep or extend the run")
+        resume = Resume(folder, state, changed, skipped)
+    elif held and dist_info.main:
+        clear_run(out, RUN_ARTIFACTS)
+    if dist_info.world_size > 1:
+        dist.barrier()
+    return resume
+
+
+def load_checkpoint(resume: Resume, model: Stage2Model, optimizer, scheduler, sampler: MixtureSampler) -> int:
+    """Restore a checkpoint into the live objects; returns the number of updates done.
+
+    Raises:
+        CheckpointError: a file does not load or does not fit this run's model.
+        NonFiniteError: its weights or optimizer moments hold NaN or Inf.
+    """
+    folder, state = resume.folder, resume.state
+    try:
+        model.load_state_dict(load_weights(folder / "model.safetensors"), strict=True)
+    except RuntimeError as e:  # missing / unexpected keys or shapes: another model than this run builds
+        raise CheckpointError(f"{folder}/model.safetensors does not fit this run's model: {e}") from e
+    _load_optimizer(optimizer, load_weights(folder / "optimizer.safetensors"), state["optimizer"])
     if scheduler is not None and state["scheduler"] is not None:
         scheduler.load_state_dict(state["scheduler"])
     sampler.load_state_dict(state["sampler"])
-    rng = load_file(str(folder / "rng.safetensors"))
+    rng = load_weights(folder / "rng.safetensors")
     torch.set_rng_state(rng["torch_cpu"])
     cuda = [rng[k] for k in sorted(rng) if k.startswith("torch_cuda_")]
     if cuda and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(cuda)
     return int(state["step"])
+
+
+def check_inputs(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None, out: Path) -> None:
+    """The cached wrist features against the datasets they stand beside, their rows, and the teacher's input.
+
+    Reads the store's index and rows only (no policy, no LeRobot dataset), so a mismatch is refused before
+    the run builds anything.
+
+    Raises:
+        DatasetMismatchError: the cache was extracted from other datasets than ``data.datasets``' ones.
+        NonFiniteError: a wrist feature row of a used dataset holds NaN or Inf.
+        TeacherMismatchError: the teacher reads another feature shape than ``data.feature_kind`` gives.
+    """
+    if cfg.data.features is None:
+        return
+    store = FeatureStore(cfg.data.features)
+    expected = getattr(teacher, "feature_shape", None)
+    kind = cfg.data.feature_kind
+    shapes = {"cls": (int(store.index["hidden_size"]),),
+              "pooled": None if store.index["pooled_shape"] is None else tuple(store.index["pooled_shape"])}
+    if expected is not None and shapes[kind] != tuple(expected):
+        fits = [k for k, shape in shapes.items() if shape == tuple(expected)]
+        hint = f"use --data.feature_kind {fits[0]}" if fits else "use the feature cache the teacher was trained on"
+        # a cls row fed to the LAM's grid input failed deep inside it with "not enough values to unpack"
+        raise TeacherMismatchError(f"--data.feature_kind {kind} gives wrist features of shape {shapes[kind]}, the "
+                                   f"teacher {cfg.teacher} reads {tuple(expected)}: {hint}")
+    names = {"umi": cfg.data.umi_dataset, "robot": cfg.data.robot_dataset}
+    for domain in cfg.data.weights():
+        root = cfg.data.datasets / names[domain]
+        if not (root / "meta/info.json").is_file() or names[domain] not in store.datasets():
+            continue  # Stage2Dataset names a missing dataset or its missing features
+        store.check_dataset(names[domain], root, WRIST_CAMERAS, memo_dir=out / "cache")
+        check_finite_features(store, names[domain], [c for c in WRIST_CAMERAS if c in store.cameras(names[domain])],
+                              kind)
+
+
+def _check_update(step: int, metrics: dict[str, float], grad_norm: float, dist_info: Distributed,
+                  device: torch.device) -> None:
+    """Stop at the first update with a non-finite loss term or gradient norm, on every rank alike.
+
+    Raises:
+        NonFiniteError: naming the update and the terms.
+    """
+    bad = {k: v for k, v in metrics.items() if not math.isfinite(v)}
+    if not math.isfinite(grad_norm):
+        bad["grad_norm"] = grad_norm
+    stop = bool(bad)
+    if dist_info.world_size > 1:  # a rank that raised alone would leave the others waiting in the next all-reduce
+        flag = torch.tensor([float(stop)], device=device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        stop = bool(flag.item())
+    if stop:
+        listed = ", ".join(f"{k}={v}" for k, v in bad.items()) or "on another rank"
+        raise NonFiniteError(f"train-policy update {step}: {listed}; nothing of it was saved or exported "
+                             "(check the inputs and the teacher, or lower --lr)")
 
 
 def plot_losses(path: Path, records: list[dict[str, Any]]) -> str:
@@ -285,7 +416,18 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
     dist_info = init_distributed(device)
     torch.manual_seed(cfg.seed + dist_info.rank)
     out = Path(cfg.out)
+    resume = prepare_out(cfg, out, dist_info)
     out.mkdir(parents=True, exist_ok=True)
+
+    # inputs first: a teacher or a cache that does not fit fails before the policy and the data are built
+    if cfg.regularizer.enabled:
+        teacher = teacher if teacher is not None else load_teacher(cfg.teacher, device)
+        teacher_delta = getattr(teacher, "delta_s", None)
+        if teacher_delta is not None and abs(teacher_delta - cfg.data.delta_s) > 1e-9:
+            raise ConfigError(f"the teacher was trained with delta_s={teacher_delta}, the data use "
+                              f"{cfg.data.delta_s}: set --data.delta_s={teacher_delta}")
+    if dist_info.main:  # one rank reads every cached row once; a failure ends the torchrun job
+        check_inputs(cfg, teacher if cfg.regularizer.enabled else None, out)
 
     # data
     policy = build_policy(cfg, device)
@@ -298,20 +440,13 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
     # model
     regularizer = None
     if cfg.regularizer.enabled:
-        teacher = teacher if teacher is not None else load_teacher(cfg.teacher, device)
-        teacher_delta = getattr(teacher, "delta_s", None)
-        if teacher_delta is not None and abs(teacher_delta - cfg.data.delta_s) > 1e-9:
-            raise ConfigError(f"the teacher was trained with delta_s={teacher_delta}, the data use "
-                              f"{cfg.data.delta_s}: set --data.delta_s={teacher_delta}")
         prefix_width = adapt_width(policy)
         regularizer = LatentRegularizer(prefix_width, teacher, cfg.regularizer).to(device)
         if hasattr(teacher, "precompute"):  # z*, Δf^W once per sample: docs/policy.md, regularizer overhead
             teacher.precompute(dataset.wrist_samples())
     model = Stage2Model(policy, regularizer)
     optimizer, scheduler, grad_clip = build_optimizer(cfg, model)
-    start = 0
-    if cfg.resume and (out / CHECKPOINTS / LAST_CHECKPOINT).is_file():
-        start = load_checkpoint(out, model, optimizer, scheduler, sampler)
+    start = 0 if resume is None else load_checkpoint(resume, model, optimizer, scheduler, sampler)
     train_model: nn.Module = model
     if dist_info.world_size > 1:
         train_model = nn.parallel.DistributedDataParallel(
@@ -325,7 +460,8 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
                                          pin_memory=device.type == "cuda",
                                          generator=torch.Generator().manual_seed(cfg.seed))
     metrics_path = out / "metrics.jsonl"
-    records = [r for r in read_jsonl(metrics_path) if r["step"] < start] if start and metrics_path.is_file() else []
+    records = [r for r in read_jsonl(metrics_path) if r["step"] < start] if start else []
+    config = _jsonable(dataclasses.asdict(cfg))
 
     # loop
     model.train()
@@ -346,6 +482,7 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
         optimizer.zero_grad(set_to_none=True)
         result.total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_([p for p in model.parameters() if p.requires_grad], grad_clip)
+        _check_update(step, result.metrics, float(grad_norm), dist_info, device)  # before the step: no NaN is saved
         optimizer.step()
         if scheduler is not None:
             scheduler.step()
@@ -356,14 +493,16 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
         bar.update(1)
         bar.set_postfix(loss=f"{record['loss']:.3f}", L_R=f"{record['loss_R']:.3f}")
         if dist_info.main and (step % cfg.save_every == 0 or step == end):
-            save_checkpoint(out, step, model, optimizer, scheduler, sampler)
+            # metrics first: a kill between the two leaves records past the checkpoint, which a resume drops
+            # and writes again (the other order lost the records between the two checkpoints)
             atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
+            save_checkpoint(out, step, model, optimizer, scheduler, sampler, config)
     bar.close()
     elapsed = time.perf_counter() - t_loop
     model.adapter.close()
     summary: dict[str, Any] = {}
     if dist_info.main:
-        policy_dir = save_policy_folder(policy, out / "policy", preprocessor, postprocessor)
+        policy_dir = save_policy_folder(policy, out / POLICY_DIR, preprocessor, postprocessor)
         last = records[-1] if records else {}
         summary = {
             "steps": step,
@@ -378,8 +517,11 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
             "regularizer": cfg.regularizer.enabled,
             "metrics": str(metrics_path),
             "losses_png": plot_losses(out / "plots/losses.png", records),
-            "config": _jsonable(dataclasses.asdict(cfg)),
+            "config": config,
         }
+        if resume is not None:  # what this run continued from and the settings it changed (RESUMABLE ones)
+            summary["resumed"] = {"checkpoint": str(resume.folder), "changed": resume.changed,
+                                  "skipped": resume.skipped}
         atomic_write_json(out / SUMMARY, summary)
     if not summary:
         return {}
