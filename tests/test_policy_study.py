@@ -101,9 +101,17 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
 
 
 def test_a_longer_run_in_the_folder_is_refused(tmp_path):
+    import json
+
+    import torch
+    from safetensors.torch import save_file
+
     cfg = Stage2StudyConfig(out=tmp_path, arms=["robot_only"], seeds=[0], steps=2)
-    last = study.run_dir(cfg, "robot_only", 0) / "checkpoints/last.json"
-    last.parent.mkdir(parents=True)
-    last.write_text('{"step": 5, "path": "step_000005"}')
+    step = study.run_dir(cfg, "robot_only", 0) / "checkpoints/step_000005"
+    step.mkdir(parents=True)
+    for name in ("model", "optimizer", "rng"):
+        save_file({"x": torch.zeros(1)}, str(step / f"{name}.safetensors"))
+    (step / "training_state.json").write_text(json.dumps({"step": 5, "config": {"steps": 5}}))
+    (step.parent / "last.json").write_text("")  # an emptied pointer: the newest intact checkpoint counts
     with pytest.raises(study.StudyError, match="5 updates"):
         study.train_run(cfg, "robot_only", 0)

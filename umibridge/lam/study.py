@@ -26,6 +26,7 @@ from umibridge.config import ConfigError, parse_config
 from umibridge.executors import ExecutorConfig
 from umibridge.geometry import ARM_ORDER as ARMS
 from umibridge.io import atomic_write_text, read_json
+from umibridge.lam.checkpoint import CHECKPOINTS, LAM_FILES, newest_intact
 from umibridge.lam.config_eval import LamEvalConfig
 from umibridge.lam.config_lam import VARIANTS, LamTrainConfig
 from umibridge.lam.metrics import spread_over_seeds
@@ -126,8 +127,11 @@ def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
 
 
 def _trained_step(run: Path) -> int:
-    latest = run / "checkpoints" / "latest.json"
-    return int(read_json(latest)["step"]) if latest.is_file() and (run / "summary.json").is_file() else -1
+    """Updates of a finished run's newest intact checkpoint (-1: no summary or no checkpoint loads)."""
+    folder, _ = newest_intact(run / CHECKPOINTS, LAM_FILES)
+    if folder is None or not (run / "summary.json").is_file():
+        return -1
+    return int(read_json(folder / "state.json")["step"])
 
 
 def train_config(cfg: StudyConfig, world: dict[str, Path], run: Path, variant: str, seed: int,
@@ -152,7 +156,7 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
             run = cfg.out / "runs" / variant / f"seed{seed}"
             step = _trained_step(run)
             if step < 0 or (cfg.steps is not None and step < cfg.steps):  # absent, killed or shorter: (re)train
-                partial = (run / "checkpoints" / "latest.json").is_file()
+                partial = newest_intact(run / CHECKPOINTS, LAM_FILES)[0] is not None
                 train.run(train_config(cfg, world, run, variant, seed, resume=partial))
                 (run / "eval" / evaluate.EVAL_FILE).unlink(missing_ok=True)
             if not (run / "eval" / evaluate.EVAL_FILE).is_file():

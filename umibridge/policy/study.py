@@ -40,11 +40,13 @@ from umibridge.geometry import (
 )
 from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, read_json
 from umibridge.lam import train as lam_train
+from umibridge.lam.checkpoint import LAM_FILES, newest_intact
 from umibridge.lam.config_lam import LamTrainConfig
 from umibridge.lam.metrics import ErrorNormalizer, arm_errors, spread_over_seeds
 from umibridge.policy import train as policy_train
 from umibridge.policy.config_policy import PolicyTrainConfig
 from umibridge.policy.config_study import ARM_PRESETS, DYNAMICS_ONLY_ARM, Stage2StudyConfig
+from umibridge.policy.train import CHECKPOINT_FILES
 
 log = logging.getLogger(__name__)
 
@@ -224,10 +226,26 @@ def run_dir(cfg: Stage2StudyConfig, arm: str, seed: int) -> Path:
     return cfg.out / "runs" / arm / f"seed{seed}"
 
 
+def _newest_state(run: Path) -> dict[str, Any] | None:
+    """``training_state.json`` of a run's newest checkpoint that loads (None: none does)."""
+    folder, _ = newest_intact(run / "checkpoints", CHECKPOINT_FILES)
+    return None if folder is None else read_json(folder / "training_state.json")
+
+
 def trained_steps(run: Path) -> int:
-    """Updates of a run's last checkpoint (-1: none)."""
-    last = run / "checkpoints" / "last.json"
-    return int(read_json(last)["step"]) if last.is_file() else -1
+    """Updates of a run's newest intact checkpoint (-1: none; a damaged ``last.json`` is not needed)."""
+    state = _newest_state(run)
+    return -1 if state is None else int(state["step"])
+
+
+def resumable(run: Path, steps: int) -> bool:
+    """Whether a run's newest checkpoint is of a run of ``steps`` updates (a killed run of this study).
+
+    A run trained for another ``--steps`` is trained again instead: its λ warm-up and ramp derive
+    from ``steps``, so ``train-policy --resume`` refuses the change (it would be half applied).
+    """
+    state = _newest_state(run)
+    return state is not None and (state.get("config") or {}).get("steps") == steps
 
 
 def is_finished(run: Path, steps: int) -> bool:
@@ -268,7 +286,7 @@ def train_run(cfg: Stage2StudyConfig, arm: str, seed: int) -> None:
         raise StudyError(f"{run} has {done} updates, the study asks {cfg.steps}: give another --out")
     if done == cfg.steps and (run / "summary.json").is_file() and (run / "policy/config.json").is_file():
         return
-    train_cfg = parse_config(PolicyTrainConfig, train_args(cfg, arm, seed, resume=done > 0),
+    train_cfg = parse_config(PolicyTrainConfig, train_args(cfg, arm, seed, resume=resumable(run, cfg.steps)),
                              prog=f"study stage2 ({arm}, seed {seed})")
     (run / EVAL_FILE).unlink(missing_ok=True)
     policy_train.run(train_cfg)
@@ -277,15 +295,15 @@ def train_run(cfg: Stage2StudyConfig, arm: str, seed: int) -> None:
 def ensure_dynamics_only_teacher(cfg: Stage2StudyConfig) -> None:
     """Train the Dynamics-Only-LAM Stage 1 run with the teacher's own settings, unless it is there."""
     target = cfg.dynamics_only_teacher
-    if (target / "checkpoints/latest.json").is_file() and (target / "summary.json").is_file():
+    started = newest_intact(target / "checkpoints", LAM_FILES)[0] is not None
+    if started and (target / "summary.json").is_file():
         return
     if not (cfg.teacher / "config.json").is_file():
         raise StudyError(f"{cfg.teacher}: no config.json; the Dynamics-Only-LAM teacher copies the teacher's settings")
     known = {f.name for f in fields(LamTrainConfig)}
     base = {k: v for k, v in read_json(cfg.teacher / "config.json").items() if k in known}
     base.update(features=str(cfg.features), datasets=cfg.datasets, pairs=cfg.pairs, filter=cfg.filter, out=target,
-                variant="dynamics_only", resume=(target / "checkpoints/latest.json").is_file(), progress=False,
-                overwrite=not (target / "checkpoints/latest.json").is_file(),
+                variant="dynamics_only", resume=started, progress=False, overwrite=not started,
                 threads=cfg.threads, stop_at=None, device=cfg.device, wandb=False, tensorboard=False)
     base.pop("report", None)
     if cfg.teacher_steps is not None:
