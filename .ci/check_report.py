@@ -35,6 +35,10 @@ def problems(report: dict, stages=STAGES) -> list[str]:
     for source, figures in convert.items():
         if isinstance(figures, dict) and "episodes" in figures and not figures["episodes"]:
             out.append(f"convert.{source}: 0 episodes")
+    policy = report.get("policy") or {}
+    if isinstance(policy, dict) and policy and not policy.get("trained_vlm_params"):
+        # the Stage 2 regularizer acts through the VLM prefix: a frozen VLM leaves it nothing to change
+        out.append(f"policy.trained_vlm_params = {policy.get('trained_vlm_params')!r}: the VLM was not trained")
     return out
 
 

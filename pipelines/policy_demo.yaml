@@ -1,7 +1,11 @@
 # Stage 2 on the demo: the tiny offline SmolVLA post-trained for a few hundred updates with the
 # Stage 1 teacher (λ warm-up and ramp shortened in proportion: 5 % / 3 % of the run, as 3k / 2k of 60k).
 out: outputs/demo/policy
-policy_type: smolvla
+policy:
+  type: smolvla
+  pretrained_path: null  # a LeRobot folder or hub id, e.g. lerobot/smolvla_base; null = the tiny offline SmolVLA
+  train_vlm: true  # the paper trains every VLA parameter (SmolVLA's own default freezes the VLM)
+  train_vision_encoder: true  # measured cost: docs/policy.md
 teacher: outputs/demo/lam
 data:
   datasets: outputs/demo/datasets

@@ -1,6 +1,10 @@
 # Stage 2, "Dynamics-Only-LAM teacher": the same regularizer with a Stage 1 teacher trained by L_dyn alone.
 out: outputs/policy/dynamics_only_teacher
-policy_type: smolvla
+policy:
+  type: smolvla
+  pretrained_path: null  # a LeRobot folder or hub id, e.g. lerobot/smolvla_base; null = the tiny offline SmolVLA
+  train_vlm: true  # the paper trains every VLA parameter (SmolVLA's own default freezes the VLM)
+  train_vision_encoder: true  # measured cost: docs/policy.md
 teacher: outputs/demo/lam_dynamics_only
 data:
   datasets: outputs/demo/datasets

@@ -1,7 +1,11 @@
 # Stage 2, "Ours": L_R + λ_A L_align + λ_D L_policy-dyn on UMI + 100 % robot data, Stage 1 teacher.
 # umibridge train-policy --config_path pipelines/policy_ours.yaml   (override any field on the command line)
 out: outputs/policy/ours
-policy_type: smolvla
+policy:
+  type: smolvla
+  pretrained_path: null  # a LeRobot folder or hub id, e.g. lerobot/smolvla_base; null = the tiny offline SmolVLA
+  train_vlm: true  # the paper trains every VLA parameter (SmolVLA's own default freezes the VLM)
+  train_vision_encoder: true  # measured cost: docs/policy.md
 teacher: outputs/demo/lam
 data:
   datasets: outputs/demo/datasets

@@ -1,6 +1,10 @@
 # Stage 2, "Ours" with 25 % of the robot episodes.
 out: outputs/policy/ours_budget25
-policy_type: smolvla
+policy:
+  type: smolvla
+  pretrained_path: null  # a LeRobot folder or hub id, e.g. lerobot/smolvla_base; null = the tiny offline SmolVLA
+  train_vlm: true  # the paper trains every VLA parameter (SmolVLA's own default freezes the VLM)
+  train_vision_encoder: true  # measured cost: docs/policy.md
 teacher: outputs/demo/lam
 data:
   datasets: outputs/demo/datasets

@@ -1,6 +1,10 @@
 # Stage 2, "Ours" with 50 % of the robot episodes (chosen by data.seed; list saved to out/episodes.json).
 out: outputs/policy/ours_budget50
-policy_type: smolvla
+policy:
+  type: smolvla
+  pretrained_path: null  # a LeRobot folder or hub id, e.g. lerobot/smolvla_base; null = the tiny offline SmolVLA
+  train_vlm: true  # the paper trains every VLA parameter (SmolVLA's own default freezes the VLM)
+  train_vision_encoder: true  # measured cost: docs/policy.md
 teacher: outputs/demo/lam
 data:
   datasets: outputs/demo/datasets

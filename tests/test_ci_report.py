@@ -20,7 +20,10 @@ def test_check_report_passes_a_full_report_and_names_what_is_wrong(tmp_path):
     check = _checker()
     good = {s: {"seconds": 1.0} for s in check.STAGES}
     good["convert"] = {"egodex": {"episodes": 3}, "hifi_umi": {"episodes": 2}}
+    good["policy"] = {"seconds": 1.0, "trained_vlm_params": 169408}
     assert check.problems(good) == []
+    frozen = {**good, "policy": {"seconds": 1.0, "trained_vlm_params": 0}}  # Stage 2 with the VLM frozen
+    assert check.problems(frozen) == ["policy.trained_vlm_params = 0: the VLM was not trained"]
     bad = {**good, "pair": {}, "features": {"stages": {"error": "OSError: boom"}},
            "convert": {"egodex": {"episodes": 0}}}
     del bad["deploy"]

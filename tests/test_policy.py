@@ -118,14 +118,24 @@ def test_vlm_folder_has_the_requested_sizes(tmp_path, sizes, image_tokens):
 
 
 def test_smolvla_base_sized_policy_builds(tmp_path):
-    """The bench's headline policy is a stock SmolVLA of smolvla_base's size (~450 M parameters, ~100 M trained)."""
+    """The bench's headline policy is a stock SmolVLA of smolvla_base's size (~450 M parameters).
+
+    As the paper trains it, every parameter but the unused LM head is trained; with SmolVLA's own
+    defaults (VLM and vision tower frozen) ~100 M are.
+    """
+    from umibridge.policy.adapters import set_trained_parts, trained_parameter_counts
+
     cfg = tiny_smolvla_config(build_tiny_vlm(tmp_path / "vlm", sizes=SMOLVLM2_500M), WRIST_KEYS, chunk_size=50,
                               num_steps=10, text_layers=SMOLVLA_VLM_LAYERS, image_size=SMOLVLM2_500M.image_size)
     policy = make_policy("smolvla", cfg)
     total = sum(p.numel() for p in policy.parameters())
-    trained = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    assert 440e6 < total < 460e6 and 90e6 < trained < 110e6, (total, trained)
+    counts = trained_parameter_counts(policy)
+    lm_head = policy.model.vlm_with_expert.vlm.lm_head.weight.numel()
+    assert 440e6 < total < 460e6 and counts["trained_vlm_params"] + counts["trained_expert_params"] == total - lm_head
     assert len(policy.model.vlm_with_expert.get_vlm_model().text_model.layers) == SMOLVLA_VLM_LAYERS
+    set_trained_parts(cfg, train_vlm=False, train_vision_encoder=False)  # SmolVLA's defaults
+    frozen = trained_parameter_counts(make_policy("smolvla", cfg))
+    assert frozen["trained_vlm_params"] == 0 and 90e6 < frozen["trained_expert_params"] < 110e6, frozen
 
 
 def test_lambda_schedule_paper_defaults():

@@ -148,6 +148,55 @@ def pi05_adapter(policy: nn.Module) -> HookedPrefixAdapter:
 
 ADAPTERS = {"smolvla": smolvla_adapter, "pi05": pi05_adapter}
 
+VLM_MODULES = {"smolvla": "model.vlm_with_expert.vlm.", "pi05": "model.paligemma_with_expert.paligemma."}
+"""Parameter-name prefix of each policy's VLM (vision tower, connector, text model, embeddings)."""
+
+
+def set_trained_parts(config: Any, train_vlm: bool, train_vision_encoder: bool) -> None:
+    """Map Stage 2's choice of trained parts onto a LeRobot SmolVLA / pi0.5 config, in place.
+
+    The paper trains every VLA parameter θ with the query head ψ ("Auxiliary losses update the query
+    head and VLM prefix, while L_R trains the standard VLA policy path"). SmolVLA's own defaults
+    (``train_expert_only=True``, ``freeze_vision_encoder=True``) freeze the whole VLM, so L_align and
+    L_policy-dyn could reach only the query head and the state projection: with them, λ = 1 and λ = 0
+    predicted actions 1.9e-6 apart on average (0.1 % of their spread) after 300 updates.
+
+    Args:
+        config: a ``SmolVLAConfig`` or ``PI05Config`` (both have the two LeRobot fields).
+        train_vlm: train the VLM (text layers, embeddings, connector): ``train_expert_only = not train_vlm``.
+        train_vision_encoder: train the vision tower too: ``freeze_vision_encoder = not train_vision_encoder``.
+
+    Raises:
+        PolicyAdapterError: the config has neither field (a policy type Stage 2 does not know).
+    """
+    if train_vision_encoder and not train_vlm:
+        raise PolicyAdapterError("the vision tower cannot train with the VLM frozen (LeRobot's train_expert_only "
+                                 "freezes the whole VLM)")
+    for name in ("train_expert_only", "freeze_vision_encoder"):
+        if not hasattr(config, name):
+            raise PolicyAdapterError(f"{type(config).__name__} has no {name!r}: cannot choose its trained parts")
+    config.train_expert_only = not train_vlm
+    config.freeze_vision_encoder = not train_vision_encoder
+
+
+def trained_parameter_counts(policy: nn.Module, head: nn.Module | None = None) -> dict[str, int]:
+    """Trained (``requires_grad``) parameters by group: VLM, the rest of the policy (expert), query head.
+
+    Returns:
+        ``{"trained_vlm_params", "trained_expert_params", "trained_head_params"}``; the "expert" group is
+        everything of the policy outside its VLM (action expert, state and action projections).
+    """
+    prefix = VLM_MODULES.get(getattr(policy, "name", None), "model.vlm_with_expert.vlm.")
+    vlm = expert = 0
+    for name, param in policy.named_parameters():
+        if param.requires_grad:
+            if name.startswith(prefix):
+                vlm += param.numel()
+            else:
+                expert += param.numel()
+    trained_head = sum(p.numel() for p in head.parameters() if p.requires_grad) if head is not None else 0
+    return {"trained_vlm_params": vlm, "trained_expert_params": expert, "trained_head_params": trained_head}
+
 
 def adapt(policy: nn.Module) -> HookedPrefixAdapter:
     """The adapter for a LeRobot policy, chosen by its registered ``name``.
@@ -196,5 +245,7 @@ __all__ = [
     "make_policy",
     "pi05_adapter",
     "pi05_available",
+    "set_trained_parts",
     "smolvla_adapter",
+    "trained_parameter_counts",
 ]

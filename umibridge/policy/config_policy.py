@@ -14,15 +14,61 @@ RESUMABLE = frozenset({"out", "steps", "stop_at", "resume", "overwrite", "save_e
 """Fields a ``--resume`` may change (see ``PolicyTrainConfig.resume``); any other change is refused."""
 
 
+POLICY_TYPES = ("smolvla", "pi05")
+
+
+@dataclass
+class PolicySpec:
+    """The VLA to post-train (``--policy.*``) and which of its parameters θ train.
+
+    The paper optimises "all VLA parameters θ and auxiliary query-head parameters ψ ... jointly":
+    the defaults train the VLM (text layers, embeddings, connector) and its vision tower beside the
+    action expert. SmolVLA's own defaults freeze the VLM (``train_expert_only=True``) and the vision
+    tower, which left the regularizer only the query head and the state projection to move: λ = 1
+    against λ = 0 changed the predicted actions by 0.1 % of their spread (docs/policy.md). Naive
+    Co-training and every other arm train exactly the same parameters, so arms differ by their
+    losses alone.
+
+    Attributes:
+        type: "smolvla" or "pi05".
+        pretrained_path: the pretrained policy to post-train: a LeRobot policy folder or a hub id
+            (``lerobot/smolvla_base``, ``lerobot/pi05_base``; downloaded through the Hugging Face
+            cache, never with ``HF_HUB_OFFLINE=1``, when it is not cached). None = a fresh tiny
+            offline SmolVLA with random weights, for tests and the demo only (its VLM folder is
+            written under ``out/tiny_vlm``).
+        train_vlm: train the VLM (LeRobot's ``train_expert_only = not train_vlm``).
+        train_vision_encoder: train the vision tower too (LeRobot's ``freeze_vision_encoder = not
+            train_vision_encoder``); None = as ``train_vlm``. It cannot train without the VLM: LeRobot's
+            ``train_expert_only`` freezes the whole VLM, vision tower included.
+    """
+
+    type: str = "smolvla"
+    pretrained_path: str | None = None
+    train_vlm: bool = True
+    train_vision_encoder: bool | None = None
+
+    def __post_init__(self) -> None:
+        if self.type not in POLICY_TYPES:
+            raise ConfigError(f"policy.type must be one of {list(POLICY_TYPES)}, got {self.type!r}")
+        if self.pretrained_path is not None:
+            self.pretrained_path = str(self.pretrained_path)
+        if self.pretrained_path is None and self.type != "smolvla":
+            raise ConfigError(f"only smolvla has a built-in tiny variant; give --policy.pretrained_path for "
+                              f"{self.type} (e.g. lerobot/pi05_base)")
+        if self.train_vision_encoder is None:
+            self.train_vision_encoder = self.train_vlm
+        if self.train_vision_encoder and not self.train_vlm:
+            raise ConfigError("policy.train_vision_encoder=true needs policy.train_vlm=true: LeRobot freezes the "
+                              "whole VLM, vision tower included, when train_expert_only is set")
+
+
 @dataclass
 class PolicyTrainConfig:
     """``umibridge train-policy``.
 
     Attributes:
         out: run folder (checkpoints, metrics, plots, the exported ``policy``).
-        policy_type: "smolvla" or "pi05".
-        policy_path: a LeRobot policy folder to post-train (None = a fresh tiny offline SmolVLA,
-            whose VLM folder is written under ``out/tiny_vlm``).
+        policy: the VLA to post-train (pretrained folder or hub id) and its trained parts (:class:`PolicySpec`).
         teacher: Stage 1 checkpoint folder (required unless ``regularizer.enabled=false``).
         data: the UMI + robot mixture.
         regularizer: query head, loss weights and λ schedule.
@@ -60,8 +106,7 @@ class PolicyTrainConfig:
     """
 
     out: Path = Path("outputs/policy")
-    policy_type: str = "smolvla"
-    policy_path: Path | None = None
+    policy: PolicySpec = field(default_factory=PolicySpec)
     teacher: Path | None = None
     data: MixtureConfig = field(default_factory=MixtureConfig)
     regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
@@ -79,14 +124,10 @@ class PolicyTrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("out", "policy_path", "teacher"):
+        for name in ("out", "teacher"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 setattr(self, name, Path(value))
-        if self.policy_type not in ("smolvla", "pi05"):
-            raise ConfigError(f"policy_type must be 'smolvla' or 'pi05', got {self.policy_type!r}")
-        if self.policy_path is None and self.policy_type != "smolvla":
-            raise ConfigError("only smolvla has a built-in tiny variant; give policy_path for pi05")
         if self.regularizer.enabled and self.teacher is None:
             raise ConfigError("the regularizer needs a Stage 1 teacher checkpoint (--teacher=DIR), "
                               "or --regularizer.enabled=false for Naive Co-training")

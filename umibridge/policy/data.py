@@ -30,7 +30,8 @@ import torch
 from umibridge.config import ConfigError, InputError
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import ARM_ORDER
-from umibridge.io import atomic_write_json
+from umibridge.io import arrow_values, atomic_write_json
+from umibridge.schema import ACTION_KEY, STATE_KEY
 
 log = logging.getLogger(__name__)
 
@@ -304,11 +305,36 @@ class Stage2Dataset(torch.utils.data.Dataset):
         atomic_write_json(path, self.selection())
         return Path(path)
 
-    def stats(self) -> dict[str, dict[str, Any]]:
-        """Normalization statistics pooled over the used datasets (LeRobot's own aggregation)."""
-        from lerobot.datasets.compute_stats import aggregate_stats
+    def stats(self, keys: Sequence[str] = (STATE_KEY, ACTION_KEY)) -> dict[str, dict[str, np.ndarray]]:
+        """Normalization statistics of ``keys`` over the training episodes of this mixture, both domains.
 
-        return aggregate_stats([ds.meta.stats for ds in self.datasets.values()])
+        LeRobot's ``meta.stats`` cover every episode of a dataset, the held-out robot episodes too
+        (measured up to 0.94 std away from the training-only statistics on the demo world): a policy
+        normalised with them has seen test data. Here each training episode's rows are summarised with
+        LeRobot's own ``get_feature_stats`` (min, max, mean, std, quantiles) and the episodes are pooled
+        with its ``aggregate_stats``, so memory stays one episode's rows. The statistics go into the
+        policy's normaliser and are saved with it; images need none (SmolVLA and pi0.5 normalise them
+        with IDENTITY).
+
+        Args:
+            keys: the numeric columns to summarise (the policy's state and action).
+        """
+        from lerobot.datasets.compute_stats import aggregate_stats, get_feature_stats
+
+        per_episode = []
+        for dom in self.domains:
+            ds = self.datasets[dom.name]
+            table = ds.hf_dataset.data  # the Arrow table LeRobot memory-maps: no copy of the dataset
+            for ep in dom.episodes:
+                row = ds.meta.episodes[ep]
+                start, stop = int(row["dataset_from_index"]), int(row["dataset_to_index"])
+                part = table.slice(start, stop - start)
+                stats = {}
+                for key in keys:
+                    values = arrow_values(part.column(key)).reshape(stop - start, -1)
+                    stats[key] = get_feature_stats(values, axis=0, keepdims=False)
+                per_episode.append(stats)
+        return aggregate_stats(per_episode)
 
 
 def wrist_sample(store: Any, dataset: str, episode: int, row: int, next_row: int, active: np.ndarray,

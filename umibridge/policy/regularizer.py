@@ -161,13 +161,30 @@ class LatentRegularizer(nn.Module):
         teacher: the frozen Stage 1 teacher.
         config: head sizes and loss options.
         num_arms: arms per sample.
+        init_seed: initialise the head from its own generator seeded with this, leaving the caller's
+            torch RNG exactly where it was (None: from the global RNG, advancing it). Stage 2 passes
+            one, so that Naive Co-training (no head) and Ours start from the same policy weights and
+            draw the same flow-matching noise: they differ by the regularizer alone. Built from the
+            global RNG, the head's init shifted the noise stream of every later update (Ours and
+            Dynamics-Only both 0.003 from Naive in every column, with the regularizer unable to act).
     """
 
-    def __init__(self, prefix_width: int, teacher: FrozenTeacher, config: RegularizerConfig, num_arms: int = 2) -> None:
+    def __init__(self, prefix_width: int, teacher: FrozenTeacher, config: RegularizerConfig, num_arms: int = 2,
+                 init_seed: int | None = None) -> None:
         super().__init__()
         self.config = config
-        self.head = QueryHead(prefix_width, teacher.latent_dim, num_arms, config.head_width, config.head_layers,
-                              config.head_heads)
+
+        def build() -> QueryHead:
+            return QueryHead(prefix_width, teacher.latent_dim, num_arms, config.head_width, config.head_layers,
+                             config.head_heads)
+
+        if init_seed is None:
+            self.head = build()
+        else:
+            # built on CPU: only the CPU generator is seeded (torch.manual_seed would reseed CUDA's too)
+            with torch.random.fork_rng(devices=[]):
+                torch.default_generator.manual_seed(init_seed)
+                self.head = build()
         self.__dict__["teacher"] = teacher  # bypasses nn.Module registration: not a submodule, not in state_dict
 
     def forward(self, prefix: Tensor, prefix_mask: Tensor, f_t: Tensor, f_next: Tensor, arm_mask: Tensor,

@@ -182,6 +182,8 @@ def tiny_smolvla_config(
     device: str = "cpu",
     text_layers: int = TINY_TEXT_LAYERS,
     image_size: int = TINY_IMAGE_SIZE,
+    train_vlm: bool = True,
+    train_vision_encoder: bool = True,
 ):
     """A ``SmolVLAConfig`` for the VLM in ``vlm_dir`` with the given cameras and 20-D state/action.
 
@@ -196,15 +198,21 @@ def tiny_smolvla_config(
         text_layers: text layers SmolVLA keeps (``num_vlm_layers``): the tiny VLM's depth, or
             :data:`SMOLVLA_VLM_LAYERS` for :data:`SMOLVLM2_500M`.
         image_size: the VLM's image side (``VlmSizes.image_size``).
+        train_vlm: train the VLM's text layers, embeddings and connector (the paper trains every VLA
+            parameter; SmolVLA's own default, ``train_expert_only=True``, freezes them):
+            :func:`umibridge.policy.adapters.set_trained_parts`.
+        train_vision_encoder: train the vision tower too.
     """
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+    from umibridge.policy.adapters import set_trained_parts
 
     ensure_num2words()
     image = (3, image_size, image_size)
     inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=image) for k in image_keys}
     inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
-    return SmolVLAConfig(
+    config = SmolVLAConfig(
         vlm_model_name=str(vlm_dir),
         load_vlm_weights=False,
         num_vlm_layers=text_layers,  # it truncates text layers[:n]; the default 16 would keep all 4 tiny ones silently
@@ -222,3 +230,5 @@ def tiny_smolvla_config(
         device=device,
         push_to_hub=False,
     )
+    set_trained_parts(config, train_vlm=train_vlm, train_vision_encoder=train_vision_encoder)
+    return config

@@ -30,6 +30,7 @@ import json
 import logging
 import math
 import os
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,7 +46,7 @@ from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
-from umibridge.config import ConfigError
+from umibridge.config import ConfigError, InputError, one_line
 from umibridge.executors import available_cores
 from umibridge.features.store import FeatureStore
 from umibridge.io import PartialPath, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
@@ -63,13 +64,14 @@ from umibridge.lam.checkpoint import (
     resume_checkpoint,
 )
 from umibridge.plotting import pyplot
-from umibridge.policy.adapters import adapt, make_policy
+from umibridge.policy.adapters import adapt, make_policy, set_trained_parts, trained_parameter_counts
 from umibridge.policy.config_policy import RESUMABLE, PolicyTrainConfig
 from umibridge.policy.data import WRIST_CAMERAS, MixtureSampler, Stage2Dataset
 from umibridge.policy.export import save_policy_folder
 from umibridge.policy.regularizer import LatentRegularizer, stage2_loss
 from umibridge.policy.teacher import FrozenTeacher, TeacherMismatchError, load_teacher
 from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+from umibridge.schema import ACTION_KEY, STATE_KEY
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +83,8 @@ CHECKPOINT_FILES = ("model.safetensors", "optimizer.safetensors", "rng.safetenso
 POLICY_DIR = "policy"
 RUN_ARTIFACTS = (SUMMARY, "metrics.jsonl", CHECKPOINTS, POLICY_DIR, "plots", "episodes.json", "tiny_vlm", "eval")
 """What ``--overwrite`` deletes of an old run (``cache/``, derived from the datasets and checked, stays)."""
-REPORT_FIGURES = ("steps", "steps_per_s", "final", "policy", "policy_type", "regularizer", "held_out", "losses_png")
+REPORT_FIGURES = ("steps", "steps_per_s", "final", "policy", "policy_type", "pretrained_path", "regularizer",
+                  "trained_vlm_params", "trained_expert_params", "trained_head_params", "held_out", "losses_png")
 
 
 @dataclass
@@ -163,19 +166,97 @@ def _metadata(cfg: PolicyTrainConfig) -> list[Any]:
     return [LeRobotDatasetMetadata(names[d], root=cfg.data.datasets / names[d]) for d in cfg.data.weights()]
 
 
+class PretrainedPolicyError(InputError):
+    """``--policy.pretrained_path`` is neither a LeRobot policy folder nor a hub id that can be had here."""
+
+
+HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")  # "org/name": lerobot/smolvla_base
+PRETRAINED_FILES = ("config.json", "model.safetensors")
+PRETRAINED_PATTERNS = ["*.json", "*.safetensors"]  # config, weights, processors and their normaliser states
+
+
+def resolve_pretrained(path_or_id: str) -> Path:
+    """The local folder of a pretrained policy: ``path_or_id`` itself, or its hub snapshot.
+
+    A hub id is fetched through the Hugging Face cache (``huggingface_hub.snapshot_download``: the
+    config, weights and processor files only). With ``HF_HUB_OFFLINE=1`` only a cached snapshot is
+    used; a missing one is an error naming the id and how to get it, never a hang or a traceback.
+
+    Raises:
+        PretrainedPolicyError: no such folder, a folder without the policy files, or a hub id that
+            cannot be had (offline and not cached, unknown repository, network failure).
+    """
+    local = Path(path_or_id).expanduser()
+    if not local.exists() and HUB_ID.match(path_or_id) and not path_or_id.startswith("."):
+        from huggingface_hub import constants, snapshot_download
+
+        try:
+            local = Path(snapshot_download(path_or_id, allow_patterns=PRETRAINED_PATTERNS))
+        except Exception as e:  # LocalEntryNotFoundError, RepositoryNotFoundError, HTTP and network errors
+            offline = " (HF_HUB_OFFLINE=1: only the local cache is read)" if constants.HF_HUB_OFFLINE else ""
+            raise PretrainedPolicyError(
+                f"--policy.pretrained_path {path_or_id}: not a local folder, and the hub snapshot could not be had"
+                f"{offline}: {type(e).__name__}: {one_line(e)[:300]}. Download it first "
+                f"(huggingface-cli download {path_or_id}) or give a policy folder") from None
+    if not local.is_dir():
+        state = "is not a folder" if local.exists() else "does not exist"
+        raise PretrainedPolicyError(f"--policy.pretrained_path {path_or_id} {state}: expected a LeRobot policy folder "
+                                    "(config.json, model.safetensors) or a hub id such as lerobot/smolvla_base")
+    missing = [f for f in PRETRAINED_FILES if not (local / f).is_file()]
+    if missing:
+        raise PretrainedPolicyError(f"--policy.pretrained_path {path_or_id}: {local} lacks {', '.join(missing)} "
+                                    "(a folder written by LeRobot's save_pretrained, or our exported policy/)")
+    return local
+
+
+def _dataset_features(cfg: PolicyTrainConfig) -> dict[str, Any]:
+    """Policy features of the mixture: the cameras every used dataset has, the state and the action."""
+    from lerobot.datasets.utils import dataset_to_policy_features
+
+    metas = _metadata(cfg)
+    cameras = set.intersection(*[set(m.camera_keys) for m in metas])
+    features = dataset_to_policy_features(metas[0].features)
+    return {k: v for k, v in features.items() if k in cameras or k in (STATE_KEY, ACTION_KEY)}
+
+
 def build_policy(cfg: PolicyTrainConfig, device: torch.device) -> nn.Module:
-    """The policy to post-train: a pretrained folder, or a fresh tiny SmolVLA over the datasets' shared cameras."""
-    if cfg.policy_path is not None:
-        pcfg = PreTrainedConfig.from_pretrained(cfg.policy_path)
+    """The policy to post-train, with the parts ``cfg.policy`` trains (:func:`set_trained_parts`).
+
+    A pretrained policy (folder or hub id, :func:`resolve_pretrained`) keeps its weights and reads the
+    mixture's features, as ``lerobot-train`` does for a pretrained policy on a new dataset: its
+    outputs are the datasets' action, its inputs the cameras every used dataset has plus the state
+    (SmolVLA and pi0.5 embed each camera with the same vision tower, so camera names carry no
+    weights). Without one, a fresh tiny SmolVLA over those cameras (tests and the demo).
+
+    Raises:
+        PretrainedPolicyError: see :func:`resolve_pretrained`; or its type is not ``policy.type``.
+    """
+    spec = cfg.policy
+    if spec.pretrained_path is not None:
+        folder = resolve_pretrained(spec.pretrained_path)
+        pcfg = PreTrainedConfig.from_pretrained(folder)
+        if pcfg.type != spec.type:
+            raise PretrainedPolicyError(f"--policy.pretrained_path {spec.pretrained_path} is a {pcfg.type!r} policy, "
+                                        f"--policy.type is {spec.type!r}")
+        features = _dataset_features(cfg)
+        pcfg.output_features = {k: v for k, v in features.items() if k == ACTION_KEY}
+        pcfg.input_features = {k: v for k, v in features.items() if k != ACTION_KEY}
         pcfg.device = device.type
-        return get_policy_class(cfg.policy_type).from_pretrained(cfg.policy_path, config=pcfg).to(device)
+        set_trained_parts(pcfg, spec.train_vlm, spec.train_vision_encoder)
+        return get_policy_class(spec.type).from_pretrained(folder, config=pcfg).to(device)
     metas = _metadata(cfg)
     image_keys = sorted(set.intersection(*[set(m.camera_keys) for m in metas]))
     tasks = [t for m in metas for t in m.tasks.index]
     vlm = (cfg.out / "tiny_vlm").resolve()  # absolute: the exported policy's config names it, from any cwd
     if not (vlm / "config.json").is_file():
         build_tiny_vlm(vlm, corpus=tasks)
-    return make_policy("smolvla", tiny_smolvla_config(vlm, image_keys, device=device.type)).to(device)
+    return make_policy("smolvla", tiny_smolvla_config(vlm, image_keys, device=device.type, train_vlm=spec.train_vlm,
+                                                      train_vision_encoder=spec.train_vision_encoder)).to(device)
+
+
+def head_init_seed(seed: int) -> int:
+    """Seed of the query head's own init generator (:class:`LatentRegularizer` ``init_seed``): same on every rank."""
+    return (seed * 1_000_003 + 17) % (2**63)
 
 
 def build_optimizer(cfg: PolicyTrainConfig, model: Stage2Model):
@@ -441,7 +522,9 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
     regularizer = None
     if cfg.regularizer.enabled:
         prefix_width = adapt_width(policy)
-        regularizer = LatentRegularizer(prefix_width, teacher, cfg.regularizer).to(device)
+        # its own generator: Naive (no head) and Ours start from the same policy and draw the same noise
+        regularizer = LatentRegularizer(prefix_width, teacher, cfg.regularizer,
+                                        init_seed=head_init_seed(cfg.seed)).to(device)
         if hasattr(teacher, "precompute"):  # z*, Δf^W once per sample: docs/policy.md, regularizer overhead
             teacher.precompute(dataset.wrist_samples())
     model = Stage2Model(policy, regularizer)
@@ -513,7 +596,9 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
             "final": {k: last[k] for k in ("loss", "loss_R", "loss_align", "loss_policy_dyn") if k in last},
             "policy": str(policy_dir),
             "held_out": dataset.selection()["held_out"],
-            "policy_type": cfg.policy_type,
+            "policy_type": cfg.policy.type,
+            "pretrained_path": cfg.policy.pretrained_path,
+            **trained_parameter_counts(policy, None if regularizer is None else regularizer.head),
             "regularizer": cfg.regularizer.enabled,
             "metrics": str(metrics_path),
             "losses_png": plot_losses(out / "plots/losses.png", records),

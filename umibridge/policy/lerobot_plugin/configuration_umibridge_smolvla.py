@@ -30,8 +30,14 @@ class UmibridgeSmolVLAConfig(SmolVLAConfig):
         filter_path: ``umibridge filter`` output (None = every arm active).
         feature_kind: "pooled" or "cls".
         delta_s: Δ of the teacher, seconds.
+        train_expert_only: SmolVLA's field; False here (SmolVLA's own default is True), because the paper
+            trains every VLA parameter and a frozen VLM leaves the regularizer nothing to change but the
+            query head and the state projection (docs/policy.md).
+        freeze_vision_encoder: SmolVLA's field; False here for the same reason (the vision tower is part of θ).
     """
 
+    train_expert_only: bool = False
+    freeze_vision_encoder: bool = False
     teacher_path: str | None = None
     features_path: str | None = None
     dataset_root: str | None = None
