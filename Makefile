@@ -57,13 +57,14 @@ pairs: $(STAMP)
 lam: $(STAMP)
 	$(BIN)/umibridge train-lam --config_path pipelines/lam_cpu_small.yaml --features $(OUT)/features \
 		--datasets $(OUT)/datasets --pairs $(OUT)/pairs --filter $(OUT)/filter --out $(OUT)/lam \
-		--seed $(SEED) --threads 1
+		--seed $(SEED) --threads 1 --overwrite true
 
+# Stage 1 and 2 targets retrain on each call (--overwrite true): a trainer refuses an --out that holds a run.
 # Stage 2 (needs `make lam`): the tiny SmolVLA on hifi_umi + marvin for 300 updates with the Stage 1 teacher.
 policy: $(STAMP)
 	$(BIN)/umibridge train-policy --config_path pipelines/policy_demo.yaml --teacher $(OUT)/lam \
 		--data.datasets $(OUT)/datasets --data.features $(OUT)/features --data.filter $(OUT)/filter \
-		--out $(OUT)/policy --seed $(SEED)
+		--out $(OUT)/policy --seed $(SEED) --overwrite true
 
 publish: $(STAMP)
 	$(BIN)/umibridge publish $(OUT)/datasets/hifi_umi --repo-id local/umibridge-demo-hifi-umi --dry-run
@@ -74,9 +75,12 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# Every bench runs even when one fails (an impossible ratio, a crash); the failed ones are listed at the end.
 bench: $(STAMP)
 	@mkdir -p outputs/bench
-	@set -e; for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b; done
+	@failed=""; for b in benchmarks/bench_*.py; do echo "== $$b"; \
+		$(BIN)/python $$b || failed="$$failed $$(basename $$b .py)"; done; \
+	if [ -n "$$failed" ]; then echo "make bench: failed:$$failed" >&2; exit 1; fi
 
 lint: $(STAMP)
 	$(BIN)/ruff check umibridge tests pipelines benchmarks

@@ -2,22 +2,51 @@
 
 Writes two files:
 
-* ``outputs/bench/features.json``: ratio = end-to-end frames/s (PyAV decode -> preprocess -> model ->
-  shard write, through ``extract_shard``) / model-only frames/s (preprocess + model on pre-decoded
-  uint8 tensors, same batch size). Target >= 0.9: decoding and writing hide behind the model.
+* ``outputs/bench/features.json``: ratio = end-to-end frames per CPU second (PyAV decode -> preprocess
+  -> model -> shard write, through ``extract_shard``) / model-only frames per CPU second (preprocess +
+  model on pre-decoded uint8 tensors, same batch size), torch on one thread. Target >= 0.9: decoding
+  and writing cost at most ~10 % of the model. ``wall_ratio`` is the same per wall second: with a
+  core to spare, how much of that cost the engine's threads hide.
 * ``outputs/bench/feature_reads.json``: ratio = random (t, t+Δ) pair samples/s from the cache
   (``FeatureStore.sample_pairs``, full patch grids, fp16) / the same pairs from the LeRobot dataset
   (``LeRobotDataset`` decode of both frames, torchcodec where FFmpeg's libraries load, else pyav,
   + the encoder). Target >= 10. Also GB/s read.
 
 Both arms of each ratio run in this process on the same model, data and batch size: >= 2 s of work
-per arm, 5 interleaved rounds, the median round ratio (benchmarks/timing.py). End to end runs the model
-on the same frames plus the decode and the write, so a ratio above 1.05 is impossible and fails the bench.
+per arm, 5 interleaved rounds (11 for the features ratio), the median round ratio (benchmarks/timing.py).
+End to end runs the model on the same frames plus the decode and the write, so a features ratio above
+1.05 (beyond the measurement's noise, below) is impossible and fails the bench.
+
+Why the features ratio is timed in small, alternating calls: with one whole-dataset call per arm per
+round (48 frames, 5.7-18 s a call on a shared 2-core box at load 2 to 7), whatever else ran on the box
+during one arm's call did not run during the other's; the per-round ratios spread from 0.53 to 1.50 and
+a median came out at an impossible 1.196, which stopped `make bench`. Each call is now one episode (16
+frames, 2 batches: the decode of the second still overlaps the model on the first), and each round
+alternates the arms SLICES times in ABBA order, so both see the same load (with 24-frame episodes the
+rounds spread from 0.66 to 1.04, median 0.986, but took 19-64 s per arm at that load: 9 min in all).
+That was not enough: per wall second, with torch on 2 threads on the 2 shared cores, the rounds still
+spread from 0.93 to 1.056 (median 1.002, two rounds at the bound), and per CPU second from 0.93 to
+1.08: a torch thread waits, spinning, for its preempted sibling. On one torch thread nothing spins, and
+the CPU seconds of this process are the work of both arms whatever else shares the cores, so the ratio
+is per CPU second (as bench_policy_overhead's; the other benches run torch on one thread too), where
+end to end cannot beat the model alone. Pinning the arms to one core would add nothing: they already
+share one process, affinity mask and thread pool, and CPU seconds do not count the time others take.
+Even so, on that box (a 2-vCPU KVM guest) one call's CPU seconds jump by up to 13 % now and then (5
+rounds of 4 slices: rounds 0.99 to 1.16, median 1.036), while the true cost of end to end over the model
+is ~2 % (measured: 16 frames decoded in 37-80 ms and written in 2 ms beside 3.0-3.4 s of the model).
+Hence many short rounds (each baseline, ours, ours, baseline) and their median, which a burst in one
+round does not move; and still (11 rounds: 0.94 to 1.14, median 1.014, its standard error 0.033) a
+median can pass 1.05 by noise alone, so only a median above 1.05 by more than NOISE_Z standard errors
+of the median (from the rounds' spread, ``ratio_standard_error``) is impossible: 1.08 to 1.14 on that
+box, ~1.06 where the rounds agree to within 1 %. A real fault (end to end skipping frames, timing the
+wrong thing) lands far above it.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -28,7 +57,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from timing import check, compare  # noqa: E402  (benchmarks/timing.py: the bench contract)
+from timing import check, compare, median_standard_error  # noqa: E402  (benchmarks/timing.py: the bench contract)
 
 from umibridge.features.cache import ShardKey  # noqa: E402
 from umibridge.features.encoder import DinoEncoder  # noqa: E402
@@ -41,9 +70,13 @@ OUT = REPO / "outputs" / "bench"
 # The reader a LeRobot user gets: torchcodec where FFmpeg's libraries load (LeRobot's own default),
 # else PyAV, whose LeRobot path reopens the video for every frame (docs/policy.md: 3 ms per open).
 BASELINE_VIDEO_BACKEND = default_video_backend()
-FPS, EPISODES, FRAMES, BATCH, DELTA_S = 10, 2, 24, 8, 1.0
+FPS, EPISODES, FRAMES, BATCH, DELTA_S = 10, 4, 16, 8, 1.0  # a call of an arm: one episode, 2 batches
 BASELINE_PAIRS, CACHE_BATCH = 4, 64
 MAX_END_TO_END_RATIO = 1.05  # end to end does the model-only work and more; 5 % for timer noise
+SLICES = 2  # alternations of the two feature arms per round (a call: one episode)
+FEATURE_REPEATS = 11  # rounds of the features comparison: its median ignores up to 5 burst-hit rounds
+FEATURE_THREADS = 1  # torch threads of the features comparison (see the module docstring)
+NOISE_Z = 2.0  # standard errors of the median above MAX_END_TO_END_RATIO before a ratio is impossible
 
 
 def make_dataset(root: Path) -> Path:
@@ -82,11 +115,13 @@ def model_only(encoder: DinoEncoder, frames: np.ndarray) -> None:
         cls_tok.half().numpy(), grid.half().numpy()
 
 
-def end_to_end(encoder: DinoEncoder, videos: DatasetVideos, out: Path) -> tuple[float, dict]:
-    key = ShardKey("bench", "-", "head", (0, EPISODES - 1), encoder.identity.encoder_id, "-", "-", "fp16")
+def end_to_end(encoder: DinoEncoder, episode, out: Path) -> tuple[float, dict]:
+    """One episode's shard through the stage's engine: decode -> preprocess -> model -> shard write."""
+    i = episode.episode_index
+    key = ShardKey("bench", "-", "head", (i, i), encoder.identity.encoder_id, "-", "-", "fp16")
     _, times = extract_shard(
         encoder,
-        videos.episodes["head"],
+        [episode],
         out / "shard.safetensors",
         key,
         pool="full",
@@ -125,20 +160,41 @@ def main() -> int:
         tmp = Path(tmp)
         videos = DatasetVideos.open(make_dataset(tmp / "bench"))
         encoder = DinoEncoder.load("random-vit-s14")
-        frames = np.concatenate([f for ep in videos.episodes["head"] for _, f in decode_episode(ep, chunk=BATCH)])
-        rounds = iter(range(10**6))
+        episodes = videos.episodes["head"]
+        decoded = [np.concatenate([f for _, f in decode_episode(ep, chunk=BATCH)]) for ep in episodes]
+        frames = np.concatenate(decoded)
+        e2e_calls, model_calls = itertools.count(), itertools.count()  # each arm cycles through the episodes
         stages: dict = {}
 
         def e2e() -> float:
             nonlocal stages
-            _, stages = end_to_end(encoder, videos, tmp / f"e2e{next(rounds)}")
-            return len(frames)
+            n = next(e2e_calls)
+            out = tmp / "e2e"
+            shutil.rmtree(out, ignore_errors=True)  # the previous call's shard (5 MB): < 1 ms of this arm
+            _, stages = end_to_end(encoder, episodes[n % len(episodes)], out)
+            return len(decoded[n % len(episodes)])
 
-        timed = compare(ours=e2e, baseline=lambda: (model_only(encoder, frames), len(frames))[1])
-        ratio = check(timed["ratio"], high=MAX_END_TO_END_RATIO, why="end to end includes the model-only work")
+        def model() -> float:
+            ep_frames = decoded[next(model_calls) % len(episodes)]
+            model_only(encoder, ep_frames)
+            return len(ep_frames)
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(FEATURE_THREADS)
+        try:
+            timed = compare(ours=e2e, baseline=model, repeats=FEATURE_REPEATS, slices=SLICES, clock="cpu")
+        finally:
+            torch.set_num_threads(threads)  # the cache-read comparison below runs as before
+        se = median_standard_error(timed["ratios"])
+        impossible_above = MAX_END_TO_END_RATIO + NOISE_Z * se
+        ratio = check(timed["ratio"], high=impossible_above,
+                      why=f"per CPU second, end to end does the model-only work and more ({MAX_END_TO_END_RATIO} + "
+                          f"{NOISE_Z} x the median's standard error {se:.3f})")
         features = {
             **timed,
             "ratio": ratio,
+            "ratio_standard_error": se,
+            "impossible_above": impossible_above,
             "end_to_end_frames_per_s": timed["ours_throughput"]["median"],
             "model_only_frames_per_s": timed["baseline_throughput"]["median"],
             "stages_last_end_to_end": stages,
@@ -146,9 +202,10 @@ def main() -> int:
             "image_size": 224,
             "batch_size": BATCH,
             "frames": len(frames),
+            "frames_per_call": [len(d) for d in decoded],
             "pool": "full",
             "dtype": "fp16",
-            "torch_threads": torch.get_num_threads(),
+            "torch_threads": FEATURE_THREADS,
             "device": "cpu",
         }
 
@@ -191,7 +248,8 @@ def main() -> int:
         f"feature_reads: ratio={reads['ratio']:.1f} (cache (t, t+Δ) pairs/s over LeRobot decode + encoder pairs/s; "
         f"{reads['cache_gb_per_s']:.2f} GB/s)"
     )
-    print(f"features: ratio={ratio:.3f} (end-to-end frames/s over model-only frames/s, {encoder.identity.encoder_id})")
+    print(f"features: ratio={ratio:.3f} (end-to-end frames per CPU second over model-only frames per CPU second, "
+          f"1 torch thread, {features['model']}; per wall second {timed['wall_ratio']:.3f})")
     return 0
 
 

@@ -5,6 +5,12 @@ has), the two arms alternate for ``repeats`` rounds so that load bursts on a sha
 alike, and the ratio is the median of the per-round throughput ratios; min / median / max of every
 arm are reported beside it. A ratio outside what physics allows fails the bench (:func:`check`).
 
+A round can also alternate the arms within itself (``slices``): each arm's calls of the round are
+split into that many slices, run in ABBA order (baseline, ours, ours, baseline, ...), so that load
+which changes within a round, not only between rounds, hits both arms alike. bench_features needed it:
+with one call (5.7-18 s) per arm per round on a shared 2-core box (load 2 to 7), its per-round
+end-to-end / model-only ratios spread from 0.53 to 1.50, and one median came out at an impossible 1.196.
+
 Each round also records the process's CPU seconds. For arms that run on one thread, the ratio of
 throughputs per CPU second (``clock="cpu"``) is what the code costs even where other jobs share the
 cores: at load 16 on 2 cores, the wall-clock rounds of one comparison (bench_policy_overhead) spread
@@ -66,7 +72,8 @@ def measure(fn: Callable[[], float], repeats: int = REPEATS, min_seconds: float 
 
 
 def compare(ours: Callable[[], float], baseline: Callable[[], float], repeats: int = REPEATS,
-            min_seconds: float = MIN_SECONDS, calls: int | None = None, clock: str = "wall") -> dict:
+            min_seconds: float = MIN_SECONDS, calls: int | None = None, clock: str = "wall",
+            slices: int = 1) -> dict:
     """Interleaved throughput of two arms; ``ratio`` = median over rounds of ours ÷ baseline throughput.
 
     Args:
@@ -79,6 +86,9 @@ def compare(ours: Callable[[], float], baseline: Callable[[], float], repeats: i
             the bench (:class:`TooLittleWork`). None: calibrated per arm after a warm-up call.
         clock: "wall" (throughput per second) or "cpu" (per CPU second of this process, for arms
             on one thread; see the module docstring) for ``ratio``.
+        slices: alternations of the two arms within each round (ABBA order; see the module
+            docstring); each arm then makes at least ``slices`` calls per round. 1: each arm's calls
+            of a round run in one block.
 
     Returns:
         ``ratio`` (by ``clock``), ``ratios`` (per round), ``wall_ratio`` / ``cpu_ratio`` and their
@@ -87,15 +97,26 @@ def compare(ours: Callable[[], float], baseline: Callable[[], float], repeats: i
     """
     if clock not in ("wall", "cpu"):
         raise ValueError(f"clock must be 'wall' or 'cpu', not {clock!r}")
+    if slices < 1:
+        raise ValueError(f"slices must be >= 1, not {slices}")
     fns = {"baseline": baseline, "ours": ours}
-    per_round = {k: calls if calls is not None else calibrate(fn, min_seconds, clock) for k, fn in fns.items()}
+    per_round = {k: max(slices, calls if calls is not None else calibrate(fn, min_seconds, clock))
+                 for k, fn in fns.items()}
     rounds: dict[str, list[tuple[float, float]]] = {"ours": [], "baseline": []}
     cpu: dict[str, list[float]] = {"ours": [], "baseline": []}
     for _ in range(repeats):
-        for name, fn in fns.items():
-            c0 = time.process_time()
-            rounds[name].append(run_calls(fn, per_round[name]))
-            cpu[name].append(time.process_time() - c0)
+        totals = {name: [0.0, 0.0, 0.0] for name in fns}  # seconds, work, CPU seconds of this round
+        for k in range(slices):
+            for name in (fns if k % 2 == 0 else reversed(fns)):  # ABBA: a drift within the round cancels
+                share, extra = divmod(per_round[name], slices)
+                c0 = time.process_time()
+                seconds, work = run_calls(fns[name], share + (k < extra))
+                totals[name][2] += time.process_time() - c0
+                totals[name][0] += seconds
+                totals[name][1] += work
+        for name, (seconds, work, cpu_seconds) in totals.items():
+            rounds[name].append((seconds, work))
+            cpu[name].append(cpu_seconds)
     shortest = min(s for r in rounds.values() for s, _ in r)
     if calls is not None and shortest < min_seconds:  # calibrated arms aim at 1.1x min_seconds already
         raise TooLittleWork(f"a round ran {shortest:.2f} s < {min_seconds} s: give each call more work")
@@ -107,12 +128,22 @@ def compare(ours: Callable[[], float], baseline: Callable[[], float], repeats: i
         "ratio": median(ratios[clock]), "ratios": ratios[clock], "clock": clock,
         "wall_ratio": median(ratios["wall"]), "wall_ratios": ratios["wall"],
         "cpu_ratio": median(ratios["cpu"]), "cpu_ratios": ratios["cpu"],
-        "repeats": repeats, "min_seconds": min_seconds,
+        "repeats": repeats, "min_seconds": min_seconds, "slices": slices,
         **{f"{k}_calls_per_round": per_round[k] for k in ("ours", "baseline")},
         **{f"{k}_seconds": spread([s for s, _ in rounds[k]]) for k in rounds},
         **{f"{k}_cpu_seconds": spread(cpu[k]) for k in cpu},
         **{f"{k}_throughput": spread(throughput[k]) for k in throughput},
     }
+
+
+def median_standard_error(values: list[float]) -> float:
+    """Standard error of the median of ``values``, from their spread (robust: 1.4826 x the median absolute
+    deviation stands for the standard deviation, so one burst-hit round does not inflate it)."""
+    if len(values) < 2:
+        return float("inf")
+    mid = median(values)
+    sigma = 1.4826 * median(abs(v - mid) for v in values)
+    return 1.2533 * sigma / len(values) ** 0.5  # sqrt(pi / 2): the median's efficiency for normal noise
 
 
 def check(ratio: float, low: float | None = None, high: float | None = None, why: str = "") -> float:

@@ -1,17 +1,22 @@
-"""The cluster executors end to end: Slurm through datatrove's real submission code on a FAKE Slurm (no
-cluster here), Ray on a local Ray cluster where ``ray`` is installed (``pip install .[ray]``; skipped otherwise)."""
+"""The executors end to end: Slurm through datatrove's real submission code on a FAKE Slurm (no
+cluster here), Ray on a local Ray cluster where ``ray`` is installed (``pip install .[ray]``; skipped otherwise),
+and the local executor losing one of its worker processes."""
 
 from __future__ import annotations
 
 import os
 import shutil
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 from fake_slurm import install_fake_slurm, submitted_jobs  # noqa: I001 - sibling test helpers
-from test_convert_faults import _content
+from test_convert_faults import _committed, _content
 from test_convert_world import CONVERT_RES as RES
+from test_convert_world import write_umi_session
 
 from umibridge import converters
 from umibridge.converters import RAW_FOLDERS, ConvertConfig, ConvertExecutorConfig, make_config
@@ -71,3 +76,47 @@ def test_ray_runs_the_shards_and_the_assembly_on_a_local_ray_cluster(converted_w
     assert got["episodes"] == converted_world["figures"]["sources"]["hifi_umi"]["episodes"]
     assert validate_dataset(out) == []
     assert same_content_but_encoder_threads(out, converted_world["datasets"] / "hifi_umi")
+
+
+def _children(pid: int) -> list[int]:
+    """Live (not zombie) processes whose parent is ``pid``, oldest pid first."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != "Z" and int(fields[1]) == pid:
+            found.append(int(stat.parent.name))
+    return sorted(found)
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="worker processes and signals as on Linux")
+def test_a_local_worker_killed_mid_conversion_fails_the_run_and_a_rerun_completes_it(tmp_path):
+    """One worker SIGKILLed (the OOM killer's way) used to hang the run at ``N-1/N tasks completed``."""
+    raw = tmp_path / "raw"
+    write_umi_session(raw / "wipe/s001", (24, 30, 20, 26))
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "umibridge.cli", "convert", "hifi-umi", "--src", str(raw), "--out", str(out),
+           "--resolution", RES, "--vcodec", "h264", "--executor.workers", "2"]
+    units = out.with_name(".killed.staging") / "units"
+    with open(tmp_path / "stderr", "w+") as err:  # a file: datatrove's logs would fill a pipe and block the run
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, cwd=tmp_path)
+        deadline = time.monotonic() + 120
+        while proc.poll() is None and _committed(units) < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        children = _children(proc.pid)  # datatrove's manager process, then the two workers
+        assert proc.poll() is None and len(children) == 3, (children, proc.poll())
+        os.kill(children[-1], signal.SIGKILL)  # 3 of the 4 episodes are still to convert or in progress
+        try:
+            proc.wait(timeout=120)
+        finally:
+            proc.kill()
+        err.seek(0)
+        stderr = err.read()
+    assert proc.returncode != 0
+    assert "WorkerDied" in stderr and "killed by SIGKILL" in stderr, stderr[-3000:]
+    got = converters.run(make_config("hifi_umi", raw, out, resolution=RES, vcodec="h264",
+                                     executor=ConvertExecutorConfig(workers=2)))
+    assert got["episodes"] == 4 and got["rejections"] == 0
+    assert validate_dataset(out) == []

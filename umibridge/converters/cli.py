@@ -22,7 +22,7 @@ from umibridge.config import ConfigError, parse_config
 from umibridge.converters.config_convert import ALL_SOURCES_VCODEC, RAW_FOLDERS, ConvertConfig
 from umibridge.converters.pipeline import ConversionError, run
 from umibridge.converters.registry import get_converter
-from umibridge.executors import OutputLocked
+from umibridge.executors import OutputLocked, WorkerDied
 
 # `convert all`'s own defaults, given before the user's flags (a later flag wins); no --sources: every source
 ALL_DEFAULTS = ["--vcodec", ALL_SOURCES_VCODEC, "--executor.workers", "2"]
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:  # a tree refused as a whole (e.g. UMI sessions with and without a head camera)
         print(f"umibridge convert {source}: {e}", file=sys.stderr)
         return 2
-    except (ConversionError, OutputLocked) as e:  # a named refusal: one line, the traceback only helps us
+    except (ConversionError, OutputLocked, WorkerDied) as e:  # a named refusal: one line, the traceback only helps us
         print(f"umibridge convert {source}: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
     print(json.dumps(figures, indent=2, sort_keys=True, default=str))
