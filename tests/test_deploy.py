@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from marvin_fixtures import require_cfg, scripted_episode, write_dataset
@@ -139,3 +141,68 @@ def test_interference_port_matches_sdk_and_sees_joints():
     assert [p[:2] for p in model.collisions(posed)] and not model.collisions(zero)
     checker = InterferenceChecker()
     assert checker.backend in ("sdk", "port") and checker.sdk_reference_error_mm < 1e-3
+
+
+class DemoChunkPolicy:
+    """Outputs the demonstration's own action chunks as ``train-policy`` builds them, LeRobot-style.
+
+    Chunk of frame t = the LeRobot item of frame t with the policy's ``action_delta_indices`` turned
+    into ``delta_timestamps`` at the dataset's fps (``Stage2Dataset``'s rule); its first
+    ``n_action_steps`` rows are handed out one per tick, as SmolVLA's ``select_action`` queue does,
+    then the next chunk is read at the frame reached.
+    """
+
+    def __init__(self, root, action_delta_indices, n_action_steps: int) -> None:
+        from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+        from umibridge.converters.reader import open_dataset
+
+        fps = LeRobotDatasetMetadata("local/marvin_test", root=root).fps
+        self.ds = open_dataset(root, delta_timestamps={"action": [i / fps for i in action_delta_indices]})
+        self.n_action_steps, self.t, self.queue, self.chunks = n_action_steps, 0, [], 0
+
+    def reset(self) -> None:
+        self.t, self.queue = 0, []
+
+    def select_action(self, observation: dict) -> dict[str, float]:
+        from umibridge.robots.marvin.marvin import vector_to_dict
+
+        if not self.queue:
+            chunk = self.ds[min(self.t, len(self.ds) - 1)]["action"].numpy()
+            self.queue = list(chunk[: self.n_action_steps])
+            self.chunks += 1
+        self.t += 1
+        return vector_to_dict(self.queue.pop(0))
+
+
+def test_a_policy_emitting_the_training_chunks_replays_the_demonstration(dataset, tmp_path, monkeypatch):
+    """The chunk convention the trainer defines is the one the deploy integrates (docs/policy.md, actions).
+
+    Each chunk row is a per-step pose delta ``inv(T_t) T_{t+1}`` applied to the last commanded pose:
+    executing the training chunks of the demonstration, 10 rows per re-plan, replays it within the
+    replay tolerance (3 mm / 1 deg).
+    """
+    from umibridge.deploy.closed_loop import _start_joints, make_robot, run_closed_loop
+    from umibridge.deploy.policies import ReplayPolicy
+    from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+    from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+
+    monkeypatch.setenv("HF_LEROBOT_CALIBRATION", str(tmp_path / "calib"))
+    root, _ = dataset
+    smolvla = tiny_smolvla_config(build_tiny_vlm(tmp_path / "vlm"), ["observation.images.head"])
+    policy = DemoChunkPolicy(root, smolvla.action_delta_indices, smolvla.n_action_steps)
+    demo = ReplayPolicy.from_dataset(root, 0)
+    robot_cfg = dataclasses.replace(MarvinRobotConfig(), backend="sim")
+    kin = MarvinKinematics(robot_cfg.kinematics_config)
+    q0 = _start_joints(kin, demo.start_poses(), robot_cfg.home_joints_deg)
+    robot = make_robot(robot_cfg, kinematics=kin, start_joints=q0)
+    robot.connect()
+    try:
+        policy.reset()
+        figures = run_closed_loop(robot, policy, len(demo), demo.reference_poses())
+    finally:
+        robot.disconnect()
+    assert policy.chunks == 4  # 40 ticks, 10 actions per chunk
+    assert figures["max_tracking_error_m"] < 0.003, figures
+    assert figures["max_rotation_error_deg"] < 1.0, figures
