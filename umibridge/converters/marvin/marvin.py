@@ -159,13 +159,20 @@ def check_joint_limits(qpos_deg: np.ndarray, kin) -> None:
         lim = kin.limits[arm]
         lo, hi = np.rad2deg(lim.lower), np.rad2deg(lim.upper)
         q = np.asarray(qpos_deg[:, 7 * a: 7 * a + 7], dtype=np.float64)
-        excess = np.maximum(lo - q, q - hi)
-        if np.any(excess > 0):
-            i, j = np.unravel_index(int(np.argmax(excess)), excess.shape)
+        if (worst := _worst_outside(q, lo, hi)) is not None:
+            (i, j), n_out = worst
             raise RejectedEpisode(
                 "joint_out_of_limits",
                 f"observations/arms/qpos: {arm} J{j + 1} = {q[i, j]:g} deg at sample {i}, limit "
-                f"[{lo[j]:g}, {hi[j]:g}] deg ({int((excess > 0).sum())} samples out of range)")
+                f"[{lo[j]:g}, {hi[j]:g}] deg ({n_out} samples out of range)")
+
+
+def _worst_outside(values: np.ndarray, lo, hi) -> tuple[tuple[int, ...], int] | None:
+    """(index of the value farthest outside ``[lo, hi]``, how many are outside); None when all are inside."""
+    excess = np.maximum(lo - values, values - hi)
+    if not np.any(excess > 0):
+        return None
+    return tuple(int(x) for x in np.unravel_index(int(np.argmax(excess)), excess.shape)), int((excess > 0).sum())
 
 
 def check_camera_rate(fps: float, head_ns: np.ndarray) -> None:
@@ -196,13 +203,12 @@ def check_gripper_range(width_mm: np.ndarray) -> None:
     """
     lo, hi = (1000.0 * v for v in gripper_width_range_m())
     w = np.asarray(width_mm, dtype=np.float64)
-    excess = np.maximum(lo - w, w - hi)
-    if np.any(excess > 0):
-        i, a = np.unravel_index(int(np.argmax(excess)), excess.shape)
+    if (worst := _worst_outside(w, lo, hi)) is not None:
+        (i, a), n_out = worst
         raise RejectedEpisode(
             "gripper_out_of_range",
             f"observations/grippers/width: {ARM_ORDER[a]} = {w[i, a]:g} mm at sample {i}, the gripper opens "
-            f"[{lo:g}, {hi:g}] mm ({int((excess > 0).sum())} samples out of range)")
+            f"[{lo:g}, {hi:g}] mm ({n_out} samples out of range)")
 
 
 def _frames(ep, frame_idx: dict[str, np.ndarray], hw: tuple[int, int]) -> Iterator[dict[str, np.ndarray]]:
