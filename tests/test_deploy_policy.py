@@ -110,3 +110,35 @@ def test_a_real_folder_missing_any_of_its_files_is_one_line_naming_it(deploy_wor
         err = capsys.readouterr().err
         lines = err.strip().splitlines()
         assert rc == 2 and "Traceback" not in err and len(lines) == 1 and name in lines[0], err
+
+
+@pytest.mark.parametrize("damage", ["config_torn", "config_unknown_type", "weights_truncated", "processor_torn"])
+def test_a_policy_folder_with_a_corrupt_file_is_one_line_naming_it(deploy_world, tmp_path, capsys, damage):
+    """Present but unreadable: a torn config, an unknown policy type, truncated weights, a torn processor file."""
+    import json
+    import shutil
+
+    from umibridge import cli
+
+    bad = tmp_path / "policy"
+    shutil.copytree(deploy_world["policy"], bad)
+    if damage == "config_torn":
+        name = "config.json"
+        (bad / name).write_text('{"type": "smol')
+    elif damage == "config_unknown_type":
+        name = "config.json"
+        cfg = json.loads((bad / name).read_text())
+        (bad / name).write_text(json.dumps({**cfg, "type": "no_such_policy"}))
+    elif damage == "weights_truncated":
+        name = "model.safetensors"
+        data = (bad / name).read_bytes()
+        (bad / name).write_bytes(data[: len(data) // 2])
+    else:
+        name = "policy_preprocessor.json"
+        (bad / name).write_text("{")
+    argv = ["deploy", f"--policy={bad}", f"--dataset={deploy_world['dataset']}", "--robot.type=marvin",
+            "--dry-run", "--steps=2", f"--robot.calibration_dir={tmp_path / 'calib'}"]
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    lines = [line for line in err.strip().splitlines() if not line.startswith("WARNING")]
+    assert rc == 2 and "Traceback" not in err and len(lines) == 1 and name in lines[0], err

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +17,7 @@ from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 from lerobot.utils.control_utils import predict_action
 
-from umibridge.config import InputError
+from umibridge.config import InputError, one_line
 from umibridge.converters.reader import open_dataset
 from umibridge.geometry import ARM_ORDER, pose9d_to_pose
 from umibridge.io import read_json
@@ -170,6 +172,25 @@ def check_policy_folder(path: str | Path) -> Path:
     return folder
 
 
+@contextlib.contextmanager
+def _named_load_error(folder: Path, what: str) -> Iterator[None]:
+    """Turn LeRobot's failure to read a present but damaged file into one :class:`DeployError` naming it.
+
+    :func:`check_policy_folder` has already seen every file exist; what fails here is its content: a
+    torn JSON, an unknown policy ``type`` (draccus' ``DecodingError``), truncated weights
+    (``SafetensorError``) or weights of another shape (``RuntimeError`` from ``load_state_dict``).
+    ``umibridge --debug`` shows the original traceback.
+    """
+    from draccus.utils import DecodingError, ParsingError
+    from safetensors import SafetensorError
+
+    try:
+        yield
+    except (OSError, ValueError, KeyError, RuntimeError, SafetensorError, DecodingError, ParsingError) as e:
+        raise DeployError(f"{folder}: {what} does not load ({type(e).__name__}: {one_line(e)[:300]}); "
+                          "export the policy again (umibridge train-policy writes <out>/policy)") from e
+
+
 class LeRobotPolicy:
     """A LeRobot policy folder behind the robot's dict interface: observation dict -> 20-D action dict.
 
@@ -191,13 +212,16 @@ class LeRobotPolicy:
         self.path = check_policy_folder(path)
         self.task = task
         self.device = torch.device(device)
-        cfg = PreTrainedConfig.from_pretrained(self.path)
+        with _named_load_error(self.path, CONFIG_FILE):
+            cfg = PreTrainedConfig.from_pretrained(self.path)
         cfg.device = self.device.type
         if cfg.type == "smolvla":  # its VLM processor needs num2words (or the stand-in) to build
             ensure_num2words()
         self.type = cfg.type
-        self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg).to(self.device).eval()
-        self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=str(self.path))
+        with _named_load_error(self.path, WEIGHTS_FILE):
+            self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg).to(self.device).eval()
+        with _named_load_error(self.path, " / ".join(PROCESSOR_FILES)):
+            self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=str(self.path))
         self.image_keys = list(cfg.image_features)
         roles = {f"observation.images.{r}" for r in CAMERA_ROLES}
         unknown = [k for k in self.image_keys if k not in roles]
