@@ -48,17 +48,23 @@ def _vlm_groups(policy) -> dict[str, list[torch.nn.Parameter]]:
     return groups
 
 
-def test_align_gradient_reaches_every_vlm_text_layer_and_the_connector(tiny_vlm):
+@pytest.mark.parametrize("term", ["align", "dynamics"])
+def test_each_auxiliary_loss_reaches_every_vlm_text_layer_and_the_connector(tiny_vlm, term):
+    """L_align and L_policy-dyn update the query head and the VLM prefix (Sec. III); never the frozen teacher
+    and never the action expert, which reads no ẑ."""
     policy, pre, reg, teacher, adapter = _setup(tiny_vlm)
     out = adapter.forward(pre(make_batch()))
     f_t, f_next = wrist_features()
-    reg(out.prefix, out.prefix_mask, f_t, f_next, torch.ones(2, 2)).align.backward()
+    getattr(reg(out.prefix, out.prefix_mask, f_t, f_next, torch.ones(2, 2)), term).backward()
     groups = _vlm_groups(policy)
     assert len([g for g in groups if g.startswith("text layer")]) == TINY_TEXT_LAYERS
     for name, params in groups.items():
         norm = sum(float(p.grad.norm()) for p in params if p.grad is not None)
-        assert norm > 0, f"L_align gives no gradient to the {name}"
+        assert norm > 0, f"L_{term} gives no gradient to the {name}"
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in reg.head.parameters())
     assert all(p.grad is None and not p.requires_grad for p in teacher.model.parameters())  # (c) frozen teacher
+    expert = policy.model.vlm_with_expert.lm_expert
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in expert.parameters())
     adapter.close()
 
 
