@@ -46,6 +46,28 @@ def require_dir(flag: str, path: Path, expected: str) -> None:
         raise ConfigError(f"{flag} {path} {state}: expected {expected}")
 
 
+def looks_like_local_path(name: str) -> bool:
+    """Whether ``name`` is written as a filesystem path (``/x``, ``./x``, ``~/x``, ``a/b/c``), never a hub id."""
+    return name.startswith(("/", ".", "~")) or "\\" in name or name.count("/") > 1
+
+
+def is_hub_repo_id(name: str) -> bool:
+    """Whether ``name`` can only be a hub repo id, ``org/name`` (a path-like or invalid name is not).
+
+    Callers check for an existing local folder first: a relative folder ``runs/x`` also has the form.
+    """
+    if looks_like_local_path(name) or name.count("/") != 1:
+        return False
+    from huggingface_hub.errors import HFValidationError
+    from huggingface_hub.utils import validate_repo_id
+
+    try:
+        validate_repo_id(name)
+    except HFValidationError:
+        return False
+    return True
+
+
 def _config_path_of(argv: list[str]) -> Path | None:
     for i, arg in enumerate(argv):
         if arg == "--config_path" and i + 1 < len(argv):

@@ -73,6 +73,18 @@ class RejectedEpisode(Exception):
         self.detail = detail
 
 
+def worst_outside(values: np.ndarray, lo, hi) -> tuple[tuple[int, ...], int] | None:
+    """(index of the value farthest outside ``[lo, hi]``, how many are outside); None when all are inside.
+
+    The range checks of the converters (joint limits, gripper widths) name the worst sample in their
+    rejection detail.
+    """
+    excess = np.maximum(lo - values, values - hi)
+    if not np.any(excess > 0):
+        return None
+    return tuple(int(x) for x in np.unravel_index(int(np.argmax(excess)), excess.shape)), int((excess > 0).sum())
+
+
 @dataclass(frozen=True)
 class EpisodeRef:
     """One unit of work: an episode and the files that define its content.

@@ -17,7 +17,7 @@ from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 from lerobot.utils.control_utils import predict_action
 
-from umibridge.config import InputError, one_line
+from umibridge.config import InputError, looks_like_local_path, one_line
 from umibridge.converters.reader import open_dataset
 from umibridge.geometry import ARM_ORDER, pose9d_to_pose
 from umibridge.io import read_json
@@ -117,13 +117,8 @@ def _read_json_object(path: Path, what: str) -> dict[str, Any]:
     return data
 
 
-def _looks_local(name: str) -> bool:
-    """Whether ``name`` is a filesystem path rather than a Hub repo id (``org/name``)."""
-    return name.startswith(("/", "./", "../", "~")) or "\\" in name or name.count("/") > 1
-
-
 def _check_local_reference(folder: Path, source: Path, field: str, value: Any) -> None:
-    if isinstance(value, str) and value and _looks_local(value) and not Path(value).expanduser().exists():
+    if isinstance(value, str) and value and looks_like_local_path(value) and not Path(value).expanduser().exists():
         raise DeployError(f"{source}: {field} names {value}, which does not exist (the policy folder {folder} "
                           f"needs it; a local path is never looked up on the Hub)")
 

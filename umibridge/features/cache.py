@@ -58,6 +58,11 @@ class ShardError(RuntimeError):
     """A shard file is unreadable: bad header, wrong size, or checksum mismatch."""
 
 
+def episodes_content_hash(episode_hashes: list[str]) -> str:
+    """A shard's ``dataset_hash``: the sha256 of its episodes' content hashes, in episode order."""
+    return hashlib.sha256("".join(episode_hashes).encode()).hexdigest()
+
+
 @dataclass(frozen=True)
 class ShardKey:
     """Every input that determines a shard's bytes; its :meth:`digest` names the shard's content.

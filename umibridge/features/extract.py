@@ -25,6 +25,7 @@ from umibridge.features.cache import (
     STORE_FORMAT,
     STORE_INDEX,
     ShardKey,
+    episodes_content_hash,
     manifest_path,
     shard_stem,
     valid_manifest,
@@ -99,7 +100,7 @@ def plan_shards(cfg: FeatureConfig, encoder: DinoEncoder) -> list[ShardPlan]:
             eps = videos.episodes[cam]
             for i in range(0, len(eps), cfg.episodes_per_shard):
                 group = eps[i : i + cfg.episodes_per_shard]
-                content = hashlib.sha256("".join(hashes[e.episode_index] for e in group).encode()).hexdigest()
+                content = episodes_content_hash([hashes[e.episode_index] for e in group])
                 first, last = group[0].episode_index, group[-1].episode_index
                 key = ShardKey(
                     dataset=videos.name,

@@ -14,7 +14,6 @@ Example::
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -23,11 +22,16 @@ from typing import Any
 
 import numpy as np
 from huggingface_hub import snapshot_download
-from huggingface_hub.errors import HFValidationError
-from huggingface_hub.utils import validate_repo_id
 
-from umibridge.config import InputError
-from umibridge.features.cache import STORE_FORMAT, STORE_INDEX, bf16_bits_to_float32, memmap_shard, shard_intact
+from umibridge.config import InputError, is_hub_repo_id
+from umibridge.features.cache import (
+    STORE_FORMAT,
+    STORE_INDEX,
+    bf16_bits_to_float32,
+    episodes_content_hash,
+    memmap_shard,
+    shard_intact,
+)
 from umibridge.io import read_json, sha256_file
 
 KINDS = ("cls", "pooled")
@@ -148,7 +152,7 @@ class FeatureStore:
         path = Path(path_or_repo_id)
         if path.is_dir():
             return cls(path)
-        if path.exists() or str(path_or_repo_id).startswith((".", "/", "~")) or not _is_repo_id(str(path_or_repo_id)):
+        if path.exists() or not is_hub_repo_id(str(path_or_repo_id)):
             # a path that is not there is the user's typo: naming it beats a hub lookup's HFValidationError
             state = "is not a folder" if path.exists() else "does not exist"
             raise FeatureStoreError(f"--features {path_or_repo_id} {state}: expected a feature cache folder (with "
@@ -324,8 +328,7 @@ class FeatureStore:
                         f"the feature cache {self.root} has {dataset}/{camera} episodes {missing[:5]} that {root} "
                         "lacks: it was extracted from another dataset; point --features and --datasets at "
                         "matching folders or re-run `umibridge features`")
-                digest = hashlib.sha256("".join(hashes[e] for e in eps).encode()).hexdigest()
-                if digest != shard["key"]["dataset_hash"]:
+                if episodes_content_hash([hashes[e] for e in eps]) != shard["key"]["dataset_hash"]:
                     raise DatasetMismatchError(
                         f"the feature cache {self.root} was extracted from another {dataset} than {root}: "
                         f"{camera} episodes {eps[0]}-{eps[-1]} ({shard['path']}) differ; point --features and "
@@ -463,11 +466,3 @@ class FeatureStore:
             )
         return self._valid_starts[key]
 
-
-def _is_repo_id(text: str) -> bool:
-    """Whether ``text`` can name a hub repo (``org/name``)."""
-    try:
-        validate_repo_id(text)
-    except HFValidationError:
-        return False
-    return "/" in text

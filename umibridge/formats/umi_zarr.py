@@ -30,6 +30,8 @@ def gripper_width_range_m(max_width_m: float = GRIPPER_MAX_WIDTH_M,
                           slack_m: float = GRIPPER_RANGE_SLACK_M) -> tuple[float, float]:
     """The widths a UMI gripper can report, metres: ``[-slack, max_width + slack]``."""
     return -slack_m, max_width_m + slack_m
+
+
 LOWDIM_KEYS = {
     "eef_pos": (3, np.float32),
     "eef_rot_axis_angle": (3, np.float32),

@@ -205,13 +205,18 @@ def refuse_changes(refused: Mapping[str, list[Any]], checkpoint: Path) -> None:
                                  "trained with, or start a new run (--overwrite true or another --out)")
 
 
+def non_finite_tensors(tensors: Mapping[str, torch.Tensor]) -> list[str]:
+    """The names of the floating-point tensors of ``tensors`` that hold NaN or Inf."""
+    return [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+
+
 def check_finite(tensors: Mapping[str, torch.Tensor], where: str) -> None:
     """Raise :class:`NonFiniteError` naming the tensors of ``tensors`` that hold NaN or Inf.
 
     Raises:
         NonFiniteError: some floating-point tensor is not finite.
     """
-    bad = [k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    bad = non_finite_tensors(tensors)
     if bad:
         more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
         raise NonFiniteError(f"{where}: {len(bad)} of {len(tensors)} tensors hold NaN or Inf "

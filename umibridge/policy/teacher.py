@@ -180,7 +180,9 @@ class LamTeacher:
                  cache_bytes: int = TARGET_CACHE_BYTES) -> None:
         if not isinstance(model, Stage1Model):
             raise TeacherLoadError(f"{type(model).__name__} lacks encode / predict_residual / residual_target")
-        bad = [k for k, v in model.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+        from umibridge.lam.checkpoint import non_finite_tensors
+
+        bad = non_finite_tensors(model.state_dict())
         if bad:  # a NaN teacher trained a policy with 47 of its 124 tensors NaN, and exported it
             raise NonFiniteTeacherError(f"the teacher's weights hold NaN or Inf in {len(bad)} tensors "
                                         f"({', '.join(bad[:5])}): train the Stage 1 model again")

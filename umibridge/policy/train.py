@@ -30,7 +30,6 @@ import json
 import logging
 import math
 import os
-import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +45,8 @@ from safetensors.torch import save_file
 from torch import nn
 from tqdm import tqdm
 
-from umibridge.config import ConfigError, InputError, one_line
+from umibridge.config import ConfigError, InputError, is_hub_repo_id, one_line
+from umibridge.deploy.policies import CONFIG_FILE, WEIGHTS_FILE
 from umibridge.executors import available_cores
 from umibridge.features.store import FeatureStore
 from umibridge.io import PartialPath, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
@@ -170,8 +170,7 @@ class PretrainedPolicyError(InputError):
     """``--policy.pretrained_path`` is neither a LeRobot policy folder nor a hub id that can be had here."""
 
 
-HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")  # "org/name": lerobot/smolvla_base
-PRETRAINED_FILES = ("config.json", "model.safetensors")
+PRETRAINED_FILES = (CONFIG_FILE, WEIGHTS_FILE)  # processors are built anew from the training statistics
 PRETRAINED_PATTERNS = ["*.json", "*.safetensors"]  # config, weights, processors and their normaliser states
 
 
@@ -187,7 +186,7 @@ def resolve_pretrained(path_or_id: str) -> Path:
             cannot be had (offline and not cached, unknown repository, network failure).
     """
     local = Path(path_or_id).expanduser()
-    if not local.exists() and HUB_ID.match(path_or_id) and not path_or_id.startswith("."):
+    if not local.exists() and is_hub_repo_id(path_or_id):
         from huggingface_hub import constants, snapshot_download
 
         try:

@@ -11,9 +11,8 @@ from umibridge.converters.config_convert import ConvertConfig
 from umibridge.formats.umi_zarr import CAMERA_ROLES as DEFAULT_CAMERA_ROLES  # camera0 = right wrist, 2 = head
 from umibridge.formats.umi_zarr import ROBOT_ROLES as DEFAULT_ROBOT_ROLES
 from umibridge.formats.umi_zarr import UMI_FPS
+from umibridge.geometry import ARM_ORDER
 from umibridge.schema import CAMERA_ROLES
-
-ARMS = ("left", "right")
 
 VIEWS = ("auto", "all", "wrists")
 SOURCE_FPS_RANGE = (5.0, 480.0)
@@ -58,7 +57,8 @@ def check_roles(camera_roles: dict[str, str], robot_roles: dict[str, str]) -> No
     Raises:
         ConfigError: naming the unknown role (and the valid ones) or the role set that is wrong.
     """
-    for name, roles_of, valid in (("camera_roles", camera_roles, CAMERA_ROLES), ("robot_roles", robot_roles, ARMS)):
+    for name, roles_of, valid in (("camera_roles", camera_roles, CAMERA_ROLES),
+                                  ("robot_roles", robot_roles, ARM_ORDER)):
         for key, role in roles_of.items():
             if role not in valid:
                 raise ConfigError(f"{name} maps {key!r} to {role!r}, which is not a role; valid roles: "

@@ -34,7 +34,7 @@ import numpy as np
 import zarr
 
 from umibridge.config import ConfigError
-from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
+from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode, worst_outside
 from umibridge.converters.checks import check_finite, check_increasing
 from umibridge.converters.columns import manipulation_columns
 from umibridge.converters.frames import decode_cameras_ahead, resize_frame
@@ -371,12 +371,11 @@ def check_gripper_range(name: str, width_m: np.ndarray, start: int) -> None:
     slack): a width in millimetres (a unit mix-up) or a diverged marker track would be written as is.
     """
     lo, hi = gripper_width_range_m()
-    excess = np.maximum(lo - width_m, width_m - hi)
-    if np.any(excess > 0):
-        i = int(np.argmax(excess))
+    if (worst := worst_outside(width_m, lo, hi)) is not None:
+        (i,), n_out = worst
         raise RejectedEpisode("gripper_out_of_range",
                               f"{name}[{start + i}] = {width_m[i]:g} m (frame {i} of the episode), the gripper "
-                              f"opens [{lo:g}, {hi:g}] m ({int((excess > 0).sum())} frames out of range)")
+                              f"opens [{lo:g}, {hi:g}] m ({n_out} frames out of range)")
 
 
 class FrameChunks:

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode
+from umibridge.converters.base import Converter, Episode, EpisodeRef, RejectedEpisode, worst_outside
 from umibridge.converters.checks import check_finite, check_fps, check_intrinsics, check_rigid
 from umibridge.converters.columns import manipulation_columns
 from umibridge.converters.frames import decode_cameras_ahead, resize_frame
@@ -159,20 +159,12 @@ def check_joint_limits(qpos_deg: np.ndarray, kin) -> None:
         lim = kin.limits[arm]
         lo, hi = np.rad2deg(lim.lower), np.rad2deg(lim.upper)
         q = np.asarray(qpos_deg[:, 7 * a: 7 * a + 7], dtype=np.float64)
-        if (worst := _worst_outside(q, lo, hi)) is not None:
+        if (worst := worst_outside(q, lo, hi)) is not None:
             (i, j), n_out = worst
             raise RejectedEpisode(
                 "joint_out_of_limits",
                 f"observations/arms/qpos: {arm} J{j + 1} = {q[i, j]:g} deg at sample {i}, limit "
                 f"[{lo[j]:g}, {hi[j]:g}] deg ({n_out} samples out of range)")
-
-
-def _worst_outside(values: np.ndarray, lo, hi) -> tuple[tuple[int, ...], int] | None:
-    """(index of the value farthest outside ``[lo, hi]``, how many are outside); None when all are inside."""
-    excess = np.maximum(lo - values, values - hi)
-    if not np.any(excess > 0):
-        return None
-    return tuple(int(x) for x in np.unravel_index(int(np.argmax(excess)), excess.shape)), int((excess > 0).sum())
 
 
 def check_camera_rate(fps: float, head_ns: np.ndarray) -> None:
@@ -203,7 +195,7 @@ def check_gripper_range(width_mm: np.ndarray) -> None:
     """
     lo, hi = (1000.0 * v for v in gripper_width_range_m())
     w = np.asarray(width_mm, dtype=np.float64)
-    if (worst := _worst_outside(w, lo, hi)) is not None:
+    if (worst := worst_outside(w, lo, hi)) is not None:
         (i, a), n_out = worst
         raise RejectedEpisode(
             "gripper_out_of_range",
