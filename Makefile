@@ -1,6 +1,16 @@
 # umibridge: `make demo` runs the whole pipeline on the synthetic world; `make test` runs the tests.
 # Both create the virtual environment themselves (re-installed only when pyproject.toml changes).
-PYTHON ?= python3.11
+# LeRobot 0.7 needs Python >= 3.12: the first such interpreter on PATH, else pyenv's oldest 3.12+
+# (3.12 is what the lock was resolved on).
+# Override with `make PYTHON=/path/to/python3.12`.
+ifndef PYTHON
+PYTHON := $(shell for py in python3.12 python3.13 python3; do \
+	command -v $$py >/dev/null 2>&1 && $$py -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null \
+	&& { command -v $$py; exit 0; }; done; \
+	root=$$(pyenv root 2>/dev/null || echo $$HOME/.pyenv); \
+	for py in $$(ls -d $$root/versions/3.1[2-9]*/bin/python3 2>/dev/null | sort -V); do \
+	$$py -c 'import sys; sys.exit(sys.version_info < (3, 12))' 2>/dev/null && { echo $$py; exit 0; }; done)
+endif
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -13,17 +23,22 @@ export TOKENIZERS_PARALLELISM ?= false
 
 .PHONY: setup demo test bench lint lock synth datasets features pairs lam policy publish clean
 
-# Disk: the CUDA torch stack that lerobot 0.4.4 pulls is 4.1 GB of wheels and ~7 GB installed (the
-# whole venv is 9.2 GB). One `pip install -e .` keeps every downloaded wheel (and a cached copy) until
-# it ends: ~13 GB, ~17 GB with the cache (from the wheel sizes); CI once died of ENOSPC mid-install.
-# So the big wheels go in first, one pip run each, without pip's cache: the peak measured 9.6 GB.
+# Disk and time (measured on a 2-core box, Python 3.12.1, LeRobot 0.7.1): the CUDA torch stack is ~4 GB
+# of wheels; the whole venv is ~6.5 GB and installs in ~3 min from PyPI. One `pip install -e .` keeps
+# every downloaded wheel (and a cached copy) until it ends (CI once died of ENOSPC mid-install), so
+# the big wheels go in first, one pip run each, without pip's cache.
 # Versions come from requirements.lock (the set the tests last passed on, resolved on Linux x86_64,
 # where those wheels exist; elsewhere the loop is skipped and the lock only constrains).
 PIP_INSTALL := $(BIN)/pip install --no-cache-dir --disable-pip-version-check
-NEED_GB := 10
+NEED_GB := 8
 
 $(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml requirements.lock
-	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11) on PATH"; exit 1; }
+	@[ -n "$(PYTHON)" ] || { echo "umibridge needs Python >= 3.12 (LeRobot 0.7 does). Install one, e.g." \
+		"'pyenv install 3.12' or your system's python3.12 package, or run make PYTHON=/path/to/python3.12"; exit 1; }
+	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 12))' || \
+		{ echo "$(PYTHON) is $$($(PYTHON) -V 2>&1); umibridge needs Python >= 3.12"; exit 1; }
+	@[ ! -x $(BIN)/python ] || $(BIN)/python -c 'import sys; sys.exit(sys.version_info < (3, 12))' || \
+		{ echo "$(VENV) holds $$($(BIN)/python -V 2>&1), not >= 3.12: remove it (rm -rf $(VENV)) and run make again"; exit 1; }
 	@free=$$(df -Pk . | awk 'NR==2 {print int($$4 / 1048576)}'); [ "$$free" -ge $(NEED_GB) ] || \
 		echo "warning: $$free GB free here; installing .venv needs about $(NEED_GB) GB (CUDA torch wheels)" >&2
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)

@@ -224,7 +224,6 @@ def test_ddp_two_cpu_ranks_train_the_regularized_policy_in_sync(world, tmp_path)
     """``torchrun``'s path on CPU (gloo): both ranks end with identical policy and head weights; rank 0 writes."""
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-    from umibridge.lerobot_compat import ensure_num2words
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -239,7 +238,6 @@ def test_ddp_two_cpu_ranks_train_the_regularized_policy_in_sync(world, tmp_path)
     metrics = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [m["step"] for m in metrics] == [0, 1] and all(m["lambda_align"] == 1.0 for m in metrics)
     assert all(np.isfinite(m[k]) for m in metrics for k in ("loss_R", "loss_align", "loss_policy_dyn"))
-    ensure_num2words()  # SmolVLM's processor needs it; the ranks set it up in their own processes
     SmolVLAPolicy.from_pretrained(summary["policy"], strict=True)
 
 

@@ -5,13 +5,10 @@ from __future__ import annotations
 import os
 import sys
 from pathlib import Path
-from typing import TypeVar
 
 import draccus
 import yaml
 from draccus.utils import ParsingError
-
-C = TypeVar("C")
 
 DEBUG_ENV = "UMIBRIDGE_DEBUG"
 """Set to ``1`` (or pass ``umibridge --debug``) to get the traceback of an input error."""
@@ -101,7 +98,7 @@ def normalise_flags(cls: type, argv: list[str]) -> list[str]:
     return out
 
 
-def parse_config(cls: type[C], argv: list[str], prog: str) -> C:
+def parse_config[C](cls: type[C], argv: list[str], prog: str) -> C:
     """Parse ``argv`` into ``cls`` with draccus; bad input exits with status 2 and a one-line message.
 
     Covered: ``__post_init__`` validation, a ``--config_path`` that does not exist or is not plain

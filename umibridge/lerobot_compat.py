@@ -1,31 +1,48 @@
-"""Every use of LeRobot internals, behind small named functions, for the one LeRobot version they were read from.
+"""Every use of LeRobot internals, behind small named functions, for the LeRobot release they were read from.
 
-The writer's fast paths (umibridge/converters/writer.py) reach past LeRobot's public API: they
-replace a dataset's streaming encoder, memoize its task lookup, skip a no-op ``embed_images`` and
-reuse LeRobot's private codec settings. Those are not API and may change in any release, so this
-module checks the installed version when it is imported and refuses any other one with
-:class:`LeRobotVersionError`, naming the version found and the one expected; updating LeRobot
-means re-checking each function here against the new source. :func:`ensure_num2words` is the
-stand-in that lets the SmolVLM processor of LeRobot's SmolVLA build without ``num2words``.
+The writer's fast paths (umibridge/converters/writer.py) reach past LeRobot's documented API: they
+hand a dataset's writer our own streaming encoder, memoize its task lookup and skip a no-op
+``embed_images``. Those are not API and may change in any release, so:
 
-LeRobot's own modules are imported inside the functions: ``lerobot.datasets.lerobot_dataset``
-takes 6-11 s to import on 2 cores (measured), which ``umibridge convert --help`` would pay otherwise.
+* :func:`require_lerobot_version` refuses a LeRobot outside :data:`SUPPORTED_LEROBOT` at import, with
+  :class:`LeRobotVersionError` naming the version found and the one expected;
+* :func:`check_lerobot_internals` checks, before the first patch, that every module attribute and
+  signature listed in :data:`REACHED_INTERNALS` is there, and raises :class:`LeRobotInternalsError`
+  naming each one that is not. A patch of an attribute LeRobot no longer reads would otherwise do
+  nothing, silently (LeRobot 0.4.4 kept the streaming encoder on the dataset, 0.7 on its writer:
+  setting the old attribute left LeRobot's own encoder running).
+
+That check runs the first time a function here needs LeRobot's dataset modules, not when this module
+is imported: importing ``lerobot.datasets.dataset_writer`` takes 9-10 s on 2 cores (measured, LeRobot
+0.7.1), which ``umibridge --help`` and every light stage would pay otherwise.
+
+The LeRobot version is part of each converted unit's config hash (``converters/pipeline.py``):
+units written by another LeRobot release are re-converted, never merged with this one's.
 """
 
 from __future__ import annotations
 
+import importlib
 import importlib.metadata
+import inspect
 import logging
 from collections.abc import Callable
 from functools import lru_cache
 from typing import Any
 
-EXPECTED_LEROBOT_VERSION = "0.4.4"
+from packaging.version import Version
+
+SUPPORTED_LEROBOT = ("0.7",)  # major.minor releases whose internals were read (0.7.1 tested)
+MINIMUM_LEROBOT = "0.7.1"
 log = logging.getLogger(__name__)
 
 
 class LeRobotVersionError(ImportError):
-    """The installed LeRobot is not the version whose internals this module uses."""
+    """The installed LeRobot is not a release whose internals this module uses."""
+
+
+class LeRobotInternalsError(ImportError):
+    """An attribute or signature of LeRobot that umibridge patches or calls is missing or changed."""
 
 
 def installed_lerobot_version() -> str | None:
@@ -36,42 +53,131 @@ def installed_lerobot_version() -> str | None:
         return None
 
 
-def require_lerobot_version(found: str | None, expected: str = EXPECTED_LEROBOT_VERSION) -> None:
-    """Raise :class:`LeRobotVersionError` unless ``found`` is ``expected``.
+def require_lerobot_version(found: str | None) -> None:
+    """Raise :class:`LeRobotVersionError` unless ``found`` is a supported LeRobot release.
 
     Raises:
         LeRobotVersionError: naming both versions (or that LeRobot is missing) and the fix.
     """
-    if found == expected:
-        return
+    wanted = f"lerobot>={MINIMUM_LEROBOT},<0.8"
+    if found is not None:
+        version = Version(found)
+        if f"{version.major}.{version.minor}" in SUPPORTED_LEROBOT and version >= Version(MINIMUM_LEROBOT):
+            return
     what = "LeRobot is not installed" if found is None else f"found lerobot {found}"
-    raise LeRobotVersionError(f"umibridge needs lerobot=={expected} ({what}): its writer relies on internals of "
-                              f"that version (umibridge/lerobot_compat.py). Install it with "
-                              f"`pip install lerobot=={expected}`.")
+    raise LeRobotVersionError(f"umibridge needs {wanted} ({what}): its writer relies on internals of that release "
+                              f"(umibridge/lerobot_compat.py). Install it with `pip install '{wanted}'`.")
 
 
 require_lerobot_version(installed_lerobot_version())
 
 
-def codec_options(vcodec: str, g: int, crf: int, preset: int | None = None) -> dict[str, str]:
-    """The PyAV encoder options LeRobot's own video writer passes for ``vcodec`` (``_get_codec_options``)."""
-    from lerobot.datasets.video_utils import _get_codec_options
+# (module, attribute path, what umibridge does with it). Each is checked by check_lerobot_internals.
+REACHED_INTERNALS: tuple[tuple[str, str, str], ...] = (
+    ("lerobot.datasets.dataset_writer", "embed_images",
+     "wrapped by skip_empty_image_embedding (the name DatasetWriter._save_episode_data calls)"),
+    ("lerobot.datasets.dataset_writer", "DatasetWriter", "rebuilt around our encoder by use_streaming_encoder"),
+    ("lerobot.datasets.lerobot_dataset", "LeRobotDataset.create", "called with rgb_encoder= and encoder_threads="),
+    ("lerobot.datasets.dataset_metadata", "LeRobotDatasetMetadata.get_task_index",
+     "memoized per dataset by remember_task_indices"),
+    ("lerobot.datasets.video_utils", "StreamingVideoEncoder",
+     "the interface EpisodeVideoEncoder implements (start_episode, feed_frame, finish_episode, ...)"),
+    ("lerobot.configs.video", "RGBEncoderConfig.get_codec_options", "codec options of our encoder"),
+    ("lerobot.datasets.compute_stats", "sample_indices", "the frames LeRobot's episode stats sample"),
+    ("lerobot.datasets.compute_stats", "auto_downsample_height_width", "LeRobot's stats downsampling"),
+)
+# Parameters those callables must still take (name -> required parameter names).
+REACHED_SIGNATURES: dict[str, tuple[str, ...]] = {
+    "DatasetWriter": ("meta", "root", "rgb_encoder", "depth_encoder", "encoder_threads", "batch_encoding_size",
+                      "streaming_encoder"),
+    "LeRobotDataset.create": ("rgb_encoder", "encoder_threads", "streaming_encoding"),
+    "StreamingVideoEncoder.start_episode": ("video_keys", "temp_dir", "depth_video_keys"),
+    "StreamingVideoEncoder.feed_frame": ("video_key", "image"),
+    "StreamingVideoEncoder.finish_episode": (),
+    "StreamingVideoEncoder.cancel_episode": (),
+    "StreamingVideoEncoder.close": (),
+    "RGBEncoderConfig.get_codec_options": ("encoder_threads", "as_strings"),
+}
 
-    return _get_codec_options(vcodec, g=g, crf=crf, preset=preset)
+
+def _resolve(module: str, path: str) -> Any:
+    obj: Any = importlib.import_module(module)
+    for name in path.split("."):
+        obj = getattr(obj, name)
+    return obj
 
 
-def use_streaming_encoder(dataset: Any, encoder: Any) -> None:
-    """Make ``dataset`` (created with ``streaming_encoding=True``) feed its frames to ``encoder``.
+def missing_internals(reached: tuple[tuple[str, str, str], ...] = REACHED_INTERNALS,
+                      signatures: dict[str, tuple[str, ...]] = REACHED_SIGNATURES) -> list[str]:
+    """What of ``reached`` / ``signatures`` the installed LeRobot lacks (empty: everything is there)."""
+    problems, found = [], {}
+    for module, path, why in reached:
+        try:
+            found[path] = _resolve(module, path)
+        except (ImportError, AttributeError) as e:
+            problems.append(f"{module}.{path} ({why}): {type(e).__name__}: {e}")
+    for path, params in signatures.items():
+        head, _, method = path.partition(".")
+        target = found.get(path) or (getattr(found[head], method, None) if head in found and method else None)
+        if target is None:
+            if not any(path.startswith(p) for p in found):
+                continue  # its owner is reported missing above
+            problems.append(f"{path}: missing")
+            continue
+        have = inspect.signature(target).parameters
+        if lost := [p for p in params if p not in have]:
+            problems.append(f"{path}: no parameter {', '.join(lost)} (has {', '.join(have)})")
+    return problems
+
+
+@lru_cache(maxsize=1)
+def check_lerobot_internals() -> None:
+    """Check once per process that every LeRobot internal umibridge reaches is there.
+
+    Raises:
+        LeRobotInternalsError: listing each missing attribute or changed signature.
+    """
+    if problems := missing_internals():
+        raise LeRobotInternalsError(
+            f"lerobot {installed_lerobot_version()} lacks what umibridge's writer patches or calls "
+            f"(umibridge/lerobot_compat.py):\n  " + "\n  ".join(problems))
+
+
+def rgb_encoder_config(vcodec: str, encoder_threads: int | None = None) -> Any:
+    """LeRobot's ``RGBEncoderConfig`` for ``vcodec`` with LeRobot's streaming defaults (g=2, crf=30).
+
+    ``"auto"`` is resolved by LeRobot (a hardware encoder where one is available, else SVT-AV1).
+    ``encoder_threads`` is not part of the config: LeRobot passes it to ``get_codec_options``.
+    """
+    check_lerobot_internals()
+    from lerobot.configs.video import RGBEncoderConfig
+
+    return RGBEncoderConfig(vcodec=vcodec)
+
+
+def use_streaming_encoder(dataset: Any, encoder: Any, rgb_encoder: Any, encoder_threads: int | None) -> None:
+    """Make ``dataset`` (fresh from ``LeRobotDataset.create``) feed its frames to ``encoder``.
 
     ``encoder`` has the interface of LeRobot's ``StreamingVideoEncoder`` (``start_episode``,
-    ``feed_frame``, ``finish_episode``, ``cancel_episode``, ``close``); LeRobot keeps it in a private
-    attribute and calls it from ``add_frame``, ``save_episode`` and ``finalize``.
+    ``feed_frame``, ``finish_episode``, ``cancel_episode``, ``close``). LeRobot 0.7 builds its own
+    inside the dataset's ``DatasetWriter``; the writer takes a pre-built one as its
+    ``streaming_encoder`` argument, so the dataset gets a new writer built around ours.
+
+    Raises:
+        LeRobotInternalsError: the dataset is not a fresh write-mode dataset (nothing recorded yet).
     """
-    dataset._streaming_encoder = encoder
+    check_lerobot_internals()
+    from lerobot.datasets.dataset_writer import DatasetWriter
+
+    if getattr(dataset, "writer", None) is None or dataset.meta.total_episodes != 0:
+        raise LeRobotInternalsError("use_streaming_encoder needs a dataset fresh from LeRobotDataset.create")
+    dataset.writer = DatasetWriter(meta=dataset.meta, root=dataset.root, rgb_encoder=rgb_encoder, depth_encoder=None,
+                                   encoder_threads=encoder_threads, batch_encoding_size=1, streaming_encoder=encoder)
 
 
 def remember_task_indices(dataset: Any) -> None:
     """Memoize ``dataset.meta.get_task_index`` for the tasks it has found (see :func:`known_task_index_memo`)."""
+    check_lerobot_internals()
     dataset.meta.get_task_index = known_task_index_memo(dataset.meta.get_task_index)
 
 
@@ -102,12 +208,14 @@ def skip_empty_image_embedding() -> None:
     images. ``embed_table_storage`` only rewrites columns whose feature ``require_storage_embed``
     (HF ``Image``/``Audio``/``Video``); datasets whose videos are mp4 files have none, so the
     per-row map is a pure no-op. Tables that do hold images still go through LeRobot's function.
-    Installed once per process (idempotent).
+    LeRobot 0.7's writer imports the function by name from ``io_utils``, so the writer module's
+    name is the one replaced. Installed once per process (idempotent).
     """
-    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+    check_lerobot_internals()
+    import lerobot.datasets.dataset_writer as dataset_writer
     from datasets.features.features import require_storage_embed
 
-    original = lerobot_dataset.embed_images
+    original = dataset_writer.embed_images
     if getattr(original, "skips_empty", False):
         return
 
@@ -117,7 +225,7 @@ def skip_empty_image_embedding() -> None:
         return dataset
 
     embed_images.skips_empty = True
-    lerobot_dataset.embed_images = embed_images
+    dataset_writer.embed_images = embed_images
 
 
 @lru_cache(maxsize=1)
@@ -132,22 +240,3 @@ def default_video_backend() -> str:
     except Exception:  # noqa: BLE001 - any load failure (missing libraries, ABI) means: use PyAV
         return "pyav"
     return "torchcodec"
-
-
-def ensure_num2words() -> None:
-    """Make ``SmolVLMProcessor`` constructible where the ``num2words`` package is absent.
-
-    The processor refuses to build without ``num2words`` (the ``smolvla`` extra), yet uses it
-    only to spell out frame numbers in VIDEO prompts, which SmolVLA never builds. Where the package
-    is missing, the processor module's reference is replaced by ``str`` of the number and a
-    warning names the real fix (``pip install 'umibridge[smolvla]'``).
-    """
-    try:
-        import num2words  # noqa: F401
-    except ImportError:
-        from transformers.models.smolvlm import processing_smolvlm
-
-        if getattr(processing_smolvlm, "num2words", None) is None:
-            log.warning("num2words is not installed; SmolVLM video prompts will spell numbers as digits "
-                        "(pip install 'umibridge[smolvla]' for the real package)")
-            processing_smolvlm.num2words = lambda n, **_: str(n)

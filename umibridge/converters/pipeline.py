@@ -78,6 +78,7 @@ from umibridge.io import (
     remove_orphan_partials,
     sha256_file,
 )
+from umibridge.lerobot_compat import installed_lerobot_version, rgb_encoder_config
 from umibridge.schema import IDENTITY_PATH
 
 log = logging.getLogger(__name__)
@@ -196,9 +197,12 @@ def source_config_hash(conv: Converter, cfg: ConvertConfig) -> str:
     The encoder's thread count is a run setting to the user but changes the bitstream (libx264 at
     224x224, 1 against 4 threads: decoded frames differ by up to 149 levels), so the threads a unit is
     encoded with are hashed too: a resumed run keeps only units encoded as it would encode them.
+    So is the LeRobot release: it writes the parquet, metadata and codec settings (0.7 added
+    ``movflags=faststart`` and ``fast-decode=0`` for SVT-AV1), so units written under another
+    release are re-converted, never merged with this one's.
     """
     return config_hash({"converter": conv.name, **cfg.content_fields(), **conv.config_extras(cfg),
-                        "encoder_threads": encoder_identity(cfg)})
+                        "encoder_threads": encoder_identity(cfg), "lerobot": installed_lerobot_version()})
 
 
 def encoder_identity(cfg: ConvertConfig) -> str:
@@ -381,6 +385,7 @@ def start_unit(conv: Converter, cfg: ConvertConfig, ref: EpisodeRef, chash: str 
         "input_files": list(ref.input_files), "index_in_file": ref.index_in_file, "source_sha256": in_sha,
         "input_stat": stat,
         "converter": conv.name, "converter_version": conv.version, "config_hash": chash,
+        "lerobot_version": installed_lerobot_version(),
     }
     unit = UnitInProgress(manifest, PartialPath(unit_dir(cfg, ref.episode_id)))
     tmp = unit.partial.tmp
@@ -527,7 +532,7 @@ def _empty_dataset(conv: Converter, cfg: ConvertConfig, root: Path, repo_id: str
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset.create(repo_id=repo_id, fps=cfg.fps, features=conv.features(cfg), root=root,
-                               robot_type=conv.robot_type, use_videos=True, vcodec=cfg.vcodec)
+                               robot_type=conv.robot_type, use_videos=True, rgb_encoder=rgb_encoder_config(cfg.vcodec))
     ds.finalize()
 
 
@@ -568,7 +573,8 @@ def assemble(conv: Converter, cfg: ConvertConfig, refs: list[EpisodeRef], comman
     repo_id = cfg.repo_id or f"umibridge/{conv.name}"
     build = {
         "format": "umibridge.convert_build", "converter": conv.name, "converter_version": conv.version,
-        "config_hash": source_config_hash(conv, cfg), "repo_id": repo_id, "command": command,
+        "config_hash": source_config_hash(conv, cfg), "lerobot_version": installed_lerobot_version(),
+        "repo_id": repo_id, "command": command,
         "units": [[m["episode_id"], m["source_sha256"], m["status"]] for m in manifests],
     }
     build["build_hash"] = config_hash(build)

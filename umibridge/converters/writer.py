@@ -14,8 +14,8 @@ dropped frame (a full queue blocks). SVT-AV1 encodes in the feeding thread, the 
 one thread per camera behind a queue of :data:`QUEUE_FRAMES` frames. The decode check of every
 frame (:func:`check_unit_videos`) starts at the flush, inside ``save_episode``, and its count is
 used only for the same file. Every reach into LeRobot's internals (the encoder swap, the task
-lookup memo, the skipped no-op ``embed_images``, the codec options) is in
-:mod:`umibridge.lerobot_compat`, which refuses another LeRobot version. The measurements behind
+lookup memo, the skipped no-op ``embed_images``) is in :mod:`umibridge.lerobot_compat`, which
+refuses another LeRobot release and checks each internal it reaches before the first patch. The measurements behind
 each choice: docs/convert.md, "How the writer differs from LeRobot's".
 
 LeRobot's modules are imported inside the functions: ``lerobot.datasets`` takes 6-11 s to import
@@ -43,8 +43,8 @@ import numpy as np
 from umibridge.converters.base import Episode, RejectedEpisode
 from umibridge.converters.validate import container_frame_times
 from umibridge.lerobot_compat import (
-    codec_options,
     remember_task_indices,
+    rgb_encoder_config,
     skip_empty_image_embedding,
     use_streaming_encoder,
 )
@@ -149,9 +149,9 @@ class WrittenEpisode:
 class _CameraEncoder:
     """One camera of one episode: PyAV encoder -> temporary mp4, fed by the writer or an :class:`_EncoderThread`."""
 
-    def __init__(self, path: Path, fps: int, vcodec: str, options: dict[str, str],
+    def __init__(self, path: Path, fps: int, vcodec: str, pix_fmt: str, options: dict[str, str],
                  stats_frames: frozenset[int] | None) -> None:
-        self.path, self.fps, self.vcodec, self.options = path, fps, vcodec, options
+        self.path, self.fps, self.vcodec, self.pix_fmt, self.options = path, fps, vcodec, pix_fmt, options
         self.stats_frames = stats_frames  # None: every frame
         self.hist = np.zeros((3, 256), dtype=np.int64)
         self.count = self.stats_count = 0
@@ -166,9 +166,9 @@ class _CameraEncoder:
             self.shape = img.shape
             # x264 prints its banner and stats at INFO for every file: keep warnings and errors only.
             av.logging.set_level(av.logging.WARNING)
-            self.container = av.open(str(self.path), "w")
+            self.container = av.open(str(self.path), "w", options={"movflags": "faststart"})  # as LeRobot 0.7
             self.stream = self.container.add_stream(self.vcodec, self.fps, options=self.options)
-            self.stream.pix_fmt, self.stream.height, self.stream.width = "yuv420p", img.shape[0], img.shape[1]
+            self.stream.pix_fmt, self.stream.height, self.stream.width = self.pix_fmt, img.shape[0], img.shape[1]
             self.stream.time_base = Fraction(1, self.fps)
         frame = av.VideoFrame.from_ndarray(img, format="rgb24")  # what LeRobot's PIL detour yields
         frame.pts, frame.time_base = self.count, Fraction(1, self.fps)
@@ -229,40 +229,42 @@ class EpisodeVideoEncoder:
 
     Args:
         fps: output frame rate.
-        vcodec: LeRobot codec name (``h264``, ``libsvtav1``, ...; ``auto`` resolved by LeRobot).
+        rgb_encoder: LeRobot's ``RGBEncoderConfig`` (codec, pixel format, GOP, CRF, preset), the one the
+            dataset is created with (:func:`~umibridge.lerobot_compat.rgb_encoder_config`).
         encoder_threads: threads per encoder (None: the codec's default, as LeRobot).
         n_frames: the episode's length, known up front: the stats come from LeRobot's sample of
             its frames (:func:`stats_frame_indices`). None: from every frame.
     """
 
-    def __init__(self, fps: int, vcodec: str, encoder_threads: int | None = None,
+    def __init__(self, fps: int, rgb_encoder: Any, encoder_threads: int | None = None,
                  n_frames: int | None = None) -> None:
-        from lerobot.datasets.video_utils import resolve_vcodec
-
         # SVT-AV1 logs its whole configuration (~25 lines) to stderr for every encoder, i.e. three times
         # per episode, bypassing FFmpeg's log level; its own variable keeps errors only unless set.
         os.environ.setdefault("SVT_LOG", "1")
-        self.fps, self.vcodec = fps, resolve_vcodec(vcodec)
-        self.options = codec_options(self.vcodec, g=2, crf=30, preset=None)  # LeRobot's streaming settings
-        if encoder_threads is not None:
-            key = "svtav1-params" if self.vcodec == "libsvtav1" else "threads"
-            self.options[key] = f"lp={encoder_threads}" if key == "svtav1-params" else str(encoder_threads)
+        self.fps, self.vcodec, self.pix_fmt = fps, rgb_encoder.vcodec, rgb_encoder.pix_fmt
+        # LeRobot's own translation of the config, threads included (SVT-AV1: lp= in svtav1-params)
+        self.options = rgb_encoder.get_codec_options(encoder_threads, as_strings=True)
         self.stats_frames = None if n_frames is None else stats_frame_indices(n_frames)
         self._cams: dict[str, _CameraEncoder] = {}
         self._threads: dict[str, _EncoderThread] = {}
         self.video_checks: dict[str, VideoCheck] = {}  # of the last finished episode
 
-    def start_episode(self, video_keys: list[str], temp_dir: Path) -> None:
+    def start_episode(self, video_keys: list[str], temp_dir: Path, depth_video_keys: list[str] | None = None) -> None:
         """Open one encoder per camera (lazily, at its first frame), each in its own folder under ``temp_dir``.
 
         One folder per camera because ``save_episode`` deletes the folder of each mp4 it moves in.
+
+        Raises:
+            UnitWriteError: ``depth_video_keys`` is not empty (no source of ours records depth).
         """
+        if depth_video_keys:
+            raise UnitWriteError(f"depth cameras are not supported by umibridge's writer: {depth_video_keys}")
         self.cancel_episode()
         self.video_checks = {}  # never the previous episode's
         for key in video_keys:
             folder = Path(tempfile.mkdtemp(dir=temp_dir, prefix="encode-"))
             self._cams[key] = _CameraEncoder(folder / f"{key.replace('/', '_')}.mp4", self.fps, self.vcodec,
-                                             self.options, self.stats_frames)
+                                             self.pix_fmt, self.options, self.stats_frames)
             if self.vcodec not in INLINE_CODECS:
                 self._threads[key] = _EncoderThread(self._cams[key])
 
@@ -358,12 +360,13 @@ def write_episode_dataset(
     skip_empty_image_embedding()
     n = episode.n_frames
     video_keys = [k for k, f in features.items() if f["dtype"] == "video"]
+    rgb_encoder = rgb_encoder_config(vcodec)
     ds = LeRobotDataset.create(
         repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=True,
-        vcodec=vcodec, streaming_encoding=True, encoder_threads=encoder_threads,
+        rgb_encoder=rgb_encoder, encoder_threads=encoder_threads,
     )
-    encoder = EpisodeVideoEncoder(fps, vcodec, encoder_threads, n_frames=n)  # module docstring
-    use_streaming_encoder(ds, encoder)
+    encoder = EpisodeVideoEncoder(fps, rgb_encoder, encoder_threads, n_frames=n)  # module docstring
+    use_streaming_encoder(ds, encoder, rgb_encoder, encoder_threads)
     remember_task_indices(ds)
     try:
         count = 0

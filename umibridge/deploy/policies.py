@@ -12,16 +12,15 @@ from typing import Any
 
 import numpy as np
 import torch
+from lerobot.common.control_utils import predict_action
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
-from lerobot.utils.control_utils import predict_action
 
 from umibridge.config import InputError, looks_like_local_path, one_line
 from umibridge.converters.reader import open_dataset
 from umibridge.geometry import ARM_ORDER, pose9d_to_pose
 from umibridge.io import read_json
-from umibridge.lerobot_compat import ensure_num2words
 from umibridge.robots.marvin.marvin import VECTOR_KEYS, dict_to_vector, vector_to_dict
 from umibridge.schema import ACTION_KEY, CAMERA_ROLES, EE_POSE_KEY, STATE_KEY
 
@@ -210,8 +209,6 @@ class LeRobotPolicy:
         with _named_load_error(self.path, CONFIG_FILE):
             cfg = PreTrainedConfig.from_pretrained(self.path)
         cfg.device = self.device.type
-        if cfg.type == "smolvla":  # its VLM processor needs num2words (or the stand-in) to build
-            ensure_num2words()
         self.type = cfg.type
         with _named_load_error(self.path, WEIGHTS_FILE):
             self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg).to(self.device).eval()

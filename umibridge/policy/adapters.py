@@ -16,19 +16,14 @@ deployed policy is the unmodified LeRobot class. Nothing in LeRobot is patched a
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 from torch import Tensor, nn
 
-PI05_INSTALL_HINT = (
-    "pi0.5 needs LeRobot's patched transformers: "
-    "pip install 'transformers @ git+https://github.com/huggingface/transformers.git@fix/lerobot_openpi' "
-    "(in a LeRobot source checkout: pip install -e '.[pi]'); stock transformers lacks "
-    "transformers.models.siglip.check and PI05Policy refuses to build"
-)
+PI05_INSTALL_HINT = "pi0.5 needs LeRobot's pi extra: pip install 'lerobot[pi]>=0.7.1,<0.8'"
 
 
 class PolicyAdapterError(RuntimeError):
@@ -133,10 +128,9 @@ def smolvla_adapter(policy: nn.Module, forward_fn: Callable | None = None) -> Ho
 def pi05_available() -> tuple[bool, str]:
     """Whether LeRobot's pi0.5 can be built here: ``(ok, reason)`` (the reason is the install hint)."""
     try:
-        if importlib.util.find_spec("transformers.models.siglip.check") is None:
-            return False, PI05_INSTALL_HINT
-    except ModuleNotFoundError:
-        return False, PI05_INSTALL_HINT
+        importlib.import_module("lerobot.policies.pi05.modeling_pi05")
+    except ImportError as e:  # LeRobot 0.7 builds pi0.5 on stock transformers 5 (its `pi` extra)
+        return False, f"{PI05_INSTALL_HINT} ({type(e).__name__}: {e})"
     return True, ""
 
 
@@ -202,7 +196,7 @@ def adapt(policy: nn.Module) -> HookedPrefixAdapter:
     """The adapter for a LeRobot policy, chosen by its registered ``name``.
 
     Raises:
-        PolicyAdapterError: the policy type has no adapter, or pi0.5 lacks its transformers fork.
+        PolicyAdapterError: the policy type has no adapter, or pi0.5 cannot be imported.
     """
     name = getattr(policy, "name", None)
     if name not in ADAPTERS:
@@ -218,8 +212,8 @@ def make_policy(policy_type: str, config: Any) -> nn.Module:
     """Build a LeRobot policy of ``policy_type`` ("smolvla" | "pi05") from its config.
 
     Raises:
-        PolicyAdapterError: unknown type, or pi0.5 where LeRobot's transformers fork is absent
-            (checked before the multi-minute build, with the install command).
+        PolicyAdapterError: unknown type, or pi0.5 where LeRobot's pi0.5 does not import
+            (checked before the build, with the install command).
     """
     if policy_type == "smolvla":
         from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy

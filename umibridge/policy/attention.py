@@ -122,9 +122,7 @@ def load_policy(path: str | Path, device: str = "cpu"):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    from umibridge.lerobot_compat import ensure_num2words
 
-    ensure_num2words()  # SmolVLM's processor refuses to build without num2words (or the stand-in)
     cfg = PreTrainedConfig.from_pretrained(path)
     cfg.device = device
     policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg).eval()

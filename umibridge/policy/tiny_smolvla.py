@@ -18,8 +18,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from umibridge.lerobot_compat import ensure_num2words
-
 
 @dataclass(frozen=True)
 class VlmSizes:
@@ -117,7 +115,6 @@ def build_tiny_vlm(folder: str | Path, corpus: Iterable[str] = DEFAULT_CORPUS, v
     )
     from transformers.models.smolvlm.configuration_smolvlm import SmolVLMVisionConfig
 
-    ensure_num2words()
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     bpe = Tokenizer(models.BPE(unk_token="<unk>"))
@@ -208,7 +205,6 @@ def tiny_smolvla_config(
 
     from umibridge.policy.adapters import set_trained_parts
 
-    ensure_num2words()
     image = (3, image_size, image_size)
     inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=image) for k in image_keys}
     inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))

@@ -11,10 +11,7 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
-from umibridge.lerobot_compat import ensure_num2words
 from umibridge.losses import FEATURE_LOSS_BETA
-
-ensure_num2words()
 
 
 @PreTrainedConfig.register_subclass("umibridge_smolvla")
