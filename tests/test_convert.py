@@ -335,3 +335,26 @@ def test_a_unit_without_decoded_videos_is_never_committed_and_old_units_are_rebu
     after = {u.name: (u / "manifest.json").stat().st_mtime_ns for u in units.iterdir()}
     assert [k for k in before if before[k] != after[k]] == [unit.name]
     assert read_json(unit / "manifest.json")["video_check"] == "decoded"
+
+
+def test_units_written_under_another_lerobot_release_are_reconverted_never_merged(converted_world, tmp_path,
+                                                                                 monkeypatch):
+    """The LeRobot release is in each unit's config hash and in the build record: a unit that LeRobot 0.7.1
+    wrote is not reused by a run under another release (its parquet and codec settings may differ)."""
+    from umibridge.converters import pipeline
+
+    raw, out = tmp_path / "raw", tmp_path / "ds"
+    shutil.copytree(converted_world["raw"] / "egodex", raw / "egodex")
+    kw = {"resolution": RES, "vcodec": "h264", "keep_units": True}
+    converters.run(make_config("egodex", raw / "egodex", out / "egodex", **kw))
+    units = sorted((out / ".egodex.staging" / "units").iterdir())
+    first = {u.name: json.loads((u / "manifest.json").read_text()) for u in units}
+    assert {m["lerobot_version"] for m in first.values()} == {pipeline.installed_lerobot_version()}
+    monkeypatch.setattr(pipeline, "installed_lerobot_version", lambda: "0.7.99")
+    converters.run(make_config("egodex", raw / "egodex", out / "egodex", **kw))
+    second = {u.name: json.loads((u / "manifest.json").read_text()) for u in units}
+    assert all(second[k]["config_hash"] != first[k]["config_hash"] for k in first)
+    assert {m["lerobot_version"] for m in second.values()} == {"0.7.99"}
+    build = json.loads((out / "egodex" / pipeline.BUILD_RECORD).read_text())
+    assert build["lerobot_version"] == "0.7.99"
+    assert validate_dataset(out / "egodex") == []

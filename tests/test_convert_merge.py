@@ -67,6 +67,25 @@ def test_merge_equals_aggregate_datasets(tiny_datasets, tmp_path, video_mb):
             ("video_undecodable", str(head[1].relative_to(tmp_path / "mine")))]
 
 
+def test_merge_equals_aggregate_datasets_with_different_encoder_info(tiny_datasets, tmp_path):
+    """Units that disagree on an encoder key still merge; the key becomes null, as LeRobot 0.7 merges it."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    units = [shutil.copytree(u, tmp_path / f"u{i}") for i, u in enumerate(_units(tiny_datasets, "hifi_umi")[:3])]
+    info_path = units[1] / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    camera = next(k for k, f in info["features"].items() if f["dtype"] == "video")
+    info["features"][camera]["info"]["video.crf"] = 17  # as if this unit had been encoded with another crf
+    info_path.write_text(json.dumps(info, indent=4))
+    merge_datasets(units, tmp_path / "mine", "umibridge/merged")
+    aggregate_datasets([f"umibridge/u{i}" for i in range(len(units))], "umibridge/merged", roots=units,
+                       aggr_root=tmp_path / "lerobot")
+    _assert_same_dataset(tmp_path / "mine", tmp_path / "lerobot")
+    merged = json.loads((tmp_path / "mine/meta/info.json").read_text())["features"]
+    assert merged[camera]["info"]["video.crf"] is None
+    assert all(f["info"]["video.crf"] is not None for k, f in merged.items() if f["dtype"] == "video" and k != camera)
+
+
 def test_merged_dataset_loads_and_remerges_with_lerobot(tiny_datasets, tmp_path):
     from lerobot.datasets.aggregate import aggregate_datasets
 

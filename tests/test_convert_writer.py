@@ -16,7 +16,7 @@ from umibridge.converters.writer import (
     image_stats_from_histogram,
     start_video_check,
 )
-from umibridge.lerobot_compat import skip_empty_image_embedding
+from umibridge.lerobot_compat import rgb_encoder_config, skip_empty_image_embedding
 
 
 def _decoded(mp4) -> list[bytes]:
@@ -47,8 +47,9 @@ def test_encoder_writes_lerobots_video_and_never_drops_frames(tmp_path, vcodec):
 
     frames = [frame_image(64, 64, i, 3) for i in range(40)]
     results = {}
-    for name, enc in (("ours", EpisodeVideoEncoder(30, vcodec)),
-                      ("lerobot", StreamingVideoEncoder(30, vcodec, queue_maxsize=len(frames) + 1))):
+    rgb = rgb_encoder_config(vcodec)
+    for name, enc in (("ours", EpisodeVideoEncoder(30, rgb)),
+                      ("lerobot", StreamingVideoEncoder(30, rgb_encoder=rgb, drop_on_full=False))):
         (tmp_path / name).mkdir()
         enc.start_episode(["observation.images.head"], tmp_path / name)
         for f in frames:  # ours blocks on a full 8-frame queue instead of dropping: all 40 arrive
@@ -67,7 +68,7 @@ def test_video_stats_come_from_lerobots_frame_sample(tmp_path, n_frames, hw):
 
     rng = np.random.default_rng(1)
     frames = [rng.integers(0, 256, size=(*hw, 3), dtype=np.uint8) for _ in range(n_frames)]
-    enc = EpisodeVideoEncoder(30, "h264", n_frames=n_frames)
+    enc = EpisodeVideoEncoder(30, rgb_encoder_config("h264"), n_frames=n_frames)
     enc.start_episode(["a"], tmp_path)
     for f in frames:
         enc.feed_frame("a", f)
@@ -88,7 +89,7 @@ def test_video_stats_come_from_lerobots_frame_sample(tmp_path, n_frames, hw):
 
 @pytest.mark.parametrize("vcodec", VCODECS)
 def test_encoder_cancel_leaves_nothing(tmp_path, vcodec):
-    enc = EpisodeVideoEncoder(30, vcodec)
+    enc = EpisodeVideoEncoder(30, rgb_encoder_config(vcodec))
     enc.start_episode(["a", "b"], tmp_path)
     for i in range(5):
         enc.feed_frame("a", frame_image(64, 64, i, 0))
@@ -103,7 +104,7 @@ def test_an_encoder_failure_is_a_unit_write_error_and_leaves_nothing(tmp_path, v
 
     from umibridge.converters.writer import UnitWriteError
 
-    enc = EpisodeVideoEncoder(30, vcodec)
+    enc = EpisodeVideoEncoder(30, rgb_encoder_config(vcodec))
     enc.start_episode(["a"], tmp_path)
     if failure == "size_changes":  # PyAV would rescale the frame to the stream's size without a word
         enc.feed_frame("a", frame_image(64, 64, 0, 0))
@@ -121,14 +122,14 @@ def test_an_encoder_failure_is_a_unit_write_error_and_leaves_nothing(tmp_path, v
 
 def test_embedding_shortcut_only_skips_tables_without_images():
     import datasets
-    import lerobot.datasets.lerobot_dataset as lerobot_dataset
+    import lerobot.datasets.dataset_writer as dataset_writer
 
     skip_empty_image_embedding()
     plain = datasets.Dataset.from_dict({"x": [1.0, 2.0]})
-    assert lerobot_dataset.embed_images(plain) is plain
+    assert dataset_writer.embed_images(plain) is plain
     with_images = datasets.Dataset.from_dict({"img": [frame_image(8, 8, 0, 0)]},
                                              features=datasets.Features({"img": datasets.Image()}))
-    embedded = lerobot_dataset.embed_images(with_images)
+    embedded = dataset_writer.embed_images(with_images)
     assert embedded is not with_images and embedded.with_format("arrow")[:]["img"][0]["bytes"].as_py()
 
 
@@ -180,7 +181,7 @@ def test_a_sessions_zip_is_opened_once_per_process_and_again_when_it_changes(tmp
 def test_encoder_refuses_non_rgb_frames(tmp_path, shape):
     from umibridge.converters.writer import UnitWriteError
 
-    enc = EpisodeVideoEncoder(30, "h264")
+    enc = EpisodeVideoEncoder(30, rgb_encoder_config("h264"))
     enc.start_episode(["a"], tmp_path)
     with pytest.raises(UnitWriteError, match="uint8"):
         enc.feed_frame("a", np.zeros(shape, np.uint8))
@@ -239,7 +240,7 @@ def test_a_started_video_check_counts_only_for_the_same_file(tmp_path):
     from concurrent.futures import Future, ThreadPoolExecutor
 
     key = "observation.images.head"
-    enc = EpisodeVideoEncoder(30, "h264")
+    enc = EpisodeVideoEncoder(30, rgb_encoder_config("h264"))
     enc.start_episode([key], tmp_path)
     for i in range(12):
         enc.feed_frame(key, frame_image(32, 32, i, 0))

@@ -41,7 +41,7 @@ def test_stock_lerobot_train_trains_and_checkpoints_on_a_converted_dataset(conve
     out = tmp_path / "train"
     cmd = [str(console_script("lerobot-train")), *TINY_ACT, f"--dataset.repo_id=local/{name}",
            f"--dataset.root={root}", "--dataset.video_backend=pyav", "--steps=2", "--batch_size=2",
-           "--num_workers=0", "--save_freq=2", "--log_freq=1", "--wandb.enable=false", f"--output_dir={out}"]
+           "--num_workers=0", "--save_freq=2", "--log_freq=1", "--trackio.enable=false", f"--output_dir={out}"]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
     run = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]

@@ -364,7 +364,7 @@ def test_stock_lerobot_train_runs_the_plugin(world, tmp_path):
         "--policy.reg_head_width=32", "--policy.reg_warmup_steps=0", "--policy.reg_ramp_steps=1",
         "--policy.device=cpu", "--policy.push_to_hub=false", "--dataset.repo_id=local/marvin",
         f"--dataset.root={marvin}", "--dataset.video_backend=pyav", "--steps=2", "--batch_size=2",
-        "--num_workers=0", "--save_freq=2", "--wandb.enable=false", f"--output_dir={tmp_path / 'run'}",
+        "--num_workers=0", "--save_freq=2", "--trackio.enable=false", f"--output_dir={tmp_path / 'run'}",
     ]
     repo = Path(__file__).parents[1]
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": f"{repo}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}

@@ -68,6 +68,7 @@ def test_a_dataset_written_by_lerobot_itself(tmp_path):
     """Any LeRobot v3 dataset, not only ours: LeRobot's own writer, several episodes per mp4, an image column."""
     import numpy as np
     import pyarrow.parquet as pq
+    from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     hwc = ["height", "width", "channels"]
@@ -78,7 +79,8 @@ def test_a_dataset_written_by_lerobot_itself(tmp_path):
         "observation.images.wrist": {"dtype": "image", "shape": (16, 16, 3), "names": hwc},
     }
     root = tmp_path / "lerobot"
-    ds = LeRobotDataset.create("someone/native", fps=10, features=features, root=root, use_videos=True, vcodec="h264")
+    ds = LeRobotDataset.create("someone/native", fps=10, features=features, root=root, use_videos=True,
+                               rgb_encoder=RGBEncoderConfig(vcodec="h264"))
     rng = np.random.default_rng(0)
     for episode in range(3):
         for _ in range(8 + episode):

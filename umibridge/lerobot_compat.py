@@ -76,7 +76,7 @@ require_lerobot_version(installed_lerobot_version())
 REACHED_INTERNALS: tuple[tuple[str, str, str], ...] = (
     ("lerobot.datasets.dataset_writer", "embed_images",
      "wrapped by skip_empty_image_embedding (the name DatasetWriter._save_episode_data calls)"),
-    ("lerobot.datasets.dataset_writer", "DatasetWriter", "rebuilt around our encoder by use_streaming_encoder"),
+    ("lerobot.datasets.dataset_writer", "DatasetWriter", "its _streaming_encoder is replaced by use_streaming_encoder"),
     ("lerobot.datasets.lerobot_dataset", "LeRobotDataset.create", "called with rgb_encoder= and encoder_threads="),
     ("lerobot.datasets.dataset_metadata", "LeRobotDatasetMetadata.get_task_index",
      "memoized per dataset by remember_task_indices"),
@@ -86,11 +86,14 @@ REACHED_INTERNALS: tuple[tuple[str, str, str], ...] = (
     ("lerobot.datasets.compute_stats", "sample_indices", "the frames LeRobot's episode stats sample"),
     ("lerobot.datasets.compute_stats", "auto_downsample_height_width", "LeRobot's stats downsampling"),
 )
+# The private attribute use_streaming_encoder sets, and the DatasetWriter methods that must read it: a
+# LeRobot that moved the encoder elsewhere would otherwise run its own encoder and ignore ours, silently.
+WRITER_READS = ("_streaming_encoder", ("__init__", "add_frame", "save_episode", "clear_episode_buffer",
+                                        "flush_pending_videos"))
 # Parameters those callables must still take (name -> required parameter names).
 REACHED_SIGNATURES: dict[str, tuple[str, ...]] = {
-    "DatasetWriter": ("meta", "root", "rgb_encoder", "depth_encoder", "encoder_threads", "batch_encoding_size",
-                      "streaming_encoder"),
-    "LeRobotDataset.create": ("rgb_encoder", "encoder_threads", "streaming_encoding"),
+    "DatasetWriter": ("streaming_encoder",),
+    "LeRobotDataset.create": ("rgb_encoder", "encoder_threads", "streaming_encoding", "encoder_drop_on_full"),
     "StreamingVideoEncoder.start_episode": ("video_keys", "temp_dir", "depth_video_keys"),
     "StreamingVideoEncoder.feed_frame": ("video_key", "image"),
     "StreamingVideoEncoder.finish_episode": (),
@@ -107,9 +110,13 @@ def _resolve(module: str, path: str) -> Any:
     return obj
 
 
-def missing_internals(reached: tuple[tuple[str, str, str], ...] = REACHED_INTERNALS,
-                      signatures: dict[str, tuple[str, ...]] = REACHED_SIGNATURES) -> list[str]:
-    """What of ``reached`` / ``signatures`` the installed LeRobot lacks (empty: everything is there)."""
+def missing_internals(reached: tuple[tuple[str, str, str], ...] | None = None,
+                      signatures: dict[str, tuple[str, ...]] | None = None) -> list[str]:
+    """What of ``reached`` / ``signatures`` (default: :data:`REACHED_INTERNALS` / :data:`REACHED_SIGNATURES`)
+    the installed LeRobot lacks (empty: everything is there).
+    """
+    reached = REACHED_INTERNALS if reached is None else reached
+    signatures = REACHED_SIGNATURES if signatures is None else signatures
     problems, found = [], {}
     for module, path, why in reached:
         try:
@@ -127,6 +134,13 @@ def missing_internals(reached: tuple[tuple[str, str, str], ...] = REACHED_INTERN
         have = inspect.signature(target).parameters
         if lost := [p for p in params if p not in have]:
             problems.append(f"{path}: no parameter {', '.join(lost)} (has {', '.join(have)})")
+    if (writer := found.get("DatasetWriter")) is not None:
+        attribute, methods = WRITER_READS
+        for method in methods:
+            source = inspect.getsource(getattr(writer, method, lambda: None))
+            if f"self.{attribute}" not in source:
+                problems.append(f"DatasetWriter.{method} no longer uses self.{attribute} "
+                                "(use_streaming_encoder sets it)")
     return problems
 
 
@@ -155,24 +169,31 @@ def rgb_encoder_config(vcodec: str, encoder_threads: int | None = None) -> Any:
     return RGBEncoderConfig(vcodec=vcodec)
 
 
-def use_streaming_encoder(dataset: Any, encoder: Any, rgb_encoder: Any, encoder_threads: int | None) -> None:
-    """Make ``dataset`` (fresh from ``LeRobotDataset.create``) feed its frames to ``encoder``.
+def use_streaming_encoder(dataset: Any, encoder: Any) -> None:
+    """Make ``dataset`` (created with ``streaming_encoding=True``) feed its frames to ``encoder``.
 
     ``encoder`` has the interface of LeRobot's ``StreamingVideoEncoder`` (``start_episode``,
-    ``feed_frame``, ``finish_episode``, ``cancel_episode``, ``close``). LeRobot 0.7 builds its own
-    inside the dataset's ``DatasetWriter``; the writer takes a pre-built one as its
-    ``streaming_encoder`` argument, so the dataset gets a new writer built around ours.
+    ``feed_frame``, ``finish_episode``, ``cancel_episode``, ``close``). LeRobot 0.7 keeps the one it
+    built in its ``DatasetWriter``'s private ``_streaming_encoder`` and calls it from ``add_frame``,
+    ``save_episode``, ``clear_episode_buffer`` and ``flush_pending_videos`` (:data:`WRITER_READS`, checked by :func:`check_lerobot_internals`).
+    Building a second ``DatasetWriter`` around ours instead is not safe: the replaced writer's
+    ``__del__`` finalizes the metadata both share, and the episode index is then never written.
 
     Raises:
-        LeRobotInternalsError: the dataset is not a fresh write-mode dataset (nothing recorded yet).
+        LeRobotInternalsError: the dataset has no writer holding LeRobot's streaming encoder (not created
+            with ``streaming_encoding=True`` and video features, already finalized, or LeRobot changed).
     """
     check_lerobot_internals()
-    from lerobot.datasets.dataset_writer import DatasetWriter
+    from lerobot.datasets.video_utils import StreamingVideoEncoder
 
-    if getattr(dataset, "writer", None) is None or dataset.meta.total_episodes != 0:
-        raise LeRobotInternalsError("use_streaming_encoder needs a dataset fresh from LeRobotDataset.create")
-    dataset.writer = DatasetWriter(meta=dataset.meta, root=dataset.root, rgb_encoder=rgb_encoder, depth_encoder=None,
-                                   encoder_threads=encoder_threads, batch_encoding_size=1, streaming_encoder=encoder)
+    writer = getattr(dataset, "writer", None)
+    theirs = getattr(writer, "_streaming_encoder", None)
+    if not isinstance(theirs, StreamingVideoEncoder):
+        raise LeRobotInternalsError(f"expected the dataset's writer to hold LeRobot's StreamingVideoEncoder in "
+                                    f"_streaming_encoder, found {type(theirs).__name__} (create the dataset with "
+                                    f"streaming_encoding=True and a video feature)")
+    theirs.close()  # never started: its threads start with an episode
+    writer._streaming_encoder = encoder
 
 
 def remember_task_indices(dataset: Any) -> None:

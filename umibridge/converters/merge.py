@@ -1,13 +1,16 @@
 """Streaming merge of committed unit datasets into one LeRobot v3 dataset (what ``aggregate_datasets`` makes).
 
-``lerobot.datasets.aggregate.aggregate_datasets`` (0.4.4) loads every source's metadata through
+``lerobot.datasets.aggregate.aggregate_datasets`` (0.7) loads every source's metadata through
 HF ``datasets`` (measured ~0.15-0.6 s per one-episode unit here), re-reads and rewrites the whole
 destination parquet for every source and re-muxes the whole destination mp4 for every source,
 so merging N units costs O(N^2) I/O. :func:`merge_datasets` produces the same dataset in one
 pass over the sources:
 
-* ``meta/info.json`` from ``LeRobotDatasetMetadata.create`` with the sources' features, then the
-  totals and splits exactly as ``finalize_aggregation`` sets them;
+* ``meta/info.json`` from ``LeRobotDatasetMetadata.create`` with the sources' features, the video
+  features' encoder info (``video.g``, ``video.crf``, ...) merged by LeRobot's own
+  ``merge_video_feature_info_for_aggregate``, then the totals and splits exactly as
+  ``finalize_aggregation`` sets them; sources must agree as ``validate_all_metadata`` requires
+  (``features_equal_for_merge``: the encoder info may differ);
 * ``meta/tasks.parquet``: tasks in order of first appearance (LeRobot's ``write_tasks``);
 * ``data/``: each source table re-indexed (``index``, ``episode_index``, ``task_index``) and
   appended to a streaming ``pq.ParquetWriter`` (one row group per source, as LeRobot's own
@@ -19,10 +22,15 @@ pass over the sources:
   (``get_video_duration_in_s``) before it in that file, exactly as ``aggregate_videos`` does;
 * ``meta/episodes/``: the sources' episode rows (row groups of :data:`EPISODES_ROW_GROUP`) with the
   same updated columns as ``update_meta_data`` (episode_index, dataset_from/to_index, data and
-  video chunk/file indices, from/to timestamps, meta/episodes chunk/file). The per-episode ``stats/*`` columns
-  are copied unchanged, as 0.4.4's ``aggregate_datasets`` does;
-* ``meta/stats.json``: LeRobot's ``aggregate_stats``, folded in blocks (count-weighted means,
-  pooled variances and count-weighted quantiles are associative), so memory stays bounded.
+  video chunk/file indices, from/to timestamps, meta/episodes chunk/file). Since 0.7 ``update_meta_data``
+  also rewrites the per-episode stats of the re-indexed columns: ``stats/index/*`` and
+  ``stats/episode_index/*`` (all but std and count) shift by the frames/episodes before the source, and
+  ``stats/task_index/*`` are recomputed from the episode's ``tasks`` in the merged task table; the other
+  ``stats/*`` columns are copied unchanged;
+* ``meta/stats.json``: LeRobot's ``aggregate_stats`` of the sources' own ``stats.json``, folded in blocks
+  (count-weighted means, pooled variances and count-weighted quantiles are associative), so memory stays
+  bounded. 0.7's ``finalize_aggregation`` still aggregates the sources' unshifted stats, so the global
+  ``index``/``episode_index``/``task_index`` stats are the sources' ranges, not the merged ones.
 
 Memory: one source table and one block of source stats at a time. The parquet column types are
 the sources' own (LeRobot's writer: fixed-size lists and HF ``datasets`` schema metadata), where
@@ -33,13 +41,16 @@ the sources' own (LeRobot's writer: fixed-size lists and HF ``datasets`` schema 
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 # LeRobot is imported inside the functions: ``lerobot.datasets`` takes 6-11 s to import on 2 cores
@@ -66,7 +77,7 @@ class _Rolling:
 
     def place(self, size_mb: float) -> tuple[int, int, bool]:
         """Where a source of ``size_mb`` goes: ``(chunk, file, starts_a_new_file)``."""
-        from lerobot.datasets.utils import update_chunk_file_indices
+        from lerobot.datasets.utils import update_chunk_file_indices  # still in utils in 0.7
 
         if not self.used:
             self.used, self.size_mb = True, size_mb
@@ -94,7 +105,7 @@ def _source_files(episodes, prefix: str) -> list[tuple[int, int]]:
 
 
 def _uncompressed_mb(path: Path) -> float:
-    from lerobot.datasets.utils import get_parquet_file_size_in_mb
+    from lerobot.datasets.io_utils import get_parquet_file_size_in_mb
 
     return get_parquet_file_size_in_mb(path)
 
@@ -109,6 +120,112 @@ def _fold_stats(running: dict | None, block: list[dict]) -> dict | None:
 def _replace(table, name: str, values):
     i = table.schema.get_field_index(name)
     return table.set_column(i, table.schema.field(i), pa.array(values, type=table.schema.field(i).type))
+
+
+def _with_columns(table, new: dict):
+    """``table`` with the columns named in ``new`` (arrays, or values of the column's type) replaced.
+
+    Built once: a ``set_column`` per replaced column made a new ~130-column episodes table ~35 times a unit.
+    """
+    arrays = [col if f.name not in new else new[f.name] if isinstance(new[f.name], pa.Array)
+              else pa.array(new[f.name], type=f.type) for f, col in zip(table.schema, table.columns, strict=True)]
+    return pa.Table.from_arrays(arrays, schema=table.schema)
+
+
+def _is_list(kind) -> bool:
+    return pa.types.is_list(kind) or pa.types.is_large_list(kind) or pa.types.is_fixed_size_list(kind)
+
+
+def _shift_stat(column, offset: int) -> pa.Array:
+    """The stats ``column`` (a list per episode) plus ``offset``, its arrow type kept.
+
+    ``update_meta_data`` adds the offset to each cell's numpy array, which keeps the cell's dtype (NEP 50: a
+    Python int does not widen it), as numpy on the list's value buffer does. The offsets and validity are
+    reused as they are: the ~25 stats columns of a one-episode unit took 3.7 ms with rebuilt offsets and
+    an uncached :func:`_task_stat`, 1.3 ms now (measured).
+    """
+    col = column.combine_chunks()
+    kind = col.type
+    if not _is_list(kind):
+        return pa.array(col.to_numpy(zero_copy_only=False) + offset, type=kind)
+    mask = col.is_null() if col.null_count else None
+    if pa.types.is_fixed_size_list(kind):  # its .values ignores a slice; flatten() does not
+        values = pa.array(col.flatten().to_numpy(zero_copy_only=False) + offset, type=kind.value_type)
+        return pa.FixedSizeListArray.from_arrays(values, type=kind, mask=mask)
+    # the whole child buffer with the offsets as they are (a sliced array's offsets point into it)
+    values = pa.array(col.values.to_numpy(zero_copy_only=False) + offset, type=kind.value_type)
+    return type(col).from_arrays(col.offsets, values, type=kind, mask=mask)
+
+
+def _fill_stat(column, per_row: np.ndarray) -> pa.Array:
+    """The stats ``column`` with every value of row ``i`` set to ``per_row[i]``, as ``np.full_like(cell, v)``.
+
+    ``full_like`` casts the value (unsafely: an int cell truncates a mean) to the cell's dtype; so does this.
+    """
+    col = column.combine_chunks()
+    kind = col.type
+    if not _is_list(kind):
+        return pa.array(per_row.astype(kind.to_pandas_dtype(), casting="unsafe"), type=kind)
+    lengths = pc.list_value_length(col).to_numpy(zero_copy_only=False)
+    values = np.repeat(per_row, lengths).astype(kind.value_type.to_pandas_dtype(), casting="unsafe")
+    values = pa.array(values, type=kind.value_type)
+    if pa.types.is_fixed_size_list(kind):
+        return pa.FixedSizeListArray.from_arrays(values, type=kind)
+    offsets = np.concatenate(([0], np.cumsum(lengths))).astype(np.int64 if pa.types.is_large_list(kind) else np.int32)
+    return type(col).from_arrays(pa.array(offsets), values, type=kind)
+
+
+# The stats aggregate_datasets 0.7 rewrites per episode (update_meta_data): index/episode_index shift by a
+# constant, which moves every location statistic but neither std nor count.
+_SHIFTED_STATS = ("min", "max", "mean", "q01", "q10", "q50", "q90", "q99")
+_TASK_QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+
+@lru_cache(maxsize=4096)
+def _task_stat(ids: tuple[int, ...], stat: str) -> float:
+    """``update_meta_data``'s ``_task_stat`` (anything not named, e.g. mean, is the mean) of an episode's task ids.
+
+    Cached: episodes share few task-id tuples, and one ``np.quantile`` costs ~50 us (measured).
+    """
+    x = np.array(ids, dtype=np.float64)
+    if stat == "min":
+        return float(x.min())
+    if stat == "max":
+        return float(x.max())
+    if stat == "std":
+        return float(x.std())
+    if stat in _TASK_QUANTILES:
+        return float(np.quantile(x, _TASK_QUANTILES[stat]))
+    return float(x.mean())
+
+
+def _reindex_episode_stats(episodes, n_episodes: int, n_frames: int, task_index: dict[str, int]) -> dict:
+    """The per-episode ``stats/*`` columns of the re-indexed columns, as ``update_meta_data`` (0.7) rewrites them.
+
+    Returns:
+        ``{column name: new array}`` for :func:`_with_columns`.
+    """
+    names = set(episodes.schema.names)
+    new = {}
+    for column, offset in (("episode_index", n_episodes), ("index", n_frames)):
+        for stat in _SHIFTED_STATS:
+            if (name := f"stats/{column}/{stat}") in names:
+                new[name] = _shift_stat(episodes.column(name), offset)
+    task_cols = [s for s in ("min", "max", "mean", "std", *_TASK_QUANTILES) if f"stats/task_index/{s}" in names]
+    if task_cols:
+        ids = [tuple(task_index[t] for t in tasks) for tasks in episodes.column("tasks").to_pylist()]
+        for stat in task_cols:
+            per_row = np.array([_task_stat(x, stat) for x in ids], dtype=np.float64)
+            new[f"stats/task_index/{stat}"] = _fill_stat(episodes.column(f"stats/task_index/{stat}"), per_row)
+    return new
+
+
+def _encoder_signature(features: dict, video_keys: list[str]) -> str:
+    """The video encoder info of ``features``: sources with the same one merge alike."""
+    from lerobot.configs import VIDEO_ENCODER_INFO_KEYS
+
+    return json.dumps([[(features[k].get("info") or {}).get(i) for i in sorted(VIDEO_ENCODER_INFO_KEYS)]
+                       for k in video_keys], default=repr)
 
 
 def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_size_in_mb: float | None = None,
@@ -126,14 +243,10 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
     Raises:
         MergeError: sources with different fps, robot type or features, or an empty ``roots``.
     """
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.datasets.utils import (
-        DEFAULT_CHUNK_SIZE,
-        DEFAULT_DATA_FILE_SIZE_IN_MB,
-        DEFAULT_DATA_PATH,
-        DEFAULT_EPISODES_PATH,
-        DEFAULT_VIDEO_FILE_SIZE_IN_MB,
-        DEFAULT_VIDEO_PATH,
+    from lerobot.datasets.aggregate import merge_video_feature_info_for_aggregate
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.feature_utils import features_equal_for_merge
+    from lerobot.datasets.io_utils import (
         get_file_size_in_mb,
         load_info,
         load_stats,
@@ -142,6 +255,14 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
         write_stats,
         write_tasks,
     )
+    from lerobot.datasets.utils import (
+        DEFAULT_CHUNK_SIZE,
+        DEFAULT_DATA_FILE_SIZE_IN_MB,
+        DEFAULT_DATA_PATH,
+        DEFAULT_EPISODES_PATH,
+        DEFAULT_VIDEO_FILE_SIZE_IN_MB,
+        DEFAULT_VIDEO_PATH,
+    )
     from lerobot.datasets.video_utils import concatenate_video_files, get_video_duration_in_s
 
     if not roots:
@@ -149,7 +270,7 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
     roots = [Path(r) for r in roots]
     chunk_size = chunk_size or DEFAULT_CHUNK_SIZE
     first = load_info(roots[0])
-    fps, robot_type, features = first["fps"], first["robot_type"], first["features"]
+    fps, robot_type, features = first.fps, first.robot_type, first.features
     video_keys = [k for k, v in features.items() if v["dtype"] == "video"]
     meta = LeRobotDatasetMetadata.create(
         repo_id=repo_id, fps=fps, features=features, robot_type=robot_type, root=out, use_videos=bool(video_keys),
@@ -161,6 +282,9 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
     videos = {k: _VideoPlan(_Rolling(chunk_size, video_files_size_in_mb or DEFAULT_VIDEO_FILE_SIZE_IN_MB))
               for k in video_keys}
     task_index: dict[str, int] = {}
+    # merge_video_feature_info_for_aggregate keeps an encoder key where every source agrees with the first;
+    # that depends only on the distinct encoder infos, so one source per distinct one is kept, not all N
+    encoders = {_encoder_signature(features, video_keys): first}
     writers: dict[str, tuple[Path, pq.ParquetWriter]] = {}
     pending: dict[str, list] = {"data": [], "episodes": []}  # tables waiting for their writer, same file
 
@@ -188,15 +312,20 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
     try:
         for root in roots:
             info = load_info(root)
-            for name, mine, theirs in (("fps", info["fps"], fps), ("robot_type", info["robot_type"], robot_type),
-                                       ("features", info["features"], features)):
-                if mine != theirs:
+            for name, mine, theirs in (("fps", info.fps, fps), ("robot_type", info.robot_type, robot_type),
+                                       ("features", info.features, features)):
+                # equal features need no normalising (features_equal_for_merge deep-copies them: ~2 ms a unit)
+                same = mine == theirs or (name == "features" and features_equal_for_merge(theirs, mine))
+                if not same:
                     raise MergeError(f"{root}: {name} differs from {roots[0]} ({mine!r} vs {theirs!r})")
+            encoders.setdefault(_encoder_signature(info.features, video_keys), info)
             src_tasks = load_tasks(root)
             for task in src_tasks.index:
                 task_index.setdefault(task, len(task_index))
             remap = np.array([task_index[t] for t in src_tasks.sort_values("task_index").index], dtype=np.int64)
             ep_files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
+            if not ep_files:  # e.g. a writer whose metadata was never flushed (finalize)
+                raise MergeError(f"{root}: no meta/episodes parquet (an unfinished LeRobot dataset)")
             episodes = pa.concat_tables([pq.read_table(p) for p in ep_files])
 
             data_dst = {}
@@ -240,13 +369,13 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
             mc, mf, _ = meta_roll.place(sum(_uncompressed_mb(p) for p in ep_files))
             cols["meta/episodes/chunk_index"] = [mc] * episodes.num_rows
             cols["meta/episodes/file_index"] = [mf] * episodes.num_rows
-            for name, values in cols.items():
-                episodes = _replace(episodes, name, values)
+            cols.update(_reindex_episode_stats(episodes, n_episodes, n_frames, task_index))
+            episodes = _with_columns(episodes, cols)
             write("episodes", out / DEFAULT_EPISODES_PATH.format(chunk_index=mc, file_index=mf), episodes,
                   EPISODES_ROW_GROUP)
 
-            n_episodes += int(info["total_episodes"])
-            n_frames += int(info["total_frames"])
+            n_episodes += int(info.total_episodes)
+            n_frames += int(info.total_frames)
             stats_block.append(load_stats(root))
             if len(stats_block) >= STATS_BLOCK:
                 running_stats, stats_block = _fold_stats(running_stats, stats_block), []
@@ -263,11 +392,21 @@ def merge_datasets(roots: list[Path], out: Path, repo_id: str, *, data_files_siz
             if len(sources) == 1:
                 shutil.copy(sources[0], dst)
             else:
+                # aggregate_videos asks for compatibility_check=True (height, width, fps, codec, pix_fmt of
+                # each mp4); those are features[*]["info"] keys that features_equal_for_merge compared above
                 concatenate_video_files(sources, dst)
 
-    write_tasks(pd.DataFrame({"task_index": list(task_index.values())}, index=list(task_index)), out)
-    meta.info.update({"total_tasks": len(task_index), "total_episodes": n_episodes, "total_frames": n_frames,
-                      "splits": {"train": f"0:{n_episodes}"}})
+    # the index named "task" as aggregate_datasets 0.7 names it (the parquet column is then "task", not
+    # "__index_level_0__"; load_tasks renames the index on read either way)
+    tasks = pd.DataFrame({"task_index": list(task_index.values())}, index=pd.Index(list(task_index), name="task"))
+    write_tasks(tasks, out)
+    if video_keys:  # it reads only ``.features`` of what it is given, which DatasetInfo has
+        merged = merge_video_feature_info_for_aggregate(list(encoders.values()))
+        meta.info.features.update({k: merged[k] for k in video_keys})
+    meta.info.total_tasks = len(task_index)
+    meta.info.total_episodes = n_episodes
+    meta.info.total_frames = n_frames
+    meta.info.splits = {"train": f"0:{n_episodes}"}
     write_info(meta.info, out)
     running_stats = _fold_stats(running_stats, stats_block)
     if running_stats is not None:

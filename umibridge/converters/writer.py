@@ -363,10 +363,10 @@ def write_episode_dataset(
     rgb_encoder = rgb_encoder_config(vcodec)
     ds = LeRobotDataset.create(
         repo_id=repo_id, fps=fps, features=features, root=root, robot_type=robot_type, use_videos=True,
-        rgb_encoder=rgb_encoder, encoder_threads=encoder_threads,
+        rgb_encoder=rgb_encoder, encoder_threads=encoder_threads, streaming_encoding=True,
     )
     encoder = EpisodeVideoEncoder(fps, rgb_encoder, encoder_threads, n_frames=n)  # module docstring
-    use_streaming_encoder(ds, encoder, rgb_encoder, encoder_threads)
+    use_streaming_encoder(ds, encoder)
     remember_task_indices(ds)
     try:
         count = 0
