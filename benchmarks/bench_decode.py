@@ -33,12 +33,14 @@ PLAUSIBLE_RATIO = (0.25, 4.0)  # same decoder, same thread count: the wrappers d
 
 def make_dataset(root: Path) -> Path:
     """A 224x224 h264 LeRobot dataset of textured, moving frames (so decoding does real work)."""
+    from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from umibridge.schema import manipulation_features
 
     ds = LeRobotDataset.create(repo_id="local/bench_decode", fps=FPS, root=root, robot_type="umi", use_videos=True,
-                               vcodec="h264", features=manipulation_features(resolution=(224, 224), cameras=("head",)))
+                               rgb_encoder=RGBEncoderConfig(vcodec="h264"),
+                               features=manipulation_features(resolution=(224, 224), cameras=("head",)))
     texture = np.random.default_rng(0).integers(0, 256, (448, 448, 3), dtype=np.uint8)
     zeros = {k: np.zeros(n, np.float32) for k, n in (("observation.state", 20), ("observation.ee_pose", 18),
                                                       ("action", 20))}

@@ -81,6 +81,7 @@ NOISE_Z = 2.0  # standard errors of the median above MAX_END_TO_END_RATIO before
 
 def make_dataset(root: Path) -> Path:
     """A 224x224 h264 LeRobot dataset with textured, moving frames (so decoding does real work)."""
+    from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from umibridge.schema import manipulation_features
@@ -91,7 +92,7 @@ def make_dataset(root: Path) -> Path:
         root=root,
         robot_type="umi",
         use_videos=True,
-        vcodec="h264",
+        rgb_encoder=RGBEncoderConfig(vcodec="h264"),
         features=manipulation_features(resolution=(224, 224), cameras=("head",)),
     )
     rng = np.random.default_rng(0)

@@ -57,13 +57,15 @@ def episode_columns(T, g):
 
 def write_dataset(root: Path, T, g, resolution=(64, 64)) -> Path:
     """A one-episode LeRobot v3 dataset written by LeRobot itself."""
+    from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from umibridge.schema import CAMERA_ROLES, image_key, manipulation_features
 
     state, ee, act = episode_columns(T, g)
     ds = LeRobotDataset.create(repo_id="local/marvin_test", fps=FPS, root=root, robot_type="marvin",
-                               features=manipulation_features(resolution=resolution), vcodec="h264")
+                               features=manipulation_features(resolution=resolution),
+                               rgb_encoder=RGBEncoderConfig(vcodec="h264"))
     img = np.zeros((*resolution, 3), dtype=np.uint8)
     for t in range(len(state)):
         frame = {image_key(c): img for c in CAMERA_ROLES}

@@ -96,11 +96,12 @@ def test_a_real_folder_missing_any_of_its_files_is_one_line_naming_it(deploy_wor
 
     assert check_policy_folder(deploy_world["policy"]) == deploy_world["policy"]
     names = sorted(p.name for p in deploy_world["policy"].iterdir())
-    assert len(names) == 6 and any("normalizer" in n for n in names), names
+    # LeRobot 0.7 also saves the tokenizer step's tokenizer into the folder (an "artifact" of the step)
+    assert len(names) == 7 and any("normalizer" in n for n in names) and "tokenizer" in names, names
     for name in names:
         bad = tmp_path / name
         shutil.copytree(deploy_world["policy"], bad)
-        (bad / name).unlink()
+        shutil.rmtree(bad / name) if (bad / name).is_dir() else (bad / name).unlink()
         argv = ["deploy", f"--policy={bad}", f"--dataset={deploy_world['dataset']}", "--robot.type=marvin",
                 "--dry-run", "--steps=2", f"--robot.calibration_dir={tmp_path / 'calib'}"]
         try:

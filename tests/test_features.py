@@ -51,6 +51,7 @@ def frame_colour(ep: int, i: int, cam: int, bump: int = 0) -> np.ndarray:
 
 
 def make_dataset(root: Path, bump_episode: int | None = None) -> Path:
+    from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset.create(
@@ -59,7 +60,7 @@ def make_dataset(root: Path, bump_episode: int | None = None) -> Path:
         root=root,
         robot_type="umi",
         use_videos=True,
-        vcodec="h264",
+        rgb_encoder=RGBEncoderConfig(vcodec="h264"),
         features=manipulation_features(resolution=(64, 64), cameras=CAMERAS),
     )
     for ep, n in enumerate(LENGTHS):

@@ -52,6 +52,8 @@ def test_every_reached_internal_exists_in_the_installed_lerobot():
     patched = {path for _, path, _ in REACHED_INTERNALS}
     assert {"embed_images", "DatasetWriter", "LeRobotDatasetMetadata.get_task_index"} <= patched
     assert "streaming_encoder" in REACHED_SIGNATURES["DatasetWriter"]
+    assert missing_internals(lerobot_compat.PI05_INTERNALS, {}) == []  # the tiny pi0.5's replaced names
+    lerobot_compat.check_pi05_internals()
 
 
 def test_a_missing_attribute_or_parameter_is_named_not_silently_skipped():

@@ -338,39 +338,36 @@ def test_unknown_policy_type_is_named():
         make_policy("act", None)
 
 
-PI05_OK, PI05_REASON = pi05_available()
+def test_pi05_that_does_not_import_says_how_to_install(monkeypatch):
+    """LeRobot 0.7 builds pi0.5 on stock transformers (its ``pi`` extra): a failing import names that extra."""
+    import sys
 
-
-def test_pi05_without_its_transformers_fork_says_how_to_install():
-    if PI05_OK:
-        pytest.skip("LeRobot's transformers fork is installed here")
-    with pytest.raises(PolicyAdapterError, match="fix/lerobot_openpi"):
+    monkeypatch.setitem(sys.modules, "lerobot.policies.pi05.modeling_pi05", None)  # `import` now raises ImportError
+    ok, reason = pi05_available()
+    assert not ok and "lerobot[pi]" in reason
+    with pytest.raises(PolicyAdapterError, match=r"pip install 'lerobot\[pi\]"):
         make_policy("pi05", None)
 
 
-@pytest.mark.skipif(not PI05_OK, reason=f"pi0.5 unavailable: {PI05_REASON}")
-def test_pi05_adapter_gives_prefix(monkeypatch):
-    """Runs only with LeRobot's transformers fork; Gemma is shrunk to keep it small."""
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.policies.pi05 import modeling_pi05
-    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+def test_pi05_adapter_gives_prefix(tmp_path):
+    """The stock PI05Policy at the tiny sizes (umibridge.policy.tiny_pi05): H_t is PaliGemma's prefix stream."""
+    from umibridge.policy.tiny_pi05 import TINY_PI05, build_tiny_paligemma, tiny_pi05_config
 
-    tiny = modeling_pi05.GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=2, num_kv_heads=1, head_dim=32)
-    monkeypatch.setattr(modeling_pi05, "get_gemma_config", lambda variant: tiny)
-    cfg = PI05Config(
-        input_features={WRIST_KEYS[0]: PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224)),
-                        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(20,))},
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(20,))},
-        device="cpu", chunk_size=10, n_action_steps=10,
-    )
+    cfg = tiny_pi05_config(build_tiny_paligemma(tmp_path / "tiny_pi05"), WRIST_KEYS[:1])
     policy = make_policy("pi05", cfg)
     adapter = adapt(policy)
+    side = TINY_PI05.image_size
     tokens = torch.ones(1, 8, dtype=torch.long)
-    batch = {WRIST_KEYS[0]: torch.rand(1, 3, 224, 224), "observation.language.tokens": tokens,
-             "observation.language.attention_mask": torch.ones(1, 8, dtype=torch.bool),
+    batch = {WRIST_KEYS[0]: torch.rand(1, 3, side, side), "observation.language.tokens": tokens,
+             "observation.language.attention_mask": torch.tensor([[True] * 6 + [False] * 2]),
              "action": torch.randn(1, 10, 20)}
     out = adapter.forward(batch)
-    assert out.prefix.shape[:2] == out.prefix_mask.shape and out.loss.requires_grad
+    # one camera's 4 image tokens + 8 language tokens (the state is in the prompt), PaliGemma's width
+    assert out.prefix.shape == (1, TINY_PI05.image_tokens + 8, TINY_PI05.vlm_width)
+    assert out.prefix_mask.tolist() == [[True] * (TINY_PI05.image_tokens + 6) + [False] * 2]
+    assert out.loss.requires_grad and adapter.hidden_size == TINY_PI05.vlm_width
+    adapter.close()
+    assert "embed_prefix" not in vars(policy.model)
 
 
 PIPELINES = Path(__file__).parents[1] / "pipelines"

@@ -255,7 +255,7 @@ def test_video_backend_is_checked_and_defaults_to_what_loads_here(world, tmp_pat
         PolicyTrainConfig(out=tmp_path, data=mixture(world), regularizer=RegularizerConfig(enabled=False),
                           video_backend="opencv")
     ds = Stage2Dataset(mixture(world, umi_weight=0.0))
-    assert {d.video_backend for d in ds.datasets.values()} == {default_video_backend()}
+    assert {d._video_backend for d in ds.datasets.values()} == {default_video_backend()}  # 0.7: no public name
 
 
 def test_loader_workers_default_by_device(monkeypatch):

@@ -22,12 +22,15 @@ units written by another LeRobot release are re-converted, never merged with thi
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.metadata
 import inspect
 import logging
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 from packaging.version import Version
@@ -43,6 +46,10 @@ class LeRobotVersionError(ImportError):
 
 class LeRobotInternalsError(ImportError):
     """An attribute or signature of LeRobot that umibridge patches or calls is missing or changed."""
+
+
+class WeightsNotLoadedError(RuntimeError):
+    """A policy LeRobot loaded does not hold the weights of its file (:func:`check_weights_loaded`)."""
 
 
 def installed_lerobot_version() -> str | None:
@@ -175,7 +182,8 @@ def use_streaming_encoder(dataset: Any, encoder: Any) -> None:
     ``encoder`` has the interface of LeRobot's ``StreamingVideoEncoder`` (``start_episode``,
     ``feed_frame``, ``finish_episode``, ``cancel_episode``, ``close``). LeRobot 0.7 keeps the one it
     built in its ``DatasetWriter``'s private ``_streaming_encoder`` and calls it from ``add_frame``,
-    ``save_episode``, ``clear_episode_buffer`` and ``flush_pending_videos`` (:data:`WRITER_READS`, checked by :func:`check_lerobot_internals`).
+    ``save_episode``, ``clear_episode_buffer`` and ``flush_pending_videos`` (:data:`WRITER_READS`,
+    checked by :func:`check_lerobot_internals`).
     Building a second ``DatasetWriter`` around ours instead is not safe: the replaced writer's
     ``__del__`` finalizes the metadata both share, and the episode index is then never written.
 
@@ -261,3 +269,189 @@ def default_video_backend() -> str:
     except Exception:  # noqa: BLE001 - any load failure (missing libraries, ABI) means: use PyAV
         return "pyav"
     return "torchcodec"
+
+
+# ----------------------------------------------------------------------------- pi0.5 at the sizes of a folder
+# The one patch of LeRobot's policy code (why: umibridge/policy/tiny_pi05.py's module docstring). It lives
+# here, beside the writer's, so every reach into LeRobot is in this module and checked before it is used.
+PI05_INTERNALS: tuple[tuple[str, str, str], ...] = (
+    ("lerobot.policies.pi05.modeling_pi05", "get_gemma_config", "replaced: the folder's Gemma sizes"),
+    ("lerobot.policies.pi05.modeling_pi05", "GemmaConfig", "built with the folder's sizes"),
+    ("lerobot.policies.pi05.modeling_pi05", "PaliGemmaForConditionalGenerationWithPiGemma",
+     "replaced: built with the folder's vocabulary, vision tower and projector"),
+    ("lerobot.policies.pi05.modeling_pi05", "PiGemmaForCausalLM", "replaced: built with the folder's vocabulary"),
+    ("lerobot.policies.pi05.modeling_pi05", "PI05Policy._convert_openpi_state_dict",
+     "maps a weights file's keys for check_weights_loaded"),
+)
+
+
+@lru_cache(maxsize=1)
+def check_pi05_internals() -> None:
+    """Check once per process that the names :func:`pi05_sizes_from_folder` replaces exist.
+
+    Raises:
+        LeRobotInternalsError: naming each one that does not.
+    """
+    if problems := missing_internals(PI05_INTERNALS, {}):
+        raise LeRobotInternalsError(f"lerobot {installed_lerobot_version()} lacks what umibridge's tiny pi0.5 "
+                                    f"replaces (umibridge/lerobot_compat.py):\n  " + "\n  ".join(problems))
+
+
+PALIGEMMA_VARIANT = "gemma_2b"
+"""``PI05Config.paligemma_variant``'s default: the folder's PaliGemma text model stands in for it."""
+ACTION_EXPERT_VARIANT = "gemma_300m"
+"""``PI05Config.action_expert_variant``'s default: the folder's action expert stands in for it."""
+EXPERT_DIR = "action_expert"
+VISION_SIZE_FIELDS = ("hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads", "patch_size")
+"""SigLIP fields LeRobot leaves at PaliGemma's so400m defaults (or hard-codes); the image side is the policy's own
+``image_resolution``."""
+_PATCH_LOCK = threading.RLock()
+
+
+def is_tiny_paligemma(folder: str | Path) -> bool:
+    """Whether ``folder`` is one :func:`build_tiny_paligemma` wrote (a PaliGemma config beside an action expert's).
+
+    A local copy of ``google/paligemma-3b-pt-224`` has a PaliGemma ``config.json`` too, never ``action_expert/``.
+    """
+    folder = Path(folder).expanduser()
+    return (folder / "config.json").is_file() and (folder / EXPERT_DIR / "config.json").is_file()
+
+
+def tiny_paligemma_folder(config: Any) -> Path | None:
+    """The tiny PaliGemma folder a ``PI05Config`` names (``text_tokenizer_name``), or None for a stock-size π0.5."""
+    if getattr(config, "type", None) != "pi05":
+        return None
+    name = getattr(config, "text_tokenizer_name", None)
+    if not isinstance(name, str) or not name or not is_tiny_paligemma(name):
+        return None
+    return Path(name).expanduser()
+
+
+def _openpi_sizes(gemma: Any) -> dict[str, int]:
+    """``modeling_pi05.GemmaConfig``'s arguments (openpi's names) from a transformers ``GemmaConfig``."""
+    return {"width": gemma.hidden_size, "depth": gemma.num_hidden_layers, "mlp_dim": gemma.intermediate_size,
+            "num_heads": gemma.num_attention_heads, "num_kv_heads": gemma.num_key_value_heads,
+            "head_dim": gemma.head_dim}
+
+
+@contextlib.contextmanager
+def pi05_sizes_from_folder(folder: str | Path) -> Iterator[None]:
+    """While active, LeRobot's ``PI05Policy`` is built at the sizes written in ``folder`` (the one patch).
+
+    Builds and loads alike: ``PI05Policy(config)`` and ``PI05Policy.from_pretrained(dir)`` inside the block give
+    the tiny model. The three names are restored on exit, also after an error. The patched names are globals
+    of one module, so the block holds a process-wide lock: a second thread's block waits, but a stock-size
+    π0.5 built by another thread meanwhile would get these sizes (umibridge builds policies in one thread).
+
+    Args:
+        folder: a folder from :func:`build_tiny_paligemma`.
+
+    Raises:
+        ValueError: (inside the block) a config whose variants are not :data:`PALIGEMMA_VARIANT` and
+            :data:`ACTION_EXPERT_VARIANT`, which the folder's two models stand in for.
+    """
+    check_pi05_internals()
+    from lerobot.policies.pi05 import modeling_pi05
+    from transformers import GemmaConfig, PaliGemmaConfig
+
+    folder = Path(folder).expanduser()
+    paligemma = PaliGemmaConfig.from_pretrained(folder)
+    expert = GemmaConfig.from_pretrained(folder / EXPERT_DIR)
+    gemma_sizes = {PALIGEMMA_VARIANT: _openpi_sizes(paligemma.text_config),
+                   ACTION_EXPERT_VARIANT: _openpi_sizes(expert)}
+
+    def get_gemma_config(variant: str):
+        if variant not in gemma_sizes:
+            raise ValueError(f"{folder} gives sizes for paligemma_variant={PALIGEMMA_VARIANT!r} and "
+                             f"action_expert_variant={ACTION_EXPERT_VARIANT!r}, not {variant!r}")
+        return modeling_pi05.GemmaConfig(**gemma_sizes[variant])
+
+    stock_paligemma = modeling_pi05.PaliGemmaForConditionalGenerationWithPiGemma
+    stock_expert = modeling_pi05.PiGemmaForCausalLM
+
+    def paligemma_of_folder_size(config):
+        # LeRobot's config already has the text sizes (from get_gemma_config); these are the ones it hard-codes
+        config.vocab_size = config.text_config.vocab_size = paligemma.text_config.vocab_size
+        config.image_token_index = paligemma.image_token_index
+        for name in VISION_SIZE_FIELDS:
+            setattr(config.vision_config, name, getattr(paligemma.vision_config, name))
+        config.vision_config.projection_dim = config.text_config.hidden_size  # the projector feeds the text model
+        return stock_paligemma(config=config)
+
+    def expert_of_folder_size(config):
+        config.vocab_size = expert.vocab_size  # its embeddings are dropped by LeRobot; its LM head stays
+        return stock_expert(config=config)
+
+    patches = {"get_gemma_config": get_gemma_config,
+               "PaliGemmaForConditionalGenerationWithPiGemma": paligemma_of_folder_size,
+               "PiGemmaForCausalLM": expert_of_folder_size}
+    with _PATCH_LOCK:
+        saved = {name: getattr(modeling_pi05, name) for name in patches}
+        for name, value in patches.items():
+            setattr(modeling_pi05, name, value)
+        try:
+            yield
+        finally:
+            for name, value in saved.items():
+                setattr(modeling_pi05, name, value)
+
+
+def pi05_sizes_for(config: Any) -> contextlib.AbstractContextManager:
+    """The context to build or load the policy of ``config`` in: the tiny sizes it names, else nothing.
+
+    Args:
+        config: any LeRobot policy config; only a ``PI05Config`` naming a tiny folder changes what is built.
+    """
+    folder = tiny_paligemma_folder(config)
+    return contextlib.nullcontext() if folder is None else pi05_sizes_from_folder(folder)
+
+
+def pi05_file_keys(policy: Any, shapes: dict[str, tuple[int, ...]]) -> dict[str, str]:
+    """``{policy key: file key}``: how ``PI05Policy.from_pretrained`` maps the keys of a weights file.
+
+    Its loader renames OpenPI checkpoints' keys (``lerobot/pi05_base``) with ``_convert_openpi_state_dict``.
+    Run on tensors of the file's shapes on the meta device (no memory, no read), each value keeps its
+    identity through a rename; a value the conversion copies (a tied embedding) maps to no file key and is
+    left out. A native LeRobot export keeps its keys.
+    """
+    import torch
+
+    check_pi05_internals()
+    placeholders = {key: torch.empty(shape, device="meta") for key, shape in shapes.items()}
+    source = {id(t): key for key, t in placeholders.items()}
+    converted = policy._convert_openpi_state_dict(placeholders)
+    return {new: source[id(t)] for new, t in converted.items() if id(t) in source}
+
+
+def check_weights_loaded(policy: Any, weights_file: str | Path, sample: int = 16) -> None:
+    """Check that a loaded ``PI05Policy`` holds the tensors of its ``weights_file`` (``model.safetensors``).
+
+    LeRobot 0.7's ``PI05Policy.from_pretrained`` (the OpenPI port's loader) catches any failure to read or
+    load the file, prints it and returns the freshly initialised model, ``strict=True`` or not: a shape
+    mismatch deploys random weights with exit 0. Every key of the file (as the loader renames it,
+    :func:`pi05_file_keys`) must be in the policy's state dict with its shape (read from the safetensors
+    header, no tensor), and ``sample`` of them, spread over the file, must equal the loaded values.
+
+    Raises:
+        WeightsNotLoadedError: naming the first key that is missing, misshapen or unequal.
+    """
+    import torch
+    from safetensors import safe_open
+
+    state = policy.state_dict()
+    with safe_open(str(weights_file), framework="pt") as f:
+        shapes = {key: tuple(f.get_slice(key).get_shape()) for key in f.keys()}
+        mapping = pi05_file_keys(policy, shapes)
+        for key, file_key in sorted(mapping.items()):
+            if key not in state:
+                raise WeightsNotLoadedError(f"{weights_file}: {file_key} is not a parameter of the loaded "
+                                            f"{type(policy).__name__} (its weights did not load)")
+            shape = shapes[file_key]
+            if shape != tuple(state[key].shape):
+                raise WeightsNotLoadedError(f"{weights_file}: {file_key} is {shape} in the file, "
+                                            f"{tuple(state[key].shape)} in the model (its weights did not load)")
+        checked = sorted(mapping)[:: max(1, len(mapping) // sample)]
+        for key in checked:
+            if not torch.equal(f.get_tensor(mapping[key]).to(state[key].dtype), state[key].detach().cpu()):
+                raise WeightsNotLoadedError(f"{weights_file}: {mapping[key]} differs from the loaded "
+                                            f"{type(policy).__name__} (its weights did not load)")

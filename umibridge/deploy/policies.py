@@ -21,6 +21,7 @@ from umibridge.config import InputError, looks_like_local_path, one_line
 from umibridge.converters.reader import open_dataset
 from umibridge.geometry import ARM_ORDER, pose9d_to_pose
 from umibridge.io import read_json
+from umibridge.lerobot_compat import check_weights_loaded, pi05_sizes_for
 from umibridge.robots.marvin.marvin import VECTOR_KEYS, dict_to_vector, vector_to_dict
 from umibridge.schema import ACTION_KEY, CAMERA_ROLES, EE_POSE_KEY, STATE_KEY
 
@@ -99,8 +100,9 @@ PROCESSOR_FILES = (f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json", f"{POLICY_POSTPRO
 """What LeRobot loads from a policy folder: ``PreTrainedConfig`` reads the config, ``from_pretrained`` the
 weights, ``make_pre_post_processors(pretrained_path=...)`` the two processor pipelines and each step's
 ``state_file`` (the normalizer's statistics)."""
-LOCAL_REFERENCES = {CONFIG_FILE: ("vlm_model_name",), "processor": ("tokenizer_name",)}
-"""Fields LeRobot loads another model folder from (SmolVLA's VLM config and processor, the tokenizer step):
+LOCAL_REFERENCES = {CONFIG_FILE: ("vlm_model_name", "text_tokenizer_name"), "processor": ("tokenizer_name",)}
+"""Fields LeRobot loads another model folder from (SmolVLA's VLM config and processor, pi0.5's tokenizer, whose
+folder also gives a tiny pi0.5 its sizes: :mod:`umibridge.policy.tiny_pi05`; the tokenizer step):
 a local one that does not exist is named here, or LeRobot would look it up on the Hub and fail with
 ``OSError``/``HFValidationError``/``LocalEntryNotFoundError``. Hub ids (``org/name``) are left to LeRobot."""
 
@@ -131,7 +133,8 @@ def check_policy_folder(path: str | Path) -> Path:
     Raises:
         DeployError: one line naming the first missing or unreadable file: the folder itself,
             ``config.json``, ``model.safetensors``, a processor JSON, a processor step's ``state_file``
-            (the normalizer's statistics), or a local VLM / tokenizer folder the config names. Without this,
+            (the normalizer's statistics), a step's saved artifact (the tokenizer folder LeRobot 0.7 saves),
+            or a local VLM / tokenizer folder the config names. Without this,
             LeRobot raises ``FileNotFoundError`` from deep in its loaders, or turns the local path into a Hub
             repo id and fails with ``LocalEntryNotFoundError ... check your connection``.
     """
@@ -160,6 +163,12 @@ def check_policy_folder(path: str | Path) -> Path:
                 raise DeployError(f"policy folder {folder} has no {state}: {name} step {i} "
                                   f"({step.get('registry_name') or step.get('class')}) loads its state from it "
                                   "(e.g. the normalizer's statistics)")
+            artifacts = step.get("artifacts") if isinstance(step.get("artifacts"), dict) else {}
+            for field, artifact in artifacts.items():  # LeRobot 0.7 saves e.g. the tokenizer into the folder
+                if isinstance(artifact, str) and not (folder / artifact).exists():
+                    raise DeployError(f"policy folder {folder} has no {artifact}: {name} step {i} "
+                                      f"({step.get('registry_name') or step.get('class')}) loads its {field} "
+                                      "from it")
             step_config = step.get("config") if isinstance(step.get("config"), dict) else {}
             for field in LOCAL_REFERENCES["processor"]:
                 _check_local_reference(folder, folder / name, f"step {i} {field}", step_config.get(field))
@@ -210,8 +219,11 @@ class LeRobotPolicy:
             cfg = PreTrainedConfig.from_pretrained(self.path)
         cfg.device = self.device.type
         self.type = cfg.type
-        with _named_load_error(self.path, WEIGHTS_FILE):
+        # a tiny pi0.5 is the stock class built at the sizes of the folder its config names (tiny_pi05)
+        with _named_load_error(self.path, WEIGHTS_FILE), pi05_sizes_for(cfg):
             self.policy = get_policy_class(cfg.type).from_pretrained(self.path, config=cfg).to(self.device).eval()
+            if cfg.type == "pi05":  # its loader returns random weights on any load error (check_weights_loaded)
+                check_weights_loaded(self.policy, self.path / WEIGHTS_FILE)
         with _named_load_error(self.path, " / ".join(PROCESSOR_FILES)):
             self.pre, self.post = make_pre_post_processors(cfg, pretrained_path=str(self.path))
         self.image_keys = list(cfg.image_features)

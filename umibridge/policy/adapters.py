@@ -125,11 +125,34 @@ def smolvla_adapter(policy: nn.Module, forward_fn: Callable | None = None) -> Ho
     return HookedPrefixAdapter(policy, policy.model, text_model.norm, int(text_model.config.hidden_size), forward_fn)
 
 
+def train_smolvla_vlm_tail(policy: nn.Module) -> int:
+    """Let the last VLM text layer(s) and final norm of a SmolVLA whose VLM trains train too; returns their count.
+
+    With ``train_expert_only=False``, LeRobot 0.7's SmolVLA freezes ``text_model.norm`` and the last
+    text layer (two when the expert has half the layers) "to avoid unused params" under DDP: the
+    action expert reads each layer's keys and values, never the last layer's output, so L_R cannot
+    reach them. H_t is read at that norm (:func:`smolvla_adapter`), so L_align and L_policy-dyn do, and
+    the paper trains every θ. Only ``lm_head`` stays frozen (no loss reads it). A policy with its VLM
+    frozen, or another policy type, is left as it is.
+    """
+    if not hasattr(getattr(policy, "model", None), "vlm_with_expert") or policy.config.train_expert_only:
+        return 0  # not a SmolVLA (the plugin's subclass is one), or its VLM is frozen
+    text_model = policy.model.vlm_with_expert.get_vlm_model().text_model
+    tail = [p for p in [*text_model.norm.parameters(), *text_model.layers[-2:].parameters()] if not p.requires_grad]
+    for param in tail:
+        param.requires_grad = True
+    return len(tail)
+
+
 def pi05_available() -> tuple[bool, str]:
-    """Whether LeRobot's pi0.5 can be built here: ``(ok, reason)`` (the reason is the install hint)."""
+    """Whether LeRobot's pi0.5 can be built here: ``(ok, reason)`` (the reason is the install hint).
+
+    LeRobot 0.7 builds pi0.5 on stock transformers 5 (its ``pi`` extra; no transformers fork any more), so
+    importing its modeling module is the whole check.
+    """
     try:
         importlib.import_module("lerobot.policies.pi05.modeling_pi05")
-    except ImportError as e:  # LeRobot 0.7 builds pi0.5 on stock transformers 5 (its `pi` extra)
+    except ImportError as e:
         return False, f"{PI05_INSTALL_HINT} ({type(e).__name__}: {e})"
     return True, ""
 
@@ -211,6 +234,9 @@ def adapt(policy: nn.Module) -> HookedPrefixAdapter:
 def make_policy(policy_type: str, config: Any) -> nn.Module:
     """Build a LeRobot policy of ``policy_type`` ("smolvla" | "pi05") from its config.
 
+    A ``PI05Config`` from :func:`umibridge.policy.tiny_pi05.tiny_pi05_config` builds the stock ``PI05Policy`` at
+    the tiny sizes its folder names (:func:`umibridge.lerobot_compat.pi05_sizes_for`).
+
     Raises:
         PolicyAdapterError: unknown type, or pi0.5 where LeRobot's pi0.5 does not import
             (checked before the build, with the install command).
@@ -218,14 +244,19 @@ def make_policy(policy_type: str, config: Any) -> nn.Module:
     if policy_type == "smolvla":
         from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-        return SmolVLAPolicy(config)
+        policy = SmolVLAPolicy(config)
+        train_smolvla_vlm_tail(policy)
+        return policy
     if policy_type == "pi05":
         ok, reason = pi05_available()
         if not ok:
             raise PolicyAdapterError(reason)
         from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-        return PI05Policy(config)
+        from umibridge.lerobot_compat import pi05_sizes_for
+
+        with pi05_sizes_for(config):  # a config naming a tiny PaliGemma folder builds those sizes, else the stock ones
+            return PI05Policy(config)
     raise PolicyAdapterError(f"unknown policy type {policy_type!r}; supported: {sorted(ADAPTERS)}")
 
 
@@ -241,5 +272,6 @@ __all__ = [
     "pi05_available",
     "set_trained_parts",
     "smolvla_adapter",
+    "train_smolvla_vlm_tail",
     "trained_parameter_counts",
 ]

@@ -34,8 +34,10 @@ class PolicySpec:
         pretrained_path: the pretrained policy to post-train: a LeRobot policy folder or a hub id
             (``lerobot/smolvla_base``, ``lerobot/pi05_base``; downloaded through the Hugging Face
             cache, never with ``HF_HUB_OFFLINE=1``, when it is not cached). None = a fresh tiny
-            offline SmolVLA with random weights, for tests and the demo only (its VLM folder is
-            written under ``out/tiny_vlm``).
+            offline policy of ``type`` with random weights, for tests and the demo only: a SmolVLA
+            whose VLM folder is written under ``out/tiny_vlm``, or a stock pi0.5 at the sizes of the
+            PaliGemma + action-expert folder and tokenizer written under ``out/tiny_pi05``
+            (:mod:`umibridge.policy.tiny_pi05`).
         train_vlm: train the VLM (LeRobot's ``train_expert_only = not train_vlm``).
         train_vision_encoder: train the vision tower too (LeRobot's ``freeze_vision_encoder = not
             train_vision_encoder``); None = as ``train_vlm``. It cannot train without the VLM: LeRobot's
@@ -52,9 +54,6 @@ class PolicySpec:
             raise ConfigError(f"policy.type must be one of {list(POLICY_TYPES)}, got {self.type!r}")
         if self.pretrained_path is not None:
             self.pretrained_path = str(self.pretrained_path)
-        if self.pretrained_path is None and self.type != "smolvla":
-            raise ConfigError(f"only smolvla has a built-in tiny variant; give --policy.pretrained_path for "
-                              f"{self.type} (e.g. lerobot/pi05_base)")
         if self.train_vision_encoder is None:
             self.train_vision_encoder = self.train_vlm
         if self.train_vision_encoder and not self.train_vlm:

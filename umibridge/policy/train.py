@@ -63,13 +63,21 @@ from umibridge.lam.checkpoint import (
     refuse_changes,
     resume_checkpoint,
 )
+from umibridge.lerobot_compat import WeightsNotLoadedError, check_weights_loaded, is_tiny_paligemma, pi05_sizes_for
 from umibridge.plotting import pyplot
-from umibridge.policy.adapters import adapt, make_policy, set_trained_parts, trained_parameter_counts
+from umibridge.policy.adapters import (
+    adapt,
+    make_policy,
+    set_trained_parts,
+    train_smolvla_vlm_tail,
+    trained_parameter_counts,
+)
 from umibridge.policy.config_policy import RESUMABLE, PolicyTrainConfig
 from umibridge.policy.data import WRIST_CAMERAS, MixtureSampler, Stage2Dataset
 from umibridge.policy.export import save_policy_folder
 from umibridge.policy.regularizer import LatentRegularizer, stage2_loss
 from umibridge.policy.teacher import FrozenTeacher, TeacherMismatchError, load_teacher
+from umibridge.policy.tiny_pi05 import build_tiny_paligemma, tiny_pi05_config
 from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
 from umibridge.schema import ACTION_KEY, STATE_KEY
 
@@ -81,7 +89,10 @@ LAST_CHECKPOINT = "last.json"
 SUMMARY = "summary.json"
 CHECKPOINT_FILES = ("model.safetensors", "optimizer.safetensors", "rng.safetensors", "training_state.json")
 POLICY_DIR = "policy"
-RUN_ARTIFACTS = (SUMMARY, "metrics.jsonl", CHECKPOINTS, POLICY_DIR, "plots", "episodes.json", "tiny_vlm", "eval")
+TINY_FOLDERS = {"smolvla": "tiny_vlm", "pi05": "tiny_pi05"}
+"""Where a run without ``--policy.pretrained_path`` writes its tiny policy's model folder, by policy type."""
+RUN_ARTIFACTS = (SUMMARY, "metrics.jsonl", CHECKPOINTS, POLICY_DIR, "plots", "episodes.json", *TINY_FOLDERS.values(),
+                 "eval")
 """What ``--overwrite`` deletes of an old run (``cache/``, derived from the datasets and checked, stays)."""
 REPORT_FIGURES = ("steps", "steps_per_s", "final", "policy", "policy_type", "pretrained_path", "regularizer",
                   "trained_vlm_params", "trained_expert_params", "trained_head_params", "held_out", "losses_png")
@@ -210,7 +221,7 @@ def resolve_pretrained(path_or_id: str) -> Path:
 
 def _dataset_features(cfg: PolicyTrainConfig) -> dict[str, Any]:
     """Policy features of the mixture: the cameras every used dataset has, the state and the action."""
-    from lerobot.datasets.utils import dataset_to_policy_features
+    from lerobot.utils.feature_utils import dataset_to_policy_features  # moved from lerobot.datasets.utils in 0.7
 
     metas = _metadata(cfg)
     cameras = set.intersection(*[set(m.camera_keys) for m in metas])
@@ -225,7 +236,9 @@ def build_policy(cfg: PolicyTrainConfig, device: torch.device) -> nn.Module:
     mixture's features, as ``lerobot-train`` does for a pretrained policy on a new dataset: its
     outputs are the datasets' action, its inputs the cameras every used dataset has plus the state
     (SmolVLA and pi0.5 embed each camera with the same vision tower, so camera names carry no
-    weights). Without one, a fresh tiny SmolVLA over those cameras (tests and the demo).
+    weights). Without one, a fresh tiny policy of ``policy.type`` over those cameras (tests and the demo):
+    SmolVLA on a SmolVLM folder written to ``out/tiny_vlm``, or the stock pi0.5 at the sizes of the
+    PaliGemma + action-expert folder and tokenizer written to ``out/tiny_pi05`` (:mod:`umibridge.policy.tiny_pi05`).
 
     Raises:
         PretrainedPolicyError: see :func:`resolve_pretrained`; or its type is not ``policy.type``.
@@ -242,15 +255,31 @@ def build_policy(cfg: PolicyTrainConfig, device: torch.device) -> nn.Module:
         pcfg.input_features = {k: v for k, v in features.items() if k != ACTION_KEY}
         pcfg.device = device.type
         set_trained_parts(pcfg, spec.train_vlm, spec.train_vision_encoder)
-        return get_policy_class(spec.type).from_pretrained(folder, config=pcfg).to(device)
+        with pi05_sizes_for(pcfg):  # a tiny pi0.5 export is rebuilt at its own sizes (stock sizes otherwise)
+            policy = get_policy_class(spec.type).from_pretrained(folder, config=pcfg).to(device)
+        if spec.type == "pi05":  # its loader hides a failed load (check_weights_loaded)
+            try:
+                check_weights_loaded(policy, folder / "model.safetensors")
+            except WeightsNotLoadedError as e:
+                raise PretrainedPolicyError(f"--policy.pretrained_path {spec.pretrained_path}: {e}") from e
+        train_smolvla_vlm_tail(policy)
+        return policy
     metas = _metadata(cfg)
     image_keys = sorted(set.intersection(*[set(m.camera_keys) for m in metas]))
     tasks = [t for m in metas for t in m.tasks.index]
-    vlm = (cfg.out / "tiny_vlm").resolve()  # absolute: the exported policy's config names it, from any cwd
-    if not (vlm / "config.json").is_file():
-        build_tiny_vlm(vlm, corpus=tasks)
-    return make_policy("smolvla", tiny_smolvla_config(vlm, image_keys, device=device.type, train_vlm=spec.train_vlm,
-                                                      train_vision_encoder=spec.train_vision_encoder)).to(device)
+    # absolute: the exported policy's config names the folder, from any cwd
+    tiny = (cfg.out / TINY_FOLDERS[spec.type]).resolve()
+    parts = {"device": device.type, "train_vlm": spec.train_vlm, "train_vision_encoder": spec.train_vision_encoder}
+    built = is_tiny_paligemma(tiny) if spec.type == "pi05" else (tiny / "config.json").is_file()
+    # One writer: DDP ranks writing the same folder at once let one rank read another's half-written
+    # processor files (seen with LeRobot 0.7 on 2 CPU ranks); the others wait at the barrier.
+    if not built and (not dist.is_initialized() or dist.get_rank() == 0):
+        (build_tiny_paligemma if spec.type == "pi05" else build_tiny_vlm)(tiny, corpus=tasks)
+    if dist.is_initialized():
+        dist.barrier()
+    if spec.type == "pi05":
+        return make_policy("pi05", tiny_pi05_config(tiny, image_keys, **parts)).to(device)
+    return make_policy("smolvla", tiny_smolvla_config(tiny, image_keys, **parts)).to(device)
 
 
 def head_init_seed(seed: int) -> int:

@@ -18,7 +18,7 @@ from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 from safetensors.torch import load_file, save_file
 
 from umibridge.io import PartialPath, atomic_write_json, read_json
-from umibridge.policy.adapters import smolvla_adapter
+from umibridge.policy.adapters import smolvla_adapter, train_smolvla_vlm_tail
 from umibridge.policy.data import WristFeatureLookup
 from umibridge.policy.lerobot_plugin.configuration_umibridge_smolvla import UmibridgeSmolVLAConfig
 from umibridge.policy.regularizer import LatentRegularizer, RegularizerConfig, stage2_loss
@@ -46,6 +46,7 @@ class UmibridgeSmolVLAPolicy(SmolVLAPolicy):
                                     lambda_align=config.reg_lambda_align, lambda_dyn=config.reg_lambda_dyn,
                                     warmup_steps=config.reg_warmup_steps, ramp_steps=config.reg_ramp_steps)
             self.regularizer = LatentRegularizer(self._adapter.hidden_size, teacher, reg)
+            train_smolvla_vlm_tail(self)  # the regularizer reaches the VLM's last layer and norm
             self.__dict__["_lookup"] = WristFeatureLookup(config.features_path, config.dataset_root,
                                                           config.feature_dataset, config.filter_path,
                                                           config.delta_s, config.feature_kind)
