@@ -161,3 +161,41 @@ def test_no_import_cycle_between_subpackages():
     for package, deps in graph.items():
         deps.discard(package)
     assert _cycles(graph) == []
+
+
+def _third_party_imports() -> set[str]:
+    """Top-level modules the package imports (at module level or inside functions), outside the stdlib."""
+    found = set()
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found.update(alias.name.split(".")[0] for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                found.add(node.module.split(".")[0])
+    return {m for m in found if m not in sys.stdlib_module_names and m not in ("umibridge", "__future__")}
+
+
+def test_the_dependency_list_matches_the_imports():
+    """Every distribution the package imports is declared in pyproject.toml, and every declared one is imported.
+
+    Optional ones (ray, wandb, tensorboard) are imported only behind their flags and live in extras or nowhere.
+    """
+    import importlib.metadata
+    import re
+    import tomllib
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    declared = {re.split(r"[\[<>=!~; ]", d, maxsplit=1)[0].lower().replace("_", "-") for d in project["dependencies"]}
+    optional = {re.split(r"[\[<>=!~; ]", d, maxsplit=1)[0].lower().replace("_", "-")
+                for deps in project["optional-dependencies"].values() for d in deps}
+    by_module = importlib.metadata.packages_distributions()
+    imported = {}
+    for module in _third_party_imports():
+        dists = {d.lower().replace("_", "-") for d in by_module.get(module, [])}
+        imported[module] = dists
+    undeclared = {m: d for m, d in imported.items() if d and not d & (declared | optional)}
+    unknown = sorted(m for m, d in imported.items() if not d and m not in ("wandb", "tensorboard"))
+    assert undeclared == {} and unknown == [], (undeclared, unknown)
+    used = set().union(*imported.values())
+    unused = sorted(declared - used)
+    assert unused == [], f"declared but never imported: {unused}"

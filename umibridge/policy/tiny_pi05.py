@@ -211,14 +211,12 @@ def tiny_pi05_config(
             :func:`umibridge.policy.adapters.set_trained_parts`.
         train_vision_encoder: train the SigLIP tower too.
     """
-    from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
     from umibridge.policy.adapters import set_trained_parts
+    from umibridge.policy.tiny_smolvla import policy_io_features
 
-    image = (3, image_size, image_size)
-    inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=image) for k in image_keys}
-    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
+    inputs, outputs = policy_io_features(image_keys, image_size, state_dim, action_dim)
     config = PI05Config(
         paligemma_variant=PALIGEMMA_VARIANT,
         action_expert_variant=ACTION_EXPERT_VARIANT,
@@ -231,7 +229,7 @@ def tiny_pi05_config(
         max_state_dim=max(32, state_dim),
         max_action_dim=max(32, action_dim),
         input_features=inputs,
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
+        output_features=outputs,
         device=device,
         push_to_hub=False,
     )

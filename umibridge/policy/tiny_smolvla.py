@@ -169,6 +169,16 @@ def build_tiny_vlm(folder: str | Path, corpus: Iterable[str] = DEFAULT_CORPUS, v
     return folder
 
 
+def policy_io_features(image_keys: Sequence[str], image_size: int, state_dim: int, action_dim: int):
+    """LeRobot ``(input_features, output_features)`` of a tiny policy: square RGB cameras, the state, the action."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    image = (3, image_size, image_size)
+    inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=image) for k in image_keys}
+    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
+    return inputs, {"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))}
+
+
 def tiny_smolvla_config(
     vlm_dir: str | Path,
     image_keys: Sequence[str],
@@ -200,14 +210,11 @@ def tiny_smolvla_config(
             :func:`umibridge.policy.adapters.set_trained_parts`.
         train_vision_encoder: train the vision tower too.
     """
-    from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
     from umibridge.policy.adapters import set_trained_parts
 
-    image = (3, image_size, image_size)
-    inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=image) for k in image_keys}
-    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
+    inputs, outputs = policy_io_features(image_keys, image_size, state_dim, action_dim)
     config = SmolVLAConfig(
         vlm_model_name=str(vlm_dir),
         load_vlm_weights=False,
@@ -222,7 +229,7 @@ def tiny_smolvla_config(
         max_state_dim=max(32, state_dim),
         max_action_dim=max(32, action_dim),
         input_features=inputs,
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
+        output_features=outputs,
         device=device,
         push_to_hub=False,
     )
