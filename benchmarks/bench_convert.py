@@ -197,10 +197,11 @@ def encode_frames(name: str, src: Path, episodes: list[dict[str, list[np.ndarray
 
     from umibridge.converters import make_config
     from umibridge.converters.writer import EpisodeVideoEncoder
+    from umibridge.lerobot_compat import rgb_encoder_config
 
     av.logging.set_level(av.logging.WARNING)
     cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, **source_options(name))
-    options = EpisodeVideoEncoder(cfg.fps, vcodec, cfg.encoder_threads).options
+    options = EpisodeVideoEncoder(cfg.fps, rgb_encoder_config(vcodec), cfg.encoder_threads).options
     fig = dict.fromkeys(("encode_s", "encode_cpu_s", "frames"), 0.0)
     out.mkdir(parents=True, exist_ok=True)
     errors: list[BaseException] = []
@@ -208,7 +209,8 @@ def encode_frames(name: str, src: Path, episodes: list[dict[str, list[np.ndarray
 
         def encode(key: str, imgs: list[np.ndarray], i: int = i) -> None:
             try:
-                with av.open(str(out / f"{i}_{key.replace('/', '_')}.mp4"), "w") as c:
+                mp4 = out / f"{i}_{key.replace('/', '_')}.mp4"
+                with av.open(str(mp4), "w", options={"movflags": "faststart"}) as c:  # as the writer
                     s = c.add_stream(vcodec, rate=cfg.fps, options=options)
                     s.pix_fmt, s.width, s.height = "yuv420p", imgs[0].shape[1], imgs[0].shape[0]
                     for img in imgs:
@@ -235,6 +237,7 @@ def encode_frames(name: str, src: Path, episodes: list[dict[str, list[np.ndarray
 
 def lerobot_peer(name: str, src: Path, out: Path, vcodec: str, streaming: bool) -> tuple[int, float]:
     """Convert with LeRobot's own writer path, fed by our loader; returns (frames, wall seconds)."""
+    from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from umibridge.converters import make_config
@@ -244,8 +247,8 @@ def lerobot_peer(name: str, src: Path, out: Path, vcodec: str, streaming: bool) 
     cfg = make_config(name, src, out, resolution=RES, vcodec=vcodec, **source_options(name))
     t0 = time.perf_counter()
     ds = LeRobotDataset.create(repo_id=f"local/peer_{name}", fps=cfg.fps, features=conv.features(cfg), root=out,
-                               robot_type=conv.robot_type, use_videos=True, vcodec=vcodec,
-                               streaming_encoding=streaming)
+                               robot_type=conv.robot_type, use_videos=True,
+                               rgb_encoder=RGBEncoderConfig(vcodec=vcodec), streaming_encoding=streaming)
     frames = 0
     for ref in conv.discover(cfg):
         ep = conv.load(ref, cfg)

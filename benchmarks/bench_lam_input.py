@@ -51,10 +51,12 @@ ARMS = [  # (encoder, LAM preset, batch): the demo's tiny encoder, and the paper
 
 def make_dataset(root: Path) -> Path:
     """A 224x224 h264 UMI dataset (three cameras) with textured, moving frames and a moving end effector."""
+    from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset.create(repo_id="local/bench_lam", fps=FPS, root=root, robot_type="umi", use_videos=True,
-                               vcodec="h264", features=manipulation_features(resolution=(224, 224)))
+                               rgb_encoder=RGBEncoderConfig(vcodec="h264"),
+                               features=manipulation_features(resolution=(224, 224)))
     rng = np.random.default_rng(0)
     texture = rng.integers(0, 256, (448, 448, 3), dtype=np.uint8)
     for ep in range(EPISODES):

@@ -2,14 +2,14 @@
 
 ``ratio`` = updates/s of Ours (L_R + λ_A L_align + λ_D L_policy-dyn, λ = 1) ÷ updates/s of Naive
 Co-training (L_R alone), for the SAME preprocessed batch and the same SmolVLA, with the VLM (text
-layers, embeddings, connector) and its vision tower trained in both arms, as the paper trains every
-VLA parameter θ with the head ψ (``tiny_smolvla_config``'s defaults ``train_vlm=True``,
-``train_vision_encoder=True``; only the VLM's unused ``lm_head`` stays frozen: the names in LeRobot's
-list of last-layer parameters to freeze match none of this SmolVLM's). Each update is forward +
-backward + AdamW step (fused, as the trainer's ``build_optimizer``). The teacher is the real Stage 1
-``LatentActionModel`` (random weights) on cached-feature-shaped pooled grids, so the figure isolates
-the head, the frozen teacher and the backward through its FDM; data loading is excluded because both
-arms read the same frames. Target: ratio >= 0.8.
+layers, embeddings, connector) and its vision tower trained in both arms, as the paper trains every VLA
+parameter θ with the head ψ (``tiny_smolvla_config``'s defaults ``train_vlm=True``,
+``train_vision_encoder=True``; only the VLM's unused ``lm_head`` stays frozen: the last text layer and
+norm that LeRobot 0.7 freezes train again, ``adapters.train_smolvla_vlm_tail``, as in the trainer). Each
+update is forward + backward + AdamW step (fused, as the trainer's ``build_optimizer``). The teacher is
+the real Stage 1 ``LatentActionModel`` (random weights) on cached-feature-shaped pooled grids, so the
+figure isolates the head, the frozen teacher and the backward through its FDM; data loading is excluded
+because both arms read the same frames. Target: ratio >= 0.8.
 
 Three policy/teacher pairs, each its own comparison:
 
