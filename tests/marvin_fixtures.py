@@ -74,3 +74,29 @@ def write_dataset(root: Path, T, g, resolution=(64, 64)) -> Path:
     ds.save_episode()
     ds.finalize()
     return root
+
+
+def tiny_policy_folder(root: Path, n: int = 20) -> dict[str, Path]:
+    """A one-episode Marvin dataset (``root/marvin``) and an untrained tiny SmolVLA folder (``root/policy``) fit to it.
+
+    The same recipe as ``test_deploy_policy.deploy_world``: a LeRobot policy folder with the Marvin's 20-D
+    state/action and its three cameras, as ``lerobot-rollout --policy.path`` and ``umibridge deploy`` take it.
+    """
+    import torch
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from umibridge.policy.adapters import make_policy
+    from umibridge.policy.export import save_policy_folder
+    from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
+    from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+    from umibridge.schema import CAMERA_ROLES, image_key
+
+    _, T, g = scripted_episode(MarvinKinematics(require_cfg()), MarvinRobotConfig().home_joints_deg, n=n)
+    dataset = write_dataset(root / "marvin", T, g)
+    torch.manual_seed(0)
+    cfg = tiny_smolvla_config(build_tiny_vlm(root / "vlm", corpus=["test"]), tuple(image_key(c) for c in CAMERA_ROLES))
+    policy = make_policy("smolvla", cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=LeRobotDatasetMetadata("marvin", root=dataset).stats)
+    return {"dataset": dataset, "policy": save_policy_folder(policy, root / "policy", pre, post)}

@@ -191,10 +191,9 @@ def test_registry_and_plugin(tmp_path, cfg_path):
     assert cfg.robot.type == "marvin" and cfg.robot.control_rate_hz == 20
     robot = make_robot_from_config(cfg.robot)
     assert type(robot).__name__ == "MarvinRobot" and not robot.is_connected
-    from umibridge.robots.marvin.marvin import MarvinCameraError
-
-    with pytest.raises(MarvinCameraError, match="sim_cameras"):  # the simulator is injected, never built here
-        robot.connect()
+    robot.connect()  # the sim backend renders its own cameras (stock LeRobot scripts pass none)
+    assert robot.is_connected
+    robot.disconnect()
     assert not robot.is_connected
 
 

@@ -381,26 +381,22 @@ def __getattr__(name: str) -> Any:
 
 @dataclass
 class ExecutorConfig:
-    """Where a sharded stage's tasks run: one block every stage shares (``--executor.kind slurm`` ...).
-
-    Attributes:
-        kind: one of :data:`EXECUTORS` (datatrove's local, Slurm or Ray executor).
-        workers: concurrent tasks (local: processes, capped at the task count; Slurm: array jobs at
-            once; Ray: actors).
-        partition: Slurm partition (None: the cluster's default).
-        time: Slurm time limit per task.
-        cpus_per_task: CPUs per Slurm or Ray task.
-        mem_per_cpu: Slurm ``--mem-per-cpu`` (None: the cluster's default).
-        gpus_per_task: GPUs per Slurm or Ray task (None: none asked for).
-    """
+    """Where a sharded stage's tasks run: one block every stage shares (``--executor.kind slurm`` ...)."""
 
     kind: str = "local"
+    """one of :data:`EXECUTORS` (datatrove's local, Slurm or Ray executor)."""
     workers: int = 1
+    """concurrent tasks (local: processes, capped at the task count; Slurm: array jobs at once; Ray: actors)."""
     partition: str | None = None
+    """Slurm partition (None: the cluster's default)."""
     time: str = "08:00:00"
+    """Slurm time limit per task."""
     cpus_per_task: int = 1
+    """CPUs per Slurm or Ray task."""
     mem_per_cpu: str | None = None
+    """Slurm ``--mem-per-cpu`` (None: the cluster's default)."""
     gpus_per_task: int | None = None
+    """GPUs per Slurm or Ray task (None: none asked for)."""
 
     def __post_init__(self) -> None:
         if self.kind not in EXECUTORS:

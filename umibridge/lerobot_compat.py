@@ -164,11 +164,11 @@ def check_lerobot_internals() -> None:
             f"(umibridge/lerobot_compat.py):\n  " + "\n  ".join(problems))
 
 
-def rgb_encoder_config(vcodec: str, encoder_threads: int | None = None) -> Any:
+def rgb_encoder_config(vcodec: str) -> Any:
     """LeRobot's ``RGBEncoderConfig`` for ``vcodec`` with LeRobot's streaming defaults (g=2, crf=30).
 
-    ``"auto"`` is resolved by LeRobot (a hardware encoder where one is available, else SVT-AV1).
-    ``encoder_threads`` is not part of the config: LeRobot passes it to ``get_codec_options``.
+    ``"auto"`` is resolved by LeRobot (a hardware encoder where one is available, else SVT-AV1). The
+    encoder threads are not part of the config: LeRobot passes them to ``get_codec_options``.
     """
     check_lerobot_internals()
     from lerobot.configs.video import RGBEncoderConfig

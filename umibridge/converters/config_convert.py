@@ -38,59 +38,56 @@ class ConvertExecutorConfig(ExecutorConfig):
     """
 
     cpus_per_task: int = 4
+    """CPUs per Slurm or Ray task (4: three cameras' decode threads and their encoders)."""
     mem_per_cpu: str | None = "1950M"
+    """Slurm ``--mem-per-cpu`` (None: the cluster's default)."""
 
 
 @dataclass
 class ConvertConfig:
-    """Options shared by every converter (each source extends it beside its reader).
-
-    Attributes:
-        src: the source's raw tree (e.g. ``RAW/egodex``); with ``sources``, the raw tree ``RAW``.
-        out: the LeRobot dataset to write (replaced atomically when finished); with ``sources``, the
-            datasets folder (``OUT/<source>`` each).
-        sources: None: ``src`` holds one source, the one of this config's class (``EgoDexConfig``,
-            ...). A list (plain ``ConvertConfig`` only; what ``umibridge convert all`` sets): the
-            sources of the raw tree ``src`` to convert, in :data:`RAW_FOLDERS` order; a listed source
-            without its folder is skipped. The fields here apply to each; a source's own options keep
-            their defaults.
-        fps: output frame rate; streams are resampled onto ``k / fps`` (integer: LeRobot's rule).
-        resolution: output frame size ``HxW`` (or one number for square frames).
-        vcodec: LeRobot video codec: ``libsvtav1`` (LeRobot's default, smallest files) or ``h264``
-            / ``hevc`` for datasets decoded on NVDEC GPUs (docs/engineering.md, "Performance anchors").
-        executor: where the shards run (``--executor.kind local|slurm|ray``, ``--executor.workers``:
-            parallel conversion processes, ...); see :class:`ConvertExecutorConfig` for the defaults.
-        tasks: number of datatrove shards (default: 1 for one worker, else ``4 * workers``; at most one per
-            episode).
-        staging: folder of per-episode units and manifests (default: ``.<out name>.staging`` beside out;
-            with ``sources``: ``<out>.staging/<source>``).
-        repo_id: the repo id recorded in the dataset (and used by ``publish``; default ``umibridge/<source>``;
-            not with ``sources``).
-        encoder_threads: threads per video encoder (None: the cores one rank has, see
-            ``pipeline.default_encoder_threads``; the codec's default for one local worker). The
-            thread count changes the bitstream, so the resolved count is part of the units' config hash.
-        overwrite: allow a run to replace an existing dataset with one of fewer episodes (without it,
-            such a run is refused and the old dataset stays).
-        keep_units: keep each unit's one-episode dataset in staging after the assembly (only their
-            small manifests are kept otherwise): an added or changed episode then re-converts only
-            itself, at the cost of the staging holding a second copy of the dataset.
-    """
+    """Options shared by every converter (each source extends it beside its reader)."""
 
     source_name: ClassVar[str | None] = None  # the registered converter a subclass configures
 
     src: Path = Path("raw")
+    """the source's raw tree (e.g. ``RAW/egodex``); with ``sources``, the raw tree ``RAW``."""
     out: Path = Path("datasets/out")
+    """the LeRobot dataset to write (replaced atomically when finished); with ``sources``, the datasets folder
+    (``OUT/<source>`` each)."""
     sources: list[str] | None = None
+    """None: ``src`` holds one source, the one of this config's class (``EgoDexConfig``, ...). A list (plain
+    ``ConvertConfig`` only; what ``umibridge convert all`` sets): the sources of the raw tree ``src`` to convert, in
+    :data:`RAW_FOLDERS` order; a listed source without its folder is skipped. The fields here apply to each; a
+    source's own options keep their defaults."""
     fps: int = 30
+    """output frame rate; streams are resampled onto ``k / fps`` (integer: LeRobot's rule)."""
     resolution: str = "224x224"
+    """output frame size ``HxW`` (or one number for square frames)."""
     vcodec: str = "libsvtav1"
+    """LeRobot video codec: ``libsvtav1`` (LeRobot's default, smallest files) or ``h264`` / ``hevc`` for datasets
+    decoded on NVDEC GPUs (docs/engineering.md, "Performance anchors")."""
     executor: ConvertExecutorConfig = field(default_factory=ConvertExecutorConfig)
+    """where the shards run (``--executor.kind local|slurm|ray``, ``--executor.workers``: parallel conversion processes,
+    ...); see :class:`ConvertExecutorConfig` for the defaults."""
     tasks: int | None = None
+    """number of datatrove shards (default: 1 for one worker, else ``4 * workers``; at most one per episode)."""
     staging: Path | None = None
+    """folder of per-episode units and manifests (default: ``.<out name>.staging`` beside out; with ``sources``:
+    ``<out>.staging/<source>``)."""
     repo_id: str | None = None
+    """the repo id recorded in the dataset (and used by ``publish``; default ``umibridge/<source>``; not with
+    ``sources``)."""
     encoder_threads: int | None = None
+    """threads per video encoder (None: the cores one rank has, see ``pipeline.default_encoder_threads``; the codec's
+    default for one local worker). The thread count changes the bitstream, so the resolved count is part of the
+    units' config hash."""
     overwrite: bool = False
+    """allow a run to replace an existing dataset with one of fewer episodes (without it, such a run is refused and the
+    old dataset stays)."""
     keep_units: bool = False
+    """keep each unit's one-episode dataset in staging after the assembly (only their small manifests are kept
+    otherwise): an added or changed episode then re-converts only itself, at the cost of the staging holding a second
+    copy of the dataset."""
 
     def __post_init__(self) -> None:
         self.src, self.out = Path(self.src), Path(self.out)

@@ -36,27 +36,23 @@ def parse_policy(spec: str) -> tuple[Path, int] | Path:
 
 @dataclass
 class DeployConfig:
-    """``umibridge deploy`` options.
-
-    Attributes:
-        policy: a LeRobot policy folder, or ``replay:<DATASET_ROOT>#<EPISODE>`` (replays that episode's
-            recorded actions: a check of the execution path itself).
-        robot: the robot config (``--robot.type=marvin --robot.backend=sim ...``).
-        dry_run: force the simulated backend.
-        steps: control ticks (default: the demonstration's length).
-        dataset: with a policy folder: the Marvin dataset of the held-out demonstration it starts from
-            and is compared with.
-        episode: with a policy folder: that demonstration's episode index.
-        device: torch device of a policy folder.
-    """
+    """``umibridge deploy`` options."""
 
     policy: str = ""
+    """a LeRobot policy folder, or ``replay:<DATASET_ROOT>#<EPISODE>`` (replays that episode's recorded actions: a check
+    of the execution path itself)."""
     robot: RobotConfig = field(default_factory=MarvinRobotConfig)
+    """the robot config (``--robot.type=marvin --robot.backend=sim ...``)."""
     dry_run: bool = False
+    """force the simulated backend."""
     steps: int | None = None
+    """control ticks (default: the demonstration's length)."""
     dataset: Path | None = None
+    """with a policy folder: the Marvin dataset of the held-out demonstration it starts from and is compared with."""
     episode: int = 0
+    """with a policy folder: that demonstration's episode index."""
     device: str = "cpu"
+    """torch device of a policy folder."""
 
     def __post_init__(self) -> None:
         if not self.policy:

@@ -29,61 +29,61 @@ class FeatureExecutorConfig(ExecutorConfig):
     """
 
     time: str = "04:00:00"
+    """Slurm time limit per task."""
     cpus_per_task: int = 8
+    """CPUs per Slurm or Ray task (8: the decode threads need them)."""
     gpus_per_task: int | None = 1
+    """GPUs per Slurm or Ray task (None: none asked for)."""
 
 
 @dataclass
 class FeatureConfig:
-    """Feature extraction settings.
-
-    Attributes:
-        out: cache folder (gets ``feature_store.json``, README.md and one folder per dataset/camera).
-        datasets: folder of LeRobot datasets (every sub-folder with ``meta/info.json``).
-        dataset: one LeRobot dataset folder (instead of, or besides, ``datasets``).
-        cameras: camera roles to encode (default: every ``observation.images.*`` of each dataset).
-        model: ``facebook/dinov2-*`` hub id, a local folder, or a random-weight preset (``tiny``,
-            ``random-vit-s14``, ``random-vit-b14``; recorded as ``umibridge/<preset>-random-dinov2@seed<k>``).
-        seed: seed of a random-weight preset.
-        offline: never touch the network (also implied by ``HF_HUB_OFFLINE=1``).
-        image_size: model input side (224 -> 16x16 patches at patch 14).
-        resize: ``squash`` (resize the whole frame) or ``processor`` (shortest edge 256 + centre crop).
-        pool: ``full`` (every patch), ``NxN`` average-pooled grid (``8x8``, ``4x4``) or ``cls`` only.
-        dtype: cache dtype: ``fp16``, ``bf16`` or ``fp32``.
-        keep_fps: frames per second kept (must divide the dataset fps); None keeps every frame.
-        precision: compute precision ``fp32``/``bf16``/``fp16``; ``auto`` = bf16 on CUDA, fp32 on CPU.
-        device: ``auto`` (CUDA when available), ``cpu`` or ``cuda[:k]``.
-        episodes_per_shard: episodes per shard (one shard = one datatrove task).
-        batch_size: frames per model call.
-        decode_workers: PyAV decoding threads per task.
-        queue_batches: bound of the decode and write queues, in batches.
-        executor: where the shards run (``--executor.kind local|slurm|ray``, ``--executor.workers``
-            parallel tasks, ``--executor.partition`` ...); see :class:`FeatureExecutorConfig`.
-        progress: tqdm progress bars.
-        hf_cache_dir: Hugging Face cache folder for the model weights (default: the HF default).
-    """
+    """Feature extraction settings."""
 
     out: Path = Path("outputs/features")
+    """cache folder (gets ``feature_store.json``, README.md and one folder per dataset/camera)."""
     datasets: Path | None = None
+    """folder of LeRobot datasets (every sub-folder with ``meta/info.json``)."""
     dataset: Path | None = None
+    """one LeRobot dataset folder (instead of, or besides, ``datasets``)."""
     cameras: list[str] | None = None
+    """camera roles to encode (default: every ``observation.images.*`` of each dataset)."""
     model: str = DEFAULT_MODEL
+    """``facebook/dinov2-*`` hub id, a local folder, or a random-weight preset (``tiny``, ``random-vit-s14``,
+    ``random-vit-b14``; recorded as ``umibridge/<preset>-random-dinov2@seed<k>``)."""
     seed: int = 0
+    """seed of a random-weight preset."""
     offline: bool = False
+    """never touch the network (also implied by ``HF_HUB_OFFLINE=1``)."""
     image_size: int = 224
+    """model input side (224 -> 16x16 patches at patch 14)."""
     resize: str = "squash"
+    """``squash`` (resize the whole frame) or ``processor`` (shortest edge 256 + centre crop)."""
     pool: str = "full"
+    """``full`` (every patch), ``NxN`` average-pooled grid (``8x8``, ``4x4``) or ``cls`` only."""
     dtype: str = "fp16"
+    """cache dtype: ``fp16``, ``bf16`` or ``fp32``."""
     keep_fps: float | None = None
+    """frames per second kept (must divide the dataset fps); None keeps every frame."""
     precision: str = "auto"
+    """compute precision ``fp32``/``bf16``/``fp16``; ``auto`` = bf16 on CUDA, fp32 on CPU."""
     device: str = "auto"
+    """``auto`` (CUDA when available), ``cpu`` or ``cuda[:k]``."""
     episodes_per_shard: int = 64
+    """episodes per shard (one shard = one datatrove task)."""
     batch_size: int = 64
+    """frames per model call."""
     decode_workers: int = 2
+    """PyAV decoding threads per task."""
     queue_batches: int = 4
+    """bound of the decode and write queues, in batches."""
     executor: FeatureExecutorConfig = field(default_factory=FeatureExecutorConfig)
+    """where the shards run (``--executor.kind local|slurm|ray``, ``--executor.workers`` parallel tasks,
+    ``--executor.partition`` ...); see :class:`FeatureExecutorConfig`."""
     progress: bool = True
+    """tqdm progress bars."""
     hf_cache_dir: str | None = None
+    """Hugging Face cache folder for the model weights (default: the HF default)."""
 
     def __post_init__(self) -> None:
         if self.datasets is None and self.dataset is None:

@@ -17,34 +17,34 @@ BATCH_SIZE = 128
 
 @dataclass
 class LamEvalConfig:
-    """Stage 1 evaluation (``umibridge eval-lam --help``).
-
-    Attributes:
-        run: the ``train-lam`` output folder (its ``config.json`` and latest checkpoint).
-        out: where ``eval.json``, ``table.md`` and the PNG go (default ``RUN/eval``).
-        features / datasets / pairs / filter: override the run's inputs (default: as trained).
-        tolerance_s: a retrieval hit is the query's own episode within this many seconds of its instant.
-        max_samples: held-out UMI samples evaluated (evenly spaced over all valid instants).
-        probe_samples: training-split samples for the normalization, the probes and the baselines.
-        ridge: ridge penalty of the probes (relative to the mean feature variance).
-        phase_bins: bins of normalized episode time in the task + phase baseline.
-        batch_size: samples per model call.
-        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
-    """
+    """Stage 1 evaluation (``umibridge eval-lam --help``)."""
 
     run: Path = Path("outputs/demo/lam")
+    """the ``train-lam`` output folder (its ``config.json`` and latest checkpoint)."""
     out: Path | None = None
+    """where ``eval.json``, ``table.md`` and the PNG go (default ``RUN/eval``)."""
     features: str | None = None
+    """override the run's inputs (default: as trained)."""
     datasets: Path | None = None
+    """override the run's inputs (default: as trained)."""
     pairs: Path | None = None
+    """override the run's inputs (default: as trained)."""
     filter: Path | None = None
+    """override the run's inputs (default: as trained)."""
     tolerance_s: float = 0.5
+    """a retrieval hit is the query's own episode within this many seconds of its instant."""
     max_samples: int = MAX_SAMPLES
+    """held-out UMI samples evaluated (evenly spaced over all valid instants)."""
     probe_samples: int = PROBE_SAMPLES
+    """training-split samples for the normalization, the probes and the baselines."""
     ridge: float = 1e-3
+    """ridge penalty of the probes (relative to the mean feature variance)."""
     phase_bins: int = 10
+    """bins of normalized episode time in the task + phase baseline."""
     batch_size: int = BATCH_SIZE
+    """samples per model call."""
     device: str = "auto"
+    """``auto`` (CUDA when present), ``cpu`` or ``cuda``."""
 
     def __post_init__(self) -> None:
         self.run = Path(self.run)

@@ -32,96 +32,111 @@ PRESET_FIELDS = sorted({k for p in PRESETS.values() for k in p})
 RESUMABLE = frozenset({"out", "features", "steps", "stop_at", "resume", "overwrite", "log_every", "checkpoint_every",
                        "device", "threads", "wandb", "tensorboard", "progress"})
 """Fields a ``--resume`` may change (see ``LamTrainConfig.resume``); any other change is refused."""
+OPTIONAL_LOGGERS = {"wandb": "wandb", "tensorboard": "tensorboard"}
+"""Logger flag -> the module it imports, which the ``umibridge[<flag>]`` extra installs (neither is a dependency)."""
 
 
 @dataclass
 class LamTrainConfig:
-    """Stage 1 training (``umibridge train-lam --help``).
-
-    Attributes:
-        features: feature cache folder or hub repo id (``org/name``).
-        datasets: folder of the converted LeRobot datasets (UMI poses for the action chunks).
-        pairs: ``umibridge pair`` output (D_EH^P); None trains without paired batches.
-        filter: ``umibridge filter`` output (per-arm activity masks).
-        out: run folder (checkpoints, metrics.jsonl, plots).
-        preset: size preset, ``cpu-small`` or ``paper``; any field below left unset takes its value.
-        variant: ``full``, ``dynamics_only``, ``no_action``, ``no_hw`` or ``no_eh``.
-        umi_dataset / ego_dataset: dataset names in the store.
-        delta_s: the LAM interval Δ, seconds.
-        horizon: H, action chunk steps spanning Δ.
-        weights: UMI : ego : paired batch weights once alignment starts (integers).
-        align_start: first update that draws paired batches (before it: UMI : ego renormalised).
-        steps / batch_size / lr / warmup_steps: optimisation (batch per rank).
-        weight_decay / grad_clip: AdamW decay, global gradient-norm clip.
-        token_grid / width / latent_dim / idm_layers / fdm_layers / heads: model sizes.
-        lambda_p / lambda_r / lambda_g / lambda_hw / lambda_eh: loss weights.
-        rotation_loss: L_U's rotation term, ``scaled`` (Huber of the geodesic angle in units of the
-            training chunks' RMS angle) or ``geodesic`` (the angle in radians); see ``LossWeights``.
-        seed: data order and initialisation.
-        val_fraction: UMI episodes held out of training (the held-out action errors at the end of the run,
-            and ``eval-lam``'s split).
-        log_every / checkpoint_every: metrics JSONL and checkpoint period, updates.
-        resume: continue from the newest checkpoint under ``out/checkpoints`` that loads (a damaged one,
-            e.g. truncated by a kill, is skipped with a warning; none that loads is an error, never a fresh
-            start). The run must keep the checkpoint's settings: a changed field is refused, except
-            :data:`RESUMABLE` ones, which only say where the inputs are (``features``: the checkpoint's
-            feature-store fingerprint is still checked) or how long and how visibly to run (``steps``
-            extends the run, its cosine schedule then spans the new ``steps``; ``stop_at``, the logging
-            and checkpoint periods, device, threads, loggers). Those changes are recorded in
-            ``summary.json`` (``resumed.changed``) and ``config.json`` holds the settings now in force.
-        overwrite: start a new run in an ``out`` that holds one (metrics, checkpoints or summary), deleting
-            that run's files first; without it (or ``resume``) such an ``out`` is refused.
-        stop_at: end this run (with a checkpoint) after this update, e.g. to fit a job's time limit;
-            the schedule still spans ``steps`` and ``--resume`` continues.
-        device: ``auto`` (CUDA when present), ``cpu`` or ``cuda``.
-        threads: CPU threads (0 = torch default).
-        wandb / tensorboard: optional loggers, off by default.
-        progress: show the tqdm bar.
-    """
+    """Stage 1 training (``umibridge train-lam --help``)."""
 
     features: str = "outputs/demo/features"
+    """feature cache folder or hub repo id (``org/name``)."""
     datasets: Path = Path("outputs/demo/datasets")
+    """folder of the converted LeRobot datasets (UMI poses for the action chunks)."""
     pairs: Path | None = Path("outputs/demo/pairs")
+    """``umibridge pair`` output (D_EH^P); None trains without paired batches."""
     filter: Path = Path("outputs/demo/filter")
+    """``umibridge filter`` output (per-arm activity masks)."""
     out: Path = Path("outputs/demo/lam")
+    """run folder (checkpoints, metrics.jsonl, plots)."""
     preset: str = "cpu-small"
+    """size preset, ``cpu-small`` or ``paper``; any field below left unset takes its value."""
     variant: str = "full"
+    """``full``, ``dynamics_only``, ``no_action``, ``no_hw`` or ``no_eh``."""
     umi_dataset: str = "hifi_umi"
+    """the UMI dataset's name in the feature store (action chunks, L_U)."""
     ego_dataset: str = "egodex"
+    """the EgoDex dataset's name in the feature store."""
     delta_s: float = 1.0
+    """the LAM interval Δ, seconds."""
     horizon: int = 10
+    """H, action chunk steps spanning Δ."""
     weights: list[int] = field(default_factory=lambda: [6, 3, 1])
+    """UMI : ego : paired batch weights once alignment starts (integers)."""
     align_start: int | None = None
+    """first update that draws paired batches (before it: UMI : ego renormalised)."""
     steps: int | None = None
+    """optimizer updates (None: the preset's)."""
     batch_size: int | None = None
+    """samples per update, per rank (None: the preset's)."""
     lr: float | None = None
+    """peak AdamW learning rate of the cosine schedule (None: the preset's)."""
     warmup_steps: int | None = None
+    """linear learning-rate warmup, updates (None: the preset's)."""
     weight_decay: float = 0.05
+    """AdamW weight decay."""
     grad_clip: float = 1.0
+    """global gradient-norm clip."""
     token_grid: int | None = None
+    """side g of the token grid the model reads, average-pooled from the cached grid (None: the preset's)."""
     width: int | None = None
+    """transformer width (None: the preset's)."""
     latent_dim: int | None = None
+    """d of each per-arm latent z (None: the preset's)."""
     idm_layers: int | None = None
+    """transformer depth of the inverse dynamics model Q_φ (None: the preset's)."""
     fdm_layers: int | None = None
+    """transformer depth of the forward dynamics model F_ω (None: the preset's)."""
     heads: int | None = None
+    """attention heads (None: the preset's)."""
     lambda_p: float = 1.0
+    """λ_p, weight of L_U's position term."""
     lambda_r: float = 1.0
+    """λ_r, weight of L_U's rotation term."""
     lambda_g: float = 1.0
+    """λ_g, weight of L_U's gripper term."""
     lambda_hw: float = 1.0
+    """λ_HW, weight of L_HW (the head-wrist bridge on synchronized UMI views)."""
     lambda_eh: float = 1.0
+    """λ_EH, weight of L_EH (the ego-UMI-head bridge on the pairs of D_EH^P)."""
     rotation_loss: str = "scaled"
+    """L_U's rotation term, ``scaled`` (Huber of the geodesic angle in units of the training chunks' RMS angle) or
+    ``geodesic`` (the angle in radians); see ``LossWeights``."""
     seed: int = 0
+    """data order and initialisation."""
     val_fraction: float = 0.2
+    """UMI episodes held out of training (the held-out action errors at the end of the run, and ``eval-lam``'s
+    split)."""
     log_every: int = 10
+    """metrics JSONL period, updates."""
     checkpoint_every: int = 200
+    """checkpoint period, updates."""
     resume: bool = False
+    """continue from the newest checkpoint under ``out/checkpoints`` that loads (a damaged one, e.g. truncated by a
+    kill, is skipped with a warning; none that loads is an error, never a fresh start). The run must keep the
+    checkpoint's settings: a changed field is refused, except :data:`RESUMABLE` ones, which only say where the inputs
+    are (``features``: the checkpoint's feature-store fingerprint is still checked) or how long and how visibly to
+    run (``steps`` extends the run, its cosine schedule then spans the new ``steps``; ``stop_at``, the logging and
+    checkpoint periods, device, threads, loggers). Those changes are recorded in ``summary.json``
+    (``resumed.changed``) and ``config.json`` holds the settings now in force."""
     overwrite: bool = False
+    """start a new run in an ``out`` that holds one (metrics, checkpoints or summary), deleting that run's files first;
+    without it (or ``resume``) such an ``out`` is refused."""
     stop_at: int | None = None
+    """end this run (with a checkpoint) after this update, e.g. to fit a job's time limit; the schedule still spans
+    ``steps`` and ``--resume`` continues."""
     device: str = "auto"
+    """``auto`` (CUDA when present), ``cpu`` or ``cuda``."""
     threads: int = 0
+    """CPU threads (0 = torch default)."""
     wandb: bool = False
+    """also log the metrics to Weights & Biases; needs the ``wandb`` extra (``pip install 'umibridge[wandb]'``)."""
     tensorboard: bool = False
+    """also log the metrics to TensorBoard under ``out/tensorboard``; needs the ``tensorboard`` extra
+    (``pip install 'umibridge[tensorboard]'``)."""
     progress: bool = True
+    """show the tqdm bar."""
 
     def __post_init__(self) -> None:
         for name in ("datasets", "pairs", "filter", "out"):
@@ -154,3 +169,20 @@ class LamTrainConfig:
             raise ConfigError("log_every and checkpoint_every must be >= 1")
         if self.device not in ("auto", "cpu", "cuda"):
             raise unknown_choice("device", self.device, ("auto", "cpu", "cuda"))
+
+    def check_loggers(self) -> None:
+        """Refuse an optional logger whose package is not installed, naming the extra that installs it.
+
+        Not part of ``__post_init__``: ``eval-lam`` rebuilds this config from a run's ``config.json``, and a
+        run logged to TensorBoard elsewhere must still evaluate where TensorBoard is not installed. The trainer
+        calls it before it reads or writes anything.
+
+        Raises:
+            ConfigError: ``--wandb`` / ``--tensorboard`` is on and its module is not importable.
+        """
+        import importlib.util
+
+        for flag, module in OPTIONAL_LOGGERS.items():
+            if getattr(self, flag) and importlib.util.find_spec(module) is None:
+                raise ConfigError(f"--{flag} true needs the {module} package, which is not installed: "
+                                  f"pip install 'umibridge[{flag}]' (or leave --{flag} off)")

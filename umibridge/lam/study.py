@@ -57,34 +57,31 @@ ORDERINGS = (
 
 @dataclass
 class StudyConfig:
-    """The Stage 1 ablation study (``umibridge study stage1-ablation --help``).
-
-    Attributes:
-        out: study folder (raw/, datasets/, features/, pairs/, filter/, runs/<variant>/seed<k>/).
-        scale: synthetic world preset (``study``: ~180 UMI episodes, ~170 true pairs).
-        world_seed: seed of the world (fixed across the study).
-        seeds: training seeds (each also draws its held-out split).
-        variants: Stage 1 variants to train.
-        preset: LAM size preset.
-        steps: LAM updates per run (None: the preset's).
-        workers: processes for synthesis and conversion.
-        threads: CPU threads per training run (1: on a shared 2-core machine two threads ran a
-            ``cpu-small`` update up to 17x slower than one, from oversubscription).
-        results_md: where the table and verdicts go.
-        eval_max_samples: held-out UMI samples per evaluation.
-    """
+    """The Stage 1 ablation study (``umibridge study stage1-ablation --help``)."""
 
     out: Path = Path("outputs/study")
+    """study folder (raw/, datasets/, features/, pairs/, filter/, runs/<variant>/seed<k>/)."""
     scale: str = "study"
+    """synthetic world preset (``study``: ~180 UMI episodes, ~170 true pairs)."""
     world_seed: int = 0
+    """seed of the world (fixed across the study)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """training seeds (each also draws its held-out split)."""
     variants: list[str] = field(default_factory=lambda: list(VARIANTS))
+    """Stage 1 variants to train."""
     preset: str = "cpu-small"
+    """LAM size preset."""
     steps: int | None = None
+    """LAM updates per run (None: the preset's)."""
     workers: int = 2
+    """processes for synthesis and conversion."""
     threads: int = 1
+    """CPU threads per training run (1: on a shared 2-core machine two threads ran a ``cpu-small`` update up to 17x
+    slower than one, from oversubscription)."""
     results_md: Path = Path("docs/results/stage1_synthetic.md")
+    """where the table and verdicts go."""
     eval_max_samples: int = 4000
+    """held-out UMI samples per evaluation."""
 
     def __post_init__(self) -> None:
         self.out, self.results_md = Path(self.out), Path(self.results_md)

@@ -280,6 +280,7 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
         The report's figures (empty on ranks other than 0): the summary's scalars, ``final_<term>`` for
         each loss term and ``held_out_<figure>`` for the held-out action errors.
     """
+    cfg.check_loggers()  # a missing wandb / tensorboard package: a ConfigError naming its extra, before any I/O
     rank, world = _distributed()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -382,7 +383,8 @@ def _truncate_metrics(path: Path, step: int) -> None:
 
 
 def _optional_loggers(cfg: LamTrainConfig, out: Path) -> list:
-    # Imported only when asked for: neither logger is a dependency of the package (both off by default).
+    # Imported only when asked for: neither logger is a dependency of the package (both off by default; the
+    # `wandb` and `tensorboard` extras install them, and run() checks they are importable before it starts).
     loggers = []
     if cfg.wandb:
         import wandb
@@ -393,7 +395,16 @@ def _optional_loggers(cfg: LamTrainConfig, out: Path) -> list:
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out / "tensorboard"))
-        loggers.append(lambda r: [writer.add_scalar(k, v, r["step"]) for k, v in r.items() if k != "step"])
+
+        def log_tensorboard(record: dict[str, float]) -> None:
+            for k, v in record.items():
+                if k != "step":
+                    writer.add_scalar(k, v, record["step"])
+            # Flushed per record, like metrics.jsonl: the writer is never closed, and its own 120 s flush lost
+            # every scalar of a shorter run (and the tail of a longer or killed one).
+            writer.flush()
+
+        loggers.append(log_tensorboard)
     return loggers
 
 

@@ -14,76 +14,69 @@ CENTERINGS = ("group", "episode", "none")
 
 @dataclass
 class PairConfig:
-    """Ego-UMI pairing by DTW in feature space.
-
-    Attributes:
-        datasets: folder holding the converted LeRobot datasets (``<datasets>/egodex``, ``<datasets>/hifi_umi``).
-        features: the feature cache folder (read through ``umibridge.features.FeatureStore``).
-        out: output folder (pair table, paired dataset, plots, manifest).
-        ground_truth: optional ``RAW/ground_truth`` for evaluation (never used for pairing itself).
-        ego_dataset: dataset name of the bare-hand clips.
-        umi_dataset: dataset name of the UMI clips.
-        camera: camera role compared (the head-mounted view in both).
-        group_keys: episode metadata keys that form candidate groups (never all-pairs).
-        feature_kind: ``cls`` tokens, ``pooled`` patches (mean over the patch grid) or ``grid``: the patch
-            grid average-pooled to ``grid_side x grid_side`` cells and flattened, which keeps WHERE
-            things are. On the small synthetic world ``grid`` 4x4 assigned 27 of 27 true pairs right,
-            CLS 20 (docs/pairing.md, "Descriptors").
-        grid_side: cells per side of the ``grid`` descriptor (capped at the cached patch grid).
-        center: remove the mean descriptor of each group's side (``group``), of each episode
-            (``episode``) or nothing (``none``). Bare hands and the UMI gripper look different
-            everywhere in the frame, and a scene looks the same in every take: both are static
-            offsets shared by a whole side of a group, while what tells take k from take k' is
-            what remains. On the tiny synthetic world (random-weight encoder) ``group`` turned
-            3 of 4 true pairs from the runner-up into the clear row minimum.
-        pca_components: 0 = no PCA; else components fitted on a frame sample.
-        pca_sample_frames: frames drawn (evenly over episodes) to fit the PCA.
-        resample_hz: common grid rate in Hz (0 = keep the store's rows; then both rates must match).
-        path_motion_s: for the warping path of an accepted pair only, the descriptor gets its time
-            derivative appended, weighted as the change over this many seconds (0 = off). It halves
-            the path's frame error on the small world (5.7 -> 3.4 frames) but, used for matching,
-            it cost one correct assignment of 27, so the matching costs are computed without it.
-        band_s: optional Sakoe-Chiba radius in seconds (None = unconstrained DTW; tslearn widens the
-            band by the length difference, so a band changed nothing measurable here).
-        threshold: minimum confidence to keep a pair; the confidence is calibrated on assignments of
-            null groups (see matching.py), so 1 - threshold is about the share of matches that a
-            group without the true partner would still get accepted.
-        null_groups: null groups (ego clips of group A x UMI clips of group B != A) sampled to
-            calibrate the confidence; each costs |A_ego| x |B_umi| DTWs.
-        delta_s: the LAM interval: each training sample is an aligned (t, t + delta_s) pair.
-        sample_stride_s: spacing of the sample anchors along the ego clip (delta_s = non-overlapping).
-        backend: ``numba`` (CPU) or ``torch`` (batched all-pairs costs, e.g. on a GPU).
-        device: torch device for the ``torch`` backend.
-        workers: threads for the numba DTWs (the kernels release the GIL); pin BLAS to 1 thread then.
-        seed: seed of the PCA and null-group samples.
-        overwrite: recompute even when the completion manifest matches.
-    """
+    """Ego-UMI pairing by DTW in feature space."""
 
     datasets: Path = Path("outputs/demo/datasets")
+    """folder holding the converted LeRobot datasets (``<datasets>/egodex``, ``<datasets>/hifi_umi``)."""
     features: Path = Path("outputs/demo/features")
+    """the feature cache folder (read through ``umibridge.features.FeatureStore``)."""
     out: Path = Path("outputs/demo/pairs")
+    """output folder (pair table, paired dataset, plots, manifest)."""
     ground_truth: Path | None = None
+    """optional ``RAW/ground_truth`` for evaluation (never used for pairing itself)."""
     ego_dataset: str = "egodex"
+    """dataset name of the bare-hand clips."""
     umi_dataset: str = "hifi_umi"
+    """dataset name of the UMI clips."""
     camera: str = "head"
+    """camera role compared (the head-mounted view in both)."""
     group_keys: list[str] = field(default_factory=lambda: ["operator", "scene", "task_name"])
+    """episode metadata keys that form candidate groups (never all-pairs)."""
     feature_kind: str = "grid"
+    """``cls`` tokens, ``pooled`` patches (mean over the patch grid) or ``grid``: the patch grid average-pooled to
+    ``grid_side x grid_side`` cells and flattened, which keeps WHERE things are. On the small synthetic world
+    ``grid`` 4x4 assigned 27 of 27 true pairs right, CLS 20 (docs/pairing.md, "Descriptors")."""
     grid_side: int = 4
+    """cells per side of the ``grid`` descriptor (capped at the cached patch grid)."""
     center: str = "group"
+    """remove the mean descriptor of each group's side (``group``), of each episode (``episode``) or nothing (``none``).
+    Bare hands and the UMI gripper look different everywhere in the frame, and a scene looks the same in every take:
+    both are static offsets shared by a whole side of a group, while what tells take k from take k' is what remains.
+    On the tiny synthetic world (random-weight encoder) ``group`` turned 3 of 4 true pairs from the runner-up into
+    the clear row minimum."""
     pca_components: int = 0
+    """0 = no PCA; else components fitted on a frame sample."""
     pca_sample_frames: int = 4096
+    """frames drawn (evenly over episodes) to fit the PCA."""
     resample_hz: float = 10.0
+    """common grid rate in Hz (0 = keep the store's rows; then both rates must match)."""
     path_motion_s: float = 0.4
+    """for the warping path of an accepted pair only, the descriptor gets its time derivative appended, weighted as the
+    change over this many seconds (0 = off). It halves the path's frame error on the small world (5.7 -> 3.4 frames)
+    but, used for matching, it cost one correct assignment of 27, so the matching costs are computed without it."""
     band_s: float | None = None
+    """optional Sakoe-Chiba radius in seconds (None = unconstrained DTW; tslearn widens the band by the length
+    difference, so a band changed nothing measurable here)."""
     threshold: float = 0.7
+    """minimum confidence to keep a pair; the confidence is calibrated on assignments of null groups (see matching.py),
+    so 1 - threshold is about the share of matches that a group without the true partner would still get accepted."""
     null_groups: int = 24
+    """null groups (ego clips of group A x UMI clips of group B != A) sampled to calibrate the confidence; each costs
+    |A_ego| x |B_umi| DTWs."""
     delta_s: float = 1.0
+    """the LAM interval: each training sample is an aligned (t, t + delta_s) pair."""
     sample_stride_s: float = 1.0
+    """spacing of the sample anchors along the ego clip (delta_s = non-overlapping)."""
     backend: str = "numba"
+    """``numba`` (CPU) or ``torch`` (batched all-pairs costs, e.g. on a GPU)."""
     device: str = "cpu"
+    """torch device for the ``torch`` backend."""
     workers: int = 1
+    """threads for the numba DTWs (the kernels release the GIL); pin BLAS to 1 thread then."""
     seed: int = 0
+    """seed of the PCA and null-group samples."""
     overwrite: bool = False
+    """recompute even when the completion manifest matches."""
 
     def __post_init__(self) -> None:
         for name in ("datasets", "features", "out", "ground_truth"):

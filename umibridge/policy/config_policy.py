@@ -28,26 +28,22 @@ class PolicySpec:
     against λ = 0 changed the predicted actions by 0.1 % of their spread (docs/policy.md). Naive
     Co-training and every other arm train exactly the same parameters, so arms differ by their
     losses alone.
-
-    Attributes:
-        type: "smolvla" or "pi05".
-        pretrained_path: the pretrained policy to post-train: a LeRobot policy folder or a hub id
-            (``lerobot/smolvla_base``, ``lerobot/pi05_base``; downloaded through the Hugging Face
-            cache, never with ``HF_HUB_OFFLINE=1``, when it is not cached). None = a fresh tiny
-            offline policy of ``type`` with random weights, for tests and the demo only: a SmolVLA
-            whose VLM folder is written under ``out/tiny_vlm``, or a stock pi0.5 at the sizes of the
-            PaliGemma + action-expert folder and tokenizer written under ``out/tiny_pi05``
-            (:mod:`umibridge.policy.tiny_pi05`).
-        train_vlm: train the VLM (LeRobot's ``train_expert_only = not train_vlm``).
-        train_vision_encoder: train the vision tower too (LeRobot's ``freeze_vision_encoder = not
-            train_vision_encoder``); None = as ``train_vlm``. It cannot train without the VLM: LeRobot's
-            ``train_expert_only`` freezes the whole VLM, vision tower included.
     """
 
     type: str = "smolvla"
+    """``smolvla`` or ``pi05``."""
     pretrained_path: str | None = None
+    """the pretrained policy to post-train: a LeRobot policy folder or a hub id (``lerobot/smolvla_base``,
+    ``lerobot/pi05_base``; downloaded through the Hugging Face cache, never with ``HF_HUB_OFFLINE=1``, when it is not
+    cached). None = a fresh tiny offline policy of ``type`` with random weights, for tests and the demo only: a
+    SmolVLA whose VLM folder is written under ``out/tiny_vlm``, or a stock pi0.5 at the sizes of the PaliGemma +
+    action-expert folder and tokenizer written under ``out/tiny_pi05`` (:mod:`umibridge.policy.tiny_pi05`)."""
     train_vlm: bool = True
+    """train the VLM (LeRobot's ``train_expert_only = not train_vlm``)."""
     train_vision_encoder: bool | None = None
+    """train the vision tower too (LeRobot's ``freeze_vision_encoder = not train_vision_encoder``); None = as
+    ``train_vlm``. It cannot train without the VLM: LeRobot's ``train_expert_only`` freezes the whole VLM, vision
+    tower included."""
 
     def __post_init__(self) -> None:
         if self.type not in POLICY_TYPES:
@@ -63,64 +59,55 @@ class PolicySpec:
 
 @dataclass
 class PolicyTrainConfig:
-    """``umibridge train-policy``.
-
-    Attributes:
-        out: run folder (checkpoints, metrics, plots, the exported ``policy``).
-        policy: the VLA to post-train (pretrained folder or hub id) and its trained parts (:class:`PolicySpec`).
-        teacher: Stage 1 checkpoint folder (required unless ``regularizer.enabled=false``).
-        data: the UMI + robot mixture.
-        regularizer: query head, loss weights and λ schedule.
-        steps: optimizer updates.
-        batch_size: samples per update per rank.
-        lr: learning rate (None = the policy preset's).
-        seed: torch seed (flow-matching noise, head init) and sampler seed.
-        num_workers: DataLoader worker processes per rank. None = 0 on CPU, where the workers would
-            share the cores with the update (on 2 cores, 2 workers took the demo's post-training from
-            8.8 to 7.7 updates/s), and on CUDA ``min(4, CPU cores per local rank - 1)``: LeRobot's item
-            (three camera frames, the action chunk) costs 8-15 ms of CPU per sample on one core,
-            which the main process would otherwise spend while the GPU waits (``lerobot-train``
-            defaults to 4).
-        save_every: checkpoint period in updates (the last update is always saved).
-        device: "auto" (CUDA if available), "cpu" or "cuda".
-        video_backend: LeRobot video decoder, "pyav" or "torchcodec"; None = torchcodec where it loads
-            FFmpeg's libraries, else pyav (:func:`umibridge.lerobot_compat.default_video_backend`).
-            Both decode the demo's AV1 frames bit for bit alike; torchcodec keeps each file's decoder
-            open, where LeRobot's pyav path reopens the file per frame (3 ms per open, measured), and
-            took the demo's post-training from 4.5 to 8.8-9.1 updates/s on 2 CPU cores.
-        resume: continue from the newest checkpoint under ``out/checkpoints`` that loads (a damaged one,
-            e.g. truncated by a kill, or a missing ``last.json`` is skipped with a warning; none that loads
-            is an error, never a fresh start). The run must keep the checkpoint's settings: a changed field
-            is refused, except :data:`RESUMABLE` ones, which say how long and where to run (``steps``
-            extends the run, the LR schedule then spans the new ``steps``; ``stop_at``, ``save_every``, the
-            device, loader workers, video decoder (both decode bit for bit alike) and progress bar). Those
-            changes are recorded in ``summary.json`` (``resumed.changed``; ``config`` holds the settings
-            now in force).
-        overwrite: start a new run in an ``out`` that holds one (metrics, checkpoints, summary or an
-            exported policy), deleting that run's files first; without it (or ``resume``) such an ``out``
-            is refused.
-        stop_at: end this invocation after this many updates (checkpointed; continue with
-            ``resume``), for time-sliced jobs. None = run to ``steps``.
-        progress: show a tqdm progress bar.
-    """
+    """``umibridge train-policy``."""
 
     out: Path = Path("outputs/policy")
+    """run folder (checkpoints, metrics, plots, the exported ``policy``)."""
     policy: PolicySpec = field(default_factory=PolicySpec)
+    """the VLA to post-train (pretrained folder or hub id) and its trained parts (:class:`PolicySpec`)."""
     teacher: Path | None = None
+    """Stage 1 checkpoint folder (required unless ``regularizer.enabled=false``)."""
     data: MixtureConfig = field(default_factory=MixtureConfig)
+    """the UMI + robot mixture."""
     regularizer: RegularizerConfig = field(default_factory=RegularizerConfig)
+    """query head, loss weights and λ schedule."""
     steps: int = 300
+    """optimizer updates."""
     batch_size: int = 8
+    """samples per update per rank."""
     lr: float | None = None
+    """learning rate (None = the policy preset's)."""
     seed: int = 0
+    """torch seed (flow-matching noise, head init) and sampler seed."""
     num_workers: int | None = None
+    """DataLoader worker processes per rank. None = 0 on CPU, where the workers would share the cores with the update
+    (on 2 cores, 2 workers took the demo's post-training from 8.8 to 7.7 updates/s), and on CUDA ``min(4, CPU cores
+    per local rank - 1)``: LeRobot's item (three camera frames, the action chunk) costs 8-15 ms of CPU per sample on
+    one core, which the main process would otherwise spend while the GPU waits (``lerobot-train`` defaults to 4)."""
     save_every: int = 100
+    """checkpoint period in updates (the last update is always saved)."""
     device: str = "auto"
+    """``auto`` (CUDA if available), ``cpu`` or ``cuda``."""
     video_backend: str | None = None
+    """LeRobot video decoder, "pyav" or "torchcodec"; None = torchcodec where it loads FFmpeg's libraries, else pyav
+    (:func:`umibridge.lerobot_compat.default_video_backend`). Both decode the demo's AV1 frames bit for bit alike;
+    torchcodec keeps each file's decoder open, where LeRobot's pyav path reopens the file per frame (3 ms per open,
+    measured), and took the demo's post-training from 4.5 to 8.8-9.1 updates/s on 2 CPU cores."""
     resume: bool = False
+    """continue from the newest checkpoint under ``out/checkpoints`` that loads (a damaged one, e.g. truncated by a
+    kill, or a missing ``last.json`` is skipped with a warning; none that loads is an error, never a fresh start).
+    The run must keep the checkpoint's settings: a changed field is refused, except :data:`RESUMABLE` ones, which say
+    how long and where to run (``steps`` extends the run, the LR schedule then spans the new ``steps``; ``stop_at``,
+    ``save_every``, the device, loader workers, video decoder (both decode bit for bit alike) and progress bar).
+    Those changes are recorded in ``summary.json`` (``resumed.changed``; ``config`` holds the settings now in force)."""
     overwrite: bool = False
+    """start a new run in an ``out`` that holds one (metrics, checkpoints, summary or an exported policy), deleting that
+    run's files first; without it (or ``resume``) such an ``out`` is refused."""
     stop_at: int | None = None
+    """end this invocation after this many updates (checkpointed; continue with ``resume``), for time-sliced jobs. None
+    = run to ``steps``."""
     progress: bool = True
+    """show a tqdm progress bar."""
 
     def __post_init__(self) -> None:
         for name in ("out", "teacher"):

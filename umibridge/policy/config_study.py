@@ -29,54 +29,51 @@ DYNAMICS_ONLY_ARM = "dynamics_only_teacher"
 
 @dataclass
 class Stage2StudyConfig:
-    """The Stage 2 study (``umibridge study stage2 --help``).
-
-    Attributes:
-        out: study folder (``runs/<arm>/seed<k>/``, ``lam_dynamics_only/``, ``study.json``).
-        world: a demo output folder; ``datasets``, ``features``, ``filter``, ``pairs`` and ``teacher``
-            default to its sub-folders of those names (``teacher``: ``lam``).
-        datasets: converted LeRobot datasets (the UMI and robot ones the presets name).
-        features: feature cache with both datasets' wrist cameras.
-        filter: ``umibridge filter`` output.
-        pairs: ``umibridge pair`` output (only to train the Dynamics-Only-LAM teacher).
-        teacher: the Stage 1 run of the regularized arms.
-        dynamics_only_teacher: a Stage 1 ``dynamics_only`` run for that arm (None:
-            ``out/lam_dynamics_only``, trained with the teacher's own settings if absent).
-        teacher_steps: updates of that Dynamics-Only-LAM run (None: the teacher's own).
-        arms: the arms to train, rows of the table (keys of ``ARM_PRESETS``).
-        presets: the folder of the ``policy_*.yaml`` presets.
-        steps: policy updates per run.
-        batch_size: samples per update.
-        head_width: query head width (None: the preset's 256; 64 fits the 64-wide tiny VLM, as the demo).
-        seeds: training seeds (each sets the policy init, the noise, the sampler and the budget draw).
-        held_out_episodes: the last N robot episodes, never trained on by any arm: the evaluation set.
-        eval_frames: held-out frames evaluated (evenly thinned over the held-out episodes).
-        threads: CPU threads for training and evaluation (1: two threads on a shared 2-core box ran
-            small updates several times slower, from oversubscription).
-        device: "cpu", "cuda" or "auto".
-        results_md: where the table goes (the PNG and JSON go beside it).
-    """
+    """The Stage 2 study (``umibridge study stage2 --help``)."""
 
     out: Path = Path("outputs/study_stage2")
+    """study folder (``runs/<arm>/seed<k>/``, ``lam_dynamics_only/``, ``study.json``)."""
     world: Path = Path("outputs/demo")
+    """a demo output folder; ``datasets``, ``features``, ``filter``, ``pairs`` and ``teacher`` default to its
+    sub-folders of those names (``teacher``: ``lam``)."""
     datasets: Path | None = None
+    """converted LeRobot datasets (the UMI and robot ones the presets name)."""
     features: Path | None = None
+    """feature cache with both datasets' wrist cameras."""
     filter: Path | None = None
+    """``umibridge filter`` output."""
     pairs: Path | None = None
+    """``umibridge pair`` output (only to train the Dynamics-Only-LAM teacher)."""
     teacher: Path | None = None
+    """the Stage 1 run of the regularized arms."""
     dynamics_only_teacher: Path | None = None
+    """a Stage 1 ``dynamics_only`` run for that arm (None: ``out/lam_dynamics_only``, trained with the teacher's own
+    settings if absent)."""
     teacher_steps: int | None = None
+    """updates of that Dynamics-Only-LAM run (None: the teacher's own)."""
     arms: list[str] = field(default_factory=lambda: list(DEFAULT_ARMS))
+    """the arms to train, rows of the table (keys of ``ARM_PRESETS``)."""
     presets: Path = Path("pipelines")
+    """the folder of the ``policy_*.yaml`` presets."""
     steps: int = 100
+    """policy updates per run."""
     batch_size: int = 8
+    """samples per update."""
     head_width: int | None = 64
+    """query head width (None: the preset's 256; 64 fits the 64-wide tiny VLM, as the demo)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1])
+    """training seeds (each sets the policy init, the noise, the sampler and the budget draw)."""
     held_out_episodes: int = 3
+    """the last N robot episodes, never trained on by any arm: the evaluation set."""
     eval_frames: int = 96
+    """held-out frames evaluated (evenly thinned over the held-out episodes)."""
     threads: int = 1
+    """CPU threads for training and evaluation (1: two threads on a shared 2-core box ran small updates several times
+    slower, from oversubscription)."""
     device: str = "cpu"
+    """``cpu``, ``cuda`` or ``auto``."""
     results_md: Path = Path("docs/results/stage2_synthetic.md")
+    """where the table goes (the PNG and JSON go beside it)."""
 
     def __post_init__(self) -> None:
         self.out, self.world, self.presets, self.results_md = (Path(self.out), Path(self.world), Path(self.presets),

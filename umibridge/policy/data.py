@@ -46,43 +46,38 @@ class MixtureError(InputError, ValueError):
 
 @dataclass
 class MixtureConfig:
-    """Which data Stage 2 trains on.
-
-    Attributes:
-        datasets: folder of converted LeRobot datasets (one sub-folder per dataset).
-        umi_dataset: sub-folder name of the UMI dataset.
-        robot_dataset: sub-folder name of the robot dataset.
-        umi_weight: relative sampling weight of UMI samples (0 = Robot-only).
-        robot_weight: relative sampling weight of robot samples (0 = UMI-only). UMI : robot =
-            umi_weight : robot_weight per drawn sample, whatever the datasets' sizes.
-        robot_budget: fraction of robot episodes used (0.25 / 0.5 / 1.0), chosen by ``seed``.
-        robot_held_out: the last N robot episodes (by index) are never drawn: a test set for
-            deployment (``umibridge deploy --policy DIR --episode N``); the budget applies to the rest.
-        tasks: keep only episodes of these tasks, both domains (empty = all).
-        umi_only_tasks: tasks whose ROBOT episodes are dropped (the transfer setting: target tasks
-            with UMI data only).
-        features: feature cache folder with the wrist cameras of both datasets (None = no
-            regularizer data; L_R only).
-        filter: ``umibridge filter`` output folder (read by :class:`ActivityMasks`); None = every arm active.
-        feature_kind: "pooled" (patch grid) or "cls" rows of the cache, as the teacher expects.
-        delta_s: the LAM interval Δ in seconds (must match the Stage 1 teacher).
-        seed: selects the robot budget's episodes and seeds the sampler.
-    """
+    """Which data Stage 2 trains on."""
 
     datasets: Path = Path("outputs/demo/datasets")
+    """folder of converted LeRobot datasets (one sub-folder per dataset)."""
     umi_dataset: str = "hifi_umi"
+    """sub-folder name of the UMI dataset."""
     robot_dataset: str = "marvin"
+    """sub-folder name of the robot dataset."""
     umi_weight: float = 1.0
+    """relative sampling weight of UMI samples (0 = Robot-only)."""
     robot_weight: float = 1.0
+    """relative sampling weight of robot samples (0 = UMI-only). UMI : robot = umi_weight : robot_weight per drawn
+    sample, whatever the datasets' sizes."""
     robot_budget: float = 1.0
+    """fraction of robot episodes used (0.25 / 0.5 / 1.0), chosen by ``seed``."""
     robot_held_out: int = 0
+    """the last N robot episodes (by index) are never drawn: a test set for deployment (``umibridge deploy --policy DIR
+    --episode N``); the budget applies to the rest."""
     tasks: list[str] = field(default_factory=list)
+    """keep only episodes of these tasks, both domains (empty = all)."""
     umi_only_tasks: list[str] = field(default_factory=list)
+    """tasks whose ROBOT episodes are dropped (the transfer setting: target tasks with UMI data only)."""
     features: Path | None = None
+    """feature cache folder with the wrist cameras of both datasets (None = no regularizer data; L_R only)."""
     filter: Path | None = None
+    """``umibridge filter`` output folder (read by :class:`ActivityMasks`); None = every arm active."""
     feature_kind: str = "pooled"
+    """``pooled`` (patch grid) or ``cls`` rows of the cache, as the teacher expects."""
     delta_s: float = 1.0
+    """the LAM interval Δ in seconds (must match the Stage 1 teacher)."""
     seed: int = 0
+    """selects the robot budget's episodes and seeds the sampler."""
 
     def __post_init__(self) -> None:
         for name in ("datasets", "features", "filter"):

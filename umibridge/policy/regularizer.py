@@ -25,36 +25,33 @@ from umibridge.policy.teacher import FrozenTeacher
 
 @dataclass
 class RegularizerConfig:
-    """Query head and loss weights.
-
-    Attributes:
-        enabled: False = Naive Co-training (L_R only; no head is built).
-        use_align: include L_align (False: an ablation with L_policy-dyn alone).
-        use_dynamics: include L_policy-dyn (False: an ablation with L_align alone).
-        head_width: width of the query head's attention (H_t is projected to it).
-        head_layers: cross-attention layers (two in the paper).
-        head_heads: attention heads per layer.
-        gamma: weight of ‖ẑ − z*‖² in L_align. The paper only states γ ≥ 0; 0 keeps the
-            scale-free cosine term alone (the squared norm of a 512-D latent grows with its scale).
-        beta: cosine weight in ℓ_f (0.2, as Stage 1).
-        lambda_align: final λ_A.
-        lambda_dyn: final λ_D.
-        warmup_steps: updates with L_R alone (3k in the paper).
-        ramp_steps: updates over which λ rises linearly 0 → final (2k in the paper).
-    """
+    """Query head and loss weights."""
 
     enabled: bool = True
+    """False = Naive Co-training (L_R only; no head is built)."""
     use_align: bool = True
+    """include L_align (False: an ablation with L_policy-dyn alone)."""
     use_dynamics: bool = True
+    """include L_policy-dyn (False: an ablation with L_align alone)."""
     head_width: int = 256
+    """width of the query head's attention (H_t is projected to it)."""
     head_layers: int = 2
+    """cross-attention layers (two in the paper)."""
     head_heads: int = 4
+    """attention heads per layer."""
     gamma: float = 0.0
+    """weight of ‖ẑ − z*‖² in L_align. The paper only states γ ≥ 0; 0 keeps the scale-free cosine term alone (the
+    squared norm of a 512-D latent grows with its scale)."""
     beta: float = FEATURE_LOSS_BETA
+    """cosine weight in ℓ_f (0.2, as Stage 1)."""
     lambda_align: float = 1.0
+    """final λ_A."""
     lambda_dyn: float = 1.0
+    """final λ_D."""
     warmup_steps: int = 3000
+    """updates with L_R alone (3k in the paper)."""
     ramp_steps: int = 2000
+    """updates over which λ rises linearly 0 → final (2k in the paper)."""
 
     def __post_init__(self) -> None:
         if self.head_width <= 0 or self.head_layers <= 0 or self.head_heads <= 0:

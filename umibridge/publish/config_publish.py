@@ -10,23 +10,20 @@ from umibridge.config import ConfigError
 
 @dataclass
 class PublishConfig:
-    """Options of ``umibridge publish``.
-
-    Attributes:
-        path: the dataset or feature-cache folder (also accepted as the first positional argument).
-        repo_id: the Hub dataset repo, ``org/name``.
-        dry_run: print the plan and stop.
-        private: create the repo private.
-        revision: branch to push to (None: the default branch).
-        num_workers: upload workers of ``upload_large_folder`` (None: the library's default).
-    """
+    """Options of ``umibridge publish``."""
 
     path: Path = Path(".")
+    """the dataset or feature-cache folder (also accepted as the first positional argument)."""
     repo_id: str = ""
+    """the Hub dataset repo, ``org/name``."""
     dry_run: bool = False
+    """print the plan and stop."""
     private: bool = False
+    """create the repo private."""
     revision: str | None = None
+    """branch to push to (None: the default branch)."""
     num_workers: int | None = None
+    """upload workers of ``upload_large_folder`` (None: the library's default)."""
 
     def __post_init__(self) -> None:
         if self.repo_id.count("/") != 1 or not all(self.repo_id.split("/")):

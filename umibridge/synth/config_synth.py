@@ -11,30 +11,27 @@ from umibridge.executors import ExecutorConfig, available_cores
 
 @dataclass(frozen=True)
 class ScalePreset:
-    """How much world to generate.
-
-    Attributes:
-        pair_sessions: operator sessions with bare-hand AND UMI takes of the same task and scene.
-        takes: (min, max) takes per side of a pairing session.
-        extra_take_prob: chance that one side of a session has one extra, unmatched take.
-        unpaired_ego: EgoDex clips of other scenes (``part1``), never paired.
-        distractor_sessions: sessions sharing a pairing session's scene and task label but with
-            another operator, on one side only (a shared label that is NOT a pair).
-        marvin_episodes: robot teleop episodes.
-        idle_prob: chance that an episode keeps one arm still (for the activity filter).
-        tempo: multiplier of every scripted segment duration (tiny runs faster).
-        ego_size: EgoDex frame (width, height), 16:9.
-    """
+    """How much world to generate."""
 
     pair_sessions: int
+    """operator sessions with bare-hand AND UMI takes of the same task and scene."""
     takes: tuple[int, int]
+    """(min, max) takes per side of a pairing session."""
     extra_take_prob: float
+    """chance that one side of a session has one extra, unmatched take."""
     unpaired_ego: int
+    """EgoDex clips of other scenes (``part1``), never paired."""
     distractor_sessions: int
+    """sessions sharing a pairing session's scene and task label but with another operator, on one side only (a shared
+    label that is NOT a pair)."""
     marvin_episodes: int
+    """robot teleop episodes."""
     idle_prob: float
+    """chance that an episode keeps one arm still (for the activity filter)."""
     tempo: float
+    """multiplier of every scripted segment duration (tiny runs faster)."""
     ego_size: tuple[int, int] = (384, 216)
+    """EgoDex frame (width, height), 16:9."""
 
 
 PRESETS: dict[str, ScalePreset] = {
@@ -62,29 +59,25 @@ def _every_core() -> ExecutorConfig:
 
 @dataclass
 class SynthConfig:
-    """Generate the synthetic world in the real raw formats.
-
-    Attributes:
-        out: output RAW folder (egodex/, hifi_umi/, marvin/, ground_truth/, synth_manifest.json and the
-            contact sheet).
-        scale: preset name, one of :data:`PRESETS` (tiny | small | study | full).
-        seed: random seed; the same seed gives the same arrays.
-        overwrite: replace an existing synth output folder.
-        contact_sheet: a second copy of the contact sheet goes here (the demo puts it beside its
-            report); None: only the one inside ``out``.
-        executor: where the rendering jobs run, one per session or Marvin episode (default: local,
-            one process per available core); the world is byte-identical for any worker count.
-        regenerate: render again even when ``out`` already holds the same world (same preset values,
-            seed, generator code and robot config), which is otherwise kept as it is.
-    """
+    """Generate the synthetic world in the real raw formats."""
 
     out: Path = Path("outputs/demo/raw")
+    """output RAW folder (egodex/, hifi_umi/, marvin/, ground_truth/, synth_manifest.json and the contact sheet)."""
     scale: str = "tiny"
+    """preset name, one of :data:`PRESETS` (tiny | small | study | full)."""
     seed: int = 0
+    """random seed; the same seed gives the same arrays."""
     overwrite: bool = False
+    """replace an existing synth output folder."""
     contact_sheet: Path | None = None
+    """a second copy of the contact sheet goes here (the demo puts it beside its report); None: only the one inside
+    ``out``."""
     executor: ExecutorConfig = field(default_factory=_every_core)
+    """where the rendering jobs run, one per session or Marvin episode (default: local, one process per available core);
+    the world is byte-identical for any worker count."""
     regenerate: bool = False
+    """render again even when ``out`` already holds the same world (same preset values, seed, generator code and robot
+    config), which is otherwise kept as it is."""
 
     def __post_init__(self) -> None:
         if self.scale not in PRESETS:

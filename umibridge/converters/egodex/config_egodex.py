@@ -13,17 +13,14 @@ from umibridge.converters.config_convert import ConvertConfig
 
 @dataclass
 class EgoDexConfig(ConvertConfig):
-    """EgoDex options (the shared ones are documented on :class:`ConvertConfig`).
-
-    Attributes:
-        fingertips: also write ``observation.fingertips`` (5 tips x xyz per hand, camera frame).
-        source_fps: the clip rate when the mp4 does not declare one (EgoDex is 30 Hz).
-    """
+    """EgoDex options (the shared ones are documented on :class:`ConvertConfig`)."""
 
     source_name: ClassVar[str | None] = "egodex"
 
     fingertips: bool = False
+    """also write ``observation.fingertips`` (5 tips x xyz per hand, camera frame)."""
     source_fps: float = 30.0
+    """the clip rate when the mp4 does not declare one (EgoDex is 30 Hz)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -21,25 +21,22 @@ SOURCE_FPS_RANGE = (5.0, 480.0)
 
 @dataclass
 class HiFiUmiConfig(ConvertConfig):
-    """HiFi-UMI options (the shared ones are documented on :class:`ConvertConfig`).
-
-    Attributes:
-        camera_roles: zarr image array -> camera role; a session's ``dataset_meta.json`` overrides it.
-        robot_roles: ``robot{k}`` -> arm; ``dataset_meta.json`` overrides it.
-        source_fps: the capture rate when ``dataset_meta.json`` gives none (GoPro 59.94 Hz, UMI's rate).
-        views: ``auto`` (the sessions' own: HiFi-UMI head + wrists, or the wrists only of the standard UMI
-            rig), ``all`` (sessions without a head camera are rejected) or ``wrists`` (head views dropped).
-        task: the task text of sessions without a ``dataset_meta.json`` task (default: the folder or zip
-            name, underscores as spaces).
-    """
+    """HiFi-UMI options (the shared ones are documented on :class:`ConvertConfig`)."""
 
     source_name: ClassVar[str | None] = "hifi_umi"
 
     camera_roles: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_CAMERA_ROLES))
+    """zarr image array -> camera role; a session's ``dataset_meta.json`` overrides it."""
     robot_roles: dict[str, str] = field(default_factory=lambda: dict(DEFAULT_ROBOT_ROLES))
+    """``robot{k}`` -> arm; ``dataset_meta.json`` overrides it."""
     source_fps: float = UMI_FPS
+    """the capture rate when ``dataset_meta.json`` gives none (GoPro 59.94 Hz, UMI's rate)."""
     views: str = "auto"
+    """``auto`` (the sessions' own: HiFi-UMI head + wrists, or the wrists only of the standard UMI rig), ``all``
+    (sessions without a head camera are rejected) or ``wrists`` (head views dropped)."""
     task: str | None = None
+    """the task text of sessions without a ``dataset_meta.json`` task (default: the folder or zip name, underscores as
+    spaces)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

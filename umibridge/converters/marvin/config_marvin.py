@@ -13,20 +13,16 @@ from umibridge.robots.marvin.kinematics import default_kinematics_config
 
 @dataclass
 class MarvinConfig(ConvertConfig):
-    """Marvin teleop options (the shared ones are documented on :class:`ConvertConfig`).
-
-    Attributes:
-        kinematics_config: a ``.MvKDCfg``; each file's ``@kinematics_config`` is looked up in this
-            file's folder and must match ``@kinematics_config_sha256``. Default
-            :func:`default_kinematics_config`.
-        coverage_tolerance_s: how far a stream may fall short of the head camera's first/last
-            timestamp before the episode is rejected as ``stream_length_mismatch``.
-    """
+    """Marvin teleop options (the shared ones are documented on :class:`ConvertConfig`)."""
 
     source_name: ClassVar[str | None] = "marvin"
 
     kinematics_config: Path | None = None
+    """a ``.MvKDCfg``; each file's ``@kinematics_config`` is looked up in this file's folder and must match
+    ``@kinematics_config_sha256``. Default :func:`default_kinematics_config`."""
     coverage_tolerance_s: float = 0.05
+    """how far a stream may fall short of the head camera's first/last timestamp before the episode is rejected as
+    ``stream_length_mismatch``."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

@@ -17,31 +17,27 @@ from umibridge.losses import FEATURE_LOSS_BETA
 @PreTrainedConfig.register_subclass("umibridge_smolvla")
 @dataclass
 class UmibridgeSmolVLAConfig(SmolVLAConfig):
-    """SmolVLA + the Stage 2 regularizer (fields as :class:`umibridge.policy.regularizer.RegularizerConfig`).
-
-    Attributes:
-        teacher_path: Stage 1 checkpoint (None = plain SmolVLA training).
-        features_path: feature cache with the dataset's wrist cameras.
-        dataset_root: the LeRobot dataset trained on (maps ``index`` to ``frame_index``).
-        feature_dataset: that dataset's name in the feature cache.
-        filter_path: ``umibridge filter`` output (None = every arm active).
-        feature_kind: "pooled" or "cls".
-        delta_s: Δ of the teacher, seconds.
-        train_expert_only: SmolVLA's field; False here (SmolVLA's own default is True), because the paper
-            trains every VLA parameter and a frozen VLM leaves the regularizer nothing to change but the
-            query head and the state projection (docs/policy.md).
-        freeze_vision_encoder: SmolVLA's field; False here for the same reason (the vision tower is part of θ).
-    """
+    """SmolVLA + the Stage 2 regularizer (fields as :class:`umibridge.policy.regularizer.RegularizerConfig`)."""
 
     train_expert_only: bool = False
+    """SmolVLA's field; False here (SmolVLA's own default is True), because the paper trains every VLA parameter and a
+    frozen VLM leaves the regularizer nothing to change but the query head and the state projection (docs/policy.md)."""
     freeze_vision_encoder: bool = False
+    """SmolVLA's field; False here for the same reason (the vision tower is part of θ)."""
     teacher_path: str | None = None
+    """Stage 1 checkpoint (None = plain SmolVLA training)."""
     features_path: str | None = None
+    """feature cache with the dataset's wrist cameras."""
     dataset_root: str | None = None
+    """the LeRobot dataset trained on (maps ``index`` to ``frame_index``)."""
     feature_dataset: str = "marvin"
+    """that dataset's name in the feature cache."""
     filter_path: str | None = None
+    """``umibridge filter`` output (None = every arm active)."""
     feature_kind: str = "pooled"
+    """``pooled`` or ``cls``."""
     delta_s: float = 1.0
+    """Δ of the teacher, seconds."""
     reg_head_width: int = 256
     reg_head_layers: int = 2
     reg_head_heads: int = 4

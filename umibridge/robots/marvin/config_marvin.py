@@ -15,6 +15,10 @@ from umibridge.schema import CAMERA_ROLES, DEFAULT_RESOLUTION
 
 BACKENDS = ("sdk", "sim")
 RELATIVE_BASES = ("commanded", "measured")
+HOME_JOINTS_DEG = (-7.2, -73.7, 26.1, -115.9, -152.1, -18.9, 71.6, 10.7, -75.4, -29.1, -115.9, 155.7, -20.4, -68.3)
+"""The default ``home_joints_deg``: IK of the synthetic world's home TCPs (``umibridge.synth.tasks.HOME``), the
+solution farthest from the joint limits (>= 14 deg margin) and clear of the interference model. A constant: draccus
+reads a field's help only from a one-line definition."""
 
 
 @dataclass
@@ -75,42 +79,34 @@ class MarvinSimConfig:
 @RobotConfig.register_subclass("marvin")
 @dataclass
 class MarvinRobotConfig(RobotConfig):
-    """Tianji Marvin CCS-M6 (two 7-DoF arms, UMI grippers, head + two wrist cameras).
-
-    Attributes:
-        ip: controller address (``backend="sdk"``).
-        backend: ``"sdk"`` (the real pymarvin controller) or ``"sim"`` (simulated, offline).
-        kinematics_config: the ``.MvKDCfg`` of this robot.
-        control_rate_hz: joint command rate of the control loop.
-        velocity_ratio: the controller's own joint speed/acceleration percentage (``set_vel_acc``).
-        cameras: role -> LeRobot camera config (``head``, ``left_wrist``, ``right_wrist``); with the
-            sim backend they only fix the image size and may be left empty.
-        image_size: (height, width) of the images the sim renders when ``cameras`` is empty.
-        relative_base: what a relative action is applied to: the last ``commanded`` TCP target
-            (no lag-induced shrinkage; re-anchored to the measurement past
-            ``safety.max_base_divergence_m``) or the ``measured`` TCP pose (UMI's choice).
-        action_latency_s: chunk waypoints are scheduled this much early (UMI
-            ``robot_action_latency = 0.1``).
-        home_joints_deg: start pose of the sim and the soft "go home" target, left 7 | right 7.
-        safety_log: JSON-lines file receiving every safety event (None: kept in memory only).
-    """
+    """Tianji Marvin CCS-M6 (two 7-DoF arms, UMI grippers, head + two wrist cameras)."""
 
     ip: str = "192.168.1.190"
+    """controller address (``backend="sdk"``)."""
     backend: str = "sim"
+    """``"sdk"`` (the real pymarvin controller) or ``"sim"`` (simulated, offline)."""
     kinematics_config: Path = field(default_factory=default_kinematics_config)
+    """the ``.MvKDCfg`` of this robot."""
     control_rate_hz: float = 30.0
+    """joint command rate of the control loop."""
     velocity_ratio: int = 30
+    """the controller's own joint speed/acceleration percentage (``set_vel_acc``)."""
     cameras: dict[str, CameraConfig] = field(default_factory=dict)
+    """role -> LeRobot camera config (``head``, ``left_wrist``, ``right_wrist``); with the sim backend they only fix the
+    image size and may be left empty."""
     image_size: tuple[int, int] = DEFAULT_RESOLUTION
+    """(height, width) of the images the sim renders when ``cameras`` is empty."""
     relative_base: str = "commanded"
+    """what a relative action is applied to: the last ``commanded`` TCP target (no lag-induced shrinkage; re-anchored to
+    the measurement past ``safety.max_base_divergence_m``) or the ``measured`` TCP pose (UMI's choice)."""
     action_latency_s: float = 0.1
-    # IK of the synthetic world's home TCPs (umibridge.synth.tasks.HOME), the solution farthest
-    # from the joint limits (>= 14 deg margin) and clear of the interference model.
-    home_joints_deg: tuple[float, ...] = (-7.2, -73.7, 26.1, -115.9, -152.1, -18.9, 71.6,
-                                          10.7, -75.4, -29.1, -115.9, 155.7, -20.4, -68.3)
+    """chunk waypoints are scheduled this much early (UMI ``robot_action_latency = 0.1``)."""
+    home_joints_deg: tuple[float, ...] = HOME_JOINTS_DEG
+    """start pose of the sim and the soft "go home" target, degrees, left 7 | right 7 (:data:`HOME_JOINTS_DEG`)."""
     safety: MarvinSafetyConfig = field(default_factory=MarvinSafetyConfig)
     sim: MarvinSimConfig = field(default_factory=MarvinSimConfig)
     safety_log: Path | None = None
+    """JSON-lines file receiving every safety event (None: kept in memory only)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

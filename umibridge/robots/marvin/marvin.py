@@ -17,6 +17,7 @@ at the control rate by :meth:`MarvinRobot.control_step`.
 
 from __future__ import annotations
 
+import importlib
 import logging
 from dataclasses import dataclass
 from typing import Protocol
@@ -49,14 +50,15 @@ class MarvinSafetyStop(RuntimeError):
 
 
 class MarvinCameraError(RuntimeError):
-    """The robot has no camera source for its backend (the sim backend needs simulated cameras)."""
+    """The robot has no usable camera source for its backend (e.g. sim views of a size the renderer cannot make)."""
 
 
 class SimulatedCameras(Protocol):
     """What the sim backend sees through: the three robot views of a simulated scene.
 
-    The robot does not build them: whoever runs the simulation passes them in (``umibridge deploy``
-    passes the synthetic world's ``RobotSceneRenderer``), so the robot depends on no simulator.
+    Whoever runs the simulation may pass them in (``umibridge deploy`` passes the synthetic world's
+    ``RobotSceneRenderer``); otherwise :func:`default_sim_cameras` builds that renderer from ``config.sim`` at
+    :meth:`MarvinRobot.connect`, so stock LeRobot tools work on the sim backend without extra arguments.
     """
 
     def render(self, tcp_body: dict[str, np.ndarray], widths: dict[str, float], t: float) -> dict[str, np.ndarray]:
@@ -69,6 +71,32 @@ class SimulatedCameras(Protocol):
     def calibrations(self, T_flange_tcp: np.ndarray) -> dict[str, CameraCalibration]:
         """The views' intrinsics and mounts (head on the body, wrists on the flange)."""
         ...
+
+
+SIM_RENDERER = "umibridge.synth.render:RobotSceneRenderer"
+"""The sim backend's default cameras, named, not imported: the synthetic world imports the Marvin's kinematics
+(its robot demonstrations are solved with them), so the robot importing the world would make the two packages
+depend on each other; the renderer is a run-time choice of the sim backend, not a part of the robot."""
+
+
+def default_sim_cameras(cfg: MarvinRobotConfig) -> SimulatedCameras:
+    """The sim backend's own cameras: the synthetic world's ``RobotSceneRenderer`` of ``cfg.sim``.
+
+    What a robot built by stock LeRobot (``make_robot_from_config``: ``lerobot-rollout``, ``lerobot-replay``)
+    sees when no ``sim_cameras`` were passed: :data:`SIM_RENDERER`, imported only here, so the SDK backend
+    never loads it.
+
+    Raises:
+        MarvinCameraError: the configured image size is not square (the renderer's views are).
+    """
+    shapes = {r: cfg.image_shape(r)[:2] for r in CAMERA_ROLES}
+    sizes = {h for h, w in shapes.values() if h == w}
+    if len(sizes) != 1 or len(set(shapes.values())) != 1:
+        raise MarvinCameraError(f"the sim backend renders square views of one size, got (H, W) {shapes} "
+                                "(set robot.image_size=[N,N], or sim cameras of one square size)")
+    module, _, name = SIM_RENDERER.partition(":")
+    renderer = getattr(importlib.import_module(module), name)
+    return renderer(task=cfg.sim.task, scene=cfg.sim.scene, seed=cfg.sim.seed, size=sizes.pop())
 
 
 def vector_to_dict(v: np.ndarray) -> dict[str, float]:
@@ -111,8 +139,8 @@ class MarvinRobot(Robot):
         start_joints: arm -> (7,) radians where the SIM starts (default ``config.home_joints_deg``).
         kinematics: the kinematics of ``config.kinematics_config`` when the caller already loaded it
             (deploy solves the start pose's IK before connecting); default: loaded on first connect.
-        sim_cameras: what the SIM backend's cameras see (required with ``backend="sim"``, unused
-            with the SDK, whose cameras come from ``config.cameras``).
+        sim_cameras: what the SIM backend's cameras see (default: :func:`default_sim_cameras` of the
+            config, built on connect); unused with the SDK, whose cameras come from ``config.cameras``.
     """
 
     config_class = MarvinRobotConfig
@@ -158,7 +186,12 @@ class MarvinRobot(Robot):
         return True
 
     def calibrate(self) -> None:
-        """No-op: the Marvin's joint zero is factory-set and the ``.MvKDCfg`` holds its kinematics."""
+        """No-op: the Marvin's joint zero is factory-set and the ``.MvKDCfg`` holds its kinematics.
+
+        ``lerobot-calibrate --robot.type=marvin`` lands here and says so (nothing is written).
+        """
+        log.info("Marvin: nothing to calibrate (calibration not applicable: absolute encoders with a factory-set "
+                 "joint zero; the kinematics config %s is the calibration)", self.config.kinematics_config)
 
     def connect(self, calibrate: bool = True) -> None:
         """Load the kinematics (unless given) and interference model, open the controller, enter position mode."""
@@ -166,9 +199,7 @@ class MarvinRobot(Robot):
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
         cfg = self.config
         if cfg.backend == "sim" and self.sim_cameras is None:
-            raise MarvinCameraError("the sim backend sees through simulated cameras: pass "
-                                    "MarvinRobot(config, sim_cameras=...) (umibridge.deploy.make_robot passes the "
-                                    "synthetic world's RobotSceneRenderer)")
+            self.sim_cameras = default_sim_cameras(cfg)
         if self.kinematics is None:
             self.kinematics = MarvinKinematics(cfg.kinematics_config)
         interference = None
