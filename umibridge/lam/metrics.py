@@ -24,14 +24,14 @@ from dataclasses import dataclass
 from math import comb
 
 import numpy as np
-from scipy.stats import norm
+from scipy.stats import binomtest
 
 POSE_DIMS = 9  # Δp (3) + r6d (6) of one arm, one step
 ARM_DIMS = 10  # + the absolute gripper opening
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (the paper's EH R@5 interval).
+    """Wilson score interval of a binomial proportion (the paper's EH R@5 interval), SciPy's.
 
     Args:
         successes: number of hits.
@@ -45,12 +45,8 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
         return 0.0, 1.0
     if not 0 <= successes <= n:
         raise ValueError(f"successes must lie in [0, n={n}], got {successes}")
-    z = float(norm.ppf(0.5 + confidence / 2))
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return float(centre - half), float(centre + half)
+    interval = binomtest(successes, n).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(interval.low), float(interval.high)
 
 
 ARM_GROUPS = (slice(0, 3), slice(3, POSE_DIMS), slice(POSE_DIMS, ARM_DIMS))  # dp, r6d, g of one step
