@@ -22,7 +22,7 @@ teleop 20 s; :data:`EPISODES` episodes per source, 224x224 output, three cameras
   does more, so a ratio above 1.05 (or an ``of_ceiling`` above 1.05) is impossible and fails.
 * The other configurations (each codec: ``libsvtav1``, the converter's and LeRobot's default, and
   ``h264``, the demo's; 1 worker and 2 = this machine's cores) run once, as diagnostics.
-* The peers a user would pick instead, on the same episodes and codec (libsvtav1): LeRobot 0.4.4's own
+* The peers a user would pick instead, on the same episodes and codec (libsvtav1): LeRobot's own
   ``add_frame`` / ``save_episode`` / ``finalize`` path fed by the converter's own loader, once with its
   defaults (frames written as PNG by the image writer, encoded at ``save_episode``) and once with
   ``streaming_encoding=True``, each run once; the faster of the two is then timed against our

@@ -1,8 +1,10 @@
 """The plugin policy: ``forward`` = SmolVLA's flow-matching loss + λ_A L_align + λ_D L_policy-dyn.
 
 The update counter that drives the λ schedule is a persistent buffer, so it is saved in
-``lerobot-train`` checkpoints and restored on ``--resume``; it counts training forwards (one per
-update: LeRobot 0.4.4 has no gradient accumulation). Inference (``select_action``) is SmolVLA's own.
+``lerobot-train`` checkpoints and restored on ``--resume``; it counts training forwards, which is one
+per update at LeRobot 0.7's default ``--accelerator.gradient_accumulation.steps=1``. With N > 1 the λ
+schedule advances N forwards per update: scale ``reg_warmup_steps`` / ``reg_ramp_steps`` by N. Inference
+(``select_action``) is SmolVLA's own.
 """
 
 from __future__ import annotations
