@@ -254,6 +254,10 @@ def test_bad_input_touches_nothing(tmp_path):
     with pytest.raises(SynthError, match="cannot write"):
         _synth(tmp_path / "fresh", contact_sheet=a_file / "sheet.png")
     assert a_file.read_text() == "" and not (tmp_path / "fresh").exists()
+    old_sheet = tmp_path / "sheet.png"  # a second `make demo`: the last run's contact sheet is replaced
+    old_sheet.write_bytes(b"last run's")
+    _synth(tmp_path / "again", contact_sheet=old_sheet)
+    assert old_sheet.read_bytes().startswith(b"\x89PNG")
     with pytest.raises(GroundTruthError, match="lacks index.json, pairs.json"):
         read_ground_truth(occupied)
     assert main(["--scale", "tiny", "--out", str(occupied)]) == 2

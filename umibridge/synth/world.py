@@ -82,7 +82,7 @@ def _check_output(out: Path, overwrite: bool, contact_sheet: Path | None) -> Non
         if not (out / MANIFEST).is_file():
             raise SynthError(f"output {out} is not a synth output (no {MANIFEST}); refusing to replace it")
     for target in [out] + ([contact_sheet] if contact_sheet is not None else []):
-        anc = target if target.exists() else target.parent
+        anc = target.parent  # both are replaced atomically: a temporary beside them, then a rename
         while not anc.exists():
             anc = anc.parent
         if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
