@@ -214,24 +214,16 @@ def tiny_pi05_config(
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
     from umibridge.policy.adapters import set_trained_parts
-    from umibridge.policy.tiny_smolvla import policy_io_features
+    from umibridge.policy.tiny_smolvla import tiny_policy_fields
 
-    inputs, outputs = policy_io_features(image_keys, image_size, state_dim, action_dim)
     config = PI05Config(
         paligemma_variant=PALIGEMMA_VARIANT,
         action_expert_variant=ACTION_EXPERT_VARIANT,
         text_tokenizer_name=str(Path(folder).expanduser().resolve()),  # absolute: the saved config names it
         tokenizer_max_length=tokenizer_max_length,
         image_resolution=(image_size, image_size),
-        chunk_size=chunk_size,
-        n_action_steps=chunk_size,
         num_inference_steps=num_steps,
-        max_state_dim=max(32, state_dim),
-        max_action_dim=max(32, action_dim),
-        input_features=inputs,
-        output_features=outputs,
-        device=device,
-        push_to_hub=False,
+        **tiny_policy_fields(image_keys, image_size, state_dim, action_dim, chunk_size, device),
     )
     set_trained_parts(config, train_vlm=train_vlm, train_vision_encoder=train_vision_encoder)
     return config

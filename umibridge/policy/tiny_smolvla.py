@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -169,14 +170,20 @@ def build_tiny_vlm(folder: str | Path, corpus: Iterable[str] = DEFAULT_CORPUS, v
     return folder
 
 
-def policy_io_features(image_keys: Sequence[str], image_size: int, state_dim: int, action_dim: int):
-    """LeRobot ``(input_features, output_features)`` of a tiny policy: square RGB cameras, the state, the action."""
+def tiny_policy_fields(image_keys: Sequence[str], image_size: int, state_dim: int, action_dim: int,
+                       chunk_size: int, device: str) -> dict[str, Any]:
+    """The config fields a tiny SmolVLA and a tiny pi0.5 share: square RGB cameras, the state, the action
+    (padded to LeRobot's 32), one chunk executed whole, never pushed to the Hub.
+    """
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     image = (3, image_size, image_size)
     inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=image) for k in image_keys}
     inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(state_dim,))
-    return inputs, {"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))}
+    return {"chunk_size": chunk_size, "n_action_steps": chunk_size, "max_state_dim": max(32, state_dim),
+            "max_action_dim": max(32, action_dim), "input_features": inputs,
+            "output_features": {"action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))},
+            "device": device, "push_to_hub": False}
 
 
 def tiny_smolvla_config(
@@ -214,7 +221,6 @@ def tiny_smolvla_config(
 
     from umibridge.policy.adapters import set_trained_parts
 
-    inputs, outputs = policy_io_features(image_keys, image_size, state_dim, action_dim)
     config = SmolVLAConfig(
         vlm_model_name=str(vlm_dir),
         load_vlm_weights=False,
@@ -223,15 +229,8 @@ def tiny_smolvla_config(
         self_attn_every_n_layers=2,
         expert_width_multiplier=0.75,
         resize_imgs_with_padding=(image_size, image_size),
-        chunk_size=chunk_size,
-        n_action_steps=chunk_size,
         num_steps=num_steps,
-        max_state_dim=max(32, state_dim),
-        max_action_dim=max(32, action_dim),
-        input_features=inputs,
-        output_features=outputs,
-        device=device,
-        push_to_hub=False,
+        **tiny_policy_fields(image_keys, image_size, state_dim, action_dim, chunk_size, device),
     )
     set_trained_parts(config, train_vlm=train_vlm, train_vision_encoder=train_vision_encoder)
     return config
