@@ -32,6 +32,7 @@ from umibridge.study import STUDIES
 
 FORMS = [[name] for name in cli.COMMANDS]
 FORMS += [["convert", source] for source in ("all", *RAW_FOLDERS)] + [["study", name] for name in STUDIES]
+FORMS += [["features", "pull"]]
 """Every registered subcommand, plus the ones that choose a config by their first argument."""
 
 SOURCE = re.compile(r"\bdef |\bself\.|\bfield\(|\braise |__post_init__|\bimport ")

@@ -46,9 +46,16 @@ def test_dry_run_prints_exact_plan(dataset, capsys):
     plan = json.loads(capsys.readouterr().out)
     on_disk = sorted(p.relative_to(dataset).as_posix() for p in dataset.rglob("*") if p.is_file())
     assert [f["path"] for f in plan["files"]] == on_disk
-    assert plan["total_bytes"] == sum((dataset / f).stat().st_size for f in on_disk)
-    assert plan["kind"] == "lerobot_dataset" and plan["tag"] == "v3.0"
-    assert plan["card"] == (dataset / "README.md").read_text()
+    # the card and build.json go up without the local paths of their command line: their sizes are the uploaded ones
+    assert plan["rewritten"] == ["README.md", "meta/umibridge/build.json"]
+    assert plan["total_bytes"] == sum((dataset / f).stat().st_size for f in on_disk if f not in plan["rewritten"]) + \
+        sum(f["bytes"] for f in plan["files"] if f["path"] in plan["rewritten"])
+    assert plan["kind"] == "lerobot_dataset" and plan["tag"] == "v3.0" and plan["license"] == "other"
+    local_card = (dataset / "README.md").read_text()
+    local_card = local_card.replace(str(dataset.parent / "raw"), "<local>/raw")
+    local_card = local_card.replace(str(dataset), "<local>/hifi_umi")
+    assert plan["card"] == local_card
+    assert "_texts" not in plan
 
 
 def test_plan_leaves_out_what_the_upload_ignores_at_every_depth(tmp_path, dataset):
@@ -95,9 +102,93 @@ def test_upload_uses_large_folder_with_env_token_only(dataset, monkeypatch, caps
     monkeypatch.setenv("HF_TOKEN", "hf_secret_value")
     assert publish_main([str(dataset), "--repo-id", "me/umi-test"]) == 0
     names = [c[0] for c in calls]
-    assert names == ["init", "create_repo", "upload_large_folder", "create_tag"]
+    assert names == ["init", "create_repo", "upload_large_folder", "create_commit", "create_tag"]
     up = calls[2][2]
     assert up["folder_path"] == str(dataset.resolve()) and up["repo_type"] == "dataset"
     assert "images/**" in up["ignore_patterns"]
+    # the rewritten files are left out of the folder upload and committed with their published text
+    assert {"README.md", "meta/umibridge/build.json"} <= set(up["ignore_patterns"])
+    commit = calls[3][2]
+    assert [op.path_in_repo for op in commit["operations"]] == ["README.md", "meta/umibridge/build.json"]
     out = capsys.readouterr()
     assert "hf_secret_value" not in out.out + out.err
+
+
+def _uploaded(calls) -> dict[str, bytes]:
+    """Every file a recorded publish sent: the folder upload (its ignore patterns applied) and the commit."""
+    from pathlib import Path
+
+    from huggingface_hub.utils import DEFAULT_IGNORE_PATTERNS, filter_repo_objects
+
+    sent: dict[str, bytes] = {}
+    for name, _, kw in calls:
+        if name == "upload_large_folder":
+            folder = Path(kw["folder_path"])
+            rels = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+            for rel in filter_repo_objects(rels, ignore_patterns=[*kw["ignore_patterns"], *DEFAULT_IGNORE_PATTERNS]):
+                sent[rel] = (folder / rel).read_bytes()
+        elif name == "create_commit":
+            sent.update({op.path_in_repo: op.path_or_fileobj for op in kw["operations"]})
+    return sent
+
+
+@pytest.fixture
+def recorded(monkeypatch):
+    calls = []
+
+    class RecordingHfApi:
+        def __init__(self, token=None):
+            pass
+
+        def __getattr__(self, name):
+            return lambda *a, **k: calls.append((name, a, k))
+
+    monkeypatch.setattr("umibridge.publish.hub.HfApi", RecordingHfApi)
+    monkeypatch.setenv("HF_TOKEN", "hf_test")
+    return calls
+
+
+def test_published_files_hold_no_local_path_and_no_bookkeeping(tmp_path, dataset, recorded):
+    import shutil
+    from pathlib import Path
+
+    root = tmp_path / "ds"
+    shutil.copytree(dataset, root)
+    for rel in (".hashes/hifi_umi.head.json", "meta/.lock", "logs/datatrove-x/logs/task_00000.log", "run.lock"):
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text(str(root))
+    assert publish_main([str(root), "--repo-id", "org/umi", "--license", "Apache-2.0"]) == 0
+    sent = _uploaded(recorded)
+    assert "data/chunk-000/file-000.parquet" in sent and "meta/umibridge/build.json" in sent
+    assert not [r for r in sent if r.startswith(("logs/", ".")) or "/." in r or r.endswith(".lock")], sorted(sent)
+    machine = {str(tmp_path), str(tmp_path.resolve()), str(dataset), str(Path.home()), str(Path.cwd())}
+    for rel, data in sent.items():
+        assert not [m for m in machine if m.encode() in data], rel
+        assert b"/tmp/" not in data, rel
+    card = sent["README.md"].decode()
+    assert "\nlicense: apache-2.0\n" in card and "license: other" not in card and "**License:** `apache-2.0`" in card
+    assert "\n# org/umi: HiFi-UMI" in card and "# me/umi-test" not in card  # the target repo id, not convert's
+    assert "--src <local>/raw --out <local>/hifi_umi" in card
+    build = json.loads(sent["meta/umibridge/build.json"])
+    assert build["command"].startswith("umibridge convert hifi-umi --src <local>/raw --out <local>/hifi_umi")
+    assert (root / "README.md").read_text() == (dataset / "README.md").read_text()  # nothing local is changed
+
+
+def test_license_is_an_spdx_id(dataset, capsys):
+    assert publish_main([str(dataset), "--repo-id", "me/x", "--dry-run", "--license", "CC-BY-NC-4.0"]) == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert plan["license"] == "cc-by-nc-4.0" and plan["card"].startswith("---\nlicense: cc-by-nc-4.0\n")
+    with pytest.raises(SystemExit) as e:
+        publish_main([str(dataset), "--repo-id", "me/x", "--dry-run", "--license", "cc-by-4"])
+    assert e.value.code == 2 and "did you mean 'cc-by-4.0'" in capsys.readouterr().err
+
+
+def test_publish_card_sets_license_and_title():
+    from umibridge.cards import publish_card
+
+    plain = publish_card("# DINOv2 feature cache (umibridge)\n\ntext\n", "org/f", "mit")
+    assert plain == "---\nlicense: mit\n---\n\n# org/f: DINOv2 feature cache (umibridge)\n\ntext\n"
+    yaml_card = "---\nlicense: other\ntags:\n- a\n---\n\n# umibridge/egodex: EgoDex\n**License:** `other`\n"
+    assert publish_card(yaml_card, "org/e", "cc-by-4.0", old_repo_id="umibridge/egodex") == (
+        "---\nlicense: cc-by-4.0\ntags:\n- a\n---\n\n# org/e: EgoDex\n**License:** `cc-by-4.0`\n")
+    assert publish_card("---\ntags:\n- a\n---\n# t\n", "o/n", "mit") == "---\nlicense: mit\ntags:\n- a\n---\n# o/n: t\n"

@@ -37,8 +37,68 @@ CONVENTIONS = """\
   `meta/umibridge/episodes.jsonl`; rejected raw episodes and why: `exclusions.jsonl`."""
 
 
+DEFAULT_LICENSE = "other"
+"""The card's ``license:`` unless one is given: the sources' own terms apply (EgoDex's, a lab's recordings)."""
+
+# The license ids the Hub accepts in a card's ``license:`` (its lower-case SPDX ids, plus ``other``/``unknown``).
+HUB_LICENSES = frozenset("""
+apache-2.0 mit openrail bigscience-openrail-m creativeml-openrail-m bigscience-bloom-rail-1.0 bigcode-openrail-m
+afl-3.0 artistic-2.0 bsl-1.0 bsd bsd-2-clause bsd-3-clause bsd-3-clause-clear c-uda cc cc0-1.0 cc-by-2.0
+cc-by-2.5 cc-by-3.0 cc-by-4.0 cc-by-sa-3.0 cc-by-sa-4.0 cc-by-nc-2.0 cc-by-nc-3.0 cc-by-nc-4.0 cc-by-nd-4.0
+cc-by-nc-nd-3.0 cc-by-nc-nd-4.0 cc-by-nc-sa-2.0 cc-by-nc-sa-3.0 cc-by-nc-sa-4.0 cdla-sharing-1.0
+cdla-permissive-1.0 cdla-permissive-2.0 wtfpl ecl-2.0 epl-1.0 epl-2.0 etalab-2.0 eupl-1.1 eupl-1.2 agpl-3.0 gfdl
+gpl gpl-2.0 gpl-3.0 lgpl lgpl-2.1 lgpl-3.0 isc lppl-1.3c ms-pl mpl-2.0 odc-by odbl openrail++ osl-3.0 postgresql
+ofl-1.1 ncsa unlicense zlib pddl lgpl-lr apple-ascl unknown other
+""".split())
+
+
 class CardError(ValueError):
     """A card template is missing or uses a placeholder that has no value."""
+
+
+def check_license(license: str) -> str:
+    """``license`` as the Hub writes it (lower case), or :class:`CardError` naming the closest known id.
+
+    SPDX ids are case-insensitive (``CC-BY-NC-4.0`` is ``cc-by-nc-4.0``); the Hub lists them in lower case.
+    """
+    import difflib
+
+    lid = str(license).strip().lower()
+    if lid not in HUB_LICENSES:
+        hint = difflib.get_close_matches(lid, sorted(HUB_LICENSES), n=1)
+        raise CardError(f"license {license!r} is not an SPDX id the Hub knows"
+                        + (f" (did you mean {hint[0]!r}?)" if hint else "") + "; use 'other' for custom terms")
+    return lid
+
+
+_FRONT_MATTER = re.compile(r"\A---\n(.*?\n)---\n", re.DOTALL)
+
+
+def publish_card(text: str, repo_id: str, license: str, old_repo_id: str | None = None) -> str:
+    """A card as published to ``repo_id``: YAML ``license:`` set, title ``# <repo_id>: ...``.
+
+    The first ``# `` heading is the title: a convert-time name (``old_repo_id``, e.g. ``umibridge/hifi_umi``) at
+    its start is replaced by ``repo_id``, any other title gets ``repo_id: `` in front. A card without YAML front
+    matter (a feature cache's) gets one holding the license.
+    """
+    front = _FRONT_MATTER.match(text)
+    head, body = (front.group(1), text[front.end():]) if front else ("", "\n" + text)
+    was = re.search(r"^license:\s*(\S+)\s*$", head, re.MULTILINE)
+    if was:
+        head = f"{head[:was.start()]}license: {license}{head[was.end():]}"
+        body = body.replace(f"**License:** `{was.group(1)}`", f"**License:** `{license}`")
+    else:
+        head = f"license: {license}\n{head}"
+
+    def retitle(m: re.Match) -> str:
+        title = m.group(1)
+        for old in (old_repo_id, repo_id):
+            if old and title.startswith(old):
+                title = title[len(old):].lstrip(" :")
+                break
+        return f"# {repo_id}: {title}" if title else f"# {repo_id}"
+
+    return f"---\n{head}---\n" + re.sub(r"^# (.*)$", retitle, body, count=1, flags=re.MULTILINE)
 
 
 def _schema_table(features: dict[str, Any]) -> str:
@@ -66,7 +126,8 @@ def _stats_table(stats: dict[str, Any], features: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
-def card_values(root: Path, *, command: str, repo_id: str, kind: str, license: str = "other") -> dict[str, Any]:
+def card_values(root: Path, *, command: str, repo_id: str, kind: str,
+                license: str = DEFAULT_LICENSE) -> dict[str, Any]:
     """The values every template can use, read from the dataset's own files."""
     from umibridge.io import read_jsonl
 
@@ -120,7 +181,7 @@ def load_template(kind: str, cards_dir: Path | None = None) -> str:
 
 
 def render_card(kind: str, root: str | Path, *, command: str, repo_id: str, extra: dict[str, Any] | None = None,
-                cards_dir: Path | None = None) -> str:
+                cards_dir: Path | None = None, license: str = DEFAULT_LICENSE) -> str:
     """Render the ``<kind>.md`` card template for the dataset at ``root`` (LeRobot datasets; other
     kinds, e.g. feature shards, pass their own values in ``extra`` and need no info.json).
 
@@ -131,11 +192,12 @@ def render_card(kind: str, root: str | Path, *, command: str, repo_id: str, extr
         repo_id: the dataset's Hub id.
         extra: more placeholder values; they override the computed ones.
         cards_dir: a folder of templates to use instead of the packaged ones.
+        license: the card's license id (:func:`check_license`); ``umibridge publish --license`` sets it.
     """
     root = Path(root)
     template = load_template(kind, cards_dir)
-    values: dict[str, Any] = {"repo_id": repo_id, "kind": kind, "command": command, "license": "other"}
+    values: dict[str, Any] = {"repo_id": repo_id, "kind": kind, "command": command, "license": license}
     if (root / "meta" / "info.json").is_file():
-        values.update(card_values(root, command=command, repo_id=repo_id, kind=kind))
+        values.update(card_values(root, command=command, repo_id=repo_id, kind=kind, license=license))
     values.update(extra or {})
     return render_template(template, values)

@@ -118,7 +118,8 @@ class PolicyTrainConfig:
             raise ConfigError("the regularizer needs a Stage 1 teacher checkpoint (--teacher=DIR), "
                               "or --regularizer.enabled=false for Naive Co-training")
         if self.regularizer.enabled and self.data.features is None:
-            raise ConfigError("the regularizer needs cached wrist features (--data.features=DIR)")
+            raise ConfigError("the regularizer needs cached wrist features (--data.features=DIR, or a hub repo id "
+                              "ORG/NAME)")
         if (self.steps <= 0 or self.batch_size <= 0 or self.save_every <= 0
                 or (self.num_workers is not None and self.num_workers < 0)):
             raise ConfigError("steps, batch_size and save_every must be > 0, num_workers >= 0")

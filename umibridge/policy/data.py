@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from umibridge.config import ConfigError, InputError
+from umibridge.config import ConfigError, InputError, is_hub_repo_id
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import arrow_values, atomic_write_json
@@ -69,7 +69,9 @@ class MixtureConfig:
     umi_only_tasks: list[str] = field(default_factory=list)
     """tasks whose ROBOT episodes are dropped (the transfer setting: target tasks with UMI data only)."""
     features: Path | None = None
-    """feature cache folder with the wrist cameras of both datasets (None = no regularizer data; L_R only)."""
+    """feature cache folder with the wrist cameras of both datasets, or a hub dataset repo id ``org/name`` (a cache
+    ``umibridge publish`` uploaded: the two datasets' wrist shards are pulled through the Hugging Face cache, as
+    ``train-lam --features`` does, and the run records the pulled folder). None = no regularizer data; L_R only."""
     filter: Path | None = None
     """``umibridge filter`` output folder (read by :class:`ActivityMasks`); None = every arm active."""
     feature_kind: str = "pooled"
@@ -84,6 +86,8 @@ class MixtureConfig:
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 setattr(self, name, Path(value))
+        if self.features is not None and not self.features.exists() and is_hub_repo_id(str(self.features)):
+            self.features = pull_wrist_features(str(self.features), (self.umi_dataset, self.robot_dataset))
         if self.umi_weight < 0 or self.robot_weight < 0 or self.umi_weight + self.robot_weight == 0:
             raise ConfigError("umi_weight and robot_weight must be >= 0 and not both 0")
         if self.robot_budget not in ROBOT_BUDGETS:
@@ -100,6 +104,20 @@ class MixtureConfig:
         raw = {"umi": self.umi_weight, "robot": self.robot_weight}
         total = sum(raw.values())
         return {d: w / total for d, w in raw.items() if w > 0}
+
+
+def pull_wrist_features(repo_id: str, datasets: Sequence[str]) -> Path:
+    """The local folder of hub feature cache ``repo_id``, its ``datasets``' wrist-camera shards pulled.
+
+    ``FeatureStore.open`` as ``train-lam`` uses it: the Hugging Face cache, ``HF_HUB_OFFLINE=1`` honoured,
+    a failure a :class:`~umibridge.features.store.FeatureStoreError` naming the repo.
+    """
+    from umibridge.features.store import FeatureStore
+
+    patterns = [f"{d}/{cam}/*" for d in datasets for cam in WRIST_CAMERAS]
+    store = FeatureStore.open(repo_id, allow_patterns=patterns)
+    log.info("--data.features %s: pulled into %s", repo_id, store.root)
+    return Path(store.root)
 
 
 def select_episodes(episodes: Sequence[int], budget: float, seed: int) -> list[int]:
