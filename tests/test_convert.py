@@ -358,3 +358,49 @@ def test_units_written_under_another_lerobot_release_are_reconverted_never_merge
     build = json.loads((out / "egodex" / pipeline.BUILD_RECORD).read_text())
     assert build["lerobot_version"] == "0.7.99"
     assert validate_dataset(out / "egodex") == []
+
+
+def test_the_episode_bar_counts_committed_units_only(tmp_path):
+    import io
+
+    from umibridge.converters.base import EpisodeRef
+    from umibridge.converters.pipeline import EpisodeProgress, unit_dir
+
+    cfg = make_config("egodex", tmp_path / "raw", tmp_path / "out")
+    refs = [EpisodeRef(episode_id=f"ep_{i}", source_file=f"{i}.hdf5", input_files=(f"{i}.hdf5",)) for i in range(3)]
+    stale = unit_dir(cfg, "ep_0") / "manifest.json"  # a unit of an earlier run: replaced, not yet counted
+    stale.parent.mkdir(parents=True)
+    stale.write_text("{}")
+    sink = io.StringIO()
+    with EpisodeProgress(cfg, refs, desc="convert egodex", interval=3600, disable=False, file=sink) as bar:
+        assert bar.poll() == 0
+        for i in (0, 1):  # committed the way PartialPath does: a new folder renamed in
+            tmp = unit_dir(cfg, f"ep_{i}").with_name(f"ep_{i}.partial")
+            tmp.mkdir()
+            (tmp / "manifest.json").write_text("{}")
+            shutil.rmtree(unit_dir(cfg, f"ep_{i}"), ignore_errors=True)
+            tmp.rename(unit_dir(cfg, f"ep_{i}"))
+        assert bar.poll() == 2 and bar.poll() == 2  # each unit counted once
+    assert "convert egodex" in sink.getvalue() and "2/3" in sink.getvalue()
+    quiet = EpisodeProgress(cfg, refs)  # stderr is no terminal under pytest: no bar, no thread
+    with quiet:
+        assert quiet.bar.disable and quiet._thread is None
+
+
+def test_a_two_worker_run_draws_one_bar_in_the_launcher(converted_world, tmp_path, monkeypatch):
+    """The bar's thread runs while the executor forks its workers; the workers draw no bar of their own."""
+    import io
+
+    from umibridge.converters import pipeline
+
+    sink = io.StringIO()
+
+    class Shown(pipeline.EpisodeProgress):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **{**kwargs, "disable": False, "file": sink, "interval": 0.01})
+
+    monkeypatch.setattr(pipeline, "EpisodeProgress", Shown)
+    fig = converters.run(make_config("egodex", converted_world["raw"] / "egodex", tmp_path / "egodex",
+                                     resolution=RES, vcodec="h264", executor=ConvertExecutorConfig(workers=2)))
+    n = fig["episodes"] + fig["rejections"]
+    assert n > 1 and "convert egodex: 100%" in sink.getvalue() and f"{n}/{n}" in sink.getvalue()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -103,3 +104,28 @@ def test_the_trainers_held_out_errors_are_the_tables_columns(runs, tmp_path):
     for k in columns:
         assert trained[f"held_out_{k}"] == table[k] or (np.isnan(table[k]) and np.isnan(trained[f"held_out_{k}"]))
     assert trained["held_out_samples"] == table["samples"]
+
+
+def test_the_recall_figure_names_its_lines_and_says_when_chance_is_above_the_model(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    figs = []
+    monkeypatch.setattr(plt, "close", figs.append)  # save_png closes the figure it wrote: keep it to read
+    curve = {str(k): min(1.0, 0.3 + 0.08 * k) for k in evaluate.RECALL_KS}
+    result = {"variant": "full", "tolerance_s": 0.5,
+              "hw": {"left": {"pool": 12, "recall": curve, "chance": {"1": 0.45, "5": 0.948, "10": 1.0}},
+                     "right": {"pool": 400, "recall": curve, "chance": {"1": 0.01, "5": 0.05, "10": 0.1}}},
+              "eh": {"pool": 0, "r_at_5": float("nan")}}
+    assert evaluate.below_chance(result["hw"]["left"]) == [1, 5, 10]
+    assert evaluate.below_chance(result["hw"]["right"]) == []
+    path = evaluate.plot_recall(result, tmp_path / "recall.png")
+    assert Path(path).stat().st_size > 0
+    (ax,) = figs[0].axes
+    assert "R@k" in ax.get_title() and "full" in ax.get_title()
+    assert ax.get_xlabel() and ax.get_ylabel()
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert any(label.startswith("chance") for label in labels)
+    assert any("left arm" in label and "n=12" in label for label in labels)
+    texts = " ".join(t.get_text() for t in ax.texts)
+    assert "below chance" in texts and "left arm" in texts and "right arm" not in texts
+    assert "0.95" in texts  # the chance level the model's R@5 does not beat

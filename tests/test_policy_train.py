@@ -376,3 +376,29 @@ def test_stock_lerobot_train_runs_the_plugin(world, tmp_path):
     weights = load_file(str(ckpt / "model.safetensors"))
     assert int(weights["reg_step"]) == 2 and any(k.startswith("regularizer.head.") for k in weights)
     assert json.loads((ckpt / "config.json").read_text())["type"] == "umibridge_smolvla"
+
+
+def test_the_loss_figure_has_a_title_readable_names_and_two_distinct_lambda_lines(tmp_path, monkeypatch):
+    import matplotlib.pyplot as plt
+
+    figs = []
+    monkeypatch.setattr(plt, "close", figs.append)  # plot_losses closes the figure it wrote: keep it to read
+    ramp = [min(1.0, max(0.0, (s - 3) / 4)) for s in range(1, 13)]
+    records = [{"step": s, "loss": 1.0, "loss_R": 1.0 / s, "loss_align": 0.5 / s, "loss_policy_dyn": 0.02,
+                "lambda_align": lam, "lambda_dyn": lam} for s, lam in zip(range(1, 13), ramp, strict=True)]
+    assert Path(train.plot_losses(tmp_path / "losses.png", records)).stat().st_size > 0
+    fig = figs[-1]
+    assert "Stage 2" in fig.get_suptitle() and "λ_A" in fig.get_suptitle()
+    ax_loss, ax_lam = fig.axes
+    names = [t.get_text() for t in ax_loss.get_legend().get_texts()]
+    assert [n.split(" ")[0] for n in names] == ["L_R", "L_align", "L_policy-dyn"] and all("(" in n for n in names)
+    lam_a, lam_d = ax_lam.get_lines()
+    assert lam_a.get_label().startswith("λ_A") and lam_d.get_label().startswith("λ_D")
+    assert "= λ_A" in lam_d.get_label()  # the same schedule: said, as one line lies on the other
+    assert (lam_a.get_linestyle(), lam_a.get_linewidth()) != (lam_d.get_linestyle(), lam_d.get_linewidth())
+    assert lam_d.get_marker() not in (None, "None", "")
+    # Naive co-training: L_R alone, and the λ panel says why it is empty
+    train.plot_losses(tmp_path / "naive.png", [{"step": s, "loss": 1.0 / s, "loss_R": 1.0 / s} for s in (1, 2)])
+    fig = figs[-1]
+    assert "no regularizer" in fig.get_suptitle() and not fig.axes[1].get_lines()
+    assert "Naive" in fig.axes[1].texts[0].get_text()

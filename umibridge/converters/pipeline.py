@@ -39,6 +39,7 @@ import logging
 import os
 import re
 import shutil
+import threading
 import time
 import traceback
 from collections import Counter
@@ -441,7 +442,9 @@ class ConvertShard(PipelineStep):
         # encodes, instead of the rank waiting for the decode between the two.
         pending: UnitInProgress | None = None
         try:
-            for ref in tqdm(mine, desc=f"{self.source} rank {rank}", unit="ep", disable=len(mine) < 2):
+            # a local run draws one bar for all its workers (EpisodeProgress, in the launcher)
+            local = self.cfg.executor.kind == "local"
+            for ref in tqdm(mine, desc=f"{self.source} rank {rank}", unit="ep", disable=local or len(mine) < 2):
                 try:
                     unit = start_unit(conv, self.cfg, ref, chash, need_dataset=self.need_dataset)
                 except Exception:  # the units written before a failure stay committed, as one at a time
@@ -790,16 +793,88 @@ def _rebuild_locally(conv: Converter, cfg: ConvertConfig, chash: str, refs: list
     # since) would skip them; a unit rebuilt before a kill is kept by convert_unit anyway
     logging_dir = cfg.staging_dir / "datatrove" / "rebuild"
     shutil.rmtree(logging_dir, ignore_errors=True)
-    _run_local(cfg, ConvertShard(conv.name, cfg, refs, need_dataset=True), tasks, logging_dir)
+    _run_local(cfg, ConvertShard(conv.name, cfg, refs, need_dataset=True), tasks, logging_dir, desc="rebuild")
 
 
-def _run_local(cfg: ConvertConfig, step: ConvertShard, tasks: int, logging_dir: Path) -> None:
+def _run_local(cfg: ConvertConfig, step: ConvertShard, tasks: int, logging_dir: Path,
+               desc: str = "convert") -> None:
     # Import LeRobot's writer (~6 s) once here, before the executor forks its workers, so they
     # inherit it (executors.cpu_start_method) instead of each importing it again; the
     # assembly needs it in this process anyway.
     import lerobot.datasets.lerobot_dataset  # noqa: F401
 
-    _executor(cfg, [step], tasks, logging_dir).run()
+    executor = _executor(cfg, [step], tasks, logging_dir)  # picks the start method: before the bar's thread
+    with EpisodeProgress(cfg, step.refs, desc=f"{desc} {step.source}"):
+        executor.run()
+
+
+# Held by EpisodeProgress's thread while it draws: a fork (a local run's workers) waits until the thread holds
+# no lock (tqdm's, stderr's) that a forked child could then never take; the child's copy is released.
+_PROGRESS_LOCK = threading.Lock()
+os.register_at_fork(before=_PROGRESS_LOCK.acquire, after_in_parent=_PROGRESS_LOCK.release,
+                    after_in_child=_PROGRESS_LOCK.release)
+
+
+class _Bar(tqdm):
+    monitor_interval = 0  # no tqdm monitor thread: nothing but EpisodeProgress's own thread to fork around
+
+
+class EpisodeProgress:
+    """The launcher's episode bar of a local conversion: the units of ``refs`` committed since it started.
+
+    The workers (other processes, or this one for a single worker) commit units; a thread here counts
+    the manifests that changed (another inode or mtime than when the bar started: a unit committed,
+    or a current one whose input was only touched) every ``interval`` seconds. ``disable=None``: no bar
+    (and no thread) when stderr is not a terminal, as every umibridge bar.
+    """
+
+    def __init__(self, cfg: ConvertConfig, refs: list[EpisodeRef], desc: str = "convert", interval: float = 0.5,
+                 disable: bool | None = None, file: Any = None) -> None:
+        self.manifests = [unit_dir(cfg, r.episode_id) / "manifest.json" for r in refs]
+        self.desc, self.interval, self.disable, self.file = desc, interval, disable, file
+        self.bar: tqdm | None = None
+        self._before: dict[Path, tuple[int, int] | None] = {}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @staticmethod
+    def _stat(path: Path) -> tuple[int, int] | None:
+        try:
+            st = path.stat()
+        except OSError:
+            return None
+        return st.st_ino, st.st_mtime_ns
+
+    def __enter__(self) -> EpisodeProgress:
+        with _PROGRESS_LOCK:
+            self.bar = _Bar(total=len(self.manifests), desc=self.desc, unit="ep", disable=self.disable,
+                            file=self.file, dynamic_ncols=True)
+        if self.bar.disable:
+            return self
+        self._before = {p: self._stat(p) for p in self.manifests}
+        self._thread = threading.Thread(target=self._run, name="umibridge-convert-progress", daemon=True)
+        self._thread.start()
+        return self
+
+    def poll(self) -> int:
+        """Count the units committed since the last poll onto the bar; returns the count so far."""
+        for path in [p for p, before in self._before.items() if self._stat(p) != before]:
+            del self._before[path]
+            with _PROGRESS_LOCK:
+                self.bar.update()
+        return self.bar.n
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval):
+            self.poll()
+
+    def __exit__(self, *exc: object) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join()
+            self.poll()
+        with _PROGRESS_LOCK:
+            self.bar.close()
 
 
 def figures(cfg: ConvertConfig, seconds: float) -> dict[str, Any]:

@@ -493,21 +493,61 @@ def table_markdown(results: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n" + notes
 
 
+def below_chance(data: dict[str, Any]) -> list[int]:
+    """The k's (of those chance was computed at) where a retrieval's R@k is at or below a random ranking's."""
+    recall, chance = data.get("recall", {}), data.get("chance", {})
+    return sorted(int(k) for k in chance if k in recall and recall[k] <= chance[k])
+
+
 def plot_recall(result: dict[str, Any], path: Path) -> str:
-    """R@k for k = 1..20: head→wrist per arm and ego→UMI-head, with the chance levels at k = 5."""
+    """R@k for k = 1..20: head→wrist per arm and ego→UMI-head, each with its chance level (a random ranking).
+
+    A view whose R@k is at or below chance at a k where chance was computed (1, 5, 10) is named under the
+    plot: in a small pool chance is high (head→wrist, 12 instants: 0.95 at k=5), and such an R@k says nothing.
+    """
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5.2, 3.4))
-    curves = [(f"HW {arm}", result["hw"].get(arm, {})) for arm in ARMS] + [("EH", result["eh"])]
-    for label, data in curves:
-        if data.get("recall"):
-            ks = sorted(int(k) for k in data["recall"])
-            ax.plot(ks, [data["recall"][str(k)] for k in ks], marker=".", label=f"{label} (n={data['pool']})")
-            if "chance" in data:
-                ax.scatter([5], [data["chance"]["5"]], marker="x", color="grey")
-    ax.set_xlabel("k")
-    ax.set_ylabel("R@k")
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    curves = [(f"head→wrist, {arm} arm", result["hw"].get(arm, {})) for arm in ARMS]
+    curves.append(("ego→UMI head", result["eh"]))
+    warnings, drew_chance = [], False
+    for i, (label, data) in enumerate(curves):
+        if not data.get("recall"):
+            continue
+        color = f"C{i}"
+        ks = sorted(int(k) for k in data["recall"])
+        ax.plot(ks, [data["recall"][str(k)] for k in ks], marker=".", color=color,
+                label=f"{label} (pool n={data['pool']})")
+        if data.get("chance"):
+            cks = sorted(int(k) for k in data["chance"])
+            ax.plot(cks, [data["chance"][str(k)] for k in cks], linestyle=":", marker="x", color=color, alpha=0.8)
+            drew_chance = True
+        if low := below_chance(data):
+            k = 5 if 5 in low else low[0]  # R@5 is the reported figure
+            model, chance = data["recall"][str(k)], data["chance"][str(k)]
+            warnings.append(f"{label}: at or below chance at k = {', '.join(map(str, low))} "
+                            f"(R@{k} {model:.2f} vs chance {chance:.2f}, pool n={data['pool']})")
+            ax.annotate(f"chance {chance:.2f} ≥ R@{k} {model:.2f}", (k, chance), xytext=(8, -4),
+                        textcoords="offset points", fontsize=7, color=color, va="top")
+    if drew_chance:  # one legend entry for every view's chance line (same colour as its curve)
+        ax.plot([], [], linestyle=":", marker="x", color="grey", label="chance: random ranking (same colour)")
+    ax.set_xlabel("k (top k of the pool)")
+    ax.set_ylabel("R@k (match within the top k)")
+    ax.set_xticks([1, 5, 10, 15, 20])
     ax.set_ylim(0, 1.02)
-    ax.set_title(f"{result['variant']}: retrieval (x: chance at k=5)", fontsize=9)
-    ax.legend(fontsize=7)
+    ax.set_xlim(0.5, max(RECALL_KS) + 0.5)
+    ax.grid(alpha=0.3)
+    tol = result.get("tolerance_s")
+    hit = f"a hit: the query's own episode within ±{tol:g} s" if tol is not None else "a hit: the query's own episode"
+    ax.set_title(f"Latent retrieval R@k, variant {result['variant']}\n{hit}; ×: chance at k = 1, 5, 10",
+                 fontsize=9)
+    if ax.lines:
+        ax.legend(fontsize=7, loc="lower right")
+    else:
+        ax.text(0.5, 0.5, "no retrieval pool (no active held-out instant or pair)", ha="center",
+                transform=ax.transAxes, fontsize=8)
+    if warnings:
+        ax.text(0.0, -0.2, "⚠ " + "\n⚠ ".join(warnings) + "\n  (a small pool has a high chance level: "
+                "such an R@k says nothing about the latents)", transform=ax.transAxes, va="top", fontsize=7,
+                color="#b00000")
     fig.tight_layout()
     return save_png(fig, path)

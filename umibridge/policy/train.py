@@ -482,25 +482,54 @@ def _check_update(step: int, metrics: dict[str, float], grad_norm: float, dist_i
 
 def plot_losses(path: Path, records: list[dict[str, Any]]) -> str:
     """PNG: L_R, L_align, L_policy-dyn (left) and the λ schedule (right) against the update."""
+    from umibridge.plotting import readable_loss_name
+
     plt = pyplot()
     steps = [r["step"] for r in records]
-    fig, (ax_loss, ax_lam) = plt.subplots(1, 2, figsize=(10, 3.6))
-    for key, label in (("loss_R", "L_R"), ("loss_align", "L_align"), ("loss_policy_dyn", "L_policy-dyn")):
+    fig, (ax_loss, ax_lam) = plt.subplots(1, 2, figsize=(11, 3.9))
+    plotted = []
+    for key, style in (("loss_R", "-"), ("loss_align", "--"), ("loss_policy_dyn", "-.")):
         if any(key in r for r in records):
-            ax_loss.plot(steps, [r.get(key, np.nan) for r in records], label=label)
-    ax_loss.set(xlabel="update", ylabel="loss", title="Stage 2 losses")
-    ax_loss.legend()
-    for key, label in (("lambda_align", "λ_A"), ("lambda_dyn", "λ_D")):
-        if any(key in r for r in records):
-            ax_lam.plot(steps, [r.get(key, np.nan) for r in records], label=label)
-    ax_lam.set(xlabel="update", ylabel="weight", title="λ schedule", ylim=(-0.05, 1.05 * max(
-        [1.0] + [r.get("lambda_align", 0.0) for r in records] + [r.get("lambda_dyn", 0.0) for r in records])))
+            values = [r.get(key, np.nan) for r in records]
+            ax_loss.plot(steps, values, style, label=readable_loss_name(key))
+            plotted += [v for v in values if np.isfinite(v)]
+    if plotted and min(plotted) > 0:  # the terms differ by orders of magnitude: a log axis shows all three
+        ax_loss.set_yscale("log")
+    ax_loss.set(xlabel="update", ylabel="loss (log scale)" if ax_loss.get_yscale() == "log" else "loss",
+                title="losses (unweighted)")
+    ax_loss.grid(alpha=0.3)
+    if ax_loss.lines:
+        ax_loss.legend(fontsize=8)
+    lam_a = [r.get("lambda_align", np.nan) for r in records]
+    lam_d = [r.get("lambda_dyn", np.nan) for r in records]
+    mark = max(1, len(steps) // 12)
+    if any("lambda_align" in r for r in records):
+        ax_lam.plot(steps, lam_a, "-", color="C1", linewidth=3.5, alpha=0.55, label=readable_loss_name("lambda_align"))
+    if any("lambda_dyn" in r for r in records):
+        same = np.allclose(lam_a, lam_d, equal_nan=True)
+        label = readable_loss_name("lambda_dyn") + (" = λ_A" if same else "")
+        ax_lam.plot(steps, lam_d, "--", color="C2", linewidth=1.5, marker="o", markersize=4, markevery=mark,
+                    label=label)
+    top = max([1.0] + [v for v in lam_a + lam_d if np.isfinite(v)])
+    ax_lam.set(xlabel="update", ylabel="weight in L_S2", title="λ schedule (warm-up, then ramp)",
+               ylim=(-0.05 * top, 1.08 * top))
+    ax_lam.grid(alpha=0.3)
     if ax_lam.lines:
-        ax_lam.legend()
+        ax_lam.legend(fontsize=8)
+    else:
+        ax_lam.text(0.5, 0.5, "no regularizer (Naive co-training):\nL_S2 = L_R", ha="center", va="center",
+                    transform=ax_lam.transAxes, fontsize=9)
+        ax_lam.set_xticks([])
+        ax_lam.set_yticks([])
+    ax_loss.xaxis.get_major_locator().set_params(integer=True)  # updates are whole numbers
+    if ax_lam.lines:
+        ax_lam.xaxis.get_major_locator().set_params(integer=True)
+    objective = "L_R + λ_A·L_align + λ_D·L_policy-dyn" if ax_lam.lines else "L_R (no regularizer)"
+    fig.suptitle(f"Stage 2 policy training: L_S2 = {objective}", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
+        fig.savefig(tmp, dpi=110, format="png", bbox_inches="tight")
     plt.close(fig)
     return str(path)
 
