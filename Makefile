@@ -32,7 +32,8 @@ export TOKENIZERS_PARALLELISM ?= false
 PIP_INSTALL := $(BIN)/pip install --no-cache-dir --disable-pip-version-check
 NEED_GB := 8
 
-$(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml requirements.lock
+$(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml plugins/lerobot_policy_umibridge/pyproject.toml \
+		requirements.lock
 	@[ -n "$(PYTHON)" ] || { echo "umibridge needs Python >= 3.12 (LeRobot 0.7 does). Install one, e.g." \
 		"'pyenv install 3.12' or your system's python3.12 package, or run make PYTHON=/path/to/python3.12"; exit 1; }
 	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 12))' || \
@@ -47,8 +48,10 @@ $(STAMP): pyproject.toml plugins/lerobot_robot_marvin/pyproject.toml requirement
 	for req in $$(grep -E '^(nvidia-[a-z0-9-]+|triton|torch)==' requirements.lock); do \
 		echo "pip install $$req"; $(PIP_INSTALL) --no-deps --quiet "$$req"; done
 	$(PIP_INSTALL) -c requirements.lock -e ".[dev]"
-	# LeRobot discovers third-party robots by distribution name (lerobot_robot_*): install the shim.
+	# LeRobot discovers third-party robots and policies by distribution name (lerobot_robot_*,
+	# lerobot_policy_*): install the shims (--robot.type=marvin, --policy.type=umibridge_smolvla).
 	$(PIP_INSTALL) --no-deps -e plugins/lerobot_robot_marvin
+	$(PIP_INSTALL) --no-deps -e plugins/lerobot_policy_umibridge
 	touch $(STAMP)
 
 setup: $(STAMP)

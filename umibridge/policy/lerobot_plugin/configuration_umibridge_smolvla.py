@@ -1,13 +1,22 @@
 """``--policy.type=umibridge_smolvla``: SmolVLA's config plus where the teacher and the wrist features are.
 
 Every field is a ``lerobot-train`` flag (``--policy.teacher_path=...``) and is saved in the
-checkpoint's ``config.json``; :func:`export_stock_smolvla` drops them again.
+checkpoint's ``config.json``; :func:`umibridge.policy.export.export_stock_smolvla` drops them again.
+The local paths (:data:`PATH_FIELDS`) are saved relative to the folder that holds ``config.json``
+(a value that is not an existing local path, e.g. a hub id, is saved as given), and
+:func:`resolve_paths` turns them back into paths when that folder is loaded.
 """
 
 from __future__ import annotations
 
+import copy
+import json
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
+import draccus
+from huggingface_hub.constants import CONFIG_NAME
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
@@ -52,3 +61,38 @@ class UmibridgeSmolVLAConfig(SmolVLAConfig):
         super().__post_init__()
         if self.teacher_path is not None and (self.features_path is None or self.dataset_root is None):
             raise ValueError("umibridge_smolvla with a teacher needs features_path and dataset_root")
+
+    def _save_pretrained(self, save_directory: Path) -> None:
+        """``config.json`` as LeRobot writes it, with :data:`PATH_FIELDS` relative to ``save_directory``."""
+        config = draccus.encode(self, PreTrainedConfig)
+        config.pop("trust_remote_code", None)  # as PreTrainedConfig._save_pretrained
+        with open(Path(save_directory) / CONFIG_NAME, "w") as f:
+            json.dump(relative_paths(config, save_directory), f, indent=4)
+
+
+PATH_FIELDS = ("teacher_path", "features_path", "dataset_root", "filter_path")
+"""The config's local inputs; training-only (inference needs none of them)."""
+
+
+def relative_paths(config: dict, base: str | Path) -> dict:
+    """``config`` (a JSON dict) with each existing local path of :data:`PATH_FIELDS` made relative to ``base``."""
+    out = dict(config)
+    for key in PATH_FIELDS:
+        value = out.get(key)
+        if isinstance(value, str) and Path(value).exists():
+            out[key] = Path(os.path.relpath(Path(value).resolve(), Path(base).resolve())).as_posix()
+    return out
+
+
+def resolve_paths(config: UmibridgeSmolVLAConfig, base: str | Path) -> UmibridgeSmolVLAConfig:
+    """A copy of ``config`` whose relative :data:`PATH_FIELDS` that exist under ``base`` are absolute.
+
+    A value that resolves under neither ``base`` nor the working directory (a moved teacher, a hub id)
+    is left as it is: the policy then loads for inference only (see ``UmibridgeSmolVLAPolicy``).
+    """
+    config = copy.copy(config)  # not dataclasses.replace: that would re-run __post_init__ and drop non-init fields
+    for key in PATH_FIELDS:
+        value = getattr(config, key)
+        if value is not None and not Path(value).is_absolute() and (Path(base) / value).exists():
+            setattr(config, key, str((Path(base) / value).resolve()))
+    return config
