@@ -10,4 +10,9 @@ variant: full
 delta_s: 1.0
 horizon: 10
 weights: [6, 3, 1]
+# The preset's measured loss forms, not the paper's literal ones (docs/lam.md, "Loss forms"); 128-d latents,
+# wider than D_U's 100 outputs (docs/lam.md, "Latent size").
+feature_l1: mean
+rotation_loss: scaled
+latent_dim: 128
 seed: 0

@@ -11,6 +11,11 @@ variant: full
 delta_s: 1.0
 horizon: 10
 weights: [6, 3, 1]
+# The paper's losses as written (the preset's too; docs/lam.md, "Loss forms"): l_f's ||.||_1 summed over each
+# token's features, L_U's rotation the geodesic angle d_SO(3) in radians; 512-d latents.
+feature_l1: sum
+rotation_loss: geodesic
+latent_dim: 512
 checkpoint_every: 5000
 log_every: 50
 seed: 0

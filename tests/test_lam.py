@@ -196,3 +196,33 @@ def test_cli_pulls_features_from_a_hub_repo(lam_world, tmp_path, monkeypatch, ca
     assert read_json(tmp_path / "run/summary.json")["steps"] == 2
     with pytest.raises(SystemExit):
         main(["train-lam", "--variant", "nope"])
+
+
+def test_every_variant_sees_the_same_umi_batches_in_the_same_order(lam_world, tmp_path, monkeypatch):
+    """Equal budgets: a variant without L_EH skips its paired steps' updates, it does not draw more UMI batches."""
+    drawn: list[tuple[str, tuple[int, ...]]] = []
+    real_take = MixtureSampler._take
+
+    def recording_take(self):
+        source, index = real_take(self)
+        drawn.append((source, tuple(int(i) for i in index)))
+        return source, index
+
+    monkeypatch.setattr(MixtureSampler, "_take", recording_take)
+    seen, summaries = {}, {}
+    for variant in ("full", "no_eh", "dynamics_only"):
+        drawn.clear()
+        train.run(config(lam_world, tmp_path / variant, variant=variant, steps=12, val_fraction=0.0,
+                         checkpoint_every=100))
+        seen[variant] = list(drawn)
+        summaries[variant] = read_json(tmp_path / variant / "summary.json")
+    umi = {v: [i for s, i in d if s == "umi"] for v, d in seen.items()}
+    assert len(umi["full"]) >= 6 and umi["full"] == umi["no_eh"] == umi["dynamics_only"]
+    assert seen["full"] == seen["no_eh"] == seen["dynamics_only"]  # the whole stream, paired steps included
+    n_paired = sum(s == "paired" for s, _ in seen["full"])
+    assert n_paired >= 1
+    assert summaries["full"]["skipped_this_run"] == 0
+    assert summaries["no_eh"]["skipped_this_run"] == summaries["dynamics_only"]["skipped_this_run"] == n_paired
+    records = read_jsonl(tmp_path / "no_eh/metrics.jsonl")
+    assert [r["step"] for r in records] == list(range(1, 13))
+    assert not any(k.startswith("eh_") or k == "total_paired" for r in records for k in r)

@@ -8,7 +8,15 @@ import math
 import pytest
 import torch
 
-from umibridge.lam.losses import VARIANTS, LossWeights, action_loss, residual_loss, stage1_losses
+from umibridge.lam.losses import (
+    VARIANTS,
+    LossWeights,
+    action_loss,
+    carries_terms,
+    feature_loss,
+    residual_loss,
+    stage1_losses,
+)
 from umibridge.lam.model import MIN_ANGLE_SCALE, ActionNormalizer, LamModelConfig, LatentActionModel
 from umibridge.losses import feature_residual_loss, geodesic_distance, rot6d_to_matrix
 
@@ -200,3 +208,67 @@ def test_encoder_forward_equals_the_module_bit_for_bit(train):
         g_ours, = torch.autograd.grad(ours.square().sum(), x)
         g_theirs, = torch.autograd.grad(theirs.square().sum(), x)
         torch.testing.assert_close(g_ours, g_theirs, rtol=1e-5, atol=1e-6)
+
+
+def test_feature_loss_sum_is_the_paper_l1_per_token_and_mean_is_unchanged():
+    g = torch.Generator().manual_seed(3)
+    a, b = torch.randn(B, 6, D, generator=g), torch.randn(B, 6, D, generator=g)
+    cos = torch.nn.functional.cosine_similarity(a, b, dim=-1)
+    summed = feature_loss(a, b, "sum")
+    assert summed.shape == (B, 6)
+    assert torch.allclose(summed, (a - b).abs().sum(-1) + 0.2 * (1 - cos), atol=1e-6)
+    assert torch.equal(feature_loss(a, b, "mean"), feature_residual_loss(a, b, reduction="none"))
+    # the two forms differ by D in the L1 term only
+    assert torch.allclose(summed - feature_loss(a, b, "mean"), (a - b).abs().mean(-1) * (D - 1), atol=1e-5)
+    with pytest.raises(ValueError, match="feature_l1"):
+        feature_loss(a, b, "max")
+
+
+def test_stage1_losses_follow_feature_l1():
+    model, data = tiny_model(), batches()
+    mean = stage1_losses(model, "umi", **data["umi"], weights=LossWeights(feature_l1="mean"))
+    summed = stage1_losses(model, "umi", **data["umi"], weights=LossWeights(feature_l1="sum"))
+    for k in ("dyn_head", "dyn_wrist", "hw_head_to_wrist", "hw_wrist_to_head"):
+        assert summed[k] > mean[k] * 2  # L1 summed over D = 8 features
+    for k in ("act_head", "act_wrist"):
+        assert torch.equal(summed[k], mean[k])
+
+
+def test_presets_paper_literal_forms_and_latent_wider_than_the_decoder():
+    from umibridge.config import ConfigError
+    from umibridge.geometry import ARM_DIM
+    from umibridge.lam.config_lam import LamTrainConfig
+
+    paper = LamTrainConfig(preset="paper")
+    assert (paper.feature_l1, paper.rotation_loss, paper.latent_dim) == ("sum", "geodesic", 512)
+    small = LamTrainConfig(preset="cpu-small")
+    assert (small.feature_l1, small.rotation_loss) == ("mean", "scaled")
+    for cfg in (paper, small):  # D_U: R^d -> R^(H x 10); d must exceed it or L_U can pin the whole latent
+        assert cfg.latent_dim > cfg.horizon * ARM_DIM
+    assert LamTrainConfig(preset="paper", feature_l1="mean", rotation_loss="scaled").feature_l1 == "mean"
+    with pytest.raises(ConfigError):
+        LamTrainConfig(feature_l1="max")
+
+
+@pytest.mark.parametrize(("variant", "source", "carries"), [
+    ("full", "paired", True), ("no_eh", "paired", False), ("dynamics_only", "paired", False),
+    ("dynamics_only", "umi", True), ("no_action", "ego", True)])
+def test_carries_terms_matches_stage1_losses(variant, source, carries):
+    model, data = tiny_model(), batches()
+    terms = stage1_losses(model, source, **data[source], variant=variant)
+    assert carries_terms(variant, source) is carries
+    assert (len(terms) > 1) is carries
+
+
+def test_loss_figure_titles_are_readable(monkeypatch, tmp_path):
+    from umibridge.lam import train
+
+    captured = {}
+    monkeypatch.setattr(train, "save_png", lambda fig, path: captured.setdefault("fig", fig) and str(path))
+    records = [{"step": s, "lr": 1e-3, "grad_norm": 1.0, "seconds": 0.1, "total": 2.0 / s, "dyn_head": 1.0 / s,
+                "eh_ego_to_head": 0.5 / s, "total_umi": 2.0} for s in (10, 20)]
+    train.plot_loss_curves(records, tmp_path / "loss.png", "no_hw")
+    fig = captured["fig"]
+    titles = {ax.get_title() for ax in fig.axes}
+    assert {"L_dyn (UMI head)", "L_EH ego→head", "L_S1 total (all batches)"} <= titles
+    assert fig._suptitle.get_text() == "Stage 1 (LAM) losses: variant no_hw, 20 updates"

@@ -16,17 +16,25 @@ VARIANTS = {
     "no_eh": (True, True, True, False),
 }
 ROTATION_LOSSES = ("scaled", "geodesic")  # L_U's rotation term (umibridge.lam.losses.LossWeights.rotation_loss)
+FEATURE_L1S = ("mean", "sum")  # ℓ_f's L1 over a token's D features (umibridge.lam.losses.LossWeights.feature_l1)
 PRESETS: dict[str, dict] = {
     # Trains in about 15 minutes on one CPU thread on the demo world (7-8 updates/s); the held-out wrist pose
     # error falls with the updates: 300 -> 0.764, 1,500 -> 0.667, 3,000 -> 0.609, 6,000 -> 0.580 against 0.815
     # for the mean action (seed 0; seeds 1 and 2 score 18 % and 24 % below it on their own splits); 3,000
     # updates of batch 64, the same wall time, gave 0.605; the rotation is learned only after ~600; lr 3e-3
-    # measured better than 1e-3 (docs/lam.md, "Updates").
-    "cpu-small": {"token_grid": 4, "width": 64, "latent_dim": 64, "idm_layers": 2, "fdm_layers": 2, "heads": 4,
-                  "steps": 6_000, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40},
-    # The paper's scale: 512-d latents over the full 16x16 ViT-B/14 patch grid, 450k updates.
+    # measured better than 1e-3 (docs/lam.md, "Updates"; those runs had latent_dim 64).
+    # `umibridge study stage1-ablation` trains this preset too: latent_dim must exceed D_U's output per latent,
+    # H x 10 = 100 (horizon 10), or the linear D_U can be injective and L_U pins every latent dimension
+    # (docs/lam.md, "Latent size"). The loss forms are the measured ones, not the paper's literal
+    # ones (docs/lam.md, "Loss forms").
+    "cpu-small": {"token_grid": 4, "width": 64, "latent_dim": 128, "idm_layers": 2, "fdm_layers": 2, "heads": 4,
+                  "steps": 6_000, "batch_size": 32, "lr": 3e-3, "warmup_steps": 20, "align_start": 40,
+                  "feature_l1": "mean", "rotation_loss": "scaled"},
+    # The paper's scale: 512-d latents over the full 16x16 ViT-B/14 patch grid, 450k updates, and its losses as
+    # written: ℓ_f's ||.||_1 summed over each token's features, L_U's rotation the geodesic angle in radians.
     "paper": {"token_grid": 16, "width": 512, "latent_dim": 512, "idm_layers": 6, "fdm_layers": 6, "heads": 8,
-              "steps": 450_000, "batch_size": 256, "lr": 1e-4, "warmup_steps": 2_000, "align_start": 45_000},
+              "steps": 450_000, "batch_size": 256, "lr": 1e-4, "warmup_steps": 2_000, "align_start": 45_000,
+              "feature_l1": "sum", "rotation_loss": "geodesic"},
 }
 PRESET_FIELDS = sorted({k for p in PRESETS.values() for k in p})
 RESUMABLE = frozenset({"out", "features", "steps", "stop_at", "resume", "overwrite", "log_every", "checkpoint_every",
@@ -100,9 +108,13 @@ class LamTrainConfig:
     """λ_HW, weight of L_HW (the head-wrist bridge on synchronized UMI views)."""
     lambda_eh: float = 1.0
     """λ_EH, weight of L_EH (the ego-UMI-head bridge on the pairs of D_EH^P)."""
-    rotation_loss: str = "scaled"
+    rotation_loss: str | None = None
     """L_U's rotation term, ``scaled`` (Huber of the geodesic angle in units of the training chunks' RMS angle) or
-    ``geodesic`` (the angle in radians); see ``LossWeights``."""
+    ``geodesic`` (the angle d_SO(3) in radians, the paper's); see ``LossWeights`` (None: the preset's)."""
+    feature_l1: str | None = None
+    """ℓ_f's L1 term per token: ``mean`` (the mean absolute error over the D features) or ``sum`` (||.||_1, summed
+    over them, the paper's); the cosine term and the average over tokens are the same in both (None: the
+    preset's)."""
     seed: int = 0
     """data order and initialisation."""
     val_fraction: float = 0.2
@@ -148,11 +160,13 @@ class LamTrainConfig:
             raise unknown_choice("preset", self.preset, PRESETS)
         if self.variant not in VARIANTS:
             raise unknown_choice("variant", self.variant, VARIANTS)
-        if self.rotation_loss not in ROTATION_LOSSES:
-            raise unknown_choice("rotation_loss", self.rotation_loss, ROTATION_LOSSES)
         for k, v in PRESETS[self.preset].items():
             if getattr(self, k) is None:
                 setattr(self, k, v)
+        if self.rotation_loss not in ROTATION_LOSSES:
+            raise unknown_choice("rotation_loss", self.rotation_loss, ROTATION_LOSSES)
+        if self.feature_l1 not in FEATURE_L1S:
+            raise unknown_choice("feature_l1", self.feature_l1, FEATURE_L1S)
         if len(self.weights) != 3 or any(int(w) != w or w < 0 for w in self.weights) or sum(self.weights[:2]) == 0:
             raise ConfigError(f"weights must be 3 non-negative integers (UMI, ego, paired), got {self.weights}")
         self.weights = [int(w) for w in self.weights]

@@ -22,7 +22,7 @@ import torch
 
 from umibridge.geometry import ARM_ORDER
 from umibridge.lam.config_lam import VARIANTS
-from umibridge.losses import feature_residual_loss, geodesic_distance, huber, rot6d_to_matrix
+from umibridge.losses import FEATURE_LOSS_BETA, feature_residual_loss, geodesic_distance, huber, rot6d_to_matrix
 
 WRIST_VIEWS = ("left_wrist", "right_wrist")  # index = arm index in ARM_ORDER
 
@@ -47,13 +47,30 @@ class LossWeights:
     eh: float = 1.0
     huber_delta: float = 1.0
     rotation_loss: str = "scaled"
+    feature_l1: str = "mean"
+
+
+def feature_loss(pred: torch.Tensor, target: torch.Tensor, l1: str = "mean",
+                 beta: float = FEATURE_LOSS_BETA) -> torch.Tensor:
+    """ℓ_f(a, b) = ||a − b||_1 + β(1 − cos(a, b)) of each token's D-vector: ``(..., D) -> (...)``.
+
+    ``l1="sum"`` is the paper's ||.||_1 (summed over the D features); ``"mean"`` divides it by D
+    (:func:`umibridge.losses.feature_residual_loss`, the two terms then of comparable scale for any D).
+    The cosine is per token in both (docs/lam.md, "Loss forms").
+    """
+    if l1 == "mean":
+        return feature_residual_loss(pred, target, beta=beta, reduction="none")
+    if l1 == "sum":
+        cos = torch.nn.functional.cosine_similarity(pred, target, dim=-1, eps=1e-8)
+        return (pred - target).abs().sum(-1) + beta * (1.0 - cos)
+    raise ValueError(f"unknown feature_l1 {l1!r}; expected 'mean' or 'sum'")
 
 
 def residual_loss(model, f_t: torch.Tensor, f_next: torch.Tensor, z: torch.Tensor, view: str,
-                  slots: torch.Tensor | None = None) -> torch.Tensor:
-    """Per-sample ℓ_f(F_ω(f_t, z, e_v), Δf), averaged over the tokens: ``(B,)``."""
+                  slots: torch.Tensor | None = None, l1: str = "mean") -> torch.Tensor:
+    """Per-sample ℓ_f(F_ω(f_t, z, e_v), Δf), averaged over the tokens: ``(B,)`` (``l1``: see :func:`feature_loss`)."""
     pred = model.predict_residual(f_t, z, view, slots)
-    return feature_residual_loss(pred, model.residual_target(f_t, f_next), reduction="none").mean(-1)
+    return feature_loss(pred, model.residual_target(f_t, f_next), l1).mean(-1)
 
 
 def action_loss(model, z: torch.Tensor, target: torch.Tensor, arm: int, w: LossWeights) -> torch.Tensor:
@@ -70,6 +87,8 @@ def action_loss(model, z: torch.Tensor, target: torch.Tensor, arm: int, w: LossW
     goal = model.action_norm.normalize(target, arm)
     dp = huber(pred[..., :3], goal[..., :3], delta=w.huber_delta, reduction="none").mean(-1)
     rot = geodesic_distance(rot6d_to_matrix(pred[..., 3:9]), rot6d_to_matrix(goal[..., 3:9]))
+    if w.rotation_loss not in ("scaled", "geodesic"):
+        raise ValueError(f"unknown rotation_loss {w.rotation_loss!r}; expected 'scaled' or 'geodesic'")
     if w.rotation_loss == "scaled":
         # Why not radians: wrist turns within Δ are ~0.03-0.2 rad (demo world), so the raw angle is an L1
         # loss far below its Huber neighbours, whose minimiser is the conditional MEDIAN rotation, the
@@ -92,6 +111,22 @@ def arm_slot(arm: int) -> torch.Tensor:
     return torch.tensor([a == arm for a in range(len(ARM_ORDER))])
 
 
+def carries_terms(variant: str, source: str) -> bool:
+    """Whether a ``source`` batch has any term of L_S1 under ``variant`` (a ``paired`` batch has none without L_EH).
+
+    Every variant draws the same batches (equal budgets: the same UMI batches in the same order); the trainer skips
+    the update of a batch that carries no term of its variant instead of drawing another source in its place.
+    """
+    use_dyn, use_u, use_hw, use_eh = VARIANTS[variant]
+    if source == "umi":
+        return use_dyn or use_u or use_hw
+    if source == "ego":
+        return use_dyn
+    if source == "paired":
+        return use_eh
+    raise ValueError(f"unknown source {source!r}")
+
+
 def stage1_losses(model, source: str, features: dict[str, tuple[torch.Tensor, torch.Tensor]],
                   actions: torch.Tensor | None, arm_mask: torch.Tensor, variant: str = "full",
                   weights: LossWeights | None = None) -> dict[str, torch.Tensor]:
@@ -111,16 +146,17 @@ def stage1_losses(model, source: str, features: dict[str, tuple[torch.Tensor, to
     """
     use_dyn, use_u, use_hw, use_eh = VARIANTS[variant]
     w = weights or LossWeights()
+    l1 = w.feature_l1
     terms: dict[str, torch.Tensor] = {}
     if source == "ego":
         f_t, f_n = features["ego"]
-        terms["dyn_ego"] = residual_loss(model, f_t, f_n, model.encode(f_t, f_n), "ego").mean()
+        terms["dyn_ego"] = residual_loss(model, f_t, f_n, model.encode(f_t, f_n), "ego", l1=l1).mean()
     elif source == "paired":
         if use_eh:
             (e_t, e_n), (h_t, h_n) = features["ego"], features["head"]
             z_e, z_h = model.encode(e_t, e_n), model.encode(h_t, h_n)
-            terms["eh_ego_to_head"] = w.eh * residual_loss(model, h_t, h_n, z_e, "head").mean()
-            terms["eh_head_to_ego"] = w.eh * residual_loss(model, e_t, e_n, z_h, "ego").mean()
+            terms["eh_ego_to_head"] = w.eh * residual_loss(model, h_t, h_n, z_e, "head", l1=l1).mean()
+            terms["eh_head_to_ego"] = w.eh * residual_loss(model, e_t, e_n, z_h, "ego", l1=l1).mean()
     elif source == "umi":
         terms.update(_umi_terms(model, features, actions, arm_mask, use_u, use_hw, w))
     else:
@@ -135,21 +171,22 @@ def stage1_losses(model, source: str, features: dict[str, tuple[torch.Tensor, to
 def _umi_terms(model, features, actions, arm_mask, use_u: bool, use_hw: bool, w: LossWeights):
     h_t, h_n = features["head"]
     batch = h_t.shape[0]
+    l1 = w.feature_l1
     z_head = model.encode(h_t, h_n)
-    terms = {"dyn_head": residual_loss(model, h_t, h_n, z_head, "head").mean()}
+    terms = {"dyn_head": residual_loss(model, h_t, h_n, z_head, "head", l1=l1).mean()}
     dyn_wrist, act_head, act_wrist, hw_to_wrist, hw_to_head = ([] for _ in range(5))
     for arm, view in enumerate(WRIST_VIEWS):
         m = arm_mask[:, arm]
         w_t, w_n = features[view]
         z_wrist = model.encode(w_t, w_n)[:, arm]  # a wrist view is read at its own arm's query
         own = swap_arm_latent(z_head, arm, z_wrist)
-        dyn_wrist.append(m * residual_loss(model, w_t, w_n, own, "wrist", arm_slot(arm)))
+        dyn_wrist.append(m * residual_loss(model, w_t, w_n, own, "wrist", arm_slot(arm), l1))
         if use_u:
             act_head.append(m * action_loss(model, z_head[:, arm], actions[:, arm], arm, w))
             act_wrist.append(m * action_loss(model, z_wrist, actions[:, arm], arm, w))
         if use_hw:  # latent exchange: the head's latent of this arm drives the wrist FDM, and back
-            hw_to_wrist.append(m * residual_loss(model, w_t, w_n, z_head, "wrist", arm_slot(arm)))
-            hw_to_head.append(m * residual_loss(model, h_t, h_n, own, "head"))
+            hw_to_wrist.append(m * residual_loss(model, w_t, w_n, z_head, "wrist", arm_slot(arm), l1))
+            hw_to_head.append(m * residual_loss(model, h_t, h_n, own, "head", l1=l1))
     terms["dyn_wrist"] = torch.stack(dyn_wrist).sum(0).sum() / batch
     if use_u:
         terms["act_head"] = torch.stack(act_head).sum(0).sum() / batch

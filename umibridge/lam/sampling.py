@@ -373,13 +373,25 @@ class MixtureSampler:
         return self
 
     def __next__(self) -> Batch:
+        source, index = self._take()
+        return getattr(self, f"_draw_{source}")(index)
+
+    def advance(self) -> tuple[str, np.ndarray]:
+        """Move past this step's batch without reading it: ``(source, sample indices)`` of the batch skipped.
+
+        The stream after it is the one :meth:`__next__` would have left (a trainer skips a batch that carries no
+        term of its variant this way, so every variant sees the same batches in the same order).
+        """
+        return self._take()
+
+    def _take(self) -> tuple[str, np.ndarray]:
         source = self.source_at(self.step)
         b = self.cfg.batch_size
         start = self.cursors[source] + self.rank * b
         index = self.streams[source](np.arange(start, start + b))
         self.cursors[source] += b * self.world_size
         self.step += 1
-        return getattr(self, f"_draw_{source}")(index)
+        return source, index
 
     def draw(self, source: str, index: np.ndarray) -> Batch:
         """The batch of samples ``index`` of ``source`` (``umi``, ``ego``, ``paired``), outside the stream.

@@ -26,6 +26,7 @@ import json
 import math
 import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -55,11 +56,11 @@ from umibridge.lam.checkpoint import (
 )
 from umibridge.lam.config_lam import RESUMABLE, LamTrainConfig
 from umibridge.lam.evaluate import SPLIT_FILE, held_out_actions, run_split
-from umibridge.lam.losses import LossWeights
+from umibridge.lam.losses import LossWeights, carries_terms
 from umibridge.lam.model import LamModelConfig, LatentActionModel, parameter_count
 from umibridge.lam.sampling import UMI_CAMERAS, Batch, MixtureSampler, PoseTable, SamplerConfig
 from umibridge.pairing.paired_dataset import read_paired_dataset
-from umibridge.plotting import pyplot, save_png
+from umibridge.plotting import loss_figure_title, pyplot, readable_loss_name, save_png
 
 NOT_LOSSES = {"step", "lr", "grad_norm", "seconds"}  # metrics.jsonl fields that are not loss terms
 RUN_ARTIFACTS = ("summary.json", "metrics.jsonl", CHECKPOINTS, "config.json", SPLIT_FILE, "plots", "eval",
@@ -101,11 +102,10 @@ def build_data(cfg: LamTrainConfig, rank: int = 0, world_size: int = 1) -> Data:
     poses = PoseTable.open(*pose_args)
     masks = ActivityMasks(cfg.filter)
     paired = read_paired_dataset(cfg.pairs) if cfg.pairs is not None else None
-    weights = list(cfg.weights)
-    if cfg.variant in ("dynamics_only", "no_eh"):  # no term reads paired batches: do not draw them
-        weights[2] = 0
+    # Every variant draws the same mixture (equal budgets): a variant without L_EH keeps the paired steps and
+    # skips their update (run()), so it sees the same UMI and ego batches in the same order as `full`.
     scfg = SamplerConfig(delta_s=cfg.delta_s, horizon=cfg.horizon, batch_size=cfg.batch_size,
-                         weights=tuple(weights), align_start=cfg.align_start, seed=cfg.seed)
+                         weights=tuple(cfg.weights), align_start=cfg.align_start, seed=cfg.seed)
     split = run_split(cfg, store)
     train = MixtureSampler(store=store, cfg=scfg, umi_dataset=cfg.umi_dataset, ego_dataset=cfg.ego_dataset,
                            poses=poses, masks=masks, paired=paired, umi_episodes=split["train"], rank=rank,
@@ -203,8 +203,9 @@ def prepare_out(cfg: LamTrainConfig, out: Path, rank: int = 0, world: int = 1) -
     if cfg.resume:
         folder, skipped = resume_checkpoint(out / CHECKPOINTS, LAM_FILES, "train-lam")
         state = read_json(folder / "state.json")
-        refused, changed = config_changes(state.get("config", {}), json.loads(json.dumps(_config_json(cfg))),
-                                          RESUMABLE)
+        # A checkpoint from before `feature_l1` existed trained with the mean L1 (its only form then).
+        saved = {"feature_l1": "mean", **state.get("config", {})}
+        refused, changed = config_changes(saved, json.loads(json.dumps(_config_json(cfg))), RESUMABLE)
         refuse_changes(refused, folder)
         if cfg.steps < int(state["step"]):
             raise ConfigChangedError(f"--steps {cfg.steps} is below the step {state['step']} of {folder}: "
@@ -299,7 +300,7 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
     if world > 1:  # unused parameters: a batch runs only its source's terms (e.g. no D_U on ego batches)
         net = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True)
     weights = LossWeights(cfg.lambda_p, cfg.lambda_r, cfg.lambda_g, cfg.lambda_hw, cfg.lambda_eh,
-                          rotation_loss=cfg.rotation_loss)
+                          rotation_loss=cfg.rotation_loss, feature_l1=cfg.feature_l1)
     metrics_path = out / "metrics.jsonl"
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -312,12 +313,28 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
     window: dict[str, list[float]] = {} if resume is None else {k: list(v) for k, v in
                                                                  resume.state.get("log_window", {}).items()}
     last: dict[str, float] = {}
+    skipped = 0  # updates skipped this run: batches none of the variant's terms reads (paired without L_EH)
     before = 0.0 if resume is None else float(resume.state.get("seconds", 0.0))  # training seconds so far
     t0 = time.perf_counter()
     end = cfg.steps if cfg.stop_at is None else min(cfg.steps, cfg.stop_at)
     bar = tqdm(range(start, end), initial=start, total=cfg.steps, desc="train-lam",
                disable=not cfg.progress or rank != 0, dynamic_ncols=True)
     for step in bar:
+        if not carries_terms(cfg.variant, data.train.source_at(data.train.step)):
+            # Equal budgets: the batch is skipped, not replaced (no term of this variant reads it); the schedule
+            # still counts the step, so the lr at every step is the same in every variant.
+            data.train.advance()
+            with warnings.catch_warnings():  # a run whose first batch is skipped: "scheduler before optimizer"
+                warnings.simplefilter("ignore", UserWarning)
+                scheduler.step()
+            skipped += 1
+            done = step + 1
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                window = _log(metrics_path if rank == 0 else None, loggers, done, scheduler, 0.0, before, t0, window)
+            if rank == 0 and (done % cfg.checkpoint_every == 0 or done == end):
+                save_checkpoint(out, done, model, optimizer, scheduler, data.train, cfg, fingerprint, window,
+                                before + time.perf_counter() - t0)
+            continue
         batch = to_torch(next(data.train), device)
         with torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda"):
             terms = net(**batch, variant=cfg.variant, weights=weights)
@@ -338,25 +355,35 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
         bar.set_postfix({k: f"{v:.3f}" for k, v in values.items()}, refresh=False)
         # Records fall on the schedule's grid only (not at a --stop_at): a sliced run logs what one piece does.
         if done % cfg.log_every == 0 or done == cfg.steps:
-            record = {"step": done, "lr": scheduler.get_last_lr()[0], "grad_norm": float(grad_norm),
-                      "seconds": round(before + time.perf_counter() - t0, 3),
-                      **{k: float(np.mean(v)) for k, v in window.items()}}
-            window = {}
-            if rank == 0:
-                append_jsonl(metrics_path, record)
-                for log in loggers:
-                    log(record)
+            window = _log(metrics_path if rank == 0 else None, loggers, done, scheduler, float(grad_norm), before,
+                          t0, window)
         if rank == 0 and (done % cfg.checkpoint_every == 0 or done == end):
             save_checkpoint(out, done, model, optimizer, scheduler, data.train, cfg, fingerprint, window,
                             before + time.perf_counter() - t0)
     seconds = time.perf_counter() - t0
     figures: dict[str, Any] = {}
     if rank == 0:
-        summary = _summarise(cfg, model, data, out, start, end, seconds, last, device, resume)
+        summary = _summarise(cfg, model, data, out, start, end, seconds, last, device, resume, skipped)
         figures = _report_figures(summary)
     if world > 1:
         torch.distributed.barrier()
     return figures
+
+
+def _log(metrics_path: Path | None, loggers: list, done: int, scheduler, grad_norm: float, before: float, t0: float,
+         window: dict[str, list[float]]) -> dict[str, list[float]]:
+    """Write the record of the logging window ending at update ``done``; returns the next, empty window.
+
+    Rank 0 passes ``metrics_path`` (the others None). ``grad_norm`` is the last update's (0.0 when it was skipped).
+    """
+    record = {"step": done, "lr": scheduler.get_last_lr()[0], "grad_norm": grad_norm,
+              "seconds": round(before + time.perf_counter() - t0, 3),
+              **{k: float(np.mean(v)) for k, v in window.items()}}
+    if metrics_path is not None:
+        append_jsonl(metrics_path, record)
+        for log in loggers:
+            log(record)
+    return {}
 
 
 def _check_update(done: int, source: str, values: dict[str, float], grad_norm: float, out: Path) -> None:
@@ -409,15 +436,17 @@ def _optional_loggers(cfg: LamTrainConfig, out: Path) -> list:
 
 
 def _summarise(cfg, model, data: Data, out: Path, start: int, end: int, seconds: float, last: dict[str, float],
-               device: torch.device, resume: Resume | None) -> dict[str, Any]:
+               device: torch.device, resume: Resume | None, skipped: int = 0) -> dict[str, Any]:
     records = read_jsonl(out / "metrics.jsonl")
     final = {k: round(v, 5) for k, v in records[-1].items() if k not in NOT_LOSSES} if records else last
     summary: dict[str, Any] = {
         "variant": cfg.variant, "preset": cfg.preset, "steps": end, "steps_this_run": end - start,
         "seconds": round(seconds, 2), "steps_per_s": round((end - start) / max(seconds, 1e-9), 3),
         "batch_size": cfg.batch_size, "parameters": parameter_count(model)["total"],
+        # steps whose batch carries no term of the variant (paired batches without L_EH): drawn, not trained on
+        "skipped_this_run": skipped,
         "final_loss": final,  # means over the last logging window (a single update sees one source only)
-        "loss_png": plot_loss_curves(records, out / "plots/loss_curves.png"),
+        "loss_png": plot_loss_curves(records, out / "plots/loss_curves.png", cfg.variant),
         "checkpoint": str(latest_checkpoint(out)),
     }
     if resume is not None:  # what this run continued from and the settings it changed (RESUMABLE ones)
@@ -438,8 +467,12 @@ def _report_figures(summary: dict[str, Any]) -> dict[str, Any]:
     return figures
 
 
-def plot_loss_curves(records: list[dict[str, Any]], path: str | Path) -> str | None:
-    """One panel per loss term over the updates (log scale); returns the PNG path (None if no records)."""
+def plot_loss_curves(records: list[dict[str, Any]], path: str | Path, variant: str | None = None) -> str | None:
+    """One panel per loss term over the updates (log scale); returns the PNG path (None if no records).
+
+    Panels are titled with the terms' readable names (``umibridge.plotting.readable_loss_name``), the figure with
+    the stage, ``variant`` and the last record's update.
+    """
     if not records:
         return None
     terms = sorted({k for r in records for k in r if k not in NOT_LOSSES and not k.startswith("total_")})
@@ -452,9 +485,10 @@ def plot_loss_curves(records: list[dict[str, Any]], path: str | Path) -> str | N
         if pts:
             ax.plot(*zip(*pts, strict=True), color="#4472c4")
             ax.set_yscale("log")
-        ax.set_title(term, fontsize=9)
+        ax.set_title(readable_loss_name(term), fontsize=9)
         ax.set_xlabel("update", fontsize=8)
     for ax in axes.ravel()[len(terms):]:
         ax.axis("off")
+    fig.suptitle(loss_figure_title("Stage 1 (LAM)", variant, records[-1].get("step")), fontsize=10)
     fig.tight_layout()
     return save_png(fig, Path(path))
