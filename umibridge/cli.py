@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "study": ("umibridge.study", "run a named study end to end (stage1-ablation, stage2)"),
     "train-policy": ("umibridge.policy.cli", "Stage 2: LAM-regularised VLA post-training"),
     "deploy": ("umibridge.deploy.cli", "run a policy in closed loop on the Marvin (or its simulator)"),
+    "evaluate-policy": ("umibridge.deploy.evaluate", "task success of a policy over rollouts in the simulator"),
     "publish": ("umibridge.publish.cli", "publish a finalized dataset or feature cache to a hub"),
     "demo": ("umibridge.demo", "run the whole pipeline on the synthetic world"),
 }

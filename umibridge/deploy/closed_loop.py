@@ -1,7 +1,8 @@
 """The closed loop of ``umibridge deploy``: a policy on the Marvin (real or simulated) from a demonstration's start.
 
-:func:`make_robot` is where the simulation is wired: a ``sim`` backend gets the synthetic world's
-:class:`~umibridge.synth.render.RobotSceneRenderer` as its cameras, so the robot package itself
+:func:`make_robot` is where the simulation is wired: a ``sim`` backend gets the synthetic world's live
+tabletop (:class:`~umibridge.synth.tabletop.TabletopSim`: objects grasped, carried and put down) as its
+cameras, so the robot package itself
 depends on no simulator.
 """
 
@@ -20,7 +21,7 @@ from umibridge.geometry import ARM_ORDER, geodesic_distance_np
 from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
 from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
 from umibridge.robots.marvin.marvin import MarvinRobot, MarvinSafetyStop
-from umibridge.synth.render import RobotSceneRenderer
+from umibridge.synth.tabletop import TabletopSim
 from umibridge.synth.tasks import TASKS
 
 log = logging.getLogger(__name__)
@@ -45,8 +46,8 @@ def make_robot(cfg: MarvinRobotConfig, kinematics: MarvinKinematics | None = Non
     """
     cameras = None
     if cfg.backend == "sim":
-        cameras = RobotSceneRenderer(task=cfg.sim.task, scene=cfg.sim.scene, seed=cfg.sim.seed,
-                                     size=cfg.image_shape("head")[0])
+        cameras = TabletopSim(task=cfg.sim.task, scene=cfg.sim.scene, seed=cfg.sim.seed,
+                              size=cfg.image_shape("head")[0])
     return MarvinRobot(cfg, start_joints=start_joints, kinematics=kinematics, sim_cameras=cameras)
 
 

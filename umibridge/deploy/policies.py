@@ -6,15 +6,16 @@ import contextlib
 import hashlib
 import json
 import time
+from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from lerobot.common.control_utils import predict_action
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.policies.utils import prepare_observation_for_inference
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 
 from umibridge.config import InputError, looks_like_local_path, one_line
@@ -234,6 +235,8 @@ class LeRobotPolicy:
             raise DeployError(f"{self.path}: the policy reads cameras {unknown or self.image_keys} and outputs "
                               f"{None if action is None else tuple(action.shape)}; the Marvin gives "
                               f"{sorted(roles)} and takes a ({len(VECTOR_KEYS)},) relative action")
+        self.n_action_steps = max(1, int(getattr(cfg, "n_action_steps", 1) or 1))
+        self._queue: deque[np.ndarray] = deque()
         self.inference_s: list[float] = []
 
     def identity(self) -> dict[str, str]:
@@ -241,17 +244,45 @@ class LeRobotPolicy:
         digest = hashlib.sha256((self.path / WEIGHTS_FILE).read_bytes()).hexdigest()
         return {"path": str(self.path), "type": self.type, "model_sha256": digest[:16]}
 
-    def reset(self) -> None:
-        """Clear the policy's action queue (a new episode)."""
-        self.policy.reset()
+    @property
+    def views(self) -> tuple[str, ...]:
+        """The camera roles the policy reads (``head``, ``left_wrist``, ``right_wrist``)."""
+        return tuple(k.removeprefix("observation.images.") for k in self.image_keys)
 
-    def select_action(self, observation: dict) -> dict[str, float]:
-        """One 20-D relative action for the robot's current observation (LeRobot's ``predict_action``)."""
+    def reset(self, task: str | None = None) -> None:
+        """A new episode: clear the action queue (and the policy's own); optionally a new instruction."""
+        self.policy.reset()
+        self._queue.clear()
+        if task is not None:
+            self.task = task
+
+    def needs_observation(self) -> bool:
+        """Whether the next :meth:`select_action` reads its observation (the chunk queue is empty)."""
+        return not self._queue
+
+    def predict_chunk(self, observation: dict) -> np.ndarray:
+        """The policy's whole action chunk for one observation: ``(H, 20)``, unnormalised.
+
+        LeRobot's ``predict_action`` path (``prepare_observation_for_inference`` -> preprocessor -> policy ->
+        postprocessor) with ``predict_action_chunk`` in place of ``select_action``: the same forward pass that
+        fills SmolVLA's and π0.5's action queues.
+        """
         frame: dict[str, Any] = {STATE_KEY: dict_to_vector(observation).astype(np.float32)}
         for key in self.image_keys:
             frame[key] = np.ascontiguousarray(observation[key.removeprefix("observation.images.")])
         t0 = time.perf_counter()
-        action = predict_action(frame, self.policy, self.device, self.pre, self.post, use_amp=False,
-                                task=self.task, robot_type="marvin")
+        with torch.inference_mode():
+            batch = self.pre(prepare_observation_for_inference(frame, self.device, self.task, "marvin"))
+            chunk = self.post(self.policy.predict_action_chunk(batch))
         self.inference_s.append(time.perf_counter() - t0)
-        return vector_to_dict(action.reshape(-1).float().cpu().numpy())
+        return chunk.reshape(-1, len(VECTOR_KEYS)).float().cpu().numpy()
+
+    def select_action(self, observation: dict) -> dict[str, float]:
+        """The next 20-D relative action: the first ``n_action_steps`` of each predicted chunk, one per tick.
+
+        As LeRobot's own ``select_action`` queues them; the observation is read only when the queue is empty, so
+        a loop that asks :meth:`needs_observation` first renders or reads the cameras once per chunk.
+        """
+        if not self._queue:
+            self._queue.extend(self.predict_chunk(observation)[: self.n_action_steps])
+        return vector_to_dict(self._queue.popleft())

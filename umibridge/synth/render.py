@@ -230,20 +230,28 @@ class RobotSceneRenderer:
         }
 
     def render(self, tcp_body: dict[str, np.ndarray], widths: dict[str, float], t: float = 0.0,
-               object_poses: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-        """``{"head", "left_wrist", "right_wrist"} -> (H,W,3) uint8 RGB`` at the given arm state."""
+               object_poses: dict[str, np.ndarray] | None = None, wipe: float = 0.0,
+               views: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """``{"head", "left_wrist", "right_wrist"} -> (H,W,3) uint8 RGB`` at the given arm state.
+
+        ``wipe`` is the fraction of the stain wiped away; ``views`` the cameras to draw (default all three).
+        """
         tcp = {a: self._T_table_body @ np.asarray(tcp_body[a], float) for a in ARM_ORDER}
-        return self.render_table(tcp, widths, t, object_poses)
+        return self.render_table(tcp, widths, t, object_poses, wipe=wipe, views=views)
 
     def render_table(self, tcp_table: dict[str, np.ndarray], widths: dict[str, float], t: float = 0.0,
-                     object_poses: dict[str, np.ndarray] | None = None, wipe: float = 0.0) -> dict[str, np.ndarray]:
-        """:meth:`render` with TCP poses in the TABLE frame (the synth's takes) and the stain's wipe progress."""
+                     object_poses: dict[str, np.ndarray] | None = None, wipe: float = 0.0,
+                     views: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """:meth:`render` with TCP poses in the TABLE frame (the synth's takes)."""
         mesh = self._world.mesh(t, "robot", tcp_table, {a: float(widths[a]) for a in ARM_ORDER}, object_poses or {},
                                 wipe=wipe, shoulders=self._shoulders)
-        views = {"head": (self._head, self._T_table_head, -1)}
+        cameras = {"head": (self._head, self._T_table_head, -1)}
         for a in ARM_ORDER:
-            views[f"{a}_wrist"] = (self._wrist, tcp_table[a] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP[a])
-        return self._world.render(mesh, views)
+            cameras[f"{a}_wrist"] = (self._wrist, tcp_table[a] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP[a])
+        unknown = sorted(set(views or ()) - set(cameras))
+        if unknown:
+            raise ValueError(f"unknown camera views {unknown}; the robot has {sorted(cameras)}")
+        return self._world.render(mesh, {k: v for k, v in cameras.items() if views is None or k in views})
 
     def calibrations(self, T_flange_tcp: np.ndarray) -> dict:
         """:attr:`cameras` as Marvin teleop ``CameraCalibration`` s: head in the body frame, wrists on the FLANGE.

@@ -49,7 +49,7 @@ ROBOT_MAX_JOINT_SPEED = 1.2  # rad/s
 ROBOT_MAX_TCP_SPEED = 0.3  # m/s
 
 
-def _fit_robot_speed(kin, take, warp: TimeWarp) -> TimeWarp:
+def fit_robot_speed(kin, take, warp: TimeWarp) -> TimeWarp:
     """Slow ``warp`` down so the robot's peak joint and TCP speeds stay under the limits above."""
     hz = src.ARM_HZ  # the joint stream's rate: the branch-flip check in the IK is per sample at this rate
     t = np.arange(0.0, warp.total, 1.0 / hz)
@@ -349,7 +349,7 @@ def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, pr
                          force_idle=m["episode"] == 1)
             warp = TimeWarp(take.plan.duration, float(rng.uniform(1.0, 1.3)))
             try:
-                warp = _fit_robot_speed(kin, take, warp)
+                warp = fit_robot_speed(kin, take, warp)
                 hook = sheet.hook(src.n_frames(warp, src.CAMERA_HZ))
                 gt = src.write_marvin(tmp / rel, take, warp, kin, labels, rng, sample=hook)
                 break

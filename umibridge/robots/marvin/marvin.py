@@ -56,9 +56,9 @@ class MarvinCameraError(RuntimeError):
 class SimulatedCameras(Protocol):
     """What the sim backend sees through: the three robot views of a simulated scene.
 
-    Whoever runs the simulation may pass them in (``umibridge deploy`` passes the synthetic world's
-    ``RobotSceneRenderer``); otherwise :func:`default_sim_cameras` builds that renderer from ``config.sim`` at
-    :meth:`MarvinRobot.connect`, so stock LeRobot tools work on the sim backend without extra arguments.
+    Whoever runs the simulation may pass them in (``umibridge deploy`` and ``evaluate-policy`` pass the synthetic
+    world's live tabletop, ``TabletopSim``); otherwise :func:`default_sim_cameras` builds it from ``config.sim``
+    at :meth:`MarvinRobot.connect`, so stock LeRobot tools work on the sim backend without extra arguments.
     """
 
     def render(self, tcp_body: dict[str, np.ndarray], widths: dict[str, float], t: float) -> dict[str, np.ndarray]:
@@ -73,14 +73,21 @@ class SimulatedCameras(Protocol):
         ...
 
 
-SIM_RENDERER = "umibridge.synth.render:RobotSceneRenderer"
+def advance_scene(cameras: SimulatedCameras, tcp_body: dict[str, np.ndarray], widths: dict[str, float]) -> None:
+    """Let a live simulated scene respond to the arms (objects grasped, carried, released), if it has ``advance``."""
+    advance = getattr(cameras, "advance", None)
+    if advance is not None:
+        advance(tcp_body, widths)
+
+
+SIM_RENDERER = "umibridge.synth.tabletop:TabletopSim"
 """The sim backend's default cameras, named, not imported: the synthetic world imports the Marvin's kinematics
 (its robot demonstrations are solved with them), so the robot importing the world would make the two packages
 depend on each other; the renderer is a run-time choice of the sim backend, not a part of the robot."""
 
 
 def default_sim_cameras(cfg: MarvinRobotConfig) -> SimulatedCameras:
-    """The sim backend's own cameras: the synthetic world's ``RobotSceneRenderer`` of ``cfg.sim``.
+    """The sim backend's own cameras: the synthetic world's live tabletop (``TabletopSim``) of ``cfg.sim``.
 
     What a robot built by stock LeRobot (``make_robot_from_config``: ``lerobot-rollout``, ``lerobot-replay``)
     sees when no ``sim_cameras`` were passed: :data:`SIM_RENDERER`, imported only here, so the SDK backend
@@ -264,8 +271,13 @@ class MarvinRobot(Robot):
     def _fk(self, q: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {a: self.kinematics.fk(a, q[a]) for a in ARM_ORDER}
 
-    def get_observation(self) -> dict:
-        """State relative to the previous observation (identity first), grippers, and camera frames."""
+    def get_observation(self, images: bool = True) -> dict:
+        """State relative to the previous observation (identity first), grippers, and camera frames.
+
+        Args:
+            images: read the cameras; a loop whose policy reads no image at this tick (it executes an
+                action chunk) passes False. The sim scene's objects follow the arms either way.
+        """
         self._require_connected()
         fb = self._guarded(self.controller.read)
         T = self._fk(fb.q)
@@ -275,10 +287,13 @@ class MarvinRobot(Robot):
         self._prev_obs_T, self._obs_T, self._obs_t = T, T, fb.timestamp_s
         self.last_feedback = fb
         if self.cameras:
-            for role, cam in self.cameras.items():
-                obs[role] = cam.read_latest() if hasattr(cam, "read_latest") else cam.async_read()
+            if images:
+                for role, cam in self.cameras.items():
+                    obs[role] = cam.read_latest() if hasattr(cam, "read_latest") else cam.async_read()
         else:
-            obs.update(self.sim_cameras.render(T, fb.gripper, t=fb.timestamp_s))
+            advance_scene(self.sim_cameras, T, fb.gripper)
+            if images:
+                obs.update(self.sim_cameras.render(T, fb.gripper, t=fb.timestamp_s))
         return obs
 
     @property
