@@ -62,7 +62,7 @@ def test_matching_is_one_to_one_on_rectangular_groups():
 
 def test_threshold_is_honoured_and_confidence_is_bounded():
     costs = np.array([[0.1, 0.5, 0.6], [0.45, 0.4, 0.5], [0.6, 0.6, 0.2]])
-    null = NullModel(cost_median=0.6, cost_spread=0.1, score_mean=2.0, score_std=1.0)
+    null = NullModel(cost_median=0.6, cost_spread=0.1, cost_z_mean=2.0, margin_z_mean=0.5)
     for threshold in (0.0, 0.3, 0.6, 1.0):
         matches, *_ = match_group(costs, threshold=threshold, null=null)
         for m in matches:
@@ -82,7 +82,8 @@ def test_margin_is_the_assignment_min_marginal():
     by_row = {m.row: m for m in matches}
     assert by_row[0].col == 0 and by_row[0].margin == pytest.approx((0.4 + 0.9) - (0.5 + 0.1))
     assert by_row[0].cost_z == pytest.approx((1.0 - 0.5) / 0.1)
-    assert by_row[0].score == pytest.approx(by_row[0].cost_z + by_row[0].margin_z)
+    assert by_row[0].margin_z == pytest.approx(by_row[0].margin / np.std(costs, ddof=1))  # the group's own spread
+    assert by_row[0].score == pytest.approx(min(by_row[0].cost_z, by_row[0].margin_z))  # uncalibrated: (0, 1)
     single, *_ = match_group(np.array([[0.3]]), threshold=0.0, null=NullModel(cost_median=1.0, cost_spread=0.1))
     assert single[0].margin == pytest.approx(0.7)  # no alternative assignment: "no pair" priced at m0
 
@@ -95,9 +96,43 @@ def test_null_model_calibrates_on_null_groups():
     assert null.cost_median == pytest.approx(1.0, abs=0.05) and 0.05 < null.cost_spread < 0.15
     # Calibrated: about half the null assignments reach confidence 0.5, few reach 0.95.
     assert 0.3 <= null.accepted_fraction(0.5) <= 0.7 and null.accepted_fraction(0.95) <= 0.15
-    assert null.confidence(null.score_mean + 10 * null.score_std) > 0.999
+    assert null.confidence(10.0) > 0.999 and null.n_assignments == len(null.scores)
     too_few = NullModel.fit([np.array([[1.0, 1.1]])])
-    assert (too_few.score_mean, too_few.score_std, too_few.accepted_fraction(0.5)) == (0.0, 1.0, None)
+    assert (too_few.cost_z_mean, too_few.cost_z_std, too_few.margin_z_mean, too_few.margin_z_std) == (0, 1, 0, 1)
+    assert (too_few.score_mean, too_few.accepted_fraction(0.5)) == (None, None)
+
+
+def _null_groups(seed: int = 0) -> list[np.ndarray]:
+    """Null groups: clips of different sessions, costs ~1.6 +- 0.15."""
+    rng = np.random.default_rng(seed)
+    return [1.6 + 0.15 * rng.normal(size=(3, 3)) for _ in range(24)]
+
+
+# A real 3 x 3 group whose takes all look alike (every cost far below the null's: same session):
+# ego 0 and ego 2 are twins on columns 0 and 2 (swapping them costs only 0.03 more), ego 1 is clear.
+NEAR_MISS = np.array([[0.80, 1.10, 0.81], [1.15, 0.85, 1.20], [0.82, 1.25, 0.80]])
+
+
+def test_near_miss_swap_is_rejected_but_a_clear_pair_is_kept():
+    null = NullModel.fit(_null_groups())
+    matches, *_ = match_group(NEAR_MISS, threshold=0.7, null=null)
+    by_row = {m.row: m for m in matches}
+    for twin in (by_row[0], by_row[2]):  # a huge cost_z, a chance-level margin: rejected
+        assert twin.cost_z > 4 and twin.margin_z < null.margin_z_mean and not twin.accepted
+        assert twin.score == pytest.approx((twin.margin_z - null.margin_z_mean) / null.margin_z_std)
+    assert by_row[1].accepted and by_row[1].confidence > 0.9
+    assert null.accepted_fraction(0.7) < 0.3  # both parts at the null's 70th percentile: far fewer than 30 %
+
+
+def test_old_summed_score_accepted_the_near_miss():
+    # The rule before issue 35: score = cost_z + margin_z, calibrated on the null assignments'
+    # summed scores. The twins' cost_z bought them acceptance (the demo world's two false pairs).
+    null = NullModel.fit(_null_groups())
+    summed = [m.cost_z + m.margin_z for c in _null_groups() for m in match_group(c, 0.0, null)[0]]
+    twins = [m for m in match_group(NEAR_MISS, 0.0, null)[0] if m.row in (0, 2)]
+    for twin in twins:
+        old = NullModel.confidence((twin.cost_z + twin.margin_z - np.mean(summed)) / np.std(summed, ddof=1))
+        assert old >= 0.7 > twin.confidence
 
 
 # ----------------------------------------------------------------------------- descriptors

@@ -58,8 +58,9 @@ class PairConfig:
     """optional Sakoe-Chiba radius in seconds (None = unconstrained DTW; tslearn widens the band by the length
     difference, so a band changed nothing measurable here)."""
     threshold: float = 0.7
-    """minimum confidence to keep a pair; the confidence is calibrated on assignments of null groups (see matching.py),
-    so 1 - threshold is about the share of matches that a group without the true partner would still get accepted."""
+    """minimum confidence to keep a pair: both its cost and its margin must reach this quantile of the null groups'
+    assignments (see matching.py), so at most 1 - threshold (0.03 on the demo world at 0.7) of the matches of a group
+    without the true partner are accepted, and a swap inside an ambiguous group is not."""
     null_groups: int = 24
     """null groups (ego clips of group A x UMI clips of group B != A) sampled to calibrate the confidence; each costs
     |A_ego| x |B_umi| DTWs."""

@@ -7,18 +7,34 @@ normalised DTW costs. Each assigned pair (r, c) is scored in units of the spread
   median and the MAD-based standard deviation of the costs of known non-pairs (ego and UMI clips
   of DIFFERENT groups, each centred on its own group), so the score is scale-free whatever the
   encoder.
-* ``margin_z = Δ / s0``: Δ is the assignment's min-marginal, i.e. how much the best one-to-one
+* ``margin_z = Δ / s_g``: Δ is the assignment's min-marginal, i.e. how much the best one-to-one
   assignment that forbids (r, c) costs more than the chosen one. Unlike the runner-up in the row,
   it credits a pair whose row has a cheaper entry that the assignment rightly gives to another
   clip (on the small synthetic world 9 of 27 true pairs had such a row and were all assigned right).
   A 1 x 1 group has no alternative assignment; its alternative is "no pair", priced at m0.
-* ``score = cost_z + margin_z``.
+  s_g is the standard deviation of the group's own costs (:func:`group_spread`; s0 for groups of
+  fewer than 3 costs): the clips of one session all look alike, so how much a swap costs is
+  measured against how much that group's costs vary, not against the cross-group spread s0.
 
-The confidence is the score calibrated on the null: ego clips of group A are matched against the
-UMI clips of group B (A != B) exactly as a real group is, so every such assignment is a pair that
-does NOT exist, and ``confidence = Phi((score - mu0) / sigma0)`` with (mu0, sigma0) the mean and
-standard deviation of the scores of those null assignments. A pair with confidence q scores like
-the top (1 - q) of assignments in a group whose true partner is missing.
+The two numbers answer two different questions, and a pair must pass BOTH:
+
+* is there a partner at all? ``cost_z`` (a group whose true partner was never recorded);
+* is it THIS clip? ``margin_z`` (a group whose takes the descriptor cannot tell apart: two
+  clips swapped cost almost the same as the true assignment).
+
+Each is calibrated on the null separately: ego clips of group A are matched against the UMI
+clips of group B (A != B) exactly as a real group is, so every such assignment is a pair that
+does NOT exist, and ``cost_q = (cost_z - mu_c) / sigma_c``, ``margin_q = (margin_z - mu_m) /
+sigma_m`` with (mu, sigma) the mean and standard deviation of that part over the null
+assignments. ``score = min(cost_q, margin_q)`` (the weaker evidence) and ``confidence =
+Phi(score)``: a pair with confidence q scores, on its weaker count, like the top (1 - q) of
+the null assignments.
+
+Why not one summed score (the rule before issue 35): clips of the same session are far closer to
+each other than clips of different groups (same task script, scene and operator), so a wrong
+clip of the right group gets a ``cost_z`` that no null assignment reaches, and a large
+``cost_z`` then bought acceptance for a swap whose ``margin_z`` was at chance level (the demo
+world's two false pairs: cost_z 4.9 and 4.2, margin_z 0.15 against a null median of 0.36).
 """
 
 from __future__ import annotations
@@ -33,7 +49,8 @@ from scipy.optimize import linear_sum_assignment
 REASON_NOT_ASSIGNED = "not_assigned"
 REASON_BELOW_CONFIDENCE = "below_confidence"
 MAD_TO_STD = 1.4826  # MAD x 1.4826 = standard deviation for a normal distribution
-MIN_NULL_ASSIGNMENTS = 3  # fewer null assignments cannot give a spread: confidence falls back to Phi(score)
+MIN_NULL_ASSIGNMENTS = 3  # fewer null assignments cannot give a spread: the parts stay uncalibrated, (0, 1)
+MIN_GROUP_COSTS = 3  # a smaller group's margin is in units of s0, not of its own cost spread
 
 
 @dataclass(frozen=True)
@@ -43,24 +60,26 @@ class NullModel:
     Attributes:
         cost_median: m0, median normalised DTW cost of known non-pairs.
         cost_spread: s0, MAD-based standard deviation of those costs.
-        score_mean: mu0, mean score of the null assignments (0 when too few).
-        score_std: sigma0, their standard deviation (1 when too few).
+        cost_z_mean, cost_z_std: (mu_c, sigma_c), the null assignments' ``cost_z`` ((0, 1) when too few).
+        margin_z_mean, margin_z_std: (mu_m, sigma_m), their ``margin_z`` ((0, 1) when too few).
         n_costs: non-pair costs behind (m0, s0).
-        n_assignments: null assignments behind (mu0, sigma0).
+        n_assignments: null assignments behind the calibration.
         scores: the null assignments' scores (to report how many a threshold would let through).
     """
 
     cost_median: float
     cost_spread: float
-    score_mean: float = 0.0
-    score_std: float = 1.0
+    cost_z_mean: float = 0.0
+    cost_z_std: float = 1.0
+    margin_z_mean: float = 0.0
+    margin_z_std: float = 1.0
     n_costs: int = 0
     n_assignments: int = 0
     scores: tuple[float, ...] = ()
 
     @classmethod
     def from_costs(cls, costs: np.ndarray) -> NullModel:
-        """(m0, s0) from a flat array of non-pair costs; the score calibration left at (0, 1)."""
+        """(m0, s0) from a flat array of non-pair costs; the calibration left at (0, 1)."""
         costs = np.asarray(costs, dtype=np.float64).ravel()
         m0 = float(np.median(costs))
         s0 = MAD_TO_STD * float(np.median(np.abs(costs - m0)))
@@ -72,19 +91,39 @@ class NullModel:
     def fit(cls, null_groups: list[np.ndarray]) -> NullModel:
         """Fit on the cost matrices of null groups (ego clips of one group x UMI clips of another)."""
         base = cls.from_costs(np.concatenate([np.ravel(c) for c in null_groups]))
-        scores = [s for c in null_groups for s in (m.score for m in _assign(c, base))]
-        if len(scores) < MIN_NULL_ASSIGNMENTS:
+        matches = [m for c in null_groups for m in _assign(c, base)]
+        if len(matches) < MIN_NULL_ASSIGNMENTS:
             return base
-        std = float(np.std(scores, ddof=1))
-        return cls(
-            base.cost_median,
-            base.cost_spread,
-            float(np.mean(scores)),
-            std if std > 0 else 1.0,
-            base.n_costs,
-            len(scores),
-            tuple(scores),
+
+        def mean_std(values: list[float]) -> tuple[float, float]:
+            std = float(np.std(values, ddof=1))
+            return float(np.mean(values)), std if std > 0 else 1.0
+
+        calibrated = dataclasses.replace(
+            base,
+            **dict(zip(("cost_z_mean", "cost_z_std"), mean_std([m.cost_z for m in matches]), strict=True)),
+            **dict(zip(("margin_z_mean", "margin_z_std"), mean_std([m.margin_z for m in matches]), strict=True)),
+            n_assignments=len(matches),
         )
+        return dataclasses.replace(
+            calibrated, scores=tuple(calibrated.score(m.cost_z, m.margin_z) for m in matches)
+        )
+
+    @property
+    def score_mean(self) -> float | None:
+        """Mean score of the null assignments (None without any)."""
+        return float(np.mean(self.scores)) if self.scores else None
+
+    @property
+    def score_std(self) -> float | None:
+        """Standard deviation of the null assignments' scores (None with fewer than two)."""
+        return float(np.std(self.scores, ddof=1)) if len(self.scores) > 1 else None
+
+    def score(self, cost_z: float, margin_z: float) -> float:
+        """``min(cost_q, margin_q)``: the weaker of the two parts, each in null standard deviations."""
+        cost_q = (cost_z - self.cost_z_mean) / self.cost_z_std
+        margin_q = (margin_z - self.margin_z_mean) / self.margin_z_std
+        return min(cost_q, margin_q)
 
     def accepted_fraction(self, threshold: float) -> float | None:
         """Share of the null assignments whose confidence reaches ``threshold`` (None without any)."""
@@ -92,9 +131,10 @@ class NullModel:
             return None
         return float(np.mean([self.confidence(s) >= threshold for s in self.scores]))
 
-    def confidence(self, score: float) -> float:
-        """Phi((score - mu0) / sigma0), in [0, 1]."""
-        return 0.5 * (1.0 + math.erf((score - self.score_mean) / (self.score_std * math.sqrt(2.0))))
+    @staticmethod
+    def confidence(score: float) -> float:
+        """Phi(score), in [0, 1]."""
+        return 0.5 * (1.0 + math.erf(score / math.sqrt(2.0)))
 
 
 @dataclass(frozen=True)
@@ -134,14 +174,28 @@ def min_marginals(costs: np.ndarray, rows: np.ndarray, cols: np.ndarray, alt_cos
     return out
 
 
+def group_spread(costs: np.ndarray, fallback: float) -> float:
+    """The unit of ``margin_z``: the standard deviation of the group's own costs.
+
+    A swap inside a group is priced against how much the costs of THAT group vary (clips of one
+    session are all alike, and their differences are small in the units of cross-group costs);
+    ``fallback`` (s0) where fewer than 3 costs, or all equal, give no spread.
+    """
+    if costs.size < MIN_GROUP_COSTS:
+        return fallback
+    spread = float(np.std(costs, ddof=1))
+    return spread if spread > 0 else fallback
+
+
 def _assign(costs: np.ndarray, null: NullModel) -> list[Match]:
     rows, cols = linear_sum_assignment(costs)
     margins = min_marginals(costs, rows, cols, null.cost_median)
+    unit = group_spread(costs, null.cost_spread)
     out = []
     for r, c, margin in zip(rows.tolist(), cols.tolist(), margins.tolist(), strict=True):
         cost_z = (null.cost_median - float(costs[r, c])) / null.cost_spread
-        margin_z = margin / null.cost_spread
-        score = cost_z + margin_z
+        margin_z = margin / unit
+        score = null.score(cost_z, margin_z)
         out.append(Match(r, c, float(costs[r, c]), margin, cost_z, margin_z, score, null.confidence(score), False))
     return out
 

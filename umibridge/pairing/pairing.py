@@ -435,7 +435,7 @@ class _PairingRun:
                     except PairingInputError:
                         continue
                     costs_at[position] = _cost_matrix(ego_seq, umi_seq, cfg, radius)
-        # In the sampled order, which NullModel.fit's score mean and spread are summed in.
+        # In the sampled order, which NullModel.fit's means and spreads are summed in.
         null_costs = [costs_at[position] for position in sorted(costs_at)]
         if null_costs:
             null = NullModel.fit(null_costs)
@@ -496,6 +496,10 @@ class _PairingRun:
             "null_cost_spread": None if null is None else null.cost_spread,
             "null_score_mean": None if null is None else null.score_mean,
             "null_score_std": None if null is None else null.score_std,
+            "null_cost_z_mean": None if null is None else null.cost_z_mean,
+            "null_cost_z_std": None if null is None else null.cost_z_std,
+            "null_margin_z_mean": None if null is None else null.margin_z_mean,
+            "null_margin_z_std": None if null is None else null.margin_z_std,
             "null_source": null_source,
             "null_accepted_fraction": None if null is None else null.accepted_fraction(cfg.threshold),
             "rejected": reasons,
