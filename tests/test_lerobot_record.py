@@ -84,10 +84,14 @@ def test_lerobot_calibrate_says_the_marvin_needs_none(tmp_path):
 def test_lerobot_rollout_records_a_policy_episode(record_world, tmp_path):
     """LeRobot 0.7.1's policy recording (``lerobot-record --policy.path`` is gone; its successor is rollout).
 
-    Known to fail on 0.7.1: ``build_rollout_context`` keeps only state/action keys ending in ``.pos`` /
-    ``.vel`` (all keys only for LeRobot's own ``SimRobot``), so the Marvin's ``left.dx`` .. ``right.gripper``
-    state is dropped and SmolVLA raises ``KeyError: 'observation.state'``. The test xfails on exactly
-    that and fails on anything else; once LeRobot keeps the state it checks the recorded episode.
+    Known to fail on 0.7.1, by decision (docs/policy.md): ``lerobot/rollout/context.py``,
+    ``build_rollout_context`` lines 575-589, keeps a float observation / action feature only if its key ends
+    in ``.pos`` or ``.vel`` (every key only for LeRobot's own ``SimRobot``), so the Marvin's ``left.dx`` ..
+    ``right.gripper`` state and action are dropped and SmolVLA raises ``KeyError: 'observation.state'``.
+    The Marvin keeps its names: to LeRobot ``.pos`` is an absolute position target that rollout sends back
+    as an action (``return_to_initial_position`` between episodes, position hold), and the Marvin's state is
+    a per-tick relative pose, its action a pose relative to the commanded base. The test xfails on exactly
+    that error and fails on anything else; once LeRobot keeps the state it checks the recorded episode.
     """
     root = tmp_path / "rollout"
     r = lerobot("lerobot-rollout", "--strategy.type=episodic", *SIM, "--robot.image_size=[64,64]",
@@ -96,10 +100,26 @@ def test_lerobot_rollout_records_a_policy_episode(record_world, tmp_path):
                 "--dataset.episode_time_s=1", "--dataset.reset_time_s=0", "--dataset.push_to_hub=false",
                 "--dataset.rgb_encoder.vcodec=h264", "--display_data=false", "--play_sounds=false", cwd=tmp_path)
     if r.returncode != 0 and "KeyError: 'observation.state'" in r.stdout:
-        pytest.xfail("LeRobot 0.7.1 rollout drops state keys not ending in .pos/.vel (docs/policy.md)")
+        pytest.xfail("LeRobot 0.7.1 build_rollout_context (lerobot/rollout/context.py:575-589) drops float "
+                     "state/action keys not ending in .pos/.vel; the Marvin's relative left.dx..right.gripper "
+                     "are not positions (docs/policy.md)")
     assert r.returncode == 0, r.stdout[-4000:]
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("local/rollout_marvin", root=root)
     assert ds.num_episodes == 1 and ds.num_frames > 0
     assert {image_key(c) for c in CAMERA_ROLES} <= set(ds.meta.video_keys)
+
+
+def test_the_upstream_rule_that_drops_the_marvin_keys_is_still_there():
+    """Pins the xfail above to its cause: if LeRobot changes the rule, this fails and the decision is revisited."""
+    import inspect
+
+    from lerobot.rollout.context import build_rollout_context
+
+    from umibridge.robots.marvin.marvin import VECTOR_KEYS
+
+    source = inspect.getsource(build_rollout_context)
+    assert "keep_all = isinstance(robot, SimRobot)" in source
+    assert source.count('keep_all or k.endswith((".pos", ".vel"))') == 2  # observation state and action
+    assert not [k for k in VECTOR_KEYS if k.endswith((".pos", ".vel"))]  # every Marvin state/action key dropped

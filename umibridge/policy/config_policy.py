@@ -10,7 +10,7 @@ from umibridge.policy.data import MixtureConfig
 from umibridge.policy.regularizer import RegularizerConfig
 
 RESUMABLE = frozenset({"out", "steps", "stop_at", "resume", "overwrite", "save_every", "device", "num_workers",
-                       "video_backend", "progress"})
+                       "video_backend", "progress", "wandb"})
 """Fields a ``--resume`` may change (see ``PolicyTrainConfig.resume``); any other change is refused."""
 
 
@@ -98,7 +98,8 @@ class PolicyTrainConfig:
     kill, or a missing ``last.json`` is skipped with a warning; none that loads is an error, never a fresh start).
     The run must keep the checkpoint's settings: a changed field is refused, except :data:`RESUMABLE` ones, which say
     how long and where to run (``steps`` extends the run, the LR schedule then spans the new ``steps``; ``stop_at``,
-    ``save_every``, the device, loader workers, video decoder (both decode bit for bit alike) and progress bar).
+    ``save_every``, the device, loader workers, video decoder (both decode bit for bit alike), progress bar and
+    ``wandb``).
     Those changes are recorded in ``summary.json`` (``resumed.changed``; ``config`` holds the settings now in force)."""
     overwrite: bool = False
     """start a new run in an ``out`` that holds one (metrics, checkpoints, summary or an exported policy), deleting that
@@ -108,6 +109,10 @@ class PolicyTrainConfig:
     = run to ``steps``."""
     progress: bool = True
     """show a tqdm progress bar."""
+    wandb: bool = False
+    """also log every update's record (each loss term, the λs, lr, grad norm) to Weights & Biases, project
+    ``umibridge-policy``; needs the ``wandb`` extra (``pip install 'umibridge[wandb]'``). The API key comes from the
+    environment (``WANDB_API_KEY`` or ``wandb login``), never from the config."""
 
     def __post_init__(self) -> None:
         for name in ("out", "teacher"):
@@ -134,3 +139,18 @@ class PolicyTrainConfig:
             raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if self.video_backend not in (None, "pyav", "torchcodec"):
             raise ConfigError(f"video_backend must be pyav or torchcodec (or unset), got {self.video_backend!r}")
+
+    def check_loggers(self) -> None:
+        """Refuse ``--wandb true`` where the ``wandb`` package is not installed, naming the extra that installs it.
+
+        Not part of ``__post_init__`` (as ``LamTrainConfig.check_loggers``): a run's recorded settings must still
+        rebuild where wandb is not installed. The trainer calls it before it reads or writes anything.
+
+        Raises:
+            ConfigError: ``--wandb`` is on and ``wandb`` is not importable.
+        """
+        import importlib.util
+
+        if self.wandb and importlib.util.find_spec("wandb") is None:
+            raise ConfigError("--wandb true needs the wandb package, which is not installed: "
+                              "pip install 'umibridge[wandb]' (or leave --wandb off)")

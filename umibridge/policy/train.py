@@ -13,7 +13,9 @@ One file, in order: data, model, checkpoint, loop (the config is :mod:`umibridge
   step, config) and ``rng.safetensors`` (torch CPU/CUDA generators). ``--resume`` continues from
   the newest one that loads and reproduces an uninterrupted run exactly (same batches, same noise).
 * Metrics: ``metrics.jsonl`` one record per update, written before each checkpoint (a kill between
-  the two leaves records past the checkpoint, which a resume drops and writes again); ``plots/losses.png``.
+  the two leaves records past the checkpoint, which a resume drops and writes again); ``plots/losses.png``;
+  with ``--wandb true`` each record also goes to Weights & Biases as it is made (rank 0, project
+  ``umibridge-policy``; the ``wandb`` extra, refused by name at start when it is not installed).
 * Artifact: ``<out>/policy``, a plain LeRobot policy folder (no query head, no teacher).
 * Guards (shared with Stage 1, :mod:`umibridge.lam.checkpoint`): an ``out`` holding a run is refused
   without ``--resume`` or ``--overwrite``; ``--resume`` refuses changed settings; the feature cache
@@ -550,6 +552,7 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
         folder and type, whether the regularizer ran, the held-out episodes, the loss PNG, seconds, batch size.
     """
     t0 = time.perf_counter()
+    cfg.check_loggers()  # --wandb without the wandb package: a ConfigError naming its extra, before any I/O
     device = pick_device(cfg.device)
     dist_info = init_distributed(device)
     torch.manual_seed(cfg.seed + dist_info.rank)
@@ -602,6 +605,7 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
     metrics_path = out / "metrics.jsonl"
     records = [r for r in read_jsonl(metrics_path) if r["step"] < start] if start else []
     config = _jsonable(dataclasses.asdict(cfg))
+    wandb_run = start_wandb(cfg, out, config) if dist_info.main else None
 
     # loop
     model.train()
@@ -630,6 +634,8 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
         record = {"step": step - 1, **result.metrics, "grad_norm": float(grad_norm),
                   "lr": optimizer.param_groups[0]["lr"]}
         records.append(record)
+        if wandb_run is not None:
+            wandb_run.log(record, step=record["step"])
         bar.update(1)
         bar.set_postfix(loss=f"{record['loss']:.3f}", L_R=f"{record['loss_R']:.3f}")
         if dist_info.main and (step % cfg.save_every == 0 or step == end):
@@ -638,6 +644,8 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
             atomic_write_text(metrics_path, "".join(json.dumps(r) + "\n" for r in records))
             save_checkpoint(out, step, model, optimizer, scheduler, sampler, config)
     bar.close()
+    if wandb_run is not None:
+        wandb_run.finish()
     elapsed = time.perf_counter() - t_loop
     model.adapter.close()
     summary: dict[str, Any] = {}
@@ -671,6 +679,21 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
     figures["seconds"] = round(time.perf_counter() - t0, 2)
     figures["batch_size"] = cfg.batch_size
     return figures
+
+
+def start_wandb(cfg: PolicyTrainConfig, out: Path, config: dict[str, Any]) -> Any:
+    """The Weights & Biases run of ``--wandb true`` (None when it is off), project ``umibridge-policy``.
+
+    Imported only when asked for: wandb is no dependency (the ``wandb`` extra installs it; ``run`` has checked it
+    imports). The run logs under ``out`` with the run's settings as its config; ``wandb`` reads the API key from
+    the environment (``WANDB_API_KEY``, ``wandb login``'s netrc), none is passed here. A resumed run starts a new
+    W&B run whose records begin at the checkpoint's update.
+    """
+    if not cfg.wandb:
+        return None
+    import wandb
+
+    return wandb.init(project="umibridge-policy", config=config, dir=str(out))
 
 
 def read_summary(out: str | Path) -> dict[str, Any]:
