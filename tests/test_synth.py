@@ -321,3 +321,122 @@ def test_grasp_yaw_follows_an_oriented_object():
     for yaw, want in [(0.3, 0.3), (-0.5, -0.5), (np.pi - 0.2, -0.2), (1.2, MAX_GRASP_YAW)]:
         box = SceneObject("snack", "snack", (0.05, 0.035, 0.03), (1, 1, 1), _flat(0.0, 0.0, yaw))
         assert grasp_yaw(box, rng) == pytest.approx(want)
+
+
+# ----------------------------------------------------------------------------- the study world's nuisances
+TINY_HUMAN_DIGEST = "c3505d42fe116b8918d348baa267423d3cd44adbaf24c92fa70391aa0335eda7"
+""":func:`_human_digest` of the tiny world at seed 0 before the nuisances existed (issue 35). Change it only
+when the human side of the world is changed on purpose."""
+
+
+def _human_digest(raw: Path) -> str:
+    """sha256 of the EgoDex and UMI side of a world: ground-truth arrays, EgoDex hdf5s, UMI zip members, index rows."""
+    h = hashlib.sha256()
+    rows = [r for r in read_ground_truth(raw).episodes if r["source"] != "marvin"]  # robot: not this pin's business
+    for r in rows:
+        with np.load(raw / "ground_truth" / r["arrays"], allow_pickle=False) as z:
+            for k in sorted(z.files):
+                h.update(k.encode() + z[k].tobytes())
+    for p in sorted(raw.glob("egodex/**/*.hdf5")):
+        with h5py.File(p, "r") as f:
+            f.visititems(lambda name, obj: h.update(name.encode() + (
+                obj[()].tobytes() if isinstance(obj, h5py.Dataset) and obj.dtype.kind != "O" else b"")))
+    for p in sorted(raw.glob("hifi_umi/**/*.zip")):
+        with zipfile.ZipFile(p) as z:
+            for n in sorted(z.namelist()):
+                h.update(n.encode() + z.read(n))
+    h.update(json.dumps(rows, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def test_default_worlds_are_unchanged_by_the_nuisances(raw):
+    """Nuisances off (every preset but ``study``): the tiny world's human side is byte for byte as before."""
+    assert _human_digest(raw) == TINY_HUMAN_DIGEST
+    assert not any("nuisance" in r for r in read_ground_truth(raw).episodes)
+
+
+def test_only_the_study_preset_has_nuisances():
+    from umibridge.synth.config_synth import PRESETS, STUDY_NUISANCES, Nuisances
+    from umibridge.synth.world import plan_world
+
+    assert {name for name, p in PRESETS.items() if p.nuisance.active} == {"study"}
+    assert PRESETS["study"].nuisance == STUDY_NUISANCES and not Nuisances().active
+    assert not any("side_takes" in s for s in plan_world(PRESETS["tiny"], 0)["sessions"])
+
+
+def test_study_nuisances_are_per_operator_and_per_side():
+    import dataclasses
+
+    from umibridge.synth import sources as src
+    from umibridge.synth.config_synth import PRESETS, STUDY_NUISANCES
+    from umibridge.synth.world import plan_world
+
+    preset = dataclasses.replace(PRESETS["tiny"], pair_sessions=4, nuisance=STUDY_NUISANCES)
+    plain = plan_world(PRESETS["tiny"], 0)["sessions"]
+    study = plan_world(preset, 0)["sessions"]
+    assert study[0]["takes"][0].plan.duration == plain[0]["takes"][0].plan.duration  # the same scripts
+    assert study[0]["takes"][0].style.ball_speed == pytest.approx(1.6 * plain[0]["takes"][0].style.ball_speed)
+    traits = {}
+    for sess in study:
+        ego, umi = sess["side_takes"]["ego"], sess["side_takes"]["umi"]
+        assert set(ego) == set(sess["ego"]) and set(umi) == set(sess["umi"])
+        for take in [*ego.values(), *umi.values()]:
+            traits.setdefault(sess["operator"], take.nuisance["operator_traits"])
+            assert take.nuisance["operator_traits"] == traits[sess["operator"]]  # one operator, one head
+        for j in set(ego) & set(umi):
+            e, u = ego[j], umi[j]
+            assert e.head == dataclasses.replace(u.head, glance_phase=e.head.glance_phase)
+            assert e.style.background != u.style.background and e.style.ball_speed == u.style.ball_speed
+            assert e.colors != u.colors and set(u.looks) == {"right_wrist", "left_wrist", "head"}
+            assert u.looks["right_wrist"].blur > 0 and u.looks["head"].blur == 0 and set(e.looks) == {"head"}
+            t = np.linspace(0, 5, 50)
+            dev = [np.linalg.norm(src._head_pose(e, x)[:3, 3] - src._head_pose(dataclasses.replace(e, head=None), x)
+                                  [:3, 3]) for x in t]
+            assert max(dev) > 0.005  # the operator's own head motion on top of the common sway
+    assert len({json.dumps(v, sort_keys=True) for v in traits.values()}) == len(traits) > 1
+
+
+def test_sensor_look():
+    from umibridge.synth.camera import SensorLook
+
+    img = np.random.default_rng(0).integers(0, 256, (32, 48, 3), dtype=np.uint8)
+    assert np.array_equal(SensorLook().apply(img, 0.3, 7), img)  # the identity look changes no byte
+    look = SensorLook(gain=1.2, white_balance=(1.0, 0.9, 1.1), drift=0.1, drift_hz=0.2, blur=1.0, noise=5.0, seed=3)
+    a, b = look.apply(img, 1.0, 4), look.apply(img, 1.0, 5)
+    assert np.array_equal(a, look.apply(img, 1.0, 4)) and not np.array_equal(a, b)  # noise by (seed, frame)
+    assert look.gain_at(np.array([0.0, 1.25]))[1] == pytest.approx(1.2 * 1.1)
+    assert json.loads(json.dumps(look.record()))["white_balance"] == [1.0, 0.9, 1.1]
+
+
+def test_study_world_records_its_nuisances(tmp_path, monkeypatch):
+    """A one-session world with the study's nuisances: every episode's ground truth names them."""
+    import dataclasses
+
+    import umibridge.synth.config_synth as cfg
+    import umibridge.synth.world as world
+
+    preset = cfg.ScalePreset(pair_sessions=1, takes=(1, 1), extra_take_prob=0.0, unpaired_ego=0,
+                             distractor_sessions=0, marvin_episodes=0, idle_prob=0.0, tempo=0.3,
+                             nuisance=cfg.STUDY_NUISANCES)
+    monkeypatch.setitem(world.PRESETS, "test_study", preset)
+    monkeypatch.setitem(cfg.PRESETS, "test_study", preset)
+    out = tmp_path / "raw"
+    _synth(out, scale="test_study", seed=0)
+    truth = read_ground_truth(out)
+    rows = {r["source"]: r for r in truth.episodes}
+    assert set(rows) == {"egodex", "hifi_umi"}
+    ego, umi = rows["egodex"], rows["hifi_umi"]
+    assert ego["nuisance"]["side"] == "ego" and umi["nuisance"]["side"] == "umi"
+    assert ego["nuisance"]["operator_traits"] == umi["nuisance"]["operator_traits"]
+    assert umi["nuisance"]["scene_relight"] and ego["nuisance"]["scene_relight"] is None
+    assert set(umi["nuisance"]["views"]) == {"right_wrist", "left_wrist", "head"}
+    assert umi["nuisance"]["head"]["amp"] == ego["nuisance"]["head"]["amp"] > 0
+    for row, views in ((ego, ["head"]), (umi, ["right_wrist", "left_wrist", "head"])):
+        a = truth.arrays(row)
+        n = row["n_frames"]
+        assert a["T_head"].shape == (n, 4, 4) and a["head_deviation"].shape == (n, 6)
+        assert a["exposure_gain"].shape == (n, len(views)) and a["exposure_views"].tolist() == views
+        assert np.ptp(a["exposure_gain"], 0).max() > 0  # auto-exposure drifts
+    with h5py.File(out / ego["path"], "r") as f:  # the head camera the EgoDex file records is the swaying one
+        np.testing.assert_allclose(f["transforms/camera"][()], truth.arrays(ego)["T_head"], atol=1e-5)
+    assert dataclasses.asdict(preset)["nuisance"]["head_sway"] == 0.03

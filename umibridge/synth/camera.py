@@ -5,12 +5,16 @@ The fisheye model is OpenCV's ``cv2.fisheye`` (equidistant Kannala-Brandt, 4 coe
 ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``, with theta measured
 from the optical axis through ``atan2`` so points beyond 90 degrees still project (as a GoPro
 sees them); for points in front of the camera it equals ``cv2.fisheye.projectPoints``.
+
+:class:`SensorLook` is what one camera does to its image after the optics: blur, exposure, white
+balance, auto-exposure drift and sensor noise (the ``study`` world's view-specific nuisances).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
+import cv2
 import numpy as np
 
 
@@ -93,3 +97,49 @@ def wrist_fisheye(size: int = 224) -> FisheyeCamera:
     f = 72.0 * size / 224
     return FisheyeCamera(np.array([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]]),
                          np.array([0.04, -0.012, 0.002, 0.0]), size, size)
+
+
+@dataclass(frozen=True)
+class SensorLook:
+    """One camera's image pipeline for one episode: blur, exposure (with drift), white balance and noise.
+
+    Applied in that order to the rendered frame (optics, then gain, then sensor noise). The noise of
+    frame ``i`` is drawn from ``(seed, i)`` (``cv2.setRNGSeed``), so a frame's bytes depend on nothing
+    but the look and ``i``.
+    """
+
+    gain: float = 1.0
+    """exposure multiplier (2 ** stops)."""
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """per-channel (RGB) gain."""
+    drift: float = 0.0
+    """auto-exposure drift: the gain times ``1 + drift * sin(2 pi drift_hz t + drift_phase)``."""
+    drift_hz: float = 0.0
+    drift_phase: float = 0.0
+    blur: float = 0.0
+    """Gaussian blur sigma (px); 0: none."""
+    noise: float = 0.0
+    """per-pixel Gaussian noise std (8-bit levels); 0: none."""
+    seed: int = 0
+
+    def gain_at(self, t: np.ndarray | float) -> np.ndarray:
+        """The exposure gain at episode times ``t`` (s), white balance excluded."""
+        t = np.asarray(t, float)
+        return self.gain * (1.0 + self.drift * np.sin(2 * np.pi * self.drift_hz * t + self.drift_phase))
+
+    def apply(self, img: np.ndarray, t: float, frame: int) -> np.ndarray:
+        """``img`` (H,W,3) uint8 as this camera records it at time ``t`` (frame ``frame``)."""
+        x = img.astype(np.float32)
+        if self.blur > 0:
+            x = cv2.GaussianBlur(x, (0, 0), self.blur)
+        x *= (float(self.gain_at(t)) * np.asarray(self.white_balance, np.float32)).astype(np.float32)
+        if self.noise > 0:  # OpenCV's (thread-local) generator: twice as fast as numpy's here
+            noise = np.empty_like(x)
+            cv2.setRNGSeed((self.seed * 1_000_003 + frame) % (1 << 31))
+            cv2.randn(noise, 0.0, self.noise)
+            x += noise
+        return (np.clip(x, 0, 255, out=x) + 0.5).astype(np.uint8)
+
+    def record(self) -> dict:
+        """The look as plain JSON values (ground truth)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}

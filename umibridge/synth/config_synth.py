@@ -10,6 +10,46 @@ from umibridge.executors import ExecutorConfig, available_cores
 
 
 @dataclass(frozen=True)
+class Nuisances:
+    """Nuisances that let the Stage 1 variants differ (docs/lam.md "The study world's nuisances").
+
+    The defaults turn every one off: a world drawn with them is byte-identical to one drawn before they
+    existed (no extra random draw, no image post-processing). Only the ``study`` preset sets them.
+    """
+
+    head_sway: float = 0.0
+    """m: amplitude of the extra, operator-dependent head ego-motion (eye translation; the gaze target moves 1.5x
+    as far). Each operator scales it by 0.3-1.7 and its frequencies by 0.6-1.8."""
+    head_glance: float = 0.0
+    """m: lateral gaze shift of an operator's glances (a smooth square wave of operator-dependent period 2.5-6 s
+    and depth 0-1x)."""
+    operator_height: float = 0.0
+    """m: half range of an operator's eye-height offset (and of half as much lean forward or back)."""
+    distractor_motion: float = 1.0
+    """speed multiplier of the ball, the fan and the screen's colour changes (1 = as sampled)."""
+    wrist_blur: float = 0.0
+    """px: the largest Gaussian blur sigma of a wrist fisheye episode (each draws 0.35-1x of it; heads are sharp)."""
+    sensor_noise: float = 0.0
+    """8-bit levels: the largest per-pixel Gaussian noise std of a wrist episode (0.5-1x; head views 0.4x)."""
+    exposure: float = 0.0
+    """stops: half range of a per-episode, per-view exposure offset; auto-exposure also drifts by up to
+    ``0.25 * exposure`` (fraction) at 0.05-0.3 Hz."""
+    white_balance: float = 0.0
+    """half range of a per-episode, per-view gain of each colour channel (fraction)."""
+    side_gap: float = 0.0
+    """fraction: every UMI-side recording relights the table and floor (gain and per-channel tint up to this much)
+    and repaints the wall (each channel shifted by up to this much): the ego↔UMI scene gap."""
+    appearance: bool = False
+    """per-operator skin tone and sleeve on the bare-hand side; on the UMI side the operator wears a glove and
+    another sleeve."""
+
+    @property
+    def active(self) -> bool:
+        """Whether any nuisance is on (off: nothing is drawn or recorded for them)."""
+        return self != Nuisances()
+
+
+@dataclass(frozen=True)
 class ScalePreset:
     """How much world to generate."""
 
@@ -32,7 +72,14 @@ class ScalePreset:
     """multiplier of every scripted segment duration (tiny runs faster)."""
     ego_size: tuple[int, int] = (384, 216)
     """EgoDex frame (width, height), 16:9."""
+    nuisance: Nuisances = Nuisances()
+    """action-irrelevant, view-specific and ego↔UMI nuisances (all off except in ``study``)."""
 
+
+STUDY_NUISANCES = Nuisances(head_sway=0.03, head_glance=0.08, operator_height=0.06, distractor_motion=1.6,
+                             wrist_blur=1.5, sensor_noise=6.0, exposure=0.5, white_balance=0.08, side_gap=0.25,
+                             appearance=True)
+"""The ``study`` preset's nuisances (docs/lam.md "The study world's nuisances")."""
 
 PRESETS: dict[str, ScalePreset] = {
     # A few episodes per source: the whole generate runs in seconds on 2 cores (tests use it).
@@ -43,8 +90,10 @@ PRESETS: dict[str, ScalePreset] = {
                          marvin_episodes=10, idle_prob=0.2, tempo=0.8),
     # The Stage 1 ablation study's world (`umibridge study stage1-ablation`): ~180 UMI episodes, ~170
     # true ego-UMI pairs (an EH pool of several hundred held-out samples), no robot episodes.
+    # Its nuisances (STUDY_NUISANCES) give the variants something to differ on: head ego-motion that
+    # differs between operators, faster distractors, per-view blur/noise/exposure, and an ego-UMI gap.
     "study": ScalePreset(pair_sessions=60, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=30, distractor_sessions=10,
-                         marvin_episodes=0, idle_prob=0.2, tempo=0.8),
+                         marvin_episodes=0, idle_prob=0.2, tempo=0.8, nuisance=STUDY_NUISANCES),
     # Documents paper-scale counts (EgoDex-like thousands of clips, hundreds of UMI sessions);
     # never run in tests, hours on a workstation.
     "full": ScalePreset(pair_sessions=400, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=3000,

@@ -23,6 +23,12 @@ GOPRO = (0.1, 0.1, 0.11)
 ROBOT_LINK = (0.85, 0.86, 0.88)
 ROBOT_DARK = (0.16, 0.17, 0.2)
 WRIST_CAM_GROUP = {"left": 1, "right": 2}
+# Appearance variants of the study world (``Nuisances.appearance``): skin tones of the bare hands,
+# sleeves, and the gloves UMI operators wear. Only :func:`recolor` uses them; the defaults above stay.
+SKIN_TONES = ((0.93, 0.72, 0.58), (0.80, 0.58, 0.42), (0.62, 0.42, 0.30), (0.45, 0.30, 0.22), (0.96, 0.80, 0.70))
+SLEEVES = ((0.25, 0.3, 0.45), (0.55, 0.15, 0.15), (0.2, 0.45, 0.25), (0.85, 0.85, 0.82), (0.12, 0.12, 0.14),
+           (0.6, 0.5, 0.3))
+GLOVES = ((0.15, 0.25, 0.75), (0.1, 0.1, 0.12), (0.9, 0.9, 0.9), (0.35, 0.65, 0.35))
 
 # Wrist GoPro mount in the TCP frame: above the fingers (TCP +x), behind the fingertips, looking
 # along the approach axis tilted 12 deg towards the fingers so both appear at the image bottom.
@@ -69,6 +75,16 @@ def add_umi(mesh: Mesh, T_tcp: np.ndarray, width: float, side: str) -> None:
     wrist = _t(T_tcp, [-0.09, 0.0, -0.19])
     mesh.segment(grip, wrist, 0.045, SKIN)
     mesh.segment(wrist, elbow(SHOULDER[side], wrist, side), 0.06, SLEEVE[side])
+
+
+def recolor(mesh: Mesh, colors: dict[tuple[float, float, float], tuple[float, float, float]]) -> None:
+    """Repaint ``mesh``'s faces of each colour key (e.g. :data:`SKIN`, :data:`SLEEVE`) with its value, in place.
+
+    The hand and UMI meshes are drawn in the module colours; a per-operator look is a repaint of those
+    colours, which no scene, object or robot part uses.
+    """
+    if colors:
+        mesh.colors = [colors.get(c, c) for c in mesh.colors]
 
 
 def add_robot(mesh: Mesh, T_tcp: np.ndarray, width: float, side: str, shoulder: np.ndarray) -> None:

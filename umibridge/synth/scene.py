@@ -8,7 +8,7 @@ arms did: a bouncing ball, a rotating fan disc and a flickering screen.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -57,6 +57,25 @@ class SceneStyle:
             float(rng.uniform(0.8, 1.6)), float(side * 0.36), float(rng.uniform(2.0, 6.0) * rng.choice([-1, 1])),
             float(-side * 0.34), float(rng.uniform(0.25, 0.6)), int(rng.integers(1 << 30)),
         )
+
+    def with_motion(self, speed: float) -> SceneStyle:
+        """The same scene with its distractors ``speed`` times as fast (ball, fan, screen changes); 1: itself."""
+        if speed == 1.0:
+            return self
+        return replace(self, ball_speed=self.ball_speed * speed, ball_bounce_hz=self.ball_bounce_hz * speed,
+                       fan_omega=self.fan_omega * speed, screen_period=self.screen_period / speed)
+
+    def relit(self, gain: float, tint: np.ndarray, wall_shift: np.ndarray) -> SceneStyle:
+        """The same scene under other light: table and floor colours times ``gain * tint`` (3,), the wall shifted.
+
+        The objects, arms and distractors keep their colours (they are not part of the style's palette).
+        """
+        def lit(c):
+            return tuple(float(v) for v in np.clip(np.asarray(c) * gain * np.asarray(tint), 0.0, 1.0))
+
+        wall = tuple(float(v) for v in np.clip(np.asarray(self.background) + np.asarray(wall_shift), 0.0, 1.0))
+        return replace(self, table_light=lit(self.table_light), table_dark=lit(self.table_dark),
+                       floor=lit(self.floor), background=wall)
 
     # ------------------------------------------------------------------ distractor states
     def ball(self, t: np.ndarray) -> np.ndarray:

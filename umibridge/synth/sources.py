@@ -12,7 +12,7 @@ import contextlib
 import os
 import sys
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +24,7 @@ from umibridge.geometry import ARM_ORDER, make_pose, matrix_to_rotvec
 from umibridge.io import sha256_file
 from umibridge.robots.marvin.kinematics import IKFailure
 from umibridge.synth import embodiment as emb
-from umibridge.synth.camera import PinholeCamera, head_camera, look_at, wrist_fisheye
+from umibridge.synth.camera import PinholeCamera, SensorLook, head_camera, look_at, wrist_fisheye
 from umibridge.synth.render import (
     HEAD_TARGET,
     T_BODY_TABLE,
@@ -39,22 +39,88 @@ from umibridge.synth.tasks import TaskPlan, TimeWarp
 Sampler = Callable[[str, str, int, np.ndarray], None]  # contact-sheet hook: (source, view, frame, image)
 
 
+@dataclass(frozen=True)
+class HeadMotion:
+    """An operator's own head ego-motion on top of the common ~1 cm sway (the study world's nuisance).
+
+    ``amp`` (m) sways the eye (the gaze target 1.5x as far) at ``hz`` times the base frequencies;
+    glances shift the gaze target sideways by ``glance`` m, a smooth square wave of period
+    ``glance_period`` s; ``dz``/``dx`` are the operator's eye height and lean offsets.
+    """
+
+    amp: float
+    hz: float
+    glance: float
+    glance_period: float
+    glance_phase: float
+    dz: float
+    dx: float
+
+
 @dataclass
 class Take:
-    """One scripted take: its plan (layout + keyframes), scene and labels."""
+    """One scripted take: its plan (layout + keyframes), scene and labels.
+
+    The optional nuisance fields (None: today's world) are set per recording side by the world's
+    planner: ``head`` the operator's head motion, ``looks`` a :class:`SensorLook` per view name, ``colors``
+    a repaint of the hand/UMI colours (:func:`~umibridge.synth.embodiment.recolor`) and ``nuisance`` the
+    JSON record of them all for the ground truth.
+    """
 
     plan: TaskPlan
     style: SceneStyle
     take: str
     sway_phase: float
+    head: HeadMotion | None = None
+    looks: dict[str, SensorLook] | None = None
+    colors: dict[tuple, tuple] | None = None
+    nuisance: dict | None = None
 
 
 def _head_pose(take: Take, t: float) -> np.ndarray:
-    """A person's head camera in the table frame, swaying ~1 cm / ~1 deg while they work."""
+    """A person's head camera in the table frame, swaying ~1 cm / ~1 deg while they work (plus ``take.head``)."""
     ph = take.sway_phase
     eye = emb.HEAD_EYE + 0.01 * np.array([np.sin(0.9 * t + ph), np.sin(1.3 * t + 2 * ph), 0.5 * np.sin(0.7 * t)])
     tgt = HEAD_TARGET + 0.015 * np.array([np.sin(0.6 * t + ph), np.sin(0.8 * t + 3 * ph), 0.0])
+    h = take.head
+    if h is not None:
+        f = h.hz
+        eye = eye + np.array([h.dx, 0.0, h.dz]) + h.amp * np.array(
+            [np.sin(1.1 * f * t + 2 * ph), np.sin(1.7 * f * t + ph), 0.4 * np.sin(0.8 * f * t + 3 * ph)])
+        glance = h.glance * np.tanh(3.0 * np.sin(2 * np.pi * t / h.glance_period + h.glance_phase)) / np.tanh(3.0)
+        tgt = tgt + 1.5 * h.amp * np.array([np.sin(0.7 * f * t + ph), np.sin(0.9 * f * t + 2 * ph), 0.0]) + \
+            np.array([0.0, glance, 0.0])
     return look_at(eye, tgt)
+
+
+def _look(take: Take, view: str, img: np.ndarray, t: float, i: int) -> np.ndarray:
+    """``img`` through the take's camera look of ``view`` (unchanged without one)."""
+    if take.looks is None or view not in take.looks:
+        return img
+    return take.looks[view].apply(img, t, i)
+
+
+def _nuisance_arrays(take: Take, t: np.ndarray, T_frame_table: np.ndarray, views: list[str]) -> dict:
+    """Per-frame nuisance ground truth: the head camera pose, its deviation from the still head, exposure gains."""
+    T_head = np.stack([_head_pose(take, float(ti)) for ti in t])
+    still = look_at(emb.HEAD_EYE, HEAD_TARGET)
+    dev_t = T_head[:, :3, 3] - still[:3, 3]
+    dev_r = matrix_to_rotvec(np.einsum("ji,njk->nik", still[:3, :3], T_head[:, :3, :3]))
+    looks = take.looks or {}
+    gains = [looks[v].gain_at(t) if v in looks else np.ones_like(t) for v in views]
+    return {"T_head": (T_frame_table @ T_head).astype(np.float64),
+            "head_deviation": np.concatenate([dev_t, dev_r], 1).astype(np.float64),
+            "exposure_gain": np.stack(gains, 1).astype(np.float64), "exposure_views": np.array(views)}
+
+
+def nuisance_record(take: Take) -> dict:
+    """The take's nuisance parameters as JSON values (``index.json``'s ``nuisance``)."""
+    rec = dict(take.nuisance or {})
+    if take.head is not None:
+        rec["head"] = asdict(take.head)
+    if take.looks is not None:
+        rec["views"] = {v: look.record() for v, look in take.looks.items()}
+    return rec
 
 
 def _state(take: Take, u: float, T: dict[str, np.ndarray], w: dict[str, float]):
@@ -97,8 +163,10 @@ def write_egodex(hdf5: Path, mp4: Path, take: Take, warp: TimeWarp, *, size: tup
             T_head = _head_pose(take, t[i])
             joints.update(emb.body_joints(T_head[:3, 3]))
             poses, wipe = _state(take, u[i], T, w)
-            img = world.render(world.mesh(t[i], "hand", T, w, poses, hand_joints=joints, wipe=wipe),
-                               {"ego": (cam, T_head, -1)})["ego"]
+            mesh = world.mesh(t[i], "hand", T, w, poses, hand_joints=joints, wipe=wipe)
+            if take.colors:
+                emb.recolor(mesh, take.colors)
+            img = _look(take, "head", world.render(mesh, {"ego": (cam, T_head, -1)})["ego"], t[i], i)
             # OpenCV camera axes (x right, y down, z forward), as the real files: Apple's reprojection code
             # projects inv(T_camera) @ T_joint with K and no axis flip (a z-backwards camera puts every hand behind it).
             tf["camera"][i] = T_world_table @ T_head
@@ -116,7 +184,10 @@ def write_egodex(hdf5: Path, mp4: Path, take: Take, warp: TimeWarp, *, size: tup
         conf = {k: base[:, j] for j, k in enumerate(egx.EGODEX_JOINTS)}
     egx.write_egodex_hdf5(hdf5, tf, K, attrs, conf)
     tcp_world = {a: tf[f"{a}Hand"] for a in ARM_ORDER}
-    return _gt(t, tcp_world, arms, take.style, T_world_table, take.plan.idle_arms)
+    gt = _gt(t, tcp_world, arms, take.style, T_world_table, take.plan.idle_arms)
+    if take.nuisance is not None:
+        gt.update(_nuisance_arrays(take, t, T_world_table, ["head"]))
+    return gt
 
 
 def _gt(t: np.ndarray, T: dict[str, np.ndarray], arms, style: SceneStyle, T_frame_table: np.ndarray,
@@ -150,11 +221,15 @@ def write_umi_session(path: Path, takes: list[tuple[Take, TimeWarp]], sample: Sa
                 w = {a: float(arms[a][1][i]) for a in ARM_ORDER}
                 poses, wipe = _state(take, u[i], T, w)
                 mesh = world.mesh(t[i], "umi", T, w, poses, wipe=wipe)
+                if take.colors:
+                    emb.recolor(mesh, take.colors)
                 v = world.render(mesh, {
                     "right_wrist": (fish, T["right"] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP["right"]),
                     "left_wrist": (fish, T["left"] @ emb.T_TCP_CAM, emb.WRIST_CAM_GROUP["left"]),
                     "head": (head, _head_pose(take, t[i]), -1),
                 })
+                if take.looks is not None:
+                    v = {view: _look(take, view, img, t[i], i) for view, img in v.items()}
                 writer.write_frame([v["right_wrist"], v["left_wrist"], v["head"]])
                 if sample is not None and k == 0:
                     for view, img in v.items():
@@ -169,7 +244,10 @@ def write_umi_session(path: Path, takes: list[tuple[Take, TimeWarp]], sample: Sa
                 low[f"{k}_demo_start_pose"] = np.broadcast_to(pose6[0], pose6.shape)
                 low[f"{k}_demo_end_pose"] = np.broadcast_to(pose6[-1], pose6.shape)
             writer.end_episode(low)
-            gts.append(_gt(t, {a: arms[a][0] for a in ARM_ORDER}, arms, take.style, np.eye(4), take.plan.idle_arms))
+            gt = _gt(t, {a: arms[a][0] for a in ARM_ORDER}, arms, take.style, np.eye(4), take.plan.idle_arms)
+            if take.nuisance is not None:
+                gt.update(_nuisance_arrays(take, t, np.eye(4), ["right_wrist", "left_wrist", "head"]))
+            gts.append(gt)
     return gts
 
 

@@ -8,6 +8,11 @@ Some sessions have one extra unmatched take on one side. DISTRACTOR sessions sha
 session's scene and task label but another operator, on one side only: same label, not a pair.
 UNPAIRED EgoDex clips (``egodex/part1``) come from other scenes. Marvin episodes use real
 pymarvin IK of the same kind of scripted TCP paths.
+
+A preset's :class:`~umibridge.synth.config_synth.Nuisances` (on only in ``study``) are drawn from
+their own random streams after the plan, so a world without them draws exactly what it always did:
+per operator a head motion, height and look; per recording side of a session the UMI side's relit
+scene, glove and sleeve; per episode and view a camera look (docs/lam.md "The study world's nuisances").
 """
 
 from __future__ import annotations
@@ -30,8 +35,10 @@ from umibridge.formats.egodex import EGODEX_FPS
 from umibridge.formats.umi_zarr import UMI_FPS, write_umi_meta
 from umibridge.io import atomic_path, atomic_write_bytes, atomic_write_json, read_json, sha256_file, sha256_tree
 from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics, default_kinematics_config
+from umibridge.synth import embodiment as emb
 from umibridge.synth import sources as src
-from umibridge.synth.config_synth import PRESETS, ScalePreset, SynthConfig
+from umibridge.synth.camera import SensorLook
+from umibridge.synth.config_synth import PRESETS, Nuisances, ScalePreset, SynthConfig
 from umibridge.synth.ground_truth import GroundTruthError, read_ground_truth
 from umibridge.synth.scene import DISTRACTOR_NAMES, SceneStyle
 from umibridge.synth.tasks import TASKS, OperatorStyle, TimeWarp, plan_task, sample_layout
@@ -43,9 +50,12 @@ JOBS_DIR = ".jobs"  # per-job records inside the temporary world, merged and del
 IK_ATTEMPTS = 24  # probed: 3/8 to 8/8 random layouts per task are reachable along the whole path
 ROBOT_MIN_TEMPO = 0.8  # teleoperated robots move slower than hands: keeps joint speeds realistic
 # Robot episodes are slowed down until their peaks stay below these (well under the deploy safety caps
-# of 1.5 rad/s and 0.5 m/s, and the config's 3.14 rad/s joint limit): at tempo 0.8 the stain-wiping
-# script reached 4.1 rad/s and 0.72 m/s, which a replay on the real robot must reject.
-ROBOT_MAX_JOINT_SPEED = 1.2  # rad/s
+# of 1.5 rad/s and 0.5 m/s): at tempo 0.8 the stain-wiping script reached 4.1 rad/s and 0.72 m/s, which a
+# replay on the real robot must reject. The joint cap sits under what the arms are configured to reach,
+# velocity_ratio 30 % of the 3.14 rad/s joint limit = 0.94 rad/s: at 1.2 rad/s the simulated arms fell
+# behind their commands by over 2 cm (re-anchored relative actions, then TCP-speed rejections) about once
+# per scripted rollout, and a policy trained on such episodes asks for motions the arm cannot make.
+ROBOT_MAX_JOINT_SPEED = 0.8  # rad/s
 ROBOT_MAX_TCP_SPEED = 0.3  # m/s
 
 
@@ -150,6 +160,72 @@ def _take(task: str, style: SceneStyle, op: OperatorStyle, preset: ScalePreset, 
     return src.Take(plan, style, name, float(rng.uniform(0, 2 * np.pi)))
 
 
+def _style(scene: str, rng: np.random.Generator, preset: ScalePreset) -> SceneStyle:
+    """A human-side scene: sampled, its distractors sped up by the preset's ``distractor_motion``."""
+    return SceneStyle.sample(scene, rng).with_motion(preset.nuisance.distractor_motion)
+
+
+def _operator_traits(nz: Nuisances, seed: int, operator: str) -> dict[str, float | int]:
+    """One operator's own head motion, height and look, the same in every session of theirs."""
+    rng = _rng(seed, 6, int(operator.removeprefix("op")))
+    u = rng.uniform
+    return {"sway": float(u(0.3, 1.7)), "hz": float(u(0.6, 1.8)), "glance": float(u(0.0, 1.0)),
+            "glance_period": float(u(2.5, 6.0)), "height": float(u(-1, 1) * nz.operator_height),
+            "lean": float(u(-0.5, 0.5) * nz.operator_height), "skin": int(rng.integers(len(emb.SKIN_TONES))),
+            "sleeve": int(rng.integers(len(emb.SLEEVES)))}
+
+
+def _sensor_look(nz: Nuisances, rng: np.random.Generator, wrist: bool) -> SensorLook:
+    """One view's camera look for one episode (every value drawn, whichever nuisances are on)."""
+    stops, wb = rng.uniform(-1, 1), 1.0 + nz.white_balance * rng.uniform(-1, 1, 3)
+    drift, drift_hz, phase = rng.uniform(0, 0.25) * nz.exposure, rng.uniform(0.05, 0.3), rng.uniform(0, 2 * np.pi)
+    blur, noise, seed = rng.uniform(0.35, 1.0), rng.uniform(0.5, 1.0), int(rng.integers(1 << 31))
+    return SensorLook(gain=float(2.0 ** (stops * nz.exposure)), white_balance=tuple(float(v) for v in wb),
+                      drift=float(drift), drift_hz=float(drift_hz), drift_phase=float(phase),
+                      blur=float(blur * nz.wrist_blur) if wrist else 0.0,
+                      noise=float(noise * nz.sensor_noise * (1.0 if wrist else 0.4)), seed=seed)
+
+
+def _plan_nuisance(sess: dict[str, Any], nz: Nuisances, seed: int, n: int) -> None:
+    """The session's takes as each side records them (``sess["side_takes"][side][j]``), with their nuisances."""
+    rng = _rng(seed, 5, n)
+    op = _operator_traits(nz, seed, sess["operator"])
+    g = nz.side_gap
+    relight = {"gain": float(1.0 + g * rng.uniform(-1, 1)), "tint": (1.0 + 0.5 * g * rng.uniform(-1, 1, 3)).tolist(),
+               "wall_shift": (0.4 * g * rng.uniform(-1, 1, 3)).tolist()}
+    glove, umi_sleeve = int(rng.integers(len(emb.GLOVES))), int(rng.integers(1, len(emb.SLEEVES)))
+    looks_on = any((nz.exposure, nz.white_balance, nz.wrist_blur, nz.sensor_noise))
+    head_on = any((nz.head_sway, nz.head_glance, nz.operator_height))
+    sleeve = {"ego": emb.SLEEVES[op["sleeve"]], "umi": emb.SLEEVES[(op["sleeve"] + umi_sleeve) % len(emb.SLEEVES)]}
+    hand = {"ego": emb.SKIN_TONES[op["skin"]], "umi": emb.GLOVES[glove]}
+    sess["side_takes"] = {}
+    for side in ("ego", "umi"):
+        views = ["head"] if side == "ego" else ["right_wrist", "left_wrist", "head"]
+        colors = {emb.SKIN: hand[side], emb.SLEEVE["left"]: sleeve[side]} if nz.appearance else None
+        out = {}
+        for j in sess[side]:
+            take = sess["takes"][j]
+            glance_phase = float(rng.uniform(0, 2 * np.pi))
+            looks = {v: _sensor_look(nz, rng, v.endswith("wrist")) for v in views}
+            head = src.HeadMotion(nz.head_sway * op["sway"], op["hz"], nz.head_glance * op["glance"],
+                                  op["glance_period"], glance_phase, op["height"], op["lean"])
+            style = take.style
+            if side == "umi" and g > 0:
+                style = style.relit(relight["gain"], np.array(relight["tint"]), np.array(relight["wall_shift"]))
+            record = {"side": side, "operator_traits": op, "distractor_motion": nz.distractor_motion,
+                      "scene_relight": relight if side == "umi" and g > 0 else None,
+                      "hand_color": list(hand[side]) if nz.appearance else None,
+                      "sleeve_color": list(sleeve[side]) if nz.appearance else None}
+            out[j] = dataclasses.replace(take, style=style, head=head if head_on else None,
+                                         looks=looks if looks_on else None, colors=colors, nuisance=record)
+        sess["side_takes"][side] = out
+
+
+def _side_take(sess: dict[str, Any], side: str, j: int) -> src.Take:
+    """Take ``j`` of ``sess`` as ``side`` ("ego" | "umi") records it (with its nuisances, if any)."""
+    return sess.get("side_takes", {}).get(side, {}).get(j, sess["takes"][j])
+
+
 def plan_world(preset: ScalePreset, seed: int) -> dict[str, list[dict[str, Any]]]:
     """Session plans (labels, takes and which side each take goes to) - cheap, no rendering."""
     sessions = []
@@ -159,7 +235,7 @@ def plan_world(preset: ScalePreset, seed: int) -> dict[str, list[dict[str, Any]]
         task = PAIR_TASKS[s % len(PAIR_TASKS)]
         scene, op = f"scene{n_scene:02d}", f"op{s % 4:02d}"
         n_scene += 1
-        style, opst = SceneStyle.sample(scene, rng), OperatorStyle.sample(rng)
+        style, opst = _style(scene, rng, preset), OperatorStyle.sample(rng)
         k = int(rng.integers(preset.takes[0], preset.takes[1] + 1))
         # Every world has idle-arm takes: take 1 of the first session keeps one arm still.
         takes = [_take(task, style, opst, preset, rng, f"take{j:03d}", force_idle=(s == 0 and j == 1))
@@ -174,7 +250,7 @@ def plan_world(preset: ScalePreset, seed: int) -> dict[str, list[dict[str, Any]]
         rng = _rng(seed, 2, d)
         task = base["task"] if base else PAIR_TASKS[d % len(PAIR_TASKS)]
         scene = base["scene"] if base else f"scene{n_scene:02d}"
-        style = base["takes"][0].style if base else SceneStyle.sample(scene, rng)
+        style = base["takes"][0].style if base else _style(scene, rng, preset)
         opst = OperatorStyle.sample(rng)
         takes = [_take(task, style, opst, preset, rng, f"take{j:03d}") for j in range(2)]
         side = "ego" if d % 2 == 0 else "umi"
@@ -186,7 +262,7 @@ def plan_world(preset: ScalePreset, seed: int) -> dict[str, list[dict[str, Any]]
         rng = _rng(seed, 3, i)
         task = PAIR_TASKS[(i + 2) % len(PAIR_TASKS)]
         scene = f"scene{50 + i:02d}"
-        take = _take(task, SceneStyle.sample(scene, rng), OperatorStyle.sample(rng), preset, rng, "take000")
+        take = _take(task, _style(scene, rng, preset), OperatorStyle.sample(rng), preset, rng, "take000")
         unpaired.append({"kind": "unpaired", "task": task, "scene": scene, "operator": f"op{20 + i % 5:02d}",
                          "session": f"s{200 + i:03d}", "takes": [take], "ego": [0], "umi": [], "rng": rng})
     marvin = []
@@ -196,6 +272,9 @@ def plan_world(preset: ScalePreset, seed: int) -> dict[str, list[dict[str, Any]]
         scene = f"scene{80 + i // 4:02d}"
         marvin.append({"task": task, "scene": scene, "operator": "teleop00", "session": f"s{300 + i // 4:03d}",
                        "style": SceneStyle.sample(scene, rng), "rng": rng, "episode": i})
+    if preset.nuisance.active:  # after everything else, from their own streams: the plan above is unchanged
+        for n, sess in enumerate(sessions + unpaired):
+            _plan_nuisance(sess, preset.nuisance, seed, n)
     return {"sessions": sessions + unpaired, "marvin": marvin}
 
 
@@ -283,7 +362,7 @@ def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, pr
     gt_dir = tmp / "ground_truth"
     index, pairs = [], []
 
-    def record(source, episode_id, path, episode, labels, gt, fps):
+    def record(source, episode_id, path, episode, labels, gt, fps, take=None):
         name = episode_id.replace(":", "_").replace("/", "_").replace("#", "_") + ".npz"
         arrays = {k: v for k, v in gt.items() if k != "idle_arms"}
         arrays["distractor_names"] = np.array(DISTRACTOR_NAMES)
@@ -292,6 +371,8 @@ def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, pr
                       "task": labels["task"], "scene": labels["scene"], "operator": labels["operator"],
                       "session": labels["session"], "idle_arms": gt["idle_arms"], "n_frames": len(gt["t"]),
                       "fps": fps, "arrays": f"arrays/{name}", "kind": labels.get("kind", "")})
+        if take is not None and take.nuisance is not None:
+            index[-1]["nuisance"] = src.nuisance_record(take)
 
     if job.kind == "session":
         sess = world["sessions"][job.item]
@@ -304,7 +385,7 @@ def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, pr
         T_world = src.world_frame(rng)  # one ARKit origin per recording session
         part = "part1" if sess["kind"] == "unpaired" else "paired"
         for j, i, old, with_confidences in job.ego:
-            take = sess["takes"][j]
+            take = _side_take(sess, "ego", j)
             folder = tmp / "egodex" / part / task
             folder.mkdir(parents=True, exist_ok=True)
             warp = ego_warps[j]
@@ -314,11 +395,11 @@ def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, pr
                                   sample=sheet.hook(src.n_frames(warp, EGODEX_FPS)))
             eid = f"egodex:{part}/{task}/{i}"
             ego_ids[j] = eid
-            record("egodex", eid, f"egodex/{part}/{task}/{i}.hdf5", None, labels, gt, EGODEX_FPS)
+            record("egodex", eid, f"egodex/{part}/{task}/{i}.hdf5", None, labels, gt, EGODEX_FPS, take)
         if sess["umi"]:
             rel = f"hifi_umi/{task}/{sess['session']}"
             (tmp / rel).mkdir(parents=True, exist_ok=True)
-            takes = [(sess["takes"][j], umi_warps[j]) for j in sess["umi"]]
+            takes = [(_side_take(sess, "umi", j), umi_warps[j]) for j in sess["umi"]]
             gts = src.write_umi_session(tmp / rel / "dataset.zarr.zip", takes,
                                         sample=sheet.hook(src.n_frames(takes[0][1], UMI_FPS)))
             write_umi_meta(tmp / rel / "dataset_meta.json", task=spec.instruction, task_name=task,
@@ -327,7 +408,7 @@ def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, pr
                                      for e, j in enumerate(sess["umi"])])
             for e, (j, gt) in enumerate(zip(sess["umi"], gts, strict=True)):
                 uid = f"hifi_umi:{task}/{sess['session']}#{e}"
-                record("hifi_umi", uid, f"{rel}/dataset.zarr.zip", e, labels, gt, UMI_FPS)
+                record("hifi_umi", uid, f"{rel}/dataset.zarr.zip", e, labels, gt, UMI_FPS, takes[e][0])
                 if sess["kind"] == "pair" and j in ego_ids:
                     n_ego_frames = src.n_frames(ego_warps[j], EGODEX_FPS)
                     u = ego_warps[j].inverse(np.arange(n_ego_frames) / EGODEX_FPS)
