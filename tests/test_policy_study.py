@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from umibridge.config import ConfigError
+from umibridge.executors import ExecutorConfig
 from umibridge.geometry import IDENTITY_ROT6D, arm_slices, matrix_to_rot6d, rotvec_to_matrix
 from umibridge.policy import study
 from umibridge.policy.config_study import Stage2StudyConfig
@@ -76,9 +77,17 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
     cfg = Stage2StudyConfig(world=tmp_path, datasets=world["datasets"], features=world["features"],
                             filter=world["filter"], out=tmp_path / "study", arms=["robot_only", "naive_cotraining"],
                             seeds=[0], steps=2, batch_size=2, held_out_episodes=1, eval_frames=4,
-                            results_md=tmp_path / "results/stage2.md")
+                            results_md=tmp_path / "results/stage2.md", rollouts=1,
+                            rollout_tasks=["produce_sorting"], max_rollout_s=0.5,
+                            executor=ExecutorConfig(workers=1))
     summary = study.run(cfg, ["--steps", "2"])
     page = cfg.results_md.read_text()
+    assert "## Task success in closed loop" in page and "| Ours > Naive Co-training |" in page
+    for arm in ("robot_only", "naive_cotraining"):  # both rolled out in the same held-out scene
+        cell = summary["success"][arm]["produce_sorting"]
+        assert cell["n"] == 1 and cell["successes"] == 0  # two updates from random weights
+    claims = {c["claim"]: c for c in summary["claims"]}
+    assert claims["Ours > Naive Co-training"]["verdict"] == "not run"
     for row in ("| robot_only |", "| naive_cotraining |", "| *mean action* |", "| *hold still* |"):
         assert row in page
     assert "umibridge study stage2 --steps 2" in page
@@ -98,6 +107,38 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
     again = study.run(cfg)
     assert evaluated.stat().st_mtime_ns == stamp
     assert again["table"] == summary["table"]
+
+
+def _records(arm_rates: dict[str, list[int]], task: str = "stain_wiping", seeds=(0, 1)) -> dict:
+    """Rollout records: per arm, the success (0/1) of scene i for every training seed."""
+    return {arm: [{"task": task, "index": i, "train_seed": s, "success": bool(x)} for s in seeds
+                  for i, x in enumerate(outcomes)] for arm, outcomes in arm_rates.items()}
+
+
+def test_success_tables_pool_seeds_and_weigh_tasks_equally():
+    records = _records({"ours": [1] * 10 + [0] * 10})
+    records["ours"] += [{**r, "task": "produce_sorting", "success": True} for r in records["ours"]]
+    table = study.success_table(records)["ours"]
+    assert table["stain_wiping"]["successes"] == 20 and table["stain_wiping"]["n"] == 40
+    assert table["stain_wiping"]["rate"] == 0.5 and table["stain_wiping"]["per_seed"] == [0.5, 0.5]
+    lo, hi = table["stain_wiping"]["wilson95"]
+    assert 0.34 < lo < 0.5 < hi < 0.66
+    assert table["mean"]["rate"] == 0.75 and table["mean"]["n"] == 80
+
+
+def test_paired_comparison_decides_by_discordant_scenes():
+    clear = _records({"ours": [1] * 18 + [0] * 2, "naive_cotraining": [1] * 8 + [0] * 12})
+    c = study.paired_comparison(clear, "ours", "naive_cotraining", ("stain_wiping",))
+    assert c["difference"] == pytest.approx(0.5) and c["only_a"] == 20 and c["only_b"] == 0
+    assert c["p_value"] < 1e-5 and c["verdict"] == "better" and c["pairs"] == 40
+    close = _records({"ours": [1] * 11 + [0] * 9, "naive_cotraining": [1] * 10 + [0] * 10})
+    assert study.paired_comparison(close, "ours", "naive_cotraining", ("stain_wiping",))["verdict"] == "within noise"
+    worse = study.paired_comparison(clear, "naive_cotraining", "ours", ("stain_wiping",))
+    assert worse["verdict"] == "worse" and worse["difference"] == pytest.approx(-0.5)
+    assert study.paired_comparison(clear, "ours", "robot_only", ("stain_wiping",)) is None
+    verdicts = {c["claim"]: c["verdict"] for c in study.claim_verdicts(clear)}
+    assert verdicts["Ours > Naive Co-training"] == "better" and verdicts["Ours > UMI-only, transfer"] == "not run"
+    assert len(verdicts) == len(study.CLAIMS)
 
 
 def test_a_longer_run_in_the_folder_is_refused(tmp_path):

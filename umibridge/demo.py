@@ -29,6 +29,7 @@ class DemoConfig:
     seed: int = 0  # the whole demo is deterministic given the seed
     workers: int = 2  # local datatrove workers for conversion and extraction
     deploy_steps: int = 60  # closed-loop control steps of the final simulated deployment
+    success_rollouts: int = 1  # rollouts per task of the trained policy in the simulator (task success)
     lam_steps: int = 300  # Stage 1 updates of the cpu-small LAM (docs/lam.md: timing on 2 cores)
     policy_steps: int = 60  # Stage 2 updates of the tiny SmolVLA, batch 4 (docs/policy.md: timing on 2 cores)
 
@@ -37,8 +38,8 @@ class DemoConfig:
             raise ConfigError(f"unknown scale {self.scale!r}; choose one of {SCALES}")
         if self.lam_steps < 1 or self.policy_steps < 1:
             raise ConfigError("lam_steps and policy_steps must be >= 1")
-        if self.workers < 1:
-            raise ConfigError("workers must be >= 1")
+        if self.workers < 1 or self.success_rollouts < 1:
+            raise ConfigError("workers and success_rollouts must be >= 1")
         self.out = Path(self.out)
 
 
@@ -109,9 +110,23 @@ def run_demo(cfg: DemoConfig) -> dict:
     from umibridge import deploy  # imports LeRobot (seconds): `umibridge demo --help` does not pay for it
 
     # That policy, in closed loop on the simulated Marvin, from the held-out Marvin episode it never saw.
-    update_report(report, "deploy", stage("deploy", deploy.run, deploy.DeployConfig(
+    deployed = stage("deploy", deploy.run, deploy.DeployConfig(
         policy=str(trained["policy"]), dataset=datasets / "marvin", episode=trained["held_out"]["robot"]["episodes"][0],
-        steps=cfg.deploy_steps, dry_run=True)))
+        steps=cfg.deploy_steps, dry_run=True))
+    # ... and its task success over a few rollouts per task from held-out scenes (umibridge evaluate-policy)
+    from umibridge.deploy.config_evaluate import EvaluatePolicyConfig
+    from umibridge.deploy.evaluate import evaluate
+
+    success = stage("evaluate-policy", evaluate, EvaluatePolicyConfig(
+        policy=str(trained["policy"]), out=out / "evaluate_policy", rollouts=cfg.success_rollouts,
+        rollouts_per_shard=1, executor=ExecutorConfig(workers=cfg.workers), progress=False, overwrite=True))
+    deployed["success"] = {"overall": success["overall"], "rollouts_per_minute": success["rollouts_per_minute"],
+                           **{task: {k: t[k] for k in ("successes", "n", "rate", "wilson95")}
+                              for task, t in success["tasks"].items()}}
+    deployed["success_safety_events"] = success["safety_events"]
+    if success["contact_sheet"]:
+        deployed["contact_sheet"] = success["contact_sheet"]
+    update_report(report, "deploy", deployed)
 
     update_report(report, "demo", {"scale": cfg.scale, "seed": cfg.seed, "seconds_per_stage": timings,
                                    "total_seconds": round(sum(timings.values()), 2)})

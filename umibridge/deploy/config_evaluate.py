@@ -41,6 +41,9 @@ class EvaluatePolicyConfig:
     """the simulated Marvin (``--robot.type=marvin``; the backend is always ``sim``), with its safety layer."""
     render_size: int | None = None
     """square size of the rendered views (None: the robot's image size, 224, what the training datasets hold)."""
+    max_seconds: float | None = None
+    """cap every task's horizon at this many seconds (quick checks: rates are then not those of the documented
+    horizons); None: each task's own horizon."""
     stop_on_success: bool = True
     """end a rollout at its first successful tick (as LIBERO and robomimic do), else run to the horizon."""
     executor: ExecutorConfig = field(default_factory=_every_core)
@@ -73,6 +76,8 @@ class EvaluatePolicyConfig:
             raise ConfigError("rollouts, rollouts_per_shard and threads must be >= 1")
         if self.seed < 0:
             raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if self.max_seconds is not None and self.max_seconds <= 0:
+            raise ConfigError(f"max_seconds must be > 0, got {self.max_seconds}")
         if self.render_size is not None and not 16 <= self.render_size <= 1024:
             raise ConfigError(f"render_size must be in [16, 1024], got {self.render_size}")
         if not isinstance(self.robot, MarvinRobotConfig):

@@ -37,7 +37,15 @@ from umibridge.config import InputError, parse_config
 from umibridge.deploy.config_evaluate import SCRIPTED, EvaluatePolicyConfig
 from umibridge.deploy.policies import LeRobotPolicy, ReplayPolicy, check_policy_folder
 from umibridge.executors import make_executor
-from umibridge.io import atomic_write_bytes, atomic_write_json, atomic_write_text, config_hash, read_json, sha256_file
+from umibridge.io import (
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_text,
+    config_hash,
+    read_json,
+    sha256_file,
+    sha256_tree,
+)
 from umibridge.lam.metrics import wilson_interval
 from umibridge.robots.marvin.kinematics import MarvinKinematics
 from umibridge.robots.marvin.marvin import MarvinRobot, MarvinSafetyStop
@@ -136,12 +144,15 @@ def rollout(policy, scene: EvaluationScene, cfg: EvaluatePolicyConfig, kinematic
                         sim_cameras=sim)
     policy.begin(scene)
     every = max(1, int(round(SNAPSHOT_EVERY_S * robot_cfg.control_rate_hz)))
+    horizon = scene.horizon_ticks
+    if cfg.max_seconds is not None:
+        horizon = min(horizon, max(1, int(round(cfg.max_seconds * robot_cfg.control_rate_hz))))
     frames: list[np.ndarray] = []
     first_success, inferences, stopped, ticks = None, 0, False, 0
     t0 = time.perf_counter()
     robot.connect()
     try:
-        for tick in range(scene.horizon_ticks):
+        for tick in range(horizon):
             reads = policy.needs_observation()
             snap = snapshots and tick % every == 0
             obs = robot.get_observation(images=reads or snap)
@@ -166,7 +177,7 @@ def rollout(policy, scene: EvaluationScene, cfg: EvaluatePolicyConfig, kinematic
     success, reason = sim.state.success()
     record = {
         "task": scene.task, "index": scene.index, "seed": scene.seed, "success": bool(success), "reason": reason,
-        "ticks": ticks, "first_success_tick": first_success, "horizon_ticks": scene.horizon_ticks,
+        "ticks": ticks, "first_success_tick": first_success, "horizon_ticks": horizon,
         "events": [list(e) for e in sim.state.events],
         "safety_events": {k: v for k, v in robot.safety_log.counts().items() if k != "soft_stop"},
         "soft_stopped": stopped, "inferences": inferences, "wall_s": round(time.perf_counter() - t0, 3),
@@ -194,8 +205,17 @@ def identity(cfg: EvaluatePolicyConfig) -> dict[str, Any]:
         check_policy_folder(cfg.policy_path)
         policy = {"path": str(cfg.policy_path), "model_sha256": sha256_file(cfg.policy_path / "model.safetensors")}
     settings = {"seed": cfg.seed, "render_size": cfg.render_size, "stop_on_success": cfg.stop_on_success,
-                "robot": config_hash(dataclasses.asdict(cfg.robot)), "code_version": CODE_VERSION}
+                "max_seconds": cfg.max_seconds,
+                "robot": config_hash(dataclasses.asdict(cfg.robot)), "code_version": CODE_VERSION,
+                "code": _code_fingerprint()}
     return {"policy": policy, **settings, "hash": config_hash({"policy": policy, **settings})}
+
+
+def _code_fingerprint() -> str:
+    """sha256 of the sources a rollout's outcome depends on: the world and its object model, the robot, the loop."""
+    pkg = Path(__file__).resolve().parent.parent
+    files = [*(pkg / "synth").glob("*.py"), *(pkg / "robots" / "marvin").glob("*.py"), *(pkg / "deploy").glob("*.py")]
+    return sha256_tree(sorted(files))
 
 
 class _RolloutShard:

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from umibridge.config import ConfigError
+from umibridge.executors import ExecutorConfig, available_cores
 
 # arm -> preset file under ``presets`` (pipelines/policy_<arm>.yaml).
 ARM_PRESETS: dict[str, str] = {
@@ -25,6 +26,31 @@ ARM_PRESETS: dict[str, str] = {
 }
 DEFAULT_ARMS = ("robot_only", "umi_only", "naive_cotraining", "dynamics_only_teacher", "ours")
 DYNAMICS_ONLY_ARM = "dynamics_only_teacher"
+
+# The paper's three real-robot experiments: which tasks each scores, and its arms (rows of its table).
+MAIN_TASKS = ("stain_wiping", "shirt_folding", "produce_sorting")  # Table: Naive / Dynamics-Only / Ours
+BUDGET_TASKS = ("stain_wiping", "produce_sorting")  # Fig. (a, b): Robot-only vs Ours at 25 / 50 / 100 %
+TRANSFER_TASKS = ("cup_placement", "snack_placement")  # no task robot data: UMI-only / Naive / Ours
+ARM_TASKS: dict[str, tuple[str, ...]] = {
+    "robot_only": BUDGET_TASKS,
+    "umi_only": TRANSFER_TASKS,
+    "naive_cotraining": MAIN_TASKS,
+    "dynamics_only_teacher": MAIN_TASKS,
+    "ours": MAIN_TASKS,
+    "robot_only_budget50": BUDGET_TASKS,
+    "naive_budget50": BUDGET_TASKS,
+    "ours_budget50": BUDGET_TASKS,
+    "robot_only_budget25": BUDGET_TASKS,
+    "naive_budget25": BUDGET_TASKS,
+    "ours_budget25": BUDGET_TASKS,
+    "naive_transfer": TRANSFER_TASKS,
+    "ours_transfer": TRANSFER_TASKS,
+}
+"""arm -> the tasks its closed-loop success is measured on (the experiments it is a row of)."""
+
+
+def _every_core() -> ExecutorConfig:
+    return ExecutorConfig(workers=available_cores())
 
 
 @dataclass
@@ -74,6 +100,16 @@ class Stage2StudyConfig:
     """``cpu``, ``cuda`` or ``auto``."""
     results_md: Path = Path("docs/results/stage2_synthetic.md")
     """where the table goes (the PNG and JSON go beside it)."""
+    rollouts: int = 20
+    """closed-loop rollouts per task and run (``umibridge evaluate-policy``; the paper: 20); 0 skips task success."""
+    rollout_tasks: list[str] | None = None
+    """only these tasks of each arm's experiments are rolled out (None: all of them)."""
+    max_rollout_s: float | None = None
+    """cap every rollout at this many seconds (quick checks; None: each task's documented horizon)."""
+    eval_seed: int = 0
+    """seed of the evaluation scenes: every run is rolled out in the same scenes (paired comparisons)."""
+    executor: ExecutorConfig = field(default_factory=_every_core)
+    """where the rollout shards run (local: one process per core)."""
 
     def __post_init__(self) -> None:
         self.out, self.world, self.presets, self.results_md = (Path(self.out), Path(self.world), Path(self.presets),
@@ -96,6 +132,13 @@ class Stage2StudyConfig:
             raise ConfigError("held_out_episodes must be >= 1: the metric is computed on held-out robot episodes")
         if self.head_width is not None and self.head_width < 1:
             raise ConfigError(f"head_width must be >= 1, got {self.head_width}")
+        unknown_tasks = sorted(set(self.rollout_tasks or ()) - {t for ts in ARM_TASKS.values() for t in ts})
+        if unknown_tasks or (self.rollout_tasks is not None and not self.rollout_tasks):
+            raise ConfigError(f"rollout_tasks must be tasks of the study's experiments, got {self.rollout_tasks}")
+        if self.max_rollout_s is not None and self.max_rollout_s <= 0:
+            raise ConfigError(f"max_rollout_s must be > 0, got {self.max_rollout_s}")
+        if self.rollouts < 0 or self.eval_seed < 0:
+            raise ConfigError(f"rollouts and eval_seed must be >= 0, got {self.rollouts}, {self.eval_seed}")
         if self.teacher_steps is not None and self.teacher_steps < 1:
             raise ConfigError(f"teacher_steps must be >= 1, got {self.teacher_steps}")
         if self.device not in ("auto", "cpu", "cuda"):

@@ -1,7 +1,10 @@
-"""``umibridge study stage2``: a named set of Stage 2 arms × seeds, scored offline on held-out robot episodes.
+"""``umibridge study stage2``: a named set of Stage 2 arms × seeds, scored by task success and offline.
 
-The paper's Stage 2 results are real-robot success rates; those need the robot. What a study can
-measure offline is the **held-out action error**: the last ``held_out_episodes`` robot episodes are
+The paper's Stage 2 results are success rates over 20 rollouts per task. Each trained run is rolled out
+in closed loop on the simulated Marvin (:mod:`umibridge.deploy.evaluate`) on the tasks of the paper's
+experiments it belongs to, every run in the same held-out scenes, and the paper's tables and claims are
+rebuilt from the rollouts (:func:`success_table`, :func:`claim_verdicts`). Secondary, offline, is the
+**held-out action error**: the last ``held_out_episodes`` robot episodes are
 kept out of every arm's training (``data.robot_held_out``), and each trained policy, loaded from its
 exported stock LeRobot folder, predicts the action chunk at evenly spaced frames of those episodes
 from the recorded observations (images, state, instruction). The prediction is compared with the
@@ -38,14 +41,22 @@ from umibridge.geometry import (
     integrate_relative,
     pose9d_to_pose,
 )
-from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, read_json
+from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
 from umibridge.lam import train as lam_train
 from umibridge.lam.checkpoint import LAM_FILES, newest_intact
 from umibridge.lam.config_lam import LamTrainConfig
 from umibridge.lam.metrics import ErrorNormalizer, arm_errors, spread_over_seeds
 from umibridge.policy import train as policy_train
 from umibridge.policy.config_policy import PolicyTrainConfig
-from umibridge.policy.config_study import ARM_PRESETS, DYNAMICS_ONLY_ARM, Stage2StudyConfig
+from umibridge.policy.config_study import (
+    ARM_PRESETS,
+    ARM_TASKS,
+    BUDGET_TASKS,
+    DYNAMICS_ONLY_ARM,
+    MAIN_TASKS,
+    TRANSFER_TASKS,
+    Stage2StudyConfig,
+)
 from umibridge.policy.train import CHECKPOINT_FILES
 
 log = logging.getLogger(__name__)
@@ -329,6 +340,111 @@ def evaluate_run(cfg: Stage2StudyConfig, arm: str, seed: int, frames: HeldOutFra
     return result
 
 
+# ---- task success (closed loop) ------------------------------------------------------------------
+SUCCESS_DIR = "success"
+ALPHA = 0.05  # two-sided level of the exact McNemar test behind every success verdict
+CLAIMS: tuple[tuple[str, str, str, tuple[str, ...], str], ...] = (
+    ("Ours > Naive Co-training", "ours", "naive_cotraining", MAIN_TASKS, "91.7 vs 73.3 %"),
+    ("Ours > Dynamics-Only teacher", "ours", "dynamics_only_teacher", MAIN_TASKS, "91.7 vs 53.3 %"),
+    ("Ours > Robot-only at 100 % robot data", "ours", "robot_only", BUDGET_TASKS, "95.0 vs 62.5 %"),
+    ("Ours > Robot-only at 50 %", "ours_budget50", "robot_only_budget50", BUDGET_TASKS, "80.0 vs 47.5 %"),
+    ("Ours > Robot-only at 25 %", "ours_budget25", "robot_only_budget25", BUDGET_TASKS, "77.5 vs 35.0 %"),
+    ("Ours at 25 % > Robot-only at 100 %", "ours_budget25", "robot_only", BUDGET_TASKS, "77.5 vs 62.5 %"),
+    ("Ours > Naive Co-training, transfer", "ours_transfer", "naive_transfer", TRANSFER_TASKS, "87.5 vs 67.5 %"),
+    ("Ours > UMI-only, transfer", "ours_transfer", "umi_only", TRANSFER_TASKS, "87.5 vs 47.5 %"),
+)
+"""The paper's Stage 2 claims: (claim, arm A, arm B, tasks, the paper's mean success A vs B)."""
+
+
+def evaluate_success(cfg: Stage2StudyConfig, arm: str, seed: int) -> list[dict[str, Any]]:
+    """Roll one trained run out in closed loop (``umibridge evaluate-policy``); its rollout records.
+
+    Every run is rolled out in the same evaluation scenes (``cfg.eval_seed``), so two arms are compared
+    scene by scene; ``<run>/success/`` resumes like any evaluation.
+    """
+    from umibridge.deploy.config_evaluate import EvaluatePolicyConfig
+    from umibridge.deploy.evaluate import JSONL_FILE, evaluate
+
+    run = run_dir(cfg, arm, seed)
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
+    tasks = [t for t in ARM_TASKS[arm] if cfg.rollout_tasks is None or t in cfg.rollout_tasks]
+    if not tasks:
+        return []
+    evaluate(EvaluatePolicyConfig(policy=str(run / "policy"), out=run / SUCCESS_DIR, tasks=tasks,
+                                  rollouts=cfg.rollouts, seed=cfg.eval_seed, executor=cfg.executor,
+                                  threads=max(1, cfg.threads), device=device, progress=False,
+                                  max_seconds=cfg.max_rollout_s))
+    return [{**r, "train_seed": seed} for r in read_jsonl(run / SUCCESS_DIR / JSONL_FILE)]
+
+
+def _rate(records: list[dict[str, Any]]) -> dict[str, Any]:
+    from umibridge.lam.metrics import wilson_interval
+
+    k, n = sum(r["success"] for r in records), len(records)
+    lo, hi = wilson_interval(k, n)
+    return {"successes": k, "n": n, "rate": k / n if n else float("nan"), "wilson95": [lo, hi]}
+
+
+def success_table(success: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """``{arm: {task | "mean": {successes, n, rate, wilson95, per_seed}}}``, pooled over training seeds.
+
+    ``mean`` weighs the arm's tasks equally (the paper's "Mean"); its interval is of the pooled count.
+    """
+    table: dict[str, dict[str, Any]] = {}
+    for arm, records in success.items():
+        tasks = sorted({r["task"] for r in records}, key=lambda t: [*MAIN_TASKS, *TRANSFER_TASKS].index(t)
+                       if t in (*MAIN_TASKS, *TRANSFER_TASKS) else 99)
+        seeds = sorted({r["train_seed"] for r in records})
+        row: dict[str, Any] = {}
+        for task in tasks:
+            rows = [r for r in records if r["task"] == task]
+            row[task] = {**_rate(rows), "per_seed": [_rate([r for r in rows if r["train_seed"] == s])["rate"]
+                                                     for s in seeds]}
+        row["mean"] = {**_rate(records), "rate": float(np.mean([row[t]["rate"] for t in tasks])) if tasks else 0.0,
+                       "per_seed": [float(np.mean([row[t]["per_seed"][i] for t in tasks])) for i in range(len(seeds))]}
+        table[arm] = row
+    return table
+
+
+def paired_comparison(success: dict[str, list[dict[str, Any]]], a: str, b: str,
+                      tasks: tuple[str, ...]) -> dict[str, Any] | None:
+    """Arm ``a`` against ``b`` on the scenes both were rolled out in: difference, spread, exact McNemar test.
+
+    Rollouts are paired by (training seed, task, scene). The difference is the mean success of ``a`` minus
+    ``b`` over the pairs; its spread is the standard deviation of the per-seed differences; the test is the
+    two-sided exact binomial test on the discordant pairs (McNemar). ``p < ALPHA`` reads "better" or "worse",
+    anything else "within noise". None when either arm was not rolled out on these tasks.
+    """
+    from scipy.stats import binomtest
+
+    key = lambda r: (r["train_seed"], r["task"], r["index"])  # noqa: E731
+    ra = {key(r): r["success"] for r in success.get(a, []) if r["task"] in tasks}
+    rb = {key(r): r["success"] for r in success.get(b, []) if r["task"] in tasks}
+    common = sorted(set(ra) & set(rb))
+    if not common:
+        return None
+    only_a = sum(ra[k] and not rb[k] for k in common)
+    only_b = sum(rb[k] and not ra[k] for k in common)
+    per_seed = [float(np.mean([ra[k] - rb[k] for k in common if k[0] == s])) for s in sorted({k[0] for k in common})]
+    p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
+    diff = float(np.mean([ra[k] - rb[k] for k in common]))
+    verdict = "within noise" if p >= ALPHA else ("better" if diff > 0 else "worse")
+    return {"a": a, "b": b, "pairs": len(common), "a_rate": float(np.mean([ra[k] for k in common])),
+            "b_rate": float(np.mean([rb[k] for k in common])), "difference": diff,
+            "per_seed": per_seed, "std_over_seeds": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else 0.0,
+            "only_a": only_a, "only_b": only_b, "p_value": float(p), "verdict": verdict}
+
+
+def claim_verdicts(success: dict[str, list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Every paper claim: the paired comparison when both arms ran, else "not run"."""
+    out = []
+    for claim, a, b, tasks, paper in CLAIMS:
+        c = paired_comparison(success, a, b, tasks)
+        out.append({"claim": claim, "paper": paper, "tasks": list(tasks),
+                    **(c if c is not None else {"a": a, "b": b, "verdict": "not run"})})
+    return out
+
+
 # ---- aggregate, table, chart --------------------------------------------------------------------
 def aggregate(results: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
     """``{row: {arm: {column: {mean, std, n}}}}`` over seeds (std with ddof 1; 0 for one seed)."""
@@ -398,13 +514,89 @@ def _cell(c: dict[str, float], scale: float = 1.0) -> str:
     return f"{c['mean'] * scale:.3g} ± {c['std'] * scale:.2g}"
 
 
+ARM_LABELS = {"robot_only": "Robot-only", "umi_only": "UMI-only", "naive_cotraining": "Naive Co-training",
+              "dynamics_only_teacher": "Dynamics-Only teacher", "ours": "Ours", "naive_transfer": "Naive Co-training",
+              "ours_transfer": "Ours"}
+
+
+def _success_cell(table: dict[str, Any], arm: str, task: str) -> str:
+    c = table.get(arm, {}).get(task)
+    if c is None:
+        return "—"
+    lo, hi = c["wilson95"]
+    return f"{100 * c['rate']:.0f} % ({c['successes']}/{c['n']}) [{100 * lo:.0f}–{100 * hi:.0f}]"
+
+
+def _success_table(table: dict[str, Any], arms: list[str], rows: list[str],
+                   labels: list[str] | None = None) -> list[str]:
+    head = " | ".join(ARM_LABELS.get(a, a) for a in arms)
+    out = [f"| task | {head} |", "|---|" + "---|" * len(arms)]
+    for row, label in zip(rows, labels or rows, strict=True):
+        out.append(f"| {label} | " + " | ".join(_success_cell(table, a, row) for a in arms) + " |")
+    return out
+
+
+def success_markdown(summary: dict[str, Any]) -> list[str]:
+    """The paper's three Stage 2 tables from the rollouts, and a verdict for each of its claims."""
+    table, claims = summary["success"], summary["claims"]
+    lines = ["## Task success in closed loop (the paper's metric)", "",
+             f"{summary['rollouts']} rollouts per task and run on the simulated Marvin, in the same held-out scenes "
+             f"for every run (evaluation seed {summary['eval_seed']}); counts pooled over the training seeds "
+             f"{summary['seeds']}. Cells: success rate (successes/rollouts) [Wilson 95 % interval]. Mean weighs the "
+             "tasks equally, as the paper does. Predicates and horizons: docs/policy.md (\"Closed-loop task "
+             "success\").", "",
+             "### Main comparison (paper: Naive 73.3 %, Dynamics-Only 53.3 %, Ours 91.7 %)", ""]
+    lines += _success_table(table, ["robot_only", "umi_only", "naive_cotraining", "dynamics_only_teacher", "ours"],
+                            [*MAIN_TASKS, "mean"], [*MAIN_TASKS, "Mean"])
+    budgets = [("25 %", "robot_only_budget25", "ours_budget25"), ("50 %", "robot_only_budget50", "ours_budget50"),
+               ("100 %", "robot_only", "ours")]
+    if any(a in table for _, *arms in budgets for a in arms):
+        lines += ["", "### Robot-data efficiency (paper, mean of the two tasks: Robot-only 35.0 / 47.5 / 62.5 %, "
+                  "Ours 77.5 / 80.0 / 95.0 %)", "",
+                  "| robot data | " + " | ".join(f"{w} {t}" for t in (*BUDGET_TASKS, "mean")
+                                                  for w in ("Robot-only", "Ours")) + " |",
+                  "|---|" + "---|" * (2 * (len(BUDGET_TASKS) + 1))]
+        for label, ro, ours in budgets:
+            cells = []
+            for task in (*BUDGET_TASKS, "mean"):
+                for arm in (ro, ours):
+                    cells.append(_success_cell(table, arm, task) if task != "mean" else _budget_mean(table, arm))
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    if any(a in table for a in ("naive_transfer", "ours_transfer", "umi_only")):
+        lines += ["", "### Transfer from UMI demonstrations, no task robot data (paper: UMI-only 47.5 %, Naive "
+                  "67.5 %, Ours 87.5 %)", ""]
+        lines += _success_table(table, ["umi_only", "naive_transfer", "ours_transfer"], [*TRANSFER_TASKS, "mean"],
+                                [*TRANSFER_TASKS, "Mean"])
+    lines += ["", "### The paper's claims", "",
+              "Paired by (training seed, task, scene): difference of success rates A − B (± its standard deviation "
+              f"over seeds), the discordant scenes, and the exact McNemar test; p < {ALPHA} reads better / worse, "
+              "anything else within noise.", "",
+              "| claim | paper | here A vs B | A − B | A only / B only | p | verdict |",
+              "|---|---|---|---|---|---|---|"]
+    for c in claims:
+        if c["verdict"] == "not run":
+            lines.append(f"| {c['claim']} | {c['paper']} | — | — | — | — | not run ({c['a']} / {c['b']}) |")
+            continue
+        lines.append(f"| {c['claim']} | {c['paper']} | {100 * c['a_rate']:.1f} vs {100 * c['b_rate']:.1f} % "
+                     f"({c['pairs']} pairs) | {100 * c['difference']:+.1f} ± {100 * c['std_over_seeds']:.1f} pp | "
+                     f"{c['only_a']} / {c['only_b']} | {c['p_value']:.3g} | {c['verdict']} |")
+    return lines + [""]
+
+
+def _budget_mean(table: dict[str, Any], arm: str) -> str:
+    cells = [table.get(arm, {}).get(t) for t in BUDGET_TASKS]
+    if any(c is None for c in cells):
+        return "—"
+    return f"{100 * float(np.mean([c['rate'] for c in cells])):.1f} %"
+
+
 def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list[str] | None) -> str:
     """The study's page: how it ran, the physical and normalised tables, the comparisons with Ours."""
     table, base = summary["table"], summary["baselines"]
     arms_hdr = " | ".join(f"{label} {a[0].upper()}" for label, _ in PHYSICAL.values() for a in ARM_ORDER)
     norm_hdr = " | ".join(f"{label} {a[0].upper()}" for label in NORMALISED.values() for a in ARM_ORDER)
     lines = [
-        "# Stage 2 study on the synthetic world (offline: held-out robot action error)", "",
+        "# Stage 2 study on the synthetic world", "",
         f"- command: `umibridge study stage2 {' '.join(argv or [])}`".rstrip(),
         f"- world: `{cfg.world}`; teacher `{cfg.teacher}`; Dynamics-Only-LAM teacher `{cfg.dynamics_only_teacher}`",
         "- presets: " + ", ".join(f"`{cfg.presets / ARM_PRESETS[a]}`" for a in cfg.arms),
@@ -416,8 +608,13 @@ def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list
         f"- wall time: {summary['seconds']:.0f} s on {platform.machine()} with {os.cpu_count()} cores "
         f"({platform.processor() or platform.platform()}), {cfg.threads} thread(s); Python {sys.version.split()[0]}",
         "",
-        "An offline proxy: the paper's Stage 2 figures are real-robot success rates, which need the robot. "
-        "Open-loop chunk error on a few held-out episodes says nothing of closed-loop recovery.", "",
+    ]
+    if summary.get("success"):
+        lines += success_markdown(summary)
+    lines += [
+        "## Offline: held-out robot action error (secondary)", "",
+        "Open-loop chunk error on a few held-out episodes says nothing of closed-loop recovery; it is kept "
+        "beside the hold-still and mean-action baselines.", "",
         "Mean ± standard deviation over seeds. L / R = left / right arm. Physical errors are on the "
         "chunk's integrated trajectory (the poses at t+1..t+H relative to t, averaged over the chunk); "
         "normalised RMSEs are of the per-step actions, z-scored with Stage 1's rule by the training robot "
@@ -454,14 +651,20 @@ def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
     Seeds are the outer loop and the page is rewritten after every evaluated run, so an interrupted
     study already shows one seed of every arm, and its ``runs`` line says how many are done.
 
+    Each run is scored twice: task success over ``cfg.rollouts`` closed-loop rollouts per task of its
+    experiments (:data:`~umibridge.policy.config_study.ARM_TASKS`; skipped with ``--rollouts 0``), and the
+    offline held-out action error.
+
     Returns:
-        ``{table, baselines, comparisons, held_out, frames, chunk, runs_done, runs, seconds, json, png, results_md}``.
+        ``{success, claims, table, baselines, comparisons, held_out, frames, chunk, runs_done, runs, seconds,
+        json, png, results_md}``.
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
     frames: HeldOutFrames | None = None
     results: dict[str, list[dict[str, Any]]] = {}
+    success: dict[str, list[dict[str, Any]]] = {}
     summary: dict[str, Any] = {}
     for seed in cfg.seeds:
         for arm in cfg.arms:
@@ -475,18 +678,24 @@ def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
                 chunk = int(read_json(folder / "policy/config.json")["chunk_size"])
                 frames = load_held_out(cfg.datasets, robot, cfg.held_out_episodes, chunk, cfg.eval_frames)
             results.setdefault(arm, []).append(evaluate_run(cfg, arm, seed, frames))
-            summary = write_outputs(cfg, results, frames, time.perf_counter() - t0, argv)
+            if cfg.rollouts:
+                success.setdefault(arm, []).extend(evaluate_success(cfg, arm, seed))
+            summary = write_outputs(cfg, results, frames, time.perf_counter() - t0, argv, success)
     return summary
 
 
 def write_outputs(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]]], frames: HeldOutFrames,
-                  seconds: float, argv: list[str] | None) -> dict[str, Any]:
+                  seconds: float, argv: list[str] | None,
+                  success: dict[str, list[dict[str, Any]]] | None = None) -> dict[str, Any]:
     """The aggregate of the evaluated runs: ``<out>/study.json``, and the page, its JSON and chart."""
+    success = success or {}
     table = aggregate(results)
     baselines = {name: action_errors(pred, frames.actions, frames.normalizer)
                  for name, pred in (("mean action", frames.mean_action), ("hold still", frames.hold_still))}
     png = plot_study(cfg.results_md.with_suffix(".png"), table, baselines)
-    summary = {"table": table, "baselines": baselines, "comparisons": comparisons(table, list(table)),
+    summary = {"success": success_table(success), "claims": claim_verdicts(success), "rollouts": cfg.rollouts,
+               "eval_seed": cfg.eval_seed,
+               "table": table, "baselines": baselines, "comparisons": comparisons(table, list(table)),
                "held_out": frames.episodes, "frames": len(frames.actions), "chunk": int(frames.actions.shape[1]),
                "arms": cfg.arms, "seeds": cfg.seeds, "steps": cfg.steps, "batch_size": cfg.batch_size,
                "runs_done": sum(map(len, results.values())), "runs": len(cfg.arms) * len(cfg.seeds),
@@ -504,6 +713,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     cfg = parse_config(Stage2StudyConfig, argv, prog="umibridge study stage2")
     summary = run(cfg, argv)
+    for arm, row in summary["success"].items():
+        print(f"{arm:>24}: success {100 * row['mean']['rate']:.0f} % over {row['mean']['n']} rollouts")
+    for c in summary["claims"]:
+        print(f"{c['verdict']:>15}: {c['claim']}")
     for row in summary["table"]:
         value, std = headline(summary["table"][row])
         print(f"{row:>24}: pose RMSE {value:.3f} ± {std:.3f}")

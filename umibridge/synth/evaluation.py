@@ -31,14 +31,14 @@ EVAL_STREAM = 7
 TASK_IDS = {name: i for i, name in enumerate(TASKS)}
 ROBOT_WARP = 1.15  # the middle of the world's robot slow-down draw, uniform(1.0, 1.3)
 HORIZON_S: dict[str, float] = {
-    "cup_placement": 20.0,
-    "snack_placement": 22.0,
-    "stain_wiping": 29.0,
-    "produce_sorting": 24.0,
-    "shirt_folding": 14.0,
+    "cup_placement": 30.0,
+    "snack_placement": 33.0,
+    "stain_wiping": 44.0,
+    "produce_sorting": 35.0,
+    "shirt_folding": 21.0,
 }
 """Seconds a rollout may take per task: 1.25x the longest scripted demonstration of 40 evaluation scenes
-(seed 0; longest 15.6 / 17.1 / 23.2 / 18.5 / 11.2 s, mean 10.9 / 13.0 / 16.8 / 14.4 / 10.4 s), rounded up."""
+(seed 0; longest 23.4 / 25.7 / 34.9 / 27.7 / 16.8 s, mean 16.4 / 19.4 / 25.2 / 21.6 / 15.6 s), rounded up."""
 
 
 class EvaluationSceneError(RuntimeError):

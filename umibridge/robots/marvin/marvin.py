@@ -514,7 +514,7 @@ class MarvinRobot(Robot):
         if not rej:
             for a in ARM_ORDER:
                 try:
-                    q[a] = self.kinematics.ik(a, targets[a], fb.q[a])
+                    q[a] = self.kinematics.ik(a, targets[a], self._q_cmd[a])
                 except IKFailure as e:
                     rej.add("ik_failure", a, message=str(e))
         if not rej:
