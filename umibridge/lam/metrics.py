@@ -294,3 +294,66 @@ def task_phase_features(task: np.ndarray, phase: np.ndarray, n_tasks: int, bins:
     out = np.zeros((len(b), n_tasks * bins), dtype=np.float32)
     out[np.arange(len(b)), np.asarray(task, np.int64) * bins + b] = 1.0
     return out
+
+
+# ----------------------------------------------------------------------------- tests over a study's seeds
+def one_sided_t_p(values, null: float = 0.0, greater: bool = True) -> float:
+    """One-sided p of a one-sample t-test of the mean of ``values`` against ``null`` (H1: mean > null when
+    ``greater``, else mean < null), df = n − 1; the test on a study's per-seed paired differences.
+
+    Returns NaN for fewer than 2 finite values. With zero spread the p is 0 when the mean lies on H1's side
+    of ``null`` and 1 otherwise (every seed agrees exactly).
+    """
+    from scipy.stats import t as student_t
+
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if len(x) < 2:
+        return float("nan")
+    diff = float(x.mean()) - null
+    if not greater:
+        diff = -diff
+    sd = float(x.std(ddof=1))
+    if sd == 0.0:
+        return 0.0 if diff > 0 else 1.0
+    return float(student_t.sf(diff / (sd / np.sqrt(len(x))), len(x) - 1))
+
+
+def sign_flip_p(values, null: float = 0.0, greater: bool = True, max_exact: int = 16) -> float:
+    """Exact one-sided p of the paired sign-flip permutation test of ``mean(values) > null`` (or ``< null``).
+
+    Under H0 each centred value ``x − null`` is as likely positive as negative: the p is the share of the
+    ``2^n`` sign patterns whose mean is at least the observed one. It assumes no distribution, but its
+    smallest p is ``2^-n`` (1/32 at 5 seeds). NaN for fewer than 2 values.
+
+    Raises:
+        ValueError: more than ``max_exact`` values (2^n patterns).
+    """
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)] - null
+    if not greater:
+        x = -x
+    n = len(x)
+    if n < 2:
+        return float("nan")
+    if n > max_exact:
+        raise ValueError(f"sign_flip_p enumerates 2^n patterns; n = {n} > {max_exact}")
+    signs = 1 - 2 * ((np.arange(2**n)[:, None] >> np.arange(n)) & 1)  # (2^n, n) of ±1
+    means = (signs * x).mean(1)
+    return float(np.mean(means >= x.mean() - 1e-12))
+
+
+def mean_interval(values, confidence: float = 0.90) -> tuple[float, float]:
+    """Two-sided Student-t confidence interval of the mean of ``values`` (NaN below 2 finite values).
+
+    At ``confidence = 1 − 2α`` its bounds are the one-sided tests at level α: a bound beyond a threshold
+    is that test's rejection (TOST's equivalence is this interval lying inside ``±margin``).
+    """
+    from scipy.stats import t as student_t
+
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if len(x) < 2:
+        return float("nan"), float("nan")
+    half = float(student_t.ppf(0.5 + confidence / 2, len(x) - 1)) * float(x.std(ddof=1)) / np.sqrt(len(x))
+    return float(x.mean()) - half, float(x.mean()) + half
