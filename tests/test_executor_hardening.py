@@ -243,7 +243,8 @@ def test_median_standard_error_ignores_one_outlier():
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 def test_make_bench_runs_every_bench_then_fails_naming_the_failed_ones(tmp_path):
     """The Makefile's own bench recipe, on stand-in benches (a venv of this interpreter, its stamp up to date)."""
-    for dep in ("pyproject.toml", "plugins/lerobot_robot_marvin/pyproject.toml", "requirements.lock"):
+    for dep in ("pyproject.toml", "plugins/lerobot_robot_marvin/pyproject.toml",
+                "plugins/lerobot_policy_umibridge/pyproject.toml", "requirements.lock"):
         (tmp_path / dep).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / dep).touch()
     (tmp_path / "venv" / "bin").mkdir(parents=True)

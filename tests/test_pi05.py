@@ -337,3 +337,18 @@ def test_a_pi05_whose_weights_do_not_fit_is_named_not_deployed_with_random_weigh
     save_file(weights, str(moved / "model.safetensors"))
     with pytest.raises(DeployError, match=f"{key}.*did not load"):
         LeRobotPolicy(moved, task="t", device="cpu")
+
+
+def test_the_exported_pi05_is_rolled_out_by_evaluate_policy(trained_pi05, tmp_path):
+    """``umibridge evaluate-policy`` takes the π0.5 folder as it takes SmolVLA's: a rollout with its chunk executed."""
+    from umibridge import cli
+
+    out = tmp_path / "eval"
+    rc = cli.main(["evaluate-policy", f"--policy={trained_pi05['summary']['policy']}", "--tasks=[shirt_folding]",
+                   "--rollouts=1", "--max_seconds=0.3", "--render_size=32", f"--out={out}", "--executor.workers=1",
+                   "--progress=false"])
+    assert rc == 0
+    record = json.loads((out / "rollouts.jsonl").read_text())
+    summary = json.loads((out / "evaluation.json").read_text())
+    assert summary["policy"]["path"] == str(trained_pi05["summary"]["policy"]) and record["ticks"] == 9
+    assert 1 <= record["inferences"] <= 9 and not record["success"]

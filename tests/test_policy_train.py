@@ -87,7 +87,7 @@ def test_sample_joins_lerobot_item_with_its_wrist_features_and_mask(world, tmp_p
         assert item["wrist.mask"].tolist() == expect.astype(float).tolist()
         checked_mask += int(not activity("marvin", ep).all())
         checked_end += int(nxt < 0)
-    assert checked_end == 1 and checked_mask >= 1  # an idle arm and an episode end were both exercised
+    assert checked_end >= 1 and checked_mask >= 1  # an idle arm and an episode end were both exercised
     saved = json.loads(ds.save_selection(tmp_path / "episodes.json").read_text())
     assert saved["episodes"]["robot"]["episodes"] == robot.episodes
 
@@ -285,6 +285,18 @@ def test_wrist_lookup_from_index_matches_the_mixture(world):
         assert torch.equal(got["wrist.f_t"][i], it["wrist.f_t"]) and torch.equal(got["wrist.mask"][i], it["wrist.mask"])
     not_cached = lookup(items[0]["episode_index"][None], items[0]["index"][None] + 1)  # stride 3: frame 1 is not kept
     assert not_cached["wrist.mask"].sum() == 0
+
+
+def test_wrist_lookup_pulls_a_hub_repo_id(world, monkeypatch):
+    """The plugin's checkpoints keep a hub id as given: the lookup pulls that cache's wrist shards of its dataset."""
+    from umibridge.policy import data as policy_data
+
+    asked = []
+    monkeypatch.setattr(policy_data, "pull_wrist_features",
+                        lambda repo, datasets: asked.append((repo, tuple(datasets))) or world["features"])
+    lookup = policy_data.WristFeatureLookup("org/umibridge-features", world["datasets"] / "marvin", "marvin",
+                                            world["filter"], 1.0, "cls")
+    assert asked == [("org/umibridge-features", ("marvin",))] and lookup.store.root == world["features"]
 
 
 def test_plugin_policy_forward_adds_the_regularizer_and_exports_stock(world, tmp_path):

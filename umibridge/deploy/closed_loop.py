@@ -60,23 +60,28 @@ def _start_joints(kin: MarvinKinematics, start: dict[str, np.ndarray], home_deg)
         raise DeployError(f"the episode's start pose is unreachable: {e}") from e
 
 
-def run_closed_loop(robot, policy, steps: int, reference: list[dict[str, np.ndarray]]) -> dict:
+def run_closed_loop(robot, policy, steps: int, reference: list[dict[str, np.ndarray]], progress: bool = True) -> dict:
     """``steps`` ticks of observe -> select_action -> send_action; returns the run's figures.
 
     Args:
         robot: a connected :class:`~umibridge.robots.marvin.marvin.MarvinRobot`.
-        policy: anything with ``select_action(observation) -> action dict``.
+        policy: anything with ``select_action(observation) -> action dict``; one with ``needs_observation()``
+            (a LeRobot policy executing its chunk) has the cameras read only when it will look at them.
         steps: control ticks.
         reference: per frame, arm -> 4x4 TCP pose of the demonstration the run is compared with
             (tick t is compared with frame t + 1, where its action should have led).
+        progress: a progress bar of ticks (shown on a terminal only).
     """
+    from tqdm import tqdm
+
     pos_err, rot_err = [], []
     t0 = time.perf_counter()
     done = 0
     stopped = False
+    needs = getattr(policy, "needs_observation", lambda: True)
     try:
-        for t in range(steps):
-            obs = robot.get_observation()
+        for t in tqdm(range(steps), desc="deploy: ticks", disable=None if progress else True, leave=False):
+            obs = robot.get_observation(images=needs())
             robot.send_action(policy.select_action(obs))
             done += 1
             ref = reference[min(t + 1, len(reference) - 1)]
@@ -135,7 +140,7 @@ def run(cfg: DeployConfig) -> dict[str, Any]:
         robot.move_joints(q0)  # the real robot ramps to the start pose; the sim is already there
         policy.reset()
         steps = cfg.steps if cfg.steps is not None else len(demo)
-        figures = run_closed_loop(robot, policy, steps, demo.reference_poses())
+        figures = run_closed_loop(robot, policy, steps, demo.reference_poses(), progress=cfg.progress)
     finally:
         if robot.is_connected:
             robot.disconnect()

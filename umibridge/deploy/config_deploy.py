@@ -53,6 +53,8 @@ class DeployConfig:
     """with a policy folder: that demonstration's episode index."""
     device: str = "cpu"
     """torch device of a policy folder."""
+    progress: bool = True
+    """show a progress bar of control ticks (on a terminal)."""
 
     def __post_init__(self) -> None:
         if not self.policy:

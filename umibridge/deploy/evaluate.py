@@ -49,7 +49,7 @@ from umibridge.io import (
 from umibridge.lam.metrics import wilson_interval
 from umibridge.robots.marvin.kinematics import MarvinKinematics
 from umibridge.robots.marvin.marvin import MarvinRobot, MarvinSafetyStop
-from umibridge.synth.evaluation import EvaluationScene, evaluation_scene
+from umibridge.synth.evaluation import TASK_IDS, EvaluationScene, evaluation_scene
 from umibridge.synth.tabletop import TabletopSim
 
 log = logging.getLogger(__name__)
@@ -105,7 +105,9 @@ class LoadedPolicy:
         """A new episode with the scene's instruction; the noise seeded by the scene (every policy draws the same)."""
         import torch
 
-        torch.manual_seed(hash((scene.seed, scene.task, scene.index)) % (2**31))
+        # str hashes are salted per process: the seed comes from the scene's numbers, the same in every worker
+        torch.manual_seed(int(np.random.SeedSequence([scene.seed, TASK_IDS[scene.task], scene.index])
+                              .generate_state(1)[0]))
         self.inner.reset(task=scene.instruction)
 
     def needs_observation(self) -> bool:
@@ -318,8 +320,9 @@ def evaluate(cfg: EvaluatePolicyConfig) -> dict[str, Any]:
     if bar is not None:
         bar.start()
     try:
-        # one logging folder per identity and shard size: datatrove's completion markers then skip finished shards
-        logs = cfg.out / "logs" / f"{ident['hash'][:12]}_{cfg.rollouts_per_shard}_{len(plan)}"
+        # one logging folder per identity and sharding of the plan: datatrove's completion markers then skip
+        # finished shards of this plan only (another task list or count shards differently)
+        logs = cfg.out / "logs" / f"{ident['hash'][:12]}_{config_hash([plan, cfg.rollouts_per_shard])[:12]}"
         make_executor(cfg.executor, [_RolloutShard(cfg)], tasks=n_shards, logging_dir=logs,
                       job_name="umibridge-evaluate").run()
     finally:

@@ -506,7 +506,7 @@ def plot_recall(result: dict[str, Any], path: Path) -> str:
     plot: in a small pool chance is high (head→wrist, 12 instants: 0.95 at k=5), and such an R@k says nothing.
     """
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = plt.subplots(figsize=(8.6, 4.0))
     curves = [(f"head→wrist, {arm} arm", result["hw"].get(arm, {})) for arm in ARMS]
     curves.append(("ego→UMI head", result["eh"]))
     warnings, drew_chance = [], False
@@ -541,7 +541,7 @@ def plot_recall(result: dict[str, Any], path: Path) -> str:
     ax.set_title(f"Latent retrieval R@k, variant {result['variant']}\n{hit}; ×: chance at k = 1, 5, 10",
                  fontsize=9)
     if ax.lines:
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside: the curves and notes stay visible
     else:
         ax.text(0.5, 0.5, "no retrieval pool (no active held-out instant or pair)", ha="center",
                 transform=ax.transAxes, fontsize=8)

@@ -380,7 +380,8 @@ class WristFeatureLookup:
     not cached (the cache keeps every ``stride``-th frame) get m = 0.
 
     Args:
-        features: feature cache folder.
+        features: feature cache folder, or a hub repo id ``org/name`` of a published cache (its wrist shards of
+            ``dataset`` are pulled, as ``train-policy --data.features`` does: the plugin's checkpoints keep the id).
         dataset_root: the LeRobot dataset being trained on.
         dataset: its name in the feature cache.
         filter_dir: ``umibridge filter`` output (None = every arm active).
@@ -397,6 +398,8 @@ class WristFeatureLookup:
 
         from umibridge.features.store import FeatureStore
 
+        if not Path(features).exists() and is_hub_repo_id(str(features)):
+            features = pull_wrist_features(str(features), (dataset,))
         self.store, self.dataset, self.kind = FeatureStore(features), dataset, kind
         meta = LeRobotDatasetMetadata(dataset, root=dataset_root)
         self.from_index = dict(zip((int(e) for e in meta.episodes["episode_index"]),
