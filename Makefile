@@ -21,7 +21,7 @@ WORKERS ?= 2
 export HF_HUB_OFFLINE ?= 1
 export TOKENIZERS_PARALLELISM ?= false
 
-.PHONY: setup demo test bench lint lock synth datasets features pairs lam policy publish clean
+.PHONY: setup demo test bench lint lock synth datasets features encoder pairs lam policy publish clean
 
 # Disk and time (measured on a 2-core box, Python 3.12.1, LeRobot 0.7.1): the CUDA torch stack is ~4 GB
 # of wheels; the whole venv is ~6.5 GB and installs in ~3 min from PyPI. One `pip install -e .` keeps
@@ -65,6 +65,12 @@ datasets: $(STAMP)
 
 features: $(STAMP)
 	$(BIN)/umibridge features --datasets $(OUT)/datasets --model tiny --out $(OUT)/features
+
+# DINO self-supervised pretraining of a small Dinov2 on the datasets' frames (no labels; ~10 min on 2 cores);
+# then `umibridge features --model $(OUT)/encoder` uses it (docs/features.md, "A DINO-pretrained encoder").
+encoder: $(STAMP)
+	$(BIN)/python -m umibridge.features.dino_pretrain --datasets $(OUT)/datasets --out $(OUT)/encoder \
+		--seed $(SEED) --threads 1 --overwrite true
 
 pairs: $(STAMP)
 	$(BIN)/umibridge pair --datasets $(OUT)/datasets --features $(OUT)/features --out $(OUT)/pairs \

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("umibridge.converters.cli", "convert EgoDex / HiFi-UMI / Marvin raw data to LeRobot v3"),
     "validate": ("umibridge.converters.validate", "check a LeRobot dataset's integrity"),
     "features": ("umibridge.features.cli", "extract and cache frozen DINOv2 features"),
+    "encoder": ("umibridge.features.dino_pretrain", "DINO self-supervised pretraining of a small frame encoder"),
     "pair": ("umibridge.pairing.cli", "pair ego and UMI episodes by DTW in feature space"),
     "filter": ("umibridge.filtering.cli", "per-arm activity filter (idle arm masks)"),
     "train-lam": ("umibridge.lam.cli", "Stage 1: train the action-anchored LAM"),

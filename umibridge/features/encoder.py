@@ -99,10 +99,16 @@ class EncoderIdentity:
     grid: int
     precision: str
     preprocessing: Preprocessing = field(default_factory=Preprocessing)
+    provenance: str | None = None
+    """where the weights come from, when the model's ``config.json`` says (``umibridge_provenance``, written
+    by :mod:`umibridge.features.dino_pretrain`); None for DINOv2 and the random presets."""
 
     def to_dict(self) -> dict:
-        """JSON-ready form."""
-        return asdict(self)
+        """JSON-ready form (``provenance`` only when known, so other encoders' records are unchanged)."""
+        d = asdict(self)
+        if d["provenance"] is None:
+            del d["provenance"]
+        return d
 
 
 def parse_pool(pool: str, grid: int) -> int | None:
@@ -208,6 +214,7 @@ class DinoEncoder:
             grid=self.preprocessing.image_size // int(cfg.patch_size),
             precision=precision,
             preprocessing=self.preprocessing,
+            provenance=getattr(cfg, "umibridge_provenance", None),
         )
         size = self.preprocessing.image_size
         if size % cfg.patch_size:

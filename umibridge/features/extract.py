@@ -279,6 +279,7 @@ def render_card(index: dict[str, Any]) -> str:
         "random_note": (
             "**Random weights** (a test/demo encoder): these are NOT DINOv2 features."
             if index["random_weights"]
+            else f"**{enc['provenance']}**: these are NOT Meta's DINOv2 features." if enc.get("provenance")
             else "Pretrained DINOv2 weights."
         ),
         "pool": index["pool"],
