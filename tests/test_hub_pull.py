@@ -99,6 +99,8 @@ def hub(tmp_path, monkeypatch) -> FakeHub:
     monkeypatch.setattr("umibridge.features.store.snapshot_download", fake.snapshot_download)
     monkeypatch.setenv("HF_TOKEN", "hf_test")
     monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    # huggingface_hub reads HF_HUB_OFFLINE once, at import (CI exports it): the fake hub stands in for the network
+    monkeypatch.setattr("umibridge.features.pull.constants.HF_HUB_OFFLINE", False)
     return fake
 
 

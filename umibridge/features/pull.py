@@ -75,7 +75,7 @@ def _download(cfg: PullConfig) -> Path:
     try:
         return Path(snapshot_download(cfg.repo_id, repo_type="dataset", revision=cfg.revision,
                                       allow_patterns=cfg.allow_patterns(), cache_dir=cfg.hf_cache_dir,
-                                      local_dir=cfg.out, local_files_only=cfg.offline))
+                                      local_dir=cfg.out, local_files_only=cfg.is_offline()))
     except Exception as e:  # LocalEntryNotFoundError, RepositoryNotFoundError, HTTP and network errors
         raise _hub_error(cfg, e) from None
 
