@@ -128,3 +128,23 @@ def test_help_lists_every_field_with_its_docstring(argv, cls):
         assert f"--{f.name}" in text, f.name
     assert "def " not in text and "self." not in text
     assert "gradient-norm clip" in text or "ridge alpha" not in text
+
+
+def test_the_dino_loss_moves_the_student_and_the_teacher_follows_only_by_its_ema(tmp_path):
+    """DINO's update rule: gradients reach every student part but the frozen prototypes; the teacher gets none
+    and becomes m * teacher + (1 - m) * student after the step."""
+    trainer = dp.Trainer(_cfg(tmp_path / "run", freeze_last_layer_steps=2), _frames())
+    trainer.step()  # update 0 is the lr warm-up's zero
+    before_s = {k: v.clone() for k, v in trainer.student.state_dict().items()}
+    before_t = {k: v.clone() for k, v in trainer.teacher.state_dict().items()}
+    m = trainer.schedules(1)["momentum"]
+    assert trainer.schedules(1)["lr"] > 0
+    trainer.step()
+    after_s, after_t = trainer.student.state_dict(), trainer.teacher.state_dict()
+    assert all(p.grad is None for p in trainer.teacher.parameters())
+    moved = {k for k in before_s if not torch.equal(before_s[k], after_s[k])}
+    assert any(k.startswith("backbone.") for k in moved) and any(k.startswith("head.") for k in moved)
+    assert not [k for k in moved if "prototypes" in k]  # frozen for the first update, as DINO does
+    for k in before_t:
+        if after_t[k].is_floating_point():
+            torch.testing.assert_close(after_t[k], m * before_t[k] + (1 - m) * after_s[k])
