@@ -96,8 +96,11 @@ publish: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/umibridge demo --scale $(SCALE) --seed $(SEED) --out $(OUT) --workers $(WORKERS)
 
+# Two pytest workers (pytest-xdist), a test file each: on the 2-core CI box the suite ran 12.5 min
+# instead of ~16 serially (subprocess start-ups and ffmpeg leave a core idle). TEST_WORKERS=0: one process.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(if $(filter 0,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 # Every bench runs even when one fails (an impossible ratio, a crash); the failed ones are listed at the end.
 bench: $(STAMP)

@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-from test_convert_world import KIN_CFG, VCODECS, write_egodex_clip, write_marvin_file, write_umi_session  # noqa: I001
+from test_convert_world import KIN_CFG, write_egodex_clip, write_marvin_file, write_umi_session  # noqa: I001
 
 from umibridge import converters
 from umibridge.converters import ConvertExecutorConfig, make_config
@@ -206,7 +206,9 @@ def _committed(units: Path) -> int:
     return len([p for p in units.glob("*") if not p.name.endswith(".partial")]) if units.is_dir() else 0
 
 
-@pytest.mark.parametrize("vcodec", VCODECS)
+# One codec: the kill points and the resume do not depend on it (both codecs' bytes are checked in
+# test_convert_writer); libsvtav1 is LeRobot's default and the slower encoder, so the kills land mid-encode.
+@pytest.mark.parametrize("vcodec", ["libsvtav1"])
 def test_sigkill_at_random_points_then_resume_gives_identical_content(tmp_path, vcodec):
     raw = tmp_path / "raw"
     write_umi_session(raw / "wipe/s001", (24, 30, 20, 26, 22, 28))

@@ -231,8 +231,16 @@ def _tree_digest(raw: Path) -> dict[str, str]:
     return out
 
 
-def test_bad_input_touches_nothing(tmp_path):
+def test_bad_input_touches_nothing(tmp_path, monkeypatch):
+    import umibridge.synth.config_synth as cfg
+    import umibridge.synth.world as world
     from umibridge.synth.cli import main
+
+    # the contact-sheet rerun below needs a world, not a big one: one UMI session, no robot episode
+    small = cfg.ScalePreset(pair_sessions=1, takes=(1, 1), extra_take_prob=0.0, unpaired_ego=0,
+                            distractor_sessions=0, marvin_episodes=0, idle_prob=0.0, tempo=0.3)
+    monkeypatch.setitem(world.PRESETS, "test", small)
+    monkeypatch.setitem(cfg.PRESETS, "test", small)
 
     with pytest.raises(ConfigError, match="unknown preset"):
         SynthConfig(out=tmp_path / "x", scale="huge")
@@ -256,7 +264,7 @@ def test_bad_input_touches_nothing(tmp_path):
     assert a_file.read_text() == "" and not (tmp_path / "fresh").exists()
     old_sheet = tmp_path / "sheet.png"  # a second `make demo`: the last run's contact sheet is replaced
     old_sheet.write_bytes(b"last run's")
-    _synth(tmp_path / "again", contact_sheet=old_sheet)
+    _synth(tmp_path / "again", scale="test", contact_sheet=old_sheet)
     assert old_sheet.read_bytes().startswith(b"\x89PNG")
     with pytest.raises(GroundTruthError, match="lacks index.json, pairs.json"):
         read_ground_truth(occupied)

@@ -166,10 +166,10 @@ def kinematics():
     return MarvinKinematics(MarvinRobotConfig().kinematics_config)
 
 
-def _config():
+def _config(**kw):
     from umibridge.deploy.config_evaluate import EvaluatePolicyConfig
 
-    return EvaluatePolicyConfig(policy="scripted", render_size=32)
+    return EvaluatePolicyConfig(policy="scripted", render_size=32, **kw)
 
 
 @pytest.mark.parametrize("task", list(TASKS))
@@ -191,5 +191,9 @@ def test_holding_still_or_moving_at_random_fails(task, policy, kinematics):
     from umibridge.synth.evaluation import evaluation_scene
 
     scene = evaluation_scene(task, 0, 0, kinematics)
-    record, _ = rollout(policy(), scene, _config(), kinematics, snapshots=False)
-    assert not record["success"] and record["ticks"] == scene.horizon_ticks, record
+    # Holding still moves no object, so its first 5 s are the whole story (saves ~40 s of the suite);
+    # random motions get the task's full horizon, their chance to succeed by accident.
+    cfg = _config(max_seconds=5.0 if policy is HoldStill else None)
+    record, _ = rollout(policy(), scene, cfg, kinematics, snapshots=False)
+    horizon = scene.horizon_ticks if cfg.max_seconds is None else round(cfg.max_seconds * cfg.robot.control_rate_hz)
+    assert not record["success"] and record["ticks"] == horizon, record
