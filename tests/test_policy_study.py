@@ -70,6 +70,10 @@ def test_config_validation_and_preset_overrides(tmp_path):
     dyn = study.train_args(cfg, "dynamics_only_teacher", 0, resume=False)
     assert dyn[dyn.index("--teacher") + 1] == str(tmp_path / "s/lam_dynamics_only")
     assert "--teacher" not in study.train_args(cfg, "robot_only", 0, resume=False)
+    assert flag["--lr"] == "0.001"  # every arm the same peak LR, the tiny policy's (not SmolVLA's preset 1e-4)
+    assert "--lr" not in study.train_args(Stage2StudyConfig(lr=None), "robot_only", 0, resume=False)
+    with pytest.raises(ConfigError, match="lr must be > 0"):
+        Stage2StudyConfig(lr=0.0)
 
 
 def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp_path, monkeypatch):

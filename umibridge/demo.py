@@ -17,7 +17,7 @@ from umibridge.converters.config_convert import ALL_SOURCES_VCODEC, RAW_FOLDERS,
 from umibridge.executors import ExecutorConfig
 from umibridge.report import update_report
 
-SCALES = ("tiny", "small", "full")
+SCALES = ("tiny", "small", "stage2", "full")
 
 
 @dataclass
@@ -25,7 +25,7 @@ class DemoConfig:
     """Demo settings (``umibridge demo --help``)."""
 
     out: Path = Path("outputs/demo")  # everything the demo writes goes under this folder
-    scale: str = "small"  # synthetic world preset: tiny | small | full
+    scale: str = "small"  # synthetic world preset: tiny | small | stage2 (the Stage 2 study's world) | full
     seed: int = 0  # the whole demo is deterministic given the seed
     workers: int = 2  # local datatrove workers for conversion and extraction
     deploy_steps: int = 60  # closed-loop control steps of the final simulated deployment

@@ -85,6 +85,11 @@ class Stage2StudyConfig:
     """policy updates per run."""
     batch_size: int = 8
     """samples per update."""
+    lr: float | None = 1e-3
+    """peak learning rate of every arm (LeRobot's warm-up and cosine decay, scaled to ``steps``). 1e-3 suits the tiny
+    SmolVLA from random weights: on the ``stage2`` world, Robot-only after 500 updates of batch 16 reached a
+    flow-matching loss of 0.56 at 1e-3 and 2.15 at SmolVLA's preset 1e-4 (docs/results/stage2_synthetic.md,
+    "Learning curve"). None = the policy preset's (1e-4, for post-training a pretrained VLA)."""
     head_width: int | None = 64
     """query head width (None: the preset's 256; 64 fits the 64-wide tiny VLM, as the demo)."""
     seeds: list[int] = field(default_factory=lambda: [0, 1])
@@ -126,6 +131,8 @@ class Stage2StudyConfig:
             raise ConfigError(f"arms must be distinct names from {list(ARM_PRESETS)}; got {self.arms}")
         if len(self.seeds) < 1 or len(set(self.seeds)) != len(self.seeds):
             raise ConfigError(f"seeds must be distinct and non-empty, got {self.seeds}")
+        if self.lr is not None and not self.lr > 0:
+            raise ConfigError(f"lr must be > 0 (or None for the preset's), got {self.lr}")
         if self.steps < 1 or self.batch_size < 1 or self.eval_frames < 1 or self.threads < 0:
             raise ConfigError("steps, batch_size and eval_frames must be >= 1 and threads >= 0")
         if self.held_out_episodes < 1:

@@ -276,6 +276,8 @@ def train_args(cfg: Stage2StudyConfig, arm: str, seed: int, resume: bool) -> lis
             "--data.datasets", str(cfg.datasets), "--data.features", str(cfg.features),
             "--data.filter", str(cfg.filter), "--data.seed", str(seed),
             "--data.robot_held_out", str(cfg.held_out_episodes)]
+    if cfg.lr is not None:
+        args += ["--lr", str(cfg.lr)]
     reg = spec.get("regularizer", {})
     if reg.get("enabled", True):
         teacher = cfg.dynamics_only_teacher if arm == DYNAMICS_ONLY_ARM else cfg.teacher

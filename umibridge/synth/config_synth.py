@@ -94,6 +94,11 @@ PRESETS: dict[str, ScalePreset] = {
     # differs between operators, faster distractors, per-view blur/noise/exposure, and an ego-UMI gap.
     "study": ScalePreset(pair_sessions=60, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=30, distractor_sessions=10,
                          marvin_episodes=0, idle_prob=0.2, tempo=0.8, nuisance=STUDY_NUISANCES),
+    # The Stage 2 study's world (`umibridge study stage2 --world ...`): the small world's human data and
+    # 12 robot episodes per task, so a policy sees each task in many layouts (small has 2 per task, on
+    # which no trained arm beat "hold still" offline). ~60 robot episodes, ~25k robot frames.
+    "stage2": ScalePreset(pair_sessions=8, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=10, distractor_sessions=3,
+                          marvin_episodes=60, idle_prob=0.2, tempo=0.8),
     # Documents paper-scale counts (EgoDex-like thousands of clips, hundreds of UMI sessions);
     # never run in tests, hours on a workstation.
     "full": ScalePreset(pair_sessions=400, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=3000,
@@ -113,7 +118,7 @@ class SynthConfig:
     out: Path = Path("outputs/demo/raw")
     """output RAW folder (egodex/, hifi_umi/, marvin/, ground_truth/, synth_manifest.json and the contact sheet)."""
     scale: str = "tiny"
-    """preset name, one of :data:`PRESETS` (tiny | small | study | full)."""
+    """preset name, one of :data:`PRESETS` (tiny | small | study | stage2 | full)."""
     seed: int = 0
     """random seed; the same seed gives the same arrays."""
     overwrite: bool = False
