@@ -74,6 +74,13 @@ def test_config_validation_and_preset_overrides(tmp_path):
     assert "--lr" not in study.train_args(Stage2StudyConfig(lr=None), "robot_only", 0, resume=False)
     with pytest.raises(ConfigError, match="lr must be > 0"):
         Stage2StudyConfig(lr=0.0)
+    # --scale fills what is not given; a given flag wins
+    gpu = Stage2StudyConfig(scale="gpu", seeds=[4])
+    assert (gpu.steps, gpu.batch_size, gpu.seeds, gpu.device) == (10000, 64, [4], "cuda")
+    cpu = Stage2StudyConfig()
+    assert (cpu.steps, cpu.batch_size, cpu.seeds, cpu.device) == (2000, 16, [0, 1], "cpu")
+    with pytest.raises(ConfigError, match="unknown scale"):
+        Stage2StudyConfig(scale="tpu")
 
 
 def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp_path, monkeypatch):
@@ -83,8 +90,9 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
                             seeds=[0], steps=2, batch_size=2, held_out_episodes=1, eval_frames=4,
                             results_md=tmp_path / "results/stage2.md", rollouts=1,
                             rollout_tasks=["produce_sorting"], max_rollout_s=0.5,
-                            executor=ExecutorConfig(workers=1))
-    summary = study.run(cfg, ["--steps", "2"])
+                            executor=ExecutorConfig(workers=2))
+    summary = study.run(cfg, ["--steps", "2"])  # the two runs train side by side, one process each
+    assert len(list((cfg.out / "logs").glob("train_*/completions/*"))) == 2
     page = cfg.results_md.read_text()
     assert "## Task success in closed loop" in page and "| Ours > Naive Co-training |" in page
     for arm in ("robot_only", "naive_cotraining"):  # both rolled out in the same held-out scene

@@ -24,6 +24,13 @@ ARM_PRESETS: dict[str, str] = {
     "naive_transfer": "policy_naive_transfer.yaml",
     "ours_transfer": "policy_ours_transfer.yaml",
 }
+STUDY_SCALES: dict[str, dict[str, object]] = {
+    # What 2 CPU cores afford: 2,000 updates of batch 16 per run (9 min at 3.6 updates/s on one core), 2 seeds.
+    "cpu": {"steps": 2000, "batch_size": 16, "seeds": [0, 1], "device": "cpu"},
+    # For a GPU: 5x the updates at 4x the batch, 3 seeds. Not yet run (no GPU was lent to this work).
+    "gpu": {"steps": 10000, "batch_size": 64, "seeds": [0, 1, 2], "device": "cuda"},
+}
+"""``--scale``: the defaults of ``steps``, ``batch_size``, ``seeds`` and ``device`` (each flag given wins)."""
 DEFAULT_ARMS = ("robot_only", "umi_only", "naive_cotraining", "dynamics_only_teacher", "ours")
 DYNAMICS_ONLY_ARM = "dynamics_only_teacher"
 
@@ -59,9 +66,11 @@ class Stage2StudyConfig:
 
     out: Path = Path("outputs/study_stage2")
     """study folder (``runs/<arm>/seed<k>/``, ``lam_dynamics_only/``, ``study.json``)."""
-    world: Path = Path("outputs/demo")
-    """a demo output folder; ``datasets``, ``features``, ``filter``, ``pairs`` and ``teacher`` default to its
-    sub-folders of those names (``teacher``: ``lam``)."""
+    world: Path = Path("outputs/stage2_world")
+    """a demo output folder (``umibridge demo --scale stage2 --out outputs/stage2_world`` builds the study's world:
+    12 robot episodes per task; the ``small`` world's 2 per task trained no arm past "hold still"); ``datasets``,
+    ``features``, ``filter``, ``pairs`` and ``teacher`` default to its sub-folders of those names (``teacher``:
+    ``lam``)."""
     datasets: Path | None = None
     """converted LeRobot datasets (the UMI and robot ones the presets name)."""
     features: Path | None = None
@@ -81,28 +90,32 @@ class Stage2StudyConfig:
     """the arms to train, rows of the table (keys of ``ARM_PRESETS``)."""
     presets: Path = Path("pipelines")
     """the folder of the ``policy_*.yaml`` presets."""
-    steps: int = 100
-    """policy updates per run."""
-    batch_size: int = 8
-    """samples per update."""
+    scale: str = "cpu"
+    """``cpu`` or ``gpu`` (:data:`STUDY_SCALES`): the defaults of the next four settings."""
+    steps: int | None = None
+    """policy updates per run (None: the scale's). The learning curve on the ``stage2`` world flattens by 2,000 at
+    batch 16 and lr 1e-3: held-out pose RMSE 0.29 / 0.27 / 0.23 / 0.22 at 500 / 1,000 / 2,000 / 3,000 (policy.md)."""
+    batch_size: int | None = None
+    """samples per update (None: the scale's)."""
     lr: float | None = 1e-3
     """peak learning rate of every arm (LeRobot's warm-up and cosine decay, scaled to ``steps``). 1e-3 suits the tiny
     SmolVLA from random weights: on the ``stage2`` world, Robot-only after 500 updates of batch 16 reached a
-    flow-matching loss of 0.56 at 1e-3 and 2.15 at SmolVLA's preset 1e-4 (docs/results/stage2_synthetic.md,
-    "Learning curve"). None = the policy preset's (1e-4, for post-training a pretrained VLA)."""
+    flow-matching loss of 0.56 at 1e-3 and 2.15 at SmolVLA's preset 1e-4 (docs/policy.md, "Learning curve").
+    None = the policy preset's (1e-4, for post-training a pretrained VLA)."""
     head_width: int | None = 64
     """query head width (None: the preset's 256; 64 fits the 64-wide tiny VLM, as the demo)."""
-    seeds: list[int] = field(default_factory=lambda: [0, 1])
-    """training seeds (each sets the policy init, the noise, the sampler and the budget draw)."""
-    held_out_episodes: int = 3
-    """the last N robot episodes, never trained on by any arm: the evaluation set."""
+    seeds: list[int] | None = None
+    """training seeds, None: the scale's (each sets the policy init, the noise, the sampler and the budget draw)."""
+    held_out_episodes: int = 5
+    """the last N robot episodes, never trained on by any arm: the evaluation set (5: one of each task, which the
+    world draws in turn)."""
     eval_frames: int = 96
     """held-out frames evaluated (evenly thinned over the held-out episodes)."""
     threads: int = 1
     """CPU threads for training and evaluation (1: two threads on a shared 2-core box ran small updates several times
     slower, from oversubscription)."""
-    device: str = "cpu"
-    """``cpu``, ``cuda`` or ``auto``."""
+    device: str | None = None
+    """None: the scale's; ``cpu``, ``cuda`` or ``auto``."""
     results_md: Path = Path("docs/results/stage2_synthetic.md")
     """where the table goes (the PNG and JSON go beside it)."""
     rollouts: int = 20
@@ -117,6 +130,11 @@ class Stage2StudyConfig:
     """where the rollout shards run (local: one process per core)."""
 
     def __post_init__(self) -> None:
+        if self.scale not in STUDY_SCALES:
+            raise ConfigError(f"unknown scale {self.scale!r}; choose one of {sorted(STUDY_SCALES)}")
+        for name, value in STUDY_SCALES[self.scale].items():
+            if getattr(self, name) is None:
+                setattr(self, name, list(value) if isinstance(value, list) else value)
         self.out, self.world, self.presets, self.results_md = (Path(self.out), Path(self.world), Path(self.presets),
                                                               Path(self.results_md))
         for name, sub in (("datasets", "datasets"), ("features", "features"), ("filter", "filter"),

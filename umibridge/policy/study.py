@@ -33,6 +33,7 @@ import yaml
 
 from umibridge.config import InputError, parse_config
 from umibridge.deploy import LeRobotPolicy
+from umibridge.executors import make_executor
 from umibridge.geometry import (
     ARM_ORDER,
     IDENTITY_ROT6D,
@@ -41,7 +42,7 @@ from umibridge.geometry import (
     integrate_relative,
     pose9d_to_pose,
 )
-from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
+from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, config_hash, read_json, read_jsonl
 from umibridge.lam import train as lam_train
 from umibridge.lam.checkpoint import LAM_FILES, newest_intact
 from umibridge.lam.config_lam import LamTrainConfig
@@ -291,13 +292,48 @@ def train_args(cfg: Stage2StudyConfig, arm: str, seed: int, resume: bool) -> lis
     return args
 
 
+def is_trained(run: Path, steps: int) -> bool:
+    """The run's checkpoint reached ``steps`` and its summary and exported policy are written."""
+    return trained_steps(run) == steps and (run / "summary.json").is_file() and (run / "policy/config.json").is_file()
+
+
+class _TrainStep:
+    """The datatrove step: rank ``r`` trains (or resumes) the ``r``-th of ``runs``, an ``(arm, seed)`` each.
+
+    Each rank is a whole ``train-policy`` run on ``cfg.threads`` threads: on a 2-core box two runs side
+    by side take the time of one (the trainer does not use the second core).
+    """
+
+    def __init__(self, cfg: Stage2StudyConfig, runs: list[tuple[str, int]]) -> None:
+        self.cfg, self.runs = cfg, runs
+
+    def __call__(self, data, rank: int = 0, world_size: int = 1):
+        if self.cfg.threads:
+            torch.set_num_threads(self.cfg.threads)
+        train_run(self.cfg, *self.runs[rank])
+        yield from data or ()
+
+
+def train_in_parallel(cfg: Stage2StudyConfig, runs: list[tuple[str, int]]) -> None:
+    """Train the unfinished ones of ``runs`` over ``cfg.executor`` (local: one process per worker)."""
+    todo = [(arm, seed) for arm, seed in runs if not is_trained(run_dir(cfg, arm, seed), cfg.steps)]
+    if any(arm == DYNAMICS_ONLY_ARM for arm, _ in todo):
+        ensure_dynamics_only_teacher(cfg)  # before the ranks: every one of them would train it otherwise
+    if len(todo) < 2 or cfg.executor.workers < 2:
+        return  # the study's loop trains it in this process
+    # one logging folder per task list: datatrove's completion markers then skip finished ranks of this list only
+    logs = cfg.out / "logs" / f"train_{config_hash([todo, cfg.steps, cfg.batch_size, cfg.lr])[:12]}"
+    make_executor(cfg.executor, [_TrainStep(cfg, todo)], tasks=len(todo), logging_dir=logs,
+                  job_name="umibridge-study-train").run()
+
+
 def train_run(cfg: Stage2StudyConfig, arm: str, seed: int) -> None:
     """Train (or resume) one (arm, seed) to ``cfg.steps``; a longer run from another study is refused."""
     run = run_dir(cfg, arm, seed)
     done = trained_steps(run)
     if done > cfg.steps:
         raise StudyError(f"{run} has {done} updates, the study asks {cfg.steps}: give another --out")
-    if done == cfg.steps and (run / "summary.json").is_file() and (run / "policy/config.json").is_file():
+    if is_trained(run, cfg.steps):
         return
     train_cfg = parse_config(PolicyTrainConfig, train_args(cfg, arm, seed, resume=resumable(run, cfg.steps)),
                              prog=f"study stage2 ({arm}, seed {seed})")
@@ -650,6 +686,9 @@ def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list
 def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]:
     """Train (or resume) and evaluate every (arm, seed), seed by seed; rewrite the outputs after each run.
 
+    A seed's unfinished runs train side by side over ``cfg.executor`` (one process per worker), then
+    each is evaluated in turn.
+
     Seeds are the outer loop and the page is rewritten after every evaluated run, so an interrupted
     study already shows one seed of every arm, and its ``runs`` line says how many are done.
 
@@ -669,6 +708,7 @@ def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
     success: dict[str, list[dict[str, Any]]] = {}
     summary: dict[str, Any] = {}
     for seed in cfg.seeds:
+        train_in_parallel(cfg, [(arm, seed) for arm in cfg.arms])  # this seed's runs side by side
         for arm in cfg.arms:
             folder = run_dir(cfg, arm, seed)
             if not is_finished(folder, cfg.steps):
