@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from umibridge.lam.config_lam import FEATURE_L1S
 from umibridge.lam.losses import (
     VARIANTS,
     LossWeights,
@@ -155,12 +156,14 @@ def _grads(model) -> dict[str, bool]:
     return out
 
 
+@pytest.mark.parametrize("feature_l1", FEATURE_L1S)  # the paper preset's "sum" routes exactly as "mean"
 @pytest.mark.parametrize("variant", sorted(VARIANTS))
-def test_gradient_routing_per_variant(variant):
+def test_gradient_routing_per_variant(variant, feature_l1):
     uses_u = VARIANTS[variant][1]
     for source, b in batches().items():
         model = tiny_model()
-        terms = stage1_losses(model, source, b["features"], b["actions"], b["arm_mask"], variant)
+        terms = stage1_losses(model, source, b["features"], b["actions"], b["arm_mask"], variant,
+                              weights=LossWeights(feature_l1=feature_l1))
         if not terms["total"].requires_grad:  # e.g. a paired batch in a variant without L_EH
             assert source == "paired" and not VARIANTS[variant][3]
             continue
