@@ -27,4 +27,8 @@ regularizer:
   ramp_steps: 10
 steps: 300
 batch_size: 8
+# The tiny SmolVLA starts from random weights: SmolVLA's preset 1e-4 is for post-training a pretrained
+# VLA. On the demo world, 300 updates at 1e-3 took L_R from 2.16 to 1.13 (mean of the first and last 50) with
+# the regularizer on and finite; docs/policy.md "Learning curve".
+lr: 0.001
 save_every: 100

@@ -136,10 +136,11 @@ def run_demo(cfg: DemoConfig) -> dict:
 
 def _policy_config(cfg: DemoConfig, out: Path, datasets: Path, features: Path):
     """``pipelines/policy_demo.yaml`` for the demo's folders: Ours on hifi_umi + marvin, batch 4, the last Marvin
-    episode held out for deployment, the λ warm-up / ramp at 5 % / 3 % of the run (as 3k / 2k of 60k).
+    episode held out for deployment, the λ warm-up / ramp at 5 % / 3 % of the run (as 3k / 2k of 60k), lr 1e-3.
     """
     # torch-bound, like the stages above (not for `umibridge demo --help`).
     from umibridge.policy.config_policy import PolicyTrainConfig
+    from umibridge.policy.config_study import TINY_POLICY_LR
     from umibridge.policy.data import MixtureConfig
     from umibridge.policy.regularizer import RegularizerConfig
 
@@ -149,7 +150,8 @@ def _policy_config(cfg: DemoConfig, out: Path, datasets: Path, features: Path):
     regularizer = RegularizerConfig(head_width=64, warmup_steps=max(1, steps * 5 // 100),
                                     ramp_steps=max(1, steps * 3 // 100))
     return PolicyTrainConfig(out=out / "policy", teacher=out / "lam", data=data, regularizer=regularizer,
-                             steps=steps, batch_size=4, save_every=steps, seed=cfg.seed, overwrite=True)
+                             steps=steps, batch_size=4, lr=TINY_POLICY_LR, save_every=steps, seed=cfg.seed,
+                             overwrite=True)
 
 
 def main(argv: list[str]) -> int:

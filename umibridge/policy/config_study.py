@@ -24,6 +24,10 @@ ARM_PRESETS: dict[str, str] = {
     "naive_transfer": "policy_naive_transfer.yaml",
     "ours_transfer": "policy_ours_transfer.yaml",
 }
+TINY_POLICY_LR = 1e-3
+"""Peak LR for the tiny policies trained from random weights (the demo, this study). SmolVLA's preset 1e-4 is for
+post-training a pretrained VLA: on the ``stage2`` world it left Robot-only at a held-out pose RMSE of 0.71 after 500
+updates, against 0.29 at 1e-3 (docs/policy.md, "Learning curve")."""
 STUDY_SCALES: dict[str, dict[str, object]] = {
     # What 2 CPU cores afford: 2,000 updates of batch 16 per run (9 min at 3.6 updates/s on one core), 2 seeds.
     "cpu": {"steps": 2000, "batch_size": 16, "seeds": [0, 1], "device": "cpu"},
@@ -97,7 +101,7 @@ class Stage2StudyConfig:
     batch 16 and lr 1e-3: held-out pose RMSE 0.29 / 0.27 / 0.23 / 0.22 at 500 / 1,000 / 2,000 / 3,000 (policy.md)."""
     batch_size: int | None = None
     """samples per update (None: the scale's)."""
-    lr: float | None = 1e-3
+    lr: float | None = TINY_POLICY_LR
     """peak learning rate of every arm (LeRobot's warm-up and cosine decay, scaled to ``steps``). 1e-3 suits the tiny
     SmolVLA from random weights: on the ``stage2`` world, Robot-only after 500 updates of batch 16 reached a
     flow-matching loss of 0.56 at 1e-3 and 2.15 at SmolVLA's preset 1e-4 (docs/policy.md, "Learning curve").
