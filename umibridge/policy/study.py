@@ -300,8 +300,8 @@ def is_trained(run: Path, steps: int) -> bool:
 class _TrainStep:
     """The datatrove step: rank ``r`` trains (or resumes) the ``r``-th of ``runs``, an ``(arm, seed)`` each.
 
-    Each rank is a whole ``train-policy`` run on ``cfg.threads`` threads: on a 2-core box two runs side
-    by side take the time of one (the trainer does not use the second core).
+    Each rank is a whole ``train-policy`` run on ``cfg.threads`` threads: on the 2-core box two 1-thread runs
+    side by side each kept 3.6 updates/s (batch 16, the learning curve's runs in docs/policy.md).
     """
 
     def __init__(self, cfg: Stage2StudyConfig, runs: list[tuple[str, int]]) -> None:
