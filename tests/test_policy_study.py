@@ -121,6 +121,18 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
     assert again["table"] == summary["table"]
 
 
+def test_one_seed_gets_no_offline_verdict():
+    def row(value: float, n: int) -> dict:
+        cell = {"mean": value, "std": 0.01 if n > 1 else 0.0, "n": n}
+        return {arm: {study.HEADLINE: cell} for arm in ("left", "right")}
+
+    one = study.comparisons({"ours": row(0.23, 1), "naive_cotraining": row(0.25, 1)}, ["ours", "naive_cotraining"])
+    assert one[0]["verdict"] == "one seed: no spread"
+    two = study.comparisons({"ours": row(0.23, 2), "naive_cotraining": row(0.25, 2)}, ["ours", "naive_cotraining"])
+    assert two[0]["verdict"] == "ours lower"
+    assert study._cell({"mean": 0.5, "std": 0.0, "n": 1}) == "0.5"
+
+
 def _records(arm_rates: dict[str, list[int]], task: str = "stain_wiping", seeds=(0, 1)) -> dict:
     """Rollout records: per arm, the success (0/1) of scene i for every training seed."""
     return {arm: [{"task": task, "index": i, "train_seed": s, "success": bool(x)} for s in seeds

@@ -505,7 +505,8 @@ def headline(cell: dict[str, dict[str, dict[str, float]]]) -> tuple[float, float
 def comparisons(table: dict[str, Any], arms: list[str]) -> list[dict[str, Any]]:
     """Each arm against ``ours`` on the headline error: lower / higher, or "within noise".
 
-    A difference no larger than the larger of the two rows' spreads over seeds is reported as "within noise".
+    A difference no larger than the larger of the two rows' spreads over seeds is reported as "within noise". A row
+    with one seed has no spread to compare with: its verdict is "one seed: no spread" (none is given).
     """
     if REFERENCE_ARM not in table:
         return []
@@ -517,7 +518,11 @@ def comparisons(table: dict[str, Any], arms: list[str]) -> list[dict[str, Any]]:
         value, std = headline(table[arm])
         noise = max(std, ref_std)
         diff = ref - value
-        verdict = "within noise" if abs(diff) <= noise else ("ours lower" if diff < 0 else "ours higher")
+        seeds = min(table[a][ARM_ORDER[0]][HEADLINE]["n"] for a in (arm, REFERENCE_ARM))
+        if seeds < 2:
+            verdict = "one seed: no spread"
+        else:
+            verdict = "within noise" if abs(diff) <= noise else ("ours lower" if diff < 0 else "ours higher")
         out.append({"arm": arm, "ours": ref, "other": value, "difference": diff, "noise": noise, "verdict": verdict})
     return out
 
@@ -549,6 +554,8 @@ def plot_study(path: Path, table: dict[str, Any], baselines: dict[str, Any]) -> 
 
 
 def _cell(c: dict[str, float], scale: float = 1.0) -> str:
+    if c.get("n", 2) < 2:  # one seed: no spread to show
+        return f"{c['mean'] * scale:.3g}"
     return f"{c['mean'] * scale:.3g} ± {c['std'] * scale:.2g}"
 
 
