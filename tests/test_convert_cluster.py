@@ -79,7 +79,11 @@ def test_ray_runs_the_shards_and_the_assembly_on_a_local_ray_cluster(converted_w
 
 
 def _children(pid: int) -> list[int]:
-    """Live (not zombie) processes whose parent is ``pid``, oldest pid first."""
+    """Live (not zombie) processes whose parent is ``pid``, oldest first.
+
+    By start time, not by pid: pids wrap around (``pid_max`` 32768 on the CI box), and once a CI run
+    killed datatrove's manager instead of the newest worker, which hung the run.
+    """
     found = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
@@ -87,8 +91,8 @@ def _children(pid: int) -> list[int]:
         except OSError:
             continue
         if fields[0] != "Z" and int(fields[1]) == pid:
-            found.append(int(stat.parent.name))
-    return sorted(found)
+            found.append((int(fields[19]), int(stat.parent.name)))  # starttime: field 22 of proc(5)
+    return [p for _, p in sorted(found)]
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="worker processes and signals as on Linux")
