@@ -20,6 +20,10 @@ def test_config_refuses_what_it_cannot_evaluate(tmp_path):
         EvaluatePolicyConfig(policy=f"replay:{tmp_path}#0")
     with pytest.raises(ConfigError, match="task"):
         EvaluatePolicyConfig(policy="scripted", tasks=["juggling"])
+    with pytest.raises(ConfigError, match="give --world too"):
+        EvaluatePolicyConfig(policy="scripted", episodes=[0])
+    with pytest.raises(ConfigError, match="distinct"):
+        EvaluatePolicyConfig(policy="scripted", world=tmp_path, episodes=[0, 0])
     robot = EvaluatePolicyConfig(policy="scripted").robot
     robot.backend = "sdk"  # a real robot has no simulated objects to judge
     with pytest.raises(ConfigError, match="simulator only"):

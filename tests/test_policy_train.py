@@ -92,6 +92,17 @@ def test_sample_joins_lerobot_item_with_its_wrist_features_and_mask(world, tmp_p
     assert saved["episodes"]["robot"]["episodes"] == robot.episodes
 
 
+def test_held_out_robot_episodes_are_taken_task_by_task_from_the_end():
+    """A converted dataset is ordered by task: the held-out set must not be the last task's episodes only."""
+    from umibridge.policy.data import held_out_episodes
+
+    tasks = [["cup"]] * 4 + [["shirt"]] * 3 + [["wipe"]] * 2  # episodes 0-3, 4-6, 7-8
+    episodes = list(enumerate(tasks))
+    assert held_out_episodes(episodes, 1) == [8]
+    assert held_out_episodes(episodes, 3) == [3, 6, 8]
+    assert held_out_episodes(episodes, 5) == [3, 5, 6, 7, 8]  # the second round: the latest task first again
+
+
 def test_task_filters_and_budget(world):
     full = Stage2Dataset(mixture(world))
     robot_task = full.datasets["robot"].meta.episodes[0]["tasks"][0]

@@ -142,6 +142,45 @@ def test_marvin_fk_reproduces_ground_truth(raw, index):
             assert np.rad2deg(geodesic_distance_np(T[:, :3, :3], T_gt[:, :3, :3])).max() < 0.1
 
 
+def test_robot_demonstrations_complete_their_task(raw, index):
+    """Only episode 1 keeps an arm still, and on a one-arm task: a robot demo never leaves half a task undone."""
+    idle = {r["episode_id"]: r["idle_arms"] for r in index if r["source"] == "marvin"}
+    assert idle == {"marvin:cup_placement/s300/episode_000000": [],
+                    "marvin:stain_wiping/s300/episode_000001": ["left"]}
+
+
+def test_a_recorded_robot_episode_is_redrawn_as_an_evaluation_scene(raw, tmp_path, capsys):
+    """``evaluate-policy --world``: each recorded episode replayed from its own layout succeeds; other code refused."""
+    import shutil
+
+    from umibridge.deploy import evaluate as ev
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+    from umibridge.synth.evaluation import EvaluationSceneError, recorded_scene
+
+    out = tmp_path / "eval"
+    argv = ["--policy", "scripted", "--world", str(raw), "--tasks", "[cup_placement, stain_wiping, shirt_folding]",
+            "--out", str(out), "--executor.workers", "1", "--render_size", "48", "--progress", "false"]
+    assert ev.main(argv) == 0
+    summary = json.loads((out / "evaluation.json").read_text())
+    assert summary["scenes"] == f"recorded episodes of {raw}"
+    assert {t: (v["successes"], v["n"]) for t, v in summary["tasks"].items()} == {"cup_placement": (1, 1),
+                                                                                  "stain_wiping": (1, 1)}
+    assert [json.loads(x)["index"] for x in (out / "rollouts.jsonl").read_text().splitlines()] == [0, 1]
+    with pytest.raises(ev.EvaluationError, match="no Marvin episode"):
+        ev.main([*argv, "--episodes", "[7]", "--overwrite", "true"])
+
+    # a world whose recorded path this code does not redraw (here: its ground truth moved by 1 cm)
+    other = tmp_path / "other"
+    shutil.copytree(raw / "ground_truth", other / "ground_truth")
+    shutil.copy(raw / "synth_manifest.json", other)
+    row = next(r for r in read_ground_truth(other).episodes if r["episode_id"].endswith("_000000"))
+    arrays = read_ground_truth(other).arrays(row)
+    arrays["T_right"][:, 0, 3] += 0.01
+    np.savez(other / "ground_truth" / row["arrays"], **arrays)
+    with pytest.raises(EvaluationSceneError, match="leaves its recorded TCP path by 10.0 mm"):
+        recorded_scene(other, 0, MarvinKinematics(marvin_config_path()))
+
+
 def test_marvin_cameras_come_from_the_robot_renderer(raw, index):
     """Synth episodes carry RobotSceneRenderer's calibrations and JPEGs, as the teleop recorder does."""
     if marvin_config_path() is None:

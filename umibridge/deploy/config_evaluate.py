@@ -37,6 +37,13 @@ class EvaluatePolicyConfig:
     """rollouts per task, each from its own held-out evaluation scene (the paper: 20 per task and policy)."""
     seed: int = 0
     """evaluation seed: chooses the scenes (their layouts and looks) and seeds each rollout's policy noise."""
+    world: Path | None = None
+    """a synthetic world's raw folder (``umibridge synth --out``): roll out from its own Marvin episodes' layouts,
+    looks and scripts (one rollout per episode; ``--rollouts`` and ``--seed`` do not choose scenes then) instead of
+    fresh held-out scenes: does the policy reproduce the demonstrations it was trained on?"""
+    episodes: list[int] = field(default_factory=list)
+    """with ``--world``: its Marvin episode numbers (``episode_<N>.hdf5``; a converted dataset's
+    ``meta/umibridge/episodes.jsonl`` maps its ``episode_index`` to them); empty: every episode of ``--tasks``."""
     robot: RobotConfig = field(default_factory=MarvinRobotConfig)
     """the simulated Marvin (``--robot.type=marvin``; the backend is always ``sim``), with its safety layer."""
     render_size: int | None = None
@@ -69,6 +76,12 @@ class EvaluatePolicyConfig:
                 raise ConfigError(f"--policy {self.policy!r}: evaluate-policy takes a policy folder or {SCRIPTED!r} "
                                   "(a recorded episode has no evaluation scene to replay in)")
         self.out = Path(self.out)
+        if self.world is not None:
+            self.world = Path(self.world)
+        elif self.episodes:
+            raise ConfigError("--episodes chooses recorded episodes of a synthetic world: give --world too")
+        if any(e < 0 for e in self.episodes) or len(set(self.episodes)) != len(self.episodes):
+            raise ConfigError(f"episodes must be distinct numbers >= 0, got {self.episodes}")
         unknown = [t for t in self.tasks if t not in TASKS]
         if unknown or not self.tasks or len(set(self.tasks)) != len(self.tasks):
             raise unknown_choice("task", unknown[0] if unknown else str(self.tasks), TASKS)

@@ -49,8 +49,16 @@ from umibridge.io import (
 from umibridge.lam.metrics import wilson_interval
 from umibridge.robots.marvin.kinematics import MarvinKinematics
 from umibridge.robots.marvin.marvin import MarvinRobot, MarvinSafetyStop
-from umibridge.synth.evaluation import TASK_IDS, EvaluationScene, evaluation_scene
+from umibridge.synth.evaluation import (
+    TASK_IDS,
+    EvaluationScene,
+    EvaluationSceneError,
+    evaluation_scene,
+    recorded_scene,
+    world_marvin_episodes,
+)
 from umibridge.synth.tabletop import TabletopSim
+from umibridge.synth.world import MANIFEST
 
 log = logging.getLogger(__name__)
 
@@ -190,8 +198,32 @@ def rollout(policy, scene: EvaluationScene, cfg: EvaluatePolicyConfig, kinematic
 
 # ---- shards, resume ------------------------------------------------------------------------------
 def planned_rollouts(cfg: EvaluatePolicyConfig) -> list[tuple[str, int]]:
-    """Every (task, scene index) of the evaluation, task by task."""
-    return [(task, i) for task in cfg.tasks for i in range(cfg.rollouts)]
+    """Every (task, scene index) of the evaluation, task by task (with ``--world``: its episode numbers).
+
+    Raises:
+        EvaluationError: ``--world`` is no synthetic world, lacks a chosen episode, or has none of ``--tasks``.
+    """
+    if cfg.world is None:
+        return [(task, i) for task in cfg.tasks for i in range(cfg.rollouts)]
+    try:
+        recorded = world_marvin_episodes(cfg.world)
+    except EvaluationSceneError as e:
+        raise EvaluationError(str(e)) from None
+    missing = [e for e in cfg.episodes if e not in recorded]
+    if missing:
+        raise EvaluationError(f"--world {cfg.world} has no Marvin episode {missing}; it has 0..{max(recorded)}")
+    chosen = cfg.episodes or sorted(recorded)
+    plan = [(task, e) for task in cfg.tasks for e in chosen if recorded[e] == task]
+    if not plan:
+        raise EvaluationError(f"--world {cfg.world}: none of episodes {chosen} is of the tasks {cfg.tasks}")
+    return plan
+
+
+def make_scene(cfg: EvaluatePolicyConfig, task: str, index: int, kinematics: MarvinKinematics) -> EvaluationScene:
+    """Scene ``index`` of ``task``: a held-out evaluation scene, or with ``--world`` its recorded episode ``index``."""
+    if cfg.world is None:
+        return evaluation_scene(task, index, cfg.seed, kinematics)
+    return recorded_scene(cfg.world, index, kinematics)
 
 
 def record_path(out: Path, task: str, index: int) -> Path:
@@ -206,8 +238,10 @@ def identity(cfg: EvaluatePolicyConfig) -> dict[str, Any]:
     else:
         check_policy_folder(cfg.policy_path)
         policy = {"path": str(cfg.policy_path), "model_sha256": sha256_file(cfg.policy_path / "model.safetensors")}
-    settings = {"seed": cfg.seed, "render_size": cfg.render_size, "stop_on_success": cfg.stop_on_success,
-                "max_seconds": cfg.max_seconds,
+    world = None if cfg.world is None else {"path": str(cfg.world),
+                                            "manifest_sha256": sha256_file(cfg.world / MANIFEST)}
+    settings = {"seed": cfg.seed, "world": world, "render_size": cfg.render_size,
+                "stop_on_success": cfg.stop_on_success, "max_seconds": cfg.max_seconds,
                 "robot": config_hash(dataclasses.asdict(cfg.robot)), "code_version": CODE_VERSION,
                 "code": _code_fingerprint()}
     return {"policy": policy, **settings, "hash": config_hash({"policy": policy, **settings})}
@@ -236,7 +270,7 @@ class _RolloutShard:
             kin = MarvinKinematics(cfg.robot.kinematics_config)
             policy = load_policy(cfg)
             for task, index in todo:
-                record, frames = rollout(policy, evaluation_scene(task, index, cfg.seed, kin), cfg, kin)
+                record, frames = rollout(policy, make_scene(cfg, task, index, kin), cfg, kin)
                 path = record_path(cfg.out, task, index)
                 atomic_write_bytes(path.with_suffix(".png"), _strip_png(frames))
                 atomic_write_json(path, record)  # last: its presence says the rollout is done
@@ -307,12 +341,12 @@ def evaluate(cfg: EvaluatePolicyConfig) -> dict[str, Any]:
         EvaluationError: ``cfg.out`` holds another evaluation.
         umibridge.deploy.policies.DeployError: the policy folder is incomplete or does not fit the Marvin.
     """
+    plan = planned_rollouts(cfg)  # a bad --world / --episodes is named before anything loads
     ident = identity(cfg)
     if cfg.policy_path is not None:
         LeRobotPolicy(cfg.policy_path, task="", device="cpu")  # fails here, named, before any worker starts
     cfg.out.mkdir(parents=True, exist_ok=True)
     _prepare_out(cfg, ident)
-    plan = planned_rollouts(cfg)
     n_shards = -(-len(plan) // cfg.rollouts_per_shard)
     t0 = time.perf_counter()
     stop = threading.Event()
@@ -357,7 +391,8 @@ def summarize(records: list[dict[str, Any]], tasks: list[str]) -> dict[str, Any]
 def write_outputs(cfg: EvaluatePolicyConfig, ident: dict[str, Any], records: list[dict[str, Any]],
                   wall_s: float) -> dict[str, Any]:
     """``rollouts.jsonl``, ``contact_sheet.png`` and ``evaluation.json`` from the rollout records."""
-    per_task = summarize(records, cfg.tasks)
+    tasks = [t for t in cfg.tasks if any(r["task"] == t for r in records)]  # --world: the tasks it has episodes of
+    per_task = summarize(records, tasks)
     k, n = sum(r["success"] for r in records), len(records)
     lo, hi = wilson_interval(k, n)
     safety: dict[str, int] = {}
@@ -368,7 +403,9 @@ def write_outputs(cfg: EvaluatePolicyConfig, ident: dict[str, Any], records: lis
     atomic_write_text(cfg.out / JSONL_FILE, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
     sheet = write_contact_sheet(cfg.out, records)
     summary = {
-        "policy": ident["policy"], "seed": cfg.seed, "tasks": per_task,
+        "policy": ident["policy"], "seed": cfg.seed,
+        "scenes": "held-out evaluation scenes" if cfg.world is None else f"recorded episodes of {cfg.world}",
+        "tasks": per_task,
         "overall": {"n": n, "successes": k, "rate": k / n if n else 0.0, "wilson95": [round(lo, 4), round(hi, 4)]},
         "safety_events": safety, "soft_stops": sum(r["soft_stopped"] for r in records),
         "control_rate_hz": cfg.robot.control_rate_hz,
@@ -376,7 +413,7 @@ def write_outputs(cfg: EvaluatePolicyConfig, ident: dict[str, Any], records: lis
         "rollouts_per_minute": round(60.0 * n / wall_s, 2) if wall_s > 0 else None, "wall_s": round(wall_s, 1),
         "workers": cfg.executor.workers,
         "horizon_s": {t: next(r["horizon_ticks"] for r in records if r["task"] == t) / cfg.robot.control_rate_hz
-                      for t in cfg.tasks},
+                      for t in tasks},
         "rollouts_jsonl": str(cfg.out / JSONL_FILE), "contact_sheet": str(sheet) if sheet else None,
     }
     atomic_write_json(cfg.out / SUMMARY_FILE, summary)

@@ -111,8 +111,8 @@ class Stage2StudyConfig:
     seeds: list[int] | None = None
     """training seeds, None: the scale's (each sets the policy init, the noise, the sampler and the budget draw)."""
     held_out_episodes: int = 5
-    """the last N robot episodes, never trained on by any arm: the evaluation set (5: one of each task, which the
-    world draws in turn)."""
+    """N robot episodes, never trained on by any arm: the evaluation set, the last episode of each task in turn
+    (``data.robot_held_out``; 5: one of each task)."""
     eval_frames: int = 96
     """held-out frames evaluated (evenly thinned over the held-out episodes)."""
     threads: int = 1

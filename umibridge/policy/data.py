@@ -62,7 +62,8 @@ class MixtureConfig:
     robot_budget: float = 1.0
     """fraction of robot episodes used (0.25 / 0.5 / 1.0), chosen by ``seed``."""
     robot_held_out: int = 0
-    """the last N robot episodes (by index) are never drawn: a test set for deployment (``umibridge deploy --policy DIR
+    """N robot episodes are never drawn: the last episode of each task in turn, from the end of the dataset
+    (:func:`held_out_episodes`; N = 1: the last episode). A test set for deployment (``umibridge deploy --policy DIR
     --episode N``); the budget applies to the rest."""
     tasks: list[str] = field(default_factory=list)
     """keep only episodes of these tasks, both domains (empty = all)."""
@@ -118,6 +119,31 @@ def pull_wrist_features(repo_id: str, datasets: Sequence[str]) -> Path:
     store = FeatureStore.open(repo_id, allow_patterns=patterns)
     log.info("--data.features %s: pulled into %s", repo_id, store.root)
     return Path(store.root)
+
+
+def held_out_episodes(episode_tasks: Sequence[tuple[int, Sequence[str]]], n: int) -> list[int]:
+    """The ``n`` held-out robot episodes: from the end of the dataset, one task at a time.
+
+    The last episode of each task, the task of the dataset's last episode first, then each task's
+    second-to-last, and so on. A converted dataset is ordered by task (its source folders), so "the last
+    ``n`` by index" would hold out one task only: on the ``stage2`` world the last 5 were all stain wiping.
+    ``n = 1`` is the dataset's last episode either way.
+
+    Args:
+        episode_tasks: ``(episode_index, tasks)`` of every episode (LeRobot's ``meta.episodes`` columns).
+        n: how many to hold out (fewer than the episodes).
+
+    Returns:
+        The held-out episode indices, sorted.
+    """
+    by_task: dict[tuple[str, ...], list[int]] = {}
+    for ep, tasks in sorted((int(e), tuple(t)) for e, t in episode_tasks):
+        by_task.setdefault(tasks, []).append(ep)
+    order = sorted(by_task, key=lambda t: -by_task[t][-1])
+    picked: list[int] = []
+    for depth in range(1, max(len(v) for v in by_task.values()) + 1):
+        picked += [by_task[t][-depth] for t in order if len(by_task[t]) >= depth][: n - len(picked)]
+    return sorted(picked)
 
 
 def select_episodes(episodes: Sequence[int], budget: float, seed: int) -> list[int]:
@@ -211,7 +237,8 @@ class Stage2Dataset(torch.utils.data.Dataset):
             if cfg.robot_held_out >= len(every):
                 raise MixtureError(f"robot_held_out={cfg.robot_held_out} leaves no robot episode of {ds.root} "
                                    f"({len(every)} in all) to train on")
-            self.held_out = every[-cfg.robot_held_out:]
+            self.held_out = held_out_episodes(zip(table["episode_index"], table["tasks"], strict=True),
+                                              cfg.robot_held_out)
         keep = []
         for ep, tasks in zip(table["episode_index"], table["tasks"], strict=True):
             if int(ep) in self.held_out and domain == "robot":

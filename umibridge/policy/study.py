@@ -4,7 +4,7 @@ The paper's Stage 2 results are success rates over 20 rollouts per task. Each tr
 in closed loop on the simulated Marvin (:mod:`umibridge.deploy.evaluate`) on the tasks of the paper's
 experiments it belongs to, every run in the same held-out scenes, and the paper's tables and claims are
 rebuilt from the rollouts (:func:`success_table`, :func:`claim_verdicts`). Secondary, offline, is the
-**held-out action error**: the last ``held_out_episodes`` robot episodes are
+**held-out action error**: ``held_out_episodes`` robot episodes (the last of each task in turn) are
 kept out of every arm's training (``data.robot_held_out``), and each trained policy, loaded from its
 exported stock LeRobot folder, predicts the action chunk at evenly spaced frames of those episodes
 from the recorded observations (images, state, instruction). The prediction is compared with the
@@ -58,6 +58,7 @@ from umibridge.policy.config_study import (
     TRANSFER_TASKS,
     Stage2StudyConfig,
 )
+from umibridge.policy.data import held_out_episodes
 from umibridge.policy.train import CHECKPOINT_FILES
 
 log = logging.getLogger(__name__)
@@ -161,7 +162,7 @@ def load_held_out(datasets: Path, robot: str, held_out: int, chunk: int, max_fra
     Args:
         datasets: the datasets folder.
         robot: the robot dataset's sub-folder name.
-        held_out: how many of its last episodes are held out (the trainer's ``robot_held_out`` rule).
+        held_out: how many episodes are held out (the trainer's ``robot_held_out`` rule, :func:`held_out_episodes`).
         chunk: the policies' action chunk length H.
         max_frames: evaluated frames, evenly spaced over every held-out frame with a whole chunk.
     """
@@ -175,7 +176,7 @@ def load_held_out(datasets: Path, robot: str, held_out: int, chunk: int, max_fra
     every = sorted(int(e) for e in meta.episodes["episode_index"])
     if held_out >= len(every):
         raise StudyError(f"{root} has {len(every)} episodes; holding out {held_out} leaves none to train on")
-    episodes = every[-held_out:]
+    episodes = held_out_episodes(zip(meta.episodes["episode_index"], meta.episodes["tasks"], strict=True), held_out)
     ds = open_dataset(root, delta_timestamps={ACTION: [k / meta.fps for k in range(chunk)]})
     table = ds.hf_dataset.with_format("numpy")
     episode_of = np.asarray(table["episode_index"])

@@ -67,7 +67,8 @@ class ScalePreset:
     marvin_episodes: int
     """robot teleop episodes."""
     idle_prob: float
-    """chance that an episode keeps one arm still (for the activity filter)."""
+    """chance that a human take keeps one arm still (for the activity filter). Robot episodes complete their task;
+    only Marvin episode 1 keeps its idle left arm still (stain wiping, a one-arm task)."""
     tempo: float
     """multiplier of every scripted segment duration (tiny runs faster)."""
     ego_size: tuple[int, int] = (384, 216)

@@ -9,22 +9,39 @@ robot episodes are (the robot tempo, slowed to the robot's speed limits) and tur
 relative actions the Marvin converter writes (:func:`~umibridge.converters.columns.manipulation_columns`):
 replayed on the simulated Marvin it must succeed, which checks the execution path, the object model and
 the success predicates together (``umibridge evaluate-policy --policy scripted``).
+
+A **recorded scene** (:func:`recorded_scene`) is instead one of a world's own Marvin episodes, redrawn from the
+world's plan: the layout, look and script the episode was recorded with. Rolled out, it asks whether a policy
+reproduces a demonstration it was trained on (or held out from), apart from whether it generalises to new layouts.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from umibridge.converters.columns import manipulation_columns
 from umibridge.geometry import ARM_ORDER
+from umibridge.io import read_json
 from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
+from umibridge.synth.config_synth import PRESETS
+from umibridge.synth.ground_truth import GroundTruthError, read_ground_truth
 from umibridge.synth.render import T_BODY_TABLE
 from umibridge.synth.scene import SceneStyle
 from umibridge.synth.sources import CAMERA_HZ, Take, n_frames
 from umibridge.synth.tasks import TASKS, OperatorStyle, SceneObject, TaskPlan, TimeWarp, plan_task, sample_layout
-from umibridge.synth.world import IK_ATTEMPTS, ROBOT_MIN_TEMPO, fit_robot_speed
+from umibridge.synth.world import (
+    IK_ATTEMPTS,
+    MANIFEST,
+    ROBOT_MIN_TEMPO,
+    fit_robot_speed,
+    plan_world,
+    robot_episode_take,
+)
 
 EVAL_STREAM = 7
 """The evaluation's random stream (the world's takes use streams 1-4)."""
@@ -41,8 +58,12 @@ HORIZON_S: dict[str, float] = {
 (seed 0; longest 23.4 / 25.7 / 34.9 / 27.7 / 16.8 s, mean 16.4 / 19.4 / 25.2 / 21.6 / 15.6 s), rounded up."""
 
 
+RECORDED_MATCH_M = 1e-4
+"""A redrawn recorded scene's script must follow the episode's ground-truth TCP path to within this (0.1 mm)."""
+
+
 class EvaluationSceneError(RuntimeError):
-    """No reachable layout was drawn for an evaluation scene."""
+    """No reachable layout was drawn for an evaluation scene, or a recorded scene cannot be redrawn."""
 
 
 @dataclass
@@ -108,3 +129,63 @@ def evaluation_scene(task: str, index: int, seed: int, kinematics: MarvinKinemat
         return EvaluationScene(task, index, seed, style, objects, plan, warp)
     raise EvaluationSceneError(f"no reachable layout for evaluation scene {index} of {task} (seed {seed}) in "
                                f"{IK_ATTEMPTS} draws: {errors[-2:]}")
+
+
+def world_marvin_episodes(world: str | Path) -> dict[int, str]:
+    """The Marvin episodes of the synthetic world whose raw folder is ``world``: episode number -> task.
+
+    Raises:
+        EvaluationSceneError: ``world`` is no synthetic world (no manifest or ground truth).
+    """
+    world = Path(world)
+    try:
+        truth = read_ground_truth(world)
+    except GroundTruthError as e:
+        raise EvaluationSceneError(f"--world {world}: {e} (give the raw folder umibridge synth wrote)") from None
+    return {int(row["episode_id"].rsplit("_", 1)[1]): row["task"] for row in truth.episodes
+            if row["source"] == "marvin"}
+
+
+def recorded_scene(world: str | Path, episode: int, kinematics: MarvinKinematics) -> EvaluationScene:
+    """Marvin episode ``episode`` of the synthetic world at ``world`` (its raw folder) as an evaluation scene.
+
+    The episode is redrawn from the world's plan (its preset and seed, :func:`~umibridge.synth.world.plan_world`),
+    and the redrawn script is checked against the episode's ground-truth TCP path (to
+    :data:`RECORDED_MATCH_M`): a world drawn by other code is refused rather than replayed wrongly.
+
+    Args:
+        world: the raw folder ``umibridge synth`` wrote (``synth_manifest.json``, ``ground_truth/``).
+        episode: the episode number (``episode_<N>.hdf5``; a converted dataset's
+            ``meta/umibridge/episodes.jsonl`` maps its ``episode_index`` to it).
+        kinematics: the Marvin's kinematics (the script's IK check).
+
+    Raises:
+        EvaluationSceneError: not a synthetic world, no such episode, or the redrawn script differs.
+    """
+    world = Path(world)
+    try:
+        identity = read_json(world / MANIFEST)["identity"]
+        preset = PRESETS[identity["preset"]]
+    except (OSError, ValueError, KeyError) as e:
+        raise EvaluationSceneError(f"--world {world}: no readable {MANIFEST} of a known preset "
+                                   f"({type(e).__name__}: {e})") from None
+    if json.loads(json.dumps(dataclasses.asdict(preset))) != identity.get("preset_values"):
+        raise EvaluationSceneError(f"--world {world}: drawn with other values of the {identity['preset']!r} preset "
+                                   "than this code's; its episodes cannot be redrawn")
+    episodes = world_marvin_episodes(world)
+    if episode not in episodes:
+        raise EvaluationSceneError(f"--world {world} has no Marvin episode {episode}; it has {sorted(episodes)}")
+    m = plan_world(preset, int(identity["seed"]))["marvin"][episode]
+    try:
+        take, warp, _ = robot_episode_take(m, preset, kinematics)
+    except RuntimeError as e:
+        raise EvaluationSceneError(str(e)) from None
+    truth = read_ground_truth(world)
+    row = next(r for r in truth.episodes if r["source"] == "marvin" and r["episode_id"].endswith(f"_{episode:06d}"))
+    gt = truth.arrays(row)
+    arms = take.plan.sample(warp.inverse(gt["t"]))
+    off = max(float(np.abs((T_BODY_TABLE @ arms[a][0])[:, :3, 3] - gt[f"T_{a}"][:, :3, 3]).max()) for a in ARM_ORDER)
+    if off > RECORDED_MATCH_M:
+        raise EvaluationSceneError(f"--world {world}: Marvin episode {episode} redrawn by this code leaves its "
+                                   f"recorded TCP path by {1000 * off:.1f} mm; the world was drawn by other code")
+    return EvaluationScene(m["task"], episode, int(identity["seed"]), m["style"], take.plan.objects, take.plan, warp)

@@ -356,6 +356,41 @@ class _RenderStep:
         yield from data or ()
 
 
+def robot_episode_take(m: dict[str, Any], preset: ScalePreset, kin: MarvinKinematics,
+                       write=None) -> tuple[src.Take, TimeWarp, Any]:
+    """Marvin episode ``m`` of :func:`plan_world`: its take (layout, script) and robot timing, drawn from its stream.
+
+    A fresh layout is drawn whenever the Marvin's IK cannot follow the path, in :func:`fit_robot_speed` or in
+    ``write(take, warp)`` (the episode's writer, run inside the same attempt). Called without ``write`` on a fresh
+    plan it redraws the take the world recorded (``umibridge evaluate-policy --world``), unless the writer's own IK
+    failed on an earlier attempt: the caller compares the result with the ground truth.
+
+    Returns:
+        ``(take, warp, write(take, warp))`` (the last None without ``write``).
+
+    Raises:
+        RuntimeError: no reachable layout in :data:`IK_ATTEMPTS` draws.
+    """
+    rng = m["rng"]
+    # A robot demonstration completes its task: an idle arm would leave half of a two-arm task undone under
+    # the same instruction (measured on the stage2 world with idle_prob 0.2: 8 of its 12 shirt folds and 7
+    # of its 12 produce sorts did), which no closed-loop policy can learn to succeed from. Episode 1 still
+    # keeps its left arm still (stain wiping needs only the right), for the activity filter on robot data.
+    robot_preset = dataclasses.replace(preset, tempo=max(preset.tempo, ROBOT_MIN_TEMPO), idle_prob=0.0)
+    errors = []
+    for _attempt in range(IK_ATTEMPTS):  # a fresh layout when IK cannot follow the path
+        take = _take(m["task"], m["style"], OperatorStyle.sample(rng), robot_preset, rng, "take000",
+                     force_idle=m["episode"] == 1)
+        warp = TimeWarp(take.plan.duration, float(rng.uniform(1.0, 1.3)))
+        try:
+            warp = fit_robot_speed(kin, take, warp)
+            return take, warp, write(take, warp) if write is not None else None
+        except IKFailure as e:
+            errors.append(str(e))
+    raise RuntimeError(f"no reachable layout for Marvin episode {m['episode']} after {IK_ATTEMPTS} "
+                       f"tries: {errors[-3:]}")
+
+
 def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, preset: ScalePreset) -> dict[str, Any]:
     """Render one job into ``tmp``; returns its ground-truth index rows, pairs and contact-sheet tiles."""
     sheet = _ContactSheet()
@@ -423,22 +458,12 @@ def _render_job(job: _Job, world: dict[str, list[dict[str, Any]]], tmp: Path, pr
                   "kind": "robot"}
         rel = f"marvin/{m['task']}/{m['session']}/episode_{m['episode']:06d}.hdf5"
         (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-        robot_preset = dataclasses.replace(preset, tempo=max(preset.tempo, ROBOT_MIN_TEMPO))
-        errors = []
-        for _attempt in range(IK_ATTEMPTS):  # a fresh layout when IK cannot follow the path
-            take = _take(m["task"], m["style"], OperatorStyle.sample(rng), robot_preset, rng, "take000",
-                         force_idle=m["episode"] == 1)
-            warp = TimeWarp(take.plan.duration, float(rng.uniform(1.0, 1.3)))
-            try:
-                warp = fit_robot_speed(kin, take, warp)
-                hook = sheet.hook(src.n_frames(warp, src.CAMERA_HZ))
-                gt = src.write_marvin(tmp / rel, take, warp, kin, labels, rng, sample=hook)
-                break
-            except IKFailure as e:
-                errors.append(str(e))
-        else:
-            raise RuntimeError(f"no reachable layout for Marvin episode {m['episode']} after {IK_ATTEMPTS} "
-                               f"tries: {errors[-3:]}")
+
+        def write(take: src.Take, warp: TimeWarp) -> dict[str, Any]:
+            return src.write_marvin(tmp / rel, take, warp, kin, labels, rng,
+                                    sample=sheet.hook(src.n_frames(warp, src.CAMERA_HZ)))
+
+        gt = robot_episode_take(m, preset, kin, write)[2]
         record("marvin", f"marvin:{m['task']}/{m['session']}/episode_{m['episode']:06d}", rel, None, labels,
                gt, src.CAMERA_HZ)
     return {"index": index, "pairs": pairs, "tiles": sheet.tiles}
