@@ -97,7 +97,8 @@ PRESETS: dict[str, ScalePreset] = {
                          marvin_episodes=0, idle_prob=0.2, tempo=0.8, nuisance=STUDY_NUISANCES),
     # The Stage 2 study's world (`umibridge study stage2 --world ...`): the small world's human data and
     # 12 robot episodes per task, so a policy sees each task in many layouts (small has 2 per task, on
-    # which no trained arm beat "hold still" offline). 60 robot episodes, 36,138 robot frames (seed 0).
+    # which no trained arm beat "hold still" offline). 60 robot episodes, 36,117 robot frames (seed 0), every one
+    # a complete demonstration (robot episodes keep no idle arm, world.robot_episode_take).
     "stage2": ScalePreset(pair_sessions=8, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=10, distractor_sessions=3,
                           marvin_episodes=60, idle_prob=0.2, tempo=0.8),
     # Documents paper-scale counts (EgoDex-like thousands of clips, hundreds of UMI sessions);
