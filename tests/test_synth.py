@@ -149,6 +149,31 @@ def test_robot_demonstrations_complete_their_task(raw, index):
                     "marvin:stain_wiping/s300/episode_000001": ["left"]}
 
 
+def test_corrective_wobble_leaves_the_script_and_meets_it_at_every_grasp_and_release():
+    """``robot_corrections_m``: the robot's path deviates from its script and comes back; grasps stay exact."""
+    import dataclasses
+
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+    from umibridge.synth.config_synth import PRESETS
+    from umibridge.synth.world import plan_world, robot_episode_take
+
+    kin = MarvinKinematics(marvin_config_path())
+    plain_preset = PRESETS["tiny"]
+    wobbly_preset = dataclasses.replace(plain_preset, robot_corrections_m=0.01)
+    plain = robot_episode_take(plan_world(plain_preset, 0)["marvin"][0], plain_preset, kin)[0].plan
+    wobbly = robot_episode_take(plan_world(wobbly_preset, 0)["marvin"][0], wobbly_preset, kin)[0].plan
+    assert [o.T.tolist() for o in wobbly.objects] == [o.T.tolist() for o in plain.objects]  # the same layout
+    u = np.linspace(0.0, plain.duration, 2000)
+    for arm in ("left", "right"):
+        off = wobbly.arms[arm].sample(u)[0][:, :3, 3] - plain.arms[arm].sample(u)[0][:, :3, 3]
+        assert np.abs(off[:, 2]).max() == 0.0  # horizontal only: heights above the table stay the script's
+        assert 0.003 < np.sqrt((off[:, :2] ** 2).mean()) < 0.015 and np.abs(off).max() < 0.04
+        assert np.abs(np.diff(off, axis=0)).max() < 2e-4  # smooth: < 0.2 mm per 1/200 of the take
+        marks = [t for t, kind, _ in plain.arms[arm].events if kind in ("grasp", "release")] + [0.0, plain.duration]
+        marks = np.array(marks)
+        assert np.abs(wobbly.arms[arm].sample(marks)[0] - plain.arms[arm].sample(marks)[0]).max() < 1e-12
+
+
 def test_a_recorded_robot_episode_is_redrawn_as_an_evaluation_scene(raw, tmp_path, capsys):
     """``evaluate-policy --world``: each recorded episode replayed from its own layout succeeds; other code refused."""
     import shutil

@@ -71,6 +71,10 @@ class ScalePreset:
     only Marvin episode 1 keeps its idle left arm still (stain wiping, a one-arm task)."""
     tempo: float
     """multiplier of every scripted segment duration (tiny runs faster)."""
+    robot_corrections_m: float = 0.0
+    """RMS per table axis (m) of a smooth horizontal deviation of each robot episode's executed path from its script,
+    which the operator keeps correcting (faded out around grasps, releases, wipes and both ends;
+    :class:`~umibridge.synth.tasks.PathWobble`); 0: robot episodes follow their scripts exactly."""
     ego_size: tuple[int, int] = (384, 216)
     """EgoDex frame (width, height), 16:9."""
     nuisance: Nuisances = Nuisances()

@@ -135,7 +135,7 @@ def world_marvin_episodes(world: str | Path) -> dict[int, str]:
     """The Marvin episodes of the synthetic world whose raw folder is ``world``: episode number -> task.
 
     Raises:
-        EvaluationSceneError: ``world`` is no synthetic world (no manifest or ground truth).
+        EvaluationSceneError: ``world`` has no synthetic world's ground truth.
     """
     world = Path(world)
     try:

@@ -87,12 +87,58 @@ class Keyframe:
     width: float
 
 
+@dataclass(frozen=True)
+class PathWobble:
+    """A smooth horizontal deviation from an arm's scripted path that the operator keeps correcting.
+
+    A sum of sinusoids per table axis (x, y), faded to zero within ``fade`` canonical seconds of the
+    take's start and end, of every grasp and release, and over a wipe, so the demonstration still
+    grasps, places and wipes where the script does. Executed and recorded, it gives the data what a
+    scripted demonstration lacks: states off the path and the motion back to it (DART, Laskey et al. 2017).
+    """
+
+    amplitude: np.ndarray  # (K, 2) metres
+    period: np.ndarray  # (K,) canonical seconds
+    phase: np.ndarray  # (K, 2) radians
+    quiet: tuple[tuple[float, float], ...]  # canonical intervals held on the script: events, the wipe, both ends
+    fade: float = 0.6
+
+    @staticmethod
+    def sample(rms_m: float, events: list[tuple[float, str, str]], duration: float,
+               rng: np.random.Generator, components: int = 3) -> PathWobble:
+        """A wobble of about ``rms_m`` per axis for an arm with ``events`` over a take of ``duration``."""
+        period = rng.uniform(1.5, 4.0, components)
+        amplitude = rng.uniform(0.5, 1.0, (components, 2))
+        amplitude *= rms_m * np.sqrt(2.0 / (amplitude**2).sum(0, keepdims=True))
+        marks = [t for t, kind, _ in events if kind in ("grasp", "release")]
+        quiet = [(t, t) for t in marks] + [(0.0, 0.0), (duration, duration)]
+        starts = [t for t, kind, _ in events if kind == "wipe_start"]
+        ends = [t for t, kind, _ in events if kind == "wipe_end"]
+        quiet += list(zip(starts, ends, strict=True))
+        return PathWobble(amplitude, period, rng.uniform(0, 2 * np.pi, (components, 2)), tuple(quiet))
+
+    def __call__(self, u: np.ndarray) -> np.ndarray:
+        """``(N, 3)`` offsets at canonical times ``u`` (z is 0)."""
+        u = np.asarray(u, float)
+        wave = (self.amplitude[None] * np.sin(2 * np.pi * u[:, None, None] / self.period[None, :, None]
+                                              + self.phase[None])).sum(1)
+        gap = np.min([np.maximum(0.0, np.maximum(a - u, u - b)) for a, b in self.quiet], axis=0)
+        envelope = np.clip(gap / self.fade, 0.0, 1.0)
+        envelope = envelope**2 * (3 - 2 * envelope)  # smoothstep: no velocity jump where it starts
+        return np.concatenate([wave * envelope[:, None], np.zeros((len(u), 1))], 1)
+
+
 @dataclass
 class ArmPlan:
-    """One arm's keyframes and its grasp/release events ``(t, "grasp"|"release", object)``."""
+    """One arm's keyframes and its grasp/release events ``(t, "grasp"|"release", object)``.
+
+    ``wobble`` (robot episodes of a world with ``robot_corrections_m``) deviates the sampled path from the
+    keyframes' and back; None: the keyframes' path.
+    """
 
     keys: list[Keyframe]
     events: list[tuple[float, str, str]] = field(default_factory=list)
+    wobble: PathWobble | None = None
 
     def sample(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TCP poses (N,4,4) and widths (N,) at canonical times ``u``: min-jerk between keyframes."""
@@ -111,6 +157,8 @@ class ArmPlan:
             tau = np.clip((u - kt[i]) / np.maximum(kt[j] - kt[i], 1e-9), 0.0, 1.0)
             s = tau**3 * (10 - 15 * tau + 6 * tau**2)  # minimum-jerk profile (Flash & Hogan 1985)
         pos = P[i] + s[:, None] * (P[j] - P[i])
+        if self.wobble is not None:
+            pos = pos + self.wobble(u)
         yaw = Y[i] + s * (Y[j] - Y[i])
         width = W[i] + s * (W[j] - W[i])
         T = np.zeros((len(u), 4, 4))

@@ -41,7 +41,7 @@ from umibridge.synth.camera import SensorLook
 from umibridge.synth.config_synth import PRESETS, Nuisances, ScalePreset, SynthConfig
 from umibridge.synth.ground_truth import GroundTruthError, read_ground_truth
 from umibridge.synth.scene import DISTRACTOR_NAMES, SceneStyle
-from umibridge.synth.tasks import TASKS, OperatorStyle, TimeWarp, plan_task, sample_layout
+from umibridge.synth.tasks import TASKS, OperatorStyle, PathWobble, TimeWarp, plan_task, sample_layout
 
 PAIR_TASKS = ("cup_placement", "stain_wiping", "snack_placement", "produce_sorting", "shirt_folding")
 MANIFEST = "synth_manifest.json"
@@ -382,6 +382,12 @@ def robot_episode_take(m: dict[str, Any], preset: ScalePreset, kin: MarvinKinema
         take = _take(m["task"], m["style"], OperatorStyle.sample(rng), robot_preset, rng, "take000",
                      force_idle=m["episode"] == 1)
         warp = TimeWarp(take.plan.duration, float(rng.uniform(1.0, 1.3)))
+        if preset.robot_corrections_m > 0:  # drawn only then: worlds without corrections keep their bytes
+            plan = take.plan
+            arms = {a: plan.arms[a] if a in plan.idle_arms else dataclasses.replace(
+                plan.arms[a], wobble=PathWobble.sample(preset.robot_corrections_m, plan.arms[a].events,
+                                                        plan.duration, rng)) for a in plan.arms}
+            take = dataclasses.replace(take, plan=dataclasses.replace(plan, arms=arms))
         try:
             warp = fit_robot_speed(kin, take, warp)
             return take, warp, write(take, warp) if write is not None else None
