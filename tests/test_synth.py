@@ -202,8 +202,19 @@ def test_a_recorded_robot_episode_is_redrawn_as_an_evaluation_scene(raw, tmp_pat
     arrays = read_ground_truth(other).arrays(row)
     arrays["T_right"][:, 0, 3] += 0.01
     np.savez(other / "ground_truth" / row["arrays"], **arrays)
+    kin = MarvinKinematics(marvin_config_path())
     with pytest.raises(EvaluationSceneError, match="leaves its recorded TCP path by 10.0 mm"):
-        recorded_scene(other, 0, MarvinKinematics(marvin_config_path()))
+        recorded_scene(other, 0, kin)
+    # a world drawn before a preset field existed is redrawn (the field's default); one with other values is not
+    shutil.copytree(raw / "ground_truth", other / "ground_truth", dirs_exist_ok=True)
+    manifest = json.loads((raw / "synth_manifest.json").read_text())
+    del manifest["identity"]["preset_values"]["robot_corrections_m"]
+    (other / "synth_manifest.json").write_text(json.dumps(manifest))
+    assert recorded_scene(other, 0, kin).task == "cup_placement"
+    manifest["identity"]["preset_values"]["marvin_episodes"] = 5
+    (other / "synth_manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(EvaluationSceneError, match=r"other values of the 'tiny' preset .*\(marvin_episodes\)"):
+        recorded_scene(other, 0, kin)
 
 
 def test_marvin_cameras_come_from_the_robot_renderer(raw, index):

@@ -169,9 +169,13 @@ def recorded_scene(world: str | Path, episode: int, kinematics: MarvinKinematics
     except (OSError, ValueError, KeyError) as e:
         raise EvaluationSceneError(f"--world {world}: no readable {MANIFEST} of a known preset "
                                    f"({type(e).__name__}: {e})") from None
-    if json.loads(json.dumps(dataclasses.asdict(preset))) != identity.get("preset_values"):
+    now = json.loads(json.dumps(dataclasses.asdict(preset)))
+    # a field added since the world was drawn is not compared (its default keeps the old behaviour); the
+    # ground-truth check below catches any path it would change
+    changed = sorted(k for k, v in (identity.get("preset_values") or {}).items() if k in now and now[k] != v)
+    if changed:
         raise EvaluationSceneError(f"--world {world}: drawn with other values of the {identity['preset']!r} preset "
-                                   "than this code's; its episodes cannot be redrawn")
+                                   f"than this code's ({', '.join(changed)}); its episodes cannot be redrawn")
     episodes = world_marvin_episodes(world)
     if episode not in episodes:
         raise EvaluationSceneError(f"--world {world} has no Marvin episode {episode}; it has {sorted(episodes)}")
