@@ -191,5 +191,6 @@ def recorded_scene(world: str | Path, episode: int, kinematics: MarvinKinematics
     off = max(float(np.abs((T_BODY_TABLE @ arms[a][0])[:, :3, 3] - gt[f"T_{a}"][:, :3, 3]).max()) for a in ARM_ORDER)
     if off > RECORDED_MATCH_M:
         raise EvaluationSceneError(f"--world {world}: Marvin episode {episode} redrawn by this code leaves its "
-                                   f"recorded TCP path by {1000 * off:.1f} mm; the world was drawn by other code")
+                                   f"recorded TCP path by {1000 * off:.1f} mm: the world was drawn by other code, "
+                                   "or its writer drew this episode's layout again after its own IK failed")
     return EvaluationScene(m["task"], episode, int(identity["seed"]), m["style"], take.plan.objects, take.plan, warp)
