@@ -176,17 +176,16 @@ def recorded_scene(world: str | Path, episode: int, kinematics: MarvinKinematics
     if changed:
         raise EvaluationSceneError(f"--world {world}: drawn with other values of the {identity['preset']!r} preset "
                                    f"than this code's ({', '.join(changed)}); its episodes cannot be redrawn")
-    episodes = world_marvin_episodes(world)
-    if episode not in episodes:
-        raise EvaluationSceneError(f"--world {world} has no Marvin episode {episode}; it has {sorted(episodes)}")
+    truth = read_ground_truth(world)
+    rows = {int(r["episode_id"].rsplit("_", 1)[1]): r for r in truth.episodes if r["source"] == "marvin"}
+    if episode not in rows:
+        raise EvaluationSceneError(f"--world {world} has no Marvin episode {episode}; it has {sorted(rows)}")
     m = plan_world(preset, int(identity["seed"]))["marvin"][episode]
     try:
         take, warp, _ = robot_episode_take(m, preset, kinematics)
     except RuntimeError as e:
         raise EvaluationSceneError(str(e)) from None
-    truth = read_ground_truth(world)
-    row = next(r for r in truth.episodes if r["source"] == "marvin" and r["episode_id"].endswith(f"_{episode:06d}"))
-    gt = truth.arrays(row)
+    gt = truth.arrays(rows[episode])
     arms = take.plan.sample(warp.inverse(gt["t"]))
     off = max(float(np.abs((T_BODY_TABLE @ arms[a][0])[:, :3, 3] - gt[f"T_{a}"][:, :3, 3]).max()) for a in ARM_ORDER)
     if off > RECORDED_MATCH_M:
