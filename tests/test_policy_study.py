@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from umibridge.config import ConfigError
+from umibridge.deploy import evaluate as evaluate_module
 from umibridge.executors import ExecutorConfig
 from umibridge.geometry import IDENTITY_ROT6D, arm_slices, matrix_to_rot6d, rotvec_to_matrix
 from umibridge.policy import study
@@ -119,6 +120,14 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
     again = study.run(cfg)
     assert evaluated.stat().st_mtime_ns == stamp
     assert again["table"] == summary["table"]
+
+    # Rollouts recorded by other code are redone, without training again (evaluate-policy alone refuses them).
+    rollout = study.run_dir(cfg, "robot_only", 0) / study.SUCCESS_DIR / "rollouts/produce_sorting/0000.json"
+    recorded = rollout.stat().st_mtime_ns
+    monkeypatch.setattr(evaluate_module, "_code_fingerprint", lambda: "other code")
+    rerolled = study.run(cfg)
+    assert rollout.stat().st_mtime_ns != recorded and evaluated.stat().st_mtime_ns == stamp
+    assert rerolled["success"]["robot_only"]["produce_sorting"]["n"] == 1
 
 
 def test_one_seed_gets_no_offline_verdict():
