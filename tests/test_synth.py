@@ -217,6 +217,42 @@ def test_a_recorded_robot_episode_is_redrawn_as_an_evaluation_scene(raw, tmp_pat
         recorded_scene(other, 0, kin)
 
 
+def test_a_rollout_starts_where_its_recorded_episode_starts(raw, monkeypatch):
+    """The arms start at the episode's first pose and gripper openings, not at the home pose.
+
+    A recorded episode starts at its operator's wrist yaw habit; started at home, every relative action
+    is turned by that yaw and the wrist views look elsewhere (a policy memorising one episode failed it).
+    """
+    from umibridge.deploy import evaluate as ev
+    from umibridge.deploy.config_evaluate import EvaluatePolicyConfig
+    from umibridge.geometry import ARM_ORDER, geodesic_distance_np
+    from umibridge.robots.marvin.kinematics import MarvinKinematics
+    from umibridge.synth.evaluation import recorded_scene
+
+    kin = MarvinKinematics(marvin_config_path())
+    scene = recorded_scene(raw, 0, kin)
+    start_tcp, start_width = scene.start()
+    cfg = EvaluatePolicyConfig(policy="scripted", world=raw, render_size=32, max_seconds=0.1, progress=False)
+    home = np.deg2rad(np.asarray(cfg.robot.home_joints_deg, dtype=np.float64))
+    yaw_off_home = max(float(geodesic_distance_np(kin.fk(a, q)[:3, :3], start_tcp[a][:3, :3]))
+                       for a, q in (("left", home[:7]), ("right", home[7:])))
+    assert yaw_off_home > np.deg2rad(0.5)  # the operator's yaw habit: home would be a different start
+    robots = []
+
+    class Spy(ev.MarvinRobot):
+        def connect(self, calibrate: bool = True) -> None:
+            super().connect(calibrate)
+            robots.append((self.measured_tcp(), dict(self.controller.read().gripper)))
+
+    monkeypatch.setattr(ev, "MarvinRobot", Spy)
+    ev.rollout(ev.ScriptedPolicy(), scene, cfg, kin, snapshots=False)
+    (tcp, width), = robots
+    for a in ARM_ORDER:
+        assert np.linalg.norm(tcp[a][:3, 3] - start_tcp[a][:3, 3]) < 1e-3
+        assert geodesic_distance_np(tcp[a][:3, :3], start_tcp[a][:3, :3]) < np.deg2rad(0.05)
+        assert width[a] == pytest.approx(start_width[a])
+
+
 def test_marvin_cameras_come_from_the_robot_renderer(raw, index):
     """Synth episodes carry RobotSceneRenderer's calibrations and JPEGs, as the teleop recorder does."""
     if marvin_config_path() is None:

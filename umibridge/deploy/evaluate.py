@@ -37,6 +37,7 @@ from umibridge.config import InputError, parse_config
 from umibridge.deploy.config_evaluate import SCRIPTED, EvaluatePolicyConfig
 from umibridge.deploy.policies import LeRobotPolicy, ReplayPolicy, check_policy_folder
 from umibridge.executors import make_executor
+from umibridge.geometry import ARM_ORDER
 from umibridge.io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -47,7 +48,7 @@ from umibridge.io import (
     sha256_tree,
 )
 from umibridge.lam.metrics import wilson_interval
-from umibridge.robots.marvin.kinematics import MarvinKinematics
+from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
 from umibridge.robots.marvin.marvin import MarvinRobot, MarvinSafetyStop
 from umibridge.synth.evaluation import (
     TASK_IDS,
@@ -150,7 +151,13 @@ def rollout(policy, scene: EvaluationScene, cfg: EvaluatePolicyConfig, kinematic
     views = tuple(dict.fromkeys((*policy.views, "head"))) if snapshots else policy.views
     sim = TabletopSim(scene.task, objects=scene.objects, style=scene.style, size=size, views=views or None)
     home = np.deg2rad(np.asarray(robot_cfg.home_joints_deg, dtype=np.float64))
-    robot = MarvinRobot(robot_cfg, start_joints={"left": home[:7], "right": home[7:]}, kinematics=kinematics,
+    home = {"left": home[:7], "right": home[7:]}
+    start_tcp, start_width = scene.start()
+    try:  # the arms start where the scene's demonstration starts, solved from the home pose
+        start = {a: kinematics.ik(a, start_tcp[a], home[a]) for a in ARM_ORDER}
+    except IKFailure as e:
+        raise EvaluationSceneError(f"{scene.task} scene {scene.index}: its start pose is unreachable: {e}") from e
+    robot = MarvinRobot(robot_cfg, start_joints=start, start_gripper=start_width, kinematics=kinematics,
                         sim_cameras=sim)
     policy.begin(scene)
     every = max(1, int(round(SNAPSHOT_EVERY_S * robot_cfg.control_rate_hz)))

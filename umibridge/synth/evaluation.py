@@ -98,6 +98,17 @@ class EvaluationScene:
         """Control ticks (30 Hz) the rollout may take."""
         return int(round(HORIZON_S[self.task] * CAMERA_HZ))
 
+    def start(self) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        """Where the demonstration starts: arm -> TCP pose (body frame) and arm -> gripper opening (m).
+
+        A rollout starts the arms here. A recorded episode starts at its operator's wrist yaw habit
+        (``OperatorStyle.yaw_bias``, up to 6.9 degrees from the home pose): started at home instead, every
+        relative action the policy learned is turned by that yaw and the wrist views look elsewhere.
+        """
+        arms = self.plan.sample(self.warp.inverse(np.zeros(1)))
+        return ({a: T_BODY_TABLE @ arms[a][0][0] for a in ARM_ORDER},
+                {a: float(arms[a][1][0]) for a in ARM_ORDER})
+
     def scripted_columns(self) -> dict[str, np.ndarray]:
         """The scripted demonstration as the converter's columns: ``action`` (N, 20), ``observation.ee_pose``..."""
         t = np.arange(n_frames(self.warp, CAMERA_HZ)) / CAMERA_HZ

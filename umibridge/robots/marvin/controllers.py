@@ -185,10 +185,10 @@ class SimMarvinController:
 
     def __init__(self, q0: dict[str, np.ndarray], max_velocity: dict[str, np.ndarray], period_s: float,
                  joint_time_constant_s: float = 0.02, gripper_time_constant_s: float = 0.05, substeps: int = 4,
-                 realtime: bool = False, gripper0: float = 0.08) -> None:
+                 realtime: bool = False, gripper0: float | dict[str, float] = 0.08) -> None:
         self.q = {a: np.asarray(q0[a], dtype=np.float64).copy() for a in ARM_ORDER}
         self.q_cmd = {a: v.copy() for a, v in self.q.items()}
-        self.g = dict.fromkeys(ARM_ORDER, float(gripper0))
+        self.g = {a: float(gripper0[a] if isinstance(gripper0, dict) else gripper0) for a in ARM_ORDER}
         self.g_cmd = dict(self.g)
         self.vmax = {a: np.asarray(max_velocity[a], dtype=np.float64) for a in ARM_ORDER}
         self.period_s, self.substeps = period_s, substeps

@@ -144,6 +144,7 @@ class MarvinRobot(Robot):
         config: the robot config.
         controller: an explicit backend (tests, drills); default built from ``config.backend``.
         start_joints: arm -> (7,) radians where the SIM starts (default ``config.home_joints_deg``).
+        start_gripper: arm -> opening (metres) the SIM's grippers start at (default fully open, 0.08 m).
         kinematics: the kinematics of ``config.kinematics_config`` when the caller already loaded it
             (deploy solves the start pose's IK before connecting); default: loaded on first connect.
         sim_cameras: what the SIM backend's cameras see (default: :func:`default_sim_cameras` of the
@@ -155,11 +156,13 @@ class MarvinRobot(Robot):
 
     def __init__(self, config: MarvinRobotConfig, controller: MarvinController | None = None,
                  start_joints: dict[str, np.ndarray] | None = None,
-                 kinematics: MarvinKinematics | None = None, sim_cameras: SimulatedCameras | None = None) -> None:
+                 kinematics: MarvinKinematics | None = None, sim_cameras: SimulatedCameras | None = None,
+                 start_gripper: dict[str, float] | None = None) -> None:
         super().__init__(config)
         self.config = config
         self.controller = controller
         self.start_joints = start_joints
+        self.start_gripper = start_gripper
         self.cameras = make_cameras_from_configs(config.cameras) if config.backend == "sdk" else {}
         self.safety_log = SafetyLog(config.safety_log)
         self.kinematics = kinematics
@@ -243,9 +246,11 @@ class MarvinRobot(Robot):
         if q0 is None:
             home = np.deg2rad(np.asarray(cfg.home_joints_deg, dtype=np.float64))
             q0 = {"left": home[:7], "right": home[7:]}
+        grip = {} if self.start_gripper is None else {"gripper0": dict(self.start_gripper)}
         return SimMarvinController(
             q0, {a: self.kinematics.limits[a].max_velocity for a in ARM_ORDER}, cfg.control_period_s,
-            cfg.sim.joint_time_constant_s, cfg.sim.gripper_time_constant_s, cfg.sim.substeps, cfg.sim.realtime)
+            cfg.sim.joint_time_constant_s, cfg.sim.gripper_time_constant_s, cfg.sim.substeps, cfg.sim.realtime,
+            **grip)
 
     def configure(self) -> None:
         """Joint position mode at ``config.velocity_ratio`` % speed."""
