@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from lerobot.transforms import ImageTransformsConfig
 from safetensors.torch import load_file
 from test_policy import TinyLam
 
@@ -49,6 +50,27 @@ def test_mixture_config_validation():
         MixtureConfig(umi_weight=0.0, robot_weight=0.0)
     assert MixtureConfig(umi_weight=3, robot_weight=1).weights() == {"umi": 0.75, "robot": 0.25}
     assert MixtureConfig(umi_weight=0).weights() == {"robot": 1.0}
+    with pytest.raises(ConfigError, match="backend must be 'dataloader'"):
+        MixtureConfig(image_transforms=ImageTransformsConfig(enable=True, backend="gpu"))
+
+
+def test_image_transforms_augment_training_frames_from_the_torch_generator(world):
+    """``--data.image_transforms.enable true``: LeRobot's augmentation on every camera of a training sample."""
+    raw = Stage2Dataset(mixture(world))
+    augmented = Stage2Dataset(mixture(world, image_transforms=ImageTransformsConfig(enable=True)))
+    index = int(raw.offsets[1]) + 3  # a robot frame
+    keys = [k for k in raw[index] if k.startswith("observation.images.")]
+    assert len(keys) == 3
+    torch.manual_seed(0)
+    first = augmented[index]
+    torch.manual_seed(0)
+    again = augmented[index]
+    plain = raw[index]
+    for k in keys:
+        assert first[k].shape == plain[k].shape and not torch.equal(first[k], plain[k])
+        assert torch.equal(first[k], again[k])  # the checkpointed generator decides: resumable
+    assert all(torch.equal(first[k], plain[k]) if torch.is_tensor(plain[k]) else first[k] == plain[k]
+               for k in plain if not k.startswith("observation.images."))
 
 
 def test_robot_budget_is_seeded_nested_and_nonempty():
@@ -150,11 +172,13 @@ def test_sampler_is_deterministic_resumable_rank_aware_and_weighted(world):
         MixtureSampler(ds, 8, seed=6).load_state_dict(a.state_dict())
 
 
-def run_config(world, out: Path, regularizer: RegularizerConfig | None = None, **kw) -> PolicyTrainConfig:
+def run_config(world, out: Path, regularizer: RegularizerConfig | None = None, augment: bool = False,
+               **kw) -> PolicyTrainConfig:
     """Two updates of batch 2; the teacher is passed to ``train.run`` directly (the path is never read)."""
     kw.setdefault("teacher", out / "unused")
     regularizer = regularizer or RegularizerConfig(head_width=32, warmup_steps=1, ramp_steps=1)
-    return PolicyTrainConfig(out=out, data=mixture(world), regularizer=regularizer, steps=2, batch_size=2,
+    data = mixture(world, image_transforms=ImageTransformsConfig(enable=augment))
+    return PolicyTrainConfig(out=out, data=data, regularizer=regularizer, steps=2, batch_size=2,
                              save_every=1, progress=False, **kw)
 
 
@@ -166,10 +190,11 @@ def test_resume_after_one_step_equals_uninterrupted_two_steps(world, tmp_path):
         torch.manual_seed(123)
         return LamTeacher(TinyLam(feature_dim=FeatureStore(world["features"]).get("marvin", "left_wrist", 0).shape[-1]))
 
-    straight = train.run(run_config(world, tmp_path / "a"), teacher=teacher())
-    first = train.run(run_config(world, tmp_path / "b", stop_at=1), teacher=teacher())
+    # with LeRobot's image augmentation on: its draws must resume too
+    straight = train.run(run_config(world, tmp_path / "a", augment=True), teacher=teacher())
+    first = train.run(run_config(world, tmp_path / "b", augment=True, stop_at=1), teacher=teacher())
     assert first["steps"] == 1
-    second = train.run(run_config(world, tmp_path / "b", resume=True), teacher=teacher())
+    second = train.run(run_config(world, tmp_path / "b", augment=True, resume=True), teacher=teacher())
     assert second["steps"] == 2 and train.read_summary(tmp_path / "b")["resumed_from"] == 1
     a = load_file(str(tmp_path / "a/checkpoints/step_000002/model.safetensors"))
     b = load_file(str(tmp_path / "b/checkpoints/step_000002/model.safetensors"))

@@ -9,7 +9,8 @@ from umibridge.lerobot_compat import default_video_backend
 
 
 def open_dataset(path: str | Path, *, episodes: list[int] | None = None,
-                 delta_timestamps: dict[str, list[float]] | None = None, video_backend: str | None = None) -> Any:
+                 delta_timestamps: dict[str, list[float]] | None = None, video_backend: str | None = None,
+                 image_transforms: Any = None) -> Any:
     """The LeRobot v3 dataset at ``path`` (ours or any other), read with LeRobot's own reader.
 
     Args:
@@ -19,6 +20,7 @@ def open_dataset(path: str | Path, *, episodes: list[int] | None = None,
         video_backend: ``pyav`` or ``torchcodec`` (None:
             :func:`~umibridge.lerobot_compat.default_video_backend`: torchcodec only where it can load
             FFmpeg's libraries).
+        image_transforms: applied to every camera frame read (LeRobot's ``ImageTransforms``); None: raw frames.
 
     Returns:
         A ``lerobot.datasets.lerobot_dataset.LeRobotDataset``, repo id ``local/<folder name>``.
@@ -28,4 +30,4 @@ def open_dataset(path: str | Path, *, episodes: list[int] | None = None,
 
     path = Path(path)
     return LeRobotDataset(f"local/{path.name}", root=path, episodes=episodes, delta_timestamps=delta_timestamps,
-                          video_backend=video_backend or default_video_backend())
+                          video_backend=video_backend or default_video_backend(), image_transforms=image_transforms)

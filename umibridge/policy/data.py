@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from lerobot.transforms import ImageTransforms, ImageTransformsConfig
 
 from umibridge.config import ConfigError, InputError, is_hub_repo_id
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
@@ -81,6 +82,11 @@ class MixtureConfig:
     """the LAM interval Δ in seconds (must match the Stage 1 teacher)."""
     seed: int = 0
     """selects the robot budget's episodes and seeds the sampler."""
+    image_transforms: ImageTransformsConfig = field(default_factory=ImageTransformsConfig)
+    """LeRobot's training-time image augmentation, the same config as ``lerobot-train --dataset.image_transforms``
+    (``--data.image_transforms.enable true``; off by default, as in LeRobot): per frame up to 3 of colour,
+    sharpness and small affine jitter, drawn from torch's global generator (saved in every checkpoint, so a
+    resumed run draws what the uninterrupted one would). Training samples only; evaluation reads raw frames."""
 
     def __post_init__(self) -> None:
         for name in ("datasets", "features", "filter"):
@@ -99,6 +105,9 @@ class MixtureConfig:
             raise ConfigError(f"feature_kind must be 'pooled' or 'cls', got {self.feature_kind!r}")
         if self.delta_s <= 0:
             raise ConfigError(f"delta_s must be > 0, got {self.delta_s}")
+        if self.image_transforms.enable and self.image_transforms.backend != "dataloader":
+            raise ConfigError("data.image_transforms.backend must be 'dataloader': the frames are augmented as "
+                              f"they are read; got {self.image_transforms.backend!r}")
 
     def weights(self) -> dict[str, float]:
         """Sampling probability of each used domain."""
@@ -212,13 +221,14 @@ class Stage2Dataset(torch.utils.data.Dataset):
         except ActivityMaskError as e:
             raise MixtureError(str(e)) from e
         names = {"umi": config.umi_dataset, "robot": config.robot_dataset}
+        transforms = ImageTransforms(config.image_transforms) if config.image_transforms.enable else None
         for domain in config.weights():
             root = config.datasets / names[domain]
             if not (root / "meta/info.json").is_file():
                 raise MixtureError(f"{root}: not a LeRobot dataset (no meta/info.json)")
             fps = LeRobotDatasetMetadata(names[domain], root=root).fps
             delta = None if action_delta_indices is None else {"action": [i / fps for i in action_delta_indices]}
-            ds = open_dataset(root, delta_timestamps=delta, video_backend=video_backend)
+            ds = open_dataset(root, delta_timestamps=delta, video_backend=video_backend, image_transforms=transforms)
             self.datasets[domain] = ds
             episodes = self._episodes(domain, ds)
             self.domains.append(self._index(domain, names[domain], episodes, ds))
