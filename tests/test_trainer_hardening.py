@@ -371,6 +371,29 @@ def test_policy_resume_refuses_changed_settings(policy_world, policy_run, tmp_pa
     assert snapshot(out) == before
 
 
+def test_policy_resumes_a_checkpoint_saved_before_a_field_existed(policy_world, policy_run, tmp_path):
+    """A setting added since the checkpoint (here ``data.image_transforms``) at its default is no change."""
+    from lerobot.transforms import ImageTransformsConfig
+
+    from umibridge.policy import train as policy_train
+    from umibridge.policy.data import MixtureConfig
+
+    out = copy_run(policy_run, tmp_path / "run")
+    shutil.rmtree(out / "checkpoints/step_000002")
+    state_file = out / "checkpoints/step_000001/training_state.json"
+    state = json.loads(state_file.read_text())
+    del state["config"]["data"]["image_transforms"]  # as a checkpoint of the code before the field
+    state_file.write_text(json.dumps(state))
+    with pytest.raises(ConfigChangedError, match=r"data.image_transforms.enable None -> True"):
+        policy_train.run(_policy_cfg(policy_world, out, resume=True, data=MixtureConfig(
+            datasets=policy_world["datasets"], features=policy_world["features"], filter=policy_world["filter"],
+            feature_kind="cls", image_transforms=ImageTransformsConfig(enable=True))),
+            teacher=_tiny_teacher(policy_world))
+    policy_train.run(_policy_cfg(policy_world, out, resume=True), teacher=_tiny_teacher(policy_world))
+    assert policy_train.read_summary(out)["resumed_from"] == 1
+    assert (out / "metrics.jsonl").read_text() == (policy_run / "metrics.jsonl").read_text()
+
+
 class NanDynamicsLam(TinyLam):
     """Finite weights, NaN forward dynamics: L_policy-dyn is NaN from the first update."""
 

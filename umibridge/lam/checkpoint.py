@@ -13,6 +13,7 @@ error that names where (:func:`check_finite`, :func:`check_finite_features`).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import re
 import shutil
@@ -184,15 +185,33 @@ def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any],
-                   allowed: Collection[str]) -> tuple[dict[str, list[Any]], dict[str, list[Any]]]:
+def config_defaults(cls: type) -> dict[str, Any]:
+    """The defaults of dataclass ``cls``'s fields, nested dataclasses expanded (fields without a default omitted)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            value = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            value = f.default_factory()
+        else:
+            continue
+        out[f.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
+    return out
+
+
+def config_changes(saved: Mapping[str, Any], current: Mapping[str, Any], allowed: Collection[str],
+                   defaults: Mapping[str, Any] | None = None) -> tuple[dict[str, list[Any]], dict[str, list[Any]]]:
     """The fields (nested ones dotted) whose value differs between a checkpoint's config and this run's.
 
-    Both are JSON-shaped (paths as strings). Returns ``(refused, allowed_changes)``, each
-    ``field -> [saved, current]``; a field in ``allowed`` may change on resume.
+    All are JSON-shaped (paths as strings). Returns ``(refused, allowed_changes)``, each
+    ``field -> [saved, current]``; a field in ``allowed`` may change on resume. A field the checkpoint
+    does not record (added to the code since it was saved) that keeps its value in ``defaults`` is no
+    change: a new field's default is the behaviour the code had before it.
     """
     old, new = _flat(saved), _flat(current)
-    changed = {k: [old.get(k), new.get(k)] for k in sorted(old.keys() | new.keys()) if old.get(k) != new.get(k)}
+    added = {k for k, v in _flat(defaults or {}).items() if k not in old and new.get(k) == v}
+    changed = {k: [old.get(k), new.get(k)] for k in sorted((old.keys() | new.keys()) - added)
+               if old.get(k) != new.get(k)}
     refused = {k: v for k, v in changed.items() if k not in allowed}
     return refused, {k: v for k, v in changed.items() if k in allowed}
 

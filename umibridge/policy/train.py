@@ -61,6 +61,7 @@ from umibridge.lam.checkpoint import (
     check_run_folder,
     clear_run,
     config_changes,
+    config_defaults,
     load_weights,
     refuse_changes,
     resume_checkpoint,
@@ -390,7 +391,8 @@ def prepare_out(cfg: PolicyTrainConfig, out: Path, dist_info: Distributed) -> Re
         if state.get("config") is None:  # written before checkpoints recorded their settings
             log.warning("%s records no settings: the resume cannot check them against this run's", folder)
         else:
-            refused, changed = config_changes(state["config"], _jsonable(dataclasses.asdict(cfg)), RESUMABLE)
+            refused, changed = config_changes(state["config"], _jsonable(dataclasses.asdict(cfg)), RESUMABLE,
+                                              _jsonable(config_defaults(PolicyTrainConfig)))
             refuse_changes(refused, folder)
         if cfg.steps < int(state["step"]):
             raise ConfigChangedError(f"--steps {cfg.steps} is below the step {state['step']} of {folder}: "
