@@ -182,7 +182,7 @@ def test_a_policy_emitting_the_training_chunks_replays_the_demonstration(dataset
     executing the training chunks of the demonstration, 10 rows per re-plan, replays it within the
     replay tolerance (3 mm / 1 deg).
     """
-    from umibridge.deploy.closed_loop import _start_joints, make_robot, run_closed_loop
+    from umibridge.deploy.closed_loop import make_robot, run_closed_loop, start_joints
     from umibridge.deploy.policies import ReplayPolicy
     from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
     from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
@@ -195,7 +195,7 @@ def test_a_policy_emitting_the_training_chunks_replays_the_demonstration(dataset
     demo = ReplayPolicy.from_dataset(root, 0)
     robot_cfg = dataclasses.replace(MarvinRobotConfig(), backend="sim")
     kin = MarvinKinematics(robot_cfg.kinematics_config)
-    q0 = _start_joints(kin, demo.start_poses(), robot_cfg.home_joints_deg)
+    q0 = start_joints(kin, demo.start_poses(), robot_cfg.home_joints_deg)
     robot = make_robot(robot_cfg, kinematics=kin, start_joints=q0)
     robot.connect()
     try:

@@ -51,7 +51,12 @@ def make_robot(cfg: MarvinRobotConfig, kinematics: MarvinKinematics | None = Non
     return MarvinRobot(cfg, start_joints=start_joints, kinematics=kinematics, sim_cameras=cameras)
 
 
-def _start_joints(kin: MarvinKinematics, start: dict[str, np.ndarray], home_deg) -> dict[str, np.ndarray]:
+def start_joints(kin: MarvinKinematics, start: dict[str, np.ndarray], home_deg) -> dict[str, np.ndarray]:
+    """Arm -> (7,) radians reaching the ``start`` TCP poses (body frame), IK seeded from the home pose.
+
+    Raises:
+        DeployError: a start pose is unreachable.
+    """
     home = np.deg2rad(np.asarray(home_deg, dtype=np.float64))
     seeds = {"left": home[:7], "right": home[7:]}
     try:
@@ -133,7 +138,7 @@ def run(cfg: DeployConfig) -> dict[str, Any]:
         log.info("sim scene: %s (the instruction %r), not %s", scene_task, demo.task, robot_cfg.sim.task)
         robot_cfg = dataclasses.replace(robot_cfg, sim=dataclasses.replace(robot_cfg.sim, task=scene_task))
     kin = MarvinKinematics(robot_cfg.kinematics_config)
-    q0 = _start_joints(kin, demo.start_poses(), robot_cfg.home_joints_deg)
+    q0 = start_joints(kin, demo.start_poses(), robot_cfg.home_joints_deg)
     robot = make_robot(robot_cfg, kinematics=kin, start_joints=q0 if robot_cfg.backend == "sim" else None)
     robot.connect()
     try:

@@ -34,10 +34,10 @@ import numpy as np
 
 from umibridge import __version__ as CODE_VERSION
 from umibridge.config import InputError, parse_config
+from umibridge.deploy.closed_loop import start_joints
 from umibridge.deploy.config_evaluate import SCRIPTED, EvaluatePolicyConfig
-from umibridge.deploy.policies import LeRobotPolicy, ReplayPolicy, check_policy_folder
+from umibridge.deploy.policies import DeployError, LeRobotPolicy, ReplayPolicy, check_policy_folder
 from umibridge.executors import make_executor
-from umibridge.geometry import ARM_ORDER
 from umibridge.io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -48,7 +48,7 @@ from umibridge.io import (
     sha256_tree,
 )
 from umibridge.lam.metrics import wilson_interval
-from umibridge.robots.marvin.kinematics import IKFailure, MarvinKinematics
+from umibridge.robots.marvin.kinematics import MarvinKinematics
 from umibridge.robots.marvin.marvin import MarvinRobot, MarvinSafetyStop
 from umibridge.synth.evaluation import (
     TASK_IDS,
@@ -150,13 +150,11 @@ def rollout(policy, scene: EvaluationScene, cfg: EvaluatePolicyConfig, kinematic
     size = cfg.render_size or robot_cfg.image_shape("head")[0]
     views = tuple(dict.fromkeys((*policy.views, "head"))) if snapshots else policy.views
     sim = TabletopSim(scene.task, objects=scene.objects, style=scene.style, size=size, views=views or None)
-    home = np.deg2rad(np.asarray(robot_cfg.home_joints_deg, dtype=np.float64))
-    home = {"left": home[:7], "right": home[7:]}
     start_tcp, start_width = scene.start()
-    try:  # the arms start where the scene's demonstration starts, solved from the home pose
-        start = {a: kinematics.ik(a, start_tcp[a], home[a]) for a in ARM_ORDER}
-    except IKFailure as e:
-        raise EvaluationSceneError(f"{scene.task} scene {scene.index}: its start pose is unreachable: {e}") from e
+    try:  # the arms start where the scene's demonstration starts
+        start = start_joints(kinematics, start_tcp, robot_cfg.home_joints_deg)
+    except DeployError as e:
+        raise EvaluationSceneError(f"{scene.task} scene {scene.index}: {e}") from e
     robot = MarvinRobot(robot_cfg, start_joints=start, start_gripper=start_width, kinematics=kinematics,
                         sim_cameras=sim)
     policy.begin(scene)
@@ -304,12 +302,14 @@ def _strip_png(frames: list[np.ndarray]) -> bytes:
     return buf.tobytes()
 
 
-def _prepare_out(cfg: EvaluatePolicyConfig, ident: dict[str, Any]) -> None:
+def _prepare_out(cfg: EvaluatePolicyConfig, ident: dict[str, Any], redo_other: bool) -> None:
     run_file = cfg.out / RUN_FILE
     if run_file.is_file():
         old = read_json(run_file)
         if old.get("hash") != ident["hash"]:
-            if not cfg.overwrite:
+            if redo_other:
+                log.info("%s holds rollouts of other code, settings or weights: rolling out again", cfg.out)
+            elif not cfg.overwrite:
                 raise EvaluationError(f"{cfg.out} holds another evaluation ({old.get('policy')}, seed "
                                       f"{old.get('seed')}); give another --out, or --overwrite true to start again")
             shutil.rmtree(cfg.out / ROLLOUTS_DIR, ignore_errors=True)
@@ -335,8 +335,13 @@ def _progress(cfg: EvaluatePolicyConfig, total: int, stop: threading.Event) -> N
 
 
 # ---- the evaluation ------------------------------------------------------------------------------
-def evaluate(cfg: EvaluatePolicyConfig) -> dict[str, Any]:
+def evaluate(cfg: EvaluatePolicyConfig, redo_other: bool = False) -> dict[str, Any]:
     """Run (or resume) every rollout and write the evaluation's outputs.
+
+    Args:
+        cfg: the evaluation.
+        redo_other: a ``cfg.out`` holding another evaluation (other code, settings or weights) is started
+            again instead of refused (``study stage2``: the trained run is kept, its stale rollouts redone).
 
     Returns:
         The ``evaluation.json`` content: ``policy``, ``tasks`` (per task ``n``, ``successes``, ``rate``,
@@ -345,7 +350,7 @@ def evaluate(cfg: EvaluatePolicyConfig) -> dict[str, Any]:
         ``wall_s``, and the paths of ``rollouts.jsonl`` and ``contact_sheet.png``.
 
     Raises:
-        EvaluationError: ``cfg.out`` holds another evaluation.
+        EvaluationError: ``cfg.out`` holds another evaluation (and not ``redo_other``).
         umibridge.deploy.policies.DeployError: the policy folder is incomplete or does not fit the Marvin.
     """
     plan = planned_rollouts(cfg)  # a bad --world / --episodes is named before anything loads
@@ -353,7 +358,7 @@ def evaluate(cfg: EvaluatePolicyConfig) -> dict[str, Any]:
     if cfg.policy_path is not None:
         LeRobotPolicy(cfg.policy_path, task="", device="cpu")  # fails here, named, before any worker starts
     cfg.out.mkdir(parents=True, exist_ok=True)
-    _prepare_out(cfg, ident)
+    _prepare_out(cfg, ident, redo_other)
     n_shards = -(-len(plan) // cfg.rollouts_per_shard)
     t0 = time.perf_counter()
     stop = threading.Event()

@@ -23,7 +23,7 @@ import os
 import platform
 import sys
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -402,24 +402,18 @@ def evaluate_success(cfg: Stage2StudyConfig, arm: str, seed: int) -> list[dict[s
     scene by scene; ``<run>/success/`` resumes like any evaluation.
     """
     from umibridge.deploy.config_evaluate import EvaluatePolicyConfig
-    from umibridge.deploy.evaluate import JSONL_FILE, RUN_FILE, evaluate, identity
+    from umibridge.deploy.evaluate import JSONL_FILE, evaluate
 
     run = run_dir(cfg, arm, seed)
     device = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
     tasks = [t for t in ARM_TASKS[arm] if cfg.rollout_tasks is None or t in cfg.rollout_tasks]
     if not tasks:
         return []
-    ecfg = EvaluatePolicyConfig(policy=str(run / "policy"), out=run / SUCCESS_DIR, tasks=tasks,
-                                rollouts=cfg.rollouts, seed=cfg.eval_seed, executor=cfg.executor,
-                                threads=max(1, cfg.threads), device=device, progress=False,
-                                max_seconds=cfg.max_rollout_s)
-    # Rollouts recorded by other code, another rollout setting or other weights are stale: the trained
-    # run is kept and only its rollouts are redone (a standalone evaluate-policy refuses such a folder).
-    run_file = ecfg.out / RUN_FILE
-    stale = run_file.is_file() and read_json(run_file).get("hash") != identity(ecfg)["hash"]
-    if stale:
-        log.info("%s seed %d: its rollouts were recorded by other code or settings; rolling out again", arm, seed)
-    evaluate(replace(ecfg, overwrite=stale))
+    # rollouts recorded by other code, settings or weights are redone; the trained run is kept
+    evaluate(EvaluatePolicyConfig(policy=str(run / "policy"), out=run / SUCCESS_DIR, tasks=tasks,
+                                  rollouts=cfg.rollouts, seed=cfg.eval_seed, executor=cfg.executor,
+                                  threads=max(1, cfg.threads), device=device, progress=False,
+                                  max_seconds=cfg.max_rollout_s), redo_other=True)
     return [{**r, "train_seed": seed} for r in read_jsonl(run / SUCCESS_DIR / JSONL_FILE)]
 
 
