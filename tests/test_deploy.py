@@ -47,6 +47,29 @@ def test_replay_reproduces_recorded_trajectory(dataset, tmp_path, monkeypatch):
     assert figures["policy"] == {"type": "replay", "path": f"replay:{root}#0"} and figures["backend"] == "sim"
 
 
+def test_deploy_starts_the_grippers_at_the_demonstration_opening(dataset, tmp_path, monkeypatch):
+    """A demonstration whose grippers start half closed is deployed from that opening, not fully open."""
+    from umibridge.deploy import DeployConfig, run
+    from umibridge.robots.marvin.controllers import SimMarvinController
+
+    monkeypatch.setenv("HF_LEROBOT_CALIBRATION", str(tmp_path / "calib"))
+    _, T = dataset
+    g = {a: np.linspace(0.05, 0.02, len(T[a])) for a in ARM_ORDER}
+    root = write_dataset(tmp_path / "half_closed", T, g)
+    started = []
+    init = SimMarvinController.__init__
+
+    def spy(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        started.append(dict(self.g))
+
+    monkeypatch.setattr(SimMarvinController, "__init__", spy)
+    figures = run(DeployConfig(policy=f"replay:{root}#0", dry_run=True))
+    assert len(started) == 1
+    assert started[0] == pytest.approx({a: 0.05 for a in ARM_ORDER}, abs=1e-6)
+    assert figures["safety_events"] == {} and figures["max_tracking_error_m"] < 0.003, figures
+
+
 def test_cli_dry_run(dataset, tmp_path, capsys):
     from umibridge.deploy.cli import main
 

@@ -36,19 +36,22 @@ def sim_scene_task(instruction: str) -> str | None:
 
 
 def make_robot(cfg: MarvinRobotConfig, kinematics: MarvinKinematics | None = None,
-               start_joints: dict[str, np.ndarray] | None = None) -> MarvinRobot:
+               start_joints: dict[str, np.ndarray] | None = None,
+               start_gripper: dict[str, float] | None = None) -> MarvinRobot:
     """The Marvin of ``cfg``; with the ``sim`` backend its cameras show the synthetic scene of ``cfg.sim``.
 
     Args:
         cfg: the robot config.
         kinematics: already loaded kinematics of ``cfg.kinematics_config`` (default: loaded on connect).
         start_joints: arm -> (7,) radians where the simulated arms start (default: the home pose).
+        start_gripper: arm -> opening (metres) the simulated grippers start at (default: fully open).
     """
     cameras = None
     if cfg.backend == "sim":
         cameras = TabletopSim(task=cfg.sim.task, scene=cfg.sim.scene, seed=cfg.sim.seed,
                               size=cfg.image_shape("head")[0])
-    return MarvinRobot(cfg, start_joints=start_joints, kinematics=kinematics, sim_cameras=cameras)
+    return MarvinRobot(cfg, start_joints=start_joints, start_gripper=start_gripper, kinematics=kinematics,
+                       sim_cameras=cameras)
 
 
 def start_joints(kin: MarvinKinematics, start: dict[str, np.ndarray], home_deg) -> dict[str, np.ndarray]:
@@ -139,10 +142,12 @@ def run(cfg: DeployConfig) -> dict[str, Any]:
         robot_cfg = dataclasses.replace(robot_cfg, sim=dataclasses.replace(robot_cfg.sim, task=scene_task))
     kin = MarvinKinematics(robot_cfg.kinematics_config)
     q0 = start_joints(kin, demo.start_poses(), robot_cfg.home_joints_deg)
-    robot = make_robot(robot_cfg, kinematics=kin, start_joints=q0 if robot_cfg.backend == "sim" else None)
+    g0 = demo.start_width()  # the demonstration's openings at its first frame, not fully open
+    sim = robot_cfg.backend == "sim"
+    robot = make_robot(robot_cfg, kinematics=kin, start_joints=q0 if sim else None, start_gripper=g0 if sim else None)
     robot.connect()
     try:
-        robot.move_joints(q0)  # the real robot ramps to the start pose; the sim is already there
+        robot.move_joints(q0, gripper=g0)  # the real robot ramps to the start; the sim is already there
         policy.reset()
         steps = cfg.steps if cfg.steps is not None else len(demo)
         figures = run_closed_loop(robot, policy, steps, demo.reference_poses(), progress=cfg.progress)

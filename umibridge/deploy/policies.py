@@ -41,10 +41,12 @@ class ReplayPolicy:
         task: the episode's instruction (what a learned policy is asked to do from its start).
     """
 
-    def __init__(self, actions: np.ndarray, ee_pose: np.ndarray, task: str = "") -> None:
+    def __init__(self, actions: np.ndarray, ee_pose: np.ndarray, task: str = "",
+                 start_width: dict[str, float] | None = None) -> None:
         self.actions = np.asarray(actions, dtype=np.float64)
         self.ee_pose = np.asarray(ee_pose, dtype=np.float64)
         self.task = task
+        self._start_width = start_width
         # Converted once: the start pose and every tick's tracking error read these.
         self._reference = [{a: pose9d_to_pose(row[9 * i:9 * i + 9]) for i, a in enumerate(ARM_ORDER)}
                            for row in self.ee_pose]
@@ -63,15 +65,19 @@ class ReplayPolicy:
         if not 0 <= episode < n_episodes:
             raise DeployError(f"episode {episode} not found in {root}: it has episodes 0..{n_episodes - 1}")
         ds = open_dataset(root, episodes=[episode])
-        if ACTION_KEY not in ds.features or EE_POSE_KEY not in ds.features:
-            raise DeployError(f"{root} lacks {ACTION_KEY!r} or {EE_POSE_KEY!r}; is it a Marvin dataset?")
+        missing = [k for k in (ACTION_KEY, EE_POSE_KEY, STATE_KEY) if k not in ds.features]
+        if missing:
+            raise DeployError(f"{root} lacks {', '.join(map(repr, missing))}; is it a Marvin dataset?")
         hf = ds.hf_dataset.with_format("numpy")
         ep = np.asarray(hf["episode_index"])
         rows = np.nonzero(ep == episode)[0]
         if len(rows) == 0:
             raise DeployError(f"episode {episode} not found in {root}")
         tasks = ds.meta.episodes[episode]["tasks"]
-        return cls(np.stack(hf[ACTION_KEY])[rows], np.stack(hf[EE_POSE_KEY])[rows], str(tasks[0]) if tasks else "")
+        state0 = np.asarray(hf[STATE_KEY][int(rows[0])], dtype=np.float64)
+        start_width = {a: float(state0[10 * i + 9]) for i, a in enumerate(ARM_ORDER)}  # the absolute g of frame 0
+        return cls(np.stack(hf[ACTION_KEY])[rows], np.stack(hf[EE_POSE_KEY])[rows], str(tasks[0]) if tasks else "",
+                   start_width)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -89,6 +95,10 @@ class ReplayPolicy:
     def start_poses(self) -> dict[str, np.ndarray]:
         """Absolute TCP poses of the episode's first frame."""
         return self._reference[0]
+
+    def start_width(self) -> dict[str, float] | None:
+        """Arm -> gripper opening (metres) of the episode's first frame (None: not known, e.g. built from arrays)."""
+        return None if self._start_width is None else dict(self._start_width)
 
     def reference_poses(self) -> list[dict[str, np.ndarray]]:
         """Per frame, arm -> 4x4 recorded TCP pose."""

@@ -378,8 +378,12 @@ class MarvinRobot(Robot):
         self.gate.check_joints(q, self._q_cmd, rej)
         return self._commit_or_hold(rej, {a: np.asarray(q[a], np.float64) for a in ARM_ORDER}, grip, None)
 
-    def move_joints(self, q_target: dict[str, np.ndarray], speed_fraction: float = 0.5) -> int:
+    def move_joints(self, q_target: dict[str, np.ndarray], speed_fraction: float = 0.5,
+                    gripper: dict[str, float] | None = None) -> int:
         """Ramp to ``q_target`` in joint space at ``speed_fraction`` of the joint speed cap; returns ticks.
+
+        ``gripper`` (arm -> opening, metres) is commanded with every step of the ramp (default: the
+        commanded openings stay).
 
         A target or speed that is not finite is refused whole: a ``non_finite`` safety event per arm (or for
         the speed), nothing is sent, and 0 ticks are returned. Each tick goes through
@@ -407,7 +411,8 @@ class MarvinRobot(Robot):
         n = max(1, int(np.ceil(span / step)))
         for k in range(1, n + 1):
             s = k / n
-            if not self.send_joint_positions({a: start[a] + s * (q_target[a] - start[a]) for a in ARM_ORDER}):
+            if not self.send_joint_positions({a: start[a] + s * (q_target[a] - start[a]) for a in ARM_ORDER},
+                                             gripper):
                 break
         return n
 
