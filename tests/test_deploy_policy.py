@@ -53,6 +53,38 @@ def test_policy_folder_runs_closed_loop_through_the_safety_layer(deploy_world, t
     assert json.dumps(figures)  # the demo writes them into its JSON report as they are
 
 
+def test_deploy_feeds_the_state_convention_the_folder_records(deploy_world, tmp_path, monkeypatch):
+    """A folder trained with ``--data.state absolute`` (its ``umibridge.json``) gets the TCP pose as its state."""
+    import shutil
+
+    import numpy as np
+
+    from umibridge.deploy import DeployConfig, DeployError, run
+    from umibridge.deploy.policies import LeRobotPolicy, ReplayPolicy
+    from umibridge.geometry import pose_to_pose9d
+    from umibridge.policy.export import POLICY_META_FILE
+    from umibridge.robots.marvin.marvin import dict_to_vector
+
+    folder = tmp_path / "absolute"
+    shutil.copytree(deploy_world["policy"], folder)
+    (folder / POLICY_META_FILE).write_text('{"state": "absolute"}')
+    fed = []
+    predict = LeRobotPolicy.predict_chunk
+
+    def spy(self, observation):
+        fed.append(dict_to_vector(observation))
+        return predict(self, observation)
+
+    monkeypatch.setattr(LeRobotPolicy, "predict_chunk", spy)
+    run(DeployConfig(policy=str(folder), dataset=deploy_world["dataset"], episode=0, steps=2, dry_run=True))
+    start = ReplayPolicy.from_dataset(deploy_world["dataset"], 0).start_poses()
+    np.testing.assert_allclose(fed[0][:9], pose_to_pose9d(start["left"]), atol=1e-3)
+    np.testing.assert_allclose(fed[0][10:19], pose_to_pose9d(start["right"]), atol=1e-3)
+    (folder / POLICY_META_FILE).write_text('{"state": "sideways"}')
+    with pytest.raises(DeployError, match="state must be one of"):
+        run(DeployConfig(policy=str(folder), dataset=deploy_world["dataset"], episode=0, steps=2, dry_run=True))
+
+
 def test_cli_takes_a_policy_folder_and_needs_the_demonstration(deploy_world, tmp_path, capsys):
     from umibridge.deploy import DeployConfig
     from umibridge.deploy.cli import main

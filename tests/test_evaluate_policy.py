@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from umibridge.config import ConfigError
@@ -53,8 +54,10 @@ def test_scripted_rollouts_succeed_resume_and_refuse_another_evaluation(tmp_path
         ev.main([*argv[:-2], "--seed", "1", "--progress", "false"])
 
 
-def test_a_lerobot_policy_folder_is_rolled_out_chunk_by_chunk(tmp_path):
-    """A tiny SmolVLA folder: one inference per ``n_action_steps`` ticks, its failure recorded with a reason."""
+@pytest.mark.parametrize("state", ["relative", "absolute"])
+def test_a_lerobot_policy_folder_is_rolled_out_chunk_by_chunk(tmp_path, monkeypatch, state):
+    """A tiny SmolVLA folder: one inference per ``n_action_steps`` ticks, its failure recorded with a reason, fed
+    the state convention its folder records (absolute: the TCP pose where the scene starts)."""
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
@@ -62,12 +65,16 @@ def test_a_lerobot_policy_folder_is_rolled_out_chunk_by_chunk(tmp_path):
 
     from umibridge.deploy.config_evaluate import EvaluatePolicyConfig
     from umibridge.deploy.evaluate import evaluate
+    from umibridge.deploy.policies import LeRobotPolicy
     from umibridge.executors import ExecutorConfig
+    from umibridge.geometry import ARM_ORDER, pose_to_pose9d
     from umibridge.policy.adapters import make_policy
     from umibridge.policy.export import save_policy_folder
     from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
     from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
     from umibridge.robots.marvin.kinematics import MarvinKinematics
+    from umibridge.robots.marvin.marvin import dict_to_vector
+    from umibridge.synth.evaluation import evaluation_scene
 
     _, T, g = scripted_episode(MarvinKinematics(require_cfg()), MarvinRobotConfig().home_joints_deg, n=20)
     dataset = write_dataset(tmp_path / "marvin", T, g)
@@ -76,7 +83,15 @@ def test_a_lerobot_policy_folder_is_rolled_out_chunk_by_chunk(tmp_path):
     cfg = tiny_smolvla_config(build_tiny_vlm(tmp_path / "vlm", corpus=["test"]), cameras)
     policy = make_policy("smolvla", cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=LeRobotDatasetMetadata("marvin", root=dataset).stats)
-    folder = save_policy_folder(policy, tmp_path / "policy", pre, post)
+    folder = save_policy_folder(policy, tmp_path / "policy", pre, post, state=state)
+    fed = []
+    predict = LeRobotPolicy.predict_chunk
+
+    def spy(self, observation):
+        fed.append(dict_to_vector(observation))
+        return predict(self, observation)
+
+    monkeypatch.setattr(LeRobotPolicy, "predict_chunk", spy)
     summary = evaluate(EvaluatePolicyConfig(policy=str(folder), out=tmp_path / "eval", tasks=["cup_placement"],
                                             rollouts=1, max_seconds=1.0, render_size=64,
                                             executor=ExecutorConfig(workers=1), progress=False))
@@ -85,3 +100,8 @@ def test_a_lerobot_policy_folder_is_rolled_out_chunk_by_chunk(tmp_path):
     assert record["ticks"] == record["horizon_ticks"] == 30 and not record["success"] and record["reason"]
     assert record["inferences"] == 30 // cfg.n_action_steps  # the chunk is executed, not re-predicted per tick
     assert summary["tasks"]["cup_placement"]["n"] == 1 and summary["loop_rate_hz"] > 0
+    start_tcp, _ = evaluation_scene("cup_placement", 0, 0, MarvinKinematics(require_cfg())).start()
+    first = {a: fed[0][10 * i:10 * i + 9] for i, a in enumerate(ARM_ORDER)}
+    for arm in ARM_ORDER:
+        expected = pose_to_pose9d(start_tcp[arm]) if state == "absolute" else pose_to_pose9d(np.eye(4))
+        np.testing.assert_allclose(first[arm], expected, atol=1e-3)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from marvin_fixtures import require_cfg, scripted_episode
 
+from umibridge.config import ConfigError
 from umibridge.geometry import ARM_ORDER, make_pose, pack_arm
 
 
@@ -21,11 +22,11 @@ def kin(cfg_path):
     return MarvinKinematics(cfg_path)
 
 
-def make_robot(tmp_path, cfg_path, **safety):
+def make_robot(tmp_path, cfg_path, state="relative", **safety):
     from umibridge.deploy import make_robot as make_marvin
     from umibridge.robots.marvin.config_marvin import MarvinRobotConfig, MarvinSafetyConfig
 
-    cfg = MarvinRobotConfig(kinematics_config=cfg_path, calibration_dir=tmp_path / "calib",
+    cfg = MarvinRobotConfig(kinematics_config=cfg_path, calibration_dir=tmp_path / "calib", state=state,
                             safety=MarvinSafetyConfig(**safety), safety_log=tmp_path / "safety.jsonl")
     robot = make_marvin(cfg)  # the sim backend, seeing the synthetic scene of cfg.sim
     robot.connect()
@@ -70,6 +71,24 @@ def test_features_and_observation(tmp_path, cfg_path):
     assert 0.008 < np.hypot(obs2["left.dx"], np.hypot(obs2["left.dy"], obs2["left.dz"])) < 0.0105
     robot.disconnect()
     assert not robot.is_connected
+
+
+def test_absolute_state_is_the_measured_tcp_pose(tmp_path, cfg_path):
+    """``robot.state=absolute`` (a policy trained with ``--data.state absolute``): the pose fields are the TCP pose."""
+    from umibridge.geometry import pose_to_pose9d
+    from umibridge.robots.marvin.marvin import dict_to_vector
+
+    robot = make_robot(tmp_path, cfg_path, state="absolute")
+    for _ in range(5):
+        robot.send_action(rel_action((0.001, 0, 0), (0, 0.001, 0), g=0.05))
+    v = dict_to_vector(robot.get_observation(images=False))
+    tcp = robot.measured_tcp()
+    for i, arm in enumerate(ARM_ORDER):
+        np.testing.assert_allclose(v[10 * i:10 * i + 9], pose_to_pose9d(tcp[arm]), atol=1e-9)
+        assert abs(v[10 * i + 9] - robot.last_feedback.gripper[arm]) < 1e-12
+    robot.disconnect()
+    with pytest.raises(ConfigError, match="robot.state"):
+        make_robot(tmp_path, cfg_path, state="table")
 
 
 def test_joint_limit_rule(tmp_path, cfg_path):

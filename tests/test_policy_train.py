@@ -73,6 +73,42 @@ def test_image_transforms_augment_training_frames_from_the_torch_generator(world
                for k in plain if not k.startswith("observation.images."))
 
 
+def test_absolute_state_feeds_the_tcp_pose_robot_only_and_its_folder_records_it(world, tmp_path):
+    """``--data.state absolute``: the state's pose fields are ``observation.ee_pose``, in the samples, in the
+    normaliser's statistics and in the exported folder's ``umibridge.json``; refused with UMI data (other frame)."""
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    from umibridge.policy.export import policy_state_convention
+    from umibridge.schema import EE_POSE_KEY, STATE_KEY
+
+    with pytest.raises(ConfigError, match="umi_weight 0"):
+        MixtureConfig(state="absolute")
+    with pytest.raises(ConfigError, match="data.state"):
+        MixtureConfig(state="world", umi_weight=0.0)
+    relative = Stage2Dataset(mixture(world, umi_weight=0.0))
+    absolute = Stage2Dataset(mixture(world, umi_weight=0.0, state="absolute"))
+    pose = [*range(0, 9), *range(10, 19)]
+    ee = absolute[7][EE_POSE_KEY]
+    a, r = absolute[7][STATE_KEY], relative[7][STATE_KEY]
+    assert torch.equal(a[pose], ee) and torch.equal(a[[9, 19]], r[[9, 19]])  # the grippers stay absolute
+    assert not torch.allclose(a[pose], r[pose])
+    stats_a, stats_r = absolute.stats()[STATE_KEY], relative.stats((STATE_KEY, EE_POSE_KEY))
+    np.testing.assert_allclose(stats_a["mean"][pose], stats_r[EE_POSE_KEY]["mean"], rtol=1e-6)
+    np.testing.assert_allclose(stats_a["std"][[9, 19]], stats_r[STATE_KEY]["std"][[9, 19]], rtol=1e-6)
+    # the trainer's folder says which state it needs; deploy and evaluate-policy read it
+    cfg = PolicyTrainConfig(out=tmp_path / "abs", data=mixture(world, umi_weight=0.0, state="absolute"),
+                            regularizer=RegularizerConfig(enabled=False), steps=1, batch_size=2, progress=False)
+    folder = Path(train.run(cfg, teacher=None)["policy"])
+    assert policy_state_convention(folder) == "absolute"
+    assert policy_state_convention(Path(tmp_path / "no_such_file")) == "relative"  # every older / stock folder
+    policy = SmolVLAPolicy.from_pretrained(folder, strict=True)  # LeRobot loads it unchanged
+    pre, _ = make_pre_post_processors(policy.config, pretrained_path=str(folder))
+    normaliser = next(step for step in pre.steps if hasattr(step, "stats") and step.stats)
+    np.testing.assert_allclose(np.asarray(normaliser.stats[STATE_KEY]["mean"])[pose], stats_r[EE_POSE_KEY]["mean"],
+                               rtol=1e-5)
+
+
 def test_robot_budget_is_seeded_nested_and_nonempty():
     eps = list(range(20))
     quarter, half = select_episodes(eps, 0.25, seed=3), select_episodes(eps, 0.5, seed=3)

@@ -120,6 +120,7 @@ class HoldStill:
     """Keeps both arms where they are (the identity action, the gripper as it is)."""
 
     views: tuple[str, ...] = ()
+    state = "relative"
 
     def begin(self, scene) -> None:
         pass

@@ -40,6 +40,31 @@ ARM_FIELDS = ("dx", "dy", "dz", "r00", "r01", "r02", "r10", "r11", "r12", "gripp
 POSE9_FIELDS = ("x", "y", "z", "r00", "r01", "r02", "r10", "r11", "r12")
 
 
+STATE_CONVENTIONS = ("relative", "absolute")
+"""What a policy's ``observation.state`` pose fields hold. ``relative``: the pose relative to the previous frame, as
+the dataset column (the paper's convention, both domains). ``absolute``: the TCP pose itself, ``observation.ee_pose``
+(the robot body frame for Marvin): proprioception of where the arm is, which the relative form lacks. The gripper
+fields are the absolute opening either way. See docs/policy.md, "The state convention"."""
+
+
+def state_in_convention(state, ee_pose, convention: str):
+    """``observation.state`` rows in ``convention`` (:data:`STATE_CONVENTIONS`): a copy, never the input itself.
+
+    Args:
+        state: ``(..., 20)`` dataset state rows (numpy array or torch tensor).
+        ee_pose: ``(..., 18)`` the same frames' ``observation.ee_pose``.
+        convention: ``relative`` returns a copy of ``state``; ``absolute`` puts each arm's ``[xyz, r6d]`` from
+            ``ee_pose`` in the arm's 9 pose fields and keeps its gripper.
+    """
+    if convention not in STATE_CONVENTIONS:
+        raise ValueError(f"state convention must be one of {STATE_CONVENTIONS}, got {convention!r}")
+    out = state.clone() if hasattr(state, "clone") else state.copy()
+    if convention == "absolute":
+        for i in range(len(ARM_ORDER)):
+            out[..., 10 * i:10 * i + 9] = ee_pose[..., 9 * i:9 * i + 9]
+    return out
+
+
 def image_key(role: str) -> str:
     """LeRobot feature key of a camera role, e.g. ``observation.images.head``."""
     if role not in CAMERA_ROLES:

@@ -135,6 +135,9 @@ def run(cfg: DeployConfig) -> dict[str, Any]:
     dataset_root, episode = cfg.demonstration
     demo = ReplayPolicy.from_dataset(dataset_root, episode)
     policy = demo if policy_path is None else LeRobotPolicy(policy_path, demo.task, cfg.device)
+    if isinstance(policy, LeRobotPolicy) and policy.state != robot_cfg.state:
+        log.info("robot.state: %s, the state the policy was trained on", policy.state)
+        robot_cfg = dataclasses.replace(robot_cfg, state=policy.state)
     scene_task = sim_scene_task(demo.task)
     if policy_path is not None and robot_cfg.backend == "sim" and scene_task and scene_task != robot_cfg.sim.task:
         # The simulated cameras must show the demonstration's task: the policy acts on what it sees.

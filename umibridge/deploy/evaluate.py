@@ -81,6 +81,7 @@ class ScriptedPolicy:
     """The world's scripted demonstration of each scene, replayed: reads no observation."""
 
     views: tuple[str, ...] = ()
+    state = "relative"
 
     def __init__(self) -> None:
         self._replay: ReplayPolicy | None = None
@@ -109,6 +110,7 @@ class LoadedPolicy:
     def __init__(self, path: Path, device: str) -> None:
         self.inner = LeRobotPolicy(path, task="", device=device)
         self.views = self.inner.views
+        self.state = self.inner.state
 
     def begin(self, scene: EvaluationScene) -> None:
         """A new episode with the scene's instruction; the noise seeded by the scene (every policy draws the same)."""
@@ -142,11 +144,14 @@ def rollout(policy, scene: EvaluationScene, cfg: EvaluatePolicyConfig, kinematic
             snapshots: bool = True) -> tuple[dict[str, Any], list[np.ndarray]]:
     """Run ``policy`` in ``scene`` on the simulated Marvin; returns its record and head-view snapshots.
 
+    ``policy`` is a :class:`ScriptedPolicy` or :class:`LoadedPolicy` (``views``, ``state``, ``begin``,
+    ``needs_observation``, ``select_action``); the robot reports the state it was trained on.
+
     The record: ``task``, ``index``, ``seed``, ``success``, ``reason`` (the predicate's), ``ticks``,
     ``first_success_tick``, ``horizon_ticks``, ``events`` (grasps and releases), ``safety_events`` (by reason),
     ``soft_stopped``, ``inferences``, ``wall_s``, ``wiped_fraction``.
     """
-    robot_cfg = dataclasses.replace(cfg.robot, backend="sim")
+    robot_cfg = dataclasses.replace(cfg.robot, backend="sim", state=policy.state)  # the state it was trained on
     size = cfg.render_size or robot_cfg.image_shape("head")[0]
     views = tuple(dict.fromkeys((*policy.views, "head"))) if snapshots else policy.views
     sim = TabletopSim(scene.task, objects=scene.objects, style=scene.style, size=size, views=views or None)

@@ -23,6 +23,7 @@ from umibridge.converters.reader import open_dataset
 from umibridge.geometry import ARM_ORDER, pose9d_to_pose
 from umibridge.io import read_json
 from umibridge.lerobot_compat import check_weights_loaded, pi05_sizes_for
+from umibridge.policy.export import ExportError, policy_state_convention
 from umibridge.robots.marvin.marvin import VECTOR_KEYS, dict_to_vector, vector_to_dict
 from umibridge.schema import ACTION_KEY, CAMERA_ROLES, EE_POSE_KEY, STATE_KEY
 
@@ -217,6 +218,10 @@ class LeRobotPolicy:
         task: the instruction given to the policy at every step.
         device: torch device name.
 
+    Attributes:
+        state: the ``observation.state`` convention the policy was trained on (its folder's ``umibridge.json``;
+            ``relative`` without one): the robot must report that state (``MarvinRobotConfig.state``).
+
     Raises:
         DeployError: not a policy folder or a file of it is missing (:func:`check_policy_folder`), or its
             inputs/outputs do not fit the Marvin.
@@ -245,6 +250,10 @@ class LeRobotPolicy:
             raise DeployError(f"{self.path}: the policy reads cameras {unknown or self.image_keys} and outputs "
                               f"{None if action is None else tuple(action.shape)}; the Marvin gives "
                               f"{sorted(roles)} and takes a ({len(VECTOR_KEYS)},) relative action")
+        try:
+            self.state = policy_state_convention(self.path)
+        except ExportError as e:
+            raise DeployError(str(e)) from None
         self.n_action_steps = max(1, int(getattr(cfg, "n_action_steps", 1) or 1))
         self._queue: deque[np.ndarray] = deque()
         self.inference_s: list[float] = []

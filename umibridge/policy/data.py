@@ -32,7 +32,7 @@ from umibridge.config import ConfigError, InputError, is_hub_repo_id
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import ARM_ORDER
 from umibridge.io import arrow_values, atomic_write_json
-from umibridge.schema import ACTION_KEY, STATE_KEY
+from umibridge.schema import ACTION_KEY, EE_POSE_KEY, STATE_CONVENTIONS, STATE_KEY, state_in_convention
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +82,11 @@ class MixtureConfig:
     """the LAM interval Δ in seconds (must match the Stage 1 teacher)."""
     seed: int = 0
     """selects the robot budget's episodes and seeds the sampler."""
+    state: str = "relative"
+    """what the policy's ``observation.state`` pose fields hold (:data:`~umibridge.schema.STATE_CONVENTIONS`):
+    ``relative`` (the paper's: the pose relative to the previous frame) or ``absolute`` (the TCP pose in the robot
+    body frame, ``observation.ee_pose``). ``absolute`` is Robot-only: the UMI poses are in the table-tag frame. The
+    policy folder records it (``umibridge.json``), and deploy and evaluate-policy feed that state."""
     image_transforms: ImageTransformsConfig = field(default_factory=ImageTransformsConfig)
     """LeRobot's training-time image augmentation, the same config as ``lerobot-train --dataset.image_transforms``
     (``--data.image_transforms.enable true``; off by default, as in LeRobot): per frame up to 3 of colour,
@@ -105,6 +110,11 @@ class MixtureConfig:
             raise ConfigError(f"feature_kind must be 'pooled' or 'cls', got {self.feature_kind!r}")
         if self.delta_s <= 0:
             raise ConfigError(f"delta_s must be > 0, got {self.delta_s}")
+        if self.state not in STATE_CONVENTIONS:
+            raise ConfigError(f"data.state must be one of {STATE_CONVENTIONS}, got {self.state!r}")
+        if self.state == "absolute" and self.umi_weight > 0:
+            raise ConfigError("data.state 'absolute' needs umi_weight 0: a UMI pose is in its table-tag frame, a "
+                              "Marvin pose in the robot body frame, so the two absolute states do not agree")
         if self.image_transforms.enable and self.image_transforms.backend != "dataloader":
             raise ConfigError("data.image_transforms.backend must be 'dataloader': the frames are augmented as "
                               f"they are read; got {self.image_transforms.backend!r}")
@@ -317,6 +327,8 @@ class Stage2Dataset(torch.utils.data.Dataset):
         if int(item["episode_index"]) != ep or int(item["frame_index"]) != frame:
             raise MixtureError(f"{dom.dataset}: item for episode {ep} frame {frame} came back as "
                                f"episode {int(item['episode_index'])} frame {int(item['frame_index'])}")
+        if self.config.state != "relative":
+            item[STATE_KEY] = state_in_convention(item[STATE_KEY], item[EE_POSE_KEY], self.config.state)
         item["domain_index"] = torch.tensor(DOMAINS.index(dom.name))
         item.update(self._wrist(dom, j))
         return item
@@ -382,6 +394,9 @@ class Stage2Dataset(torch.utils.data.Dataset):
                 stats = {}
                 for key in keys:
                     values = arrow_values(part.column(key)).reshape(stop - start, -1)
+                    if key == STATE_KEY and self.config.state != "relative":  # the rows the policy is fed
+                        ee_pose = arrow_values(part.column(EE_POSE_KEY)).reshape(stop - start, -1)
+                        values = state_in_convention(values, ee_pose, self.config.state)
                     stats[key] = get_feature_stats(values, axis=0, keepdims=False)
                 per_episode.append(stats)
         return aggregate_stats(per_episode)

@@ -10,20 +10,48 @@ LeRobot's pre/post-processors so ``make_pre_post_processors(cfg, pretrained_path
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 from torch import nn
 
 from umibridge.io import PartialPath
+from umibridge.schema import STATE_CONVENTIONS
 
 
 class ExportError(RuntimeError):
-    """The policy folder would not be a stock LeRobot policy (foreign parameters in its state dict)."""
+    """The policy folder would not be a stock LeRobot policy (foreign parameters in its state dict), or its
+    :data:`POLICY_META_FILE` is unreadable.
+    """
+
+
+POLICY_META_FILE = "umibridge.json"
+"""Beside LeRobot's files in a policy folder: what our deploy must know that LeRobot's config does not carry
+(``state``, :data:`~umibridge.schema.STATE_CONVENTIONS`). LeRobot ignores it; a folder without it is ``relative``."""
+
+
+def policy_state_convention(folder: str | Path) -> str:
+    """The ``observation.state`` convention the policy in ``folder`` was trained on (``relative`` without the file).
+
+    Raises:
+        ExportError: the file is unreadable or names an unknown convention.
+    """
+    path = Path(folder) / POLICY_META_FILE
+    if not path.is_file():
+        return "relative"
+    try:
+        state = json.loads(path.read_text(encoding="utf-8")).get("state", "relative")
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError) as e:
+        raise ExportError(f"{path}: not a JSON object ({type(e).__name__}: {e})") from None
+    if state not in STATE_CONVENTIONS:
+        raise ExportError(f"{path}: state must be one of {STATE_CONVENTIONS}, got {state!r}")
+    return state
 
 
 def save_policy_folder(policy: nn.Module, folder: str | Path, preprocessor: Any = None, postprocessor: Any = None,
-                       forbidden_prefixes: tuple[str, ...] = ("head.", "regularizer.", "teacher.")) -> Path:
+                       forbidden_prefixes: tuple[str, ...] = ("head.", "regularizer.", "teacher."),
+                       state: str = "relative") -> Path:
     """Write ``policy`` (+ processors) to ``folder`` atomically (built under ``.partial``, then renamed).
 
     Args:
@@ -32,6 +60,8 @@ def save_policy_folder(policy: nn.Module, folder: str | Path, preprocessor: Any 
         preprocessor: LeRobot pre-processor pipeline to save alongside (optional).
         postprocessor: LeRobot post-processor pipeline (optional).
         forbidden_prefixes: state-dict key prefixes that must not be in a deployable policy.
+        state: the ``observation.state`` convention it was trained on; ``absolute`` is recorded in
+            :data:`POLICY_META_FILE` (a ``relative`` folder stays exactly what LeRobot writes).
 
     Raises:
         ExportError: a parameter of the regularizer or teacher leaked into the policy.
@@ -45,6 +75,8 @@ def save_policy_folder(policy: nn.Module, folder: str | Path, preprocessor: Any 
         for pipeline in (preprocessor, postprocessor):
             if pipeline is not None:
                 pipeline.save_pretrained(partial.tmp)
+        if state != "relative":
+            (Path(partial.tmp) / POLICY_META_FILE).write_text(json.dumps({"state": state}) + "\n", encoding="utf-8")
         partial.commit()
     except BaseException:
         partial.discard()

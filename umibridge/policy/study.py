@@ -60,6 +60,7 @@ from umibridge.policy.config_study import (
 )
 from umibridge.policy.data import held_out_episodes
 from umibridge.policy.train import CHECKPOINT_FILES
+from umibridge.schema import EE_POSE_KEY, STATE_KEY, state_in_convention
 
 log = logging.getLogger(__name__)
 
@@ -213,8 +214,8 @@ def predict_chunks(policy_dir: Path, frames: HeldOutFrames, seed: int = 0, batch
     """The policy's action chunk at every evaluated frame: ``(N, H, 20)``, unnormalised.
 
     Loads the exported folder with LeRobot's own factory and processors (:class:`umibridge.deploy.LeRobotPolicy`)
-    and calls ``predict_action_chunk`` on the recorded observations. The flow-matching noise is seeded, so every
-    policy sees the same noise.
+    and calls ``predict_action_chunk`` on the recorded observations, their state in the policy's convention
+    (``umibridge.json``). The flow-matching noise is seeded, so every policy sees the same noise.
     """
     loaded = LeRobotPolicy(policy_dir, task="", device=device)
     torch.manual_seed(seed)
@@ -223,6 +224,7 @@ def predict_chunks(policy_dir: Path, frames: HeldOutFrames, seed: int = 0, batch
         for i in range(0, len(frames.observations), batch):
             group = frames.observations[i:i + batch]
             obs = {k: torch.stack([o[k] for o in group]) for k in group[0] if k != "task"}
+            obs[STATE_KEY] = state_in_convention(obs[STATE_KEY], obs[EE_POSE_KEY], loaded.state)  # as it trained
             obs["task"] = [o["task"] for o in group]
             chunk = loaded.policy.predict_action_chunk(loaded.pre(obs))
             chunks.append(loaded.post(chunk).float().cpu().numpy())

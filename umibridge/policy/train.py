@@ -652,7 +652,7 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
     model.adapter.close()
     summary: dict[str, Any] = {}
     if dist_info.main:
-        policy_dir = save_policy_folder(policy, out / POLICY_DIR, preprocessor, postprocessor)
+        policy_dir = save_policy_folder(policy, out / POLICY_DIR, preprocessor, postprocessor, state=cfg.data.state)
         last = records[-1] if records else {}
         summary = {
             "steps": step,

@@ -11,7 +11,7 @@ from lerobot.robots.config import RobotConfig
 from umibridge.config import ConfigError
 from umibridge.formats.umi_zarr import GRIPPER_MAX_WIDTH_M, GRIPPER_RANGE_SLACK_M
 from umibridge.robots.marvin.kinematics import default_kinematics_config
-from umibridge.schema import CAMERA_ROLES, DEFAULT_RESOLUTION
+from umibridge.schema import CAMERA_ROLES, DEFAULT_RESOLUTION, STATE_CONVENTIONS
 
 BACKENDS = ("sdk", "sim")
 RELATIVE_BASES = ("commanded", "measured")
@@ -99,6 +99,11 @@ class MarvinRobotConfig(RobotConfig):
     relative_base: str = "commanded"
     """what a relative action is applied to: the last ``commanded`` TCP target (no lag-induced shrinkage; re-anchored to
     the measurement past ``safety.max_base_divergence_m``) or the ``measured`` TCP pose (UMI's choice)."""
+    state: str = "relative"
+    """what the observation's pose fields (``left.dx`` .. ``left.r12``) hold: ``relative`` (the pose relative to the
+    previous observation, the datasets' ``observation.state``) or ``absolute`` (the measured TCP pose in the body
+    frame, ``observation.ee_pose``'s values), for a policy trained with ``--data.state absolute``; deploy and
+    evaluate-policy set it from the policy folder. Record datasets with ``relative``."""
     action_latency_s: float = 0.1
     """chunk waypoints are scheduled this much early (UMI ``robot_action_latency = 0.1``)."""
     home_joints_deg: tuple[float, ...] = HOME_JOINTS_DEG
@@ -114,6 +119,8 @@ class MarvinRobotConfig(RobotConfig):
             raise ConfigError(f"robot.backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.relative_base not in RELATIVE_BASES:
             raise ConfigError(f"robot.relative_base must be one of {RELATIVE_BASES}, got {self.relative_base!r}")
+        if self.state not in STATE_CONVENTIONS:
+            raise ConfigError(f"robot.state must be one of {STATE_CONVENTIONS}, got {self.state!r}")
         if not 0 < self.control_rate_hz <= 500:
             raise ConfigError(f"robot.control_rate_hz must be in (0, 500], got {self.control_rate_hz}")
         if not 1 <= self.velocity_ratio <= 100:

@@ -277,7 +277,8 @@ class MarvinRobot(Robot):
         return {a: self.kinematics.fk(a, q[a]) for a in ARM_ORDER}
 
     def get_observation(self, images: bool = True) -> dict:
-        """State relative to the previous observation (identity first), grippers, and camera frames.
+        """State (relative to the previous observation, identity first; with ``config.state`` ``absolute`` the
+        measured TCP pose), grippers, and camera frames.
 
         Args:
             images: read the cameras; a loop whose policy reads no image at this tick (it executes an
@@ -287,7 +288,8 @@ class MarvinRobot(Robot):
         fb = self._guarded(self.controller.read)
         T = self._fk(fb.q)
         prev = self._prev_obs_T if self._prev_obs_T is not None else T
-        blocks = {a: pack_arm(relative_forward(T[a], prev[a]), fb.gripper[a]) for a in ARM_ORDER}
+        pose = T if self.config.state == "absolute" else {a: relative_forward(T[a], prev[a]) for a in ARM_ORDER}
+        blocks = {a: pack_arm(pose[a], fb.gripper[a]) for a in ARM_ORDER}
         obs: dict = vector_to_dict(np.concatenate([blocks[a] for a in ARM_ORDER]))
         self._prev_obs_T, self._obs_T, self._obs_t = T, T, fb.timestamp_s
         self.last_feedback = fb
