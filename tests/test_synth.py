@@ -483,6 +483,23 @@ def test_only_the_study_preset_has_nuisances():
     assert not any("side_takes" in s for s in plan_world(PRESETS["tiny"], 0)["sessions"])
 
 
+def test_the_corrective_preset_is_the_stage2_robot_episodes_with_a_wobble():
+    """``stage2_corrective`` draws the ``stage2`` world's robot episodes (same plan), only executed with corrections."""
+    import dataclasses
+
+    from umibridge.synth.config_synth import PRESETS
+    from umibridge.synth.world import plan_world
+
+    corrective, stage2 = PRESETS["stage2_corrective"], PRESETS["stage2"]
+    assert {name for name, p in PRESETS.items() if p.robot_corrections_m > 0} == {"stage2_corrective"}
+    assert corrective == dataclasses.replace(stage2, pair_sessions=0, unpaired_ego=0, distractor_sessions=0,
+                                             robot_corrections_m=0.01)
+    def robot_plan(preset):  # each episode's draws, its random stream by state (a Generator compares by identity)
+        return [{**e, "rng": e["rng"].bit_generator.state} for e in plan_world(preset, 0)["marvin"]]
+
+    assert robot_plan(corrective) == robot_plan(stage2)
+
+
 def test_study_nuisances_are_per_operator_and_per_side():
     import dataclasses
 

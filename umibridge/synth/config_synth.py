@@ -105,6 +105,13 @@ PRESETS: dict[str, ScalePreset] = {
     # a complete demonstration (robot episodes keep no idle arm, world.robot_episode_take).
     "stage2": ScalePreset(pair_sessions=8, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=10, distractor_sessions=3,
                           marvin_episodes=60, idle_prob=0.2, tempo=0.8),
+    # The stage2 world's 60 robot episodes alone, each executed with a 1 cm RMS corrective wobble off its
+    # script and back (DART-style demonstrations of coming back to the path; robot_corrections_m). The
+    # Robot-only closed-loop reference: with `--data.state absolute` at 8,000 updates its policy is the first
+    # to succeed in closed loop (docs/policy.md, "Why the closed loop fails"). No human data.
+    "stage2_corrective": ScalePreset(pair_sessions=0, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=0,
+                                     distractor_sessions=0, marvin_episodes=60, idle_prob=0.2, tempo=0.8,
+                                     robot_corrections_m=0.01),
     # Documents paper-scale counts (EgoDex-like thousands of clips, hundreds of UMI sessions);
     # never run in tests, hours on a workstation.
     "full": ScalePreset(pair_sessions=400, takes=(2, 4), extra_take_prob=0.3, unpaired_ego=3000,
@@ -124,7 +131,7 @@ class SynthConfig:
     out: Path = Path("outputs/demo/raw")
     """output RAW folder (egodex/, hifi_umi/, marvin/, ground_truth/, synth_manifest.json and the contact sheet)."""
     scale: str = "tiny"
-    """preset name, one of :data:`PRESETS` (tiny | small | study | stage2 | full)."""
+    """preset name, one of :data:`PRESETS` (tiny | small | study | stage2 | stage2_corrective | full)."""
     seed: int = 0
     """random seed; the same seed gives the same arrays."""
     overwrite: bool = False
