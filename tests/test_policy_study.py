@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from umibridge.config import ConfigError
+from umibridge.config import ConfigError, parse_config
 from umibridge.deploy import evaluate as evaluate_module
 from umibridge.executors import ExecutorConfig
 from umibridge.geometry import IDENTITY_ROT6D, arm_slices, matrix_to_rot6d, rotvec_to_matrix
 from umibridge.policy import study
+from umibridge.policy.config_policy import PolicyTrainConfig
 from umibridge.policy.config_study import Stage2StudyConfig
 
 LEFT, RIGHT = arm_slices("left"), arm_slices("right")
@@ -75,6 +78,16 @@ def test_config_validation_and_preset_overrides(tmp_path):
     assert "--lr" not in study.train_args(Stage2StudyConfig(lr=None), "robot_only", 0, resume=False)
     with pytest.raises(ConfigError, match="lr must be > 0"):
         Stage2StudyConfig(lr=0.0)
+    # --state absolute: every arm; the co-training arms map UMI poses by the world's table pose in the robot frame
+    assert "--data.state" not in ours
+    absolute = dataclasses.replace(cfg, state="absolute")
+    for arm, mapped in (("ours", True), ("robot_only", False)):
+        args = study.train_args(absolute, arm, 0, resume=False)
+        train_cfg = parse_config(PolicyTrainConfig, args, "train-policy")
+        assert train_cfg.data.state == "absolute"
+        assert train_cfg.data.umi_frame_in_robot == ([0.42, 0.0, -0.47, 0.0, 0.0, 0.0] if mapped else None)
+    with pytest.raises(ConfigError, match="state must be one of"):
+        Stage2StudyConfig(state="table")
     # --scale fills what is not given; a given flag wins
     gpu = Stage2StudyConfig(scale="gpu", seeds=[4])
     assert (gpu.steps, gpu.batch_size, gpu.seeds, gpu.device) == (10000, 64, [4], "cuda")

@@ -82,10 +82,12 @@ def test_absolute_state_feeds_the_tcp_pose_robot_only_and_its_folder_records_it(
     from umibridge.policy.export import policy_state_convention
     from umibridge.schema import EE_POSE_KEY, STATE_KEY
 
-    with pytest.raises(ConfigError, match="umi_weight 0"):
+    with pytest.raises(ConfigError, match="umi_frame_in_robot"):
         MixtureConfig(state="absolute")
     with pytest.raises(ConfigError, match="data.state"):
         MixtureConfig(state="world", umi_weight=0.0)
+    with pytest.raises(ConfigError, match="6 finite numbers"):
+        MixtureConfig(state="absolute", umi_frame_in_robot=[0.42, 0.0, -0.47])
     relative = Stage2Dataset(mixture(world, umi_weight=0.0))
     absolute = Stage2Dataset(mixture(world, umi_weight=0.0, state="absolute"))
     pose = [*range(0, 9), *range(10, 19)]
@@ -96,6 +98,21 @@ def test_absolute_state_feeds_the_tcp_pose_robot_only_and_its_folder_records_it(
     stats_a, stats_r = absolute.stats()[STATE_KEY], relative.stats((STATE_KEY, EE_POSE_KEY))
     np.testing.assert_allclose(stats_a["mean"][pose], stats_r[EE_POSE_KEY]["mean"], rtol=1e-6)
     np.testing.assert_allclose(stats_a["std"][[9, 19]], stats_r[STATE_KEY]["std"][[9, 19]], rtol=1e-6)
+    # With UMI data the table-tag frame's pose in the robot frame maps UMI poses into it: on the synthetic world
+    # (T_BODY_TABLE: 0.42 m ahead, 0.47 m below the shoulders) both domains' TCPs then work over the same table.
+    shared = Stage2Dataset(mixture(world, state="absolute", umi_frame_in_robot=[0.42, 0.0, -0.47, 0.0, 0.0, 0.0]))
+    unmapped = Stage2Dataset(mixture(world))
+    umi_row = 3  # index 0.. of the first domain: UMI
+    assert shared.locate(umi_row)[0].name == "umi"
+    ee_umi = unmapped[umi_row][EE_POSE_KEY]
+    got = shared[umi_row][STATE_KEY]
+    np.testing.assert_allclose(got[[0, 1, 2]].numpy(), ee_umi[[0, 1, 2]].numpy() + [0.42, 0.0, -0.47], atol=1e-5)
+    np.testing.assert_allclose(got[3:9].numpy(), ee_umi[3:9].numpy(), atol=1e-5)  # no rotation between the frames
+    xyz = [0, 1, 2, 9, 10, 11]
+    robot_xyz = stats_r[EE_POSE_KEY]["mean"][xyz]
+    umi_xyz = Stage2Dataset(mixture(world, robot_weight=0.0)).stats((EE_POSE_KEY,))[EE_POSE_KEY]["mean"][xyz]
+    assert np.abs(umi_xyz - robot_xyz).max() > 0.4  # in their own frames
+    assert np.abs(umi_xyz + np.tile([0.42, 0.0, -0.47], 2) - robot_xyz).max() < 0.1  # mapped: one workspace
     # the trainer's folder says which state it needs; deploy and evaluate-policy read it
     cfg = PolicyTrainConfig(out=tmp_path / "abs", data=mixture(world, umi_weight=0.0, state="absolute"),
                             regularizer=RegularizerConfig(enabled=False), steps=1, batch_size=2, progress=False)

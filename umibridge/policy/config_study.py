@@ -7,6 +7,7 @@ from pathlib import Path
 
 from umibridge.config import ConfigError
 from umibridge.executors import ExecutorConfig, available_cores
+from umibridge.schema import STATE_CONVENTIONS
 
 # arm -> preset file under ``presets`` (pipelines/policy_<arm>.yaml).
 ARM_PRESETS: dict[str, str] = {
@@ -106,6 +107,10 @@ class Stage2StudyConfig:
     SmolVLA from random weights: on the ``stage2`` world, Robot-only after 500 updates of batch 16 reached a
     flow-matching loss of 0.56 at 1e-3 and 2.15 at SmolVLA's preset 1e-4 (docs/policy.md, "Learning curve").
     None = the policy preset's (1e-4, for post-training a pretrained VLA)."""
+    state: str = "relative"
+    """every arm's ``--data.state``: ``relative`` (the paper's) or ``absolute`` (the TCP pose; the UMI poses mapped
+    into the robot frame by the synthetic world's table pose, ``synth.render.T_BODY_TABLE``). docs/policy.md,
+    "The state convention"."""
     head_width: int | None = 64
     """query head width (None: the preset's 256; 64 fits the 64-wide tiny VLM, as the demo)."""
     seeds: list[int] | None = None
@@ -134,6 +139,8 @@ class Stage2StudyConfig:
     """where the rollout shards run (local: one process per core)."""
 
     def __post_init__(self) -> None:
+        if self.state not in STATE_CONVENTIONS:
+            raise ConfigError(f"state must be one of {STATE_CONVENTIONS}, got {self.state!r}")
         if self.scale not in STUDY_SCALES:
             raise ConfigError(f"unknown scale {self.scale!r}; choose one of {sorted(STUDY_SCALES)}")
         for name, value in STUDY_SCALES[self.scale].items():

@@ -30,7 +30,7 @@ from lerobot.transforms import ImageTransforms, ImageTransformsConfig
 
 from umibridge.config import ConfigError, InputError, is_hub_repo_id
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
-from umibridge.geometry import ARM_ORDER
+from umibridge.geometry import ARM_ORDER, pos_rotvec_to_pose, pose9d_to_pose, pose_to_pose9d
 from umibridge.io import arrow_values, atomic_write_json
 from umibridge.schema import ACTION_KEY, EE_POSE_KEY, STATE_CONVENTIONS, STATE_KEY, state_in_convention
 
@@ -85,8 +85,13 @@ class MixtureConfig:
     state: str = "relative"
     """what the policy's ``observation.state`` pose fields hold (:data:`~umibridge.schema.STATE_CONVENTIONS`):
     ``relative`` (the paper's: the pose relative to the previous frame) or ``absolute`` (the TCP pose in the robot
-    body frame, ``observation.ee_pose``). ``absolute`` is Robot-only: the UMI poses are in the table-tag frame. The
-    policy folder records it (``umibridge.json``), and deploy and evaluate-policy feed that state."""
+    body frame, ``observation.ee_pose``). With UMI data ``absolute`` needs ``umi_frame_in_robot``: UMI poses are in
+    the table-tag frame. The policy folder records it (``umibridge.json``); deploy and evaluate-policy feed it."""
+    umi_frame_in_robot: list[float] | None = None
+    """with ``state`` ``absolute`` and UMI data: the UMI table-tag frame's pose in the robot body frame,
+    ``[x, y, z, rx, ry, rz]`` (metres; rotation vector, radians), the calibration UMI's own deployment measures. A
+    UMI state's pose is mapped into the robot frame with it (``T_body_tag @ T_tag_tcp``) so both domains share one
+    absolute state. The synthetic world's: ``[0.42, 0, -0.47, 0, 0, 0]`` (``synth.render.T_BODY_TABLE``)."""
     image_transforms: ImageTransformsConfig = field(default_factory=ImageTransformsConfig)
     """LeRobot's training-time image augmentation, the same config as ``lerobot-train --dataset.image_transforms``
     (``--data.image_transforms.enable true``; off by default, as in LeRobot): per frame up to 3 of colour,
@@ -112,9 +117,15 @@ class MixtureConfig:
             raise ConfigError(f"delta_s must be > 0, got {self.delta_s}")
         if self.state not in STATE_CONVENTIONS:
             raise ConfigError(f"data.state must be one of {STATE_CONVENTIONS}, got {self.state!r}")
-        if self.state == "absolute" and self.umi_weight > 0:
-            raise ConfigError("data.state 'absolute' needs umi_weight 0: a UMI pose is in its table-tag frame, a "
-                              "Marvin pose in the robot body frame, so the two absolute states do not agree")
+        if self.umi_frame_in_robot is not None:
+            self.umi_frame_in_robot = [float(v) for v in self.umi_frame_in_robot]
+            if len(self.umi_frame_in_robot) != 6 or not np.isfinite(self.umi_frame_in_robot).all():
+                raise ConfigError("data.umi_frame_in_robot must be 6 finite numbers [x, y, z, rx, ry, rz], got "
+                                  f"{self.umi_frame_in_robot}")
+        if self.state == "absolute" and self.umi_weight > 0 and self.umi_frame_in_robot is None:
+            raise ConfigError("data.state 'absolute' with UMI data needs data.umi_frame_in_robot: a UMI pose is in "
+                              "its table-tag frame, a Marvin pose in the robot body frame, so without the tag's pose "
+                              "in the robot frame the two absolute states do not agree (or set umi_weight 0)")
         if self.image_transforms.enable and self.image_transforms.backend != "dataloader":
             raise ConfigError("data.image_transforms.backend must be 'dataloader': the frames are augmented as "
                               f"they are read; got {self.image_transforms.backend!r}")
@@ -328,10 +339,20 @@ class Stage2Dataset(torch.utils.data.Dataset):
             raise MixtureError(f"{dom.dataset}: item for episode {ep} frame {frame} came back as "
                                f"episode {int(item['episode_index'])} frame {int(item['frame_index'])}")
         if self.config.state != "relative":
-            item[STATE_KEY] = state_in_convention(item[STATE_KEY], item[EE_POSE_KEY], self.config.state)
+            ee_pose = self._in_robot_frame(dom.name, item[EE_POSE_KEY].numpy())
+            item[STATE_KEY] = state_in_convention(item[STATE_KEY], torch.from_numpy(ee_pose), self.config.state)
         item["domain_index"] = torch.tensor(DOMAINS.index(dom.name))
         item.update(self._wrist(dom, j))
         return item
+
+    def _in_robot_frame(self, domain: str, ee_pose: np.ndarray) -> np.ndarray:
+        """``(..., 18)`` ee_pose rows of ``domain`` in the robot body frame (UMI's mapped by ``umi_frame_in_robot``)."""
+        if domain != "umi" or self.config.umi_frame_in_robot is None:
+            return ee_pose
+        v = np.asarray(self.config.umi_frame_in_robot, dtype=np.float64)
+        T_robot_tag = pos_rotvec_to_pose(v[:3], v[3:])
+        rows = np.asarray(ee_pose, dtype=np.float64).reshape(*np.shape(ee_pose)[:-1], len(ARM_ORDER), 9)
+        return pose_to_pose9d(T_robot_tag @ pose9d_to_pose(rows)).reshape(np.shape(ee_pose)).astype(ee_pose.dtype)
 
     def wrist_samples(self) -> Iterator[dict[str, torch.Tensor]]:
         """Every sample's wrist features, mask and key, in dataset order (the teacher's target cache reads them)."""
@@ -396,7 +417,7 @@ class Stage2Dataset(torch.utils.data.Dataset):
                     values = arrow_values(part.column(key)).reshape(stop - start, -1)
                     if key == STATE_KEY and self.config.state != "relative":  # the rows the policy is fed
                         ee_pose = arrow_values(part.column(EE_POSE_KEY)).reshape(stop - start, -1)
-                        values = state_in_convention(values, ee_pose, self.config.state)
+                        values = state_in_convention(values, self._in_robot_frame(dom.name, ee_pose), self.config.state)
                     stats[key] = get_feature_stats(values, axis=0, keepdims=False)
                 per_episode.append(stats)
         return aggregate_stats(per_episode)

@@ -18,6 +18,7 @@ episodes; the λ warm-up and ramp are the preset's fractions of its own steps, a
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import platform
@@ -41,6 +42,7 @@ from umibridge.geometry import (
     geodesic_distance_np,
     integrate_relative,
     pose9d_to_pose,
+    pose_to_pos_rotvec,
 )
 from umibridge.io import atomic_path, atomic_write_json, atomic_write_text, config_hash, read_json, read_jsonl
 from umibridge.lam import train as lam_train
@@ -61,6 +63,7 @@ from umibridge.policy.config_study import (
 from umibridge.policy.data import held_out_episodes
 from umibridge.policy.train import CHECKPOINT_FILES
 from umibridge.schema import EE_POSE_KEY, STATE_KEY, state_in_convention
+from umibridge.synth.render import T_BODY_TABLE
 
 log = logging.getLogger(__name__)
 
@@ -282,6 +285,11 @@ def train_args(cfg: Stage2StudyConfig, arm: str, seed: int, resume: bool) -> lis
             "--data.robot_held_out", str(cfg.held_out_episodes)]
     if cfg.lr is not None:
         args += ["--lr", str(cfg.lr)]
+    if cfg.state != "relative":
+        args += ["--data.state", cfg.state]
+        if float((spec.get("data") or {}).get("umi_weight", 1.0)) > 0:  # the world's table tag, in the robot frame
+            tag = pose_to_pos_rotvec(T_BODY_TABLE)
+            args += ["--data.umi_frame_in_robot", json.dumps([round(float(v), 6) for v in np.concatenate(tag)])]
     reg = spec.get("regularizer", {})
     if reg.get("enabled", True):
         teacher = cfg.dynamics_only_teacher if arm == DYNAMICS_ONLY_ARM else cfg.teacher
@@ -650,7 +658,7 @@ def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list
         f"- world: `{cfg.world}`; teacher `{cfg.teacher}`; Dynamics-Only-LAM teacher `{cfg.dynamics_only_teacher}`",
         "- presets: " + ", ".join(f"`{cfg.presets / ARM_PRESETS[a]}`" for a in cfg.arms),
         f"- per run: {cfg.steps} updates of batch {cfg.batch_size}, the tiny SmolVLA; seeds {cfg.seeds}; "
-        f"query head width {cfg.head_width or 'preset'}",
+        f"query head width {cfg.head_width or 'preset'}; state {cfg.state} (docs/policy.md, \"The state convention\")",
         f"- evaluation: {summary['frames']} frames of the held-out robot episodes {summary['held_out']} "
         f"(never trained on by any arm), chunk of {summary['chunk']} steps",
         f"- runs evaluated: {summary['runs_done']} of {summary['runs']}",
@@ -751,6 +759,7 @@ def write_outputs(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]
                "table": table, "baselines": baselines, "comparisons": comparisons(table, list(table)),
                "held_out": frames.episodes, "frames": len(frames.actions), "chunk": int(frames.actions.shape[1]),
                "arms": cfg.arms, "seeds": cfg.seeds, "steps": cfg.steps, "batch_size": cfg.batch_size,
+               "state": cfg.state,
                "runs_done": sum(map(len, results.values())), "runs": len(cfg.arms) * len(cfg.seeds),
                "seconds": round(seconds, 1), "png": str(png), "json": str(cfg.results_md.with_suffix(".json")),
                "results_md": str(cfg.results_md)}
