@@ -114,7 +114,8 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
         assert cell["n"] == 1 and cell["successes"] == 0  # two updates from random weights
     claims = {c["claim"]: c for c in summary["claims"]}
     assert claims["Ours > Naive Co-training"]["verdict"] == "not run"
-    for row in ("| robot_only |", "| naive_cotraining |", "| *mean action* |", "| *hold still* |"):
+    for row in ("| robot_only |", "| naive_cotraining |", "| *mean action* |", "| *hold still* |",
+                "| *repeat last motion* |"):
         assert row in page
     assert "umibridge study stage2 --steps 2" in page
     assert cfg.results_md.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -149,6 +149,8 @@ class HeldOutFrames:
         normalizer: the error statistics, fit on the robot episodes that are not held out.
         hold_still: ``(N, H, 20)`` the "hold still" baseline (identity motion, the current gripper opening).
         mean_action: ``(N, H, 20)`` the "mean action" baseline (the training episodes' mean per-step action).
+        last_motion: ``(N, H, 20)`` the "repeat last motion" baseline: every row the frame's relative state (the
+            motion since the previous frame) and its gripper, what a policy fed the relative state can copy.
     """
 
     observations: list[dict[str, Any]]
@@ -158,6 +160,7 @@ class HeldOutFrames:
     normalizer: dict[str, ErrorNormalizer]
     hold_still: np.ndarray
     mean_action: np.ndarray
+    last_motion: np.ndarray
 
 
 def load_held_out(datasets: Path, robot: str, held_out: int, chunk: int, max_frames: int) -> HeldOutFrames:
@@ -208,8 +211,11 @@ def load_held_out(datasets: Path, robot: str, held_out: int, chunk: int, max_fra
         hold[..., s.rot6d] = IDENTITY_ROT6D
         hold[..., s.gripper] = state[:, None, s.gripper]
     mean = np.broadcast_to(train_actions.mean(0), actions_arr.shape).copy()
+    # The per-step action's nearest copy in the relative state: on the stage2_corrective world it scores 0.18 / 0.20
+    # normalised pose RMSE with no learning, below a closed-loop-successful absolute-state policy's 0.25 / 0.29.
+    last = np.repeat(state[:, None, :].astype(np.float64), actions_arr.shape[1], axis=1)
     return HeldOutFrames(observations, actions_arr, episodes, np.asarray(where), fit_normalizer(train_actions),
-                         hold, mean)
+                         hold, mean, last)
 
 
 def predict_chunks(policy_dir: Path, frames: HeldOutFrames, seed: int = 0, batch: int = 16,
@@ -552,7 +558,7 @@ def plot_study(path: Path, table: dict[str, Any], baselines: dict[str, Any]) -> 
     for i, arm in enumerate(ARM_ORDER):
         ax.bar(x + (i - 0.5) * 0.38, [table[r][arm][HEADLINE]["mean"] for r in rows], 0.38,
                yerr=[table[r][arm][HEADLINE]["std"] for r in rows], capsize=3, label=f"{arm} arm")
-    for (name, base), style in zip(baselines.items(), ("--", ":"), strict=False):
+    for (name, base), style in zip(baselines.items(), ("--", ":", "-."), strict=False):
         ax.axhline(np.mean([base[a][HEADLINE] for a in ARM_ORDER]), color="grey", ls=style, label=f"{name} (baseline)")
     ax.set_xticks(x, [r.replace("_", "\n") for r in rows], fontsize=8)
     ax.set(ylabel="held-out pose RMSE (normalised)", title="Stage 2 study: held-out robot action error")
@@ -671,7 +677,9 @@ def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list
     lines += [
         "## Offline: held-out robot action error (secondary)", "",
         "Open-loop chunk error on a few held-out episodes says nothing of closed-loop recovery; it is kept "
-        "beside the hold-still and mean-action baselines.", "",
+        "beside the hold-still, mean-action and repeat-last-motion baselines. The last copies the relative state "
+        "(the motion since the previous frame) into every row: a relative-state policy that scores near it may "
+        "have learnt only that copy, which fails in closed loop (docs/policy.md, \"The state convention\").", "",
         "Mean ± standard deviation over seeds. L / R = left / right arm. Physical errors are on the "
         "chunk's integrated trajectory (the poses at t+1..t+H relative to t, averaged over the chunk); "
         "normalised RMSEs are of the per-step actions, z-scored with Stage 1's rule by the training robot "
@@ -752,7 +760,8 @@ def write_outputs(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]
     success = success or {}
     table = aggregate(results)
     baselines = {name: action_errors(pred, frames.actions, frames.normalizer)
-                 for name, pred in (("mean action", frames.mean_action), ("hold still", frames.hold_still))}
+                 for name, pred in (("mean action", frames.mean_action), ("hold still", frames.hold_still),
+                                    ("repeat last motion", frames.last_motion))}
     png = plot_study(cfg.results_md.with_suffix(".png"), table, baselines)
     summary = {"success": success_table(success), "claims": claim_verdicts(success), "rollouts": cfg.rollouts,
                "eval_seed": cfg.eval_seed,
