@@ -100,3 +100,19 @@ def tiny_policy_folder(root: Path, n: int = 20) -> dict[str, Path]:
     policy = make_policy("smolvla", cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=LeRobotDatasetMetadata("marvin", root=dataset).stats)
     return {"dataset": dataset, "policy": save_policy_folder(policy, root / "policy", pre, post)}
+
+
+def record_fed_states(monkeypatch) -> list:
+    """Spy on ``LeRobotPolicy.predict_chunk``: the returned list gains the 20-D state of every observation it reads."""
+    from umibridge.deploy.policies import LeRobotPolicy
+    from umibridge.robots.marvin.marvin import dict_to_vector
+
+    fed: list = []
+    predict = LeRobotPolicy.predict_chunk
+
+    def spy(self, observation):
+        fed.append(dict_to_vector(observation))
+        return predict(self, observation)
+
+    monkeypatch.setattr(LeRobotPolicy, "predict_chunk", spy)
+    return fed

@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from marvin_fixtures import require_cfg, scripted_episode, write_dataset
+from marvin_fixtures import record_fed_states, require_cfg, scripted_episode, write_dataset
 
 from umibridge.config import ConfigError
 
@@ -60,22 +60,14 @@ def test_deploy_feeds_the_state_convention_the_folder_records(deploy_world, tmp_
     import numpy as np
 
     from umibridge.deploy import DeployConfig, DeployError, run
-    from umibridge.deploy.policies import LeRobotPolicy, ReplayPolicy
+    from umibridge.deploy.policies import ReplayPolicy
     from umibridge.geometry import pose_to_pose9d
     from umibridge.policy.export import POLICY_META_FILE
-    from umibridge.robots.marvin.marvin import dict_to_vector
 
     folder = tmp_path / "absolute"
     shutil.copytree(deploy_world["policy"], folder)
     (folder / POLICY_META_FILE).write_text('{"state": "absolute"}')
-    fed = []
-    predict = LeRobotPolicy.predict_chunk
-
-    def spy(self, observation):
-        fed.append(dict_to_vector(observation))
-        return predict(self, observation)
-
-    monkeypatch.setattr(LeRobotPolicy, "predict_chunk", spy)
+    fed = record_fed_states(monkeypatch)
     run(DeployConfig(policy=str(folder), dataset=deploy_world["dataset"], episode=0, steps=2, dry_run=True))
     start = ReplayPolicy.from_dataset(deploy_world["dataset"], 0).start_poses()
     np.testing.assert_allclose(fed[0][:9], pose_to_pose9d(start["left"]), atol=1e-3)

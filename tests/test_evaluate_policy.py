@@ -61,11 +61,10 @@ def test_a_lerobot_policy_folder_is_rolled_out_chunk_by_chunk(tmp_path, monkeypa
     import torch
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
     from lerobot.policies.factory import make_pre_post_processors
-    from marvin_fixtures import require_cfg, scripted_episode, write_dataset
+    from marvin_fixtures import record_fed_states, require_cfg, scripted_episode, write_dataset
 
     from umibridge.deploy.config_evaluate import EvaluatePolicyConfig
     from umibridge.deploy.evaluate import evaluate
-    from umibridge.deploy.policies import LeRobotPolicy
     from umibridge.executors import ExecutorConfig
     from umibridge.geometry import ARM_ORDER, pose_to_pose9d
     from umibridge.policy.adapters import make_policy
@@ -73,7 +72,6 @@ def test_a_lerobot_policy_folder_is_rolled_out_chunk_by_chunk(tmp_path, monkeypa
     from umibridge.policy.tiny_smolvla import build_tiny_vlm, tiny_smolvla_config
     from umibridge.robots.marvin.config_marvin import MarvinRobotConfig
     from umibridge.robots.marvin.kinematics import MarvinKinematics
-    from umibridge.robots.marvin.marvin import dict_to_vector
     from umibridge.synth.evaluation import evaluation_scene
 
     _, T, g = scripted_episode(MarvinKinematics(require_cfg()), MarvinRobotConfig().home_joints_deg, n=20)
@@ -84,14 +82,7 @@ def test_a_lerobot_policy_folder_is_rolled_out_chunk_by_chunk(tmp_path, monkeypa
     policy = make_policy("smolvla", cfg)
     pre, post = make_pre_post_processors(cfg, dataset_stats=LeRobotDatasetMetadata("marvin", root=dataset).stats)
     folder = save_policy_folder(policy, tmp_path / "policy", pre, post, state=state)
-    fed = []
-    predict = LeRobotPolicy.predict_chunk
-
-    def spy(self, observation):
-        fed.append(dict_to_vector(observation))
-        return predict(self, observation)
-
-    monkeypatch.setattr(LeRobotPolicy, "predict_chunk", spy)
+    fed = record_fed_states(monkeypatch)
     summary = evaluate(EvaluatePolicyConfig(policy=str(folder), out=tmp_path / "eval", tasks=["cup_placement"],
                                             rollouts=1, max_seconds=1.0, render_size=64,
                                             executor=ExecutorConfig(workers=1), progress=False))
