@@ -73,7 +73,7 @@ def test_image_transforms_augment_training_frames_from_the_torch_generator(world
                for k in plain if not k.startswith("observation.images."))
 
 
-def test_absolute_state_feeds_the_tcp_pose_robot_only_and_its_folder_records_it(world, tmp_path):
+def test_absolute_state_feeds_the_tcp_pose_and_its_folder_records_it(world, tmp_path):
     """``--data.state absolute``: the state's pose fields are ``observation.ee_pose``, in the samples, in the
     normaliser's statistics and in the exported folder's ``umibridge.json``; refused with UMI data (other frame)."""
     from lerobot.policies.factory import make_pre_post_processors

@@ -89,7 +89,7 @@ class MixtureConfig:
     the table-tag frame. The policy folder records it (``umibridge.json``); deploy and evaluate-policy feed it."""
     umi_frame_in_robot: list[float] | None = None
     """with ``state`` ``absolute`` and UMI data: the UMI table-tag frame's pose in the robot body frame,
-    ``[x, y, z, rx, ry, rz]`` (metres; rotation vector, radians), the calibration UMI's own deployment measures. A
+    ``[x, y, z, rx, ry, rz]`` (metres; rotation vector, radians), a calibration of the tag in the robot base. A
     UMI state's pose is mapped into the robot frame with it (``T_body_tag @ T_tag_tcp``) so both domains share one
     absolute state. The synthetic world's: ``[0.42, 0, -0.47, 0, 0, 0]`` (``synth.render.T_BODY_TABLE``)."""
     image_transforms: ImageTransformsConfig = field(default_factory=ImageTransformsConfig)
