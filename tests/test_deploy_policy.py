@@ -62,7 +62,7 @@ def test_deploy_feeds_the_state_convention_the_folder_records(deploy_world, tmp_
     from umibridge.deploy import DeployConfig, DeployError, run
     from umibridge.deploy.policies import ReplayPolicy
     from umibridge.geometry import pose_to_pose9d
-    from umibridge.policy.export import POLICY_META_FILE
+    from umibridge.schema import POLICY_META_FILE
 
     folder = tmp_path / "absolute"
     shutil.copytree(deploy_world["policy"], folder)

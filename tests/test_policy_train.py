@@ -79,8 +79,7 @@ def test_absolute_state_feeds_the_tcp_pose_and_its_folder_records_it(world, tmp_
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-    from umibridge.policy.export import policy_state_convention
-    from umibridge.schema import EE_POSE_KEY, STATE_KEY
+    from umibridge.schema import EE_POSE_KEY, STATE_KEY, policy_state_convention
 
     with pytest.raises(ConfigError, match="umi_frame_in_robot"):
         MixtureConfig(state="absolute")

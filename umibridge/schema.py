@@ -20,6 +20,8 @@ Semantics (docs/conventions.md):
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
 from umibridge.geometry import ARM_ORDER
@@ -63,6 +65,33 @@ def state_in_convention(state, ee_pose, convention: str):
         for i in range(len(ARM_ORDER)):
             out[..., 10 * i:10 * i + 9] = ee_pose[..., 9 * i:9 * i + 9]
     return out
+
+
+POLICY_META_FILE = "umibridge.json"
+"""Beside LeRobot's files in a policy folder: what our deploy must know that LeRobot's config does not carry
+(``state``, :data:`STATE_CONVENTIONS`). LeRobot ignores it; a folder without it is ``relative``."""
+
+
+class PolicyMetaError(ValueError):
+    """A policy folder's :data:`POLICY_META_FILE` is unreadable or names an unknown state convention."""
+
+
+def policy_state_convention(folder: str | Path) -> str:
+    """The ``observation.state`` convention the policy in ``folder`` was trained on (``relative`` without the file).
+
+    Raises:
+        PolicyMetaError: the file is unreadable or names an unknown convention.
+    """
+    path = Path(folder) / POLICY_META_FILE
+    if not path.is_file():
+        return "relative"
+    try:
+        state = json.loads(path.read_text(encoding="utf-8")).get("state", "relative")
+    except (OSError, UnicodeDecodeError, ValueError, AttributeError) as e:
+        raise PolicyMetaError(f"{path}: not a JSON object ({type(e).__name__}: {e})") from None
+    if state not in STATE_CONVENTIONS:
+        raise PolicyMetaError(f"{path}: state must be one of {STATE_CONVENTIONS}, got {state!r}")
+    return state
 
 
 def image_key(role: str) -> str:

@@ -23,9 +23,15 @@ from umibridge.converters.reader import open_dataset
 from umibridge.geometry import ARM_ORDER, pose9d_to_pose
 from umibridge.io import read_json
 from umibridge.lerobot_compat import check_weights_loaded, pi05_sizes_for
-from umibridge.policy.export import ExportError, policy_state_convention
 from umibridge.robots.marvin.marvin import VECTOR_KEYS, dict_to_vector, vector_to_dict
-from umibridge.schema import ACTION_KEY, CAMERA_ROLES, EE_POSE_KEY, STATE_KEY
+from umibridge.schema import (
+    ACTION_KEY,
+    CAMERA_ROLES,
+    EE_POSE_KEY,
+    STATE_KEY,
+    PolicyMetaError,
+    policy_state_convention,
+)
 
 
 class DeployError(InputError, RuntimeError):
@@ -252,7 +258,7 @@ class LeRobotPolicy:
                               f"{sorted(roles)} and takes a ({len(VECTOR_KEYS)},) relative action")
         try:
             self.state = policy_state_convention(self.path)
-        except ExportError as e:
+        except PolicyMetaError as e:
             raise DeployError(str(e)) from None
         self.n_action_steps = max(1, int(getattr(cfg, "n_action_steps", 1) or 1))
         self._queue: deque[np.ndarray] = deque()

@@ -17,36 +17,11 @@ from typing import Any
 from torch import nn
 
 from umibridge.io import PartialPath
-from umibridge.schema import STATE_CONVENTIONS
+from umibridge.schema import POLICY_META_FILE
 
 
 class ExportError(RuntimeError):
-    """The policy folder would not be a stock LeRobot policy (foreign parameters in its state dict), or its
-    :data:`POLICY_META_FILE` is unreadable.
-    """
-
-
-POLICY_META_FILE = "umibridge.json"
-"""Beside LeRobot's files in a policy folder: what our deploy must know that LeRobot's config does not carry
-(``state``, :data:`~umibridge.schema.STATE_CONVENTIONS`). LeRobot ignores it; a folder without it is ``relative``."""
-
-
-def policy_state_convention(folder: str | Path) -> str:
-    """The ``observation.state`` convention the policy in ``folder`` was trained on (``relative`` without the file).
-
-    Raises:
-        ExportError: the file is unreadable or names an unknown convention.
-    """
-    path = Path(folder) / POLICY_META_FILE
-    if not path.is_file():
-        return "relative"
-    try:
-        state = json.loads(path.read_text(encoding="utf-8")).get("state", "relative")
-    except (OSError, UnicodeDecodeError, ValueError, AttributeError) as e:
-        raise ExportError(f"{path}: not a JSON object ({type(e).__name__}: {e})") from None
-    if state not in STATE_CONVENTIONS:
-        raise ExportError(f"{path}: state must be one of {STATE_CONVENTIONS}, got {state!r}")
-    return state
+    """The policy folder would not be a stock LeRobot policy (foreign parameters in its state dict)."""
 
 
 def save_policy_folder(policy: nn.Module, folder: str | Path, preprocessor: Any = None, postprocessor: Any = None,
@@ -61,7 +36,7 @@ def save_policy_folder(policy: nn.Module, folder: str | Path, preprocessor: Any 
         postprocessor: LeRobot post-processor pipeline (optional).
         forbidden_prefixes: state-dict key prefixes that must not be in a deployable policy.
         state: the ``observation.state`` convention it was trained on; ``absolute`` is recorded in
-            :data:`POLICY_META_FILE` (a ``relative`` folder stays exactly what LeRobot writes).
+            :data:`~umibridge.schema.POLICY_META_FILE` (a ``relative`` folder stays exactly what LeRobot writes).
 
     Raises:
         ExportError: a parameter of the regularizer or teacher leaked into the policy.
