@@ -241,6 +241,8 @@ class Stage2Dataset(torch.utils.data.Dataset):
             self.masks = ActivityMasks(config.filter) if config.filter is not None else None
         except ActivityMaskError as e:
             raise MixtureError(str(e)) from e
+        tag = config.umi_frame_in_robot  # the UMI table tag in the robot frame, built once (every UMI sample uses it)
+        self._T_robot_tag = None if tag is None else pos_rotvec_to_pose(np.asarray(tag[:3]), np.asarray(tag[3:]))
         names = {"umi": config.umi_dataset, "robot": config.robot_dataset}
         transforms = ImageTransforms(config.image_transforms) if config.image_transforms.enable else None
         for domain in config.weights():
@@ -347,12 +349,10 @@ class Stage2Dataset(torch.utils.data.Dataset):
 
     def _in_robot_frame(self, domain: str, ee_pose: np.ndarray) -> np.ndarray:
         """``(..., 18)`` ee_pose rows of ``domain`` in the robot body frame (UMI's mapped by ``umi_frame_in_robot``)."""
-        if domain != "umi" or self.config.umi_frame_in_robot is None:
+        if domain != "umi" or self._T_robot_tag is None:
             return ee_pose
-        v = np.asarray(self.config.umi_frame_in_robot, dtype=np.float64)
-        T_robot_tag = pos_rotvec_to_pose(v[:3], v[3:])
         rows = np.asarray(ee_pose, dtype=np.float64).reshape(*np.shape(ee_pose)[:-1], len(ARM_ORDER), 9)
-        return pose_to_pose9d(T_robot_tag @ pose9d_to_pose(rows)).reshape(np.shape(ee_pose)).astype(ee_pose.dtype)
+        return pose_to_pose9d(self._T_robot_tag @ pose9d_to_pose(rows)).reshape(np.shape(ee_pose)).astype(ee_pose.dtype)
 
     def wrist_samples(self) -> Iterator[dict[str, torch.Tensor]]:
         """Every sample's wrist features, mask and key, in dataset order (the teacher's target cache reads them)."""
