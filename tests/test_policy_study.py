@@ -74,6 +74,11 @@ def test_config_validation_and_preset_overrides(tmp_path):
     dyn = study.train_args(cfg, "dynamics_only_teacher", 0, resume=False)
     assert dyn[dyn.index("--teacher") + 1] == str(tmp_path / "s/lam_dynamics_only")
     assert "--teacher" not in study.train_args(cfg, "robot_only", 0, resume=False)
+    assert flag["--save_every"] == "100"  # checkpoint_every is capped at the run's length
+    assert study.train_args(dataclasses.replace(cfg, checkpoint_every=30), "ours", 1, False)[
+        ours.index("--save_every") + 1] == "30"
+    with pytest.raises(ConfigError, match="checkpoint_every"):
+        Stage2StudyConfig(checkpoint_every=0)
     assert flag["--lr"] == "0.001"  # every arm the same peak LR, the tiny policy's (not SmolVLA's preset 1e-4)
     assert "--lr" not in study.train_args(Stage2StudyConfig(lr=None), "robot_only", 0, resume=False)
     with pytest.raises(ConfigError, match="lr must be > 0"):
@@ -186,6 +191,31 @@ def test_paired_comparison_decides_by_discordant_scenes():
     verdicts = {c["claim"]: c["verdict"] for c in study.claim_verdicts(clear)}
     assert verdicts["Ours > Naive Co-training"] == "better" and verdicts["Ours > UMI-only, transfer"] == "not run"
     assert len(verdicts) == len(study.CLAIMS)
+
+
+def test_an_interrupted_run_resumes_from_its_last_checkpoint(policy_world, tmp_path, monkeypatch):
+    world = policy_world
+    cfg = Stage2StudyConfig(world=tmp_path, datasets=world["datasets"], features=world["features"],
+                            filter=world["filter"], out=tmp_path / "study", arms=["robot_only"], seeds=[0],
+                            steps=2, checkpoint_every=1, batch_size=2, held_out_episodes=1, rollouts=0)
+    run = study.run_dir(cfg, "robot_only", 0)
+    train_args = study.train_args
+    # the first attempt is cut after its first update's checkpoint, as a kill would leave it
+    monkeypatch.setattr(study, "train_args", lambda *a, **k: [*train_args(*a, **k), "--stop_at", "1"])
+    study.train_run(cfg, "robot_only", 0)
+    assert study.trained_steps(run) == 1 and study.resumable(run, cfg.steps) and not study.is_trained(run, 2)
+    first = (run / "metrics.jsonl").read_text().splitlines()
+    resumed = []
+
+    def recording(cfg, arm, seed, resume):
+        resumed.append(resume)
+        return train_args(cfg, arm, seed, resume)
+
+    monkeypatch.setattr(study, "train_args", recording)
+    study.train_run(cfg, "robot_only", 0)
+    assert resumed == [True] and study.is_trained(run, 2)
+    records = (run / "metrics.jsonl").read_text().splitlines()
+    assert len(records) == 2 and records[0] == first[0]  # update 0 kept, not trained again
 
 
 def test_a_longer_run_in_the_folder_is_refused(tmp_path):

@@ -120,6 +120,10 @@ class Stage2StudyConfig:
     (``data.robot_held_out``; 5: one of each task)."""
     eval_frames: int = 96
     """held-out frames evaluated (evenly thinned over the held-out episodes)."""
+    checkpoint_every: int = 1000
+    """updates between a run's checkpoints (capped at ``steps``): an interrupted study resumes each unfinished run
+    from its last one. 1,000 updates are ~8 min of one core here (2.1 updates/s for the co-training arms at batch
+    16) and ~6 MB of checkpoint."""
     threads: int = 1
     """CPU threads for training and evaluation (1: two threads on a shared 2-core box ran small updates several times
     slower, from oversubscription)."""
@@ -162,8 +166,9 @@ class Stage2StudyConfig:
             raise ConfigError(f"seeds must be distinct and non-empty, got {self.seeds}")
         if self.lr is not None and not self.lr > 0:
             raise ConfigError(f"lr must be > 0 (or None for the preset's), got {self.lr}")
-        if self.steps < 1 or self.batch_size < 1 or self.eval_frames < 1 or self.threads < 0:
-            raise ConfigError("steps, batch_size and eval_frames must be >= 1 and threads >= 0")
+        if (self.steps < 1 or self.batch_size < 1 or self.eval_frames < 1 or self.checkpoint_every < 1
+                or self.threads < 0):
+            raise ConfigError("steps, batch_size, eval_frames and checkpoint_every must be >= 1 and threads >= 0")
         if self.held_out_episodes < 1:
             raise ConfigError("held_out_episodes must be >= 1: the metric is computed on held-out robot episodes")
         if self.head_width is not None and self.head_width < 1:

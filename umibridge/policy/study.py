@@ -283,7 +283,8 @@ def train_args(cfg: Stage2StudyConfig, arm: str, seed: int, resume: bool) -> lis
     preset = cfg.presets / ARM_PRESETS[arm]
     spec = yaml.safe_load(preset.read_text()) or {}
     args = ["--config_path", str(preset), "--out", str(run_dir(cfg, arm, seed)), "--steps", str(cfg.steps),
-            "--seed", str(seed), "--batch_size", str(cfg.batch_size), "--save_every", str(cfg.steps),
+            "--seed", str(seed), "--batch_size", str(cfg.batch_size),
+            "--save_every", str(min(cfg.checkpoint_every, cfg.steps)),  # a killed run resumes from its last
             "--device", cfg.device, "--progress", "false", "--resume", str(resume).lower(),
             "--overwrite", str(not resume).lower(),  # a run killed before its checkpoint starts again
             "--data.datasets", str(cfg.datasets), "--data.features", str(cfg.features),
