@@ -183,8 +183,16 @@ def test_paired_comparison_decides_by_discordant_scenes():
     c = study.paired_comparison(clear, "ours", "naive_cotraining", ("stain_wiping",))
     assert c["difference"] == pytest.approx(0.5) and c["only_a"] == 20 and c["only_b"] == 0
     assert c["p_value"] < 1e-5 and c["verdict"] == "better" and c["pairs"] == 40
-    close = _records({"ours": [1] * 11 + [0] * 9, "naive_cotraining": [1] * 10 + [0] * 10})
+    # 16 discordant scenes, 8 each way
+    close = _records({"ours": [1] * 10 + [0] * 10, "naive_cotraining": [0] * 4 + [1] * 10 + [0] * 6})
     assert study.paired_comparison(close, "ours", "naive_cotraining", ("stain_wiping",))["verdict"] == "within noise"
+    # At the floor: 5 discordant scenes, all for Ours, cannot reach p < 0.05 (2 * 0.5**5 = 0.0625); 6 can.
+    assert study.MIN_DISCORDANT == 6
+    floor = _records({"ours": [1] * 5 + [0] * 15, "naive_cotraining": [0] * 20}, seeds=(0,))
+    c = study.paired_comparison(floor, "ours", "naive_cotraining", ("stain_wiping",))
+    assert c["only_a"] == 5 and c["p_value"] == pytest.approx(0.0625) and c["verdict"] == "undecidable"
+    six = _records({"ours": [1] * 6 + [0] * 14, "naive_cotraining": [0] * 20}, seeds=(0,))
+    assert study.paired_comparison(six, "ours", "naive_cotraining", ("stain_wiping",))["verdict"] == "better"
     worse = study.paired_comparison(clear, "naive_cotraining", "ours", ("stain_wiping",))
     assert worse["verdict"] == "worse" and worse["difference"] == pytest.approx(-0.5)
     assert study.paired_comparison(clear, "ours", "robot_only", ("stain_wiping",)) is None

@@ -399,6 +399,9 @@ def evaluate_run(cfg: Stage2StudyConfig, arm: str, seed: int, frames: HeldOutFra
 # ---- task success (closed loop) ------------------------------------------------------------------
 SUCCESS_DIR = "success"
 ALPHA = 0.05  # two-sided level of the exact McNemar test behind every success verdict
+# Fewest discordant scenes at which the exact test can reach ALPHA at all (all of them one way: p = 2 * 0.5**n; 6 at
+# 0.05). Below it "within noise" would be read as "no effect" although no outcome could have shown one.
+MIN_DISCORDANT = next(n for n in range(1, 64) if 2 * 0.5**n < ALPHA)
 CLAIMS: tuple[tuple[str, str, str, tuple[str, ...], str], ...] = (
     ("Ours > Naive Co-training", "ours", "naive_cotraining", MAIN_TASKS, "91.7 vs 73.3 %"),
     ("Ours > Dynamics-Only teacher", "ours", "dynamics_only_teacher", MAIN_TASKS, "91.7 vs 53.3 %"),
@@ -470,7 +473,9 @@ def paired_comparison(success: dict[str, list[dict[str, Any]]], a: str, b: str,
     Rollouts are paired by (training seed, task, scene). The difference is the mean success of ``a`` minus
     ``b`` over the pairs; its spread is the standard deviation of the per-seed differences; the test is the
     two-sided exact binomial test on the discordant pairs (McNemar). ``p < ALPHA`` reads "better" or "worse",
-    anything else "within noise". None when either arm was not rolled out on these tasks.
+    anything else "within noise", or "undecidable" when there are fewer than :data:`MIN_DISCORDANT` discordant
+    pairs (no outcome of them could reach ``ALPHA``: both arms near the floor, or the ceiling). None when either
+    arm was not rolled out on these tasks.
     """
     from scipy.stats import binomtest
 
@@ -485,7 +490,10 @@ def paired_comparison(success: dict[str, list[dict[str, Any]]], a: str, b: str,
     per_seed = [float(np.mean([ra[k] - rb[k] for k in common if k[0] == s])) for s in sorted({k[0] for k in common})]
     p = binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
     diff = float(np.mean([ra[k] - rb[k] for k in common]))
-    verdict = "within noise" if p >= ALPHA else ("better" if diff > 0 else "worse")
+    if p < ALPHA:
+        verdict = "better" if diff > 0 else "worse"
+    else:
+        verdict = "within noise" if only_a + only_b >= MIN_DISCORDANT else "undecidable"
     return {"a": a, "b": b, "pairs": len(common), "a_rate": float(np.mean([ra[k] for k in common])),
             "b_rate": float(np.mean([rb[k] for k in common])), "difference": diff,
             "per_seed": per_seed, "std_over_seeds": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else 0.0,
@@ -634,7 +642,8 @@ def success_markdown(summary: dict[str, Any]) -> list[str]:
     lines += ["", "### The paper's claims", "",
               "Paired by (training seed, task, scene): difference of success rates A − B (± its standard deviation "
               f"over seeds), the discordant scenes, and the exact McNemar test; p < {ALPHA} reads better / worse, "
-              "anything else within noise.", "",
+              f"anything else within noise; with fewer than {MIN_DISCORDANT} discordant scenes no outcome could reach "
+              f"p < {ALPHA}, so the claim is undecidable here (not evidence of no effect).", "",
               "| claim | paper | here A vs B | A − B | A only / B only | p | verdict |",
               "|---|---|---|---|---|---|---|"]
     for c in claims:
