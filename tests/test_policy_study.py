@@ -191,6 +191,8 @@ def test_paired_comparison_decides_by_discordant_scenes():
     floor = _records({"ours": [1] * 5 + [0] * 15, "naive_cotraining": [0] * 20}, seeds=(0,))
     c = study.paired_comparison(floor, "ours", "naive_cotraining", ("stain_wiping",))
     assert c["only_a"] == 5 and c["p_value"] == pytest.approx(0.0625) and c["verdict"] == "undecidable"
+    reading = " ".join(study.floor_reading(study.success_table(floor), study.claim_verdicts(floor)))
+    assert "1 undecidable" in reading and "ours, succeeds in 5 of 20" in reading and "floor" in reading
     six = _records({"ours": [1] * 6 + [0] * 14, "naive_cotraining": [0] * 20}, seeds=(0,))
     assert study.paired_comparison(six, "ours", "naive_cotraining", ("stain_wiping",))["verdict"] == "better"
     worse = study.paired_comparison(clear, "naive_cotraining", "ours", ("stain_wiping",))

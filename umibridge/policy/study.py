@@ -653,7 +653,24 @@ def success_markdown(summary: dict[str, Any]) -> list[str]:
         lines.append(f"| {c['claim']} | {c['paper']} | {100 * c['a_rate']:.1f} vs {100 * c['b_rate']:.1f} % "
                      f"({c['pairs']} pairs) | {100 * c['difference']:+.1f} ± {100 * c['std_over_seeds']:.1f} pp | "
                      f"{c['only_a']} / {c['only_b']} | {c['p_value']:.3g} | {c['verdict']} |")
-    return lines + [""]
+    return lines + ["", *floor_reading(table, claims), ""]
+
+
+def floor_reading(table: dict[str, Any], claims: list[dict[str, Any]]) -> list[str]:
+    """Whether these rollouts could have shown the paper's effects: the verdicts counted, the arms' success."""
+    run = [c for c in claims if c["verdict"] != "not run"]
+    if not run:
+        return []
+    counts = {v: sum(c["verdict"] == v for c in run) for v in ("better", "worse", "within noise", "undecidable")}
+    best = max(table, key=lambda arm: table[arm]["mean"]["rate"])
+    line = (f"**Could this show an effect?** Of {len(run)} claims run: "
+            + ", ".join(f"{n} {v}" for v, n in counts.items() if n) + ". "
+            f"The best arm, {best}, succeeds in {table[best]['mean']['successes']} of {table[best]['mean']['n']} "
+            "rollouts.")
+    if counts["undecidable"]:
+        line += (f" An undecidable claim has fewer than {MIN_DISCORDANT} scenes where one arm succeeds and the other "
+                 "fails: the arms sit at the floor, and the page cannot say whether the method helps.")
+    return [line]
 
 
 def _budget_mean(table: dict[str, Any], arm: str) -> str:
