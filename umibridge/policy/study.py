@@ -663,7 +663,7 @@ def floor_reading(table: dict[str, Any], claims: list[dict[str, Any]]) -> list[s
         return []
     counts = {v: sum(c["verdict"] == v for c in run) for v in ("better", "worse", "within noise", "undecidable")}
     best = max(table, key=lambda arm: table[arm]["mean"]["rate"])
-    line = (f"**Could this show an effect?** Of {len(run)} claims run: "
+    line = (f"**Could this show an effect?** Of {len(run)} claim{'s' * (len(run) != 1)} run: "
             + ", ".join(f"{n} {v}" for v, n in counts.items() if n) + ". "
             f"The best arm, {best}, succeeds in {table[best]['mean']['successes']} of {table[best]['mean']['n']} "
             "rollouts.")
