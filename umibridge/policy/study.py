@@ -669,7 +669,8 @@ def floor_reading(table: dict[str, Any], claims: list[dict[str, Any]]) -> list[s
             "rollouts.")
     if counts["undecidable"]:
         line += (f" An undecidable claim has fewer than {MIN_DISCORDANT} scenes where one arm succeeds and the other "
-                 "fails: the arms sit at the floor, and the page cannot say whether the method helps.")
+                 "fails: the arms sit at the floor (or both at the ceiling), and the page cannot say whether the "
+                 "method helps.")
     return [line]
 
 
