@@ -79,6 +79,11 @@ def test_config_validation_and_preset_overrides(tmp_path):
         ours.index("--save_every") + 1] == "30"
     with pytest.raises(ConfigError, match="checkpoint_every"):
         Stage2StudyConfig(checkpoint_every=0)
+    # every run reads the world's frame store (the same batches as decoding), unless told to decode
+    assert flag["--frame_store"] == str(tmp_path / "w/frame_store")
+    assert "--frame_store" not in study.train_args(Stage2StudyConfig(decode_videos=True), "ours", 0, resume=False)
+    with pytest.raises(ConfigError, match="exclusive"):
+        Stage2StudyConfig(decode_videos=True, frame_store=tmp_path)
     assert flag["--lr"] == "0.001"  # every arm the same peak LR, the tiny policy's (not SmolVLA's preset 1e-4)
     assert "--lr" not in study.train_args(Stage2StudyConfig(lr=None), "robot_only", 0, resume=False)
     with pytest.raises(ConfigError, match="lr must be > 0"):

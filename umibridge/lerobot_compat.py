@@ -92,6 +92,10 @@ REACHED_INTERNALS: tuple[tuple[str, str, str], ...] = (
     ("lerobot.configs.video", "RGBEncoderConfig.get_codec_options", "codec options of our encoder"),
     ("lerobot.datasets.compute_stats", "sample_indices", "the frames LeRobot's episode stats sample"),
     ("lerobot.datasets.compute_stats", "auto_downsample_height_width", "LeRobot's stats downsampling"),
+    ("lerobot.datasets.dataset_reader", "DatasetReader._query_videos",
+     "overridden by read_cameras_from (the frame store), called by decode_dataset_videos"),
+    ("lerobot.policies.common.vla_utils", "resize_with_pad", "SmolVLA's image resize, replayed by the frame store"),
+    ("lerobot.policies.common.vla_utils", "resize_with_pad_torch", "pi0.5's image resize, replayed by the frame store"),
 )
 # The private attribute use_streaming_encoder sets, and the DatasetWriter methods that must read it: a
 # LeRobot that moved the encoder elsewhere would otherwise run its own encoder and ignore ours, silently.
@@ -107,6 +111,7 @@ REACHED_SIGNATURES: dict[str, tuple[str, ...]] = {
     "StreamingVideoEncoder.cancel_episode": (),
     "StreamingVideoEncoder.close": (),
     "RGBEncoderConfig.get_codec_options": ("encoder_threads", "as_strings"),
+    "DatasetReader._query_videos": ("query_timestamps", "ep_idx"),
 }
 
 
@@ -269,6 +274,65 @@ def default_video_backend() -> str:
     except Exception:  # noqa: BLE001 - any load failure (missing libraries, ABI) means: use PyAV
         return "pyav"
     return "torchcodec"
+
+
+# ----------------------------------------------------------------------------- the frame store's reader hooks
+def decode_dataset_videos(dataset: Any, episode: int, query_timestamps: dict[str, list[float]]) -> dict[str, Any]:
+    """Decode ``{video key: [episode timestamps]}`` of one episode exactly as the dataset's items are decoded.
+
+    LeRobot's own ``DatasetReader._query_videos`` (timestamp shift into the episode's file, tolerance, backend),
+    bypassing a frame store attached with :func:`read_cameras_from`. Returns ``{key: (T, C, H, W)}`` float frames
+    (``(C, H, W)`` for one timestamp).
+    """
+    check_lerobot_internals()
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    return DatasetReader._query_videos(dataset._ensure_reader(), query_timestamps, episode)
+
+
+def read_cameras_from(dataset: Any, cameras: tuple[str, ...], read: Callable[[str, int, list[float]], Any]) -> None:
+    """Serve ``cameras`` of ``dataset``'s items from ``read(camera, episode, timestamps)`` instead of its videos.
+
+    The dataset's reader is swapped for a subclass of LeRobot's ``DatasetReader`` that overrides
+    ``_query_videos`` only: rows, delta windows, padding masks, image transforms and tasks stay LeRobot's.
+    Other video keys are still decoded. The swapped reader pickles (DataLoader workers under ``spawn``) when
+    ``read`` does.
+    """
+    check_lerobot_internals()
+    reader = dataset._ensure_reader()
+    swapped = _store_backed_reader_class().__new__(_store_backed_reader_class())
+    swapped.__dict__.update(reader.__dict__)  # the loaded table and indices, not a second load
+    swapped.stored_cameras, swapped.read_stored = tuple(cameras), read
+    dataset.reader = swapped
+
+
+@lru_cache(maxsize=1)
+def _store_backed_reader_class() -> type:
+    # Built on first use: importing lerobot.datasets costs seconds that light commands should not pay. The
+    # module's __getattr__ serves it by name, for pickle.
+    from lerobot.datasets.dataset_reader import DatasetReader
+
+    class StoreBackedReader(DatasetReader):
+        """LeRobot's reader, with some cameras read through ``read_stored`` (:func:`read_cameras_from`)."""
+
+        stored_cameras: tuple[str, ...] = ()
+        read_stored: Callable[[str, int, list[float]], Any]
+
+        def _query_videos(self, query_timestamps: dict[str, list[float]], ep_idx: int) -> dict[str, Any]:
+            decode = {k: ts for k, ts in query_timestamps.items() if k not in self.stored_cameras}
+            frames = super()._query_videos(decode, ep_idx) if decode else {}
+            for key in query_timestamps.keys() - decode.keys():  # squeezed as LeRobot squeezes a decode
+                frames[key] = self.read_stored(key, ep_idx, list(query_timestamps[key])).squeeze(0)
+            return frames
+
+    StoreBackedReader.__module__, StoreBackedReader.__qualname__ = __name__, "StoreBackedReader"
+    return StoreBackedReader
+
+
+def __getattr__(name: str) -> Any:
+    if name == "StoreBackedReader":  # pickle's lookup of the class built on first use
+        return _store_backed_reader_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ----------------------------------------------------------------------------- pi0.5 at the sizes of a folder

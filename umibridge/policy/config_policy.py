@@ -10,7 +10,7 @@ from umibridge.policy.data import MixtureConfig
 from umibridge.policy.regularizer import RegularizerConfig
 
 RESUMABLE = frozenset({"out", "steps", "stop_at", "resume", "overwrite", "save_every", "device", "num_workers",
-                       "video_backend", "progress", "wandb"})
+                       "video_backend", "frame_store", "progress", "wandb"})
 """Fields a ``--resume`` may change (see ``PolicyTrainConfig.resume``); any other change is refused."""
 
 
@@ -93,13 +93,18 @@ class PolicyTrainConfig:
     (:func:`umibridge.lerobot_compat.default_video_backend`). Both decode the demo's AV1 frames bit for bit alike;
     torchcodec keeps each file's decoder open, where LeRobot's pyav path reopens the file per frame (3 ms per open,
     measured), and took the demo's post-training from 4.5 to 8.8-9.1 updates/s on 2 CPU cores."""
+    frame_store: Path | None = None
+    """read the cameras from this frame store (:mod:`umibridge.policy.frame_store`) instead of decoding the videos:
+    each training episode is decoded once, at the policy's own image size (built there on first use; 48 KiB per
+    frame and camera at 64 px). The batches are the same to the last bit; for small policies on CPU, where decoding
+    is most of an update. Not with ``data.image_transforms``. None: decode every sample's frames."""
     resume: bool = False
     """continue from the newest checkpoint under ``out/checkpoints`` that loads (a damaged one, e.g. truncated by a
     kill, or a missing ``last.json`` is skipped with a warning; none that loads is an error, never a fresh start).
     The run must keep the checkpoint's settings: a changed field is refused, except :data:`RESUMABLE` ones, which say
     how long and where to run (``steps`` extends the run, the LR schedule then spans the new ``steps``; ``stop_at``,
-    ``save_every``, the device, loader workers, video decoder (both decode bit for bit alike), progress bar and
-    ``wandb``).
+    ``save_every``, the device, loader workers, video decoder (both decode bit for bit alike), frame store (the same
+    batches), progress bar and ``wandb``).
     Those changes are recorded in ``summary.json`` (``resumed.changed``; ``config`` holds the settings now in force)."""
     overwrite: bool = False
     """start a new run in an ``out`` that holds one (metrics, checkpoints, summary or an exported policy), deleting that
@@ -115,7 +120,7 @@ class PolicyTrainConfig:
     environment (``WANDB_API_KEY`` or ``wandb login``), never from the config."""
 
     def __post_init__(self) -> None:
-        for name in ("out", "teacher"):
+        for name in ("out", "teacher", "frame_store"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 setattr(self, name, Path(value))
@@ -139,6 +144,9 @@ class PolicyTrainConfig:
             raise ConfigError(f"device must be auto, cpu or cuda, got {self.device!r}")
         if self.video_backend not in (None, "pyav", "torchcodec"):
             raise ConfigError(f"video_backend must be pyav or torchcodec (or unset), got {self.video_backend!r}")
+        if self.frame_store is not None and self.data.image_transforms.enable:
+            raise ConfigError("frame_store and data.image_transforms are exclusive: the augmentation acts on the "
+                              "dataset's frames before the policy's resize, which the stored frames have had")
 
     def check_loggers(self) -> None:
         """Refuse ``--wandb true`` where the ``wandb`` package is not installed, naming the extra that installs it.

@@ -124,6 +124,12 @@ class Stage2StudyConfig:
     """updates between a run's checkpoints (capped at ``steps``): an interrupted study resumes each unfinished run
     from its last one. 1,000 updates are ~8 min of one core here (2.1 updates/s for the co-training arms at batch
     16) and ~6 MB of checkpoint."""
+    frame_store: Path | None = None
+    """where every run reads its cameras from, decoded once at the policy's size (``train-policy --frame_store``;
+    the same batches as decoding, bit for bit). None: ``<world>/frame_store``, shared by every study of the world;
+    ``--decode_videos true`` decodes instead."""
+    decode_videos: bool = False
+    """decode every sample's frames from the videos (no frame store)."""
     threads: int = 1
     """CPU threads for training and evaluation (1: two threads on a shared 2-core box ran small updates several times
     slower, from oversubscription)."""
@@ -156,6 +162,9 @@ class Stage2StudyConfig:
                           ("pairs", "pairs"), ("teacher", "lam")):
             value = getattr(self, name)
             setattr(self, name, self.world / sub if value is None else Path(value))
+        if self.decode_videos and self.frame_store is not None:
+            raise ConfigError("frame_store and decode_videos are exclusive: the runs read one or the other")
+        self.frame_store = None if self.decode_videos else Path(self.frame_store or self.world / "frame_store")
         if self.dynamics_only_teacher is None:
             self.dynamics_only_teacher = self.out / "lam_dynamics_only"
         self.dynamics_only_teacher = Path(self.dynamics_only_teacher)

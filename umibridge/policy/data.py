@@ -32,6 +32,8 @@ from umibridge.config import ConfigError, InputError, is_hub_repo_id
 from umibridge.filtering.activity_masks import ActivityMaskError, ActivityMasks
 from umibridge.geometry import ARM_ORDER, pos_rotvec_to_pose, pose9d_to_pose, pose_to_pose9d
 from umibridge.io import arrow_values, atomic_write_json
+from umibridge.lerobot_compat import read_cameras_from
+from umibridge.policy.frame_store import FrameStore, PolicyImageResize
 from umibridge.schema import ACTION_KEY, EE_POSE_KEY, STATE_CONVENTIONS, STATE_KEY, state_in_convention
 
 log = logging.getLogger(__name__)
@@ -223,10 +225,14 @@ class Stage2Dataset(torch.utils.data.Dataset):
         action_delta_indices: the policy's action chunk offsets in frames (``config.action_delta_indices``);
             turned into each dataset's ``delta_timestamps`` at its own fps.
         video_backend: LeRobot video backend (None: :func:`~umibridge.lerobot_compat.default_video_backend`).
+        frame_store: a :mod:`~umibridge.policy.frame_store` folder: every camera of the sampled episodes is read
+            from it (built there first where missing) instead of decoded; None: decode the videos.
+        image_resize: the policy's resize, which the stored frames have had (required with ``frame_store``).
     """
 
     def __init__(self, config: MixtureConfig, action_delta_indices: Sequence[int] | None = None,
-                 video_backend: str | None = None) -> None:
+                 video_backend: str | None = None, frame_store: Path | None = None,
+                 image_resize: PolicyImageResize | None = None) -> None:
         from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
         from umibridge.converters.reader import open_dataset
@@ -237,6 +243,10 @@ class Stage2Dataset(torch.utils.data.Dataset):
         self.datasets: dict[str, Any] = {}
         self.domains: list[DomainIndex] = []
         self.held_out: list[int] = []
+        self.frame_stores: dict[str, FrameStore] = {}
+        if frame_store is not None and (image_resize is None or config.image_transforms.enable):
+            raise ConfigError("a frame store needs the policy's image_resize and no data.image_transforms (the "
+                              "augmentation acts on the dataset's frames, before the resize the store has applied)")
         try:
             self.masks = ActivityMasks(config.filter) if config.filter is not None else None
         except ActivityMaskError as e:
@@ -254,6 +264,11 @@ class Stage2Dataset(torch.utils.data.Dataset):
             ds = open_dataset(root, delta_timestamps=delta, video_backend=video_backend, image_transforms=transforms)
             self.datasets[domain] = ds
             episodes = self._episodes(domain, ds)
+            if frame_store is not None:
+                store = FrameStore(frame_store, ds, ds.meta.video_keys, image_resize)
+                store.ensure(episodes)
+                read_cameras_from(ds, store.cameras, store.reader(ds.tolerance_s))
+                self.frame_stores[domain] = store
             self.domains.append(self._index(domain, names[domain], episodes, ds))
             if self.masks is not None:
                 missing = [e for e in episodes if not self.masks.covers(names[domain], e)]

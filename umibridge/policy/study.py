@@ -292,6 +292,8 @@ def train_args(cfg: Stage2StudyConfig, arm: str, seed: int, resume: bool) -> lis
             "--data.robot_held_out", str(cfg.held_out_episodes)]
     if cfg.lr is not None:
         args += ["--lr", str(cfg.lr)]
+    if cfg.frame_store is not None:
+        args += ["--frame_store", str(cfg.frame_store)]
     if cfg.state != "relative":
         args += ["--data.state", cfg.state]
         if float((spec.get("data") or {}).get("umi_weight", 1.0)) > 0:  # the world's table tag, in the robot frame

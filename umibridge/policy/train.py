@@ -78,6 +78,7 @@ from umibridge.policy.adapters import (
 from umibridge.policy.config_policy import RESUMABLE, PolicyTrainConfig
 from umibridge.policy.data import WRIST_CAMERAS, MixtureSampler, Stage2Dataset
 from umibridge.policy.export import save_policy_folder
+from umibridge.policy.frame_store import PolicyImageResize
 from umibridge.policy.regularizer import LatentRegularizer, stage2_loss
 from umibridge.policy.teacher import FrozenTeacher, TeacherMismatchError, load_teacher
 from umibridge.policy.tiny_pi05 import build_tiny_paligemma, tiny_pi05_config
@@ -574,8 +575,9 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
 
     # data
     policy = build_policy(cfg, device)
+    resize = None if cfg.frame_store is None else PolicyImageResize.of_policy(policy.config)
     dataset = Stage2Dataset(cfg.data, action_delta_indices=policy.config.action_delta_indices,
-                            video_backend=cfg.video_backend)
+                            video_backend=cfg.video_backend, frame_store=cfg.frame_store, image_resize=resize)
     sampler = MixtureSampler(dataset, cfg.batch_size, seed=cfg.data.seed, rank=dist_info.rank,
                              world_size=dist_info.world_size)
     preprocessor, postprocessor = make_pre_post_processors(policy.config, dataset_stats=dataset.stats())
