@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import pickle
 from pathlib import Path
 
@@ -92,6 +93,15 @@ def test_a_missing_episode_is_rebuilt_and_a_changed_dataset_gets_its_own_folder(
     assert np.array_equal(np.load(victim), before) and kept.stat().st_mtime_ns == stamp  # only the missing one
     assert again.frame_stores["robot"].folder == store.folder
     assert not list(store.folder.rglob("*.partial"))
+    # a rewritten video (new modification time) is another dataset: a new folder, never the stale frames
+    video = next((Path(first.datasets["robot"].root) / "videos" / store.cameras[0]).rglob("*.mp4"))
+    stat = video.stat()
+    try:
+        os.utime(video, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
+        rewritten = FrameStore(tmp_path, first.datasets["robot"], store.cameras, resize)
+        assert rewritten.folder != store.folder and rewritten.missing([episode]) == [episode]
+    finally:
+        os.utime(video, ns=(stat.st_atime_ns, stat.st_mtime_ns))  # the session's shared world
     # another policy size is another folder beside it
     other = FrameStore(tmp_path, first.datasets["robot"], store.cameras, PolicyImageResize("smolvla", 32, 48))
     assert other.folder.parent == store.folder.parent and other.folder != store.folder

@@ -10,15 +10,16 @@ its size and skips its resize, so a batch is the same to the last bit with and w
 (tested: the losses and weights of two updates match exactly).
 
 Layout: ``<root>/<dataset>-<fingerprint>/<resize tag>/<camera>/episode_<N>.npy`` and a manifest
-``store.json`` beside the cameras. The fingerprint hashes the dataset's ``meta/info.json``,
-episode table and video files, so a re-converted dataset gets a new folder and a stale frame is
-never read. Each episode file is written atomically; a killed build resumes at the first missing
-one; concurrent builders (two study runs starting together) take a file lock and build each file
-once.
+``store.json`` beside the cameras. The fingerprint hashes the dataset's ``meta/info.json`` and
+episode table and its videos' sizes and modification times (:func:`dataset_fingerprint`), so a
+re-converted dataset gets a new folder and a stale frame is never read. Each episode file is
+written atomically; a killed build rebuilds only the missing ones; concurrent builders (two study
+runs starting together) take a file lock and build each file once.
 
-Size: ``4 * 3 * H * W`` bytes per frame and camera (48 KiB at 64 px; the ``stage2`` world's robot
-and UMI datasets, 42,368 frames of 3 cameras: 6.2 GB). At SmolVLA's real 512 px it would be 3 MiB a
-frame: the store is for small policies on CPU, where decoding dominates; GPU runs decode in workers.
+Size: ``4 * 3 * H * W`` bytes per frame and camera (48 KiB at 64 px; the ``stage2`` world's 55 robot
+and 30 UMI training episodes, 3 cameras: 5.5 GB, built in 152 s on one core). At SmolVLA's real
+512 px it would be 3 MiB a frame: the store is for small policies on CPU, where decoding dominates;
+GPU runs decode in workers.
 Image augmentation (``data.image_transforms``) acts on the dataset's frames before the policy's
 resize, so it cannot be replayed from the store: the two are refused together.
 """
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import hashlib
 import logging
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -113,11 +115,19 @@ class PolicyImageResize:
 
 
 def dataset_fingerprint(root: Path, cameras: Sequence[str]) -> str:
-    """Content hash of what a stored frame depends on: info.json, the episode table and the cameras' videos."""
-    files = [root / "meta/info.json", *sorted((root / "meta/episodes").rglob("*.parquet"))]
+    """Hash of what a stored frame depends on: the contents of info.json and of the episode table (each episode's
+    video file and time span), and each camera video's size and modification time.
+
+    The videos are not read: at terabytes that would cost every training start minutes, and a rewritten video
+    has a new modification time.
+    """
+    digest = hashlib.sha256(sha256_tree([root / "meta/info.json",
+                                         *sorted((root / "meta/episodes").rglob("*.parquet"))]).encode())
     for camera in cameras:
-        files += sorted((root / "videos" / camera).rglob("*.mp4"))
-    return sha256_tree(files)[:16]
+        for video in sorted((root / "videos" / camera).rglob("*.mp4")):
+            stat = video.stat()
+            digest.update(f"{video.relative_to(root)}:{stat.st_size}:{stat.st_mtime_ns}".encode())
+    return digest.hexdigest()[:16]
 
 
 class FrameStore:
