@@ -88,9 +88,9 @@ def test_config_validation_and_preset_overrides(tmp_path):
     assert "--lr" not in study.train_args(Stage2StudyConfig(lr=None), "robot_only", 0, resume=False)
     with pytest.raises(ConfigError, match="lr must be > 0"):
         Stage2StudyConfig(lr=0.0)
-    # --state absolute: every arm; the co-training arms map UMI poses by the world's table pose in the robot frame
-    assert "--data.state" not in ours
-    absolute = dataclasses.replace(cfg, state="absolute")
+    # the absolute state (the default): every arm; the co-training arms map UMI poses by the table pose
+    assert "--data.state" not in study.train_args(dataclasses.replace(cfg, state="relative"), "ours", 0, False)
+    absolute = cfg  # the study's default
     for arm, mapped in (("ours", True), ("robot_only", False)):
         args = study.train_args(absolute, arm, 0, resume=False)
         train_cfg = parse_config(PolicyTrainConfig, args, "train-policy")
@@ -102,7 +102,7 @@ def test_config_validation_and_preset_overrides(tmp_path):
     gpu = Stage2StudyConfig(scale="gpu", seeds=[4])
     assert (gpu.steps, gpu.batch_size, gpu.seeds, gpu.device) == (10000, 64, [4], "cuda")
     cpu = Stage2StudyConfig()
-    assert (cpu.steps, cpu.batch_size, cpu.seeds, cpu.device) == (2000, 16, [0, 1], "cpu")
+    assert (cpu.steps, cpu.batch_size, cpu.seeds, cpu.device, cpu.state) == (8000, 16, [0, 1], "cpu", "absolute")
     with pytest.raises(ConfigError, match="unknown scale"):
         Stage2StudyConfig(scale="tpu")
 

@@ -30,8 +30,9 @@ TINY_POLICY_LR = 1e-3
 post-training a pretrained VLA: on the ``stage2`` world it left Robot-only at a held-out pose RMSE of 0.71 after 500
 updates, against 0.29 at 1e-3 (docs/policy.md, "Learning curve")."""
 STUDY_SCALES: dict[str, dict[str, object]] = {
-    # What 2 CPU cores afford: 2,000 updates of batch 16 per run (9 min at 3.6 updates/s on one core), 2 seeds.
-    "cpu": {"steps": 2000, "batch_size": 16, "seeds": [0, 1], "device": "cpu"},
+    # 8,000 updates of batch 16: the fewest at which any arm succeeded in closed loop on the stage2 world (at 2,000
+    # none did, 0 of 15; docs/policy.md "Learning curve"). 19 min per run on one core from the frame store.
+    "cpu": {"steps": 8000, "batch_size": 16, "seeds": [0, 1], "device": "cpu"},
     # For a GPU: 5x the updates at 4x the batch, 3 seeds. Not yet run (no GPU was lent to this work).
     "gpu": {"steps": 10000, "batch_size": 64, "seeds": [0, 1, 2], "device": "cuda"},
 }
@@ -98,8 +99,9 @@ class Stage2StudyConfig:
     scale: str = "cpu"
     """``cpu`` or ``gpu`` (:data:`STUDY_SCALES`): the defaults of the next four settings."""
     steps: int | None = None
-    """policy updates per run (None: the scale's). The learning curve on the ``stage2`` world flattens by 2,000 at
-    batch 16 and lr 1e-3: held-out pose RMSE 0.29 / 0.27 / 0.23 / 0.22 at 500 / 1,000 / 2,000 / 3,000 (policy.md)."""
+    """policy updates per run (None: the scale's). On the ``stage2`` world at batch 16 and lr 1e-3 the held-out pose
+    RMSE keeps falling to 8,000 (Robot-only 0.170 / 0.132 / 0.095 at 2,000 / 4,000 / 8,000), and only at 8,000 did a
+    policy succeed in closed loop (docs/policy.md, "Learning curve" and "Why the closed loop fails")."""
     batch_size: int | None = None
     """samples per update (None: the scale's)."""
     lr: float | None = TINY_POLICY_LR
@@ -107,10 +109,11 @@ class Stage2StudyConfig:
     SmolVLA from random weights: on the ``stage2`` world, Robot-only after 500 updates of batch 16 reached a
     flow-matching loss of 0.56 at 1e-3 and 2.15 at SmolVLA's preset 1e-4 (docs/policy.md, "Learning curve").
     None = the policy preset's (1e-4, for post-training a pretrained VLA)."""
-    state: str = "relative"
-    """every arm's ``--data.state``: ``relative`` (the paper's) or ``absolute`` (the TCP pose; the UMI poses mapped
-    into the robot frame by the synthetic world's table pose, ``synth.render.T_BODY_TABLE``). docs/policy.md,
-    "The state convention"."""
+    state: str = "absolute"
+    """every arm's ``--data.state``: ``absolute`` (the TCP pose; the UMI poses mapped into the robot frame by the
+    synthetic world's table pose, ``synth.render.T_BODY_TABLE``) or ``relative`` (the paper's). Absolute by default:
+    with the relative state no policy succeeded in closed loop (0 of 35 in each of eight runs of 2,000-8,000
+    updates), with the absolute one the study's arms do (docs/policy.md, "The state convention")."""
     head_width: int | None = 64
     """query head width (None: the preset's 256; 64 fits the 64-wide tiny VLM, as the demo)."""
     seeds: list[int] | None = None
