@@ -144,6 +144,12 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
     again = study.run(cfg)
     assert evaluated.stat().st_mtime_ns == stamp
     assert again["table"] == summary["table"]
+    # --train false: the finished runs are reported, an untrained arm is named, nothing trains
+    partial = study.run(dataclasses.replace(cfg, arms=["robot_only", "naive_cotraining", "ours"], train=False))
+    assert partial["untrained"] == ["ours seed 0"] and partial["table"] == summary["table"]
+    assert "not trained yet (`--train false`): ours seed 0" in cfg.results_md.read_text()
+    with pytest.raises(study.StudyError, match="nothing to report"):
+        study.run(dataclasses.replace(cfg, arms=["ours"], train=False))
 
     # Rollouts recorded by other code are redone, without training again (evaluate-policy alone refuses them).
     rollout = study.run_dir(cfg, "robot_only", 0) / study.SUCCESS_DIR / "rollouts/produce_sorting/0000.json"

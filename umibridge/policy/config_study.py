@@ -127,6 +127,9 @@ class Stage2StudyConfig:
     """updates between a run's checkpoints (capped at ``steps``): an interrupted study resumes each unfinished run
     from its last one. 1,000 updates are ~8 min of one core here (2.1 updates/s for the co-training arms at batch
     16) and ~6 MB of checkpoint."""
+    train: bool = True
+    """train (or resume) the unfinished runs. False: train nothing; the finished runs are evaluated and the page
+    aggregates them, listing the runs still to train (a study continued later, reported now)."""
     frame_store: Path | None = None
     """where every run reads its cameras from, decoded once at the policy's size (``train-policy --frame_store``;
     the same batches as decoding, bit for bit). None: ``<world>/frame_store``, shared by every study of the world;

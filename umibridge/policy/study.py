@@ -697,7 +697,9 @@ def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list
         f"query head width {cfg.head_width or 'preset'}; state {cfg.state} (docs/policy.md, \"The state convention\")",
         f"- evaluation: {summary['frames']} frames of the held-out robot episodes {summary['held_out']} "
         f"(never trained on by any arm), chunk of {summary['chunk']} steps",
-        f"- runs evaluated: {summary['runs_done']} of {summary['runs']}",
+        f"- runs evaluated: {summary['runs_done']} of {summary['runs']}"
+        + (f"; not trained yet (`--train false`): {', '.join(summary['untrained'])}" if summary.get("untrained")
+           else ""),
         f"- wall time: {summary['seconds']:.0f} s on {platform.machine()} with {os.cpu_count()} cores "
         f"({platform.processor() or platform.platform()}), {cfg.threads} thread(s); Python {sys.version.split()[0]}",
         "",
@@ -764,10 +766,15 @@ def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
     results: dict[str, list[dict[str, Any]]] = {}
     success: dict[str, list[dict[str, Any]]] = {}
     summary: dict[str, Any] = {}
+    untrained: list[str] = []  # with --train false: the runs the page cannot show yet
     for seed in cfg.seeds:
-        train_in_parallel(cfg, [(arm, seed) for arm in cfg.arms])  # this seed's runs side by side
+        if cfg.train:
+            train_in_parallel(cfg, [(arm, seed) for arm in cfg.arms])  # this seed's runs side by side
         for arm in cfg.arms:
             folder = run_dir(cfg, arm, seed)
+            if not cfg.train and not is_trained(folder, cfg.steps):
+                untrained.append(f"{arm} seed {seed}")
+                continue
             if not is_finished(folder, cfg.steps):
                 if arm == DYNAMICS_ONLY_ARM:
                     ensure_dynamics_only_teacher(cfg)
@@ -780,13 +787,22 @@ def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
             if cfg.rollouts:
                 success.setdefault(arm, []).extend(evaluate_success(cfg, arm, seed))
             summary = write_outputs(cfg, results, frames, time.perf_counter() - t0, argv, success)
+    if frames is None:
+        raise StudyError(f"--train false and no run of {cfg.arms} x seeds {cfg.seeds} under {cfg.out / 'runs'} has "
+                         f"finished {cfg.steps} updates: nothing to report")
+    if untrained:
+        summary = write_outputs(cfg, results, frames, time.perf_counter() - t0, argv, success, untrained)
     return summary
 
 
 def write_outputs(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]]], frames: HeldOutFrames,
                   seconds: float, argv: list[str] | None,
-                  success: dict[str, list[dict[str, Any]]] | None = None) -> dict[str, Any]:
-    """The aggregate of the evaluated runs: ``<out>/study.json``, and the page, its JSON and chart."""
+                  success: dict[str, list[dict[str, Any]]] | None = None,
+                  untrained: list[str] | None = None) -> dict[str, Any]:
+    """The aggregate of the evaluated runs: ``<out>/study.json``, and the page, its JSON and chart.
+
+    ``untrained``: the runs left out by ``--train false`` (named on the page).
+    """
     success = success or {}
     table = aggregate(results)
     baselines = {name: action_errors(pred, frames.actions, frames.normalizer)
@@ -800,6 +816,7 @@ def write_outputs(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]
                "arms": cfg.arms, "seeds": cfg.seeds, "steps": cfg.steps, "batch_size": cfg.batch_size,
                "state": cfg.state,
                "runs_done": sum(map(len, results.values())), "runs": len(cfg.arms) * len(cfg.seeds),
+               "untrained": list(untrained or []),
                "seconds": round(seconds, 1), "png": str(png), "json": str(cfg.results_md.with_suffix(".json")),
                "results_md": str(cfg.results_md)}
     atomic_write_json(cfg.out / "study.json", summary)
