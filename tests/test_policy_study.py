@@ -128,6 +128,9 @@ def test_study_writes_the_table_and_resume_skips_finished_runs(policy_world, tmp
                 "| *repeat last motion* |"):
         assert row in page
     assert "umibridge study stage2 --steps 2" in page
+    spent = summary["compute"]  # what the page's runs cost: 2 runs of 2 updates, one rollout each
+    assert spent["runs"] == 2 and spent["rollouts"] == 2 and spent["train_s"] > 0
+    assert spent["rollout_worker_s"] > 0 and "h of rollout worker time (2 rollouts)" in page
     assert cfg.results_md.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert summary["held_out"] == [1] and summary["frames"] == 4
     for arm in ("left", "right"):

@@ -700,8 +700,12 @@ def results_markdown(cfg: Stage2StudyConfig, summary: dict[str, Any], argv: list
         f"- runs evaluated: {summary['runs_done']} of {summary['runs']}"
         + (f"; not trained yet (`--train false`): {', '.join(summary['untrained'])}" if summary.get("untrained")
            else ""),
-        f"- wall time: {summary['seconds']:.0f} s on {platform.machine()} with {os.cpu_count()} cores "
-        f"({platform.processor() or platform.platform()}), {cfg.threads} thread(s); Python {sys.version.split()[0]}",
+        f"- compute of the evaluated runs, over every invocation: ≈{summary['compute']['train_s'] / 3600:.2f} h of "
+        f"training (each run's updates over its updates/s) and {summary['compute']['rollout_worker_s'] / 3600:.2f} h "
+        f"of rollout worker time ({summary['compute']['rollouts']} rollouts)",
+        f"- wall time of this invocation: {summary['seconds']:.0f} s on {platform.machine()} with "
+        f"{os.cpu_count()} cores ({platform.processor() or platform.platform()}), {cfg.threads} thread(s); "
+        f"Python {sys.version.split()[0]}",
         "",
     ]
     if summary.get("success"):
@@ -795,6 +799,24 @@ def run(cfg: Stage2StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
     return summary
 
 
+def compute_spent(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]]],
+                  success: dict[str, list[dict[str, Any]]]) -> dict[str, float]:
+    """What the evaluated runs cost (seconds), summed over every invocation that trained or rolled them out.
+
+    Training seconds are each run's updates over its updates/s (``summary.json``: the rate of its last
+    invocation, so a run resumed on other hardware is an estimate); rollout hours are the rollouts' own wall
+    times (worker time: with 2 workers the wall clock is about half).
+    """
+    train_s = 0.0
+    for arm, evals in results.items():
+        for e in evals:
+            summary = read_json(run_dir(cfg, arm, int(e["seed"])) / "summary.json")
+            train_s += summary["steps"] / summary["steps_per_s"] if summary.get("steps_per_s") else 0.0
+    rollout_s = sum(float(r["wall_s"]) for records in success.values() for r in records)
+    return {"runs": sum(map(len, results.values())), "train_s": round(train_s, 1),
+            "rollout_worker_s": round(rollout_s, 1), "rollouts": sum(map(len, success.values()))}
+
+
 def write_outputs(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]]], frames: HeldOutFrames,
                   seconds: float, argv: list[str] | None,
                   success: dict[str, list[dict[str, Any]]] | None = None,
@@ -819,6 +841,7 @@ def write_outputs(cfg: Stage2StudyConfig, results: dict[str, list[dict[str, Any]
                "untrained": list(untrained or []),
                "seconds": round(seconds, 1), "png": str(png), "json": str(cfg.results_md.with_suffix(".json")),
                "results_md": str(cfg.results_md)}
+    summary["compute"] = compute_spent(cfg, results, success)
     atomic_write_json(cfg.out / "study.json", summary)
     atomic_write_json(cfg.results_md.with_suffix(".json"), summary)
     atomic_write_text(cfg.results_md, results_markdown(cfg, summary, argv))
