@@ -190,6 +190,11 @@ def test_success_tables_pool_seeds_and_weigh_tasks_equally():
     lo, hi = table["stain_wiping"]["wilson95"]
     assert 0.34 < lo < 0.5 < hi < 0.66
     assert table["mean"]["rate"] == 0.75 and table["mean"]["n"] == 80
+    # a table's Mean is an arm's only over exactly that table's tasks: not UMI-only's transfer mean in the main table
+    records["umi_only"] = [{**r, "task": "cup_placement"} for r in records["ours"][:20]]
+    page = "\n".join(study._success_table(study.success_table(records), ["umi_only", "ours"],
+                                          ["stain_wiping", "produce_sorting", "mean"]))
+    assert "| mean | — | 75 % (60/80)" in page
 
 
 def test_paired_comparison_decides_by_discordant_scenes():

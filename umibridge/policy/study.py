@@ -603,10 +603,18 @@ def _success_cell(table: dict[str, Any], arm: str, task: str) -> str:
 
 def _success_table(table: dict[str, Any], arms: list[str], rows: list[str],
                    labels: list[str] | None = None) -> list[str]:
+    """One of the paper's tables.
+
+    An arm's Mean only where its tasks are exactly this table's, else "—" (Robot-only has two of the main table's
+    three tasks, UMI-only none).
+    """
     head = " | ".join(ARM_LABELS.get(a, a) for a in arms)
     out = [f"| task | {head} |", "|---|" + "---|" * len(arms)]
+    tasks = {r for r in rows if r != "mean"}
     for row, label in zip(rows, labels or rows, strict=True):
-        out.append(f"| {label} | " + " | ".join(_success_cell(table, a, row) for a in arms) + " |")
+        cells = [_success_cell(table, a, row) if row != "mean" or set(table.get(a, {})) - {"mean"} == tasks else "—"
+                 for a in arms]
+        out.append(f"| {label} | " + " | ".join(cells) + " |")
     return out
 
 
