@@ -135,7 +135,8 @@ class FrameStore:
 
     Args:
         root: the store's top folder (several datasets and resizes can share it).
-        dataset: the LeRobot dataset (LeRobot's ``LeRobotDataset``, read with its own reader).
+        dataset: the LeRobot dataset (LeRobot's ``LeRobotDataset``, opened on all its episodes: rows are addressed
+            by their dataset-wide index, as :class:`~umibridge.policy.data.Stage2Dataset` opens it).
         cameras: the video keys to store (``observation.images.<name>``).
         resize: the policy's resize.
     """
@@ -164,7 +165,8 @@ class FrameStore:
     def ensure(self, episodes: Sequence[int]) -> int:
         """Build the missing episodes (under a file lock); returns how many this call built.
 
-        Memory stays at :data:`DECODE_BLOCK` frames; a kill leaves whole episode files only.
+        Memory: :data:`DECODE_BLOCK` decoded frames at the dataset's size, and one camera-episode at the policy's
+        (a 600-frame episode at 64 px: 29 MB). A kill leaves whole episode files only.
         """
         if not self.missing(episodes):
             return 0
