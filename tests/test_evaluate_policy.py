@@ -47,9 +47,19 @@ def test_scripted_rollouts_succeed_resume_and_refuse_another_evaluation(tmp_path
     lines = (out / "rollouts.jsonl").read_text().splitlines()
     assert [json.loads(x)["index"] for x in lines] == [0, 1]
     assert (out / "contact_sheet.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert summary["rollouts_run"] == 2 and summary["resumed_rollouts"] == 0 and summary["rollouts_per_minute"] > 0
     stamps = {p: p.stat().st_mtime_ns for p in (out / "rollouts").rglob("*.json")}
     assert ev.main(argv) == 0  # resumed: nothing rolled out again
     assert {p: p.stat().st_mtime_ns for p in (out / "rollouts").rglob("*.json")} == stamps
+    resumed = json.loads((out / "evaluation.json").read_text())
+    # the rate stays the one of the call that rolled out, not 2 rollouts over this call's milliseconds
+    assert resumed["rollouts_run"] == 0 and resumed["resumed_rollouts"] == 2
+    assert resumed["rollouts_per_minute"] == summary["rollouts_per_minute"] and resumed["hash"] == summary["hash"]
+    (out / "rollouts" / "shirt_folding" / "0001.json").unlink()  # one lost: rolled out again, the rate over it alone
+    assert ev.main(argv) == 0
+    partial = json.loads((out / "evaluation.json").read_text())
+    assert partial["rollouts_run"] == 1 and partial["resumed_rollouts"] == 1
+    assert partial["tasks"]["shirt_folding"]["successes"] == 2
     with pytest.raises(ev.EvaluationError, match="another evaluation"):
         ev.main([*argv[:-2], "--seed", "1", "--progress", "false"])
 

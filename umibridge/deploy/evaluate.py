@@ -351,8 +351,11 @@ def evaluate(cfg: EvaluatePolicyConfig, redo_other: bool = False) -> dict[str, A
     Returns:
         The ``evaluation.json`` content: ``policy``, ``tasks`` (per task ``n``, ``successes``, ``rate``,
         ``wilson95``, ``safety_events``, ``mean_ticks``), ``overall``, ``safety_events``, ``control_rate_hz``,
-        ``loop_rate_hz`` (simulated ticks per second of rollout wall time, per worker), ``rollouts_per_minute``,
-        ``wall_s``, and the paths of ``rollouts.jsonl`` and ``contact_sheet.png``.
+        ``loop_rate_hz`` (simulated ticks per second of rollout wall time, per worker), ``rollouts_per_minute``
+        (over the rollouts this call ran; a call that only resumed finished ones keeps the rate of the call
+        that ran them), ``rollouts_run`` and ``resumed_rollouts`` (this call's and those found recorded),
+        ``wall_s`` (this call), ``hash`` (the evaluation's identity), and the paths of ``rollouts.jsonl``
+        and ``contact_sheet.png``.
 
     Raises:
         EvaluationError: ``cfg.out`` holds another evaluation (and not ``redo_other``).
@@ -364,6 +367,7 @@ def evaluate(cfg: EvaluatePolicyConfig, redo_other: bool = False) -> dict[str, A
         LeRobotPolicy(cfg.policy_path, task="", device="cpu")  # fails here, named, before any worker starts
     cfg.out.mkdir(parents=True, exist_ok=True)
     _prepare_out(cfg, ident, redo_other)
+    todo = [(t, i) for t, i in plan if not record_path(cfg.out, t, i).is_file()]
     n_shards = -(-len(plan) // cfg.rollouts_per_shard)
     t0 = time.perf_counter()
     stop = threading.Event()
@@ -371,9 +375,10 @@ def evaluate(cfg: EvaluatePolicyConfig, redo_other: bool = False) -> dict[str, A
     if bar is not None:
         bar.start()
     try:
-        # one logging folder per identity and sharding of the plan: datatrove's completion markers then skip
-        # finished shards of this plan only (another task list or count shards differently)
-        logs = cfg.out / "logs" / f"{ident['hash'][:12]}_{config_hash([plan, cfg.rollouts_per_shard])[:12]}"
+        # one logging folder per identity, sharding and set of rollouts left to do: datatrove's completion
+        # markers skip the shards finished in this folder, and a record lost after its shard completed makes
+        # a new set, so it is rolled out again (each shard skips the rollouts already recorded)
+        logs = cfg.out / "logs" / f"{ident['hash'][:12]}_{config_hash([plan, cfg.rollouts_per_shard, todo])[:12]}"
         make_executor(cfg.executor, [_RolloutShard(cfg)], tasks=n_shards, logging_dir=logs,
                       job_name="umibridge-evaluate").run()
     finally:
@@ -385,7 +390,7 @@ def evaluate(cfg: EvaluatePolicyConfig, redo_other: bool = False) -> dict[str, A
     if missing:
         raise EvaluationError(f"{missing} of {len(plan)} rollouts have no record after the run (see {logs}); "
                               "run the same command again to resume them")
-    return write_outputs(cfg, ident, records, time.perf_counter() - t0)
+    return write_outputs(cfg, ident, records, time.perf_counter() - t0, ran=len(todo))
 
 
 def summarize(records: list[dict[str, Any]], tasks: list[str]) -> dict[str, Any]:
@@ -406,8 +411,16 @@ def summarize(records: list[dict[str, Any]], tasks: list[str]) -> dict[str, Any]
 
 
 def write_outputs(cfg: EvaluatePolicyConfig, ident: dict[str, Any], records: list[dict[str, Any]],
-                  wall_s: float) -> dict[str, Any]:
-    """``rollouts.jsonl``, ``contact_sheet.png`` and ``evaluation.json`` from the rollout records."""
+                  wall_s: float, ran: int) -> dict[str, Any]:
+    """``rollouts.jsonl``, ``contact_sheet.png`` and ``evaluation.json`` from the rollout records.
+
+    Args:
+        cfg: the evaluation.
+        ident: its identity (:func:`identity`).
+        records: every planned rollout's record.
+        wall_s: this call's wall time.
+        ran: how many of ``records`` this call rolled out; the rest were resumed.
+    """
     tasks = [t for t in cfg.tasks if any(r["task"] == t for r in records)]  # --world: the tasks it has episodes of
     per_task = summarize(records, tasks)
     k, n = sum(r["success"] for r in records), len(records)
@@ -417,6 +430,11 @@ def write_outputs(cfg: EvaluatePolicyConfig, ident: dict[str, Any], records: lis
         for reason, count in t["safety_events"].items():
             safety[reason] = safety.get(reason, 0) + count
     rollout_s = sum(r["wall_s"] for r in records)
+    if ran:
+        per_minute = round(60.0 * ran / wall_s, 2) if wall_s > 0 else None
+    else:  # nothing rolled out now: a rate over this call's seconds would be absurd (283,772/min was written)
+        previous = read_json(cfg.out / SUMMARY_FILE) if (cfg.out / SUMMARY_FILE).is_file() else {}
+        per_minute = previous.get("rollouts_per_minute") if previous.get("hash") == ident["hash"] else None
     atomic_write_text(cfg.out / JSONL_FILE, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
     sheet = write_contact_sheet(cfg.out, records)
     summary = {
@@ -427,7 +445,8 @@ def write_outputs(cfg: EvaluatePolicyConfig, ident: dict[str, Any], records: lis
         "safety_events": safety, "soft_stops": sum(r["soft_stopped"] for r in records),
         "control_rate_hz": cfg.robot.control_rate_hz,
         "loop_rate_hz": round(sum(r["ticks"] for r in records) / rollout_s, 1) if rollout_s else None,
-        "rollouts_per_minute": round(60.0 * n / wall_s, 2) if wall_s > 0 else None, "wall_s": round(wall_s, 1),
+        "rollouts_per_minute": per_minute, "rollouts_run": ran, "resumed_rollouts": n - ran,
+        "wall_s": round(wall_s, 1), "hash": ident["hash"],
         "workers": cfg.executor.workers,
         "horizon_s": {t: next(r["horizon_ticks"] for r in records if r["task"] == t) / cfg.robot.control_rate_hz
                       for t in tasks},
