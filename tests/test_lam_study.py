@@ -161,9 +161,36 @@ def test_study_runs_every_cell_then_resumes_without_training(lam_world, tmp_path
     for text in ("| dynamics_only† |", "| task + phase (baseline) |", "How the verdicts are decided",
                  "Every comparison of Table II", "Against the baselines", "--steps 3", "EH pool per seed"):
         assert text in page, text
+    assert "## Learning curves" in page and (tmp_path / "stage1_curves.png").is_file()
+    assert set(summary["curves"]) == {"full", "dynamics_only"} and summary["curves"]["full"]["steps"][-1] == 3
+    assert "act_wrist" in summary["curves"]["full"] and "act_wrist" not in summary["curves"]["dynamics_only"]
     (tmp_path / "stage1.md").write_text(page + "\n## Reading\n\nkept by hand\n")
     again = study.run_study(cfg)  # every cell is finished: nothing is trained or evaluated again
     assert len(calls) == 2 and again["trained"] == []
     assert again["sessions"] == 2 and again["total_seconds"] >= summary["total_seconds"]
     page = (tmp_path / "stage1.md").read_text()
     assert "over 2 invocation(s)" in page and page.endswith("kept by hand\n")
+
+
+def test_learning_curves_average_the_seeds_and_flag_a_loss_still_falling(tmp_path):
+    """Mean over seeds on the steps every seed logged; late change = last fifth over the fifth before it."""
+    from umibridge.io import append_jsonl
+
+    def log(variant, seed, loss):
+        for step in range(10, 101, 10):
+            append_jsonl(tmp_path / "runs" / variant / f"seed{seed}" / "metrics.jsonl",
+                         {"step": step, "total_umi": loss(step), "dyn_head": loss(step), "lr": 1e-3})
+        append_jsonl(tmp_path / "runs" / variant / f"seed{seed}" / "metrics.jsonl", {"step": 105, "dyn_ego": 1.0})
+
+    log("full", 0, lambda s: 1.0 if s <= 60 else 0.5)  # flat over the last 40 %
+    log("full", 1, lambda s: 3.0 if s <= 60 else 1.5)
+    log("no_hw", 0, lambda s: 100.0 / s)  # still falling
+    curves = study.learning_curves(tmp_path, ["full", "no_hw", "no_eh"], [0, 1])
+    assert set(curves) == {"full", "no_hw"}  # no_eh logged nothing
+    assert curves["full"]["seeds"] == 2 and curves["no_hw"]["seeds"] == 1  # no_hw's seed 1 has no log
+    assert curves["full"]["steps"] == list(range(10, 101, 10)) and curves["full"]["dyn_head"][-1] == 1.0
+    assert curves["full"]["late_change"] == {"dyn_head": 0.0, "total_umi": 0.0}
+    falling = study.learning_curves(tmp_path, ["no_hw"], [0])["no_hw"]["late_change"]["total_umi"]
+    assert falling == pytest.approx((100 / 90 + 100 / 100) / (100 / 70 + 100 / 80) - 1, abs=1e-4) and falling < -0.1
+    assert study.learning_curve_png(curves, tmp_path / "curves.png") == str(tmp_path / "curves.png")
+    assert study.learning_curve_png({}, tmp_path / "none.png") is None

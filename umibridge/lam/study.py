@@ -39,7 +39,7 @@ from umibridge import synth
 from umibridge.config import ConfigError, parse_config
 from umibridge.executors import ExecutorConfig
 from umibridge.geometry import ARM_ORDER as ARMS
-from umibridge.io import atomic_write_json, atomic_write_text, read_json
+from umibridge.io import atomic_write_json, atomic_write_text, read_json, read_jsonl
 from umibridge.lam.checkpoint import CHECKPOINTS, LAM_FILES, newest_intact
 from umibridge.lam.config_eval import LamEvalConfig
 from umibridge.lam.config_lam import VARIANTS, LamTrainConfig
@@ -335,6 +335,9 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
     summary["baseline_verdicts"] = verdicts(results, BASELINE_CLAIMS, cfg.margin, cfg.alpha)
     summary["pools"] = pools(results, world)
     summary["trained"] = trained
+    summary["curves"] = learning_curves(cfg.out, list(results), cfg.seeds)
+    summary["curves_png"] = learning_curve_png(summary["curves"], cfg.results_md.with_name(
+        cfg.results_md.stem + "_curves.png"))
     clock.tick()
     summary.update(seconds=clock.seconds, total_seconds=round(clock.total, 1), sessions=len(clock.sessions))
     cfg.results_md.parent.mkdir(parents=True, exist_ok=True)
@@ -477,6 +480,90 @@ def pools(results: dict[str, list[dict[str, Any]]], world: dict[str, Path] | Non
     return out
 
 
+# ----------------------------------------------------------------------------- learning curves
+CURVE_TERMS = {"dyn_head": "L_dyn (UMI head)", "act_wrist": "L_U (wrist latent)"}
+"""The logged terms the learning curves show: L_dyn(head) is trained by every variant, L_U by those that have it."""
+LATE_FRACTION = 0.2
+"""The plateau check compares the training objective of the last fifth of the updates with the fifth before it."""
+
+
+def learning_curves(out: Path, variants: list[str], seeds: list[int]) -> dict[str, Any]:
+    """Per variant, the logged training losses over updates (mean over seeds) and the plateau check.
+
+    Reads each run's ``metrics.jsonl`` (one record per ``log_every`` updates, each the window's mean). For every
+    term of :data:`CURVE_TERMS` and the UMI batches' objective ``total_umi`` the check is the relative change
+    between the means over the last :data:`LATE_FRACTION` of the updates and over the fraction before it:
+    a loss still falling shows a clearly negative change.
+
+    Returns:
+        ``{variant: {"steps": [...], "seeds": n, term: [...], "late_change": {term: float}}}`` over the ``n``
+        seeds that logged; a variant whose runs logged nothing is left out.
+    """
+    curves: dict[str, Any] = {}
+    for variant in variants:
+        logs = []
+        for seed in seeds:
+            path = out / "runs" / variant / f"seed{seed}" / "metrics.jsonl"
+            if path.is_file():
+                logs.append({r["step"]: r for r in read_jsonl(path) if "total_umi" in r})
+        steps = sorted(set.intersection(*(set(log) for log in logs))) if logs else []
+        if not steps:
+            continue
+        curve: dict[str, Any] = {"steps": steps, "seeds": len(logs), "late_change": {}}
+        for term in (*CURVE_TERMS, "total_umi"):
+            if all(term in log[steps[0]] for log in logs):
+                values = np.array([[log[s][term] for s in steps] for log in logs]).mean(0)
+                curve[term] = [round(float(v), 5) for v in values]
+                last = np.asarray(steps) > steps[-1] * (1 - LATE_FRACTION)
+                before = (np.asarray(steps) > steps[-1] * (1 - 2 * LATE_FRACTION)) & ~last
+                if last.any() and before.any():
+                    ref = float(values[before].mean())
+                    curve["late_change"][term] = round(float(values[last].mean()) / ref - 1, 4) if ref else None
+        curves[variant] = curve
+    return curves
+
+
+def learning_curve_png(curves: dict[str, Any], path: Path) -> str | None:
+    """The curves of :func:`learning_curves`, one panel per :data:`CURVE_TERMS` entry (log scale); None if empty."""
+    if not curves:
+        return None
+    from umibridge.plotting import pyplot, save_png
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(CURVE_TERMS), figsize=(5 * len(CURVE_TERMS), 3.6))
+    for ax, (term, title) in zip(np.atleast_1d(axes), CURVE_TERMS.items(), strict=True):
+        for variant, curve in curves.items():
+            if term in curve:
+                ax.plot(curve["steps"], curve[term], label=variant, lw=1.2)
+        ax.set(title=f"{title}, mean over seeds", xlabel="update", yscale="log")
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].legend(fontsize=8)
+    return save_png(fig, path)
+
+
+def _curve_lines(curves: dict[str, Any], png: str | None) -> list[str]:
+    if not curves:
+        return []
+    lines = ["## Learning curves", "",
+             f"Training losses logged every few updates, mean over seeds. *Late change*: the mean over the last "
+             f"{LATE_FRACTION:.0%} of the updates relative to the {LATE_FRACTION:.0%} before (negative: still "
+             "falling; near 0: a plateau of the training objective, which need not be one of the held-out "
+             "figures).", ""]
+    if png:
+        lines += [f"![learning curves]({Path(png).name})", ""]
+    terms = [*CURVE_TERMS, "total_umi"]
+    names = {**CURVE_TERMS, "total_umi": "UMI-batch objective"}
+    lines += ["| variant | " + " | ".join(f"{names[t]} at the end | late change" for t in terms) + " |",
+              "|---|" + "---|---|" * len(terms)]
+    for variant, curve in curves.items():
+        cells = []
+        for t in terms:
+            change = curve["late_change"].get(t)
+            cells += [f"{curve[t][-1]:.4f}" if t in curve else "", f"{change:+.1%}" if change is not None else ""]
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 # ----------------------------------------------------------------------------- the page
 def _cell(c: dict[str, float] | None) -> str:
     return f"{c['mean']:.3f} ± {c['std']:.3f}" if c is not None and np.isfinite(c["mean"]) else ""
@@ -598,7 +685,8 @@ def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[st
     lines += [", ".join(f"{k}: {n}" for k, n in counts.items()) + f" (of {len(summary['verdicts'])}).", "",
               "## Against the baselines", "", "Does full beat a predictor that sees no latent? Same paired test "
               "(the baselines are fit on each seed's own split).", "",
-              *_claim_rows(summary["baseline_verdicts"], False)]
+              *_claim_rows(summary["baseline_verdicts"], False), "",
+              *_curve_lines(summary.get("curves") or {}, summary.get("curves_png"))]
     return "\n".join(lines) + "\n" + _hand_written(cfg.results_md)
 
 
