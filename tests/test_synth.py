@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -468,10 +471,32 @@ def _human_digest(raw: Path) -> str:
     return h.hexdigest()
 
 
-def test_default_worlds_are_unchanged_by_the_nuisances(raw):
-    """Nuisances off (every preset but ``study``): the tiny world's human side is byte for byte as before."""
-    assert _human_digest(raw) == TINY_HUMAN_DIGEST
+PIN_SIMD = ("X86_V4", "AVX512_ICL", "AVX512_SPR")
+"""numpy's dispatch targets above the one :data:`TINY_HUMAN_DIGEST` was recorded with (X86_V3: AVX2, FMA3)."""
+
+
+def test_default_worlds_are_unchanged_by_the_nuisances(raw, tmp_path):
+    """Nuisances off (every preset but ``study``): the tiny world's human side is byte for byte as before.
+
+    The pin is of float bits, and numpy's AVX-512 kernels (sin, exp, ...) round some results differently in the last
+    place from its AVX2 ones: on an AVX-512 host the digest differed, and with numpy's AVX-512 targets disabled it
+    was the pin again (measured). Where this process's world differs, the world is drawn once more in a subprocess
+    with numpy's dispatch capped at AVX2 and OpenBLAS on its Haswell kernels, what the pin was recorded with.
+    """
+    from numpy._core._multiarray_umath import __cpu_features__
+
     assert not any("nuisance" in r for r in read_ground_truth(raw).episodes)
+    if _human_digest(raw) == TINY_HUMAN_DIGEST:
+        return
+    if not __cpu_features__.get("X86_V3"):
+        pytest.skip("the pin is of numpy's AVX2 kernels' float bits, and this CPU lacks AVX2")
+    above = [f for f in PIN_SIMD if __cpu_features__.get(f)]
+    assert above, "the tiny world's human side differs from the pin on numpy's AVX2 kernels, its own"
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(above), "OPENBLAS_CORETYPE": "Haswell"}
+    out = tmp_path / "raw"
+    subprocess.run([sys.executable, "-m", "umibridge.cli", "synth", "--scale", "tiny", "--seed", "0", "--out",
+                    str(out)], env=env, check=True, capture_output=True, timeout=600)
+    assert _human_digest(out) == TINY_HUMAN_DIGEST
 
 
 def test_only_the_study_preset_has_nuisances():
