@@ -210,6 +210,11 @@ class StudyConfig:
     margin: float = 0.10
     """equivalence / non-inferiority margin as a fraction of the reference's mean (a "same" claim is reproduced
     when the paired 1 − 2 alpha interval of the difference lies inside ± margin × |reference mean|)."""
+    pair_center: str = "episode_std"
+    """`umibridge pair --center` on the study world. Its per-take relighting and exposure are offsets and gains that
+    differ between the takes of a group, which the pair stage's default (``group``) leaves in: measured on the study
+    world (seed 0, tiny encoder), ``group`` assigned 69 of 190 true pairs right and kept 19 pairs (8 true),
+    ``episode`` 113 / 43 (34 true), ``episode_std`` 110 / 58 (48 true). docs/pairing.md, "The study world"."""
     pair_stride_s: float = 1.0
     """seconds between the anchors of a pair's D_EH^P samples (`umibridge pair --sample_stride_s`); it sets the EH
     pool. Anchors closer than the ±0.5 s hit tolerance share their hits, so a finer stride adds near-duplicates,
@@ -224,6 +229,10 @@ class StudyConfig:
             raise ConfigError(f"seeds must be distinct and non-empty, got {self.seeds}")
         if self.workers < 1 or self.threads < 0:
             raise ConfigError("workers must be >= 1 and threads >= 0")
+        from umibridge.pairing.config_pairing import CENTERINGS
+
+        if self.pair_center not in CENTERINGS:
+            raise ConfigError(f"pair_center must be one of {list(CENTERINGS)}, got {self.pair_center!r}")
         if not (0 < self.alpha < 0.5 and 0 < self.margin < 1 and self.pair_stride_s > 0):
             raise ConfigError("alpha must lie in (0, 0.5), margin in (0, 1) and pair_stride_s be > 0")
 
@@ -253,15 +262,35 @@ def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
     extract.run(FeatureConfig(datasets=datasets, out=out / "features", model="tiny", progress=False))
     gt = raw / "ground_truth"
     pairing.run(PairConfig(datasets=datasets, features=out / "features", out=out / "pairs", ground_truth=gt,
-                           sample_stride_s=cfg.pair_stride_s))
+                           sample_stride_s=cfg.pair_stride_s, center=cfg.pair_center))
     activity.run(FilterConfig(datasets=datasets, out=out / "filter", ground_truth=gt))
     return {"datasets": datasets, "features": out / "features", "pairs": out / "pairs", "filter": out / "filter"}
 
 
-def _trained_step(run: Path) -> int:
-    """Updates of a finished run's newest intact checkpoint (-1: no summary or no checkpoint loads)."""
+WORLD_INPUTS_FILE = "study_inputs.json"  # per run: the world inputs it was trained on (world_inputs)
+
+
+def world_inputs(world: dict[str, Path]) -> dict[str, Any]:
+    """What a run reads besides its own config: the pair and filter stages' completion manifests (their inputs'
+    hashes, config hash and code version) and the feature store's fingerprint file.
+    """
+    out: dict[str, Any] = {}
+    for stage in ("pairs", "filter"):
+        manifest = read_json(world[stage] / "manifest.json")
+        out[stage] = {k: manifest.get(k) for k in ("inputs", "config_hash", "code_version")}
+    store = Path(world["features"]) / "feature_store.json"
+    out["features"] = read_json(store) if store.is_file() else None
+    return out
+
+
+def _trained_step(run: Path, inputs: dict[str, Any] | None = None) -> int:
+    """Updates of a finished run's newest intact checkpoint (-1: no summary, no checkpoint loads, or the run was
+    trained on other world inputs than ``inputs``: re-paired or re-filtered, it is trained again).
+    """
     folder, _ = newest_intact(run / CHECKPOINTS, LAM_FILES)
     if folder is None or not (run / "summary.json").is_file():
+        return -1
+    if inputs is not None and (not (run / WORLD_INPUTS_FILE).is_file() or read_json(run / WORLD_INPUTS_FILE) != inputs):
         return -1
     return int(read_json(folder / "state.json")["step"])
 
@@ -314,15 +343,19 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
 
     clock = WallClock(cfg.out)
     world = prepare_world(cfg)
+    inputs = world_inputs(world)
     clock.tick()
     results: dict[str, list[dict[str, Any]]] = {}
     trained = []
     for variant in cfg.variants:
         for seed in cfg.seeds:
             run = cfg.out / "runs" / variant / f"seed{seed}"
-            step = _trained_step(run)
-            if step < 0 or (cfg.steps is not None and step < cfg.steps):  # absent, killed or shorter: (re)train
-                partial = newest_intact(run / CHECKPOINTS, LAM_FILES)[0] is not None
+            step = _trained_step(run, inputs)
+            if step < 0 or (cfg.steps is not None and step < cfg.steps):  # absent, killed, shorter or stale: train
+                same_inputs = (run / WORLD_INPUTS_FILE).is_file() and read_json(run / WORLD_INPUTS_FILE) == inputs
+                partial = same_inputs and newest_intact(run / CHECKPOINTS, LAM_FILES)[0] is not None
+                run.mkdir(parents=True, exist_ok=True)
+                atomic_write_json(run / WORLD_INPUTS_FILE, inputs)  # before training: a killed run resumes on them
                 train.run(train_config(cfg, world, run, variant, seed, resume=partial))
                 (run / "eval" / evaluate.EVAL_FILE).unlink(missing_ok=True)
                 trained.append((variant, seed))

@@ -9,7 +9,7 @@ from umibridge.config import ConfigError, unknown_choice
 
 FEATURE_KINDS = ("cls", "pooled", "grid")
 BACKENDS = ("numba", "torch")
-CENTERINGS = ("group", "episode", "none")
+CENTERINGS = ("group", "episode", "episode_std", "none")
 
 
 @dataclass

@@ -85,9 +85,12 @@ class Sequence:
         pick = np.where(np.abs(t - kept[left]) <= np.abs(kept[right] - t), left, right)
         return self.frame_indices[pick]
 
-    def centred(self, mean: np.ndarray) -> Sequence:
-        """The sequence with ``mean`` removed from every step, re-normalised."""
-        return dataclasses.replace(self, values=np.ascontiguousarray(l2_normalize(self.values - mean)))
+    def centred(self, mean: np.ndarray, scale: np.ndarray | None = None) -> Sequence:
+        """The sequence with ``mean`` removed from every step (then divided by ``scale`` per dimension), normalised."""
+        values = self.values - mean
+        if scale is not None:
+            values = values / scale
+        return dataclasses.replace(self, values=np.ascontiguousarray(l2_normalize(values)))
 
 
 def l2_normalize(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:

@@ -68,6 +68,7 @@ log = logging.getLogger(__name__)
 
 STAGE = "pair"
 TORCH_CELL_BUDGET = 1 << 27  # DP cells per torch batch (2^27 float64 = 1 GiB)
+STD_FLOOR = 1e-6  # episode_std: a descriptor dimension constant over an episode is divided by this, not by 0
 REASON_MISSING_METADATA = "missing_metadata"
 REASON_ONE_SIDE_EMPTY = "group_one_side_empty"
 _FEATURE_ERROR_REASONS: dict[type[Exception], str] = {
@@ -388,6 +389,8 @@ class _PairingRun:
             return seqs
         if self.cfg.center == "episode":
             return [s.centred(s.values.mean(axis=0)) for s in seqs]
+        if self.cfg.center == "episode_std":
+            return [s.centred(s.values.mean(axis=0), s.values.std(axis=0) + STD_FLOOR) for s in seqs]
         if side_key not in self._side_means:
             self._side_means[side_key] = np.concatenate([s.values for s in seqs]).mean(axis=0)
         return [s.centred(self._side_means[side_key]) for s in seqs]
