@@ -163,6 +163,23 @@ def test_with_motion_appends_the_time_derivative():
     assert with_motion(seq, 0.0) is seq
 
 
+def test_episode_std_removes_a_take_s_own_gain_and_offset():
+    """Per-take relighting/exposure, modelled as a gain and offset per descriptor dimension: ``episode_std`` makes
+    the two takes identical, ``episode`` (offset only) leaves the gain in."""
+    rng = np.random.default_rng(0)
+    t = np.arange(40) / 10.0
+    base = np.stack([np.sin(t), np.cos(2 * t), t ** 2, rng.normal(size=40)], 1)
+    lit = base * np.array([1.3, 0.7, 1.1, 2.0]) + np.array([0.5, -0.2, 3.0, 1.0])
+    take = lambda v: Sequence(values=v, times=t, frame_indices=np.arange(40), episode_fps=10.0)  # noqa: E731
+    run = pairing._PairingRun.__new__(pairing._PairingRun)
+    run.cfg = PairConfig(center="episode_std")
+    a, b = run._center([take(base), take(lit)], ("g", "ego"))
+    np.testing.assert_allclose(a.values, b.values, atol=1e-5)  # up to the std floor
+    run.cfg = PairConfig(center="episode")
+    a, b = run._center([take(base), take(lit)], ("g", "ego"))
+    assert np.abs(a.values - b.values).max() > 0.05
+
+
 def test_descriptor_errors_are_named():
     feats = np.ones((10, 4))
     with pytest.raises(FeatureShapeError):
