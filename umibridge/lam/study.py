@@ -565,12 +565,13 @@ def learning_curve_png(curves: dict[str, Any], path: Path) -> str | None:
     plt = pyplot()
     fig, axes = plt.subplots(1, len(CURVE_TERMS), figsize=(5 * len(CURVE_TERMS), 3.6))
     for ax, (term, title) in zip(np.atleast_1d(axes), CURVE_TERMS.items(), strict=True):
-        for variant, curve in curves.items():
+        for i, (variant, curve) in enumerate(curves.items()):  # one colour per variant in every panel
             if term in curve:
-                ax.plot(curve["steps"], curve[term], label=variant, lw=1.2)
+                ax.plot(curve["steps"], curve[term], label=variant, lw=1.2, color=f"C{i}")
         ax.set(title=f"{title}, mean over seeds", xlabel="update", yscale="log")
         ax.grid(alpha=0.3)
-    np.atleast_1d(axes)[0].legend(fontsize=8)
+    fig.legend(*np.atleast_1d(axes)[0].get_legend_handles_labels(), loc="upper center", ncol=len(curves),
+               fontsize=8, bbox_to_anchor=(0.5, 1.06))
     return save_png(fig, path)
 
 
