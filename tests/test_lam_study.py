@@ -194,3 +194,21 @@ def test_learning_curves_average_the_seeds_and_flag_a_loss_still_falling(tmp_pat
     assert falling == pytest.approx((100 / 90 + 100 / 100) / (100 / 70 + 100 / 80) - 1, abs=1e-4) and falling < -0.1
     assert study.learning_curve_png(curves, tmp_path / "curves.png") == str(tmp_path / "curves.png")
     assert study.learning_curve_png({}, tmp_path / "none.png") is None
+
+
+def test_wall_clocks_side_by_side_keep_each_other_and_count_overlap_once(tmp_path, monkeypatch):
+    """Two invocations on one folder (other seeds): neither overwrites the other's entry; overlap counts once."""
+    import json
+
+    (tmp_path / study.TIME_FILE).write_text(json.dumps({"sessions": [
+        {"started": "2026-12-25T10:00:00+00:00", "seconds": 600.0},  # an earlier invocation (no pid: older file)
+        {"started": "2026-12-25T10:05:00+00:00", "seconds": 600.0, "pid": 1}]}))  # overlapping it by 5 min
+    first, second = study.WallClock(tmp_path), study.WallClock(tmp_path)
+    second.entry["pid"] = first.entry["pid"] + 1  # another process started in the same second
+    first.tick()
+    second.tick()
+    first.tick()
+    saved = json.loads((tmp_path / study.TIME_FILE).read_text())["sessions"]
+    assert len(saved) == 4 and len(first.sessions) == 4
+    # 10:00-10:15 once (not 20 min), plus the two new ones, which overlap each other
+    assert 900.0 <= first.total <= 900.0 + max(first.seconds, second.seconds) + 1.0

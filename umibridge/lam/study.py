@@ -305,35 +305,53 @@ def train_config(cfg: StudyConfig, world: dict[str, Path], run: Path, variant: s
 
 
 class WallClock:
-    """The wall time of one invocation, saved to ``<out>/study_time.json`` beside every earlier invocation's.
+    """The wall time of one invocation, saved to ``<out>/study_time.json`` beside every other invocation's.
 
     :meth:`tick` is called after the world and after each cell: an invocation killed mid-cell counts up to its
-    last tick (the lost part is at most one cell's training, which the next invocation resumes).
+    last tick (the lost part is at most one cell's training, which the next invocation resumes). Invocations
+    may run side by side on the same folder (other seeds): each tick merges this invocation's entry into the
+    file under a lock (two of them once overwrote each other's), and :attr:`total` counts overlapping time once.
     """
 
     def __init__(self, out: Path) -> None:
         self.path = out / TIME_FILE
-        saved = read_json(self.path) if self.path.is_file() else {}
-        self.sessions: list[dict[str, Any]] = list(saved.get("sessions", []))
-        self.sessions.append({"started": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-                              "seconds": 0.0})
+        started = dt.datetime.now(dt.UTC)
+        self.entry: dict[str, Any] = {"started": started.isoformat(timespec="seconds"), "pid": os.getpid(),
+                                      "seconds": 0.0}
         self.t0 = time.perf_counter()
+        self.sessions: list[dict[str, Any]] = [*self._saved(), self.entry]
+
+    def _saved(self) -> list[dict[str, Any]]:
+        saved = read_json(self.path) if self.path.is_file() else {}
+        mine = (self.entry["started"], self.entry["pid"])
+        return [e for e in saved.get("sessions", []) if (e.get("started"), e.get("pid")) != mine]
 
     def tick(self) -> None:
-        """Save this invocation's time so far."""
-        self.sessions[-1]["seconds"] = round(time.perf_counter() - self.t0, 1)
+        """Save this invocation's time so far (merged with what the other invocations saved)."""
+        import fcntl
+
+        self.entry["seconds"] = round(time.perf_counter() - self.t0, 1)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(self.path, {"sessions": self.sessions})
+        with open(self.path.with_suffix(".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self.sessions = [*self._saved(), self.entry]
+            atomic_write_json(self.path, {"sessions": self.sessions})
 
     @property
     def seconds(self) -> float:
         """Seconds of the current invocation at its last tick."""
-        return float(self.sessions[-1]["seconds"])
+        return float(self.entry["seconds"])
 
     @property
     def total(self) -> float:
-        """Seconds of every invocation in this folder, this one included."""
-        return float(sum(s["seconds"] for s in self.sessions))
+        """Wall seconds covered by the invocations in this folder, this one included (overlaps counted once)."""
+        spans = sorted((t := dt.datetime.fromisoformat(e["started"]).timestamp(), t + float(e["seconds"]))
+                       for e in self.sessions)
+        covered, reach = 0.0, -np.inf
+        for begin, end in spans:
+            covered += max(0.0, end - max(begin, reach))
+            reach = max(reach, end)
+        return covered
 
 
 def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]:
@@ -681,8 +699,9 @@ def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[st
         f"- world: preset `{cfg.scale}`, world seed {cfg.world_seed}; LAM preset `{cfg.preset}`, "
         f"steps {cfg.steps or 'preset default'}; training seeds {cfg.seeds}",
         f"- wall time: {summary['total_seconds']:.0f} s in all over {summary['sessions']} invocation(s) of the "
-        f"study in this folder (this one {summary['seconds']:.0f} s; an interrupted invocation counts up to "
-        f"its last finished cell) on {platform.machine()} with {os.cpu_count()} cores "
+        f"study in this folder, time they ran side by side counted once (this one {summary['seconds']:.0f} s; "
+        f"an interrupted invocation counts up to its last finished cell) on {platform.machine()} with "
+        f"{os.cpu_count()} cores "
         f"({platform.processor() or platform.platform()}); Python {sys.version.split()[0]}",
         f"- EH pool per seed: n = {_range(eh_n)} held-out pair samples from {_range(pool['eh_pairs'])} "
         f"held-out pairs{world_line}; hit tolerance ±{pool['tolerance_s']} s. HW pool {hw} held-out instants "
