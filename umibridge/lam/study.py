@@ -283,6 +283,11 @@ def world_inputs(world: dict[str, Path]) -> dict[str, Any]:
     return out
 
 
+def _same_inputs(run: Path, inputs: dict[str, Any]) -> bool:
+    """Whether ``run`` was trained on ``inputs`` (:func:`world_inputs`)."""
+    return (run / WORLD_INPUTS_FILE).is_file() and read_json(run / WORLD_INPUTS_FILE) == inputs
+
+
 def _trained_step(run: Path, inputs: dict[str, Any] | None = None) -> int:
     """Updates of a finished run's newest intact checkpoint (-1: no summary, no checkpoint loads, or the run was
     trained on other world inputs than ``inputs``: re-paired or re-filtered, it is trained again).
@@ -290,7 +295,7 @@ def _trained_step(run: Path, inputs: dict[str, Any] | None = None) -> int:
     folder, _ = newest_intact(run / CHECKPOINTS, LAM_FILES)
     if folder is None or not (run / "summary.json").is_file():
         return -1
-    if inputs is not None and (not (run / WORLD_INPUTS_FILE).is_file() or read_json(run / WORLD_INPUTS_FILE) != inputs):
+    if inputs is not None and not _same_inputs(run, inputs):
         return -1
     return int(read_json(folder / "state.json")["step"])
 
@@ -370,8 +375,7 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
             run = cfg.out / "runs" / variant / f"seed{seed}"
             step = _trained_step(run, inputs)
             if step < 0 or (cfg.steps is not None and step < cfg.steps):  # absent, killed, shorter or stale: train
-                same_inputs = (run / WORLD_INPUTS_FILE).is_file() and read_json(run / WORLD_INPUTS_FILE) == inputs
-                partial = same_inputs and newest_intact(run / CHECKPOINTS, LAM_FILES)[0] is not None
+                partial = _same_inputs(run, inputs) and newest_intact(run / CHECKPOINTS, LAM_FILES)[0] is not None
                 run.mkdir(parents=True, exist_ok=True)
                 atomic_write_json(run / WORLD_INPUTS_FILE, inputs)  # before training: a killed run resumes on them
                 train.run(train_config(cfg, world, run, variant, seed, resume=partial))

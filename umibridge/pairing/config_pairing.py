@@ -39,7 +39,9 @@ class PairConfig:
     grid_side: int = 4
     """cells per side of the ``grid`` descriptor (capped at the cached patch grid)."""
     center: str = "group"
-    """remove the mean descriptor of each group's side (``group``), of each episode (``episode``) or nothing (``none``).
+    """remove the mean descriptor of each group's side (``group``), of each episode (``episode``; ``episode_std`` also
+    divides each dimension by its std over the episode: for worlds lit per recording, docs/pairing.md "The study
+    world") or nothing (``none``).
     Bare hands and the UMI gripper look different everywhere in the frame, and a scene looks the same in every take:
     both are static offsets shared by a whole side of a group, while what tells take k from take k' is what remains.
     On the tiny synthetic world (random-weight encoder) ``group`` turned 3 of 4 true pairs from the runner-up into
