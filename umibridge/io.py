@@ -124,6 +124,23 @@ def atomic_write_json(path: str | Path, obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
+@contextlib.contextmanager
+def waiting_lock(path: str | Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (created) for the block, waiting for other holders first.
+
+    For read-modify-write of a file several processes share (a frame store's build, a study's wall clock);
+    :func:`umibridge.executors.output_lock` is the refusing kind, for outputs one run owns.
+    """
+    import fcntl
+
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def _json_default(o: Any) -> Any:
     import numpy as np
 

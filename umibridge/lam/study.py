@@ -39,7 +39,7 @@ from umibridge import synth
 from umibridge.config import ConfigError, parse_config
 from umibridge.executors import ExecutorConfig
 from umibridge.geometry import ARM_ORDER as ARMS
-from umibridge.io import atomic_write_json, atomic_write_text, read_json, read_jsonl
+from umibridge.io import atomic_write_json, atomic_write_text, read_json, read_jsonl, waiting_lock
 from umibridge.lam.checkpoint import CHECKPOINTS, LAM_FILES, newest_intact
 from umibridge.lam.config_eval import LamEvalConfig
 from umibridge.lam.config_lam import VARIANTS, LamTrainConfig
@@ -333,12 +333,9 @@ class WallClock:
 
     def tick(self) -> None:
         """Save this invocation's time so far (merged with what the other invocations saved)."""
-        import fcntl
-
         self.entry["seconds"] = round(time.perf_counter() - self.t0, 1)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.path.with_suffix(".lock"), "a") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
+        with waiting_lock(self.path.with_suffix(".lock")):
             self.sessions = [*self._saved(), self.entry]
             atomic_write_json(self.path, {"sessions": self.sessions})
 

@@ -26,11 +26,10 @@ resize, so it cannot be replayed from the store: the two are refused together.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
+import functools
 import hashlib
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,7 +40,7 @@ from tqdm import tqdm
 
 from umibridge import __version__
 from umibridge.config import ConfigError, InputError
-from umibridge.io import arrow_values, atomic_path, atomic_write_json, read_json, sha256_tree
+from umibridge.io import arrow_values, atomic_path, atomic_write_json, read_json, sha256_tree, waiting_lock
 
 log = logging.getLogger(__name__)
 
@@ -171,7 +170,7 @@ class FrameStore:
         if not self.missing(episodes):
             return 0
         self.folder.mkdir(parents=True, exist_ok=True)
-        with _locked(self.folder / ".lock"):
+        with waiting_lock(self.folder / ".lock"):
             todo = self.missing(episodes)  # another process may have built them while this one waited
             per_frame = 4 * 3 * self.resize.height * self.resize.width * len(self.cameras)
             frames = sum(int(self.dataset.meta.episodes[ep]["length"]) for ep in todo)
@@ -220,9 +219,11 @@ class FrameStore:
             self._open[key] = np.load(path, mmap_mode="r")
         return self._open[key]
 
-    def reader(self, tolerance_s: float) -> StoredFrames:
-        """A picklable ``read(camera, episode, timestamps)`` for :func:`~umibridge.lerobot_compat.read_cameras_from`."""
-        return StoredFrames(self, tolerance_s)
+    def reader(self, tolerance_s: float) -> Callable[[str, int, list[float]], torch.Tensor]:
+        """A picklable ``read(camera, episode, timestamps)`` for :func:`~umibridge.lerobot_compat.read_cameras_from`:
+        :meth:`read` at the dataset's timestamp tolerance.
+        """
+        return functools.partial(self.read, tolerance_s=tolerance_s)
 
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_open": {}}  # a DataLoader worker maps the files itself, not a copy of them
@@ -240,25 +241,3 @@ class FrameStore:
             raise FrameStoreError(f"frame store {self.folder}: episode {episode} of {camera} has no frame at "
                                   f"{list(timestamps)} s ({len(frames)} frames at {self.fps} fps)")
         return torch.from_numpy(np.array(frames[index]))
-
-
-@dataclass(frozen=True)
-class StoredFrames:
-    """``read(camera, episode, timestamps)`` of one store at the dataset's timestamp tolerance."""
-
-    store: FrameStore
-    tolerance_s: float
-
-    def __call__(self, camera: str, episode: int, timestamps: list[float]) -> torch.Tensor:
-        """:meth:`FrameStore.read` at this tolerance."""
-        return self.store.read(camera, episode, timestamps, self.tolerance_s)
-
-
-@contextlib.contextmanager
-def _locked(path: Path) -> Iterator[None]:
-    with open(path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
