@@ -9,6 +9,7 @@ import pytest
 from lam_fixtures import SMALL_MODEL  # noqa: I001 - sibling test helpers
 from scipy import stats
 
+from umibridge.config import ConfigError
 from umibridge.lam import metrics, study
 from umibridge.lam.config_lam import VARIANTS
 
@@ -136,6 +137,9 @@ def test_config_defaults_and_checks():
         study.StudyConfig(variants=["full", "no_vq"])
     with pytest.raises(Exception, match="alpha"):
         study.StudyConfig(alpha=0.7)
+    with pytest.raises(Exception, match="preset"):
+        study.StudyConfig(preset="huge")
+    assert study.target_steps(cfg) == 6000 and study.target_steps(study.StudyConfig(steps=40)) == 40
 
 
 def test_study_runs_every_cell_then_resumes_without_training(lam_world, tmp_path, monkeypatch):
@@ -170,6 +174,12 @@ def test_study_runs_every_cell_then_resumes_without_training(lam_world, tmp_path
     assert again["sessions"] == 2 and again["total_seconds"] >= summary["total_seconds"]
     page = (tmp_path / "stage1.md").read_text()
     assert "over 2 invocation(s)" in page and page.endswith("kept by hand\n")
+    longer = study.run_study(dataclasses.replace(cfg, steps=5))  # a longer budget extends every finished run
+    assert sorted(calls) == ["dynamics_only", "dynamics_only", "full", "full"]
+    assert sorted(longer["trained"]) == [("dynamics_only", 0), ("full", 0)]
+    assert longer["curves"]["full"]["steps"][-1] == 5
+    with pytest.raises(ConfigError, match="beyond this study's 3"):  # a page never mixes budgets
+        study.run_study(cfg)
 
 
 def test_learning_curves_average_the_seeds_and_flag_a_loss_still_falling(tmp_path):
@@ -212,3 +222,25 @@ def test_wall_clocks_side_by_side_keep_each_other_and_count_overlap_once(tmp_pat
     assert len(saved) == 4 and len(first.sessions) == 4
     # 10:00-10:15 once (not 20 min), plus the two new ones, which overlap each other
     assert 900.0 <= first.total <= 900.0 + max(first.seconds, second.seconds) + 1.0
+
+
+def test_invocations_side_by_side_prepare_the_world_one_at_a_time(tmp_path, monkeypatch):
+    import threading
+    import time
+
+    spans = []
+
+    def slow_stages(cfg, raw, datasets):
+        start = time.monotonic()
+        time.sleep(0.3)
+        spans.append((start, time.monotonic()))
+
+    monkeypatch.setattr(study, "_prepare_stages", slow_stages)
+    cfg = study.StudyConfig(out=tmp_path / "study")
+    threads = [threading.Thread(target=study.prepare_world, args=(cfg,)) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    (a0, a1), (b0, b1) = sorted(spans)
+    assert a1 <= b0  # the second waited for the first (the stages' own locks would have refused it)

@@ -42,7 +42,7 @@ from umibridge.geometry import ARM_ORDER as ARMS
 from umibridge.io import atomic_write_json, atomic_write_text, read_json, read_jsonl, waiting_lock
 from umibridge.lam.checkpoint import CHECKPOINTS, LAM_FILES, newest_intact
 from umibridge.lam.config_eval import LamEvalConfig
-from umibridge.lam.config_lam import VARIANTS, LamTrainConfig
+from umibridge.lam.config_lam import PRESETS, VARIANTS, LamTrainConfig
 from umibridge.lam.metrics import mean_interval, one_sided_t_p, sign_flip_p, spread_over_seeds
 
 READING_HEADING = "## Reading"  # the results page's hand-written part starts here and survives a re-run
@@ -227,6 +227,8 @@ class StudyConfig:
             raise ConfigError(f"variants must include 'full' and come from {list(VARIANTS)}; got {self.variants}")
         if not self.seeds or len(set(self.seeds)) != len(self.seeds):
             raise ConfigError(f"seeds must be distinct and non-empty, got {self.seeds}")
+        if self.preset not in PRESETS:
+            raise ConfigError(f"preset must be one of {list(PRESETS)}, got {self.preset!r}")
         if self.workers < 1 or self.threads < 0:
             raise ConfigError("workers must be >= 1 and threads >= 0")
         from umibridge.pairing.config_pairing import CENTERINGS
@@ -239,6 +241,17 @@ class StudyConfig:
 
 def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
     """Synthesize, convert, encode, pair and filter the study's world (each step resumes or skips)."""
+    out = cfg.out
+    raw, datasets = out / "raw", out / "datasets"
+    out.mkdir(parents=True, exist_ok=True)
+    # The stages' output locks refuse a second holder; invocations side by side (disjoint --seeds) wait here
+    # instead, and the later one finds every stage complete.
+    with waiting_lock(out / "world.lock"):
+        _prepare_stages(cfg, raw, datasets)
+    return {"datasets": datasets, "features": out / "features", "pairs": out / "pairs", "filter": out / "filter"}
+
+
+def _prepare_stages(cfg: StudyConfig, raw: Path, datasets: Path) -> None:
     from umibridge import converters
     from umibridge.converters.config_convert import (
         ALL_SOURCES_VCODEC,
@@ -254,7 +267,6 @@ def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
     from umibridge.pairing.config_pairing import PairConfig
 
     out = cfg.out
-    raw, datasets = out / "raw", out / "datasets"
     synth.run(synth.SynthConfig(out=raw, scale=cfg.scale, seed=cfg.world_seed, overwrite=True,
                                 executor=ExecutorConfig(workers=cfg.workers)))
     converters.run(ConvertConfig(src=raw, out=datasets, sources=list(RAW_FOLDERS), vcodec=ALL_SOURCES_VCODEC,
@@ -264,7 +276,6 @@ def prepare_world(cfg: StudyConfig) -> dict[str, Path]:
     pairing.run(PairConfig(datasets=datasets, features=out / "features", out=out / "pairs", ground_truth=gt,
                            sample_stride_s=cfg.pair_stride_s, center=cfg.pair_center))
     activity.run(FilterConfig(datasets=datasets, out=out / "filter", ground_truth=gt))
-    return {"datasets": datasets, "features": out / "features", "pairs": out / "pairs", "filter": out / "filter"}
 
 
 WORLD_INPUTS_FILE = "study_inputs.json"  # per run: the world inputs it was trained on (world_inputs)
@@ -300,12 +311,17 @@ def _trained_step(run: Path, inputs: dict[str, Any] | None = None) -> int:
     return int(read_json(folder / "state.json")["step"])
 
 
+def target_steps(cfg: StudyConfig) -> int:
+    """Updates every run of the study reaches: ``--steps``, else the LAM preset's."""
+    return cfg.steps if cfg.steps is not None else int(PRESETS[cfg.preset]["steps"])
+
+
 def train_config(cfg: StudyConfig, world: dict[str, Path], run: Path, variant: str, seed: int,
                  resume: bool) -> LamTrainConfig:
     """The training config of one (variant, seed) cell: the study's data, preset, schedule and threads."""
     return LamTrainConfig(features=str(world["features"]), datasets=world["datasets"], pairs=world["pairs"],
                           filter=world["filter"], out=run, preset=cfg.preset, variant=variant, seed=seed,
-                          steps=cfg.steps, threads=cfg.threads, progress=False, resume=resume,
+                          steps=target_steps(cfg), threads=cfg.threads, progress=False, resume=resume,
                           overwrite=not resume)  # a cell killed before its first checkpoint starts again
 
 
@@ -367,11 +383,15 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
     clock.tick()
     results: dict[str, list[dict[str, Any]]] = {}
     trained = []
+    steps = target_steps(cfg)
     for variant in cfg.variants:
         for seed in cfg.seeds:
             run = cfg.out / "runs" / variant / f"seed{seed}"
             step = _trained_step(run, inputs)
-            if step < 0 or (cfg.steps is not None and step < cfg.steps):  # absent, killed, shorter or stale: train
+            if step > steps:
+                raise ConfigError(f"{run} is trained to {step} updates, beyond this study's {steps}: a page mixes "
+                                  f"no budgets; pass --steps {step} or move the run away")
+            if step < steps:  # absent (-1), killed, shorter or stale: train (a shorter run is extended)
                 partial = _same_inputs(run, inputs) and newest_intact(run / CHECKPOINTS, LAM_FILES)[0] is not None
                 run.mkdir(parents=True, exist_ok=True)
                 atomic_write_json(run / WORLD_INPUTS_FILE, inputs)  # before training: a killed run resumes on them
@@ -698,7 +718,7 @@ def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[st
         "# Stage 1 ablation on the synthetic world", "",
         f"- command: `umibridge study stage1-ablation {' '.join(argv or [])}`".rstrip(),
         f"- world: preset `{cfg.scale}`, world seed {cfg.world_seed}; LAM preset `{cfg.preset}`, "
-        f"steps {cfg.steps or 'preset default'}; training seeds {cfg.seeds}",
+        f"steps {target_steps(cfg)}; training seeds {cfg.seeds}",
         f"- wall time: {summary['total_seconds']:.0f} s in all over {summary['sessions']} invocation(s) of the "
         f"study in this folder, time they ran side by side counted once (this one {summary['seconds']:.0f} s; "
         f"an interrupted invocation counts up to its last finished cell) on {platform.machine()} with "
