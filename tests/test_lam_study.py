@@ -174,10 +174,18 @@ def test_study_runs_every_cell_then_resumes_without_training(lam_world, tmp_path
     assert again["sessions"] == 2 and again["total_seconds"] >= summary["total_seconds"]
     page = (tmp_path / "stage1.md").read_text()
     assert "over 2 invocation(s)" in page and page.endswith("kept by hand\n")
-    longer = study.run_study(dataclasses.replace(cfg, steps=5))  # a longer budget extends every finished run
+    with pytest.raises(ConfigError, match="full has runs short of 5"):  # no baselines without full
+        study.run_study(dataclasses.replace(cfg, steps=5, train=False))
+    study.run_study(dataclasses.replace(cfg, steps=5, variants=["full"]))  # a longer budget extends a finished run
+    report = study.run_study(dataclasses.replace(cfg, steps=5, train=False))  # reported before the rest is trained
+    assert len(calls) == 3 and report["trained"] == []
+    assert report["pending"] == [{"variant": "dynamics_only", "seed": 0, "step": 3}]
+    assert set(report["columns"]) == {"full", "mean_action", "task_phase"}
+    assert "**Not finished** (`--train false`)" in (tmp_path / "stage1.md").read_text()
+    longer = study.run_study(dataclasses.replace(cfg, steps=5))
     assert sorted(calls) == ["dynamics_only", "dynamics_only", "full", "full"]
-    assert sorted(longer["trained"]) == [("dynamics_only", 0), ("full", 0)]
-    assert longer["curves"]["full"]["steps"][-1] == 5
+    assert longer["trained"] == [("dynamics_only", 0)] and longer["pending"] == []
+    assert longer["curves"]["full"]["steps"][-1] == 5 and longer["curves"]["dynamics_only"]["steps"][-1] == 5
     with pytest.raises(ConfigError, match="beyond this study's 3"):  # a page never mixes budgets
         study.run_study(cfg)
 

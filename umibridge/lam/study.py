@@ -3,8 +3,10 @@
 One command runs the whole study and is resumable at every level: the world (``synth`` keeps an
 unchanged world), its datasets, features, pairs and masks (each stage skips finished work), and each
 (variant, seed) run — a run whose checkpoint reached its steps and whose ``eval/eval.json`` exists is
-not trained or evaluated again. ``study_time.json`` in the study folder adds up the wall time of every
-invocation, interrupted ones included, so the page states the study's total.
+not trained or evaluated again; a run short of a larger ``--steps`` is extended from its checkpoint.
+``study_time.json`` in the study folder adds up the wall time of every invocation, interrupted ones
+included, so the page states the study's total. Invocations with disjoint ``--seeds`` run side by side
+on one folder; ``--train false`` writes the page from the variants already at the budget.
 
 Every variant trains on the same data, schedule and feature cache; seed ``k`` sets the held-out split,
 the initialization and the batch stream, the same for every variant. So a comparison is made on the
@@ -215,6 +217,9 @@ class StudyConfig:
     differ between the takes of a group, which the pair stage's default (``group``) leaves in: measured on the study
     world (seed 0, tiny encoder), ``group`` assigned 69 of 190 true pairs right and kept 19 pairs (8 true),
     ``episode`` 113 / 43 (34 true), ``episode_std`` 110 / 58 (48 true). docs/pairing.md, "The study world"."""
+    train: bool = True
+    """train (or extend) the runs short of the budget. False: train nothing; the page aggregates the variants whose
+    every seed reached the budget and lists the runs still to train (a study continued later, reported now)."""
     pair_stride_s: float = 1.0
     """seconds between the anchors of a pair's D_EH^P samples (`umibridge pair --sample_stride_s`); it sets the EH
     pool. Anchors closer than the ±0.5 s hit tolerance share their hits, so a finer stride adds near-duplicates,
@@ -382,7 +387,7 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
     inputs = world_inputs(world)
     clock.tick()
     results: dict[str, list[dict[str, Any]]] = {}
-    trained = []
+    trained, pending = [], []
     steps = target_steps(cfg)
     for variant in cfg.variants:
         for seed in cfg.seeds:
@@ -391,6 +396,9 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
             if step > steps:
                 raise ConfigError(f"{run} is trained to {step} updates, beyond this study's {steps}: a page mixes "
                                   f"no budgets; pass --steps {step} or move the run away")
+            if step < steps and not cfg.train:
+                pending.append({"variant": variant, "seed": seed, "step": max(step, 0)})
+                continue
             if step < steps:  # absent (-1), killed, shorter or stale: train (a shorter run is extended)
                 partial = _same_inputs(run, inputs) and newest_intact(run / CHECKPOINTS, LAM_FILES)[0] is not None
                 run.mkdir(parents=True, exist_ok=True)
@@ -402,11 +410,16 @@ def run_study(cfg: StudyConfig, argv: list[str] | None = None) -> dict[str, Any]
                 evaluate.run(LamEvalConfig(run=run, max_samples=cfg.eval_max_samples))
             results.setdefault(variant, []).append(evaluate.read_eval(run / "eval"))
             clock.tick()
+    # Paired tests need every seed of both sides: a variant with a run still to train is left out of the page.
+    results = {v: r for v, r in results.items() if len(r) == len(cfg.seeds)}
+    if "full" not in results:
+        raise ConfigError(f"full has runs short of {steps} updates ({pending}); the page needs full's every seed "
+                          "for the baselines: train them first (--train true)")
     summary = aggregate(results)
     summary["verdicts"] = verdicts(results, CLAIMS, cfg.margin, cfg.alpha)
     summary["baseline_verdicts"] = verdicts(results, BASELINE_CLAIMS, cfg.margin, cfg.alpha)
     summary["pools"] = pools(results, world)
-    summary["trained"] = trained
+    summary["trained"], summary["pending"] = trained, pending
     summary["curves"] = learning_curves(cfg.out, list(results), cfg.seeds)
     summary["curves_png"] = learning_curve_png(summary["curves"], cfg.results_md.with_name(
         cfg.results_md.stem + "_curves.png"))
@@ -728,6 +741,11 @@ def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[st
         f"held-out pairs{world_line}; hit tolerance ±{pool['tolerance_s']} s. HW pool {hw} held-out instants "
         f"({' / '.join(ARMS)}).",
     ]
+    if summary.get("pending"):
+        runs = ", ".join(f"{p['variant']} seed {p['seed']} ({p['step']:,})" for p in summary["pending"])
+        lines.append(f"- **Not finished** (`--train false`): runs short of {target_steps(cfg):,} updates, at the "
+                     f"updates of their newest checkpoint: {runs}. A variant with any of them is left out of every "
+                     "table; the study continues where they stopped.")
     if max(eh_n) < 1000:
         lines.append(
             f"- EH pool below the paper's n = 1,012: the pool is every D_EH^P sample of the held-out pairs, so "
