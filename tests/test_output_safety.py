@@ -15,8 +15,8 @@ from umibridge import converters
 from umibridge.cli import main as umibridge_main
 from umibridge.converters import make_config
 from umibridge.converters.cli import main as convert_main
-from umibridge.converters.pipeline import output_lock_path
 from umibridge.converters.validate import validate_dataset
+from umibridge.executors import output_lock_path
 from umibridge.io import dataset_folders
 
 

@@ -20,6 +20,7 @@ from test_policy import TinyLam
 
 from umibridge import cli
 from umibridge.config import ConfigError
+from umibridge.executors import output_lock, output_lock_path
 from umibridge.features.store import FeatureStore
 from umibridge.io import atomic_write_json, read_json, read_jsonl
 from umibridge.lam import train
@@ -106,6 +107,20 @@ def test_lam_refuses_an_existing_run_and_overwrite_replaces_it(lam_world, lam_ru
     assert read_json(out / "checkpoints/latest.json")["step"] == 2 and read_json(out / "summary.json")["steps"] == 2
     with pytest.raises(ConfigError, match="exclusive"):
         config(lam_world, out, resume=True, overwrite=True)
+
+
+@pytest.mark.parametrize("trainer", ["lam", "policy"])
+def test_a_second_trainer_on_one_out_is_refused_before_it_writes(trainer, lam_world, policy_world, lam_run,
+                                                                 tmp_path, capsys):
+    """Study invocations with overlapping --seeds had two trainers interleave one run's checkpoints."""
+    out = copy_run(lam_run, tmp_path / "run") if trainer == "lam" else tmp_path / "run"
+    before = snapshot(out) if out.exists() else {}
+    argv = (lam_argv(lam_world, out, steps=6, resume="true") if trainer == "lam"
+            else policy_argv(policy_world, out, **{"regularizer.enabled": "false"}))
+    with output_lock(output_lock_path(out)):  # the first trainer, still running
+        rc, err = run_cli(argv, capsys)
+    assert rc == 1 and "Traceback" not in err and "held by another run" in err, err
+    assert (snapshot(out) if out.exists() else {}) == before
 
 
 def test_lam_resume_without_a_checkpoint_refuses(lam_world, tmp_path, capsys):

@@ -12,7 +12,7 @@ import os
 import sys
 
 from umibridge.config import DEBUG_ENV, InputError, debug_enabled, one_line
-from umibridge.executors import WorkerDied
+from umibridge.executors import OutputLocked, WorkerDied
 
 # name -> (module, one-line help). Order is the order of the pipeline.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"umibridge {name}: error: {one_line(e)}", file=sys.stderr)
         return 2
-    except WorkerDied as e:  # a worker killed by the OS (OOM killer): one line, and the rerun resumes
+    except (WorkerDied, OutputLocked) as e:  # a killed worker (the rerun resumes), or another run on this --out
         if debug_enabled():
             raise
         print(f"umibridge {name}: error: {one_line(e)}", file=sys.stderr)

@@ -138,6 +138,19 @@ def output_lock(path: str | Path) -> Iterator[None]:
         os.close(fd)  # the lock goes with the last open copy (a worker's, if one outlives this block)
 
 
+def output_lock_path(out: str | Path) -> Path:
+    """The lock file of the output ``out`` itself (``.<name>.lock`` beside it), for :func:`output_lock`.
+
+    Every run that writes ``out`` takes it, whatever staging folder it uses: ``convert egodex --out
+    D/egodex`` (staging ``D/.egodex.staging``) and ``convert all --out D`` (staging ``D.staging/egodex``)
+    locked only their own staging folders, so both wrote ``D/egodex.partial`` at once and left
+    ``D/egodex`` with only its build record (3 of 4 races). Beside ``out``, not in it, so that a lock
+    never makes an empty output folder look used.
+    """
+    out = Path(out)
+    return out.with_name(f".{out.name}.lock")
+
+
 def available_cores() -> int:
     """CPUs this process may run on (its affinity mask: what a Slurm or container limit leaves)."""
     return len(os.sched_getaffinity(0))

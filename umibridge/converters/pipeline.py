@@ -66,6 +66,7 @@ from umibridge.executors import (
     die_with_parent,
     make_executor,
     output_lock,
+    output_lock_path,
 )
 from umibridge.io import (
     PartialPath,
@@ -114,18 +115,6 @@ class OutputCorrupt(ConversionError):
 
 
 BUILD_RECORD = f"{UMIBRIDGE_META}/build.json"  # written last into every dataset an assembly produced
-LOCK_SUFFIX = ".lock"
-
-
-def output_lock_path(out: Path) -> Path:
-    """The lock file of the output ``out`` itself (``.<name>.lock`` beside it).
-
-    Every run that writes ``out`` takes it, whatever staging folder it uses: ``convert egodex --out
-    D/egodex`` (staging ``D/.egodex.staging``) and ``convert all --out D`` (staging ``D.staging/egodex``)
-    locked only their own staging folders, so both wrote ``D/egodex.partial`` at once and left
-    ``D/egodex`` with only its build record (3 of 4 races).
-    """
-    return out.with_name(f".{out.name}{LOCK_SUFFIX}")
 
 
 def refuse_foreign_output(out: Path) -> None:

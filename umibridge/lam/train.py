@@ -21,6 +21,7 @@ or any update's loss or gradient stops the run with an error naming where.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -35,6 +36,7 @@ import torch
 from safetensors.torch import save_file
 from tqdm import tqdm
 
+from umibridge.executors import output_lock, output_lock_path
 from umibridge.features.store import FeatureStore
 from umibridge.filtering.activity_masks import ActivityMasks
 from umibridge.io import append_jsonl, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
@@ -283,6 +285,13 @@ def run(cfg: LamTrainConfig) -> dict[str, Any]:
     """
     cfg.check_loggers()  # a missing wandb / tensorboard package: a ConfigError naming its extra, before any I/O
     rank, world = _distributed()
+    # Two trainers on one --out (e.g. study invocations with overlapping --seeds) would interleave their
+    # checkpoints and metrics: the second is refused (OutputLocked) before it reads or writes anything.
+    with output_lock(output_lock_path(cfg.out)) if rank == 0 else contextlib.nullcontext():
+        return _train(cfg, rank, world)
+
+
+def _train(cfg: LamTrainConfig, rank: int, world: int) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out, device = Path(cfg.out), _device(cfg)

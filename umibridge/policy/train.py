@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from umibridge.config import ConfigError, InputError, is_hub_repo_id, one_line
 from umibridge.deploy.policies import CONFIG_FILE, WEIGHTS_FILE
-from umibridge.executors import available_cores
+from umibridge.executors import available_cores, output_lock, output_lock_path
 from umibridge.features.store import FeatureStore
 from umibridge.io import PartialPath, atomic_path, atomic_write_json, atomic_write_text, read_json, read_jsonl
 from umibridge.lam.checkpoint import (
@@ -558,6 +558,14 @@ def run(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None = None) -> dict[st
     cfg.check_loggers()  # --wandb without the wandb package: a ConfigError naming its extra, before any I/O
     device = pick_device(cfg.device)
     dist_info = init_distributed(device)
+    # Two trainers on one --out (e.g. study invocations over one folder) would interleave their checkpoints:
+    # the second is refused (OutputLocked) before it reads or writes anything.
+    with output_lock(output_lock_path(cfg.out)) if dist_info.rank == 0 else contextlib.nullcontext():
+        return _train(cfg, teacher, device, dist_info, t0)
+
+
+def _train(cfg: PolicyTrainConfig, teacher: FrozenTeacher | None, device: torch.device, dist_info: Distributed,
+           t0: float) -> dict[str, Any]:
     torch.manual_seed(cfg.seed + dist_info.rank)
     out = Path(cfg.out)
     resume = prepare_out(cfg, out, dist_info)
