@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import io
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -148,3 +149,28 @@ def test_the_dino_loss_moves_the_student_and_the_teacher_follows_only_by_its_ema
     for k in before_t:
         if after_t[k].is_floating_point():
             torch.testing.assert_close(after_t[k], m * before_t[k] + (1 - m) * after_s[k])
+
+
+def test_sinkhorn_targets_spread_the_batch_evenly_over_the_prototypes():
+    """Collapse (every sample on one prototype) is what the teacher targets must not allow: from logits that
+    all favour prototype 0, ``ema``'s first targets follow them and Sinkhorn-Knopp's give each prototype 1/K
+    of the batch, each row still a distribution."""
+    torch.manual_seed(0)
+    logits = torch.randn(64, 16) * 0.1
+    logits[:, 0] += 3.0
+    q_ema = dp.DinoLoss(16, 0.1, 0.9).teacher_probabilities(logits, 0.04)
+    assert q_ema[:, 0].mean() > 0.99
+    for iterations, tolerance in ((3, 0.02), (30, 1e-4)):  # DINOv2's 3 nearly, more iterations exactly
+        sk = dp.DinoLoss(16, 0.1, 0.9, centering="sinkhorn", sinkhorn_iterations=iterations)
+        q_sk = sk.teacher_probabilities(logits, 0.04)
+        torch.testing.assert_close(q_sk.sum(1), torch.ones(64))
+        torch.testing.assert_close(q_sk.mean(0), torch.full((16,), 1 / 16), atol=tolerance, rtol=0)
+    with pytest.raises(Exception, match="centering"):
+        dp.DinoPretrainConfig(centering="kmeans")
+
+
+def test_a_sinkhorn_run_trains_with_its_batch_spread_over_the_prototypes(tmp_path):
+    trainer = dp.Trainer(_cfg(tmp_path / "run", centering="sinkhorn"), _frames())
+    records = [trainer.step() for _ in range(3)]
+    assert all(math.isfinite(r["loss"]) for r in records)
+    assert records[-1]["teacher_batch_entropy"] > 0.9 * math.log(trainer.cfg.out_dim)

@@ -50,6 +50,7 @@ PROVENANCE = "DINO-pretrained on the synthetic world's frames (self-supervised, 
 cache built from it (``feature_store.json``: ``encoder.provenance``)."""
 CHECKPOINT_FORMAT = "umibridge-dino-pretrain/1"
 """Format tag in each checkpoint's safetensors metadata."""
+CENTERINGS = ("ema", "sinkhorn")  # DinoPretrainConfig.centering
 RESUMABLE = frozenset({"out", "datasets", "steps", "stop_at", "resume", "overwrite", "progress", "log_every",
                        "checkpoint_every", "threads"})
 """Fields a ``--resume`` may change; any other change from the checkpoint's settings is refused."""
@@ -127,7 +128,14 @@ class DinoPretrainConfig:
     student_temp: float = 0.1
     """student softmax temperature."""
     center_momentum: float = 0.9
-    """momentum of the running centre of the teacher's outputs."""
+    """momentum of the running centre of the teacher's outputs (``centering`` ``ema``)."""
+    centering: str = "ema"
+    """how the teacher's outputs are kept from collapsing: ``ema`` (DINO: subtract a running centre, then
+    sharpen) or ``sinkhorn`` (DINOv2: ``sinkhorn_iterations`` of Sinkhorn-Knopp spread each batch evenly over
+    the prototypes). With ``ema`` the 300-update demo-world run drifted towards the uniform output
+    (docs/features.md)."""
+    sinkhorn_iterations: int = 3
+    """Sinkhorn-Knopp normalisations per batch (DINOv2's 3)."""
     clip_grad: float = 3.0
     """gradient-norm clip (0: none)."""
     freeze_last_layer_steps: int = 10
@@ -174,6 +182,10 @@ class DinoPretrainConfig:
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi <= 1:
                 raise ConfigError(f"{name} must be 0 < lo <= hi <= 1, got {(lo, hi)}")
+        if self.centering not in CENTERINGS:
+            raise ConfigError(f"centering must be one of {CENTERINGS}, got {self.centering!r}")
+        if self.sinkhorn_iterations < 1:
+            raise ConfigError(f"sinkhorn_iterations must be >= 1, got {self.sinkhorn_iterations}")
         if self.stop_at is not None and not 1 <= self.stop_at <= self.steps:
             raise ConfigError(f"stop_at must be in 1..steps ({self.steps}), got {self.stop_at}")
 
@@ -384,10 +396,26 @@ class DinoLoss(nn.Module):
     softmax of every other view; updates the centre (EMA of the teacher's batch mean).
     """
 
-    def __init__(self, out_dim: int, student_temp: float, center_momentum: float) -> None:
+    def __init__(self, out_dim: int, student_temp: float, center_momentum: float, centering: str = "ema",
+                 sinkhorn_iterations: int = 3) -> None:
         super().__init__()
         self.student_temp, self.center_momentum = student_temp, center_momentum
+        self.centering, self.sinkhorn_iterations = centering, sinkhorn_iterations
         self.register_buffer("center", torch.zeros(1, out_dim))
+
+    def teacher_probabilities(self, teacher_logits: torch.Tensor, teacher_temp: float) -> torch.Tensor:
+        """(B, K) targets: centred and sharpened softmax (``ema``), or Sinkhorn-Knopp's equipartition of the batch
+        over the K prototypes, each row then a distribution (``sinkhorn``; Caron et al. 2020, DINOv2).
+        """
+        if self.centering == "ema":
+            return F.softmax((teacher_logits - self.center) / teacher_temp, dim=-1)
+        q = torch.exp((teacher_logits - teacher_logits.max()) / teacher_temp).t()  # (K, B); max: no overflow
+        k, b = q.shape
+        q = q / q.sum()
+        for _ in range(self.sinkhorn_iterations):
+            q = q / (q.sum(dim=1, keepdim=True) * k)  # every prototype carries 1/K of the batch
+            q = q / (q.sum(dim=0, keepdim=True) * b)  # every sample 1/B
+        return (q * b).t()
 
     def forward(self, student_logits: torch.Tensor, teacher_logits: torch.Tensor, n_crops: int,
                 teacher_temp: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -396,7 +424,7 @@ class DinoLoss(nn.Module):
         The student's logits are ``n_crops`` equal chunks (2 globals first), the teacher's the 2 globals.
         """
         s = (student_logits / self.student_temp).log_softmax(-1).chunk(n_crops)
-        t_prob = F.softmax((teacher_logits - self.center) / teacher_temp, dim=-1).detach()
+        t_prob = self.teacher_probabilities(teacher_logits, teacher_temp).detach()
         t = t_prob.chunk(2)
         total, terms = 0.0, 0
         for iq, q in enumerate(t):
@@ -430,7 +458,8 @@ class Trainer:
         self.student = make().to(self.device)
         self.teacher = make().to(self.device).requires_grad_(False)
         self.teacher.load_state_dict(self.student.state_dict())
-        self.loss = DinoLoss(cfg.out_dim, cfg.student_temp, cfg.center_momentum).to(self.device)
+        self.loss = DinoLoss(cfg.out_dim, cfg.student_temp, cfg.center_momentum, cfg.centering,
+                             cfg.sinkhorn_iterations).to(self.device)
         decay, no_decay = [], []
         for name, p in self.student.named_parameters():
             (no_decay if p.ndim <= 1 or name.endswith(".bias") else decay).append(p)
