@@ -729,7 +729,7 @@ def results_markdown(cfg: StudyConfig, summary: dict[str, Any], results: dict[st
     hw = " / ".join(_range([p[i] for p in pool["hw_pool"]]) for i in range(len(ARMS)))
     lines = [
         "# Stage 1 ablation on the synthetic world", "",
-        f"- command: `umibridge study stage1-ablation {' '.join(argv or [])}`".rstrip(),
+        "- command: `" + " ".join(["umibridge study stage1-ablation", *(argv or [])]) + "`",
         f"- world: preset `{cfg.scale}`, world seed {cfg.world_seed}; LAM preset `{cfg.preset}`, "
         f"steps {target_steps(cfg)}; training seeds {cfg.seeds}",
         f"- wall time: {summary['total_seconds']:.0f} s in all over {summary['sessions']} invocation(s) of the "
